@@ -6,8 +6,10 @@ file, the stage and a one-line reason, so one broken scenario never stops a run.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -120,7 +122,16 @@ def _one_line(exc: BaseException) -> str:
 
 
 def _single_value(table: pa.Table, column: str) -> str:
-    values = table.column(column).unique()
+    data = table.column(column)
+    if data.num_chunks == 1 and pa.types.is_dictionary(data.type):
+        chunk = data.chunk(0)
+        # a column read dictionary-encoded holds one dictionary entry when the file has one value
+        if len(chunk.dictionary) == 1 and not chunk.null_count:
+            values = chunk.dictionary
+        else:
+            values = data.unique()
+    else:
+        values = data.unique()
     if len(values) != 1 or values[0].as_py() in (None, ""):
         raise _Bad("validate", f"column {column} must hold one value for the whole scenario, found {len(values)}")
     return str(values[0].as_py())
@@ -144,12 +155,40 @@ def _dictionary(column: pa.ChunkedArray) -> pa.DictionaryArray:
     return array.cast(pa.dictionary(pa.int32(), pa.string()))
 
 
-def _constant(value: str, n: int) -> pa.DictionaryArray:
-    """A column holding one string n times (DuckDB inserts dictionary arrays faster)."""
-    return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([value], pa.string()))
+@dataclass(frozen=True)
+class _Tracks:
+    """One scenario's validated object rows as arrays; tables are built once per chunk."""
+
+    track_codes: np.ndarray  # indices into track_names
+    track_names: pa.Array
+    type_codes: np.ndarray  # indices into type_names
+    type_names: pa.Array
+    timestep: np.ndarray
+    observed: np.ndarray
+    category: np.ndarray
+    floats: tuple[np.ndarray, ...]  # FLOAT_COLUMNS, in order
+
+    def __len__(self) -> int:
+        return len(self.timestep)
 
 
-def _read_tracks(source: ScenarioSource) -> tuple[pa.Table, dict]:
+@dataclass(frozen=True)
+class _Map:
+    """One scenario's parsed lane segments (converted to columns once per chunk)."""
+
+    name: str
+    lanes: list
+
+
+@dataclass(frozen=True)
+class _Part:
+    source: ScenarioSource
+    scenario: dict
+    tracks: _Tracks
+    map: _Map
+
+
+def _read_tracks(source: ScenarioSource) -> tuple[_Tracks, dict]:
     try:
         # string columns come back dictionary-encoded straight from the parquet pages; one thread,
         # no pre-buffering: these files are small and each reader process has a core of its own
@@ -175,9 +214,9 @@ def _read_tracks(source: ScenarioSource) -> tuple[pa.Table, dict]:
     tracks = _dictionary(table.column("track_id"))
     track_code = tracks.indices.to_numpy()
     track_names = tracks.dictionary
-    timestep = table.column("timestep").to_numpy()
-    for name in FLOAT_COLUMNS:
-        values = table.column(name).to_numpy()
+    timestep = table.column("timestep").cast(pa.int64()).to_numpy()
+    floats = tuple(table.column(name).cast(pa.float64()).to_numpy() for name in FLOAT_COLUMNS)
+    for name, values in zip(FLOAT_COLUMNS, floats):
         bad = ~np.isfinite(values)
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
@@ -186,6 +225,9 @@ def _read_tracks(source: ScenarioSource) -> tuple[pa.Table, dict]:
                 f"{int(bad.sum())} non-finite {name} values "
                 f"(first: track {track_names[track_code[row]]}, timestep {timestep[row]})",
             )
+    category = table.column("object_category").cast(pa.int64()).to_numpy()
+    if category.min() < 0 or category.max() > 127:
+        raise _Bad("validate", f"object_category values run from {category.min()} to {category.max()}; expected 0..3")
     first_step = int(timestep.min())
     span = int(timestep.max()) - first_step + 1
     if first_step < 0 or span > MAX_TIMESTEP_SPAN:
@@ -200,7 +242,8 @@ def _read_tracks(source: ScenarioSource) -> tuple[pa.Table, dict]:
             f"{int((rows_per_key[rows_per_key > 1] - 1).sum())} duplicate (track, timestep) rows "
             f"(first: track {track_names[dup // span]}, timestep {dup % span + first_step})",
         )
-    focal_code = pc.index(track_names, focal).as_py()
+    names = track_names.to_pylist()
+    focal_code = names.index(focal) if focal in names else -1
     if focal_code < 0 or not (track_code == focal_code).any():
         raise _Bad("validate", f"no rows for focal track {focal}")
     if len(steps) <= AV2_CURRENT_TIMESTEP_INDEX:
@@ -209,18 +252,16 @@ def _read_tracks(source: ScenarioSource) -> tuple[pa.Table, dict]:
     if not ((track_code == focal_code) & (timestep == current)).any():
         raise _Bad("validate", f"focal track {focal} has no row at the current timestep {current}")
 
-    n = table.num_rows
-    states = pa.table(
-        {
-            "scenario_id": _constant(source.scenario_id, n),
-            "track_id": tracks,
-            "timestep": pa.array(timestep.astype(np.int16)),
-            "observed": table.column("observed").cast(pa.bool_()),
-            "object_type": _dictionary(table.column("object_type")),
-            "object_category": table.column("object_category").cast(pa.int8()),
-            **{name: table.column(name).cast(pa.float64()) for name in FLOAT_COLUMNS},
-            "row_index": pa.array(np.arange(n, dtype=np.int32)),
-        }
+    types = _dictionary(table.column("object_type"))
+    rows = _Tracks(
+        track_codes=track_code,
+        track_names=track_names,
+        type_codes=types.indices.to_numpy(),
+        type_names=types.dictionary,
+        timestep=timestep,
+        observed=table.column("observed").cast(pa.bool_()).to_numpy(),
+        category=category,
+        floats=floats,
     )
     scenario = {
         "scenario_id": source.scenario_id,
@@ -235,7 +276,7 @@ def _read_tracks(source: ScenarioSource) -> tuple[pa.Table, dict]:
         "start_timestamp_ns": _timestamp_ns(table, "start_timestamp"),
         "end_timestamp_ns": _timestamp_ns(table, "end_timestamp"),
     }
-    return states, scenario
+    return rows, scenario
 
 
 _POINT = pa.struct([("x", pa.float64()), ("y", pa.float64()), ("z", pa.float64())])
@@ -253,7 +294,10 @@ def _boundaries(lanes: list[dict], side: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _lane_columns(lanes: list[dict]) -> dict[str, object]:
-    """Column values of the lane segments; KeyError/TypeError/ArrowException on a malformed segment."""
+    """Columns of lane segments (boundaries as numpy, the rest as Arrow arrays).
+
+    Raises KeyError/TypeError/ValueError/AttributeError/ArrowException on a malformed segment.
+    """
     left, left_len = _boundaries(lanes, "left_lane_boundary")
     right, right_len = _boundaries(lanes, "right_lane_boundary")
     return {
@@ -261,19 +305,22 @@ def _lane_columns(lanes: list[dict]) -> dict[str, object]:
         "right": right,
         "left_len": left_len,
         "right_len": right_len,
-        "lane_id": [lane["id"] for lane in lanes],
-        "lane_type": [lane["lane_type"] for lane in lanes],
-        "is_intersection": [lane["is_intersection"] for lane in lanes],
-        "left_mark": [lane.get("left_lane_mark_type") for lane in lanes],
-        "right_mark": [lane.get("right_lane_mark_type") for lane in lanes],
-        "successors": [lane["successors"] for lane in lanes],
-        "predecessors": [lane["predecessors"] for lane in lanes],
-        "left_neighbor": [lane.get("left_neighbor_id") for lane in lanes],
-        "right_neighbor": [lane.get("right_neighbor_id") for lane in lanes],
+        "lane_id": pa.array([lane["id"] for lane in lanes], pa.int64()),
+        "lane_type": pa.array([lane["lane_type"] for lane in lanes], pa.string()),
+        "is_intersection": pa.array([lane["is_intersection"] for lane in lanes], pa.bool_()),
+        "left_lane_mark_type": pa.array([lane.get("left_lane_mark_type") for lane in lanes], pa.string()),
+        "right_lane_mark_type": pa.array([lane.get("right_lane_mark_type") for lane in lanes], pa.string()),
+        "successors": pa.array([lane["successors"] for lane in lanes], pa.list_(pa.int64())),
+        "predecessors": pa.array([lane["predecessors"] for lane in lanes], pa.list_(pa.int64())),
+        "left_neighbor_id": pa.array([lane.get("left_neighbor_id") for lane in lanes], pa.int64()),
+        "right_neighbor_id": pa.array([lane.get("right_neighbor_id") for lane in lanes], pa.int64()),
     }
 
 
-def _describe_bad_lane(lanes: list[dict], map_name: str) -> str:
+_MALFORMED_LANE = (KeyError, TypeError, ValueError, AttributeError, pa.ArrowException)
+
+
+def _describe_bad_lane(lanes: list, map_name: str) -> str:
     for lane in lanes:
         if not isinstance(lane, dict):
             return f"malformed map {map_name}: a lane segment is not an object"
@@ -289,7 +336,7 @@ def _describe_bad_lane(lanes: list[dict], map_name: str) -> str:
     return f"malformed map {map_name}: lane segments of unexpected types"
 
 
-def _read_map(source: ScenarioSource) -> pa.Table:
+def _read_map(source: ScenarioSource) -> _Map:
     if source.map_path is None:
         raise _Bad(
             "read_map",
@@ -303,32 +350,81 @@ def _read_map(source: ScenarioSource) -> pa.Table:
     lanes = raw.get("lane_segments") if isinstance(raw, dict) else None
     if not isinstance(lanes, dict):
         raise _Bad("read_map", f"malformed map {map_name}: no lane_segments object")
-    lane_list = list(lanes.values())
+    return _Map(map_name, list(lanes.values()))
+
+
+def _dictionary_column(codes: Sequence[np.ndarray], names: Sequence[pa.Array]) -> pa.DictionaryArray:
+    """Per-scenario dictionary codes and values as one dictionary array (values may repeat)."""
+    offset = np.cumsum([0] + [len(n) for n in names[:-1]])
+    indices = np.concatenate([c.astype(np.int32) + np.int32(o) for c, o in zip(codes, offset)])
+    return pa.DictionaryArray.from_arrays(pa.array(indices), pa.concat_arrays(list(names)))
+
+
+def _index_within(counts: np.ndarray) -> np.ndarray:
+    """0..n_i-1 for each group of n_i consecutive rows."""
+    starts = np.cumsum(counts) - counts
+    return (np.arange(int(counts.sum())) - np.repeat(starts, counts)).astype(np.int32)
+
+
+def _states_table(parts: Sequence[_Part]) -> pa.Table:
+    tracks = [p.tracks for p in parts]
+    counts = np.array([len(t) for t in tracks], dtype=np.int64)
+    ids = pa.array([p.source.scenario_id for p in parts], pa.string())
+    columns = {
+        "scenario_id": pa.DictionaryArray.from_arrays(
+            pa.array(np.repeat(np.arange(len(parts), dtype=np.int32), counts)), ids
+        ),
+        "track_id": _dictionary_column([t.track_codes for t in tracks], [t.track_names for t in tracks]),
+        "timestep": pa.array(np.concatenate([t.timestep for t in tracks]).astype(np.int16)),
+        "observed": pa.array(np.concatenate([t.observed for t in tracks])),
+        "object_type": _dictionary_column([t.type_codes for t in tracks], [t.type_names for t in tracks]),
+        "object_category": pa.array(np.concatenate([t.category for t in tracks]).astype(np.int8)),
+    }
+    for i, name in enumerate(FLOAT_COLUMNS):
+        columns[name] = pa.array(np.concatenate([t.floats[i] for t in tracks]))
+    columns["row_index"] = pa.array(_index_within(counts))
+    return pa.table(columns)
+
+
+def _lanes_table(parts: Sequence[_Part]) -> tuple[pa.Table | None, dict[int, str]]:
+    """lane_segments rows of all the parts, or (None, reason by part index) if some maps are bad.
+
+    The columns of all the chunk's lanes are converted in one go; only when that fails is each
+    map converted alone, to find the bad ones.
+    """
+    maps = [p.map for p in parts]
     try:
-        cols = _lane_columns(lane_list)
-        if not (cols["left_len"].all() and cols["right_len"].all()):
-            raise ValueError("empty boundary")
-        left_xyz, right_xyz = cols["left"], cols["right"]
-        scalars = {
-            "lane_id": pa.array(cols["lane_id"], pa.int64()),
-            "lane_type": pa.array(cols["lane_type"], pa.string()),
-            "is_intersection": pa.array(cols["is_intersection"], pa.bool_()),
-            "left_lane_mark_type": pa.array(cols["left_mark"], pa.string()),
-            "right_lane_mark_type": pa.array(cols["right_mark"], pa.string()),
-            "successors": pa.array(cols["successors"], pa.list_(pa.int64())),
-            "predecessors": pa.array(cols["predecessors"], pa.list_(pa.int64())),
-            "left_neighbor_id": pa.array(cols["left_neighbor"], pa.int64()),
-            "right_neighbor_id": pa.array(cols["right_neighbor"], pa.int64()),
-        }
-    except (KeyError, TypeError, ValueError, AttributeError, pa.ArrowException):
-        raise _Bad("read_map", _describe_bad_lane(lane_list, map_name))
-    if len(set(cols["lane_id"])) != len(lane_list):
-        raise _Bad("read_map", f"malformed map {map_name}: repeated lane segment ids")
-    num_lanes = len(lane_list)
-    if not (np.isfinite(left_xyz).all() and np.isfinite(right_xyz).all()):
-        raise _Bad("read_map", f"malformed map {source.map_path.name}: non-finite boundary coordinates")
-    left_len, right_len = cols["left_len"], cols["right_len"]
-    centerline, width = midpoint_lines(left_xyz, left_len, right_xyz, right_len)
+        cols = _lane_columns([lane for m in maps for lane in m.lanes])
+    except _MALFORMED_LANE:
+        bad = {}
+        for i, m in enumerate(maps):
+            try:
+                _lane_columns(m.lanes)
+            except _MALFORMED_LANE:
+                bad[i] = _describe_bad_lane(m.lanes, m.name)
+        if not bad:
+            raise
+        return None, bad
+    counts = np.array([len(m.lanes) for m in maps], dtype=np.int64)
+    scenario_of_lane = np.repeat(np.arange(len(maps)), counts)
+    left, right, left_len, right_len = cols["left"], cols["right"], cols["left_len"], cols["right_len"]
+    bad: dict[int, str] = {}
+    for i in np.unique(scenario_of_lane[(left_len == 0) | (right_len == 0)]):
+        bad.setdefault(int(i), _describe_bad_lane(maps[i].lanes, maps[i].name))
+    lane_ids = cols["lane_id"].to_numpy(zero_copy_only=False)
+    end = np.cumsum(counts)
+    for i, m in enumerate(maps):
+        if len(np.unique(lane_ids[end[i] - counts[i] : end[i]])) != counts[i]:
+            bad.setdefault(i, f"malformed map {m.name}: repeated lane segment ids")
+    for xyz, lengths in ((left, left_len), (right, right_len)):
+        bad_points = ~np.isfinite(xyz).all(axis=1)
+        if bad_points.any():
+            lane_of_point = np.repeat(np.arange(len(lengths)), lengths)
+            for i in np.unique(scenario_of_lane[lane_of_point[bad_points]]):
+                bad.setdefault(int(i), f"malformed map {maps[i].name}: non-finite boundary coordinates")
+    if bad:
+        return None, bad
+    centerline, width = midpoint_lines(left, left_len, right, right_len)
 
     def ragged(values: np.ndarray, lengths: np.ndarray) -> pa.ListArray:
         offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
@@ -337,49 +433,115 @@ def _read_map(source: ScenarioSource) -> pa.Table:
     def fixed(values: np.ndarray) -> pa.FixedSizeListArray:
         return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), CENTERLINE_NUM_POINTS)
 
-    return pa.table(
+    ids = pa.array([p.source.scenario_id for p in parts], pa.string())
+    table = pa.table(
         {
-            "scenario_id": _constant(source.scenario_id, num_lanes),
-            "lane_id": scalars["lane_id"],
-            "lane_index": pa.array(np.arange(num_lanes, dtype=np.int32)),
-            "lane_type": scalars["lane_type"],
-            "is_intersection": scalars["is_intersection"],
-            "left_lane_mark_type": scalars["left_lane_mark_type"],
-            "right_lane_mark_type": scalars["right_lane_mark_type"],
-            "left_boundary_x": ragged(left_xyz[:, 0], left_len),
-            "left_boundary_y": ragged(left_xyz[:, 1], left_len),
-            "left_boundary_z": ragged(left_xyz[:, 2], left_len),
-            "right_boundary_x": ragged(right_xyz[:, 0], right_len),
-            "right_boundary_y": ragged(right_xyz[:, 1], right_len),
-            "right_boundary_z": ragged(right_xyz[:, 2], right_len),
-            "successors": scalars["successors"],
-            "predecessors": scalars["predecessors"],
-            "left_neighbor_id": scalars["left_neighbor_id"],
-            "right_neighbor_id": scalars["right_neighbor_id"],
+            "scenario_id": pa.DictionaryArray.from_arrays(pa.array(scenario_of_lane.astype(np.int32)), ids),
+            "lane_id": cols["lane_id"],
+            "lane_index": pa.array(_index_within(counts)),
+            "lane_type": cols["lane_type"],
+            "is_intersection": cols["is_intersection"],
+            "left_lane_mark_type": cols["left_lane_mark_type"],
+            "right_lane_mark_type": cols["right_lane_mark_type"],
+            "left_boundary_x": ragged(left[:, 0], left_len),
+            "left_boundary_y": ragged(left[:, 1], left_len),
+            "left_boundary_z": ragged(left[:, 2], left_len),
+            "right_boundary_x": ragged(right[:, 0], right_len),
+            "right_boundary_y": ragged(right[:, 1], right_len),
+            "right_boundary_z": ragged(right[:, 2], right_len),
+            "successors": cols["successors"],
+            "predecessors": cols["predecessors"],
+            "left_neighbor_id": cols["left_neighbor_id"],
+            "right_neighbor_id": cols["right_neighbor_id"],
             "centerline_x": fixed(centerline[:, :, 0]),
             "centerline_y": fixed(centerline[:, :, 1]),
             "centerline_z": fixed(centerline[:, :, 2]),
             "lane_width_m": pa.array(width),
         }
     )
+    return table, {}
+
+
+def _failure(source: ScenarioSource, stage: str, error: str) -> IngestFailure:
+    uri = source.map_path if stage == "read_map" and source.map_path is not None else source.parquet_path
+    return IngestFailure(str(uri), source.scenario_id, stage, error)
+
+
+def _read_part(source: ScenarioSource) -> _Part | IngestFailure:
+    try:
+        tracks, scenario = _read_tracks(source)
+        lanes = _read_map(source)
+    except _Bad as bad:
+        return _failure(source, bad.stage, bad.error)
+    except Exception as exc:  # anything unforeseen is still one scenario's failure, not the run's
+        return _failure(source, "read_tracks", _one_line(exc))
+    return _Part(source, scenario, tracks, lanes)
+
+
+def _assemble(parts: list[_Part], failures: list[IngestFailure]) -> TableBatch | None:
+    """The parts' tables; scenarios whose maps turn out bad are moved to `failures`."""
+    while parts:
+        lanes, bad = _lanes_table(parts)
+        if not bad:
+            break
+        failures.extend(_failure(parts[i].source, "read_map", reason) for i, reason in sorted(bad.items()))
+        parts = [p for i, p in enumerate(parts) if i not in bad]
+    if not parts:
+        return None
+    counts = tuple(len(p.map.lanes) for p in parts)
+    scenarios = tuple(p.scenario | {"num_lane_segments": n} for p, n in zip(parts, counts))
+    return TableBatch(scenarios, _states_table(parts), lanes, tuple(len(p.tracks) for p in parts), counts)
+
+
+@contextlib.contextmanager
+def _no_cyclic_gc() -> Iterator[None]:
+    """Parsed maps are large trees of fresh dicts and lists without reference cycles: reference
+    counting frees them, and the cyclic collector would only walk them over and over (measured:
+    it doubles the cost of parsing a map)."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def read_av2_chunk(sources: Sequence[ScenarioSource]) -> tuple[TableBatch | None, list[IngestFailure]]:
-    """Reads several scenarios (one worker task): the good ones as one TableBatch, and the failures."""
-    results = [read_av2_scenario(s) for s in sources]
-    good = [r for r in results if isinstance(r, ScenarioTables)]
-    return (TableBatch.of(good) if good else None), [r for r in results if isinstance(r, IngestFailure)]
+    """Reads several scenarios (one worker task): the good ones as one TableBatch, and the failures.
+
+    Each scenario is read and validated alone; the tables are then built once for the chunk,
+    which saves the fixed cost of many small Arrow and numpy calls per scenario.
+    """
+    with _no_cyclic_gc():
+        return _read_chunk(sources)
+
+
+def _read_chunk(sources: Sequence[ScenarioSource]) -> tuple[TableBatch | None, list[IngestFailure]]:
+    failures: list[IngestFailure] = []
+    parts = []
+    for source in sources:
+        part = _read_part(source)
+        (failures if isinstance(part, IngestFailure) else parts).append(part)
+    try:
+        return _assemble(parts, failures), failures
+    except Exception as exc:  # noqa: BLE001 - something unforeseen broke the chunk
+        if len(parts) == 1:
+            return None, [*failures, _failure(parts[0].source, "read_map", _one_line(exc))]
+    # build it scenario by scenario, so that only the culprit fails
+    batches = []
+    for part in parts:
+        try:
+            batch = _assemble([part], failures)
+        except Exception as exc:  # noqa: BLE001 - one scenario's failure, not the run's
+            failures.append(_failure(part.source, "read_map", _one_line(exc)))
+            continue
+        if batch is not None:
+            batches.append(batch)
+    return (TableBatch.of(batches) if batches else None), failures
 
 
 def read_av2_scenario(source: ScenarioSource) -> ScenarioTables | IngestFailure:
     """Reads and validates one scenario; bad input comes back as an IngestFailure."""
-    try:
-        states, scenario = _read_tracks(source)
-        lanes = _read_map(source)
-    except _Bad as bad:
-        uri = source.map_path if bad.stage == "read_map" and source.map_path is not None else source.parquet_path
-        return IngestFailure(str(uri), source.scenario_id, bad.stage, bad.error)
-    except Exception as exc:  # anything unforeseen is still one scenario's failure, not the run's
-        return IngestFailure(str(source.parquet_path), source.scenario_id, "read_tracks", _one_line(exc))
-    scenario["num_lane_segments"] = lanes.num_rows
-    return ScenarioTables(source.scenario_id, scenario, states, lanes)
+    batch, failures = read_av2_chunk([source])
+    return failures[0] if failures else batch.split()[0]

@@ -117,6 +117,11 @@ def ingest_av2(
 
     def flush() -> None:
         nonlocal pending, pending_sources
+        if not pending:  # every scenario of these chunks failed to read
+            if on_done:
+                on_done(pending_sources)
+            pending_sources = 0
+            return
         batch = TableBatch.of(pending)
         write_failures = write_batch(con, batch, config.replace)
         record_failures(con, write_failures)

@@ -64,6 +64,25 @@ def map_without_boundaries(d: Path) -> None:
     _map(d).write_text(json.dumps(raw))
 
 
+def map_with_empty_boundary(d: Path) -> None:
+    raw = json.loads(_map(d).read_text())
+    next(iter(raw["lane_segments"].values()))["right_lane_boundary"] = []
+    _map(d).write_text(json.dumps(raw))
+
+
+def map_with_repeated_lane_id(d: Path) -> None:
+    raw = json.loads(_map(d).read_text())
+    first, second = list(raw["lane_segments"].values())[:2]
+    second["id"] = first["id"]
+    _map(d).write_text(json.dumps(raw))
+
+
+def map_with_non_finite_waypoint(d: Path) -> None:
+    raw = json.loads(_map(d).read_text())
+    list(raw["lane_segments"].values())[-1]["left_lane_boundary"][-1]["y"] = 1e300
+    _map(d).write_text(json.dumps(raw).replace("1e+300", "1e999"))  # a number that overflows a double
+
+
 def missing_columns(d: Path) -> None:
     _rewrite(d, lambda t: t.drop_columns(["position_x"]))
 
@@ -100,6 +119,9 @@ CASES = [
     (missing_map, "read_map", "no log_map_archive_"),
     (malformed_map_json, "read_map", "malformed map"),
     (map_without_boundaries, "read_map", "lacks left_lane_boundary"),
+    (map_with_empty_boundary, "read_map", "has an empty right_lane_boundary"),
+    (map_with_repeated_lane_id, "read_map", "repeated lane segment ids"),
+    (map_with_non_finite_waypoint, "read_map", "number is infinity"),
     (missing_columns, "validate", "missing columns position_x"),
     (no_focal_track, "validate", "no rows for focal track"),
     (focal_unobserved_at_current_step, "validate", "no row at the current timestep 49"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import duckdb
+import numpy as np
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
@@ -87,3 +88,25 @@ def test_schema_applies_once_and_records_versions(tmp_path: Path) -> None:
     assert apply_schema(con) == []
     tables = {r[0] for r in con.execute("select table_name from information_schema.tables").fetchall()}
     assert {"scenarios", "object_states", "lane_segments", "ingest_errors", "schema_version"} <= tables
+
+
+def test_chunk_tables_equal_one_scenario_at_a_time(synth_dataset: Path) -> None:
+    """Readers build tables once per chunk of scenarios; the rows are those of each scenario alone."""
+    from fmae_eval.ingest.av2 import read_av2_chunk, read_av2_scenario
+    from fmae_eval.ingest.discover import discover_av2
+
+    sources = discover_av2([synth_dataset])
+    batch, failures = read_av2_chunk(sources)
+    assert failures == [] and len(batch) == len(sources)
+    for source, part in zip(sources, batch.split()):
+        alone = read_av2_scenario(source)
+        assert part.scenario == alone.scenario
+        assert part.object_states.to_pylist() == alone.object_states.to_pylist()
+        # centerlines are resampled for all the chunk's lanes at once: padding to a longer
+        # boundary may regroup a floating-point sum, so they agree to rounding, not bit for bit
+        geometry = ["centerline_x", "centerline_y", "centerline_z", "lane_width_m"]
+        assert part.lane_segments.drop_columns(geometry).to_pylist() == alone.lane_segments.drop_columns(geometry).to_pylist()
+        for column in geometry:
+            got = np.array(part.lane_segments.column(column).to_pylist())
+            want = np.array(alone.lane_segments.column(column).to_pylist())
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
