@@ -2,20 +2,25 @@
 
 from __future__ import annotations
 
+import importlib
 import multiprocessing as mp
 import os
+import tempfile
+import threading
 from collections import Counter, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import duckdb
+import pyarrow as pa
 
 from fmae_eval.ingest.av2 import IngestFailure, TableBatch, read_av2_chunk
 from fmae_eval.ingest.discover import ScenarioSource
 from fmae_eval.ingest.writer import existing_scenario_ids, record_failures, write_batch
 
 READ_CHUNK = 16  # scenarios per reader task: one pair of tables crosses the process boundary per chunk
-IN_FLIGHT_PER_WORKER = 3
+IN_FLIGHT_PER_WORKER = 10  # chunks per reader: enough to keep reading through a batch insert
 
 
 @dataclass(frozen=True)
@@ -47,6 +52,54 @@ def default_workers() -> int:
     return os.cpu_count() or 1
 
 
+@dataclass(frozen=True)
+class _Spilled:
+    """A chunk's tables written by a reader process as Arrow IPC files (in shared memory where
+    the system has it), so that they reach the writer by memory mapping, without pickling."""
+
+    scenarios: tuple[dict, ...]
+    object_rows: tuple[int, ...]
+    lane_rows: tuple[int, ...]
+    object_path: str
+    lane_path: str
+
+    def load(self) -> TableBatch:
+        tables = []
+        for path in (self.object_path, self.lane_path):
+            with pa.memory_map(path) as source:
+                tables.append(pa.ipc.open_file(source).read_all())
+            os.unlink(path)  # the mapping stays valid until the tables are freed
+        return TableBatch(self.scenarios, tables[0], tables[1], self.object_rows, self.lane_rows)
+
+
+def _write_ipc(table: pa.Table, path: Path) -> None:
+    with pa.OSFile(str(path), "wb") as sink, pa.ipc.new_file(sink, table.schema) as writer:
+        writer.write_table(table)
+
+
+def _read_chunk_to_files(sources: list[ScenarioSource], folder: str, index: int) -> tuple[_Spilled | None, list[IngestFailure]]:
+    """Reader-process task: one chunk read, its tables spilled to `folder`."""
+    batch, failures = read_av2_chunk(sources)
+    if batch is None:
+        return None, failures
+    objects, lanes = Path(folder) / f"{index}-object_states.arrow", Path(folder) / f"{index}-lane_segments.arrow"
+    _write_ipc(batch.object_states, objects)
+    _write_ipc(batch.lane_segments, lanes)
+    return _Spilled(batch.scenarios, batch.object_rows, batch.lane_rows, str(objects), str(lanes)), failures
+
+
+def _spill_folder() -> tempfile.TemporaryDirectory:
+    shm = Path("/dev/shm")
+    base = str(shm) if shm.is_dir() and os.access(shm, os.W_OK) else None
+    return tempfile.TemporaryDirectory(prefix="fmae-ingest-", dir=base)
+
+
+def _import_in_background(module: str) -> None:
+    """DuckDB imports pandas the first time it scans an Arrow table (~0.25 s); doing that while
+    the readers start hides it. Started only after the reader processes are forked."""
+    threading.Thread(target=importlib.import_module, args=(module,), daemon=True).start()
+
+
 def _read_all(
     sources: list[ScenarioSource], workers: int
 ) -> Iterator[tuple[TableBatch | None, list[IngestFailure], int]]:
@@ -57,18 +110,22 @@ def _read_all(
             yield (*read_av2_chunk(chunk), len(chunk))
         return
     context = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    with context.Pool(workers) as pool:
-        # a bounded window of chunks in flight: readers never run far ahead of the writer, so
-        # memory stays flat however many scenarios there are
+    with _spill_folder() as folder, context.Pool(workers) as pool:
+        _import_in_background("pandas")
+        # a bounded window of chunks in flight keeps memory flat however many scenarios there
+        # are; it is deep enough that the readers keep going while the writer inserts a batch
+        window = IN_FLIGHT_PER_WORKER * workers
         in_flight: deque = deque()
-        for chunk in chunks:
-            in_flight.append((len(chunk), pool.apply_async(read_av2_chunk, (chunk,))))
-            if len(in_flight) >= IN_FLIGHT_PER_WORKER * workers:
+        for index, chunk in enumerate(chunks):
+            in_flight.append((len(chunk), pool.apply_async(_read_chunk_to_files, (chunk, folder, index))))
+            if len(in_flight) >= window:
                 size, result = in_flight.popleft()
-                yield (*result.get(), size)
+                spilled, failures = result.get()
+                yield (spilled.load() if spilled else None), failures, size
         while in_flight:
             size, result = in_flight.popleft()
-            yield (*result.get(), size)
+            spilled, failures = result.get()
+            yield (spilled.load() if spilled else None), failures, size
 
 
 def ingest_av2(
@@ -88,6 +145,9 @@ def ingest_av2(
     # the reader processes keep the cores busy; a second DuckDB thread only adds contention
     # (measured: about 1.5 ms of CPU less per scenario with one)
     con.execute(f"set threads = {config.duckdb_threads}")
+    # FSST never wins on these columns (ids and categories compress as dictionaries), but its
+    # analysis costs about 0.25 ms per scenario when the rows are written
+    con.execute("set disabled_compression_methods = 'fsst'")
     seen: dict[str, ScenarioSource] = {}
     todo: list[ScenarioSource] = []
     for source in sources:

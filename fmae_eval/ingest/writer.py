@@ -54,14 +54,12 @@ join focal c on c.scenario_id = f.scenario_id and c.timestep = 49
 
 
 def existing_scenario_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Iterable[str]) -> set[str]:
-    ids = pa.table({"scenario_id": pa.array(list(scenario_ids), pa.string())})
-    con.register("_fmae_candidate_ids", ids)
-    try:
-        rows = con.execute(
-            "select s.scenario_id from scenarios s join _fmae_candidate_ids c using (scenario_id)"
-        ).fetchall()
-    finally:
-        con.unregister("_fmae_candidate_ids")
+    # a list parameter, not a registered Arrow table: the first Arrow scan makes DuckDB import
+    # pandas, which ingest does in the background meanwhile
+    rows = con.execute(
+        "select scenario_id from scenarios where scenario_id in (select unnest($ids))",
+        {"ids": list(scenario_ids)},
+    ).fetchall()
     return {r[0] for r in rows}
 
 
