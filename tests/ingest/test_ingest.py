@@ -63,11 +63,24 @@ def test_reingest_is_a_noop_unless_replace(synth_dataset: Path, tmp_path: Path) 
     assert _count(db, "select count(*) from scenarios where split = 'again'") == 2
 
 
-def test_parallel_readers_give_the_same_rows(synth_dataset: Path, tmp_path: Path) -> None:
+def test_parallel_readers_give_the_same_rows(tmp_path: Path) -> None:
+    """Enough scenarios for several reader chunks, so that they go through the reader processes
+    and the shared-memory hand-off; a bad scenario among them fails alone."""
+    from fmae_eval.ingest.run import READ_CHUNK
+    from fmae_eval.synth import write_synthetic_dataset
+
+    data = tmp_path / "data"
+    write_synthetic_dataset(data, 2 * READ_CHUNK + 3, seed=5)
+    broken = sorted(data.glob("*/log_map_archive_*.json"))[READ_CHUNK + 1]
+    broken.write_text("{")
     serial, parallel = tmp_path / "s.duckdb", tmp_path / "p.duckdb"
-    root = str(synth_dataset)
-    assert runner.invoke(app, ["ingest", "av2", root, "--db", str(serial), "--workers", "1"]).exit_code == 0
-    assert runner.invoke(app, ["ingest", "av2", root, "--db", str(parallel), "--workers", "2", "--batch-size", "3"]).exit_code == 0
+    spill_dirs_before = set(Path("/dev/shm").glob("fmae-ingest-*")) if Path("/dev/shm").is_dir() else set()
+    for db, workers in ((serial, "1"), (parallel, "2")):
+        result = runner.invoke(app, ["ingest", "av2", str(data), "--db", str(db), "--workers", workers, "--batch-size", "20"])
+        assert result.exit_code == 1 and f"{2 * READ_CHUNK + 2} ingested" in result.output, result.output
+        assert _count(db, "select count(*) from ingest_errors where stage = 'read_map'") == 1
+    if Path("/dev/shm").is_dir():
+        assert set(Path("/dev/shm").glob("fmae-ingest-*")) == spill_dirs_before
     con = duckdb.connect()
     con.execute(f"attach '{serial}' as s (read_only)")
     con.execute(f"attach '{parallel}' as p (read_only)")
