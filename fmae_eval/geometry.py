@@ -26,22 +26,32 @@ def _resample_padded(points: np.ndarray, lengths: np.ndarray, num_points: int) -
     Returns:
         (L, num_points, D) resampled points.
     """
-    num_lines, max_len, _ = points.shape
+    num_lines, max_len, dims = points.shape
     valid_segment = np.arange(max_len - 1)[None, :] < (lengths[:, None] - 1)  # (L, P-1)
-    chord = np.linalg.norm(np.diff(points, axis=1), axis=2) * valid_segment
+    step = np.diff(points, axis=1)
+    chord = np.sqrt(np.add.reduce(step * step, axis=2)) * valid_segment  # what np.linalg.norm computes
     chord = chord / chord.sum(axis=1, keepdims=True)
     cumarc = np.zeros((num_lines, max_len))
     cumarc[:, 1:] = np.cumsum(chord, axis=1)
     # past the last real waypoint cumarc stays at its final value, as np.digitize would see it
     eq = np.linspace(0.0, 1.0, num_points)
-    bins = (cumarc[:, None, :] <= eq[None, :, None]).sum(axis=2)  # np.digitize, right=False
+    # np.digitize(eq, cumarc_row, right=False) for every row: the number of cumarc values <= eq,
+    # counted one waypoint column at a time (cheaper than an (L, num_points, P) comparison)
+    bins = np.zeros((num_lines, num_points), dtype=np.int64)
+    for j in range(max_len):
+        bins += cumarc[:, j : j + 1] <= eq[None, :]
     n = lengths[:, None]
     bins = np.where((bins <= 0) | (eq[None, :] <= 0), 1, bins)
     bins = np.where((bins >= n) | (eq[None, :] >= 1), n - 1, bins)
-    rows = np.arange(num_lines)[:, None]
-    start = points[rows, bins - 1]
-    end = points[rows, bins]
-    s = (eq[None, :] - cumarc[rows, bins - 1]) / chord[rows, bins - 1]
+    # gathers through flat indices: one take per array instead of 2-D fancy indexing
+    previous = (np.arange(num_lines)[:, None] * max_len + bins - 1).reshape(-1)
+    flat = points.reshape(-1, dims)
+    start = flat.take(previous, axis=0).reshape(num_lines, num_points, dims)
+    end = flat.take(previous + 1, axis=0).reshape(num_lines, num_points, dims)
+    segment = (np.arange(num_lines)[:, None] * (max_len - 1) + bins - 1).reshape(-1)
+    s = (eq[None, :] - cumarc.reshape(-1).take(previous).reshape(num_lines, num_points)) / chord.reshape(-1).take(
+        segment
+    ).reshape(num_lines, num_points)
     return start + (end - start) * s[..., None]
 
 

@@ -13,7 +13,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import orjson
+import msgspec
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -282,9 +282,33 @@ def _read_tracks(source: ScenarioSource) -> tuple[_Tracks, dict]:
 _POINT = pa.struct([("x", pa.float64()), ("y", pa.float64()), ("z", pa.float64())])
 
 
-def _boundaries(lanes: list[dict], side: str) -> tuple[np.ndarray, np.ndarray]:
+class _LaneSegment(msgspec.Struct):
+    """The parts of a map's lane segment that ingest keeps; decoding into these skips the rest of
+    the file (given centerlines, drivable areas, crossings) without building objects for it."""
+
+    id: int
+    is_intersection: bool
+    lane_type: str
+    left_lane_boundary: list[dict[str, float]]
+    right_lane_boundary: list[dict[str, float]]
+    successors: list[int]
+    predecessors: list[int]
+    left_lane_mark_type: str | None = None
+    right_lane_mark_type: str | None = None
+    left_neighbor_id: int | None = None
+    right_neighbor_id: int | None = None
+
+
+class _MapFile(msgspec.Struct):
+    lane_segments: dict[str, _LaneSegment]
+
+
+_MAP_DECODER = msgspec.json.Decoder(_MapFile)
+
+
+def _boundaries(boundaries: list[list[dict[str, float]]], side: str) -> tuple[np.ndarray, np.ndarray]:
     """(sum n_i, 3) waypoints of one boundary of every lane and their counts n_i."""
-    array = pa.array([lane[side] for lane in lanes], type=pa.list_(_POINT))
+    array = pa.array(boundaries, type=pa.list_(_POINT))
     points = array.flatten()
     if array.null_count or any(points.field(i).null_count for i in range(3)):
         raise ValueError(f"{side} has a missing waypoint coordinate")
@@ -293,34 +317,35 @@ def _boundaries(lanes: list[dict], side: str) -> tuple[np.ndarray, np.ndarray]:
     return xyz, lengths
 
 
-def _lane_columns(lanes: list[dict]) -> dict[str, object]:
+def _lane_columns(lanes: list[_LaneSegment]) -> dict[str, object]:
     """Columns of lane segments (boundaries as numpy, the rest as Arrow arrays).
 
-    Raises KeyError/TypeError/ValueError/AttributeError/ArrowException on a malformed segment.
+    Raises ValueError/ArrowException on a waypoint without x, y and z.
     """
-    left, left_len = _boundaries(lanes, "left_lane_boundary")
-    right, right_len = _boundaries(lanes, "right_lane_boundary")
+    left, left_len = _boundaries([lane.left_lane_boundary for lane in lanes], "left_lane_boundary")
+    right, right_len = _boundaries([lane.right_lane_boundary for lane in lanes], "right_lane_boundary")
     return {
         "left": left,
         "right": right,
         "left_len": left_len,
         "right_len": right_len,
-        "lane_id": pa.array([lane["id"] for lane in lanes], pa.int64()),
-        "lane_type": pa.array([lane["lane_type"] for lane in lanes], pa.string()),
-        "is_intersection": pa.array([lane["is_intersection"] for lane in lanes], pa.bool_()),
-        "left_lane_mark_type": pa.array([lane.get("left_lane_mark_type") for lane in lanes], pa.string()),
-        "right_lane_mark_type": pa.array([lane.get("right_lane_mark_type") for lane in lanes], pa.string()),
-        "successors": pa.array([lane["successors"] for lane in lanes], pa.list_(pa.int64())),
-        "predecessors": pa.array([lane["predecessors"] for lane in lanes], pa.list_(pa.int64())),
-        "left_neighbor_id": pa.array([lane.get("left_neighbor_id") for lane in lanes], pa.int64()),
-        "right_neighbor_id": pa.array([lane.get("right_neighbor_id") for lane in lanes], pa.int64()),
+        "lane_id": pa.array([lane.id for lane in lanes], pa.int64()),
+        "lane_type": pa.array([lane.lane_type for lane in lanes], pa.string()),
+        "is_intersection": pa.array([lane.is_intersection for lane in lanes], pa.bool_()),
+        "left_lane_mark_type": pa.array([lane.left_lane_mark_type for lane in lanes], pa.string()),
+        "right_lane_mark_type": pa.array([lane.right_lane_mark_type for lane in lanes], pa.string()),
+        "successors": pa.array([lane.successors for lane in lanes], pa.list_(pa.int64())),
+        "predecessors": pa.array([lane.predecessors for lane in lanes], pa.list_(pa.int64())),
+        "left_neighbor_id": pa.array([lane.left_neighbor_id for lane in lanes], pa.int64()),
+        "right_neighbor_id": pa.array([lane.right_neighbor_id for lane in lanes], pa.int64()),
     }
 
 
-_MALFORMED_LANE = (KeyError, TypeError, ValueError, AttributeError, pa.ArrowException)
+_MALFORMED_LANE = (ValueError, pa.ArrowException)
 
 
-def _describe_bad_lane(lanes: list, map_name: str) -> str:
+def _describe_bad_lane(lanes: list, map_name: str) -> str | None:
+    """What is wrong with the first bad lane segment of a generically parsed map, if anything."""
     for lane in lanes:
         if not isinstance(lane, dict):
             return f"malformed map {map_name}: a lane segment is not an object"
@@ -333,7 +358,28 @@ def _describe_bad_lane(lanes: list, map_name: str) -> str:
                 return f"malformed map {map_name}: lane segment {lane['id']} has an empty {side}"
             if not all(isinstance(p, dict) and {"x", "y", "z"} <= p.keys() for p in points):
                 return f"malformed map {map_name}: lane segment {lane['id']} {side} needs x, y, z waypoints"
-    return f"malformed map {map_name}: lane segments of unexpected types"
+    return None
+
+
+def _describe_bad_waypoints(m: _Map) -> str | None:
+    for lane in m.lanes:
+        for side in ("left_lane_boundary", "right_lane_boundary"):
+            if not all({"x", "y", "z"} <= p.keys() for p in getattr(lane, side)):
+                return f"malformed map {m.name}: lane segment {lane.id} {side} needs x, y, z waypoints"
+    return None
+
+
+def _why_map_is_bad(data: bytes, map_name: str, typed_error: msgspec.MsgspecError) -> str:
+    """A one-line reason for a map the typed decoder refused: said in AV2's terms where possible."""
+    try:
+        raw = msgspec.json.decode(data)
+    except msgspec.DecodeError as exc:
+        return f"malformed map {map_name} ({_one_line(exc)})"
+    lanes = raw.get("lane_segments") if isinstance(raw, dict) else None
+    if not isinstance(lanes, dict):
+        return f"malformed map {map_name}: no lane_segments object"
+    described = _describe_bad_lane(list(lanes.values()), map_name)
+    return described or f"malformed map {map_name}: {str(typed_error).strip().splitlines()[0]}"
 
 
 def _read_map(source: ScenarioSource) -> _Map:
@@ -344,13 +390,14 @@ def _read_map(source: ScenarioSource) -> _Map:
         )
     map_name = source.map_path.name
     try:
-        raw = orjson.loads(source.map_path.read_bytes())
-    except (OSError, orjson.JSONDecodeError) as exc:
-        raise _Bad("read_map", f"malformed map {map_name} ({_one_line(exc)})")
-    lanes = raw.get("lane_segments") if isinstance(raw, dict) else None
-    if not isinstance(lanes, dict):
-        raise _Bad("read_map", f"malformed map {map_name}: no lane_segments object")
-    return _Map(map_name, list(lanes.values()))
+        data = source.map_path.read_bytes()
+    except OSError as exc:
+        raise _Bad("read_map", f"unreadable map {map_name} ({_one_line(exc)})")
+    try:
+        decoded = _MAP_DECODER.decode(data)
+    except msgspec.MsgspecError as exc:
+        raise _Bad("read_map", _why_map_is_bad(data, map_name, exc))
+    return _Map(map_name, list(decoded.lane_segments.values()))
 
 
 def _dictionary_column(codes: Sequence[np.ndarray], names: Sequence[pa.Array]) -> pa.DictionaryArray:
@@ -400,8 +447,8 @@ def _lanes_table(parts: Sequence[_Part]) -> tuple[pa.Table | None, dict[int, str
         for i, m in enumerate(maps):
             try:
                 _lane_columns(m.lanes)
-            except _MALFORMED_LANE:
-                bad[i] = _describe_bad_lane(m.lanes, m.name)
+            except _MALFORMED_LANE as exc:
+                bad[i] = _describe_bad_waypoints(m) or f"malformed map {m.name}: {_one_line(exc)}"
         if not bad:
             raise
         return None, bad
@@ -410,7 +457,10 @@ def _lanes_table(parts: Sequence[_Part]) -> tuple[pa.Table | None, dict[int, str
     left, right, left_len, right_len = cols["left"], cols["right"], cols["left_len"], cols["right_len"]
     bad: dict[int, str] = {}
     for i in np.unique(scenario_of_lane[(left_len == 0) | (right_len == 0)]):
-        bad.setdefault(int(i), _describe_bad_lane(maps[i].lanes, maps[i].name))
+        lanes = maps[i].lanes
+        lane = next(lane for lane in lanes if not (lane.left_lane_boundary and lane.right_lane_boundary))
+        side = "right_lane_boundary" if lane.left_lane_boundary else "left_lane_boundary"
+        bad.setdefault(int(i), f"malformed map {maps[i].name}: lane segment {lane.id} has an empty {side}")
     lane_ids = cols["lane_id"].to_numpy(zero_copy_only=False)
     end = np.cumsum(counts)
     for i, m in enumerate(maps):

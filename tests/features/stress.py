@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import orjson
+import msgspec
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -93,10 +93,10 @@ def write_stress_scenario(source_dir: Path, out_root: Path,
     pq.write_table(table, out / f"scenario_{scenario_id}.parquet")
 
     map_name = f"log_map_archive_{scenario_id}.json"
-    static_map = orjson.loads((source_dir / map_name).read_bytes())
+    static_map = msgspec.json.decode((source_dir / map_name).read_bytes())
     for lane in stress_lanes(origin):
         static_map["lane_segments"][str(lane["id"])] = lane
-    (out / map_name).write_bytes(orjson.dumps(static_map))
+    (out / map_name).write_bytes(msgspec.json.encode(static_map))
     return out, moved
 
 
@@ -109,7 +109,7 @@ def off_lane_points(source_dir: Path, min_distance_m: float = 20.0, count: int =
     now = pc.and_(pc.equal(table.column("timestep"), NOW), is_focal)
     focal_now = table.filter(now)
     origin = np.array([focal_now.column("position_x")[0].as_py(), focal_now.column("position_y")[0].as_py()])
-    static_map = orjson.loads((source_dir / f"log_map_archive_{scenario_id}.json").read_bytes())
+    static_map = msgspec.json.decode((source_dir / f"log_map_archive_{scenario_id}.json").read_bytes())
     lanes = list(static_map["lane_segments"].values()) + stress_lanes(origin)
     dense = []  # every boundary segment sampled at 100 points, so long straight ones count too
     for lane in lanes:

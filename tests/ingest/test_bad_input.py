@@ -83,6 +83,18 @@ def map_with_non_finite_waypoint(d: Path) -> None:
     _map(d).write_text(json.dumps(raw).replace("1e+300", "1e999"))  # a number that overflows a double
 
 
+def map_with_wrong_field_type(d: Path) -> None:
+    raw = json.loads(_map(d).read_text())
+    next(iter(raw["lane_segments"].values()))["lane_type"] = 5
+    _map(d).write_text(json.dumps(raw))
+
+
+def map_with_waypoint_without_z(d: Path) -> None:
+    raw = json.loads(_map(d).read_text())
+    del list(raw["lane_segments"].values())[1]["left_lane_boundary"][0]["z"]
+    _map(d).write_text(json.dumps(raw))
+
+
 def missing_columns(d: Path) -> None:
     _rewrite(d, lambda t: t.drop_columns(["position_x"]))
 
@@ -121,7 +133,9 @@ CASES = [
     (map_without_boundaries, "read_map", "lacks left_lane_boundary"),
     (map_with_empty_boundary, "read_map", "has an empty right_lane_boundary"),
     (map_with_repeated_lane_id, "read_map", "repeated lane segment ids"),
-    (map_with_non_finite_waypoint, "read_map", "number is infinity"),
+    (map_with_non_finite_waypoint, "read_map", "Number out of range"),
+    (map_with_wrong_field_type, "read_map", "Expected `str`, got `int`"),
+    (map_with_waypoint_without_z, "read_map", "left_lane_boundary needs x, y, z waypoints"),
     (missing_columns, "validate", "missing columns position_x"),
     (no_focal_track, "validate", "no rows for focal track"),
     (focal_unobserved_at_current_step, "validate", "no row at the current timestep 49"),
