@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import msgspec
+import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
