@@ -3,7 +3,7 @@
 Prepares N scenarios (copies of the real AV2 scenario under new ids, or synthetic ones from
 `fmae synth`), then runs `fmae ingest av2` on them in a subprocess and reports scenarios/s
 and the peak resident memory of the ingest process tree (main process + reader workers),
-sampled every 20 ms from /proc.
+sampled every 100 ms from /proc.
 """
 
 from __future__ import annotations
@@ -48,35 +48,44 @@ def synthetic(out: Path, num: int) -> None:
     write_synthetic_dataset(out, num, seed=2024)
 
 
-def _tree_rss_bytes(pid: int) -> int:
-    total, stack = 0, [pid]
+def _tree_memory_bytes(pid: int) -> tuple[int, int]:
+    """(RSS, PSS) summed over the process tree. RSS counts the pages the forked readers share
+    with the main process once per process; PSS splits shared pages among their users, so its
+    sum is the memory the tree really holds (files in /dev/shm that no process maps are not in
+    either; the in-flight window bounds them)."""
+    rss, pss, stack = 0, 0, [pid]
     while stack:
         p = stack.pop()
         try:
             for line in Path(f"/proc/{p}/status").read_text().splitlines():
                 if line.startswith("VmRSS:"):
-                    total += int(line.split()[1]) * 1024
+                    rss += int(line.split()[1]) * 1024
+            rollup = Path(f"/proc/{p}/smaps_rollup")
+            if rollup.exists():
+                for line in rollup.read_text().splitlines():
+                    if line.startswith("Pss:"):
+                        pss += int(line.split()[1]) * 1024
             for task in Path(f"/proc/{p}/task").iterdir():
                 stack.extend(int(c) for c in (task / "children").read_text().split())
-        except (FileNotFoundError, ProcessLookupError):
+        except (FileNotFoundError, ProcessLookupError, PermissionError):
             continue
-    return total
+    return rss, pss
 
 
-def run_ingest(data: Path, db: Path, workers: int) -> tuple[float, float, int, str]:
-    """Wall seconds, CPU seconds of the whole process tree, peak tree RSS bytes, summary line."""
-    cmd = [sys.executable, "-m", "fmae_eval", "ingest", "av2", str(data), "--db", str(db), "--workers", str(workers)]
+def run_ingest(data: Path, db: Path, workers: int, extra: list[str]) -> tuple[float, float, tuple[int, int], str]:
+    """Wall seconds, CPU seconds of the whole process tree, peak tree (RSS, PSS) bytes, summary line."""
+    cmd = [sys.executable, "-m", "fmae_eval", "ingest", "av2", str(data), "--db", str(db), "--workers", str(workers), *extra]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    peak = 0
+    peak = [0, 0]
     done = threading.Event()
 
     def sample() -> None:
-        nonlocal peak
         while not done.is_set():
-            peak = max(peak, _tree_rss_bytes(proc.pid))
-            time.sleep(0.02)
+            rss, pss = _tree_memory_bytes(proc.pid)
+            peak[0], peak[1] = max(peak[0], rss), max(peak[1], pss)
+            time.sleep(0.1)  # reading smaps_rollup walks page tables: sample gently, the cores are shared
 
     sampler = threading.Thread(target=sample, daemon=True)
     sampler.start()
@@ -88,7 +97,7 @@ def run_ingest(data: Path, db: Path, workers: int) -> tuple[float, float, int, s
         raise SystemExit(f"ingest failed ({proc.returncode}):\n{output}")
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return elapsed, cpu, peak, output.strip().splitlines()[-1]
+    return elapsed, cpu, (peak[0], peak[1]), output.strip().splitlines()[-1]
 
 
 def main() -> None:
@@ -96,6 +105,8 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 5000])
     parser.add_argument("--source", choices=["real", "synth"], nargs="+", default=["real", "synth"])
     parser.add_argument("--workers", type=int, default=0, help="reader processes (0: one per core)")
+    parser.add_argument("--memory-limit", default=None, help="passed to fmae ingest av2 (DuckDB's buffer pool)")
+    parser.add_argument("--batch-size", type=int, default=None, help="passed to fmae ingest av2 (scenarios per transaction)")
     parser.add_argument("--shared", type=Path, default=Path(os.environ.get("FMAE_SHARED_DATA", REPO.parent / "shared" / "data")))
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}")
@@ -109,7 +120,11 @@ def main() -> None:
                 t0 = time.perf_counter()
                 (copies_of_real(args.shared, data, num) if source == "real" else synthetic(data, num))
                 prep = time.perf_counter() - t0
-                elapsed, cpu, peak, summary = run_ingest(data, Path(tmp) / "bench.duckdb", args.workers)
+                elapsed, cpu, peak, summary = run_ingest(
+                    data, Path(tmp) / "bench.duckdb", args.workers,
+                    [*(["--memory-limit", args.memory_limit] if args.memory_limit else []),
+                     *(["--batch-size", str(args.batch_size)] if args.batch_size else [])],
+                )
                 db_mb = (Path(tmp) / "bench.duckdb").stat().st_size / 2**20
                 cores = os.cpu_count() or 1
                 own = re.search(r"\((\d+) scenarios/s\)", summary)
@@ -118,7 +133,7 @@ def main() -> None:
                     f"{source:5s} n={num:5d}: {num / elapsed:7.1f} scenarios/s wall ({elapsed:.1f} s incl. process "
                     f"start); CPU {cpu / num * 1000:.2f} ms/scenario over all processes = "
                     f"{num * cores / cpu:.0f} scenarios/s if the {cores} cores were ours alone; "
-                    f"peak RSS {peak / 2**20:.0f} MiB; db {db_mb:.0f} MiB; prep {prep:.0f} s | {summary}"
+                    f"peak RSS {peak[0] / 2**20:.0f} MiB, PSS {peak[1] / 2**20:.0f} MiB; db {db_mb:.0f} MiB; prep {prep:.0f} s | {summary}"
                 )
 
 

@@ -60,6 +60,9 @@ def av2(
     replace: Annotated[bool, typer.Option("--replace", help="Re-ingest scenarios already in the database.")] = False,
     workers: Annotated[int, typer.Option(help="Reader processes; 0 = one per CPU core.", min=0)] = 0,
     batch_size: Annotated[int, typer.Option(help="Scenarios per write transaction.", min=1)] = 256,
+    memory_limit: Annotated[
+        str, typer.Option(help="DuckDB's buffer pool during ingest (e.g. 128MB, 1GB); memory stays flat at about this plus the readers.")
+    ] = IngestConfig.memory_limit,
 ) -> None:
     """Ingest Argoverse 2 motion-forecasting scenarios into DuckDB.
 
@@ -72,6 +75,8 @@ def av2(
     ingest_errors); 2 nothing matched, or the database could not be opened.
     """
     with user_errors():
+        config = IngestConfig(replace=replace, workers=workers, batch_size=batch_size, memory_limit=memory_limit)
+        config.check()
         sources = discover_av2(paths, split)
         con = connect(db)
         start = time.perf_counter()
@@ -81,7 +86,7 @@ def av2(
                 summary = ingest_av2(
                     con,
                     sources,
-                    IngestConfig(replace=replace, workers=workers, batch_size=batch_size),
+                    config,
                     on_done=lambda n: progress.advance(task, n),
                 )
         finally:

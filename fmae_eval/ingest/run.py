@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import multiprocessing as mp
 import os
+import re
 import tempfile
 import threading
 from collections import Counter, deque
@@ -15,6 +17,7 @@ from pathlib import Path
 import duckdb
 import pyarrow as pa
 
+from fmae_eval.errors import FmaeError
 from fmae_eval.ingest.av2 import IngestFailure, TableBatch, read_av2_chunk
 from fmae_eval.ingest.discover import ScenarioSource
 from fmae_eval.ingest.writer import existing_scenario_ids, record_failures, write_batch
@@ -28,8 +31,13 @@ class IngestConfig:
     replace: bool = False
     workers: int = 0  # reader processes; 0 means one per CPU core
     batch_size: int = 256
-    memory_limit: str = "256MB"  # DuckDB's buffer pool during ingest
+    memory_limit: str = "128MB"  # DuckDB's buffer pool during ingest (measured: 64MB slows the inserts, 256MB does not speed them)
     duckdb_threads: int = 1
+    checkpoint_threshold: str = "256MB"  # WAL size that triggers a checkpoint during ingest
+
+    def check(self) -> None:
+        if not re.fullmatch(r"\d+(\.\d+)?\s*[KMGT]i?B", self.memory_limit.strip(), flags=re.IGNORECASE):
+            raise FmaeError(f"--memory-limit {self.memory_limit!r} is not a size such as 128MB or 1GB")
 
 
 @dataclass
@@ -135,19 +143,51 @@ def ingest_av2(
     on_done: Callable[[int], None] | None = None,
 ) -> IngestSummary:
     """Ingests `sources`; every failure is recorded in ingest_errors and in the summary."""
+    config.check()
+    with _ingest_settings(con, config):
+        return _ingest(con, sources, config, on_done)
+
+
+@contextlib.contextmanager
+def _ingest_settings(con: duckdb.DuckDBPyConnection, config: IngestConfig) -> Iterator[None]:
+    """DuckDB settings for bulk loading, restored afterwards (the connection may go on to queries)."""
+    settings = {
+        # rows carry their source order in row_index/lane_index, so DuckDB may write them in any
+        # order, which lets large inserts go straight to the data file instead of through the WAL
+        "preserve_insertion_order": "false",
+        # written blocks need not stay cached: a bounded buffer pool keeps memory flat however
+        # many scenarios a run ingests
+        "memory_limit": config.memory_limit.strip(),
+        # the reader processes keep the cores busy; a second DuckDB thread only adds contention
+        # (measured: about 1.5 ms of CPU less per scenario with one)
+        "threads": str(config.duckdb_threads),
+        # FSST never wins on these columns (ids and categories compress as dictionaries), but
+        # its analysis costs about 0.25 ms per scenario when the rows are written
+        "disabled_compression_methods": "fsst",
+        # lane segments (too few rows per batch to bypass the WAL) would otherwise trigger a
+        # checkpoint after nearly every batch, each re-merging more of the table (measured:
+        # 311 -> 335 scenarios/s at 5,000 scenarios, same peak memory, smaller file)
+        "checkpoint_threshold": config.checkpoint_threshold,
+    }
+    previous = {
+        name: con.execute("select current_setting(?)", [name]).fetchall()[0][0] for name in settings
+    }
+    try:
+        for name, value in settings.items():
+            con.execute(f"set {name} = '{value}'")
+        yield
+    finally:
+        for name, value in previous.items():
+            con.execute(f"set {name} = '{value}'")
+
+
+def _ingest(
+    con: duckdb.DuckDBPyConnection,
+    sources: list[ScenarioSource],
+    config: IngestConfig,
+    on_done: Callable[[int], None] | None,
+) -> IngestSummary:
     summary = IngestSummary()
-    # rows carry their source order in row_index/lane_index, so DuckDB may write them in any order,
-    # which lets large inserts go straight to the data file instead of through the WAL
-    con.execute("set preserve_insertion_order = false")
-    # written blocks need not stay cached: a bounded buffer pool keeps memory flat however many
-    # scenarios a run ingests
-    con.execute(f"set memory_limit = '{config.memory_limit}'")
-    # the reader processes keep the cores busy; a second DuckDB thread only adds contention
-    # (measured: about 1.5 ms of CPU less per scenario with one)
-    con.execute(f"set threads = {config.duckdb_threads}")
-    # FSST never wins on these columns (ids and categories compress as dictionaries), but its
-    # analysis costs about 0.25 ms per scenario when the rows are written
-    con.execute("set disabled_compression_methods = 'fsst'")
     seen: dict[str, ScenarioSource] = {}
     todo: list[ScenarioSource] = []
     for source in sources:

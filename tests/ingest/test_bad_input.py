@@ -233,3 +233,11 @@ def test_same_scenario_twice_in_one_run(scenario_copy, tmp_path: Path) -> None:
     con = connect(tmp_path / "d.duckdb", read_only=True)
     assert con.execute("select stage from ingest_errors").fetchall() == [("discover",)]
     assert con.execute("select count(*) from scenarios").fetchall() == [(1,)]
+
+
+def test_memory_limit_that_is_not_a_size(tmp_path: Path, synth_dataset: Path) -> None:
+    db = tmp_path / "m.duckdb"
+    result = runner.invoke(app, ["ingest", "av2", str(synth_dataset), "--db", str(db), "--memory-limit", "1; drop table x"])
+    assert result.exit_code == 2
+    assert "is not a size such as 128MB" in result.output
+    assert not db.exists()
