@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import importlib
 import multiprocessing as mp
 import os
@@ -118,7 +119,23 @@ def _read_all(
             yield (*read_av2_chunk(chunk), len(chunk))
         return
     context = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    with _spill_folder() as folder, context.Pool(workers) as pool:
+    # objects alive now are never garbage: frozen, the cyclic collector neither scans them in
+    # this process nor, by touching them, copies the pages the forked readers share
+    gc.freeze()
+    try:
+        yield from _read_in_processes(chunks, workers, context)
+    finally:
+        gc.unfreeze()
+
+
+def _reader_init() -> None:
+    gc.disable()  # a reader's objects are freed by reference counting (see av2._no_cyclic_gc)
+
+
+def _read_in_processes(
+    chunks: list[list[ScenarioSource]], workers: int, context: mp.context.BaseContext
+) -> Iterator[tuple[TableBatch | None, list[IngestFailure], int]]:
+    with _spill_folder() as folder, context.Pool(workers, initializer=_reader_init) as pool:
         _import_in_background("pandas")
         # a bounded window of chunks in flight keeps memory flat however many scenarios there
         # are; it is deep enough that the readers keep going while the writer inserts a batch
