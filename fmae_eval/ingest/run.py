@@ -103,16 +103,21 @@ def _spill_folder() -> tempfile.TemporaryDirectory:
     return tempfile.TemporaryDirectory(prefix="fmae-ingest-", dir=base)
 
 
-def _import_in_background(module: str) -> None:
-    """DuckDB imports pandas the first time it scans an Arrow table (~0.25 s); doing that while
-    the readers start hides it. Started only after the reader processes are forked."""
-    threading.Thread(target=importlib.import_module, args=(module,), daemon=True).start()
+def _import_in_background(module: str) -> threading.Thread:
+    """pyarrow imports pandas on its first array conversion, and DuckDB on its first Arrow scan
+    (~0.25 s of CPU). Imported once here, while the database is opened and checked, the forked
+    readers inherit it instead of each importing it again. Join before forking."""
+    thread = threading.Thread(target=importlib.import_module, args=(module,), daemon=True)
+    thread.start()
+    return thread
 
 
 def _read_all(
-    sources: list[ScenarioSource], workers: int
+    sources: list[ScenarioSource], workers: int, warm_up: threading.Thread | None = None
 ) -> Iterator[tuple[TableBatch | None, list[IngestFailure], int]]:
     """(good scenarios, failures, number of sources) per chunk of READ_CHUNK sources, in order."""
+    if warm_up is not None:
+        warm_up.join()  # never fork while another thread may hold the import lock
     chunks = [sources[i : i + READ_CHUNK] for i in range(0, len(sources), READ_CHUNK)]
     if workers <= 1 or len(chunks) < 2:
         for chunk in chunks:
@@ -136,7 +141,6 @@ def _read_in_processes(
     chunks: list[list[ScenarioSource]], workers: int, context: mp.context.BaseContext
 ) -> Iterator[tuple[TableBatch | None, list[IngestFailure], int]]:
     with _spill_folder() as folder, context.Pool(workers, initializer=_reader_init) as pool:
-        _import_in_background("pandas")
         # a bounded window of chunks in flight keeps memory flat however many scenarios there
         # are; it is deep enough that the readers keep going while the writer inserts a batch
         window = IN_FLIGHT_PER_WORKER * workers
@@ -161,8 +165,9 @@ def ingest_av2(
 ) -> IngestSummary:
     """Ingests `sources`; every failure is recorded in ingest_errors and in the summary."""
     config.check()
+    warm_up = _import_in_background("pandas")
     with _ingest_settings(con, config):
-        return _ingest(con, sources, config, on_done)
+        return _ingest(con, sources, config, on_done, warm_up)
 
 
 @contextlib.contextmanager
@@ -203,6 +208,7 @@ def _ingest(
     sources: list[ScenarioSource],
     config: IngestConfig,
     on_done: Callable[[int], None] | None,
+    warm_up: threading.Thread,
 ) -> IngestSummary:
     summary = IngestSummary()
     seen: dict[str, ScenarioSource] = {}
@@ -248,7 +254,7 @@ def _ingest(
             on_done(pending_sources)
         pending, pending_sources = [], 0
 
-    for tables, failures, num_sources in _read_all(todo, workers):
+    for tables, failures, num_sources in _read_all(todo, workers, warm_up):
         record_failures(con, failures)
         summary.failures.extend(failures)
         if tables is not None:
