@@ -205,6 +205,9 @@ def _read_tracks(source: ScenarioSource) -> tuple[_Tracks, dict]:
         raise _Bad("read_tracks", f"unreadable parquet ({_one_line(exc)}); re-download or regenerate the file")
     if table.num_rows == 0:
         raise _Bad("validate", "no object rows")
+    with_nulls = [c for c in TRACK_COLUMNS if table.column(c).null_count]
+    if with_nulls:
+        raise _Bad("validate", f"null values in columns {', '.join(with_nulls)}; every AV2 object row has them all")
     file_id = _single_value(table, "scenario_id")
     if file_id != source.scenario_id:
         raise _Bad("validate", f"scenario_id column says {file_id} but the file name says {source.scenario_id}")

@@ -86,21 +86,40 @@ def _write_ipc(table: pa.Table, path: Path) -> None:
         writer.write_table(table)
 
 
-def _read_chunk_to_files(sources: list[ScenarioSource], folder: str, index: int) -> tuple[_Spilled | None, list[IngestFailure]]:
-    """Reader-process task: one chunk read, its tables spilled to `folder`."""
+def _read_chunk_to_files(
+    sources: list[ScenarioSource], folder: str, index: int
+) -> tuple[_Spilled | TableBatch | None, list[IngestFailure]]:
+    """Reader-process task: one chunk read, its tables spilled to `folder` (or, if the folder is
+    full or unwritable, sent back pickled: slower, never a failure)."""
     batch, failures = read_av2_chunk(sources)
     if batch is None:
         return None, failures
     objects, lanes = Path(folder) / f"{index}-object_states.arrow", Path(folder) / f"{index}-lane_segments.arrow"
-    _write_ipc(batch.object_states, objects)
-    _write_ipc(batch.lane_segments, lanes)
+    try:
+        _write_ipc(batch.object_states, objects)
+        _write_ipc(batch.lane_segments, lanes)
+    except OSError:
+        objects.unlink(missing_ok=True)
+        lanes.unlink(missing_ok=True)
+        return batch, failures
     return _Spilled(batch.scenarios, batch.object_rows, batch.lane_rows, str(objects), str(lanes)), failures
 
 
-def _spill_folder() -> tempfile.TemporaryDirectory:
-    shm = Path("/dev/shm")
-    base = str(shm) if shm.is_dir() and os.access(shm, os.W_OK) else None
+SHM_MIN_FREE_BYTES = 512 * 2**20  # the in-flight window needs ~70 MB; containers often give /dev/shm 64 MB
+
+
+def _spill_folder(shm: Path = Path("/dev/shm")) -> tempfile.TemporaryDirectory:
+    """A folder for the readers' chunk files: in shared memory when it has room, else the temp dir."""
+    base = None
+    if shm.is_dir() and os.access(shm, os.W_OK):
+        stats = os.statvfs(shm)
+        if stats.f_bavail * stats.f_frsize >= SHM_MIN_FREE_BYTES:
+            base = str(shm)
     return tempfile.TemporaryDirectory(prefix="fmae-ingest-", dir=base)
+
+
+def _received(result: _Spilled | TableBatch | None) -> TableBatch | None:
+    return result.load() if isinstance(result, _Spilled) else result
 
 
 def _import_in_background(module: str) -> threading.Thread:
@@ -150,11 +169,11 @@ def _read_in_processes(
             if len(in_flight) >= window:
                 size, result = in_flight.popleft()
                 spilled, failures = result.get()
-                yield (spilled.load() if spilled else None), failures, size
+                yield _received(spilled), failures, size
         while in_flight:
             size, result = in_flight.popleft()
             spilled, failures = result.get()
-            yield (spilled.load() if spilled else None), failures, size
+            yield _received(spilled), failures, size
 
 
 def ingest_av2(

@@ -121,6 +121,15 @@ def non_finite_position(d: Path) -> None:
     _rewrite(d, change)
 
 
+def null_timestep(d: Path) -> None:
+    def change(t: pa.Table) -> pa.Table:
+        values = t.column("timestep").to_pylist()
+        values[7] = None
+        return t.set_column(t.column_names.index("timestep"), "timestep", pa.array(values, pa.int64()))
+
+    _rewrite(d, change)
+
+
 def duplicate_rows(d: Path) -> None:
     _rewrite(d, lambda t: pa.concat_tables([t, t.slice(5, 1)]))
 
@@ -141,6 +150,7 @@ CASES = [
     (focal_unobserved_at_current_step, "validate", "no row at the current timestep 49"),
     (non_finite_position, "validate", "non-finite position_y"),
     (duplicate_rows, "validate", "duplicate (track, timestep) rows"),
+    (null_timestep, "validate", "null values in columns timestep"),
 ]
 
 

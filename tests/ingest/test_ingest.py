@@ -123,3 +123,39 @@ def test_chunk_tables_equal_one_scenario_at_a_time(synth_dataset: Path) -> None:
             got = np.array(part.lane_segments.column(column).to_pylist())
             want = np.array(alone.lane_segments.column(column).to_pylist())
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+
+
+def test_full_shared_memory_falls_back_to_pickling(tmp_path: Path, monkeypatch) -> None:
+    """A reader that cannot write its chunk files (a small /dev/shm in a container) sends the
+    chunk back pickled instead: same rows, nothing left behind."""
+    from fmae_eval.ingest import run
+    from fmae_eval.ingest.discover import discover_av2
+    from fmae_eval.synth import write_synthetic_dataset
+
+    data = tmp_path / "data"
+    write_synthetic_dataset(data, run.READ_CHUNK + 4, seed=9)
+    sources = discover_av2([data])
+
+    def no_space(table, path):
+        Path(path).write_bytes(b"partial")
+        raise OSError(28, "No space left on device")
+
+    expected = connect(tmp_path / "a.duckdb")
+    assert run.ingest_av2(expected, sources, run.IngestConfig(workers=1)).ingested == len(sources)
+    monkeypatch.setattr(run, "_write_ipc", no_space)  # inherited by the forked readers
+    con = connect(tmp_path / "b.duckdb")
+    summary = run.ingest_av2(con, sources, run.IngestConfig(workers=2))
+    assert summary.ingested == len(sources) and summary.failed == 0
+    for table in ("object_states", "lane_segments"):
+        got = con.execute(f"select * from {table} order by all").fetchall()
+        assert got == expected.execute(f"select * from {table} order by all").fetchall()
+
+
+def test_spill_folder_avoids_a_small_shared_memory(tmp_path: Path, monkeypatch) -> None:
+    from fmae_eval.ingest import run
+
+    with run._spill_folder(shm=tmp_path) as folder:
+        assert Path(folder).parent == tmp_path
+    monkeypatch.setattr(run, "SHM_MIN_FREE_BYTES", 2**62)
+    with run._spill_folder(shm=tmp_path) as folder:
+        assert Path(folder).parent != tmp_path
