@@ -120,27 +120,30 @@ class LaneEmbedding(nn.Module):
         w3, b3 = w3 * scale3[:, None], b3 * scale3 + shift3
         second = w2.shape[0]
         w3_pooled, w3_point = w3[:, :second], w3[:, second:]
-        # per point: features f = w2 h + b2 (max-pooled) and the second stage's per-point term w3_point f
+        # per point: features f = w2 h + b2 (max-pooled) and the second stage's per-point term w3_point f;
+        # both biases are constant over a lane's points, so they are added per lane (b2 after the max,
+        # w3_point b2 with the pooled term)
         w_point = torch.cat([w2, w3_point @ w2])
-        b_point = torch.cat([b2, w3_point @ b2])
+        b_lane = b3 + w3_point @ b2
         w4, b4 = affine(conv4)
-        return tuple(t.to(dtype) for t in (w1, b1, w_point, b_point, w3_pooled, b3, w4, b4))
+        return tuple(t.to(dtype) for t in (w1, b1, w_point, b2, w3_pooled, b_lane, w4, b4))
 
     def _forward_fast(self, points: Tensor) -> Tensor:
         """Eval mode: BatchNorm folded; the pooled half of the second stage's first conv runs once
-        per lane; its per-point half is composed with the first stage's last conv; the last conv's
-        bias is added after the max (it does not depend on the point)."""
-        w1, b1, w_point, b_point, w3_pooled, b3, w4, b4 = cached(self, self._fast_weights)
+        per lane; its per-point half is composed with the first stage's last conv; biases that do
+        not depend on the point are added per lane (the first stage's last bias after its max, as
+        max(f + b) = max(f) + b, and the last conv's bias after the final max)."""
+        w1, b1, w_point, b2, w3_pooled, b_lane, w4, b4 = cached(self, self._fast_weights)
         second = w3_pooled.shape[1]
         rows, num_points = points.shape[:2]
         out = points.new_empty(rows, w4.shape[0])
         step = chunk_rows(points, num_points * 2 * second)
         for s in range(0, rows, step):
             h = F.linear(points[s : s + step], w1, b1).relu_()
-            per_point = F.linear(h, w_point, b_point)
-            pooled = F.linear(per_point[..., :second].amax(dim=1), w3_pooled, b3)
+            per_point = torch.matmul(h, w_point.t())  # no bias: no broadcast copy before the product
+            pooled = F.linear(per_point[..., :second].amax(dim=1).add_(b2), w3_pooled, b_lane)
             mixed = per_point[..., second:].add_(pooled.unsqueeze(1)).relu_()
-            out[s : s + step] = F.linear(mixed, w4).amax(dim=1).add_(b4)
+            out[s : s + step] = torch.matmul(mixed, w4.t()).amax(dim=1).add_(b4)
         return out
 
 
