@@ -150,12 +150,39 @@ def band_mask(rpb: Tensor, length: int, kernel: int, key_start: int, query_start
     return rpb[:, index].masked_fill(~inside, float("-inf"))
 
 
+@dataclass(frozen=True)
+class BlockWeights:
+    """An NA block's attention, rewritten: the key bias adds the same q . b_k to all of a query's
+    logits (softmax ignores it) and the value bias passes through the softmax's convex combination
+    unchanged (so it joins the output projection's bias)."""
+
+    qkv_weight: Tensor  # (3 dim, dim), q rows pre-scaled; applied without bias
+    q_bias: Tensor  # (dim,) pre-scaled
+    proj_bias: Tensor  # (dim,) proj.bias + proj.weight @ v bias
+
+
+def _block_weights(block: NALayer) -> BlockWeights:
+    attn = block.attn
+    dim = attn.num_heads * attn.head_dim
+    weight, dtype = attn.qkv.weight, attn.qkv.weight.dtype
+    scale = torch.ones(3 * dim, dtype=torch.float64, device=weight.device)
+    scale[:dim] = attn.scale
+    qkv_bias = attn.qkv.bias.double() if attn.qkv.bias is not None else weight.new_zeros(3 * dim, dtype=torch.float64)
+    proj_weight = attn.proj.weight.double()
+    proj_bias = attn.proj.bias.double() if attn.proj.bias is not None else proj_weight.new_zeros(dim)
+    return BlockWeights(
+        qkv_weight=(weight.double() * scale[:, None]).to(dtype),
+        q_bias=(qkv_bias[:dim] * attn.scale).to(dtype),
+        proj_bias=(proj_bias + proj_weight @ qkv_bias[2 * dim :]).to(dtype),
+    )
+
+
 @dataclass
 class PyramidWeights:
     """Derived weights of one parameter state; plans and masks are filled per sequence length."""
 
     tokenizer: Tensor
-    qkv: list[list[tuple[Tensor, Tensor]]]  # per level and block: qkv weight and bias, q rows pre-scaled
+    qkv: list[list[BlockWeights]]  # per level and block
     downsample: list[Tensor | None]
     lateral_dim: int
     dtype: torch.dtype
@@ -165,18 +192,7 @@ class PyramidWeights:
 
 
 def _build(module: AgentEmbedding) -> PyramidWeights:
-    qkv = []
-    for level in module.levels:
-        per_block = []
-        for block in level.blocks:
-            attn = block.attn
-            dim = attn.num_heads * attn.head_dim
-            scale = torch.ones(3 * dim, dtype=torch.float64, device=attn.qkv.weight.device)
-            scale[:dim] = attn.scale
-            weight = (attn.qkv.weight.double() * scale[:, None]).to(attn.qkv.weight.dtype)
-            bias = (attn.qkv.bias.double() * scale).to(attn.qkv.bias.dtype)
-            per_block.append((weight, bias))
-        qkv.append(per_block)
+    qkv = [[_block_weights(block) for block in level.blocks] for level in module.levels]
     downsample = [
         None if level.downsample is None else conv_weight_as_linear(level.downsample.reduction.weight)
         for level in module.levels
@@ -209,22 +225,30 @@ def _for_length(module: AgentEmbedding, weights: PyramidWeights, length: int):
     return weights.per_length[length]
 
 
-def _na_block(block: NALayer, qkv_weight: Tensor, qkv_bias: Tensor, mask: Tensor, x: Tensor, skip: int) -> Tensor:
+def _na_block(block: NALayer, weights: BlockWeights, mask: Tensor, x: Tensor, skip: int) -> Tensor:
     """One NA block on a suffix: ``x`` holds its input from the window start, outputs start ``skip`` later."""
     attn = block.attn
     heads, head_dim = attn.num_heads, attn.head_dim
     dim = heads * head_dim
     rows = x.shape[0]
-    qkv = F.linear(block.norm1(x), qkv_weight, qkv_bias)
-    q = qkv[:, skip:, :dim].unflatten(-1, (heads, head_dim)).transpose(1, 2)
+    qkv = torch.matmul(block.norm1(x), weights.qkv_weight.t())  # no bias: see ``BlockWeights``
+    q = qkv[:, skip:, :dim].add_(weights.q_bias).unflatten(-1, (heads, head_dim)).transpose(1, 2)
     k = qkv[:, :, dim : 2 * dim].unflatten(-1, (heads, head_dim)).transpose(1, 2)
     v = qkv[:, :, 2 * dim :].unflatten(-1, (heads, head_dim)).transpose(1, 2)
     logits = torch.matmul(q, k.transpose(-1, -2))
     logits += mask
     mixed = torch.matmul(softmax_(logits), v).transpose(1, 2).reshape(rows, -1, dim)
-    x = attn.proj(mixed).add_(x[:, skip:])
-    mlp = block.mlp
-    return mlp.fc2(mlp.act(mlp.fc1(block.norm2(x)))).add_(x)
+    x = F.linear(mixed, attn.proj.weight, weights.proj_bias).add_(x[:, skip:])
+    return _mlp_residual_(block.mlp, block.norm2(x), x)
+
+
+def _mlp_residual_(mlp, normed: Tensor, x: Tensor) -> Tensor:
+    """``x + mlp(normed)`` into ``x`` (contiguous): fc2 accumulates onto x, no separate sum."""
+    hidden = mlp.act(mlp.fc1(normed))
+    if mlp.fc2.bias is not None:
+        x += mlp.fc2.bias
+    x.view(-1, x.shape[-1]).addmm_(hidden.view(-1, hidden.shape[-1]), mlp.fc2.weight.t())
+    return x
 
 
 def _level_width(level, level_plan: LevelPlan) -> int:
@@ -246,8 +270,7 @@ def _run_level(module: AgentEmbedding, weights: PyramidWeights, masks: list[Tens
         return h
     starts = level_plan.starts
     for d, block in enumerate(level.blocks):
-        qkv_weight, qkv_bias = weights.qkv[i][d]
-        h = _na_block(block, qkv_weight, qkv_bias, masks[d], h, starts[d + 1] - starts[d])
+        h = _na_block(block, weights.qkv[i][d], masks[d], h, starts[d + 1] - starts[d])
     return h
 
 

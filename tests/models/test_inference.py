@@ -53,6 +53,17 @@ def _perturb(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
     return model.eval()
 
 
+def _random_biases(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
+    """Nonzero values for every bias (the paper's init zeroes Linear and attention biases), so that
+    rewrites moving biases (past a softmax, a max, into a product) are exercised."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, parameter in model.named_parameters():
+            if name.endswith("bias") and parameter.ndim == 1:
+                parameter.copy_(torch.randn(parameter.shape, generator=g, dtype=parameter.dtype) * 0.5)
+    return model
+
+
 def _both(model, batch, method="forward"):
     with torch.inference_mode():
         fast = getattr(model, method)(batch)
@@ -150,6 +161,31 @@ def test_agent_embedding_fast_path(length, config):
         with reference_path():
             reference = module(x)
     _close(fast, reference)
+
+
+@pytest.mark.parametrize("length", [50, 13])
+def test_agent_embedding_fast_path_with_biases(length):
+    torch.manual_seed(length)
+    module = _random_biases(_perturb(AgentEmbedding(4, 32, AgentEmbeddingConfig(), drop_path=0.2)))
+    x = torch.randn(29, length, 4)
+    with torch.no_grad():
+        fast = module(x)
+        with reference_path():
+            reference = module(x)
+    _close(fast, reference)
+
+
+@pytest.mark.parametrize("method", ["forward", "forecast_focal"])
+def test_forecast_fast_path_with_biases(method):
+    """Every bias nonzero, scenarios padded (and one batch without padding)."""
+    torch.manual_seed(2)
+    model = _random_biases(_perturb(ForecastModel()), seed=1)
+    for batch in (collate(_scenes()), collate(_scenes([(4, 6), (4, 6)]))):
+        fast, reference = _both(model, batch, method)
+        _close(fast["y_hat"], reference["y_hat"])
+        _close(fast["pi"], reference["pi"])
+        if method == "forward":
+            _check_forecast(fast, reference, batch)
 
 
 def test_agent_embedding_reads_only_the_last_positions():
