@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 import typer
 from rich.markup import escape
 
+from fmae_eval.allocator import tune_for_batch_work
 from fmae_eval.commands.common import DbOption, console, err_console, user_errors
 from fmae_eval.db import connect
 from fmae_eval.ingest.discover import discover_av2
@@ -74,6 +75,7 @@ def av2(
     Exit codes: 0 every scenario ingested or already present; 1 some scenarios failed (see
     ingest_errors); 2 nothing matched, or the database could not be opened.
     """
+    tune_for_batch_work()
     with user_errors():
         config = IngestConfig(replace=replace, workers=workers, batch_size=batch_size, memory_limit=memory_limit)
         config.check()

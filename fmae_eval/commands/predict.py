@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from fmae_eval.allocator import tune_for_batch_work
 from fmae_eval.commands.common import DbOption, console, user_errors
 from fmae_eval.db import connect
 from fmae_eval.errors import FmaeError
@@ -41,6 +42,7 @@ def predict(
     transaction: an interrupted predict leaves the previous run of that name (if any) intact and
     no partial rows.
     """
+    tune_for_batch_work()
     with user_errors():
         selection = ScenarioSelection(split=split, cities=parse_cities(cities), where=where)
         if model is ModelKind.cv and checkpoint is not None:
