@@ -32,6 +32,7 @@ import torch
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "bench"))
 
+from fmae_eval.allocator import tune_for_batch_work  # noqa: E402
 from fmae_eval.db import connect  # noqa: E402
 from fmae_eval.features import extract_features  # noqa: E402
 from fmae_eval.ingest.discover import discover_av2  # noqa: E402
@@ -126,6 +127,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[32, 64])
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--default-allocator", action="store_true", help="leave glibc malloc's settings as they are")
     parser.add_argument("--synthetic", type=int, default=128, help="number of synthetic scenarios")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--paths", nargs="+", choices=PATHS, default=list(PATHS))
@@ -134,6 +136,8 @@ def main() -> None:
     parser.add_argument("--shared", type=Path, default=Path(os.environ.get("FMAE_SHARED_DATA", REPO.parent / "shared" / "data")))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if not args.default_allocator:
+        tune_for_batch_work()  # what `fmae predict` runs with (fmae_eval/allocator.py)
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} threads")
     model = build_model("forecast").eval()
     with tempfile.TemporaryDirectory(prefix="fmae-infer-bench-") as tmp:
