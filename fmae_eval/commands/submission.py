@@ -11,7 +11,7 @@ from rich.markup import escape
 from fmae_eval.commands.common import DbOption, console, err_console, user_errors
 from fmae_eval.db import connect
 from fmae_eval.errors import FmaeError
-from fmae_eval.ingest.av2 import IngestFailure
+from fmae_eval.ingest.tables import IngestFailure
 from fmae_eval.ingest.writer import record_failures
 from fmae_eval.predict.store import RunInfo, file_sha256, write_run
 from fmae_eval.predict.submission import read_submission, write_submission

@@ -19,8 +19,9 @@ import duckdb
 import pyarrow as pa
 
 from fmae_eval.errors import FmaeError
-from fmae_eval.ingest.av2 import IngestFailure, TableBatch, read_av2_chunk
+from fmae_eval.ingest.av2 import read_av2_chunk
 from fmae_eval.ingest.discover import ScenarioSource
+from fmae_eval.ingest.tables import IngestFailure, TableBatch
 from fmae_eval.ingest.writer import existing_scenario_ids, record_failures, write_batch
 
 READ_CHUNK = 16  # scenarios per reader task: one pair of tables crosses the process boundary per chunk

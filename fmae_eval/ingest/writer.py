@@ -8,7 +8,7 @@ from collections.abc import Iterable
 import duckdb
 import pyarrow as pa
 
-from fmae_eval.ingest.av2 import IngestFailure, TableBatch
+from fmae_eval.ingest.tables import IngestFailure, TableBatch
 
 SCENARIO_COLUMNS: tuple[str, ...] = (
     "scenario_id",

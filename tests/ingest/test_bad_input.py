@@ -215,8 +215,9 @@ def test_database_locked_by_another_process(tmp_path: Path, synth_dataset: Path)
 
 def test_write_failure_rolls_back_only_that_scenario(tmp_path: Path, synth_dataset: Path) -> None:
     """A scenario whose rows the database rejects is recorded as a write failure; the batch's others land."""
-    from fmae_eval.ingest.av2 import ScenarioTables, TableBatch, read_av2_scenario
+    from fmae_eval.ingest.av2 import read_av2_scenario
     from fmae_eval.ingest.discover import discover_av2
+    from fmae_eval.ingest.tables import ScenarioTables, TableBatch
     from fmae_eval.ingest.writer import write_batch
 
     con = connect(tmp_path / "w.duckdb")

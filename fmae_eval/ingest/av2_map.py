@@ -1,0 +1,236 @@
+"""Reading an AV2 map (log_map_archive_<id>.json) into lane_segments rows.
+
+Each map is decoded and checked alone; the rows of a chunk's maps are built together
+(`lanes_table`), centerlines included, and the maps found bad there are named with a reason.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import msgspec
+import numpy as np
+import pyarrow as pa
+
+from fmae_eval.constants import CENTERLINE_NUM_POINTS
+from fmae_eval.geometry import midpoint_lines
+from fmae_eval.ingest.discover import ScenarioSource
+from fmae_eval.ingest.tables import BadInput, index_within, one_line
+
+LANE_KEYS: tuple[str, ...] = (
+    "id",
+    "is_intersection",
+    "lane_type",
+    "left_lane_boundary",
+    "right_lane_boundary",
+    "successors",
+    "predecessors",
+)
+
+
+@dataclass(frozen=True)
+class ParsedMap:
+    """One scenario's parsed lane segments (converted to columns once per chunk)."""
+
+    name: str
+    lanes: list
+
+
+_POINT = pa.struct([("x", pa.float64()), ("y", pa.float64()), ("z", pa.float64())])
+
+
+class _LaneSegment(msgspec.Struct):
+    """The parts of a map's lane segment that ingest keeps; decoding into these skips the rest of
+    the file (given centerlines, drivable areas, crossings) without building objects for it."""
+
+    id: int
+    is_intersection: bool
+    lane_type: str
+    left_lane_boundary: list[dict[str, float]]
+    right_lane_boundary: list[dict[str, float]]
+    successors: list[int]
+    predecessors: list[int]
+    left_lane_mark_type: str | None = None
+    right_lane_mark_type: str | None = None
+    left_neighbor_id: int | None = None
+    right_neighbor_id: int | None = None
+
+
+class _MapFile(msgspec.Struct):
+    lane_segments: dict[str, _LaneSegment]
+
+
+_MAP_DECODER = msgspec.json.Decoder(_MapFile)
+
+
+def _boundaries(boundaries: list[list[dict[str, float]]], side: str) -> tuple[np.ndarray, np.ndarray]:
+    """(sum n_i, 3) waypoints of one boundary of every lane and their counts n_i."""
+    array = pa.array(boundaries, type=pa.list_(_POINT))
+    points = array.flatten()
+    if array.null_count or any(points.field(i).null_count for i in range(3)):
+        raise ValueError(f"{side} has a missing waypoint coordinate")
+    xyz = np.stack([points.field(i).to_numpy() for i in range(3)], axis=1)
+    lengths = np.diff(array.offsets.to_numpy()).astype(np.int64)
+    return xyz, lengths
+
+
+def _lane_columns(lanes: list[_LaneSegment]) -> dict[str, object]:
+    """Columns of lane segments (boundaries as numpy, the rest as Arrow arrays).
+
+    Raises ValueError/ArrowException on a waypoint without x, y and z.
+    """
+    left, left_len = _boundaries([lane.left_lane_boundary for lane in lanes], "left_lane_boundary")
+    right, right_len = _boundaries([lane.right_lane_boundary for lane in lanes], "right_lane_boundary")
+    return {
+        "left": left,
+        "right": right,
+        "left_len": left_len,
+        "right_len": right_len,
+        "lane_id": pa.array([lane.id for lane in lanes], pa.int64()),
+        "lane_type": pa.array([lane.lane_type for lane in lanes], pa.string()),
+        "is_intersection": pa.array([lane.is_intersection for lane in lanes], pa.bool_()),
+        "left_lane_mark_type": pa.array([lane.left_lane_mark_type for lane in lanes], pa.string()),
+        "right_lane_mark_type": pa.array([lane.right_lane_mark_type for lane in lanes], pa.string()),
+        "successors": pa.array([lane.successors for lane in lanes], pa.list_(pa.int64())),
+        "predecessors": pa.array([lane.predecessors for lane in lanes], pa.list_(pa.int64())),
+        "left_neighbor_id": pa.array([lane.left_neighbor_id for lane in lanes], pa.int64()),
+        "right_neighbor_id": pa.array([lane.right_neighbor_id for lane in lanes], pa.int64()),
+    }
+
+
+_MALFORMED_LANE = (ValueError, pa.ArrowException)
+
+
+def _describe_bad_lane(lanes: list, map_name: str) -> str | None:
+    """What is wrong with the first bad lane segment of a generically parsed map, if anything."""
+    for lane in lanes:
+        if not isinstance(lane, dict):
+            return f"malformed map {map_name}: a lane segment is not an object"
+        missing = [k for k in LANE_KEYS if k not in lane]
+        if missing:
+            return f"malformed map {map_name}: lane segment {lane.get('id')} lacks {', '.join(missing)}"
+        for side in ("left_lane_boundary", "right_lane_boundary"):
+            points = lane[side]
+            if not isinstance(points, list) or not points:
+                return f"malformed map {map_name}: lane segment {lane['id']} has an empty {side}"
+            if not all(isinstance(p, dict) and {"x", "y", "z"} <= p.keys() for p in points):
+                return f"malformed map {map_name}: lane segment {lane['id']} {side} needs x, y, z waypoints"
+    return None
+
+
+def _describe_bad_waypoints(m: ParsedMap) -> str | None:
+    for lane in m.lanes:
+        for side in ("left_lane_boundary", "right_lane_boundary"):
+            if not all({"x", "y", "z"} <= p.keys() for p in getattr(lane, side)):
+                return f"malformed map {m.name}: lane segment {lane.id} {side} needs x, y, z waypoints"
+    return None
+
+
+def _why_map_is_bad(data: bytes, map_name: str, typed_error: msgspec.MsgspecError) -> str:
+    """A one-line reason for a map the typed decoder refused: said in AV2's terms where possible."""
+    try:
+        raw = msgspec.json.decode(data)
+    except msgspec.DecodeError as exc:
+        return f"malformed map {map_name} ({one_line(exc)})"
+    lanes = raw.get("lane_segments") if isinstance(raw, dict) else None
+    if not isinstance(lanes, dict):
+        return f"malformed map {map_name}: no lane_segments object"
+    described = _describe_bad_lane(list(lanes.values()), map_name)
+    return described or f"malformed map {map_name}: {str(typed_error).strip().splitlines()[0]}"
+
+
+def read_map(source: ScenarioSource) -> ParsedMap:
+    if source.map_path is None:
+        raise BadInput(
+            "read_map",
+            f"no log_map_archive_{source.scenario_id}.json beside {source.parquet_path.name}; copy the scenario's map there",
+        )
+    map_name = source.map_path.name
+    try:
+        data = source.map_path.read_bytes()
+    except OSError as exc:
+        raise BadInput("read_map", f"unreadable map {map_name} ({one_line(exc)})")
+    try:
+        decoded = _MAP_DECODER.decode(data)
+    except msgspec.MsgspecError as exc:
+        raise BadInput("read_map", _why_map_is_bad(data, map_name, exc))
+    return ParsedMap(map_name, list(decoded.lane_segments.values()))
+
+
+def lanes_table(maps: Sequence[ParsedMap], scenario_ids: Sequence[str]) -> tuple[pa.Table | None, dict[int, str]]:
+    """lane_segments rows of the scenarios' maps, or (None, reason by map index) if some are bad.
+
+    The columns of all the chunk's lanes are converted in one go; only when that fails is each
+    map converted alone, to find the bad ones.
+    """
+    try:
+        cols = _lane_columns([lane for m in maps for lane in m.lanes])
+    except _MALFORMED_LANE:
+        bad = {}
+        for i, m in enumerate(maps):
+            try:
+                _lane_columns(m.lanes)
+            except _MALFORMED_LANE as exc:
+                bad[i] = _describe_bad_waypoints(m) or f"malformed map {m.name}: {one_line(exc)}"
+        if not bad:
+            raise
+        return None, bad
+    counts = np.array([len(m.lanes) for m in maps], dtype=np.int64)
+    scenario_of_lane = np.repeat(np.arange(len(maps)), counts)
+    left, right, left_len, right_len = cols["left"], cols["right"], cols["left_len"], cols["right_len"]
+    bad: dict[int, str] = {}
+    for i in np.unique(scenario_of_lane[(left_len == 0) | (right_len == 0)]):
+        lanes = maps[i].lanes
+        lane = next(lane for lane in lanes if not (lane.left_lane_boundary and lane.right_lane_boundary))
+        side = "right_lane_boundary" if lane.left_lane_boundary else "left_lane_boundary"
+        bad.setdefault(int(i), f"malformed map {maps[i].name}: lane segment {lane.id} has an empty {side}")
+    lane_ids = cols["lane_id"].to_numpy(zero_copy_only=False)
+    end = np.cumsum(counts)
+    for i, m in enumerate(maps):
+        if len(np.unique(lane_ids[end[i] - counts[i] : end[i]])) != counts[i]:
+            bad.setdefault(i, f"malformed map {m.name}: repeated lane segment ids")
+    for xyz, lengths in ((left, left_len), (right, right_len)):
+        bad_points = ~np.isfinite(xyz).all(axis=1)
+        if bad_points.any():
+            lane_of_point = np.repeat(np.arange(len(lengths)), lengths)
+            for i in np.unique(scenario_of_lane[lane_of_point[bad_points]]):
+                bad.setdefault(int(i), f"malformed map {maps[i].name}: non-finite boundary coordinates")
+    if bad:
+        return None, bad
+    centerline, width = midpoint_lines(left, left_len, right, right_len)
+
+    def ragged(values: np.ndarray, lengths: np.ndarray) -> pa.ListArray:
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+        return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values))
+
+    def fixed(values: np.ndarray) -> pa.FixedSizeListArray:
+        return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), CENTERLINE_NUM_POINTS)
+
+    ids = pa.array(list(scenario_ids), pa.string())
+    table = pa.table(
+        {
+            "scenario_id": pa.DictionaryArray.from_arrays(pa.array(scenario_of_lane.astype(np.int32)), ids),
+            "lane_id": cols["lane_id"],
+            "lane_index": pa.array(index_within(counts)),
+            "lane_type": cols["lane_type"],
+            "is_intersection": cols["is_intersection"],
+            "left_lane_mark_type": cols["left_lane_mark_type"],
+            "right_lane_mark_type": cols["right_lane_mark_type"],
+            "left_boundary_x": ragged(left[:, 0], left_len),
+            "left_boundary_y": ragged(left[:, 1], left_len),
+            "left_boundary_z": ragged(left[:, 2], left_len),
+            "right_boundary_x": ragged(right[:, 0], right_len),
+            "right_boundary_y": ragged(right[:, 1], right_len),
+            "right_boundary_z": ragged(right[:, 2], right_len),
+            "successors": cols["successors"],
+            "predecessors": cols["predecessors"],
+            "left_neighbor_id": cols["left_neighbor_id"],
+            "right_neighbor_id": cols["right_neighbor_id"],
+            "centerline_x": fixed(centerline[:, :, 0]),
+            "centerline_y": fixed(centerline[:, :, 1]),
+            "centerline_z": fixed(centerline[:, :, 2]),
+            "lane_width_m": pa.array(width),
+        }
+    )
+    return table, {}
