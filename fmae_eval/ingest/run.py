@@ -127,7 +127,11 @@ def _import_in_background(module: str) -> threading.Thread:
     """pyarrow imports pandas on its first array conversion, and DuckDB on its first Arrow scan
     (~0.25 s of CPU). Imported once here, while the database is opened and checked, the forked
     readers inherit it instead of each importing it again. Join before forking."""
-    thread = threading.Thread(target=importlib.import_module, args=(module,), daemon=True)
+    def load() -> None:
+        with contextlib.suppress(ImportError):  # without it, pyarrow and DuckDB simply do without
+            importlib.import_module(module)
+
+    thread = threading.Thread(target=load, daemon=True)
     thread.start()
     return thread
 
