@@ -12,6 +12,8 @@ import tempfile
 import threading
 from collections import Counter, deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -164,21 +166,36 @@ def _reader_init() -> None:
 def _read_in_processes(
     chunks: list[list[ScenarioSource]], workers: int, context: mp.context.BaseContext
 ) -> Iterator[tuple[TableBatch | None, list[IngestFailure], int]]:
-    with _spill_folder() as folder, context.Pool(workers, initializer=_reader_init) as pool:
-        # a bounded window of chunks in flight keeps memory flat however many scenarios there
-        # are; it is deep enough that the readers keep going while the writer inserts a batch
-        window = IN_FLIGHT_PER_WORKER * workers
-        in_flight: deque = deque()
-        for index, chunk in enumerate(chunks):
-            in_flight.append((len(chunk), pool.apply_async(_read_chunk_to_files, (chunk, folder, index))))
-            if len(in_flight) >= window:
-                size, result = in_flight.popleft()
-                spilled, failures = result.get()
-                yield _received(spilled), failures, size
-        while in_flight:
-            size, result = in_flight.popleft()
-            spilled, failures = result.get()
-            yield _received(spilled), failures, size
+    with _spill_folder() as folder:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_reader_init)
+        try:
+            # a bounded window of chunks in flight keeps memory flat however many scenarios there
+            # are; it is deep enough that the readers keep going while the writer inserts a batch
+            window = IN_FLIGHT_PER_WORKER * workers
+            in_flight: deque = deque()
+
+            def receive() -> tuple[TableBatch | None, list[IngestFailure], int]:
+                chunk, future = in_flight.popleft()
+                try:
+                    spilled, failures = future.result()
+                except BrokenProcessPool:
+                    # which chunk killed it is unknown: every chunk in flight fails alike
+                    in_reach = len(chunk) + sum(len(c) for c, _ in in_flight)
+                    raise FmaeError(
+                        f"a reader process died (killed by the system, out of memory?) while reading one of "
+                        f"the {in_reach} scenarios from {chunk[0].parquet_path} on; the batch being written "
+                        "was not committed, earlier ones were: run the same command again to go on"
+                    ) from None
+                return _received(spilled), failures, len(chunk)
+
+            for index, chunk in enumerate(chunks):
+                in_flight.append((chunk, pool.submit(_read_chunk_to_files, chunk, folder, index)))
+                if len(in_flight) >= window:
+                    yield receive()
+            while in_flight:
+                yield receive()
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def ingest_av2(

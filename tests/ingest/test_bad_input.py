@@ -252,3 +252,42 @@ def test_memory_limit_that_is_not_a_size(tmp_path: Path, synth_dataset: Path) ->
     assert result.exit_code == 2
     assert "is not a size such as 128MB" in result.output
     assert not db.exists()
+
+
+def test_reader_process_that_dies(tmp_path: Path, monkeypatch) -> None:
+    """A reader killed mid-run (say by the OOM killer) stops the run with a one-line error; only
+    whole committed batches are in the database and no spill folder is left behind."""
+    import os
+
+    from fmae_eval.ingest import run
+    from fmae_eval.synth import write_synthetic_dataset
+
+    data = tmp_path / "data"
+    write_synthetic_dataset(data, 3 * run.READ_CHUNK, seed=3)
+    doomed = sorted(p.name for p in data.iterdir())[2 * run.READ_CHUNK]
+    read_chunk = run.read_av2_chunk
+
+    def dies_on_doomed(sources):
+        if any(s.scenario_id == doomed for s in sources):
+            os._exit(9)  # as a killed process would: no exception, no cleanup
+        return read_chunk(sources)
+
+    monkeypatch.setattr(run, "read_av2_chunk", dies_on_doomed)  # inherited by the forked readers
+    spill_dirs_before = set(Path("/dev/shm").glob("fmae-ingest-*")) if Path("/dev/shm").is_dir() else set()
+    db = tmp_path / "d.duckdb"
+    args = ["ingest", "av2", str(data), "--db", str(db), "--workers", "2", "--batch-size", str(run.READ_CHUNK)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert "a reader process died" in result.output and "run the same command again" in result.output
+    con = connect(db, read_only=True)
+    scenarios = con.execute("select count(*) from scenarios").fetchall()[0][0]
+    assert scenarios % run.READ_CHUNK == 0 and scenarios < 3 * run.READ_CHUNK
+    whole = con.execute(
+        "select count(*) from scenarios s where num_lane_segments = "
+        "(select count(*) from lane_segments l where l.scenario_id = s.scenario_id) and "
+        "(select count(*) from object_states o where o.scenario_id = s.scenario_id) > 0"
+    ).fetchall()[0][0]
+    assert whole == scenarios
+    con.close()
+    if Path("/dev/shm").is_dir():
+        assert set(Path("/dev/shm").glob("fmae-ingest-*")) == spill_dirs_before
