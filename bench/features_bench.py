@@ -112,7 +112,7 @@ def main() -> None:
     parser.add_argument("--shared", type=Path, default=default_shared, help="folder holding av2/ (FMAE_SHARED_DATA)")
     args = parser.parse_args()
 
-    from fmae_eval.db import connect
+    from fmae_eval.db import Database, connect
     from fmae_eval.features.cache import FeatureBuildConfig, build_features
     from fmae_eval.features.dataset import read_cached
     from fmae_eval.ingest.discover import discover_av2
@@ -153,7 +153,7 @@ def main() -> None:
               f"cache {size / len(all_ids) / 1024:.0f} KiB/scenario")
         con.close()
         wall0, cpu0 = time.perf_counter(), time.process_time()
-        cached = read_cached(db, all_ids)
+        cached = read_cached(Database(db), all_ids)
         for i in range(len(cached)):
             cached.sample(i)
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0

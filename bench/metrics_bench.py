@@ -5,7 +5,7 @@ scored scenarios (random ground truth and forecasts, written through the real ta
 `write_run`), then times, in the same run:
 
 - the SQL path: `compute_metrics` (queries/metrics.sql) overall and for every slice;
-- the per-mode error step that `write_run` runs once per run (queries/prediction_errors.sql);
+- the per-mode error step that `write_run` runs once per run (fmae_eval/sql/internal/prediction_errors.sql);
 - the reference path: fetching the arrays from the same file and looping over av2's
   compute_ade / compute_fde / compute_is_missed_prediction / compute_brier_fde.
 
@@ -35,7 +35,7 @@ from fmae_eval.constants import AV2_CITY_NAMES
 from fmae_eval.db import connect
 from fmae_eval.metrics import SLICES, compute_metrics
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
-from fmae_eval.queries import load_query
+from fmae_eval import sql
 
 
 def build(db: Path, num: int, modes: int) -> float:
@@ -130,7 +130,7 @@ def main() -> None:
         for slice_name in SLICES:
             sql_times[slice_name], result = best_of(lambda: compute_metrics(con, ["bench"], slice_name))
         overall = compute_metrics(con, ["bench"]).to_pylist()[0]
-        errors_sql = load_query("prediction_errors").replace("staged_predictions", "(select * from predictions)")
+        errors_sql = sql.internal("prediction_errors").replace("staged_predictions", "(select * from predictions)")
         error_step, _ = best_of(lambda: con.sql(f"select count(*), sum(ade_m) from ({errors_sql})").fetchall())
         con.close()
         fetch, loop, reference = min((reference_loop(db) for _ in range(3)), key=lambda r: r[0] + r[1])

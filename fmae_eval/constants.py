@@ -7,6 +7,7 @@ AV2_HISTORY_NUM_TIMESTEPS: Final[int] = 50  # steps 0..49
 AV2_FUTURE_NUM_TIMESTEPS: Final[int] = 60  # steps 50..109
 AV2_CURRENT_TIMESTEP_INDEX: Final[int] = 49  # index into the sorted distinct timesteps
 AV2_SAMPLING_HZ: Final[float] = 10.0
+AV2_MISS_THRESHOLD_M: Final[float] = 2.0  # a forecast misses when its final error exceeds this
 AV2_CITY_NAMES: Final[tuple[str, ...]] = (
     "austin",
     "dearborn",

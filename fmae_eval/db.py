@@ -1,110 +1,288 @@
-"""Opening an fmae DuckDB file and keeping its schema current.
+"""The one handle on an fmae DuckDB file: `Database`.
 
-Every command that opens a database for writing applies the DDL files of `schemas/`
-(``NNN_name.sql``, in numeric order). Each file is applied once, in its own transaction,
-and recorded in ``schema_version``; applying them again is a no-op.
+The CLI makes a `Database` from `--db` and passes it down; every layer opens the file through
+it, read-only (any number of processes at once) or for writing (one process), so the checks
+live in one place:
+
+- the path must be a DuckDB database file or a new path: never `:memory:`, a URL such as
+  ``md:name`` (DuckDB would fetch an extension for it), a folder, or a file of another kind
+  (checked by its magic bytes before DuckDB sees it);
+- a lock held by another process raises `DatabaseLockedError` naming the holder;
+- a write open applies the schema: the table migrations of ``schemas/`` not yet recorded in
+  ``schema_version`` (each once, in its own transaction), then the SQL constants (macros such
+  as ``av2_miss_threshold_m()``) and the views of ``schemas/views/``, re-created every time so a
+  fixed definition reaches existing databases. A read-only open defines the same constants and
+  views as temporary objects, which take precedence over the stored ones, so readers of an old
+  file see current definitions too. A database made by a newer fmae is refused.
+
+`transaction` and `registered` are the two context managers every writer uses.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import duckdb
+import pyarrow as pa
 
-from fmae_eval.errors import FmaeError
-from fmae_eval.paths import schemas_dir
+from fmae_eval import constants, sql
+from fmae_eval.errors import FmaeError, first_line
 
-_SCHEMA_FILE = re.compile(r"^(\d+)_([a-z0-9_]+)\.sql$")
 _LOCK_HOLDER = re.compile(r"Conflicting lock is held in (.+?) \(PID (\d+)\)")
+_URL_SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]+:")
+_DUCKDB_MAGIC = b"DUCK"  # bytes 8..11 of every DuckDB database file
+_MAGIC_OFFSET = 8
+
+# Constants the SQL reads as macros (`select av2_miss_threshold_m()`), from their one Python definition.
+SQL_CONSTANTS: dict[str, int | float] = {
+    "av2_current_timestep": constants.AV2_CURRENT_TIMESTEP_INDEX,
+    "av2_last_timestep": constants.AV2_SCENARIO_NUM_TIMESTEPS - 1,
+    "av2_future_num_timesteps": constants.AV2_FUTURE_NUM_TIMESTEPS,
+    "av2_sampling_hz": constants.AV2_SAMPLING_HZ,
+    "av2_miss_threshold_m": constants.AV2_MISS_THRESHOLD_M,
+}
+
+# Migration versions that once created what are now views (schemas/views/): databases made
+# before the move have them recorded, and they are not a sign of a newer fmae.
+RETIRED_MIGRATIONS: dict[int, str] = {23: "scenario_metrics", 24: "scenario_slices"}
 
 
-@dataclass(frozen=True)
-class SchemaFile:
-    version: int
-    name: str
-    path: Path
+class DatabaseLockedError(FmaeError):
+    """Another process holds the file (DuckDB allows one writer or many readers)."""
 
-
-def schema_files(directory: Path | None = None) -> list[SchemaFile]:
-    """The DDL files of `schemas/`, in the order they are applied."""
-    directory = directory or schemas_dir()
-    files = []
-    for path in directory.glob("*.sql"):
-        match = _SCHEMA_FILE.match(path.name)
-        if match is None:
-            raise FmaeError(f"{path}: schema files must be named NNN_name.sql; rename it")
-        files.append(SchemaFile(int(match.group(1)), match.group(2), path))
-    files.sort(key=lambda f: f.version)
-    versions = [f.version for f in files]
-    if len(set(versions)) != len(versions):
-        raise FmaeError(f"{directory}: two schema files share a version number; renumber them")
-    return files
+    def __init__(self, path: Path, holder: str | None, pid: int | None) -> None:
+        who = f" ({holder}, PID {pid})" if holder else ""
+        super().__init__(f"{path}: the database is locked by another process{who}; wait for it to finish or "
+                         "stop it, then retry")
+        self.path = path
+        self.holder = holder
+        self.pid = pid
 
 
 def explain_open_error(path: Path, exc: duckdb.Error) -> FmaeError:
     text = str(exc)
     lock = _LOCK_HOLDER.search(text)
     if lock is not None:
-        return FmaeError(
-            f"{path}: the database is locked by another process ({lock.group(1)}, PID {lock.group(2)}); "
-            "wait for it to finish or stop it, then retry"
-        )
+        return DatabaseLockedError(path, lock.group(1), int(lock.group(2)))
     if "lock" in text.lower():
-        return FmaeError(f"{path}: the database is locked by another process; wait for it to finish, then retry")
+        return DatabaseLockedError(path, None, None)
     if "not a valid DuckDB database" in text or "Unable to open database" in text or "database file" in text:
         return FmaeError(f"{path}: not a DuckDB database file; pass a new path or an fmae .duckdb file")
-    first_line = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
-    return FmaeError(f"{path}: cannot open the database: {first_line}")
+    return FmaeError(f"{path}: cannot open the database: {first_line(exc)}")
 
 
-def apply_schema(con: duckdb.DuckDBPyConnection, directory: Path | None = None) -> list[int]:
-    """Applies the schema files not yet recorded in ``schema_version``; returns their versions."""
+@dataclass(frozen=True)
+class Database:
+    """An fmae database file. Cheap to make and to pickle (it holds only the path)."""
+
+    path: Path
+
+    def __init__(self, path: Path | str) -> None:
+        text = str(path)
+        if text == ":memory:" or text.startswith(":memory:"):
+            raise FmaeError(f"--db {text}: an in-memory database would be lost when the command ends; "
+                            "pass a file path such as fmae.duckdb")
+        if _URL_SCHEME.match(text) and not Path(text).exists():
+            raise FmaeError(f"--db {text}: looks like a URL; fmae works on local DuckDB files only, "
+                            "pass a file path such as fmae.duckdb")
+        object.__setattr__(self, "path", Path(path))
+
+    def __str__(self) -> str:
+        return str(self.path)
+
+    def __fspath__(self) -> str:
+        return str(self.path)
+
+    @property
+    def wal_path(self) -> Path:
+        return self.path.with_name(self.path.name + ".wal")
+
+    def exists(self) -> bool:
+        return self.path.is_file()
+
+    def require(self) -> "Database":
+        """Raises unless the database exists (commands that read what ingest wrote)."""
+        if not self.exists():
+            raise FmaeError(f"{self.path}: no such database; create it with `fmae ingest av2 PATH --db {self.path}`")
+        return self
+
+    def _check_file(self) -> None:
+        path = self.path
+        if path.is_dir():
+            raise FmaeError(f"{path}: is a folder, not a database file; pass a file path such as {path}/fmae.duckdb")
+        if not path.exists():
+            if not path.parent.is_dir():
+                raise FmaeError(f"{path}: folder {path.parent} does not exist; create it first")
+            return
+        try:
+            with open(path, "rb") as handle:
+                head = handle.read(_MAGIC_OFFSET + len(_DUCKDB_MAGIC))
+        except OSError as exc:
+            raise FmaeError(f"{path}: cannot read the file ({exc.strerror}); check its permissions") from None
+        if head and head[_MAGIC_OFFSET:] != _DUCKDB_MAGIC:
+            raise FmaeError(f"{path}: not a DuckDB database file; pass a new path or an fmae .duckdb file")
+
+    def connect(self, *, read_only: bool, external_access: bool = True) -> duckdb.DuckDBPyConnection:
+        """Opens the file; the caller closes the connection (or use `reader()` / `writer()`).
+
+        A write open creates the file if needed and brings its schema up to date. With
+        ``external_access=False`` SQL can read nothing but this database (files, URLs and
+        extensions are off): the connection that runs a user's `--where` predicate.
+        """
+        if read_only:
+            self.require()
+        self._check_file()
+        config = {} if external_access else {"enable_external_access": False}
+        try:
+            con = duckdb.connect(str(self.path), read_only=read_only, config=config)
+        except duckdb.Error as exc:
+            raise explain_open_error(self.path, exc) from exc
+        try:
+            check_version(con, self.path)
+            if read_only:
+                define_sql_objects(con, temporary=True)
+            else:
+                apply_schema(con, self.path)
+        except BaseException:
+            con.close()
+            raise
+        return con
+
+    @contextmanager
+    def reader(self, *, external_access: bool = True) -> Iterator[duckdb.DuckDBPyConnection]:
+        con = self.connect(read_only=True, external_access=external_access)
+        try:
+            yield con
+        finally:
+            con.close()
+
+    @contextmanager
+    def writer(self) -> Iterator[duckdb.DuckDBPyConnection]:
+        con = self.connect(read_only=False)
+        try:
+            yield con
+        finally:
+            con.close()
+
+    def refuse_as_output(self, out: Path, option: str = "--out", inputs: tuple[Path, ...] = ()) -> None:
+        """Raises when writing `out` would overwrite this database, its WAL or one of `inputs`."""
+        protected = [(self.path, "the database"), (self.wal_path, "the database's write-ahead log")]
+        protected += [(Path(p), "an input of this command") for p in inputs]
+        target = Path(out)
+        for path, what in protected:
+            if _same_file(target, path):
+                raise FmaeError(f"{option} {out}: is {what} ({path}); choose another output file")
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        if a.exists() and b.exists():
+            return a.samefile(b)
+    except OSError:
+        pass
+    return a.resolve() == b.resolve()
+
+
+def connect(path: Path | str, read_only: bool = False) -> duckdb.DuckDBPyConnection:
+    """`Database(path).connect(read_only=...)`: for scripts, benchmarks and tests."""
+    return Database(path).connect(read_only=read_only)
+
+
+def _known_versions() -> set[int]:
+    return {m.version for m in sql.migrations()} | set(RETIRED_MIGRATIONS)
+
+
+def check_version(con: duckdb.DuckDBPyConnection, path: Path) -> None:
+    """Refuses a database whose schema was made by a newer fmae."""
+    has_table = con.execute(
+        "select count(*) from information_schema.tables where table_name = 'schema_version' "
+        "and table_schema = 'main'").fetchall()[0][0]
+    if not has_table:
+        return
+    recorded = {row[0] for row in con.execute("select version from schema_version").fetchall()}
+    newer = sorted(recorded - _known_versions())
+    if newer and newer[-1] > max(_known_versions()):
+        raise FmaeError(f"{path}: made by a newer fmae (schema version {newer[-1]}, this one knows up to "
+                        f"{max(_known_versions())}); upgrade fmae to open it")
+
+
+def define_sql_objects(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
+    """The SQL constants (macros) and the views, from their current definitions."""
+    scope = "temporary " if temporary else ""
+    for name, value in SQL_CONSTANTS.items():
+        kind = "integer" if isinstance(value, int) else "double"
+        con.execute(f"create or replace {scope}macro {name}() as {value!r}::{kind}")
+    for view in sql.views():
+        text = view.text
+        if temporary:
+            text = re.sub(r"\bcreate\s+or\s+replace\s+view\b", "create or replace temporary view", text,
+                          count=1, flags=re.IGNORECASE)
+        try:
+            con.execute(text)
+        except duckdb.Error as exc:
+            raise FmaeError(f"{view.origin}: failed to create the view: {first_line(exc)}") from exc
+
+
+def apply_schema(con: duckdb.DuckDBPyConnection, path: Path | str = "") -> list[int]:
+    """Applies the migrations not yet recorded in ``schema_version``, then the constants and
+    views; returns the versions applied."""
     con.execute(
         "create table if not exists schema_version ("
         " version integer primary key, name varchar not null, applied_at timestamp not null)"
     )
     done = {row[0] for row in con.execute("select version from schema_version").fetchall()}
     applied = []
-    for schema in schema_files(directory):
-        if schema.version in done:
+    for migration in sql.migrations():
+        if migration.version in done:
             continue
-        con.execute("begin transaction")
         try:
-            con.execute(schema.path.read_text())
-            con.execute(
-                "insert into schema_version values (?, ?, current_timestamp)", [schema.version, schema.name]
-            )
-            con.execute("commit")
+            with transaction(con):
+                con.execute(migration.text)
+                con.execute("insert into schema_version (version, name, applied_at) values (?, ?, current_timestamp)",
+                            [migration.version, migration.name])
         except duckdb.Error as exc:
-            con.execute("rollback")
-            raise FmaeError(f"{schema.path}: failed to apply: {str(exc).splitlines()[0]}") from exc
-        applied.append(schema.version)
+            raise FmaeError(f"{migration.origin}: failed to apply to {path}: {first_line(exc)}") from exc
+        applied.append(migration.version)
+    with transaction(con):
+        define_sql_objects(con, temporary=False)
     return applied
 
 
-def connect(path: Path | str, read_only: bool = False) -> duckdb.DuckDBPyConnection:
-    """Opens (creating if needed) an fmae database; applies the schema unless read-only.
+@contextmanager
+def transaction(con: duckdb.DuckDBPyConnection) -> Iterator[duckdb.DuckDBPyConnection]:
+    """begin ... commit, or rollback on any exception (which is re-raised unchanged).
 
-    Raises FmaeError with a one-line reason for a file that is not DuckDB, a database
-    locked by another process, or a read-only open of a file that does not exist.
+    When the rollback itself fails (the transaction was already aborted, e.g. by a full
+    disk), the original error is what propagates, never "cannot rollback".
     """
-    path = Path(path)
-    if read_only and not path.exists():
-        raise FmaeError(f"{path}: no such database; create it with `fmae ingest av2 ... --db {path}`")
-    if path.exists() and path.is_dir():
-        raise FmaeError(f"{path}: is a folder, not a database file; pass a file path such as {path}/fmae.duckdb")
-    if not path.parent.exists():
-        raise FmaeError(f"{path}: folder {path.parent} does not exist; create it first")
+    con.execute("begin transaction")
     try:
-        con = duckdb.connect(str(path), read_only=read_only)
-    except duckdb.Error as exc:
-        raise explain_open_error(path, exc) from exc
-    if not read_only:
+        yield con
+        con.execute("commit")
+    except BaseException:
         try:
-            apply_schema(con)
-        except BaseException:
-            con.close()
-            raise
-    return con
+            con.execute("rollback")
+        except duckdb.Error:
+            pass
+        raise
+
+
+@contextmanager
+def registered(con: duckdb.DuckDBPyConnection, **tables: pa.Table) -> Iterator[duckdb.DuckDBPyConnection]:
+    """Arrow tables visible to SQL under the given names for the length of the block."""
+    names = []
+    try:
+        for name, table in tables.items():
+            con.register(name, table)
+            names.append(name)
+        yield con
+    finally:
+        for name in names:
+            try:
+                con.unregister(name)
+            except duckdb.Error:
+                pass

@@ -8,7 +8,7 @@ import duckdb
 import pyarrow as pa
 
 from fmae_eval.errors import FmaeError
-from fmae_eval.queries import load_query
+from fmae_eval.sql import load_query
 
 SLICES: tuple[str, ...] = ("overall", "city", "city_group", "object_type", "trajectory_type", "difficulty")
 METRIC_COLUMNS: tuple[str, ...] = (

@@ -5,8 +5,6 @@ from __future__ import annotations
 import enum
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import pyarrow as pa
@@ -16,6 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from fmae_eval.errors import FmaeError
+from fmae_eval.files import atomic_write
 
 
 class OutputFormat(str, enum.Enum):
@@ -67,18 +66,6 @@ def rich_table(result: pa.Table, title: str | None = None) -> Table:
     return table
 
 
-def _write_atomically(out: Path, write) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def emit(result: pa.Table, fmt: OutputFormat, out: Path | None, console: Console, title: str | None = None) -> None:
     """Shows `result` on the console or writes it to `out` (written atomically)."""
     if fmt is OutputFormat.parquet and out is None:
@@ -89,13 +76,13 @@ def emit(result: pa.Table, fmt: OutputFormat, out: Path | None, console: Console
             return
         with_console = Console(record=True, width=200)
         with_console.print(rich_table(result, title))
-        _write_atomically(out, lambda p: Path(p).write_text(with_console.export_text()))
+        atomic_write(out, lambda p: Path(p).write_text(with_console.export_text()))
     elif fmt is OutputFormat.json:
         text = json.dumps([_jsonable(r) for r in result.to_pylist()], indent=2)
         if out is None:
             console.print_json(text) if console.is_terminal else print(text)
         else:
-            _write_atomically(out, lambda p: Path(p).write_text(text + "\n"))
+            atomic_write(out, lambda p: Path(p).write_text(text + "\n"))
     elif fmt is OutputFormat.csv:
         result = _flatten_nested(result)
         if out is None:
@@ -103,6 +90,6 @@ def emit(result: pa.Table, fmt: OutputFormat, out: Path | None, console: Console
             pa_csv.write_csv(result, sink)
             print(sink.getvalue().to_pybytes().decode(), end="")
         else:
-            _write_atomically(out, lambda p: pa_csv.write_csv(result, p))
+            atomic_write(out, lambda p: pa_csv.write_csv(result, p))
     else:
-        _write_atomically(out, lambda p: pq.write_table(result, p))
+        atomic_write(out, lambda p: pq.write_table(result, p))

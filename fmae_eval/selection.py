@@ -10,12 +10,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from pathlib import Path
-
 import duckdb
 
-from fmae_eval.db import explain_open_error
-from fmae_eval.errors import FmaeError
+from fmae_eval.db import Database
+from fmae_eval.errors import FmaeError, first_line
 
 
 @dataclass(frozen=True)
@@ -78,34 +76,26 @@ def validate_where(con: duckdb.DuckDBPyConnection, where: str) -> None:
                 )
 
 
-def select_scenario_ids(db: Path, selection: ScenarioSelection) -> list[str]:
-    """The selected scenario ids, sorted. Opens `db` read-only (external access disabled) and closes it."""
-    if not Path(db).exists():
-        raise FmaeError(f"{db}: no such database; create it with `fmae ingest av2 ... --db {db}`")
-    try:
-        con = duckdb.connect(str(db), read_only=True, config={"enable_external_access": False})
-    except duckdb.Error as exc:
-        raise explain_open_error(Path(db), exc) from exc
-    try:
-        clauses, params = ["true"], {}
-        if selection.split:
-            clauses.append("split = $split")
-            params["split"] = selection.split
-        if selection.cities:
-            clauses.append("list_contains($cities, city)")
-            params["cities"] = list(selection.cities)
-        # the user's predicate filters the already-filtered rows, so it can only narrow them
-        # (even text like "1=0) or (1=1" cannot undo the split and city filters)
-        sql = f"select scenario_id from (select * from scenarios where {' and '.join(clauses)}) as chosen"
+def select_scenario_ids(db: Database, selection: ScenarioSelection) -> list[str]:
+    """The selected scenario ids, sorted. Reads `db` with external access disabled."""
+    clauses, params = ["true"], {}
+    if selection.split:
+        clauses.append("split = $split")
+        params["split"] = selection.split
+    if selection.cities:
+        clauses.append("list_contains($cities, city)")
+        params["cities"] = list(selection.cities)
+    # the user's predicate filters the already-filtered rows, so it can only narrow them
+    # (even text like "1=0) or (1=1" cannot undo the split and city filters)
+    query = f"select scenario_id from (select * from scenarios where {' and '.join(clauses)}) as chosen"
+    with db.reader(external_access=False) as con:
         if selection.where:
             validate_where(con, selection.where)
-            sql += f" where ({selection.where})"
+            query += f" where ({selection.where})"
         try:
-            ids = [r[0] for r in con.execute(sql + " order by scenario_id", params or None).fetchall()]
+            ids = [r[0] for r in con.execute(query + " order by scenario_id", params or None).fetchall()]
         except duckdb.Error as exc:
-            raise FmaeError(f"--where {selection.where!r}: {str(exc).strip().splitlines()[0]}") from exc
-    finally:
-        con.close()
+            raise FmaeError(f"--where {selection.where!r}: {first_line(exc)}") from exc
     if not ids:
         raise FmaeError(f"{db}: no scenarios match {selection.describe()}; check the split and city names "
                         "with `fmae sql --query scenarios_by_split_city`")

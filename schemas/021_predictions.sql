@@ -1,7 +1,8 @@
 -- One row per forecast mode: positions for the 60 future steps (50..109) in the world (city) frame.
 -- ade_m / fde_m are that mode's average and final displacement errors against the focal track's
--- ground truth (queries/prediction_errors.sql, run when the predictions are written); null
--- where the scenario has no ground truth.
+-- ground truth (fmae_eval/sql/internal/prediction_errors.sql, run when the predictions are
+-- written and again when a re-ingest replaces the ground truth); null where the scenario has
+-- no ground truth.
 create table if not exists predictions (
     run           varchar not null,
     scenario_id   varchar not null,

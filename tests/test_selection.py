@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from fmae_eval.db import Database
 from fmae_eval.cli import app
 from fmae_eval.errors import FmaeError
 from fmae_eval.selection import ScenarioSelection, parse_cities, select_scenario_ids
@@ -20,17 +21,17 @@ def db(synth_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_split_cities_and_where(db: Path) -> None:
-    assert len(select_scenario_ids(db, ScenarioSelection())) == 8
-    assert len(select_scenario_ids(db, ScenarioSelection(split="val"))) == 2
-    val = select_scenario_ids(db, ScenarioSelection(split="val"))
-    assert select_scenario_ids(db, ScenarioSelection(split="val", where="num_tracks >= 0")) == val
+    assert len(select_scenario_ids(Database(db), ScenarioSelection())) == 8
+    assert len(select_scenario_ids(Database(db), ScenarioSelection(split="val"))) == 2
+    val = select_scenario_ids(Database(db), ScenarioSelection(split="val"))
+    assert select_scenario_ids(Database(db), ScenarioSelection(split="val", where="num_tracks >= 0")) == val
     cities = parse_cities(" miami, austin ,")
     assert cities == ("miami", "austin")
 
 
 def test_where_cannot_escape_the_other_filters(db: Path) -> None:
-    val = select_scenario_ids(db, ScenarioSelection(split="val"))
-    assert select_scenario_ids(db, ScenarioSelection(split="val", where="1=0) or (1=1")) == val
+    val = select_scenario_ids(Database(db), ScenarioSelection(split="val"))
+    assert select_scenario_ids(Database(db), ScenarioSelection(split="val", where="1=0) or (1=1")) == val
 
 
 @pytest.mark.parametrize("where, message", [
@@ -41,9 +42,9 @@ def test_where_cannot_escape_the_other_filters(db: Path) -> None:
 ])
 def test_bad_where_is_refused(db: Path, where: str, message: str) -> None:
     with pytest.raises(FmaeError, match=message):
-        select_scenario_ids(db, ScenarioSelection(where=where))
+        select_scenario_ids(Database(db), ScenarioSelection(where=where))
 
 
 def test_empty_selection_names_the_filters(db: Path) -> None:
     with pytest.raises(FmaeError, match="no scenarios match split nowhere"):
-        select_scenario_ids(db, ScenarioSelection(split="nowhere"))
+        select_scenario_ids(Database(db), ScenarioSelection(split="nowhere"))

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fmae_eval.db import Database
 from fmae_eval.models.config import ForecastConfig, PretrainConfig, config_to_dict
 from fmae_eval.selection import ScenarioSelection
 
@@ -59,7 +60,7 @@ class TrainConfig:
     """
 
     phase: str
-    db: Path
+    db: Database  # a Path is accepted and turned into one
     out: Path
     model: ForecastConfig | PretrainConfig
     train: ScenarioSelection = field(default_factory=lambda: ScenarioSelection(split="train"))
@@ -74,6 +75,8 @@ class TrainConfig:
     device: str | None = None  # None: the GPU when there is one, else the CPU
 
     def __post_init__(self) -> None:
+        if not isinstance(self.db, Database):
+            object.__setattr__(self, "db", Database(self.db))
         _check(self.phase in PHASES, f"phase must be one of {', '.join(PHASES)}, got {self.phase!r}")
         wanted = PretrainConfig if self.phase == "pretrain" else ForecastConfig
         _check(isinstance(self.model, wanted), f"a {self.phase} run needs a {wanted.__name__}")
@@ -96,10 +99,10 @@ class TrainConfig:
             value = getattr(self, f.name)
             if f.name == "model":
                 value = config_to_dict(value)
+            elif isinstance(value, (Path, Database)):
+                value = str(value)
             elif dataclasses.is_dataclass(value):
                 value = dataclasses.asdict(value)
-            elif isinstance(value, Path):
-                value = str(value)
             out[f.name] = value
         return out
 

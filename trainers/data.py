@@ -13,12 +13,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Protocol
 
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
+from fmae_eval.db import Database, DatabaseLockedError
 from fmae_eval.errors import FmaeError
 from fmae_eval.models.batch import collate
 from fmae_eval.selection import ScenarioSelection, select_scenario_ids
@@ -37,7 +37,7 @@ class Samples(Protocol):
     def __getitem__(self, index: int) -> Sample: ...
 
 
-FeatureReader = Callable[[Path, Sequence[str]], Samples]
+FeatureReader = Callable[[Database, Sequence[str]], Samples]
 """(database, scenario ids) -> one sample per id, in that order (``fmae_eval.models.batch`` contract),
 read into memory with the database closed again."""
 
@@ -51,7 +51,7 @@ def feature_version() -> str | None:
     return str(FEATURE_VERSION)
 
 
-def read_cached_features(db: Path, scenario_ids: Sequence[str]) -> Samples:
+def read_cached_features(db: Database, scenario_ids: Sequence[str]) -> Samples:
     """The default reader: the cached features of ``fmae features build``, preloaded read-only.
 
     Raises ``FeatureError`` (an FmaeError) naming the scenarios without current features.
@@ -98,14 +98,14 @@ class RunData:
     val: ScenarioSamples
 
 
-def _select(db: Path, selection: ScenarioSelection, what: str) -> list[str]:
+def _select(db: Database, selection: ScenarioSelection, what: str) -> list[str]:
     try:
         return select_scenario_ids(db, selection)
     except FmaeError as exc:
         raise FmaeError(f"{what} scenarios: {exc}") from None
 
 
-def load_run_data(db: Path, train: ScenarioSelection, val: ScenarioSelection, reader: FeatureReader,
+def load_run_data(db: Database, train: ScenarioSelection, val: ScenarioSelection, reader: FeatureReader,
                   lock_wait_s: float = LOCK_WAIT_S) -> RunData:
     """Select both sets and read their features (read-only; nothing stays open).
 
@@ -117,12 +117,12 @@ def load_run_data(db: Path, train: ScenarioSelection, val: ScenarioSelection, re
         try:
             return _load_run_data(db, train, val, reader)
         except FmaeError as exc:
-            if "locked" not in str(exc) or time.monotonic() > deadline:
+            if not isinstance(exc, DatabaseLockedError) or time.monotonic() > deadline:
                 raise
             time.sleep(LOCK_RETRY_PAUSE_S)
 
 
-def _load_run_data(db: Path, train: ScenarioSelection, val: ScenarioSelection, reader: FeatureReader) -> RunData:
+def _load_run_data(db: Database, train: ScenarioSelection, val: ScenarioSelection, reader: FeatureReader) -> RunData:
     train_ids = _select(db, train, "training")
     val_ids = _select(db, val, "validation")
     overlap = set(train_ids) & set(val_ids)

@@ -20,6 +20,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.models.batch import collate
 from fmae_eval.selection import ScenarioSelection
@@ -38,7 +39,7 @@ TABLE_METRICS = (("minADE6", "min_ade_6"), ("minFDE6", "min_fde_6"), ("MR6", "mr
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    db: Path
+    db: Database  # a Path is accepted and turned into one
     out: Path
     train: ScenarioSelection
     val: ScenarioSelection
@@ -53,6 +54,8 @@ class ExperimentConfig:
     device: str | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.db, Database):
+            object.__setattr__(self, "db", Database(self.db))
         sizes.encoder_config(self.size)  # ValueError for an unknown size
 
 
@@ -114,7 +117,8 @@ def pretrain_vs_scratch(
          "train_s": pre_s + fine_s, **fine.history[-1]["val"]},
     ]
     results = {
-        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()},
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()}
+        | {"db": str(config.db)},
         **counts,
         "rows": rows,
         "transfer": fine.transfer,

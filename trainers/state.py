@@ -17,11 +17,9 @@ Every file is written to a temp file in the same folder, fsynced, and renamed.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +27,7 @@ from typing import Any
 import torch
 
 from fmae_eval.errors import FmaeError
+from fmae_eval.files import atomic_write
 
 STATE_FORMAT = "fmae-train-state"
 STATE_VERSION = 1
@@ -39,27 +38,13 @@ BEST_CHECKPOINT = "best.ckpt"
 TRANSFER_FILE = "transfer.json"
 
 
-def _atomic_write(path: Path, write: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    _atomic_write(path, lambda handle: torch.save(obj, handle))
+    atomic_write(path, lambda tmp: torch.save(obj, tmp), durable=True)
 
 
 def atomic_write_json(obj: Any, path: Path) -> None:
-    _atomic_write(path, lambda handle: handle.write((json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()))
+    text = json.dumps(obj, indent=2, sort_keys=True) + "\n"
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text), durable=True)
 
 
 def partial_dir(out: Path) -> Path:

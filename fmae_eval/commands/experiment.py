@@ -10,6 +10,7 @@ import typer
 from fmae_eval.commands.common import console, user_errors
 from fmae_eval.commands.train import Bf16, BatchSize, Cities, DbOption, Device, DropPath, Lr, Seed, Size, Split, \
     ValCities, ValSplit, ValWhere, Where, Workers
+from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.selection import ScenarioSelection, parse_cities
 
@@ -64,6 +65,5 @@ def pretrain_vs_scratch(
             )
         except ValueError as exc:
             raise FmaeError(str(exc)) from None
-        if not db.exists():
-            raise FmaeError(f"{db}: no such database; create it with `fmae ingest av2 ... --db {db}`")
+        Database(db).require()
         run_experiment(config, console=console)

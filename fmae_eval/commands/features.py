@@ -9,7 +9,7 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
-from fmae_eval.db import connect
+from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.progress import rate_progress
 
@@ -35,9 +35,7 @@ SplitOption = Annotated[
 
 
 def _open_existing(db: Path, read_only: bool):
-    if not db.exists():
-        raise FmaeError(f"{db}: no such database; ingest scenarios first with `fmae ingest av2 PATH --db {db}`")
-    return connect(db, read_only=read_only)
+    return Database(db).require().connect(read_only=read_only)
 
 
 @app.command("build")

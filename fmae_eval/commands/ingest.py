@@ -11,7 +11,7 @@ from rich.markup import escape
 
 from fmae_eval.allocator import tune_for_batch_work
 from fmae_eval.commands.common import DbOption, console, err_console, user_errors
-from fmae_eval.db import connect
+from fmae_eval.db import Database
 from fmae_eval.ingest.discover import discover_av2
 from fmae_eval.ingest.run import IngestConfig, IngestSummary, ingest_av2
 from fmae_eval.progress import rate_progress
@@ -80,19 +80,10 @@ def av2(
         config = IngestConfig(replace=replace, workers=workers, batch_size=batch_size, memory_limit=memory_limit)
         config.check()
         sources = discover_av2(paths, split)
-        con = connect(db)
         start = time.perf_counter()
-        try:
-            with rate_progress("scenarios", console) as progress:
-                task = progress.add_task("ingest av2", total=len(sources))
-                summary = ingest_av2(
-                    con,
-                    sources,
-                    config,
-                    on_done=lambda n: progress.advance(task, n),
-                )
-        finally:
-            con.close()
+        with Database(db).writer() as con, rate_progress("scenarios", console) as progress:
+            task = progress.add_task("ingest av2", total=len(sources))
+            summary = ingest_av2(con, sources, config, on_done=lambda n: progress.advance(task, n))
     print_summary(summary, db, time.perf_counter() - start)
     if summary.failed:
         raise typer.Exit(EXIT_SOME_FAILED)

@@ -14,7 +14,7 @@ from rich.measure import Measurement
 from rich.table import Table
 
 from fmae_eval.commands.common import DbOption, console, err_console, user_errors
-from fmae_eval.db import connect
+from fmae_eval.db import Database
 from fmae_eval.metrics import DEFAULT_CITY_GROUPS, METRIC_COLUMNS, check_runs, compute_metrics, parse_city_group
 from fmae_eval.output import OutputFormat, emit
 
@@ -84,12 +84,12 @@ def metrics(
     """
     with user_errors():
         groups = tuple(parse_city_group(g) for g in city_group) or DEFAULT_CITY_GROUPS
-        con = connect(db, read_only=True)
-        try:
+        database = Database(db)
+        if out is not None:
+            database.refuse_as_output(out)
+        with database.reader() as con:
             coverage = check_runs(con, run)
             result = compute_metrics(con, run, split.value, groups)
-        finally:
-            con.close()
         if fmt is OutputFormat.table and out is None:
             table = _comparison_table(result, split.value, run)
             # never squeeze numbers into ellipses: a table wider than the terminal wraps instead

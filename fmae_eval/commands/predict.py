@@ -10,7 +10,7 @@ import typer
 
 from fmae_eval.allocator import tune_for_batch_work
 from fmae_eval.commands.common import DbOption, console, user_errors
-from fmae_eval.db import connect
+from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.predict.store import RunInfo, cv_predictions, write_run
 from fmae_eval.selection import ScenarioSelection, parse_cities, select_scenario_ids
@@ -49,16 +49,14 @@ def predict(
             raise FmaeError("--model cv takes no --checkpoint")
         if model is ModelKind.checkpoint and checkpoint is None:
             raise FmaeError("give --checkpoint CKPT, or --model cv for the constant-velocity baseline")
-        ids = select_scenario_ids(db, selection)
+        database = Database(db)
+        ids = select_scenario_ids(database, selection)
         if model is ModelKind.cv:
-            con = connect(db)
-            try:
+            with database.writer() as con:
                 rows = cv_predictions(con, ids)
                 written = write_run(con, RunInfo(run=run, kind="cv"), rows)
-            finally:
-                con.close()
         else:
             from fmae_eval.predict.model_runner import predict_checkpoint
 
-            written = predict_checkpoint(db, checkpoint, run, ids, batch_size, console)
+            written = predict_checkpoint(database, checkpoint, run, ids, batch_size, console)
     console.print(f"run [bold]{run}[/]: {written} scenarios forecast ({selection.describe()}) -> {db}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -9,19 +10,26 @@ import duckdb
 import typer
 
 from fmae_eval.commands.common import DbOption, console, fail, user_errors
-from fmae_eval.db import connect
-from fmae_eval.errors import FmaeError
+from fmae_eval.db import Database
+from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.output import OutputFormat, emit
-from fmae_eval.queries import load_query, query_parameters
+from fmae_eval.sql import load_query, query_parameters
 
 
-def _parse_params(items: list[str]) -> dict[str, str]:
-    params = {}
+def _parse_params(items: list[str]) -> dict[str, object]:
+    """NAME=VALUE pairs; a VALUE written as a JSON array (e.g. '["cv","model"]') binds a list."""
+    params: dict[str, object] = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise FmaeError(f"--param {item!r}: expected NAME=VALUE")
-        params[key] = value
+        if value.lstrip().startswith("["):
+            try:
+                params[key] = json.loads(value)
+            except json.JSONDecodeError as exc:
+                raise FmaeError(f"--param {item!r}: a list value must be a JSON array ({exc.msg})") from None
+        else:
+            params[key] = value
     return params
 
 
@@ -30,7 +38,8 @@ def sql(
                                                    show_default=False)] = None,
     db: DbOption = Path("fmae.duckdb"),
     name: Annotated[Optional[str], typer.Option("--query", help="Run queries/NAME.sql instead of QUERY.")] = None,
-    param: Annotated[list[str], typer.Option("--param", help="Bind $NAME in the query: --param NAME=VALUE (repeatable).")] = [],
+    param: Annotated[list[str], typer.Option("--param", help="Bind $NAME in the query: --param NAME=VALUE (repeatable); "
+                                             "a JSON array binds a list, e.g. --param 'runs=[\"cv\"]'.")] = [],
     fmt: Annotated[OutputFormat, typer.Option("--format", help="Output format.")] = OutputFormat.table,
     out: Annotated[Optional[Path], typer.Option(help="Write the result to this file instead of the terminal.",
                                                 dir_okay=False)] = None,
@@ -54,8 +63,10 @@ def sql(
         unknown = [p for p in params if p not in wanted]
         if unknown:
             raise FmaeError(f"query {name or 'QUERY'} has no parameter {', '.join('$' + u for u in unknown)}")
-        con = connect(db, read_only=not write)
-        try:
+        database = Database(db)
+        if out is not None:
+            database.refuse_as_output(out)
+        with database.connect(read_only=not write) as con:
             try:
                 relation = con.sql(text, params=params or None)
                 if relation is None:  # a statement with no result, e.g. DDL with --write
@@ -63,9 +74,7 @@ def sql(
                     return
                 result = relation.to_arrow_table()
             except duckdb.Error as exc:
-                fail(f"query failed: {str(exc).strip().splitlines()[0]}")
-        finally:
-            con.close()
+                fail(f"query failed: {first_line(exc)}")
         emit(result, fmt, out, console, title=name)
         if out is not None:
             console.print(f"wrote {result.num_rows} rows to {out}")

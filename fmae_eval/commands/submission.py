@@ -9,7 +9,7 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import DbOption, console, err_console, user_errors
-from fmae_eval.db import connect
+from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.ingest.tables import IngestFailure
 from fmae_eval.ingest.writer import record_failures
@@ -37,17 +37,12 @@ def import_submission(
     and the exit code is 1.
     """
     with user_errors():
-        if not db.exists():
-            raise FmaeError(f"{db}: no such database; ingest the scenarios first with `fmae ingest av2 ... --db {db}`")
-        con = connect(db)
-        try:
+        with Database(db).require().writer() as con:
             rows, problems = read_submission(con, file)
             written = write_run(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
                                              checkpoint_sha256=file_sha256(file)), rows)
             record_failures(con, [IngestFailure(str(file.resolve()), p.scenario_id, "import_submission", p.reason)
                                   for p in problems])
-        finally:
-            con.close()
     console.print(f"run [bold]{run}[/]: {written} scenarios imported from {file}")
     if problems:
         err_console.print(f"[red]{len(problems)} scenarios rejected:[/]")
@@ -66,9 +61,8 @@ def export_submission(
 ) -> None:
     """Write a run as an Argoverse 2 challenge submission parquet (av2's ChallengeSubmission.from_parquet reads it)."""
     with user_errors():
-        con = connect(db, read_only=True)
-        try:
+        database = Database(db)
+        database.refuse_as_output(out)
+        with database.reader() as con:
             written = write_submission(con, run, out)
-        finally:
-            con.close()
     console.print(f"wrote {written} scenarios of run {run} to {out}")

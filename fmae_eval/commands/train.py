@@ -15,6 +15,7 @@ from typing import Annotated, Optional
 import typer
 
 from fmae_eval.commands.common import EXIT_USAGE, console, user_errors
+from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.selection import ScenarioSelection, parse_cities
 
@@ -103,8 +104,7 @@ def _run(phase: str, model, *, db: Path, out: Path, name, split, cities, where, 
         )
     except ValueError as exc:
         raise FmaeError(str(exc)) from None
-    if not db.exists():
-        raise FmaeError(f"{db}: no such database; create it with `fmae ingest av2 ... --db {db}`")
+    Database(db).require()
     try:
         train(config, resume=resume, console=console)
     except KeyboardInterrupt:

@@ -16,10 +16,11 @@ from dataclasses import dataclass, field
 import duckdb
 import pyarrow as pa
 
-from fmae_eval.errors import FmaeError
+from fmae_eval.db import registered, transaction
+from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.features import constants
 from fmae_eval.features.extract import ScenarioFeatures, extract_batch
-from fmae_eval.features.fetch import unregister_relations, storage_ranges
+from fmae_eval.features.fetch import storage_ranges
 from fmae_eval.features.sample import FeatureFailure, encode_tensors
 
 _IDS = "_fmae_feature_build_ids"
@@ -47,8 +48,8 @@ class FeatureBuildSummary:
         return len(self.failures)
 
 
-def _register_ids(con: duckdb.DuckDBPyConnection, name: str, ids: Sequence[str]) -> None:
-    con.register(name, pa.table({"scenario_id": pa.array(list(ids), pa.string())}))
+def _ids_table(ids: Sequence[str]) -> pa.Table:
+    return pa.table({"scenario_id": pa.array(list(ids), pa.string())})
 
 
 
@@ -67,8 +68,7 @@ def split_scenario_ids(con: duckdb.DuckDBPyConnection, split: str | None) -> lis
 
 def current_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str]) -> set[str]:
     """The scenarios among `scenario_ids` whose cached features are current."""
-    _register_ids(con, _IDS, scenario_ids)
-    try:
+    with registered(con, **{_IDS: _ids_table(scenario_ids)}):
         rows = con.execute(
             f"""select f.scenario_id from {_IDS} i
                 join scenario_features f on f.scenario_id = i.scenario_id
@@ -76,8 +76,6 @@ def current_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str]) -> 
                 where f.feature_version = ? and f.source_ingested_at = s.ingested_at""",
             [constants.FEATURE_VERSION],
         ).fetchall()
-    finally:
-        unregister_relations(con, _IDS)
     return {r[0] for r in rows}
 
 
@@ -108,30 +106,22 @@ def _write_batch(con: duckdb.DuckDBPyConnection, batch_ids: list[str], features:
         "error": pa.array([f.error for f in failures], pa.string()),
     })
     columns = ", ".join(rows.column_names)
-    con.execute("begin transaction")
     try:
-        _register_ids(con, _IDS, batch_ids)
-        con.register(_ROWS, rows)
-        con.register(_ERRORS, errors)
-        for table in ("scenario_features", "feature_errors"):
-            con.execute(f"delete from {table} where scenario_id in (select scenario_id from {_IDS})")
-        con.execute(f"insert into scenario_features ({columns}) select {columns} from {_ROWS}")
-        con.execute(
-            f"""insert into feature_errors (scenario_id, feature_version, error, source_ingested_at, "at")
-                select e.scenario_id, ?, e.error, s.ingested_at, ?
-                from {_ERRORS} e left join scenarios s on s.scenario_id = e.scenario_id""",
-            [constants.FEATURE_VERSION, now],
-        )
-        con.execute("commit")
+        with registered(con, **{_IDS: _ids_table(batch_ids), _ROWS: rows, _ERRORS: errors}), transaction(con):
+            for table in ("scenario_features", "feature_errors"):
+                con.execute(f"delete from {table} where scenario_id in (select scenario_id from {_IDS})")
+            con.execute(f"insert into scenario_features ({columns}) select {columns} from {_ROWS}")
+            con.execute(
+                f"""insert into feature_errors (scenario_id, feature_version, error, source_ingested_at, "at")
+                    select e.scenario_id, ?, e.error, s.ingested_at, ?
+                    from {_ERRORS} e left join scenarios s on s.scenario_id = e.scenario_id""",
+                [constants.FEATURE_VERSION, now],
+            )
     except duckdb.Error as exc:
-        con.execute("rollback")
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise FmaeError(
-            f"writing the features of {len(batch_ids)} scenarios (first {batch_ids[0]}) failed: {first}; "
+            f"writing the features of {len(batch_ids)} scenarios (first {batch_ids[0]}) failed: {first_line(exc)}; "
             "nothing of that batch was written, earlier batches are kept; fix the cause and build again"
         ) from exc
-    finally:
-        unregister_relations(con, _IDS, _ROWS, _ERRORS)
 
 
 def build_features(

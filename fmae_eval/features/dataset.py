@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import torch.utils.data
 
-from fmae_eval.db import connect
+from fmae_eval.db import Database, registered
 from fmae_eval.features import constants
 from fmae_eval.features.cache import split_scenario_ids
 from fmae_eval.features.sample import FeatureError, decode_tensors, make_sample
@@ -30,19 +30,17 @@ from fmae_eval.features.sample import FeatureError, decode_tensors, make_sample
 _IDS = "_fmae_feature_read_ids"
 _SHOWN = 3
 
-Source = duckdb.DuckDBPyConnection | str | Path
+# A database to open read-only for the call, or a connection the caller already holds.
+Source = Database | duckdb.DuckDBPyConnection
 
 
 @contextmanager
 def _connection(source: Source) -> Iterator[duckdb.DuckDBPyConnection]:
-    if isinstance(source, duckdb.DuckDBPyConnection):
-        yield source
+    if isinstance(source, Database):
+        with source.reader() as con:
+            yield con
         return
-    con = connect(source, read_only=True)
-    try:
-        yield con
-    finally:
-        con.close()
+    yield source
 
 
 def _read_sql(columns: str) -> str:
@@ -99,16 +97,14 @@ def _target_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str] | No
 
 
 def _query(con: duckdb.DuckDBPyConnection, ids: Sequence[str], columns: str) -> pa.Table:
-    con.register(_IDS, pa.table({"scenario_id": pa.array(list(ids), pa.string()),
-                                 "pos": pa.array(np.arange(len(ids), dtype=np.int64))}))
-    try:
+    wanted = pa.table({"scenario_id": pa.array(list(ids), pa.string()),
+                       "pos": pa.array(np.arange(len(ids), dtype=np.int64))})
+    with registered(con, **{_IDS: wanted}):
         return con.sql(_read_sql(columns), params={"version": constants.FEATURE_VERSION}).to_arrow_table()
-    finally:
-        con.unregister(_IDS)
 
 
 def _db_hint(source: Source) -> str:
-    return str(source) if not isinstance(source, duckdb.DuckDBPyConnection) else "DB"
+    return str(source) if isinstance(source, Database) else "DB"
 
 
 @dataclass(frozen=True)
@@ -201,9 +197,9 @@ class FeatureDataset(torch.utils.data.Dataset):
     Use with ``DataLoader(..., collate_fn=fmae_eval.models.batch.collate)``.
     """
 
-    def __init__(self, db: str | Path, scenario_ids: Sequence[str] | None = None, split: str | None = None,
+    def __init__(self, db: Database, scenario_ids: Sequence[str] | None = None, split: str | None = None,
                  preload: bool = True) -> None:
-        self.db = Path(db)
+        self.db = db
         self._cached: CachedFeatures | None = None
         self._con: duckdb.DuckDBPyConnection | None = None
         self._con_pid: int | None = None
@@ -224,7 +220,7 @@ class FeatureDataset(torch.utils.data.Dataset):
 
     def _connection(self) -> duckdb.DuckDBPyConnection:
         if self._con is None or self._con_pid != os.getpid():  # a forked worker opens its own
-            self._con = connect(self.db, read_only=True)
+            self._con = self.db.connect(read_only=True)
             self._con_pid = os.getpid()
         return self._con
 

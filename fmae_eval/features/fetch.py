@@ -24,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from fmae_eval.db import registered
 from fmae_eval.features.constants import (
     CURRENT_STEP,
     LANE_POINTS,
@@ -208,14 +209,6 @@ def _flat(table: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
     return values, pc.list_value_length(column).to_numpy()
 
 
-def unregister_relations(con: duckdb.DuckDBPyConnection, *names: str) -> None:
-    for name in names:
-        try:
-            con.unregister(name)
-        except duckdb.Error:
-            pass
-
-
 def _scene_failure(row: dict) -> str | None:
     if not row["present"]:
         return "not in the database; ingest it first (`fmae ingest av2 PATH --db DB`)"
@@ -237,12 +230,9 @@ def fetch_scenes(con: duckdb.DuckDBPyConnection, scenario_ids: list[str],
                  ranges: StorageRanges | None = None) -> tuple[Scenes, list[FeatureFailure]]:
     ids = pa.table({"scenario_id": pa.array(scenario_ids, pa.string()),
                     "pos": pa.array(np.arange(len(scenario_ids), dtype=np.int32))})
-    con.register(_IDS, ids)
-    try:
-        params = _params(ranges, scenario_ids)
+    params = _params(ranges, scenario_ids)
+    with registered(con, **{_IDS: ids}):
         table = con.sql(_scenes_sql(), params={k: params[k] for k in ("object_lo", "object_hi")}).to_arrow_table()
-    finally:
-        unregister_relations(con, _IDS)
     meta = table.drop_columns(["timesteps"]).to_pylist()
     pos = _column(table, "pos", np.int64)
     rows_per_pos = np.bincount(pos, minlength=len(scenario_ids))
@@ -297,8 +287,7 @@ def fetch_rows(con: duckdb.DuckDBPyConnection, scenes: Scenes,
     params = _params(ranges, scenes.scenario_ids)
     object_span = {k: params[k] for k in ("object_lo", "object_hi")}
     lane_span = {k: params[k] for k in ("lane_lo", "lane_hi")}
-    con.register(_SCENES, _scenes_table(scenes))
-    try:
+    with registered(con, **{_SCENES: _scenes_table(scenes)}):
         agents = con.sql(_agents_sql(), params=object_span).to_arrow_table()
         agent_scene = _column(agents, "scene", np.int64)
         agent_table = pa.table({
@@ -306,11 +295,9 @@ def fetch_rows(con: duckdb.DuckDBPyConnection, scenes: Scenes,
             "track_id": agents.column("track_id"),
             "agent": pa.array(np.arange(len(agent_scene), dtype=np.int32)),
         })
-        con.register(_AGENTS, agent_table)
-        rows = con.sql(_agent_rows_sql(), params=object_span).to_arrow_table()
-        lanes = con.sql(_lanes_sql(), params=lane_span).to_arrow_table()
-    finally:
-        unregister_relations(con, _AGENTS, _SCENES)
+        with registered(con, **{_AGENTS: agent_table}):
+            rows = con.sql(_agent_rows_sql(), params=object_span).to_arrow_table()
+            lanes = con.sql(_lanes_sql(), params=lane_span).to_arrow_table()
 
     row_agent = _column(rows, "agent", np.int64)
     keys = agent_scene[row_agent] * _TIMESTEP_KEY_SPAN + _column(rows, "timestep", np.int64)

@@ -8,7 +8,9 @@ from collections.abc import Iterable
 import duckdb
 import pyarrow as pa
 
+from fmae_eval import sql
 from fmae_eval.ingest.tables import IngestFailure, TableBatch
+from fmae_eval.predict.store import rescore_predictions
 
 SCENARIO_COLUMNS: tuple[str, ...] = (
     "scenario_id",
@@ -25,33 +27,6 @@ SCENARIO_COLUMNS: tuple[str, ...] = (
     "end_timestamp_ns",
 )
 CHILD_TABLES: tuple[str, ...] = ("object_states", "lane_segments", "focal_ground_truth")
-
-# The focal track's current state and 60-step future, from the batch's own object_states.
-FOCAL_GROUND_TRUTH_SQL = """
-insert into focal_ground_truth
-with focal as (
-    select o.*
-    from _fmae_object_states o
-    join _fmae_scenarios s on o.scenario_id = s.scenario_id and o.track_id = s.focal_track_id
-),
-future as (
-    select
-        scenario_id,
-        list(position_x order by timestep)::double[60] as x,
-        list(position_y order by timestep)::double[60] as y,
-        arg_max(heading, timestep) as final_heading
-    from focal
-    where timestep between 50 and 109
-    group by scenario_id
-    having count(*) = 60
-)
-select
-    f.scenario_id, c.track_id, c.object_type, c.position_x, c.position_y, c.heading, c.velocity_x, c.velocity_y,
-    f.final_heading, f.x, f.y
-from future f
-join focal c on c.scenario_id = f.scenario_id and c.timestep = 49
-"""
-
 
 def existing_scenario_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Iterable[str]) -> set[str]:
     # a list parameter, not a registered Arrow table: the first Arrow scan makes DuckDB import
@@ -95,7 +70,9 @@ def _insert(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool) ->
             con.register(name, rows)
             columns = ", ".join(rows.column_names)
             con.execute(f"insert into {table} ({columns}) select {columns} from {name}")
-        con.execute(FOCAL_GROUND_TRUTH_SQL)
+        con.execute(sql.internal("focal_ground_truth"))
+        if replace:
+            rescore_predictions(con, "_fmae_scenarios")
         con.execute("commit")
     except BaseException:
         con.execute("rollback")

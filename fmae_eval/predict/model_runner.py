@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from rich.console import Console
 
-from fmae_eval.db import connect
+from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.features import FEATURE_VERSION, extract_batch, storage_ranges
 from fmae_eval.models.batch import collate
@@ -40,7 +40,7 @@ def _plain(config: object) -> object:
     return asdict(config) if is_dataclass(config) else config
 
 
-def predict_checkpoint(db: Path, checkpoint: Path, run: str, scenario_ids: list[str], batch_size: int,
+def predict_checkpoint(db: Database, checkpoint: Path, run: str, scenario_ids: list[str], batch_size: int,
                        console: Console) -> int:
     """Forecasts the focal track of `scenario_ids` with `checkpoint` and writes run `run`; returns its size."""
     model, info = load_model(checkpoint)
@@ -51,8 +51,7 @@ def predict_checkpoint(db: Path, checkpoint: Path, run: str, scenario_ids: list[
         console.print(f"[yellow]note:[/] {checkpoint} was trained on features {info.feature_version}; "
                       f"this fmae extracts {FEATURE_VERSION}")
     model.eval()
-    con = connect(db)
-    try:
+    with db.writer() as con:
         ranges = storage_ranges(con)
         scenario_ids = ranges.storage_order(scenario_ids)  # neighbours on disk share a scan
         ids_out, tracks_out, xy_out, prob_out = [], [], [], []
@@ -79,5 +78,3 @@ def predict_checkpoint(db: Path, checkpoint: Path, run: str, scenario_ids: list[
                            model_config={"kind": info.model_kind, "format": info.source_format,
                                          "config": _plain(info.model_config), "feature_version": info.feature_version})
         return write_run(con, info_row, rows)
-    finally:
-        con.close()

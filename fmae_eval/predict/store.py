@@ -16,9 +16,9 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 
-from fmae_eval import __version__
+from fmae_eval import __version__, sql
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
-from fmae_eval.queries import load_query
+from fmae_eval.db import registered, transaction
 
 PREDICTION_COLUMNS: tuple[str, ...] = ("scenario_id", "track_id", "mode", "probability", "x", "y")
 
@@ -73,7 +73,9 @@ def predictions_table(
 def write_run(con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table) -> int:
     """Replaces run `info.run` with `rows` (columns PREDICTION_COLUMNS) in one transaction.
 
-    Per-mode displacement errors are computed by queries/prediction_errors.sql on the way in.
+    Per-mode displacement errors against the focal ground truth are computed on the way in
+    (fmae_eval/sql/internal/prediction_errors.sql) and again whenever a re-ingest replaces a
+    scenario (`rescore_predictions`), so they never describe an old ground truth.
     Returns the number of scenarios written.
     """
     rows = rows.select(list(PREDICTION_COLUMNS))
@@ -82,9 +84,7 @@ def write_run(con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table) -> 
     num_modes = 0
     if rows.num_rows:
         num_modes = int(np.max(rows.column("mode").to_numpy()) + 1)
-    con.execute("begin transaction")
-    try:
-        con.register("staged_predictions", staged)
+    with transaction(con), registered(con, staged_predictions=staged):
         con.execute("delete from predictions where run = ?", [info.run])
         con.execute("delete from runs where run = ?", [info.run])
         con.execute(
@@ -104,21 +104,38 @@ def write_run(con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table) -> 
         )
         con.execute(
             "insert into predictions (run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m) "
-            + load_query("prediction_errors")
+            + sql.internal("prediction_errors")
         )
-        con.execute("commit")
-    except BaseException:
-        con.execute("rollback")
-        raise
-    finally:
-        con.unregister("staged_predictions")
     return num_scenarios
 
 
 def cv_predictions(con: duckdb.DuckDBPyConnection, scenario_ids: list[str]) -> pa.Table:
-    """The constant-velocity baseline's forecasts for `scenario_ids` (queries/cv_forecasts.sql)."""
-    con.register("selected_scenarios", pa.table({"scenario_id": pa.array(scenario_ids, pa.string())}))
+    """The constant-velocity baseline's forecasts for `scenario_ids` (sql/internal/cv_forecasts.sql).
+
+    Columns PREDICTION_COLUMNS; one mode per scenario: the focal track's current position moved
+    on at its current velocity, probability 1.
+    """
+    selected = pa.table({"scenario_id": pa.array(scenario_ids, pa.string())})
+    with registered(con, selected_scenarios=selected):
+        return con.sql(sql.internal("cv_forecasts")).to_arrow_table()
+
+
+def rescore_predictions(con: duckdb.DuckDBPyConnection, scenarios_relation: str) -> None:
+    """Recomputes ade_m / fde_m of every stored prediction of the scenarios in `scenarios_relation`
+    (a relation with a scenario_id column) against the current focal_ground_truth.
+
+    Ingest calls it inside the transaction that replaces those scenarios' ground truth.
+    """
+    con.execute(f"""
+        create or replace temporary table staged_predictions as
+        select run, scenario_id, track_id, mode, probability, x, y
+        from predictions where scenario_id in (select scenario_id from {scenarios_relation})
+    """)
     try:
-        return con.sql(load_query("cv_forecasts")).to_arrow_table()
+        con.execute(f"""
+            update predictions p set ade_m = e.ade_m, fde_m = e.fde_m
+            from ({sql.internal("prediction_errors")}) e
+            where p.run = e.run and p.scenario_id = e.scenario_id and p.mode = e.mode
+        """)
     finally:
-        con.unregister("selected_scenarios")
+        con.execute("drop table if exists staged_predictions")

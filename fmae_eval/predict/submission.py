@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,7 +11,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
-from fmae_eval.errors import FmaeError
+from fmae_eval.db import registered
+from fmae_eval.errors import FmaeError, first_line
+from fmae_eval.files import atomic_write
 
 SUBMISSION_COLUMNS: tuple[str, ...] = (
     "scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y",
@@ -88,18 +88,16 @@ def read_submission(
     try:
         table = pq.read_table(path)
     except Exception as exc:
-        raise FmaeError(f"{path}: not a readable parquet file ({str(exc).splitlines()[0]})") from exc
+        raise FmaeError(f"{path}: not a readable parquet file ({first_line(exc)})") from exc
     missing = [c for c in SUBMISSION_COLUMNS if c not in table.column_names]
     if missing:
         raise FmaeError(f"{path}: missing columns {', '.join(missing)}; expected the av2 ChallengeSubmission layout")
     table = table.select(list(SUBMISSION_COLUMNS))
-    con.register("staged_submission", table)
     try:
-        checks = con.sql(_CHECK_SQL).to_arrow_table().to_pylist()
+        with registered(con, staged_submission=table):
+            checks = con.sql(_CHECK_SQL).to_arrow_table().to_pylist()
     except duckdb.Error as exc:
-        raise FmaeError(f"{path}: unexpected column types ({str(exc).splitlines()[0]})") from exc
-    finally:
-        con.unregister("staged_submission")
+        raise FmaeError(f"{path}: unexpected column types ({first_line(exc)})") from exc
     problems, keep, modes = [], [], []
     for row in checks:
         reason = _problem(row)
@@ -136,13 +134,5 @@ def write_submission(con: duckdb.DuckDBPyConnection, run: str, out: Path) -> int
     ).to_arrow_table()
     if table.num_rows == 0:
         raise FmaeError(f"run {run} has no predictions to export")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        pq.write_table(table, tmp)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(out, lambda tmp: pq.write_table(table, tmp))
     return len(set(table.column("scenario_id").to_pylist()))

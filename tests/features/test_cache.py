@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from fmae_eval.db import connect
+from fmae_eval.db import Database, connect
 from fmae_eval.features import FeatureError, constants, extract_features
 from fmae_eval.features.cache import FeatureBuildConfig, build_features, feature_status
 from fmae_eval.features.dataset import FeatureDataset, load_features, read_cached
@@ -74,10 +74,10 @@ def test_cached_features_equal_extracted_ones(db: Path) -> None:
         fresh = extract_features(con, ids)
     finally:
         con.close()
-    cached = load_features(db, ids)
+    cached = load_features(Database(db), ids)
     for a, b in zip(cached, fresh):
         _assert_same(a, b)
-    assert [s["scenario_id"] for s in load_features(db, split="val")] == _ids(db, "val")
+    assert [s["scenario_id"] for s in load_features(Database(db), split="val")] == _ids(db, "val")
 
 
 def test_second_build_skips_current_features_and_rebuild_does_not(db: Path) -> None:
@@ -96,9 +96,9 @@ def test_a_new_feature_version_invalidates_the_cache(db: Path, monkeypatch: pyte
     finally:
         con.close()
     with pytest.raises(FeatureError, match=r"extractor version \d+, this one is \d+.*fmae features build"):
-        load_features(db, _ids(db)[:1])
+        load_features(Database(db), _ids(db)[:1])
     assert _build(db, split="val").built == 2  # rebuilt on demand
-    assert len(load_features(db, split="val")) == 2
+    assert len(load_features(Database(db), split="val")) == 2
     con = connect(db, read_only=True)
     try:
         versions = dict(con.execute("select scenario_id, feature_version from scenario_features").fetchall())
@@ -116,7 +116,7 @@ def test_reingesting_a_scenario_invalidates_its_features(db: Path, synth_dataset
     finally:
         con.close()
     with pytest.raises(FeatureError, match="older than the scenario's latest ingest"):
-        read_cached(db, _ids(db, "val"))
+        read_cached(Database(db), _ids(db, "val"))
     assert _build(db).built == 2
 
 
@@ -139,8 +139,8 @@ def test_a_scenario_that_cannot_be_featurised_is_named_and_recorded(broken: tupl
     assert errors == [(bad_id, summary.failures[0].error)]
     assert (status.current, status.failed, status.missing) == (7, 1, 0)
     with pytest.raises(FeatureError, match=rf"scenario {bad_id}: cannot be featurised"):
-        load_features(db, [bad_id])
-    split = read_cached(db, split="val")  # a split read leaves the failed scenario out, and says so
+        load_features(Database(db), [bad_id])
+    split = read_cached(Database(db), split="val")  # a split read leaves the failed scenario out, and says so
     assert split.skipped_failed == [bad_id] and len(split) == 1
 
 
@@ -176,9 +176,9 @@ def test_a_scenario_without_lanes_keeps_only_its_focal_agent(db: Path) -> None:
 
 def test_unknown_and_unbuilt_scenarios_are_named(db: Path) -> None:
     with pytest.raises(FeatureError, match=r"scenario nope: not in the database"):
-        load_features(db, ["nope"])
+        load_features(Database(db), ["nope"])
     with pytest.raises(FeatureError, match=r"8 of 8 scenarios have no current features.*no cached features"):
-        FeatureDataset(db)
+        FeatureDataset(Database(db))
     summary = _build(db, ["nope"])
     assert summary.failures[0].scenario_id == "nope" and "ingest it first" in summary.failures[0].error
 
@@ -188,14 +188,14 @@ def test_dataset_reads_read_only_and_collates(db: Path, preload: bool) -> None:
     from fmae_eval.models.batch import collate
 
     _build(db)
-    dataset = FeatureDataset(db, split="train", preload=preload)
+    dataset = FeatureDataset(Database(db), split="train", preload=preload)
     assert len(dataset) == 6
     loader = DataLoader(dataset, batch_size=4, collate_fn=collate, num_workers=0 if preload else 1)
     batches = list(loader)
     assert [b["x"].shape[0] for b in batches] == [4, 2]
     ids = [i for b in batches for i in b["scenario_id"]]
     assert ids == _ids(db, "train")
-    _assert_same(dataset[0], load_features(db, ids[:1])[0])
+    _assert_same(dataset[0], load_features(Database(db), ids[:1])[0])
     dataset.close()
     con = connect(db)  # no reader left holding the file: a writer can open it
     con.close()

@@ -9,7 +9,8 @@ import numpy as np
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import apply_schema, connect, schema_files
+from fmae_eval import sql
+from fmae_eval.db import apply_schema, connect
 
 runner = CliRunner()
 
@@ -97,7 +98,7 @@ def test_schema_applies_once_and_records_versions(tmp_path: Path) -> None:
     connect(db).close()
     con = connect(db)
     versions = [r[0] for r in con.execute("select version from schema_version order by version").fetchall()]
-    assert versions == [f.version for f in schema_files()]
+    assert versions == [f.version for f in sql.migrations()]
     assert apply_schema(con) == []
     tables = {r[0] for r in con.execute("select table_name from information_schema.tables").fetchall()}
     assert {"scenarios", "object_states", "lane_segments", "ingest_errors", "schema_version"} <= tables

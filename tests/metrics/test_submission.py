@@ -111,7 +111,7 @@ def test_rerun_replaces_atomically(tmp_path: Path, monkeypatch) -> None:
     rows = store.predictions_table(["sc0"], ["f0"], gts[:1, None], np.ones((1, 1)))
     store.write_run(con, store.RunInfo("r", "cv"), rows)
     broken = store.predictions_table(["sc1"], ["f1"], gts[1:2, None], np.ones((1, 1)))
-    monkeypatch.setattr(store, "load_query", lambda name: "select * from no_such_relation")
+    monkeypatch.setattr(store.sql, "internal", lambda name: "select * from no_such_relation")
     with pytest.raises(Exception):
         store.write_run(con, store.RunInfo("r", "cv"), broken)
     assert con.execute("select scenario_id from predictions where run = 'r'").fetchall() == [("sc0",)]

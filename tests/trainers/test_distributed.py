@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from fmae_eval.db import Database
 from fmae_eval.features.dataset import load_features
 from fmae_eval.models import load_model
 from fmae_eval.models.batch import collate
@@ -38,7 +39,7 @@ def test_two_processes_train_together(feature_db: Path, tmp_path: Path) -> None:
     # the logged metrics cover all validation scenarios (uneven shards of 2 and 1), each once
     model, _ = load_model(out / "last.ckpt")
     val_ids = [r[0] for r in rows(feature_db, "select scenario_id from scenarios where split = 'val' order by 1")]
-    batch = collate(load_features(feature_db, val_ids))
+    batch = collate(load_features(Database(feature_db), val_ids))
     sums = MetricSums.zeros()
     with torch.no_grad():
         sums.add_forecast(model(batch), batch)

@@ -15,17 +15,17 @@ with motion as (
     select
         g.scenario_id,
         g.object_type,
-        g.x[60] - g.current_x as dx,
-        g.y[60] - g.current_y as dy,
+        g.x[av2_future_num_timesteps()] - g.current_x as dx,
+        g.y[av2_future_num_timesteps()] - g.current_y as dy,
         g.current_heading as heading,
         -- heading change wrapped to [-pi, pi)
         (g.final_heading - g.current_heading + pi())
             - 2 * pi() * floor((g.final_heading - g.current_heading + pi()) / (2 * pi())) - pi() as turn,
         sqrt(
-            (g.current_x + 6.0 * g.current_velocity_x - g.x[60]) ^ 2
-            + (g.current_y + 6.0 * g.current_velocity_y - g.y[60]) ^ 2
+            (g.current_x + future_s * g.current_velocity_x - g.x[av2_future_num_timesteps()]) ^ 2
+            + (g.current_y + future_s * g.current_velocity_y - g.y[av2_future_num_timesteps()]) ^ 2
         ) as cv_fde_m
-    from focal_ground_truth g
+    from focal_ground_truth g, (select av2_future_num_timesteps() / av2_sampling_hz() as future_s)
 )
 
 select
