@@ -8,7 +8,7 @@ STAMP := $(VENV)/.fmae-installed
 FMAE_SHARED_DATA ?= $(abspath ../shared/data)
 export FMAE_SHARED_DATA
 
-.PHONY: demo test bench clean install
+.PHONY: demo test wheel-check bench clean install
 
 install: $(STAMP)
 
@@ -24,6 +24,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Builds the wheel and runs it from a fresh virtual environment outside the repository (CI runs it too).
+wheel-check:
+	.ci/wheel-check $(PYTHON)
 
 bench: $(STAMP)
 	$(BIN)/python bench/ingest_bench.py

@@ -110,7 +110,8 @@ class Database:
             raise FmaeError(f"{self.path}: no such database; create it with `fmae ingest av2 PATH --db {self.path}`")
         return self
 
-    def _check_file(self) -> None:
+    def check_file(self) -> None:
+        """Raises unless the path is a DuckDB file or a new file in an existing folder (opens nothing)."""
         path = self.path
         if path.is_dir():
             raise FmaeError(f"{path}: is a folder, not a database file; pass a file path such as {path}/fmae.duckdb")
@@ -135,7 +136,7 @@ class Database:
         """
         if read_only:
             self.require()
-        self._check_file()
+        self.check_file()
         config = {} if external_access else {"enable_external_access": False}
         try:
             con = duckdb.connect(str(self.path), read_only=read_only, config=config)

@@ -79,9 +79,11 @@ def av2(
     with user_errors():
         config = IngestConfig(replace=replace, workers=workers, batch_size=batch_size, memory_limit=memory_limit)
         config.check()
+        database = Database(db)
+        database.check_file()  # before discovery, which can take long
         sources = discover_av2(paths, split)
         start = time.perf_counter()
-        with Database(db).writer() as con, rate_progress("scenarios", console) as progress:
+        with database.writer() as con, rate_progress("scenarios", console) as progress:
             task = progress.add_task("ingest av2", total=len(sources))
             summary = ingest_av2(con, sources, config, on_done=lambda n: progress.advance(task, n))
     print_summary(summary, db, time.perf_counter() - start)
