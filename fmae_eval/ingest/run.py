@@ -49,6 +49,7 @@ class IngestSummary:
     ingested: int = 0
     skipped_present: int = 0
     failures: list[IngestFailure] = field(default_factory=list)
+    seconds: float = 0.0  # from opening the database to closing it
 
     @property
     def failed(self) -> int:
