@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+import io
 import json
 import math
 from pathlib import Path
@@ -12,9 +13,13 @@ import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 from fmae_eval.errors import FmaeError
 from fmae_eval.files import atomic_write
+
+
+TABLE_MAX_ROWS = 50  # rows a table shows; the other formats carry every row
 
 
 class OutputFormat(str, enum.Enum):
@@ -55,27 +60,39 @@ def _flatten_nested(result: pa.Table) -> pa.Table:
 
 
 def rich_table(result: pa.Table, title: str | None = None) -> Table:
-    table = Table(title=title, header_style="bold")
+    """A rich table of `result`; every name and value is plain text, never read as markup."""
+    table = Table(title=None if title is None else Text(title), header_style="bold")
     for name in result.column_names:
         numeric = pa.types.is_integer(result.schema.field(name).type) or pa.types.is_floating(
             result.schema.field(name).type
         )
-        table.add_column(name, justify="right" if numeric else "left")
+        table.add_column(Text(name), justify="right" if numeric else "left")
     for row in result.to_pylist():
-        table.add_row(*(_cell(v) for v in row.values()))
+        table.add_row(*(Text(_cell(v)) for v in row.values()))
     return table
 
 
-def emit(result: pa.Table, fmt: OutputFormat, out: Path | None, console: Console, title: str | None = None) -> None:
-    """Shows `result` on the console or writes it to `out` (written atomically)."""
+def _shown_rows(result: pa.Table, notes: Console) -> pa.Table:
+    """At most TABLE_MAX_ROWS rows for a table (rich lays out every cell: 100,000 rows take minutes)."""
+    if result.num_rows <= TABLE_MAX_ROWS:
+        return result
+    notes.print(f"note: showing the first {TABLE_MAX_ROWS} of {result.num_rows:,} rows; --format csv, json or "
+                "parquet gives them all", highlight=False, markup=False)
+    return result.slice(0, TABLE_MAX_ROWS)
+
+
+def emit(result: pa.Table, fmt: OutputFormat, out: Path | None, console: Console, title: str | None = None,
+         notes: Console | None = None) -> None:
+    """Shows `result` on the console or writes it to `out` (written atomically); notes go to `notes` (stderr)."""
     if fmt is OutputFormat.parquet and out is None:
         raise FmaeError("--format parquet writes a binary file; give --out FILE.parquet")
     if fmt is OutputFormat.table:
+        shown = _shown_rows(result, notes or Console(stderr=True))
         if out is None:
-            console.print(rich_table(result, title))
+            console.print(rich_table(shown, title))
             return
-        with_console = Console(record=True, width=200)
-        with_console.print(rich_table(result, title))
+        with_console = Console(record=True, width=200, file=io.StringIO())
+        with_console.print(rich_table(shown, title))
         atomic_write(out, lambda p: Path(p).write_text(with_console.export_text()))
     elif fmt is OutputFormat.json:
         text = json.dumps([_jsonable(r) for r in result.to_pylist()], indent=2)
