@@ -31,7 +31,14 @@ from av2.datasets.motion_forecasting.eval.metrics import (
     compute_is_missed_prediction,
 )
 
-from fmae_eval.constants import AV2_CITY_NAMES
+from fmae_eval.constants import (
+    AV2_CITY_NAMES,
+    AV2_FUTURE_NUM_TIMESTEPS,
+    AV2_MISS_THRESHOLD_M,
+    AV2_SAMPLING_HZ,
+    AV2_SCENARIO_NUM_TIMESTEPS,
+    XY,
+)
 from fmae_eval.db import connect
 from fmae_eval.metrics import SLICES, compute_metrics
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
@@ -42,20 +49,20 @@ def build(db: Path, num: int, modes: int) -> float:
     rng = np.random.default_rng(0)
     con = connect(db)
     ids = [f"{i:08d}-bench" for i in range(num)]
-    t = np.arange(1, 61) * 0.1
+    t = np.arange(1, AV2_FUTURE_NUM_TIMESTEPS + 1) / AV2_SAMPLING_HZ
     speed = rng.uniform(0, 20, num)
     heading = rng.uniform(-np.pi, np.pi, num)
     curvature = rng.normal(scale=0.05, size=num)
     angle = heading[:, None] + curvature[:, None] * speed[:, None] * t
-    gt = np.cumsum(np.stack([np.cos(angle), np.sin(angle)], -1) * speed[:, None, None] * 0.1, axis=1)
+    gt = np.cumsum(np.stack([np.cos(angle), np.sin(angle)], -1) * speed[:, None, None] / AV2_SAMPLING_HZ, axis=1)
     now = dt.datetime.now()
     scenarios = pa.table({
         "scenario_id": ids, "split": ["val"] * num, "city": [AV2_CITY_NAMES[i % 6] for i in range(num)],
         "focal_track_id": ["focal"] * num, "source": ["av2"] * num, "source_uri": ["bench"] * num,
-        "num_timesteps": [110] * num, "num_tracks": [1] * num, "num_lane_segments": [0] * num,
+        "num_timesteps": [AV2_SCENARIO_NUM_TIMESTEPS] * num, "num_tracks": [1] * num, "num_lane_segments": [0] * num,
         "ingested_at": pa.array([now] * num, pa.timestamp("us")),
     })
-    fixed = lambda a: pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), 60)  # noqa: E731
+    fixed = lambda a: pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), AV2_FUTURE_NUM_TIMESTEPS)  # noqa: E731
     truth = pa.table({
         "scenario_id": ids, "track_id": ["focal"] * num, "object_type": ["vehicle"] * num,
         "current_x": np.zeros(num), "current_y": np.zeros(num), "current_heading": heading,
@@ -66,7 +73,7 @@ def build(db: Path, num: int, modes: int) -> float:
     con.execute(f"insert into scenarios ({', '.join(scenarios.column_names)}) select * from s")
     con.register("g", truth)
     con.execute("insert into focal_ground_truth select * from g")
-    noise = rng.normal(scale=rng.uniform(0.2, 3.0, (num, modes, 1, 1)), size=(num, modes, 60, 2)).cumsum(axis=2) * 0.2
+    noise = rng.normal(scale=rng.uniform(0.2, 3.0, (num, modes, 1, 1)), size=(num, modes, AV2_FUTURE_NUM_TIMESTEPS, XY)).cumsum(axis=2) * 0.2
     forecasts = gt[:, None] + noise
     probabilities = rng.dirichlet(np.ones(modes), size=num)
     rows = predictions_table(ids, ["focal"] * num, forecasts, probabilities)
@@ -86,7 +93,7 @@ def reference_loop(db: Path) -> tuple[float, float, dict[str, float]]:
     con.close()
     num = len(truth["scenario_id"])
     modes = len(preds["mode"]) // num
-    forecasts = np.stack([np.stack(preds["x"]), np.stack(preds["y"])], -1).reshape(num, modes, 60, 2)
+    forecasts = np.stack([np.stack(preds["x"]), np.stack(preds["y"])], -1).reshape(num, modes, AV2_FUTURE_NUM_TIMESTEPS, XY)
     probabilities = preds["probability"].reshape(num, modes)
     gts = np.stack([np.stack(truth["x"]), np.stack(truth["y"])], -1)
     fetched = time.perf_counter()
@@ -94,7 +101,7 @@ def reference_loop(db: Path) -> tuple[float, float, dict[str, float]]:
     for forecast, gt, probability in zip(forecasts, gts, probabilities):
         ade = compute_ade(forecast, gt)
         fde = compute_fde(forecast, gt)
-        missed = compute_is_missed_prediction(forecast, gt)
+        missed = compute_is_missed_prediction(forecast, gt, miss_threshold_m=AV2_MISS_THRESHOLD_M)
         brier = compute_brier_fde(forecast, gt, probability)
         best = int(np.argmin(fde))
         totals["minADE6"] += ade[best]
@@ -123,7 +130,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="fmae-metrics-bench-") as tmp:
         db = Path(tmp) / "bench.duckdb"
         write_seconds = build(db, args.scenarios, args.modes)
-        print(f"{args.scenarios} scenarios x {args.modes} modes x 60 steps")
+        print(f"{args.scenarios} scenarios x {args.modes} modes x {AV2_FUTURE_NUM_TIMESTEPS} steps")
         print(f"write_run incl. per-mode errors in SQL: {write_seconds:.3f} s (once per run)")
         con = connect(db, read_only=True)
         sql_times = {}

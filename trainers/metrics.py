@@ -6,7 +6,7 @@ Definitions follow av2's ``compute_ade`` / ``compute_fde`` /
 - ADE of a mode: mean L2 error over the future steps; FDE: L2 error at the last step.
 - K=1: the mode with the highest probability (largest logit).
 - K=6: the mode with the smallest FDE ("best"); minADE6 is that mode's ADE.
-- A miss: FDE > ``MISS_THRESHOLD_M``; MR is the share of missed scenarios.
+- A miss: FDE > ``AV2_MISS_THRESHOLD_M``; MR is the share of missed scenarios.
 
 Where the focal future has unobserved steps (never in AV2, whose focal track
 is observed throughout), ADE averages the observed steps and FDE uses the last
@@ -23,11 +23,15 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from fmae_eval.constants import AV2_SAMPLING_HZ
+from fmae_eval.constants import (
+    AV2_CURRENT_TIMESTEP_INDEX,
+    AV2_FUTURE_NUM_TIMESTEPS,
+    AV2_MISS_THRESHOLD_M,
+    AV2_SAMPLING_HZ,
+)
 from fmae_eval.models import scene
-from fmae_eval.models.constants import CURRENT_STEP, FOCAL_AGENT, FUTURE_STEPS
+from fmae_eval.models.constants import FOCAL_AGENT
 
-MISS_THRESHOLD_M = 2.0
 METRIC_NAMES = ("min_ade_1", "min_fde_1", "mr_1", "min_ade_6", "min_fde_6", "mr_6")
 
 
@@ -63,7 +67,7 @@ class MetricSums:
         ade1, fde1 = ade[rows, top], fde[rows, top]
         ade6, fde6 = ade[rows, best], fde[rows, best]
         per_scenario = torch.stack(
-            [ade1, fde1, (fde1 > MISS_THRESHOLD_M).float(), ade6, fde6, (fde6 > MISS_THRESHOLD_M).float()], dim=-1
+            [ade1, fde1, (fde1 > AV2_MISS_THRESHOLD_M).float(), ade6, fde6, (fde6 > AV2_MISS_THRESHOLD_M).float()], dim=-1
         )
         self.sums += (per_scenario * scored.unsqueeze(-1)).sum(0).double().cpu()
         self.count += scored.sum().double().cpu()
@@ -83,9 +87,9 @@ def constant_velocity(batch: scene.Batch) -> dict[str, Tensor]:
 
     Returns ``y_hat`` (B, 1, 60, 2) and ``pi`` (B, 1), like a model's forecast.
     """
-    speed = scene.tensor(batch, "x_velocity")[:, FOCAL_AGENT, CURRENT_STEP]
-    heading = scene.tensor(batch, "x_angles")[:, FOCAL_AGENT, CURRENT_STEP]
+    speed = scene.tensor(batch, "x_velocity")[:, FOCAL_AGENT, AV2_CURRENT_TIMESTEP_INDEX]
+    heading = scene.tensor(batch, "x_angles")[:, FOCAL_AGENT, AV2_CURRENT_TIMESTEP_INDEX]
     direction = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)  # (B, 2)
-    seconds = torch.arange(1, FUTURE_STEPS + 1, dtype=speed.dtype, device=speed.device) / AV2_SAMPLING_HZ
+    seconds = torch.arange(1, AV2_FUTURE_NUM_TIMESTEPS + 1, dtype=speed.dtype, device=speed.device) / AV2_SAMPLING_HZ
     y_hat = (speed.view(-1, 1, 1) * seconds.view(1, -1, 1)) * direction.unsqueeze(1)
     return {"y_hat": y_hat.unsqueeze(1), "pi": torch.zeros(speed.shape[0], 1, device=speed.device)}

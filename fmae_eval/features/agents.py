@@ -7,15 +7,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fmae_eval.features.constants import (
-    COMBINED_TYPE,
-    CURRENT_STEP,
-    FIRST_NO_FUTURE_TYPE,
-    HISTORY_STEPS,
-    LANE_AGENT_MAX_DISTANCE_M,
-    TOTAL_STEPS,
+from fmae_eval.constants import (
+    AV2_CURRENT_TIMESTEP_INDEX,
+    AV2_HISTORY_NUM_TIMESTEPS,
+    AV2_SCENARIO_NUM_TIMESTEPS,
     XY,
 )
+from fmae_eval.features.constants import COMBINED_TYPE, FIRST_NO_FUTURE_TYPE, LANE_AGENT_MAX_DISTANCE_M
 from fmae_eval.features.fetch import AgentRows
 from fmae_eval.features.lanes import LaneFeatures, to_local
 
@@ -47,21 +45,21 @@ def agent_features(rows: AgentRows, origin: np.ndarray, theta: np.ndarray) -> Ag
     origin: (S, 2) world origin per scene; theta: (S,) focal heading per scene.
     """
     num_agents = len(rows.agent_scene)
-    cell = rows.row_agent * TOTAL_STEPS + rows.row_step
-    rows_per_cell = np.bincount(cell, minlength=num_agents * TOTAL_STEPS)
-    duplicate_scenes = np.unique(rows.agent_scene[np.flatnonzero(rows_per_cell > 1) // TOTAL_STEPS])
+    cell = rows.row_agent * AV2_SCENARIO_NUM_TIMESTEPS + rows.row_step
+    rows_per_cell = np.bincount(cell, minlength=num_agents * AV2_SCENARIO_NUM_TIMESTEPS)
+    duplicate_scenes = np.unique(rows.agent_scene[np.flatnonzero(rows_per_cell > 1) // AV2_SCENARIO_NUM_TIMESTEPS])
 
     scene = rows.agent_scene[rows.row_agent]
-    observed = (rows_per_cell > 0).reshape(num_agents, TOTAL_STEPS)
-    positions = np.zeros((num_agents * TOTAL_STEPS, XY))
+    observed = (rows_per_cell > 0).reshape(num_agents, AV2_SCENARIO_NUM_TIMESTEPS)
+    positions = np.zeros((num_agents * AV2_SCENARIO_NUM_TIMESTEPS, XY))
     positions[cell] = to_local(rows.row_xy, origin[scene], theta[scene])
-    angles = np.zeros(num_agents * TOTAL_STEPS)
+    angles = np.zeros(num_agents * AV2_SCENARIO_NUM_TIMESTEPS)
     angles[cell] = _wrap_angle(rows.row_heading - theta[scene])
-    speed = np.zeros(num_agents * TOTAL_STEPS)
+    speed = np.zeros(num_agents * AV2_SCENARIO_NUM_TIMESTEPS)
     speed[cell] = np.sqrt(rows.row_velocity[:, 0] ** 2 + rows.row_velocity[:, 1] ** 2)
-    positions = positions.reshape(num_agents, TOTAL_STEPS, XY)
-    angles = angles.reshape(num_agents, TOTAL_STEPS)
-    speed = speed.reshape(num_agents, TOTAL_STEPS)
+    positions = positions.reshape(num_agents, AV2_SCENARIO_NUM_TIMESTEPS, XY)
+    angles = angles.reshape(num_agents, AV2_SCENARIO_NUM_TIMESTEPS)
+    speed = speed.reshape(num_agents, AV2_SCENARIO_NUM_TIMESTEPS)
 
     # object type and category of each track's first row in the source file
     first_row = np.full(num_agents, np.iinfo(np.int64).max)
@@ -76,26 +74,26 @@ def agent_features(rows: AgentRows, origin: np.ndarray, theta: np.ndarray) -> Ag
     combined = np.asarray(COMBINED_TYPE)[type_index]
 
     padding = ~observed
-    no_future = (type_index >= FIRST_NO_FUTURE_TYPE) | padding[:, CURRENT_STEP]
-    padding[no_future, HISTORY_STEPS:] = True
+    no_future = (type_index >= FIRST_NO_FUTURE_TYPE) | padding[:, AV2_CURRENT_TIMESTEP_INDEX]
+    padding[no_future, AV2_HISTORY_NUM_TIMESTEPS:] = True
 
-    history, history_pad = positions[:, :HISTORY_STEPS], padding[:, :HISTORY_STEPS]
+    history, history_pad = positions[:, :AV2_HISTORY_NUM_TIMESTEPS], padding[:, :AV2_HISTORY_NUM_TIMESTEPS]
     both_seen = ~(history_pad[:, 1:] | history_pad[:, :-1])
-    x = np.zeros((num_agents, HISTORY_STEPS, XY))
+    x = np.zeros((num_agents, AV2_HISTORY_NUM_TIMESTEPS, XY))
     x[:, 1:] = np.where(both_seen[..., None], history[:, 1:] - history[:, :-1], 0.0)
-    velocity_diff = np.zeros((num_agents, HISTORY_STEPS))
-    history_speed = speed[:, :HISTORY_STEPS]
+    velocity_diff = np.zeros((num_agents, AV2_HISTORY_NUM_TIMESTEPS))
+    history_speed = speed[:, :AV2_HISTORY_NUM_TIMESTEPS]
     velocity_diff[:, 1:] = np.where(both_seen, history_speed[:, 1:] - history_speed[:, :-1], 0.0)
-    now = positions[:, CURRENT_STEP : CURRENT_STEP + 1]
-    future_seen = ~padding[:, HISTORY_STEPS:] & ~padding[:, CURRENT_STEP : CURRENT_STEP + 1]
-    y = np.where(future_seen[..., None], positions[:, HISTORY_STEPS:] - now, 0.0)
+    now = positions[:, AV2_CURRENT_TIMESTEP_INDEX : AV2_CURRENT_TIMESTEP_INDEX + 1]
+    future_seen = ~padding[:, AV2_HISTORY_NUM_TIMESTEPS:] & ~padding[:, AV2_CURRENT_TIMESTEP_INDEX : AV2_CURRENT_TIMESTEP_INDEX + 1]
+    y = np.where(future_seen[..., None], positions[:, AV2_HISTORY_NUM_TIMESTEPS:] - now, 0.0)
 
     return AgentFeatures(
         x=x,
         y=y,
         attr=np.stack([type_index, category, combined], axis=1).astype(np.uint8),
         positions=history,
-        centers=positions[:, CURRENT_STEP],
+        centers=positions[:, AV2_CURRENT_TIMESTEP_INDEX],
         angles=angles,
         velocity=speed,
         velocity_diff=velocity_diff,

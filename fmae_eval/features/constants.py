@@ -8,24 +8,12 @@ from __future__ import annotations
 
 from typing import Final
 
-from fmae_eval.constants import (
-    AV2_CURRENT_TIMESTEP_INDEX,
-    AV2_FUTURE_NUM_TIMESTEPS,
-    AV2_HISTORY_NUM_TIMESTEPS,
-    AV2_SCENARIO_NUM_TIMESTEPS,
-    CENTERLINE_NUM_POINTS,
-)
+from fmae_eval.constants import CENTERLINE_NUM_POINTS
 
 FEATURE_VERSION: Final[int] = 1
 """Version of the extractor and of the cached tensor layout; bump on any change of either."""
 
-TOTAL_STEPS: Final[int] = AV2_SCENARIO_NUM_TIMESTEPS  # 110: history + future
-HISTORY_STEPS: Final[int] = AV2_HISTORY_NUM_TIMESTEPS  # 50: steps 0..49
-FUTURE_STEPS: Final[int] = AV2_FUTURE_NUM_TIMESTEPS  # 60: steps 50..109
-CURRENT_STEP: Final[int] = AV2_CURRENT_TIMESTEP_INDEX  # 49: index into the sorted distinct timesteps
-LANE_POINTS: Final[int] = CENTERLINE_NUM_POINTS  # 20 centerline points per lane
-LANE_MID_POINT: Final[int] = LANE_POINTS // 2  # point 10; lane centre and angle use points 9 and 10
-XY: Final[int] = 2
+LANE_MID_POINT: Final[int] = CENTERLINE_NUM_POINTS // 2  # point 10; lane centre and angle use points 9 and 10
 
 SCENE_RADIUS_M: Final[float] = 150.0
 """Agents: Euclidean distance to the origin at the current step (kept when <=).

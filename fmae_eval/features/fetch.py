@@ -24,16 +24,18 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from fmae_eval.constants import (
+    AV2_CURRENT_TIMESTEP_INDEX,
+    AV2_SCENARIO_NUM_TIMESTEPS,
+    CENTERLINE_NUM_POINTS,
+    XY,
+)
 from fmae_eval.features.constants import (
-    CURRENT_STEP,
-    LANE_POINTS,
     LANE_PREFILTER_MARGIN_M,
     LANE_TYPE_INDEX,
     OBJECT_TYPE_INDEX,
     SCENE_RADIUS_M,
-    TOTAL_STEPS,
     UNKNOWN_INDEX,
-    XY,
 )
 from fmae_eval.features.sample import FeatureFailure
 
@@ -58,14 +60,14 @@ with steps as (
     group by o.scenario_id
 )
 select i.pos, i.scenario_id, s.scenario_id is not null as present, s.city, s.focal_track_id, s.ingested_at,
-       coalesce(len(st.timesteps), 0) as num_timesteps, st.timesteps[{CURRENT_STEP + 1}] as now_timestep,
+       coalesce(len(st.timesteps), 0) as num_timesteps, st.timesteps[{AV2_CURRENT_TIMESTEP_INDEX + 1}] as now_timestep,
        coalesce(st.timesteps, []::smallint[]) as timesteps,
        f.position_x as origin_x, f.position_y as origin_y, f.heading as theta
 from {_IDS} i
 left join scenarios s on s.scenario_id = i.scenario_id
 left join steps st on st.scenario_id = i.scenario_id
 left join object_states f
-    on f.scenario_id = i.scenario_id and f.track_id = s.focal_track_id and f.timestep = st.timesteps[{CURRENT_STEP + 1}]
+    on f.scenario_id = i.scenario_id and f.track_id = s.focal_track_id and f.timestep = st.timesteps[{AV2_CURRENT_TIMESTEP_INDEX + 1}]
    and f.rowid between $object_lo and $object_hi
 order by i.pos
 """
@@ -194,7 +196,7 @@ class LaneRows:
     width: np.ndarray  # (L,) metres
     boundary_xy: np.ndarray  # (P, 2) waypoints of the 2L boundaries: all left ones, then all right ones
     boundary_lengths: np.ndarray  # (2L,)
-    centerline: np.ndarray  # (L, LANE_POINTS, 2) world frame
+    centerline: np.ndarray  # (L, CENTERLINE_NUM_POINTS, 2) world frame
 
 
 def _column(table: pa.Table, name: str, dtype=None) -> np.ndarray:
@@ -220,15 +222,15 @@ def _scene_failure(row: dict) -> str | None:
     if not row["present"]:
         return "not in the database; ingest it first (`fmae ingest av2 PATH --db DB`)"
     num_steps = row["num_timesteps"]
-    if num_steps <= CURRENT_STEP:
-        return (f"has {num_steps} distinct timesteps; features need at least {CURRENT_STEP + 1} "
-                f"(the current step is index {CURRENT_STEP}); re-ingest the complete scenario or leave it out")
-    if num_steps > TOTAL_STEPS:
-        return (f"has {num_steps} distinct timesteps; features hold at most {TOTAL_STEPS}; "
+    if num_steps <= AV2_CURRENT_TIMESTEP_INDEX:
+        return (f"has {num_steps} distinct timesteps; features need at least {AV2_CURRENT_TIMESTEP_INDEX + 1} "
+                f"(the current step is index {AV2_CURRENT_TIMESTEP_INDEX}); re-ingest the complete scenario or leave it out")
+    if num_steps > AV2_SCENARIO_NUM_TIMESTEPS:
+        return (f"has {num_steps} distinct timesteps; features hold at most {AV2_SCENARIO_NUM_TIMESTEPS}; "
                 "cut the log into 110-step windows when ingesting it")
     if row["origin_x"] is None:
         return (f"focal track {row['focal_track_id']} has no state at the current step (timestep "
-                f"{row['now_timestep']}, index {CURRENT_STEP}), so there is no origin; "
+                f"{row['now_timestep']}, index {AV2_CURRENT_TIMESTEP_INDEX}), so there is no origin; "
                 "check the scenario's focal_track_id or leave the scenario out")
     return None
 
@@ -279,7 +281,7 @@ def fetch_scenes(con: duckdb.DuckDBPyConnection, scenario_ids: list[str],
 
 
 def _scenes_table(scenes: Scenes) -> pa.Table:
-    now = scenes.timestep_keys[scenes.timestep_starts + CURRENT_STEP] % _TIMESTEP_KEY_SPAN
+    now = scenes.timestep_keys[scenes.timestep_starts + AV2_CURRENT_TIMESTEP_INDEX] % _TIMESTEP_KEY_SPAN
     return pa.table({
         "scenario_id": pa.array(scenes.scenario_ids, pa.string()),
         "scene": pa.array(np.arange(len(scenes.scenario_ids), dtype=np.int32)),
@@ -346,6 +348,6 @@ def fetch_rows(con: duckdb.DuckDBPyConnection, scenes: Scenes,
         width=_column(lanes, "lane_width_m", np.float64),
         boundary_xy=np.stack([np.concatenate(boundary_x), np.concatenate(boundary_y)], axis=1).astype(np.float64),
         boundary_lengths=np.concatenate(lengths).astype(np.int64),
-        centerline=centerline.reshape(num_lanes, LANE_POINTS, XY),
+        centerline=centerline.reshape(num_lanes, CENTERLINE_NUM_POINTS, XY),
     )
     return agent_rows, lane_rows

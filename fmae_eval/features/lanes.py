@@ -15,12 +15,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fmae_eval.constants import XY
 from fmae_eval.features.constants import (
     LANE_MID_POINT,
     LANE_PREFILTER_MARGIN_M,
     LANE_SEARCH_INTERP_POINTS,
     SCENE_RADIUS_M,
-    XY,
 )
 from fmae_eval.features.fetch import LaneRows
 
@@ -149,11 +149,11 @@ class LaneFeatures:
     """Kept lanes of a batch, scene-major and in map order within a scene."""
 
     lane_starts: np.ndarray  # (S + 1,)
-    positions: np.ndarray  # (M, LANE_POINTS, 2) local, (0, 0) where padded
+    positions: np.ndarray  # (M, CENTERLINE_NUM_POINTS, 2) local, (0, 0) where padded
     centers: np.ndarray  # (M, 2)
     angles: np.ndarray  # (M,)
     attr: np.ndarray  # (M, 3) [lane type, width, is_intersection]
-    padding_mask: np.ndarray  # (M, LANE_POINTS)
+    padding_mask: np.ndarray  # (M, CENTERLINE_NUM_POINTS)
     bad_type_scenes: np.ndarray  # scenes with a selected lane of a type outside LANE_TYPE_INDEX
 
 

@@ -18,7 +18,13 @@ import numpy as np
 import torch
 
 from fmae_eval.errors import FmaeError
-from fmae_eval.features.constants import FUTURE_STEPS, HISTORY_STEPS, LANE_POINTS, TOTAL_STEPS, XY
+from fmae_eval.constants import (
+    AV2_FUTURE_NUM_TIMESTEPS,
+    AV2_HISTORY_NUM_TIMESTEPS,
+    AV2_SCENARIO_NUM_TIMESTEPS,
+    CENTERLINE_NUM_POINTS,
+    XY,
+)
 
 AGENT_ATTR_CHANNELS = 3  # [type index, object category, combined type]
 LANE_ATTR_CHANNELS = 3  # [lane type, width, is_intersection]
@@ -38,20 +44,20 @@ class TensorSpec:
 
 _F32, _U8, _BOOL = np.dtype("<f4"), np.dtype("u1"), np.dtype("?")
 TENSOR_LAYOUT: tuple[TensorSpec, ...] = (
-    TensorSpec("x", "agents", (HISTORY_STEPS, XY), _F32),
-    TensorSpec("y", "agents", (FUTURE_STEPS, XY), _F32),
-    TensorSpec("x_positions", "agents", (HISTORY_STEPS, XY), _F32),
+    TensorSpec("x", "agents", (AV2_HISTORY_NUM_TIMESTEPS, XY), _F32),
+    TensorSpec("y", "agents", (AV2_FUTURE_NUM_TIMESTEPS, XY), _F32),
+    TensorSpec("x_positions", "agents", (AV2_HISTORY_NUM_TIMESTEPS, XY), _F32),
     TensorSpec("x_centers", "agents", (XY,), _F32),
-    TensorSpec("x_angles", "agents", (TOTAL_STEPS,), _F32),
-    TensorSpec("x_velocity", "agents", (TOTAL_STEPS,), _F32),
-    TensorSpec("x_velocity_diff", "agents", (HISTORY_STEPS,), _F32),
-    TensorSpec("lane_positions", "lanes", (LANE_POINTS, XY), _F32),
+    TensorSpec("x_angles", "agents", (AV2_SCENARIO_NUM_TIMESTEPS,), _F32),
+    TensorSpec("x_velocity", "agents", (AV2_SCENARIO_NUM_TIMESTEPS,), _F32),
+    TensorSpec("x_velocity_diff", "agents", (AV2_HISTORY_NUM_TIMESTEPS,), _F32),
+    TensorSpec("lane_positions", "lanes", (CENTERLINE_NUM_POINTS, XY), _F32),
     TensorSpec("lane_centers", "lanes", (XY,), _F32),
     TensorSpec("lane_angles", "lanes", (), _F32),
     TensorSpec("lane_attr", "lanes", (LANE_ATTR_CHANNELS,), _F32),
     TensorSpec("x_attr", "agents", (AGENT_ATTR_CHANNELS,), _U8),
-    TensorSpec("x_padding_mask", "agents", (TOTAL_STEPS,), _BOOL),
-    TensorSpec("lane_padding_mask", "lanes", (LANE_POINTS,), _BOOL),
+    TensorSpec("x_padding_mask", "agents", (AV2_SCENARIO_NUM_TIMESTEPS,), _BOOL),
+    TensorSpec("lane_padding_mask", "lanes", (CENTERLINE_NUM_POINTS,), _BOOL),
 )
 TENSOR_KEYS: tuple[str, ...] = tuple(spec.key for spec in TENSOR_LAYOUT)
 AGENT_KEYS: tuple[str, ...] = tuple(spec.key for spec in TENSOR_LAYOUT if spec.per == "agents")

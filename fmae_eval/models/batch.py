@@ -48,38 +48,36 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import Tensor
 
-from fmae_eval.constants import AV2_SAMPLING_HZ
-from fmae_eval.models.constants import (
-    AGENT_ATTR_CHANNELS,
-    CURRENT_STEP,
-    FUTURE_STEPS,
-    HISTORY_STEPS,
-    LANE_ATTR_CHANNELS,
-    LANE_POINTS,
-    NUM_AGENT_TYPES,
-    TOTAL_STEPS,
+from fmae_eval.constants import (
+    AV2_CURRENT_TIMESTEP_INDEX,
+    AV2_FUTURE_NUM_TIMESTEPS,
+    AV2_HISTORY_NUM_TIMESTEPS,
+    AV2_SAMPLING_HZ,
+    AV2_SCENARIO_NUM_TIMESTEPS,
+    CENTERLINE_NUM_POINTS,
     XY,
 )
+from fmae_eval.models.constants import AGENT_ATTR_CHANNELS, LANE_ATTR_CHANNELS, NUM_AGENT_TYPES
 
 AGENT_FIELDS: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
-    "x": ((HISTORY_STEPS, XY), torch.float32),
-    "y": ((FUTURE_STEPS, XY), torch.float32),
+    "x": ((AV2_HISTORY_NUM_TIMESTEPS, XY), torch.float32),
+    "y": ((AV2_FUTURE_NUM_TIMESTEPS, XY), torch.float32),
     "x_attr": ((AGENT_ATTR_CHANNELS,), torch.uint8),
-    "x_positions": ((HISTORY_STEPS, XY), torch.float32),
+    "x_positions": ((AV2_HISTORY_NUM_TIMESTEPS, XY), torch.float32),
     "x_centers": ((XY,), torch.float32),
-    "x_angles": ((TOTAL_STEPS,), torch.float32),
-    "x_velocity": ((TOTAL_STEPS,), torch.float32),
-    "x_velocity_diff": ((HISTORY_STEPS,), torch.float32),
-    "x_padding_mask": ((TOTAL_STEPS,), torch.bool),
+    "x_angles": ((AV2_SCENARIO_NUM_TIMESTEPS,), torch.float32),
+    "x_velocity": ((AV2_SCENARIO_NUM_TIMESTEPS,), torch.float32),
+    "x_velocity_diff": ((AV2_HISTORY_NUM_TIMESTEPS,), torch.float32),
+    "x_padding_mask": ((AV2_SCENARIO_NUM_TIMESTEPS,), torch.bool),
 }
 """Per-agent keys: shape after the leading agent dimension, and dtype."""
 
 LANE_FIELDS: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
-    "lane_positions": ((LANE_POINTS, XY), torch.float32),
+    "lane_positions": ((CENTERLINE_NUM_POINTS, XY), torch.float32),
     "lane_centers": ((XY,), torch.float32),
     "lane_angles": ((), torch.float32),
     "lane_attr": ((LANE_ATTR_CHANNELS,), torch.float32),
-    "lane_padding_mask": ((LANE_POINTS,), torch.bool),
+    "lane_padding_mask": ((CENTERLINE_NUM_POINTS,), torch.bool),
 }
 """Per-lane keys: shape after the leading lane dimension, and dtype."""
 
@@ -188,11 +186,11 @@ def _lane(generator: torch.Generator, focal_lane: bool) -> tuple[Tensor, Tensor]
     start = torch.zeros(XY) if focal_lane else (_rand(generator, XY) - 0.5) * _LANE_EXTENT_M
     heading = float(_rand(generator, 1)) * 2.0 * math.pi
     step = torch.tensor([math.cos(heading), math.sin(heading)]) * _LANE_POINT_SPACING_M
-    offsets = torch.arange(LANE_POINTS, dtype=torch.float32) - LANE_POINTS // 2
+    offsets = torch.arange(CENTERLINE_NUM_POINTS, dtype=torch.float32) - CENTERLINE_NUM_POINTS // 2
     points = start + offsets.unsqueeze(-1) * step
-    padded = torch.zeros(LANE_POINTS, dtype=torch.bool)
+    padded = torch.zeros(CENTERLINE_NUM_POINTS, dtype=torch.bool)
     if not focal_lane and float(_rand(generator, 1)) < _SHARE_LANES_CUT:
-        padded[_randint(generator, 1, LANE_POINTS) :] = True  # the tail leaves the box
+        padded[_randint(generator, 1, CENTERLINE_NUM_POINTS) :] = True  # the tail leaves the box
     return points.masked_fill(padded.unsqueeze(-1), 0.0), padded
 
 
@@ -206,44 +204,44 @@ def random_sample(num_agents: int, num_lanes: int, generator: torch.Generator, s
     heading[0] = 0.0  # the focal heading now defines the frame
     center = (_rand(g, num_agents, XY) - 0.5) * _SCENE_EXTENT_M
     center[0] = 0.0
-    t = (torch.arange(TOTAL_STEPS, dtype=torch.float32) - CURRENT_STEP) / AV2_SAMPLING_HZ  # seconds from now
+    t = (torch.arange(AV2_SCENARIO_NUM_TIMESTEPS, dtype=torch.float32) - AV2_CURRENT_TIMESTEP_INDEX) / AV2_SAMPLING_HZ  # seconds from now
     yaw_rate = (_rand(g, num_agents, 1) - 0.5) * 2.0 * _MAX_YAW_RATE_RADPS
     angles = heading + yaw_rate * t
     direction = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)  # (N, 1, 2)
     positions = center.unsqueeze(1) + direction * (speed * t).unsqueeze(-1)
-    velocity = speed.expand(num_agents, TOTAL_STEPS) + _rand(g, num_agents, TOTAL_STEPS) * _SPEED_NOISE_MPS
+    velocity = speed.expand(num_agents, AV2_SCENARIO_NUM_TIMESTEPS) + _rand(g, num_agents, AV2_SCENARIO_NUM_TIMESTEPS) * _SPEED_NOISE_MPS
 
     object_type = torch.randint(0, OBJECT_TYPE_COUNT, (num_agents,), generator=g)
     object_type[0] = 0
-    padding = torch.zeros(num_agents, TOTAL_STEPS, dtype=torch.bool)
+    padding = torch.zeros(num_agents, AV2_SCENARIO_NUM_TIMESTEPS, dtype=torch.bool)
     for i in range(1, num_agents):
-        padding[i, : _randint(g, 0, CURRENT_STEP + 1)] = True  # appears late; always seen now
-        padding[i, _randint(g, CURRENT_STEP + 1, TOTAL_STEPS + 1) :] = True  # may leave early
+        padding[i, : _randint(g, 0, AV2_CURRENT_TIMESTEP_INDEX + 1)] = True  # appears late; always seen now
+        padding[i, _randint(g, AV2_CURRENT_TIMESTEP_INDEX + 1, AV2_SCENARIO_NUM_TIMESTEPS + 1) :] = True  # may leave early
         if int(object_type[i]) >= FIRST_NO_FUTURE_TYPE:
-            padding[i, CURRENT_STEP + 1 :] = True
+            padding[i, AV2_CURRENT_TIMESTEP_INDEX + 1 :] = True
     positions = positions.masked_fill(padding.unsqueeze(-1), 0.0)
     angles = angles.masked_fill(padding, 0.0)
     velocity = velocity.masked_fill(padding, 0.0)
 
-    hist, hist_pad = positions[:, :HISTORY_STEPS], padding[:, :HISTORY_STEPS]
-    x = torch.zeros(num_agents, HISTORY_STEPS, XY)
+    hist, hist_pad = positions[:, :AV2_HISTORY_NUM_TIMESTEPS], padding[:, :AV2_HISTORY_NUM_TIMESTEPS]
+    x = torch.zeros(num_agents, AV2_HISTORY_NUM_TIMESTEPS, XY)
     both = ~(hist_pad[:, 1:] | hist_pad[:, :-1])
     x[:, 1:] = torch.where(both.unsqueeze(-1), hist[:, 1:] - hist[:, :-1], 0.0)
-    speed_diff = torch.zeros(num_agents, HISTORY_STEPS)
-    hist_speed = velocity[:, :HISTORY_STEPS]
+    speed_diff = torch.zeros(num_agents, AV2_HISTORY_NUM_TIMESTEPS)
+    hist_speed = velocity[:, :AV2_HISTORY_NUM_TIMESTEPS]
     speed_diff[:, 1:] = torch.where(both, hist_speed[:, 1:] - hist_speed[:, :-1], 0.0)
-    future_ok = ~padding[:, HISTORY_STEPS:] & ~padding[:, CURRENT_STEP : CURRENT_STEP + 1]
-    now = positions[:, CURRENT_STEP : CURRENT_STEP + 1]
-    y = torch.where(future_ok.unsqueeze(-1), positions[:, HISTORY_STEPS:] - now, 0.0)
+    future_ok = ~padding[:, AV2_HISTORY_NUM_TIMESTEPS:] & ~padding[:, AV2_CURRENT_TIMESTEP_INDEX : AV2_CURRENT_TIMESTEP_INDEX + 1]
+    now = positions[:, AV2_CURRENT_TIMESTEP_INDEX : AV2_CURRENT_TIMESTEP_INDEX + 1]
+    y = torch.where(future_ok.unsqueeze(-1), positions[:, AV2_HISTORY_NUM_TIMESTEPS:] - now, 0.0)
 
     combined = torch.tensor(COMBINED_TYPE)[object_type]
     category = torch.randint(0, NUM_AGENT_TYPES, (num_agents,), generator=g)
     x_attr = torch.stack([object_type, category, combined], dim=-1).to(torch.uint8)
 
     lanes = [_lane(g, focal_lane=(j == 0)) for j in range(num_lanes)]
-    lane_positions = torch.stack([p for p, _ in lanes]) if lanes else torch.zeros(0, LANE_POINTS, XY)
-    lane_padding = torch.stack([m for _, m in lanes]) if lanes else torch.zeros(0, LANE_POINTS, dtype=torch.bool)
-    mid = LANE_POINTS // 2  # points 9 and 10
+    lane_positions = torch.stack([p for p, _ in lanes]) if lanes else torch.zeros(0, CENTERLINE_NUM_POINTS, XY)
+    lane_padding = torch.stack([m for _, m in lanes]) if lanes else torch.zeros(0, CENTERLINE_NUM_POINTS, dtype=torch.bool)
+    mid = CENTERLINE_NUM_POINTS // 2  # points 9 and 10
     lane_centers = (lane_positions[:, mid - 1] + lane_positions[:, mid]) / 2.0
     delta = lane_positions[:, mid] - lane_positions[:, mid - 1]
     lane_type = torch.randint(0, LANE_TYPE_COUNT, (num_lanes,), generator=g).float()
@@ -256,7 +254,7 @@ def random_sample(num_agents: int, num_lanes: int, generator: torch.Generator, s
         "y": y,
         "x_attr": x_attr,
         "x_positions": hist.clone(),
-        "x_centers": positions[:, CURRENT_STEP].clone(),
+        "x_centers": positions[:, AV2_CURRENT_TIMESTEP_INDEX].clone(),
         "x_angles": angles,
         "x_velocity": velocity,
         "x_velocity_diff": speed_diff,

@@ -15,13 +15,12 @@ from torch import Tensor, nn
 from fmae_eval.models import encoder_inference, scene
 from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import EncoderConfig, ForecastConfig
+from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
 from fmae_eval.models.constants import (
     FOCAL_AGENT,
-    FUTURE_STEPS,
     HISTORY_TOKEN_CHANNELS,
     LANE_TOKEN_CHANNELS,
     NUM_AGENT_TYPES,
-    XY,
 )
 from fmae_eval.models.layers import (
     LaneEmbedding,
@@ -70,8 +69,8 @@ class ForecastModel(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.actor_type_embed = nn.Parameter(torch.empty(NUM_AGENT_TYPES, dim))
         self.lane_type_embed = nn.Parameter(torch.empty(1, 1, dim))
-        self.decoder = MultimodalDecoder(dim, config.num_modes, FUTURE_STEPS, config.head_hidden_dim)
-        self.dense_predictor = dense_predictor(dim, config.head_hidden_dim, FUTURE_STEPS)
+        self.decoder = MultimodalDecoder(dim, config.num_modes, AV2_FUTURE_NUM_TIMESTEPS, config.head_hidden_dim)
+        self.dense_predictor = dense_predictor(dim, config.head_hidden_dim, AV2_FUTURE_NUM_TIMESTEPS)
         nn.init.normal_(self.actor_type_embed, std=TYPE_EMBED_STD)
         nn.init.normal_(self.lane_type_embed, std=TYPE_EMBED_STD)
         self.apply(init_weights)
@@ -97,7 +96,7 @@ class ForecastModel(nn.Module):
         """Heads over encoded tokens; ``num_agents`` = N, the padded agent count."""
         y_hat, pi = self.decoder(tokens[:, FOCAL_AGENT])
         others = self.dense_predictor(tokens[:, FOCAL_AGENT + 1 : num_agents])
-        y_hat_others = others.view(tokens.shape[0], -1, FUTURE_STEPS, XY)
+        y_hat_others = others.view(tokens.shape[0], -1, AV2_FUTURE_NUM_TIMESTEPS, XY)
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
 
     def forward(self, batch: scene.Batch) -> dict[str, Tensor]:
@@ -162,9 +161,9 @@ class ForecastModel(nn.Module):
         agent_index = torch.arange(num_agents, device=valid.device).expand(batch_size, num_agents)[agents]
         focal = agent_index == FOCAL_AGENT
         y_hat, pi = self.decoder(tokens[focal])
-        others = tokens.new_zeros(batch_size * max(0, num_agents - 1), FUTURE_STEPS * XY)
+        others = tokens.new_zeros(batch_size * max(0, num_agents - 1), AV2_FUTURE_NUM_TIMESTEPS * XY)
         if num_agents > 1:
             scenario = layout.scenario[queries][~focal]
             others.index_copy_(0, scenario * (num_agents - 1) + agent_index[~focal] - 1,
                                self.dense_predictor(tokens[~focal]))
-        return {"y_hat": y_hat, "pi": pi, "y_hat_others": others.view(batch_size, -1, FUTURE_STEPS, XY)}
+        return {"y_hat": y_hat, "pi": pi, "y_hat_others": others.view(batch_size, -1, AV2_FUTURE_NUM_TIMESTEPS, XY)}

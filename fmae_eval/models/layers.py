@@ -6,7 +6,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from fmae_eval.models.constants import POSITION_CHANNELS, XY
+from fmae_eval.constants import XY
+from fmae_eval.models.constants import POSITION_CHANNELS
 from fmae_eval.models.inference import batchnorm_affine, cached, chunk_rows, use_fast_path
 
 

@@ -19,15 +19,12 @@ from torch import Tensor, nn
 from fmae_eval.models import scene
 from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import PretrainConfig
+from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_HISTORY_NUM_TIMESTEPS, CENTERLINE_NUM_POINTS, XY
 from fmae_eval.models.constants import (
-    FUTURE_STEPS,
     FUTURE_TOKEN_CHANNELS,
-    HISTORY_STEPS,
     HISTORY_TOKEN_CHANNELS,
-    LANE_POINTS,
     LANE_TOKEN_CHANNELS,
     NUM_AGENT_TYPES,
-    XY,
 )
 from fmae_eval.models.forecast import TYPE_EMBED_STD, encoder_blocks
 from fmae_eval.models.layers import LaneEmbedding, init_weights, position_embedding
@@ -89,9 +86,9 @@ class PretrainModel(nn.Module):
         self.future_mask_token = nn.Parameter(torch.empty(1, 1, dim))
         self.history_mask_token = nn.Parameter(torch.empty(1, 1, dim))
 
-        self.future_pred = nn.Linear(dim, FUTURE_STEPS * XY)
-        self.history_pred = nn.Linear(dim, HISTORY_STEPS * XY)
-        self.lane_pred = nn.Linear(dim, LANE_POINTS * XY)
+        self.future_pred = nn.Linear(dim, AV2_FUTURE_NUM_TIMESTEPS * XY)
+        self.history_pred = nn.Linear(dim, AV2_HISTORY_NUM_TIMESTEPS * XY)
+        self.lane_pred = nn.Linear(dim, CENTERLINE_NUM_POINTS * XY)
 
         for token in (
             self.actor_type_embed,
@@ -163,18 +160,18 @@ class PretrainModel(nn.Module):
             decoded = block(decoded, decoder_padding)
         decoded = self.decoder_norm(decoded)
 
-        x_hat = self.history_pred(decoded[:, :num_agents]).view(batch_size, num_agents, HISTORY_STEPS, XY)
+        x_hat = self.history_pred(decoded[:, :num_agents]).view(batch_size, num_agents, AV2_HISTORY_NUM_TIMESTEPS, XY)
         y_hat = self.future_pred(decoded[:, num_agents : 2 * num_agents]).view(
-            batch_size, num_agents, FUTURE_STEPS, XY
+            batch_size, num_agents, AV2_FUTURE_NUM_TIMESTEPS, XY
         )
-        lane_hat = self.lane_pred(decoded[:, 2 * num_agents :]).view(batch_size, num_lanes, LANE_POINTS, XY)
+        lane_hat = self.lane_pred(decoded[:, 2 * num_agents :]).view(batch_size, num_lanes, CENTERLINE_NUM_POINTS, XY)
         return self._losses(batch, mask, x_hat, y_hat, lane_hat)
 
     def _losses(
         self, batch: scene.Batch, mask: SceneMask, x_hat: Tensor, y_hat: Tensor, lane_hat: Tensor
     ) -> dict[str, Tensor]:
         agents = scene.agent_valid(batch)
-        history_observed = ~scene.tensor(batch, "x_padding_mask")[..., :HISTORY_STEPS]
+        history_observed = ~scene.tensor(batch, "x_padding_mask")[..., :AV2_HISTORY_NUM_TIMESTEPS]
         history_target = scene.tensor(batch, "x_positions") - scene.tensor(batch, "x_centers").unsqueeze(-2)
         history_hidden = agents & ~mask.history_visible
         history_loss = masked_l1(x_hat, history_target, history_observed & history_hidden.unsqueeze(-1))

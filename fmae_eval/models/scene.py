@@ -9,7 +9,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from fmae_eval.models.constants import AGENT_ATTR_COMBINED_TYPE, CURRENT_STEP, HISTORY_STEPS
+from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_HISTORY_NUM_TIMESTEPS
+from fmae_eval.models.constants import AGENT_ATTR_COMBINED_TYPE
 
 Batch = dict[str, object]
 
@@ -33,7 +34,7 @@ def lane_valid(batch: Batch) -> Tensor:
 
 def future_step_valid(batch: Batch) -> Tensor:
     """(B, N, 60) True where the agent is observed at that future step."""
-    return ~tensor(batch, "x_padding_mask")[..., HISTORY_STEPS:]
+    return ~tensor(batch, "x_padding_mask")[..., AV2_HISTORY_NUM_TIMESTEPS:]
 
 
 def has_future(batch: Batch) -> Tensor:
@@ -44,7 +45,7 @@ def has_future(batch: Batch) -> Tensor:
 def history_features(batch: Batch) -> Tensor:
     """(B, N, 50, 4): [dx, dy, speed diff, not-padded]."""
     x = tensor(batch, "x")
-    observed = ~tensor(batch, "x_padding_mask")[..., :HISTORY_STEPS]
+    observed = ~tensor(batch, "x_padding_mask")[..., :AV2_HISTORY_NUM_TIMESTEPS]
     speed_diff = tensor(batch, "x_velocity_diff").to(x.dtype)
     return torch.cat([x, speed_diff.unsqueeze(-1), observed.unsqueeze(-1).to(x.dtype)], dim=-1)
 
@@ -73,7 +74,7 @@ def _position(centers: Tensor, angles: Tensor) -> Tensor:
 
 def agent_position_features(batch: Batch) -> Tensor:
     """(B, N, 4): [center x, center y, cos, sin] of the heading at the current step."""
-    return _position(tensor(batch, "x_centers"), tensor(batch, "x_angles")[..., CURRENT_STEP])
+    return _position(tensor(batch, "x_centers"), tensor(batch, "x_angles")[..., AV2_CURRENT_TIMESTEP_INDEX])
 
 
 def lane_position_features(batch: Batch) -> Tensor:

@@ -13,7 +13,12 @@ from fmae_eval.models.batch import (
     random_sample,
     validate_sample,
 )
-from fmae_eval.models.constants import CURRENT_STEP, HISTORY_STEPS, LANE_POINTS, TOTAL_STEPS
+from fmae_eval.constants import (
+    AV2_CURRENT_TIMESTEP_INDEX,
+    AV2_HISTORY_NUM_TIMESTEPS,
+    AV2_SCENARIO_NUM_TIMESTEPS,
+    CENTERLINE_NUM_POINTS,
+)
 
 
 @pytest.fixture
@@ -27,18 +32,18 @@ def test_random_sample_follows_the_contract():
     s = random_sample(12, 8, g)
     assert validate_sample(s) == (12, 8)
     pad = s["x_padding_mask"]
-    assert not pad[:, CURRENT_STEP].any()  # every agent is seen now
-    assert torch.equal(s["x_centers"], s["x_positions"][:, CURRENT_STEP])
-    assert torch.equal(s["x_centers"][0], torch.zeros(2)) and float(s["x_angles"][0, CURRENT_STEP]) == 0.0
-    hist_pad = pad[:, :HISTORY_STEPS]
+    assert not pad[:, AV2_CURRENT_TIMESTEP_INDEX].any()  # every agent is seen now
+    assert torch.equal(s["x_centers"], s["x_positions"][:, AV2_CURRENT_TIMESTEP_INDEX])
+    assert torch.equal(s["x_centers"][0], torch.zeros(2)) and float(s["x_angles"][0, AV2_CURRENT_TIMESTEP_INDEX]) == 0.0
+    hist_pad = pad[:, :AV2_HISTORY_NUM_TIMESTEPS]
     assert (s["x"][:, 0] == 0).all()
     assert (s["x"][:, 1:][hist_pad[:, 1:] | hist_pad[:, :-1]] == 0).all()
-    assert (s["y"][pad[:, HISTORY_STEPS:]] == 0).all()
+    assert (s["y"][pad[:, AV2_HISTORY_NUM_TIMESTEPS:]] == 0).all()
     no_future_types = s["x_attr"][:, 0] >= 5
-    assert pad[no_future_types][:, HISTORY_STEPS:].all()
+    assert pad[no_future_types][:, AV2_HISTORY_NUM_TIMESTEPS:].all()
     lanes = s["lane_positions"]
     assert (lanes[s["lane_padding_mask"]] == 0).all()
-    mid = LANE_POINTS // 2
+    mid = CENTERLINE_NUM_POINTS // 2
     torch.testing.assert_close(s["lane_centers"], (lanes[:, mid - 1] + lanes[:, mid]) / 2)
     assert not s["lane_padding_mask"].all(dim=1).any()
 
@@ -58,7 +63,7 @@ def test_collate_pads_with_fully_masked_entries(samples):
     assert torch.equal(batch["x"][1], samples[1]["x"])
     assert batch["origin"].shape == (3, 2) and batch["theta"].shape == (3,)
     assert batch["scenario_id"] == ["a", "b", "c"]
-    assert batch["x_padding_mask"].shape[-1] == TOTAL_STEPS
+    assert batch["x_padding_mask"].shape[-1] == AV2_SCENARIO_NUM_TIMESTEPS
 
 
 def test_collate_always_has_a_lane_slot():

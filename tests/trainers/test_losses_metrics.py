@@ -9,9 +9,10 @@ import pytest
 import torch
 from av2.datasets.motion_forecasting.eval.metrics import compute_ade, compute_fde, compute_is_missed_prediction
 
+from fmae_eval.constants import AV2_MISS_THRESHOLD_M
 from fmae_eval.models.batch import collate, random_sample
 from trainers.losses import best_mode, forecast_loss
-from trainers.metrics import MISS_THRESHOLD_M, MetricSums, constant_velocity, mode_errors
+from trainers.metrics import MetricSums, constant_velocity, mode_errors
 
 T = 60
 K = 6
@@ -29,7 +30,7 @@ def test_metrics_agree_with_av2() -> None:
     for b in range(4):
         forecasts, gt = y_hat[b].numpy().astype(np.float64), y[b].numpy().astype(np.float64)
         ade, fde = compute_ade(forecasts, gt), compute_fde(forecasts, gt)
-        missed = compute_is_missed_prediction(forecasts, gt, miss_threshold_m=MISS_THRESHOLD_M)
+        missed = compute_is_missed_prediction(forecasts, gt, miss_threshold_m=AV2_MISS_THRESHOLD_M)
         top, best = int(pi[b].argmax()), int(np.argmin(fde))
         for key, value in (("min_ade_1", ade[top]), ("min_fde_1", fde[top]), ("mr_1", missed[top]),
                            ("min_ade_6", ade[best]), ("min_fde_6", fde[best]), ("mr_6", missed[best])):
