@@ -1,12 +1,15 @@
 """One featurised scenario: its tensors, how they are packed into a cache blob, and its errors.
 
-The sample contract is the one of ``fmae_eval.models.batch`` (which pads samples into
-batches): per-agent keys with N agents, the focal track first; per-lane keys with M lanes;
-``origin``/``theta`` scene tensors; plus ``scenario_id``, ``city`` and ``track_ids`` (agent order).
+The sample's keys, shapes and dtypes are the models' contract, defined once in
+``fmae_eval.models.batch`` (``AGENT_FIELDS``, ``LANE_FIELDS``, ``SCENE_FIELDS``): per-agent
+keys with N agents, the focal track first; per-lane keys with M lanes; ``origin``/``theta``
+scene tensors; plus ``scenario_id``, ``city`` and ``track_ids`` (agent order).
 
 In the cache all tensors of a scenario are one BLOB: the raw little-endian bytes of each
 array of `TENSOR_LAYOUT`, one after the other. Shapes follow from (N, M), which are stored
-beside it; the float32 arrays come first so every array starts 4-byte aligned.
+beside it; the float32 arrays come first so every array starts 4-byte aligned. The cache
+keeps ``origin`` and ``theta`` in float64 columns (``origin_x``, ``origin_y``, ``theta``).
+Any change of the layout (a key, a shape, a dtype, their order) needs a new FEATURE_VERSION.
 """
 
 from __future__ import annotations
@@ -18,20 +21,7 @@ import numpy as np
 import torch
 
 from fmae_eval.errors import FmaeError
-from fmae_eval.constants import (
-    AV2_FUTURE_NUM_TIMESTEPS,
-    AV2_HISTORY_NUM_TIMESTEPS,
-    AV2_SCENARIO_NUM_TIMESTEPS,
-    CENTERLINE_NUM_POINTS,
-    XY,
-)
-
-AGENT_ATTR_CHANNELS = 3  # [type index, object category, combined type]
-LANE_ATTR_CHANNELS = 3  # [lane type, width, is_intersection]
-
-SCENE_DTYPE = torch.float32
-"""dtype of ``origin`` and ``theta`` in a sample, as ``fmae_eval.models.batch.SCENE_FIELDS`` requires.
-The cache keeps both in float64 (``origin_x``, ``origin_y``, ``theta`` columns)."""
+from fmae_eval.models.batch import AGENT_FIELDS, LANE_FIELDS, SCENE_FIELDS
 
 
 @dataclass(frozen=True)
@@ -42,26 +32,27 @@ class TensorSpec:
     dtype: np.dtype
 
 
-_F32, _U8, _BOOL = np.dtype("<f4"), np.dtype("u1"), np.dtype("?")
-TENSOR_LAYOUT: tuple[TensorSpec, ...] = (
-    TensorSpec("x", "agents", (AV2_HISTORY_NUM_TIMESTEPS, XY), _F32),
-    TensorSpec("y", "agents", (AV2_FUTURE_NUM_TIMESTEPS, XY), _F32),
-    TensorSpec("x_positions", "agents", (AV2_HISTORY_NUM_TIMESTEPS, XY), _F32),
-    TensorSpec("x_centers", "agents", (XY,), _F32),
-    TensorSpec("x_angles", "agents", (AV2_SCENARIO_NUM_TIMESTEPS,), _F32),
-    TensorSpec("x_velocity", "agents", (AV2_SCENARIO_NUM_TIMESTEPS,), _F32),
-    TensorSpec("x_velocity_diff", "agents", (AV2_HISTORY_NUM_TIMESTEPS,), _F32),
-    TensorSpec("lane_positions", "lanes", (CENTERLINE_NUM_POINTS, XY), _F32),
-    TensorSpec("lane_centers", "lanes", (XY,), _F32),
-    TensorSpec("lane_angles", "lanes", (), _F32),
-    TensorSpec("lane_attr", "lanes", (LANE_ATTR_CHANNELS,), _F32),
-    TensorSpec("x_attr", "agents", (AGENT_ATTR_CHANNELS,), _U8),
-    TensorSpec("x_padding_mask", "agents", (AV2_SCENARIO_NUM_TIMESTEPS,), _BOOL),
-    TensorSpec("lane_padding_mask", "lanes", (CENTERLINE_NUM_POINTS,), _BOOL),
-)
+_NUMPY_DTYPES: dict[torch.dtype, np.dtype] = {
+    torch.float32: np.dtype("<f4"),
+    torch.uint8: np.dtype("u1"),
+    torch.bool: np.dtype("?"),
+}
+
+
+def _cache_layout() -> tuple[TensorSpec, ...]:
+    """The sample's tensors (``fmae_eval.models.batch``), wider dtypes first, else in the contract's order."""
+    specs = [
+        TensorSpec(key, per, shape, _NUMPY_DTYPES[dtype])
+        for fields, per in ((AGENT_FIELDS, "agents"), (LANE_FIELDS, "lanes"))
+        for key, (shape, dtype) in fields.items()
+    ]
+    return tuple(sorted(specs, key=lambda spec: -spec.dtype.itemsize))  # stable: ties keep their order
+
+
+TENSOR_LAYOUT: tuple[TensorSpec, ...] = _cache_layout()
 TENSOR_KEYS: tuple[str, ...] = tuple(spec.key for spec in TENSOR_LAYOUT)
-AGENT_KEYS: tuple[str, ...] = tuple(spec.key for spec in TENSOR_LAYOUT if spec.per == "agents")
-LANE_KEYS: tuple[str, ...] = tuple(spec.key for spec in TENSOR_LAYOUT if spec.per == "lanes")
+AGENT_KEYS: tuple[str, ...] = tuple(AGENT_FIELDS)
+LANE_KEYS: tuple[str, ...] = tuple(LANE_FIELDS)
 
 
 class FeatureError(FmaeError):
@@ -115,8 +106,8 @@ def make_sample(tensors: dict[str, torch.Tensor], *, scenario_id: str, city: str
                 origin_xy: tuple[float, float], theta: float) -> dict[str, Any]:
     """The sample dict of the model contract from decoded or freshly computed tensors."""
     sample: dict[str, Any] = dict(tensors)
-    sample["origin"] = torch.tensor(origin_xy, dtype=SCENE_DTYPE)
-    sample["theta"] = torch.tensor(theta, dtype=SCENE_DTYPE)
+    sample["origin"] = torch.tensor(origin_xy, dtype=SCENE_FIELDS["origin"][1])
+    sample["theta"] = torch.tensor(theta, dtype=SCENE_FIELDS["theta"][1])
     sample["scenario_id"] = scenario_id
     sample["track_ids"] = list(track_ids)
     sample["city"] = city

@@ -3,7 +3,7 @@
 Models take batches of tensors (``batch.collate``) and know nothing of DuckDB.
 """
 
-from fmae_eval.models.batch import SampleError, collate, random_sample, validate_sample
+from fmae_eval.models.batch import SampleError, collate, validate_sample
 from fmae_eval.models.checkpoint import (
     CheckpointError,
     CheckpointInfo,
@@ -53,7 +53,6 @@ __all__ = [
     "load_model",
     "load_pretrained_encoder",
     "neighborhood_attention_1d",
-    "random_sample",
     "read_checkpoint",
     "sample_scene_mask",
     "save_checkpoint",

@@ -65,6 +65,24 @@ def broken(db: Path) -> tuple[Path, str]:
     return db, scenario_id
 
 
+def test_the_cache_blob_layout_of_this_feature_version() -> None:
+    """The blob layout follows from the models' sample contract; a change there must come with a new
+    FEATURE_VERSION (and this list), or blobs cached by the old layout would be read wrongly."""
+    from fmae_eval.features.sample import TENSOR_LAYOUT, blob_size
+
+    assert constants.FEATURE_VERSION == 1
+    assert [(s.key, s.per, s.shape, s.dtype.str) for s in TENSOR_LAYOUT] == [
+        ("x", "agents", (50, 2), "<f4"), ("y", "agents", (60, 2), "<f4"),
+        ("x_positions", "agents", (50, 2), "<f4"), ("x_centers", "agents", (2,), "<f4"),
+        ("x_angles", "agents", (110,), "<f4"), ("x_velocity", "agents", (110,), "<f4"),
+        ("x_velocity_diff", "agents", (50,), "<f4"), ("lane_positions", "lanes", (20, 2), "<f4"),
+        ("lane_centers", "lanes", (2,), "<f4"), ("lane_angles", "lanes", (), "<f4"),
+        ("lane_attr", "lanes", (3,), "<f4"), ("x_attr", "agents", (3,), "|u1"),
+        ("x_padding_mask", "agents", (110,), "|b1"), ("lane_padding_mask", "lanes", (20,), "|b1"),
+    ]
+    assert blob_size(1, 1) == 4 * (100 + 120 + 100 + 2 + 110 + 110 + 50 + 40 + 2 + 1 + 3) + 3 + 110 + 20
+
+
 def test_cached_features_equal_extracted_ones(db: Path) -> None:
     summary = _build(db, batch_size=3)
     ids = _ids(db)

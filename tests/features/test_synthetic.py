@@ -8,7 +8,6 @@ import torch
 
 from fmae_eval.db import connect
 from fmae_eval.features import extract_batch, extract_features, storage_ranges
-from fmae_eval.features.sample import SCENE_DTYPE
 from tests.features.conftest import synth_scenario_dirs
 from tests.features.helpers import assert_matches_reference
 from tests.features.reference import reference_features
@@ -43,9 +42,8 @@ def test_batches_of_any_size_give_the_same_features(synth_db: Path) -> None:
 
 
 def test_samples_collate_into_model_batches(synth_db: Path) -> None:
-    from fmae_eval.models.batch import SCENE_FIELDS, collate, validate_sample
+    from fmae_eval.models.batch import collate, validate_sample
 
-    assert all(dtype == SCENE_DTYPE for _, dtype in SCENE_FIELDS.values())
     con = connect(synth_db, read_only=True)
     try:
         ids = [r[0] for r in con.execute("select scenario_id from scenarios order by 1").fetchall()]

@@ -5,20 +5,15 @@ from __future__ import annotations
 import pytest
 import torch
 
-from fmae_eval.models.batch import (
-    AGENT_FIELDS,
-    LANE_FIELDS,
-    SampleError,
-    collate,
-    random_sample,
-    validate_sample,
-)
 from fmae_eval.constants import (
     AV2_CURRENT_TIMESTEP_INDEX,
     AV2_HISTORY_NUM_TIMESTEPS,
     AV2_SCENARIO_NUM_TIMESTEPS,
     CENTERLINE_NUM_POINTS,
 )
+from fmae_eval.models.batch import AGENT_FIELDS, LANE_FIELDS, SampleError, collate, validate_sample
+
+from .helpers import random_sample
 
 
 @pytest.fixture

@@ -16,7 +16,6 @@ from fmae_eval.models import (
     collate,
     load_model,
     load_pretrained_encoder,
-    random_sample,
     read_checkpoint,
     save_checkpoint,
 )
@@ -24,7 +23,7 @@ from fmae_eval.models import checkpoint as checkpoint_module
 from fmae_eval.models.checkpoint import is_encoder_tensor
 from fmae_eval.models.config import ForecastConfig, PretrainConfig
 
-from .helpers import TINY_FORECAST, TINY_PRETRAIN, lightning_checkpoint, random_state_dict
+from .helpers import TINY_FORECAST, TINY_PRETRAIN, lightning_checkpoint, random_sample, random_state_dict
 
 KINDS = [("forecast", ForecastModel, ForecastConfig), ("pretrain", PretrainModel, PretrainConfig)]
 

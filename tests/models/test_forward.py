@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from fmae_eval.models import ForecastModel, PretrainModel, collate, random_sample
+from fmae_eval.models import ForecastModel, PretrainModel, collate
 from fmae_eval.models.batch import AGENT_FIELDS, LANE_FIELDS
 from fmae_eval.models.masking import SceneMask
 
-from .helpers import TINY_FORECAST, TINY_PRETRAIN
+from .helpers import TINY_FORECAST, TINY_PRETRAIN, random_sample
 
 TOLERANCE = 1e-5
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch import nn
 
-from fmae_eval.models import ForecastModel, PretrainModel, collate, random_sample
+from fmae_eval.models import ForecastModel, PretrainModel, collate
 from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.agent_inference import compose_head, level_lengths, plan
 from fmae_eval.models.config import AgentEmbeddingConfig, ForecastConfig
@@ -19,7 +19,7 @@ from fmae_eval.models.inference import reference_path, use_fast_path
 from fmae_eval.models.layers import LaneEmbedding
 from fmae_eval.models.neighborhood_attention import NeighborhoodAttention1D
 
-from .helpers import TINY_ENCODER, TINY_FORECAST, TINY_PRETRAIN, official_shapes, random_state_dict
+from .helpers import TINY_ENCODER, TINY_FORECAST, TINY_PRETRAIN, official_shapes, random_sample, random_state_dict
 
 TOLERANCE = 1e-5
 SIZES = [(1, 1), (3, 4), (8, 11), (2, 0), (13, 7), (5, 20)]  # (agents, lanes) per scenario

@@ -7,10 +7,10 @@ import math
 import pytest
 import torch
 
-from fmae_eval.models import PretrainModel, collate, random_sample
+from fmae_eval.models import PretrainModel, collate
 from fmae_eval.models.masking import SceneMask, pack_visible, sample_scene_mask, unpack_into
 
-from .helpers import TINY_PRETRAIN
+from .helpers import TINY_PRETRAIN, random_sample
 
 
 def random_scenes(g, batch=64, max_agents=12, max_lanes=15):

@@ -10,10 +10,11 @@ from typing import Any
 import torch
 
 from fmae_eval.db import connect
-from fmae_eval.models.batch import random_sample
 from fmae_eval.selection import ScenarioSelection
 from trainers.config import Recipe, TrainConfig
 from trainers.sizes import forecast_config, pretrain_config
+
+from tests.models.helpers import random_sample
 
 CITIES = ("miami", "pittsburgh", "austin", "dearborn", "palo-alto", "washington-dc")
 MAX_AGENTS = 6

@@ -10,9 +10,11 @@ import torch
 from av2.datasets.motion_forecasting.eval.metrics import compute_ade, compute_fde, compute_is_missed_prediction
 
 from fmae_eval.constants import AV2_MISS_THRESHOLD_M
-from fmae_eval.models.batch import collate, random_sample
+from fmae_eval.models.batch import collate
 from trainers.losses import best_mode, forecast_loss
 from trainers.metrics import MetricSums, constant_velocity, mode_errors
+
+from tests.models.helpers import random_sample
 
 T = 60
 K = 6
