@@ -21,9 +21,9 @@ from rich.console import Console
 from rich.table import Table
 
 from fmae_eval.errors import FmaeError
+from fmae_eval.models import sizes
 from fmae_eval.models.batch import collate
 from fmae_eval.selection import ScenarioSelection
-from trainers import sizes
 from trainers.config import Recipe, TrainConfig
 from trainers import data as data_module
 from trainers.data import FeatureReader, Samples, load_run_data

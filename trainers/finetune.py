@@ -15,7 +15,7 @@ from pathlib import Path
 
 from fmae_eval.models import ForecastConfig, ForecastModel, read_checkpoint
 from fmae_eval.models.checkpoint import CheckpointError, EncoderTransfer, LoadedCheckpoint, load_pretrained_encoder
-from trainers.sizes import PAPER_DROP_PATH, forecast_config_for_encoder
+from fmae_eval.models.sizes import PAPER_DROP_PATH, forecast_config_for_encoder
 
 
 @dataclass(frozen=True)

@@ -112,7 +112,7 @@ def _run(phase: str, model, *, db: Path, out: Path, name, split, cities, where, 
 
 
 def _size(size: str, drop_path: float, pretrain: bool):
-    from trainers import sizes
+    from fmae_eval.models import sizes
 
     try:
         return sizes.pretrain_config(size, drop_path) if pretrain else sizes.forecast_config(size, drop_path)

@@ -19,13 +19,7 @@ from fmae_eval.constants import (
     XY,
 )
 from fmae_eval.features.constants import COMBINED_TYPE, FIRST_NO_FUTURE_TYPE, LANE_TYPE_INDEX, OBJECT_TYPE_INDEX
-from fmae_eval.models.config import (
-    AgentEmbeddingConfig,
-    EncoderConfig,
-    ForecastConfig,
-    LaneEmbeddingConfig,
-    PretrainConfig,
-)
+from fmae_eval.models import sizes
 from fmae_eval.models.constants import LANE_ATTR_CHANNELS, NUM_AGENT_TYPES
 
 DATA = Path(__file__).parent / "data"
@@ -34,19 +28,9 @@ OFFICIAL_LISTS = {
     "pretrain": DATA / "official_mae_state_dict.json",
 }
 
-TINY_ENCODER = EncoderConfig(
-    embed_dim=16,
-    depth=2,
-    num_heads=2,
-    mlp_ratio=2.0,
-    drop_path=0.1,
-    agent_embedding=AgentEmbeddingConfig(
-        dims=(4, 8, 16), depths=(1, 1, 1), kernel_sizes=(3, 3, 5), num_heads=(1, 2, 4), mlp_ratio=2.0
-    ),
-    lane_embedding=LaneEmbeddingConfig(hidden_dims=(8, 16)),
-)
-TINY_FORECAST = ForecastConfig(encoder=TINY_ENCODER, head_hidden_dim=16)
-TINY_PRETRAIN = PretrainConfig(encoder=TINY_ENCODER, decoder_depth=1)
+TINY_FORECAST = sizes.forecast_config("tiny")  # the `--size tiny` preset, as the trainer tests use it
+TINY_PRETRAIN = sizes.pretrain_config("tiny")
+TINY_ENCODER = TINY_FORECAST.encoder
 
 
 # Ranges of the random test scenes (``random_sample``); any values would do.

@@ -10,9 +10,9 @@ from typing import Any
 import torch
 
 from fmae_eval.db import connect
+from fmae_eval.models.sizes import forecast_config, pretrain_config
 from fmae_eval.selection import ScenarioSelection
 from trainers.config import Recipe, TrainConfig
-from trainers.sizes import forecast_config, pretrain_config
 
 from tests.models.helpers import random_sample
 

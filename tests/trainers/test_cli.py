@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 import trainers.data
 from fmae_eval.cli import app
 from fmae_eval.models import ForecastModel, save_checkpoint
+from fmae_eval.models.sizes import forecast_config
 from tests.trainers.helpers import make_db, random_reader, rows
-from trainers.sizes import forecast_config
 
 runner = CliRunner()
 TINY = ["--size", "tiny", "--batch-size", "8", "--warmup-epochs", "0"]

@@ -7,9 +7,9 @@ import math
 import pytest
 
 from fmae_eval.models import ForecastModel, PretrainModel
+from fmae_eval.models.sizes import forecast_config, pretrain_config
 from trainers.config import Recipe
 from trainers.optim import build_optimizer, decay_split, lr_at
-from trainers.sizes import forecast_config, pretrain_config
 
 
 def test_weight_decay_only_on_linear_conv_and_attention_weights() -> None:
