@@ -117,7 +117,7 @@ def main() -> int:
     cv = rows["constant velocity"]
     ok = True
     for method in ("scratch", "pretrain + finetune"):
-        for metric in ("min_ade_6", "min_fde_6"):
+        for metric in ("minADE6", "minFDE6"):
             better = rows[method][metric] < cv[metric]
             ok &= better
             console.print(f"{method} {metric} {rows[method][metric]:.3f} vs constant velocity {cv[metric]:.3f}: "

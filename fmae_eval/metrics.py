@@ -11,9 +11,10 @@ from fmae_eval.errors import FmaeError
 from fmae_eval.queries import load_query
 
 SLICES: tuple[str, ...] = ("overall", "city", "city_group", "object_type", "trajectory_type", "difficulty")
-METRIC_COLUMNS: tuple[str, ...] = (
-    "minADE1", "minFDE1", "MR1", "minADE6", "minFDE6", "MR6", "brier_minFDE6",
-)
+DISPLACEMENT_METRIC_COLUMNS: tuple[str, ...] = ("minADE1", "minFDE1", "MR1", "minADE6", "minFDE6", "MR6")
+"""ADE, FDE and miss rate at K=1 and K=6; training validation computes these too (``train_epochs``)."""
+METRIC_COLUMNS: tuple[str, ...] = (*DISPLACEMENT_METRIC_COLUMNS, "brier_minFDE6")
+"""The leaderboard metrics, spelled as the ``scenario_metrics`` view and ``queries/metrics.sql`` name them."""
 # The paper's generalisation split: train on the first group, evaluate on the second.
 DEFAULT_CITY_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("miami+pittsburgh+austin", ("miami", "pittsburgh", "austin")),

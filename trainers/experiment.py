@@ -33,7 +33,7 @@ from trainers.run import RunResult, train
 from trainers.state import atomic_write_json
 
 EVAL_BATCH = 256
-TABLE_METRICS = (("minADE6", "min_ade_6"), ("minFDE6", "min_fde_6"), ("MR6", "mr_6"))
+TABLE_METRICS = ("minADE6", "minFDE6", "MR6")
 
 
 @dataclass(frozen=True)
@@ -127,12 +127,12 @@ def pretrain_vs_scratch(
 def results_table(rows: list[dict[str, Any]], config: ExperimentConfig) -> Table:
     table = Table(title=f"pre-training vs scratch ({config.size} model; validation: {config.val.describe()})")
     table.add_column("method")
-    for label, _ in TABLE_METRICS:
-        table.add_column(label, justify="right")
+    for metric in TABLE_METRICS:
+        table.add_column(metric, justify="right")
     table.add_column("epochs", justify="right")
     table.add_column("train time", justify="right")
     for row in rows:
-        table.add_row(row["method"], *(f"{row[key]:.3f}" for _, key in TABLE_METRICS), str(row["epochs"]),
+        table.add_row(row["method"], *(f"{row[metric]:.3f}" for metric in TABLE_METRICS), str(row["epochs"]),
                       f"{row['train_s']:.0f} s" if row["train_s"] else "-")
     return table
 

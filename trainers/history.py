@@ -19,6 +19,7 @@ import duckdb
 
 from fmae_eval.db import connect
 from fmae_eval.errors import FmaeError
+from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS
 
 LOCK_RETRY_S = 30.0  # how long one write waits for another process to release the database
 FINAL_LOCK_RETRY_S = 120.0
@@ -103,7 +104,7 @@ class History:
         train_terms = {k: v for k, v in row["train"].items() if k != "loss"}
         val = dict(row["val"])
         val_loss = val.pop("val_loss")
-        metrics = [val.pop(m, None) for m in METRIC_COLUMNS]
+        metrics = [val.pop(m, None) for m in DISPLACEMENT_METRIC_COLUMNS]
         val_terms = {k.removeprefix("val_"): v for k, v in val.items()}
         self.pending.append([
             self.name, row["epoch"], row["lr"], row["train"]["loss"], list(train_terms), list(train_terms.values()),
@@ -157,17 +158,15 @@ class History:
         self.pending.clear()
 
 
-METRIC_COLUMNS = ("min_ade_1", "min_fde_1", "mr_1", "min_ade_6", "min_fde_6", "mr_6")
-
-
 def _insert_epoch(con: duckdb.DuckDBPyConnection, values: list[Any]) -> None:
     run_name, epoch = values[0], values[1]
     con.execute("delete from train_epochs where run_name = ? and epoch = ?", [run_name, epoch])
+    metrics = DISPLACEMENT_METRIC_COLUMNS
     con.execute(
         "insert into train_epochs (run_name, epoch, lr, train_loss, train_terms, val_loss, val_terms, "
-        f"{', '.join(METRIC_COLUMNS)}, scenarios_per_s, wall_s, data_wait_share, is_best, recorded_at) values "
+        f"{', '.join(metrics)}, scenarios_per_s, wall_s, data_wait_share, is_best, recorded_at) values "
         "(?, ?, ?, ?, map(?::varchar[], ?::double[]), ?, map(?::varchar[], ?::double[]), "
-        "?, ?, ?, ?, ?, ?, ?, ?, ?, ?, current_timestamp)",
+        f"{', '.join('?' * len(metrics))}, ?, ?, ?, ?, current_timestamp)",
         values,
     )
     if values[-1]:  # a new best: earlier epochs are no longer it

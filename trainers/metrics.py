@@ -1,5 +1,7 @@
 """Validation metrics of the focal agent's forecast, in torch, summed so ranks can add them.
 
+Named as the leaderboard's (``fmae_eval.metrics.DISPLACEMENT_METRIC_COLUMNS``: minADE1 .. MR6).
+
 Definitions follow av2's ``compute_ade`` / ``compute_fde`` /
 ``compute_is_missed_prediction`` (tested against them):
 
@@ -29,10 +31,9 @@ from fmae_eval.constants import (
     AV2_MISS_THRESHOLD_M,
     AV2_SAMPLING_HZ,
 )
+from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS
 from fmae_eval.models import scene
 from fmae_eval.models.constants import FOCAL_AGENT
-
-METRIC_NAMES = ("min_ade_1", "min_fde_1", "mr_1", "min_ade_6", "min_fde_6", "mr_6")
 
 
 def mode_errors(y_hat: Tensor, y: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
@@ -50,12 +51,12 @@ def mode_errors(y_hat: Tensor, y: Tensor, valid: Tensor) -> tuple[Tensor, Tensor
 class MetricSums:
     """Sums of per-scenario metrics over scored scenarios; ``add`` batches, ``reduce`` across ranks."""
 
-    sums: Tensor  # (len(METRIC_NAMES),) float64
+    sums: Tensor  # (len(DISPLACEMENT_METRIC_COLUMNS),) float64
     count: Tensor  # () float64
 
     @classmethod
     def zeros(cls) -> "MetricSums":
-        return cls(torch.zeros(len(METRIC_NAMES), dtype=torch.float64), torch.zeros((), dtype=torch.float64))
+        return cls(torch.zeros(len(DISPLACEMENT_METRIC_COLUMNS), dtype=torch.float64), torch.zeros((), dtype=torch.float64))
 
     def add(self, y_hat: Tensor, pi: Tensor, y: Tensor, valid: Tensor) -> None:
         """y_hat (B, K, T, 2), pi (B, K), focal ground truth y (B, T, 2), valid (B, T)."""
@@ -79,7 +80,7 @@ class MetricSums:
 
     def as_dict(self) -> dict[str, float]:
         n = max(float(self.count), 1.0)
-        return {name: float(v) / n for name, v in zip(METRIC_NAMES, self.sums)}
+        return {name: float(v) / n for name, v in zip(DISPLACEMENT_METRIC_COLUMNS, self.sums)}
 
 
 def constant_velocity(batch: scene.Batch) -> dict[str, Tensor]:

@@ -12,10 +12,11 @@ from typing import Callable, Iterable
 import torch
 from torch import Tensor, nn
 
+from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS
 from fmae_eval.models import ForecastModel, PretrainModel
 from fmae_eval.models.config import ForecastConfig, PretrainConfig
 from trainers.losses import LOSS_TERMS, forecast_loss
-from trainers.metrics import METRIC_NAMES, MetricSums
+from trainers.metrics import MetricSums
 
 PRETRAIN_TERMS = ("future_loss", "history_loss", "lane_loss")
 VAL_MASK_SEED = 20230607  # pre-training validation hides the same tokens every epoch
@@ -34,7 +35,7 @@ class Phase:
     validate: Callable[[nn.Module, Batches, torch.device], tuple[Tensor, Tensor]]
 
     def metric_names(self) -> list[str]:
-        return ["val_loss", *(f"val_{t}" for t in self.terms), *(METRIC_NAMES if self.kind == "forecast" else ())]
+        return ["val_loss", *(f"val_{t}" for t in self.terms), *(DISPLACEMENT_METRIC_COLUMNS if self.kind == "forecast" else ())]
 
 
 def _forecast_step(model: nn.Module, batch: dict) -> dict[str, Tensor]:
@@ -88,7 +89,7 @@ def finish_validation(phase: Phase, sums: Tensor, counts: Tensor) -> dict[str, f
     return dict(zip(phase.metric_names(), values))
 
 
-FORECAST = Phase("forecast", LOSS_TERMS, "min_fde_6", _forecast_step, _validate_forecast)
+FORECAST = Phase("forecast", LOSS_TERMS, "minFDE6", _forecast_step, _validate_forecast)
 PRETRAIN = Phase("pretrain", PRETRAIN_TERMS, "val_loss", _pretrain_step, _validate_pretrain)
 
 

@@ -81,8 +81,8 @@ def _on_main(dist: Dist, work: Callable[[], T]) -> T:
 
 def _describe(val: dict[str, float], kind: str) -> str:
     if kind == "forecast":
-        return (f"val minADE6 {val['min_ade_6']:.3f} minFDE6 {val['min_fde_6']:.3f} MR6 {val['mr_6']:.3f} · "
-                f"minADE1 {val['min_ade_1']:.3f} minFDE1 {val['min_fde_1']:.3f} MR1 {val['mr_1']:.3f}")
+        return (f"val minADE6 {val['minADE6']:.3f} minFDE6 {val['minFDE6']:.3f} MR6 {val['MR6']:.3f} · "
+                f"minADE1 {val['minADE1']:.3f} minFDE1 {val['minFDE1']:.3f} MR1 {val['MR1']:.3f}")
     return f"val loss {val['val_loss']:.4f}"
 
 

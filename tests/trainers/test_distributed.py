@@ -32,7 +32,7 @@ def test_two_processes_train_together(feature_db: Path, tmp_path: Path) -> None:
     assert "2 process(es)" in result.stdout
     assert rows(feature_db, "select world_size, num_train_scenarios, num_val_scenarios, status from train_runs") == [
         (2, NUM_TRAIN, NUM_VAL, "finished")]
-    logged = rows(feature_db, "select epoch, min_ade_6, min_fde_6, mr_1 from train_epochs order by epoch")
+    logged = rows(feature_db, "select epoch, minADE6, minFDE6, MR1 from train_epochs order by epoch")
     assert [r[0] for r in logged] == [0, 1]
 
     # the logged metrics cover all validation scenarios (uneven shards of 2 and 1), each once
@@ -44,4 +44,4 @@ def test_two_processes_train_together(feature_db: Path, tmp_path: Path) -> None:
         sums.add_forecast(model(batch), batch)
     alone = sums.as_dict()
     assert float(sums.count) == NUM_VAL
-    assert logged[-1][1:] == pytest.approx((alone["min_ade_6"], alone["min_fde_6"], alone["mr_1"]), rel=1e-4)
+    assert logged[-1][1:] == pytest.approx((alone["minADE6"], alone["minFDE6"], alone["MR1"]), rel=1e-4)

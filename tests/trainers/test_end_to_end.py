@@ -22,7 +22,7 @@ def test_synthetic_scenarios_train_end_to_end(feature_db: Path, tmp_path: Path) 
     assert result.exit_code == 0, result.output
     assert rows(feature_db, "select status, num_train_scenarios, num_val_scenarios, feature_version "
                             "from train_runs") == [("finished", NUM_TRAIN, NUM_VAL, str(FEATURE_VERSION))]
-    assert rows(feature_db, "select count(*) from train_epochs where min_fde_6 > 0") == [(1,)]
+    assert rows(feature_db, "select count(*) from train_epochs where minFDE6 > 0") == [(1,)]
 
 
 def test_a_database_without_features_is_one_clear_error(synth_root: Path, tmp_path: Path) -> None:
@@ -74,7 +74,7 @@ def test_trained_checkpoint_forecasts_and_sql_metrics_agree(feature_db: Path, tm
         top, best = int(np.argmax(probabilities)), int(np.argmin(fde))
         expected = (ade[top], fde[top], float(missed[top]), ade[best], fde[best], float(missed[best]), brier[best])
         assert got == pytest.approx(expected, abs=1e-6)
-    logged = con.execute("select min_fde_6, min_ade_6 from train_epochs order by min_fde_6 limit 1").fetchall()[0]
+    logged = con.execute("select minFDE6, minADE6 from train_epochs order by minFDE6 limit 1").fetchall()[0]
     overall = compute_metrics(con, ["trained"]).to_pylist()[0]
     # the trainer scores in float32 in the local frame, SQL in float64 in the world frame
     assert overall["minFDE6"] == pytest.approx(logged[0], abs=1e-3)

@@ -34,8 +34,8 @@ def test_metrics_agree_with_av2() -> None:
         ade, fde = compute_ade(forecasts, gt), compute_fde(forecasts, gt)
         missed = compute_is_missed_prediction(forecasts, gt, miss_threshold_m=AV2_MISS_THRESHOLD_M)
         top, best = int(pi[b].argmax()), int(np.argmin(fde))
-        for key, value in (("min_ade_1", ade[top]), ("min_fde_1", fde[top]), ("mr_1", missed[top]),
-                           ("min_ade_6", ade[best]), ("min_fde_6", fde[best]), ("mr_6", missed[best])):
+        for key, value in (("minADE1", ade[top]), ("minFDE1", fde[top]), ("MR1", missed[top]),
+                           ("minADE6", ade[best]), ("minFDE6", fde[best]), ("MR6", missed[best])):
             expect[key] += float(value) / 4
     assert got == pytest.approx(expect, rel=1e-5)
 
@@ -50,7 +50,7 @@ def test_metrics_by_hand_lateral_offsets() -> None:
     sums = MetricSums.zeros()
     sums.add(y_hat, pi, y, torch.ones(1, T, dtype=torch.bool))
     assert sums.as_dict() == pytest.approx(
-        {"min_ade_1": 4.0, "min_fde_1": 4.0, "mr_1": 1.0, "min_ade_6": 0.5, "min_fde_6": 0.5, "mr_6": 0.0})
+        {"minADE1": 4.0, "minFDE1": 4.0, "MR1": 1.0, "minADE6": 0.5, "minFDE6": 0.5, "MR6": 0.0})
 
 
 def test_unobserved_future_steps_are_left_out() -> None:

@@ -47,18 +47,18 @@ def test_scratch_run_writes_checkpoints_and_history(db: Path, tmp_path: Path) ->
                    "from train_runs where name = 'scratch1'")
     assert run == [("scratch", "finished", 24, 8, 1, "cpu", 2, result.best["epoch"],
                     str((out / "best.ckpt").resolve()), str(out.resolve()), "0.001")]
-    epochs = rows(db, "select epoch, lr, train_loss, train_terms['reg_loss'], min_ade_6, min_fde_6, mr_1, "
+    epochs = rows(db, "select epoch, lr, train_loss, train_terms['reg_loss'], minADE6, minFDE6, MR1, "
                       "data_wait_share, is_best from train_epochs where run_name = 'scratch1' order by epoch")
     assert [e[0] for e in epochs] == [0, 1]
     assert [e[-1] for e in epochs].count(True) == 1
     for epoch, row in zip(result.history, epochs):
-        assert row[2] == pytest.approx(epoch["train"]["loss"]) and row[5] == pytest.approx(epoch["val"]["min_fde_6"])
+        assert row[2] == pytest.approx(epoch["train"]["loss"]) and row[5] == pytest.approx(epoch["val"]["minFDE6"])
         assert 0.0 <= row[7] < 1.0 and row[4] > 0 and row[3] > 0
 
 
 def test_pretrain_then_finetune_records_the_transfer(db: Path, tmp_path: Path) -> None:
     pre = train(tiny_config(db, tmp_path / "pre", phase="pretrain", epochs=1), reader=random_reader)
-    assert rows(db, "select min_fde_6 is null, val_terms['lane_loss'] > 0 from train_epochs "
+    assert rows(db, "select minFDE6 is null, val_terms['lane_loss'] > 0 from train_epochs "
                     "where run_name = 'pre'") == [(True, True)]
     init = pre.out / "last.ckpt"
     fine = train(tiny_config(db, tmp_path / "fine", phase="finetune", epochs=1, init=init), reader=random_reader)
@@ -152,7 +152,7 @@ def test_resume_continues_bit_exactly(db: Path, tmp_path: Path) -> None:
     a = torch.load(whole.out / "last.ckpt", weights_only=True)["state_dict"]
     b = torch.load(out / "last.ckpt", weights_only=True)["state_dict"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    sql = ("select epoch, lr, train_loss, val_loss, min_fde_6, is_best from train_epochs where run_name = ? "
+    sql = ("select epoch, lr, train_loss, val_loss, minFDE6, is_best from train_epochs where run_name = ? "
            "order by epoch")
     assert rows(db, sql, ["whole"]) == rows(db, sql, ["whole-resumed"])
     assert rows(db, "select status, epochs_completed from train_runs where name = 'whole-resumed'") == [("finished", 2)]
