@@ -5,8 +5,9 @@ last checkpoint's encoder, then the forecasting recipe) and ``scratch`` (the
 same forecasting recipe from random init). Each is a normal run (checkpoints,
 ``train_runs`` / ``train_epochs`` rows named ``<experiment>-<phase>``). The
 table reports the validation metrics of each forecaster's final epoch (no
-selection on the evaluation set) and the constant-velocity baseline on the same
-validation scenarios.
+selection on the evaluation set) and the constant-velocity baseline of ``fmae
+predict --model cv`` (``cv_predictions``) on the same validation scenarios, scored
+the same way: in each scenario's local frame against its sample's ground truth.
 """
 
 from __future__ import annotations
@@ -17,18 +18,24 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
 from rich.console import Console
 from rich.table import Table
 
+from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_FUTURE_NUM_TIMESTEPS, XY
+from fmae_eval.db import connect
 from fmae_eval.errors import FmaeError
+from fmae_eval.features.lanes import to_local
 from fmae_eval.models import sizes
 from fmae_eval.models.batch import collate
+from fmae_eval.predict.store import cv_predictions
 from fmae_eval.selection import ScenarioSelection
 from trainers.config import Recipe, TrainConfig
 from trainers import data as data_module
 from trainers.data import FeatureReader, Samples, load_run_data
 from trainers.finetune import read_init
-from trainers.metrics import MetricSums, constant_velocity
+from trainers.metrics import MetricSums
 from trainers.run import RunResult, train
 from trainers.state import atomic_write_json
 
@@ -56,12 +63,45 @@ class ExperimentConfig:
         sizes.encoder_config(self.size)  # ValueError for an unknown size
 
 
-def constant_velocity_metrics(samples: Samples) -> dict[str, float]:
-    """minADE/minFDE/MR of the constant-velocity forecast (one mode: K=1 and K=6 agree)."""
+# The local frame of a scenario's features: the focal track's state at the current step.
+_FOCAL_FRAMES_SQL = """
+select s.scenario_id, o.position_x, o.position_y, o.heading
+from scenarios s
+join object_states o on o.scenario_id = s.scenario_id and o.track_id = s.focal_track_id and o.timestep = ?
+where list_contains(?, s.scenario_id)
+"""
+
+
+def constant_velocity_metrics(db: Path, samples: Samples) -> dict[str, float | None]:
+    """minADE/minFDE/MR of the constant-velocity baseline of ``fmae predict --model cv`` on ``samples``.
+
+    The forecasts are ``cv_predictions`` (world frame), brought into each scenario's local
+    frame and scored by ``MetricSums`` against the sample's ground truth, as the forecasters'
+    validation is (one mode: K=1 and K=6 agree). Scenarios the baseline cannot forecast (no
+    focal state at the current step in the database) are left out; all None if none is left.
+    """
+    by_id = {samples[i]["scenario_id"]: samples[i] for i in range(len(samples))}
+    con = connect(db, read_only=True)
+    try:
+        forecasts = cv_predictions(con, list(by_id)).to_pydict()
+        frames = {row[0]: row[1:] for row in con.execute(_FOCAL_FRAMES_SQL, [AV2_CURRENT_TIMESTEP_INDEX,
+                                                                               list(by_id)]).fetchall()}
+    finally:
+        con.close()
+    ids = [sid for sid in forecasts["scenario_id"] if sid in frames]
+    rows = {sid: i for i, sid in enumerate(forecasts["scenario_id"])}
     sums = MetricSums.zeros()
-    for start in range(0, len(samples), EVAL_BATCH):
-        batch = collate([samples[i] for i in range(start, min(start + EVAL_BATCH, len(samples)))])
-        sums.add_forecast(constant_velocity(batch), batch)
+    for start in range(0, len(ids), EVAL_BATCH):
+        chunk = ids[start : start + EVAL_BATCH]
+        world = np.stack([np.stack([forecasts["x"][rows[sid]], forecasts["y"][rows[sid]]], axis=-1)
+                          for sid in chunk])  # (B, 60, 2) float64
+        frame = np.array([frames[sid] for sid in chunk], dtype=np.float64)  # (B, [x, y, heading])
+        local = to_local(world, frame[:, None, :XY], frame[:, None, XY])
+        y_hat = torch.from_numpy(local).float().view(len(chunk), 1, AV2_FUTURE_NUM_TIMESTEPS, XY)
+        pi = torch.zeros(len(chunk), 1)  # one mode of probability 1
+        sums.add_forecast({"y_hat": y_hat, "pi": pi}, collate([by_id[sid] for sid in chunk]))
+    if float(sums.count) == 0:
+        return dict.fromkeys(sums.as_dict())
     return sums.as_dict()
 
 
@@ -88,7 +128,7 @@ def pretrain_vs_scratch(
         raise FmaeError(f"{config.out}: already exists; pass another --out or delete it")
     config.out.parent.mkdir(parents=True, exist_ok=True)
     data = load_run_data(config.db, config.train, config.val, reader)  # fails early on a bad selection
-    cv = constant_velocity_metrics(data.val.samples)
+    cv = constant_velocity_metrics(config.db, data.val.samples)
     counts = {"num_train_scenarios": len(data.train_ids), "num_val_scenarios": len(data.val_ids)}
     del data  # each run reads its own copy
     config.out.mkdir()
@@ -132,7 +172,7 @@ def results_table(rows: list[dict[str, Any]], config: ExperimentConfig) -> Table
     table.add_column("epochs", justify="right")
     table.add_column("train time", justify="right")
     for row in rows:
-        table.add_row(row["method"], *(f"{row[metric]:.3f}" for metric in TABLE_METRICS), str(row["epochs"]),
+        table.add_row(row["method"], *("-" if row[metric] is None else f"{row[metric]:.3f}" for metric in TABLE_METRICS), str(row["epochs"]),
                       f"{row['train_s']:.0f} s" if row["train_s"] else "-")
     return table
 

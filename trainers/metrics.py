@@ -13,9 +13,6 @@ Definitions follow av2's ``compute_ade`` / ``compute_fde`` /
 Where the focal future has unobserved steps (never in AV2, whose focal track
 is observed throughout), ADE averages the observed steps and FDE uses the last
 observed one; a scenario with no observed future step is not scored.
-
-Also the constant-velocity baseline: the focal agent moves on at its current
-speed along its current heading.
 """
 
 from __future__ import annotations
@@ -25,12 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from fmae_eval.constants import (
-    AV2_CURRENT_TIMESTEP_INDEX,
-    AV2_FUTURE_NUM_TIMESTEPS,
-    AV2_MISS_THRESHOLD_M,
-    AV2_SAMPLING_HZ,
-)
+from fmae_eval.constants import AV2_MISS_THRESHOLD_M
 from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS
 from fmae_eval.models import scene
 from fmae_eval.models.constants import FOCAL_AGENT
@@ -82,15 +74,3 @@ class MetricSums:
         n = max(float(self.count), 1.0)
         return {name: float(v) / n for name, v in zip(DISPLACEMENT_METRIC_COLUMNS, self.sums)}
 
-
-def constant_velocity(batch: scene.Batch) -> dict[str, Tensor]:
-    """The focal agent moved on at its step-49 speed along its step-49 heading (one mode, local frame).
-
-    Returns ``y_hat`` (B, 1, 60, 2) and ``pi`` (B, 1), like a model's forecast.
-    """
-    speed = scene.tensor(batch, "x_velocity")[:, FOCAL_AGENT, AV2_CURRENT_TIMESTEP_INDEX]
-    heading = scene.tensor(batch, "x_angles")[:, FOCAL_AGENT, AV2_CURRENT_TIMESTEP_INDEX]
-    direction = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)  # (B, 2)
-    seconds = torch.arange(1, AV2_FUTURE_NUM_TIMESTEPS + 1, dtype=speed.dtype, device=speed.device) / AV2_SAMPLING_HZ
-    y_hat = (speed.view(-1, 1, 1) * seconds.view(1, -1, 1)) * direction.unsqueeze(1)
-    return {"y_hat": y_hat.unsqueeze(1), "pi": torch.zeros(speed.shape[0], 1, device=speed.device)}

@@ -12,7 +12,7 @@ from av2.datasets.motion_forecasting.eval.metrics import compute_ade, compute_fd
 from fmae_eval.constants import AV2_MISS_THRESHOLD_M
 from fmae_eval.models.batch import collate
 from trainers.losses import best_mode, forecast_loss
-from trainers.metrics import MetricSums, constant_velocity, mode_errors
+from trainers.metrics import MetricSums, mode_errors
 
 from tests.models.helpers import random_sample
 
@@ -82,12 +82,3 @@ def test_winner_take_all_loss_by_hand() -> None:
     assert float(losses["others_loss"]) == pytest.approx(1.5)
     assert float(losses["loss"]) == pytest.approx(0.25 + math.log(K) + 1.5)
 
-
-def test_constant_velocity_moves_on_along_the_heading() -> None:
-    batch = collate([random_sample(2, 1, torch.Generator().manual_seed(1), "a")])
-    batch["x_velocity"][0, 0, 49] = 5.0
-    batch["x_angles"][0, 0, 49] = math.pi / 2
-    out = constant_velocity(batch)
-    assert out["y_hat"].shape == (1, 1, T, 2)
-    assert out["y_hat"][0, 0, -1].tolist() == pytest.approx([0.0, 30.0], abs=1e-5)
-    assert out["y_hat"][0, 0, 0].tolist() == pytest.approx([0.0, 0.5], abs=1e-6)
