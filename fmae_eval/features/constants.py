@@ -1,4 +1,4 @@
-"""Named facts of the Forecast-MAE input convention (shared/fmae/CONVENTIONS.md).
+"""Named facts of the Forecast-MAE input convention (docs/CONVENTIONS.md).
 
 Changing any value here changes the features: bump FEATURE_VERSION with it, so cached
 features of the old extractor are rebuilt instead of silently mixed with new ones.

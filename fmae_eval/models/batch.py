@@ -4,7 +4,7 @@ This is its one definition: ``AGENT_FIELDS``, ``LANE_FIELDS`` and ``SCENE_FIELDS
 below are what ``validate_sample`` checks, what ``collate`` pads, and what feature
 extraction (``fmae_eval.features.sample``) builds samples and its cache layout from.
 
-One **sample** is one scenario in its local frame (CONVENTIONS.md), a dict:
+One **sample** is one scenario in its local frame (docs/CONVENTIONS.md), a dict:
 
 Agents (N >= 1, the focal track first):
 

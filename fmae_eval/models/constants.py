@@ -1,4 +1,4 @@
-"""Named sizes of the model inputs and outputs (the Forecast-MAE conventions).
+"""Named sizes of the model inputs and outputs (the Forecast-MAE conventions, docs/CONVENTIONS.md).
 
 The AV2 step counts are in ``fmae_eval.constants``; everything here is a fact of
 the paper's models that a checkpoint trained by its reference code relies on.

@@ -1,6 +1,6 @@
 """Token inputs built from a collated batch (see ``batch.py``), shared by both models.
 
-Everything here follows CONVENTIONS.md "Batching and model inputs"; none of it
+Everything here follows docs/CONVENTIONS.md "Batching and model inputs"; none of it
 has parameters.
 """
 

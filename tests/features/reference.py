@@ -1,4 +1,4 @@
-"""A straightforward reference implementation of CONVENTIONS.md, for testing the extractor.
+"""A straightforward reference implementation of docs/CONVENTIONS.md, for testing the extractor.
 
 Reads the *source files* with the av2 API (never the database), loops over agents, states
 and lanes one at a time, and computes in float64. It is written to be read against the
