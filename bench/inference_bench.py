@@ -7,9 +7,10 @@ synthetic scenarios of varied sizes. Features are extracted once beforehand; onl
 forward is timed. Prints scenarios/s and the machine.
 
 Three paths, timed interleaved batch by batch so that a noisy machine hits them alike:
-``reference`` (the models' training-time computation, ``inference.reference_path()``),
-``fast`` (``model(batch)`` in eval mode: the exact inference rewrite, all outputs) and
-``focal`` (``model.forecast_focal(batch)``: y_hat and pi only, what ``fmae predict`` runs).
+``reference`` (``model(batch)``: the models' training-time computation, in eval mode),
+``fast`` (``fast_forecaster(model)(batch)``: the exact inference rewrite, all outputs) and
+``focal`` (``fast_forecaster(model).forecast_focal(batch)``: y_hat and pi only, what
+``fmae predict`` runs).
 For each, ``mean`` is scenarios over total time and ``best`` the fastest batch. Before timing,
 the largest difference of the fast outputs from the reference is printed; ``--flops`` adds the
 multiply-adds counted per scenario in the agent and lane embeddings, ``--profile`` the top ops
@@ -19,7 +20,6 @@ of the focal path.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import platform
 import sys
@@ -38,8 +38,11 @@ from fmae_eval.features import extract_features  # noqa: E402
 from fmae_eval.ingest.discover import discover_av2  # noqa: E402
 from fmae_eval.ingest.run import IngestConfig, ingest_av2  # noqa: E402
 from fmae_eval.models.batch import collate  # noqa: E402
+from fmae_eval.models import scene  # noqa: E402
+from fmae_eval.models.agent_inference import agent_embedding_fast  # noqa: E402
 from fmae_eval.models.checkpoint import build_model  # noqa: E402
-from fmae_eval.models.inference import reference_path  # noqa: E402
+from fmae_eval.models.fast_forecast import fast_forecaster  # noqa: E402
+from fmae_eval.models.lane_inference import lane_embedding_fast  # noqa: E402
 
 PATHS = ("reference", "fast", "focal")
 
@@ -56,10 +59,10 @@ def samples_from(data: Path, tmp: Path) -> list[dict]:
 
 def run_path(model: torch.nn.Module, path: str, batch: dict) -> dict:
     if path == "focal":
-        return model.forecast_focal(batch)
-    context = reference_path() if path == "reference" else contextlib.nullcontext()
-    with context:
-        return model(batch)
+        return fast_forecaster(model).forecast_focal(batch)
+    if path == "fast":
+        return fast_forecaster(model)(batch)
+    return model(batch)
 
 
 def max_difference(model: torch.nn.Module, batch: dict) -> dict[str, float]:
@@ -98,19 +101,22 @@ def throughput(model: torch.nn.Module, samples: list[dict], batch_size: int, rep
 
 
 def embedding_flops(model: torch.nn.Module, batch: dict) -> dict[str, float]:
-    """Multiply-adds per scenario counted in the agent and lane embeddings, per path (GMAC)."""
+    """Multiply-adds per scenario counted in the agent and lane embeddings of the real agents and
+    lanes, per path (GMAC)."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    inputs = {
+        "hist_embed": (model.hist_embed, agent_embedding_fast, scene.history_features(batch)[scene.agent_valid(batch)]),
+        "lane_embed": (model.lane_embed, lane_embedding_fast, scene.lane_features(batch)[scene.lane_valid(batch)]),
+    }
     out = {}
+    scenarios = len(batch["scenario_id"])
     for path in ("reference", "fast"):
-        counter = FlopCounterMode(display=False)
-        with counter:
-            run_path(model, path, batch)
-        counts = counter.get_flop_counts()
-        scenarios = len(batch["scenario_id"])
-        for part in ("hist_embed", "lane_embed"):
-            flops = sum(counts.get(f"ForecastModel.{part}", {}).values())
-            out[f"{path} {part}"] = flops / 2 / scenarios / 1e9
+        for part, (module, fast, x) in inputs.items():
+            counter = FlopCounterMode(display=False)
+            with counter:
+                module(x) if path == "reference" else fast(module, x)
+            out[f"{path} {part}"] = counter.get_total_flops() / 2 / scenarios / 1e9
     return out
 
 

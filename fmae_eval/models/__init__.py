@@ -1,6 +1,7 @@
 """Forecast-MAE models: the forecasting and pre-training networks, batching, checkpoints.
 
-Models take batches of tensors (``batch.collate``) and know nothing of DuckDB.
+Models take batches of tensors (``batch.collate``) and know nothing of DuckDB. Their modules
+compute the reference; inference asks for the fast path explicitly with ``fast_forecaster``.
 """
 
 from fmae_eval.models.batch import SampleError, collate, validate_sample
@@ -25,6 +26,7 @@ from fmae_eval.models.config import (
     config_from_dict,
     config_to_dict,
 )
+from fmae_eval.models.fast_forecast import FastForecaster, fast_forecaster
 from fmae_eval.models.forecast import ForecastModel
 from fmae_eval.models.masking import SceneMask, sample_scene_mask
 from fmae_eval.models.neighborhood_attention import NeighborhoodAttention1D, neighborhood_attention_1d
@@ -37,6 +39,7 @@ __all__ = [
     "CheckpointMismatchError",
     "EncoderConfig",
     "EncoderTransfer",
+    "FastForecaster",
     "ForecastConfig",
     "ForecastModel",
     "LaneEmbeddingConfig",
@@ -50,6 +53,7 @@ __all__ = [
     "collate",
     "config_from_dict",
     "config_to_dict",
+    "fast_forecaster",
     "load_model",
     "load_pretrained_encoder",
     "neighborhood_attention_1d",

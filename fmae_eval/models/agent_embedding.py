@@ -13,7 +13,6 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from fmae_eval.models.config import AgentEmbeddingConfig
-from fmae_eval.models.inference import use_fast_path
 from fmae_eval.models.layers import DropPath, Mlp, drop_path_rates
 from fmae_eval.models.neighborhood_attention import NeighborhoodAttention1D
 
@@ -126,10 +125,6 @@ class AgentEmbedding(nn.Module):
         return getattr(self, f"norm{i}")
 
     def forward(self, x: Tensor) -> Tensor:
-        if use_fast_path(self):
-            from fmae_eval.models.agent_inference import agent_embedding_fast  # imports this module
-
-            return agent_embedding_fast(self, x)
         x = self.embed(x)
         laterals = []
         for i, level in enumerate(self.levels):

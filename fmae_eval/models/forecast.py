@@ -12,10 +12,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from fmae_eval.models import encoder_inference, scene
+from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
+from fmae_eval.models import scene
 from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import EncoderConfig, ForecastConfig
-from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
 from fmae_eval.models.constants import (
     FOCAL_AGENT,
     HISTORY_TOKEN_CHANNELS,
@@ -31,7 +31,6 @@ from fmae_eval.models.layers import (
     init_weights,
     position_embedding,
 )
-from fmae_eval.models.inference import use_fast_path
 
 TYPE_EMBED_STD = 0.02  # initial std of the learned type embeddings and mask tokens
 
@@ -50,11 +49,9 @@ class ForecastModel(nn.Module):
     position is the origin); ``y_hat_others`` are relative to each agent's own
     current position. Padded agents and lanes never affect real ones.
 
-    In eval mode without autograd the same outputs come from a faster,
-    equivalent computation (``encoder_inference``) that skips padded agents
-    and lanes; there the rows of ``y_hat_others`` of padded agents (which the
-    reference fills with forecasts of nothing) are 0. ``forecast_focal`` gives
-    ``y_hat`` and ``pi`` alone, which is less work still.
+    This is the reference computation, for training and evaluation; inference
+    asks for the faster, equivalent one explicitly:
+    ``fmae_eval.models.fast_forecast.fast_forecaster(model)``.
     """
 
     def __init__(self, config: ForecastConfig | None = None) -> None:
@@ -100,70 +97,6 @@ class ForecastModel(nn.Module):
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
 
     def forward(self, batch: scene.Batch) -> dict[str, Tensor]:
-        if self._fast_path_applies(batch):
-            return self._forward_fast(batch, focal_only=False)
         tokens, _ = self.encode(batch)
         num_agents = scene.agent_valid(batch).shape[1]
         return self.decode(tokens, num_agents)
-
-    def forecast_focal(self, batch: scene.Batch) -> dict[str, Tensor]:
-        """{"y_hat", "pi"} of the focal agents only (as ``forward``); for inference."""
-        if self._fast_path_applies(batch):
-            return self._forward_fast(batch, focal_only=True)
-        out = self.forward(batch)
-        return {"y_hat": out["y_hat"], "pi": out["pi"]}
-
-    def _fast_path_applies(self, batch: scene.Batch) -> bool:
-        return (
-            use_fast_path(self)
-            and all(encoder_inference.supports_fast_path(block) for block in self.blocks)
-            and bool(scene.agent_valid(batch)[:, FOCAL_AGENT].all())
-        )
-
-    def _forward_fast(self, batch: scene.Batch, focal_only: bool) -> dict[str, Tensor]:
-        """``forward`` over real tokens only (eval mode, no autograd); see ``encoder_inference``.
-
-        The last block computes outputs only for the tokens the heads read: the
-        focal agents (``focal_only``) or all real agents.
-        """
-        dim = self.config.encoder.embed_dim
-        agents, lanes = scene.agent_valid(batch), scene.lane_valid(batch)
-        batch_size, num_agents = agents.shape
-        valid = torch.cat([agents, lanes], dim=1)
-        layout = encoder_inference.pack(valid)
-        packed_index = torch.full(valid.shape, -1, dtype=torch.long, device=valid.device)
-        packed_index[valid] = torch.arange(layout.rank.shape[0], device=valid.device)
-        agent_rows, lane_rows = packed_index[:, :num_agents][agents], packed_index[:, num_agents:][lanes]
-
-        agent_tokens = self.hist_embed(scene.history_features(batch)[agents])
-        agent_tokens = agent_tokens + self.actor_type_embed[scene.agent_types(batch)[agents]]
-        lane_tokens = self.lane_embed(scene.lane_features(batch)[lanes]) + self.lane_type_embed[0]
-        tokens = agent_tokens.new_empty(layout.rank.shape[0], dim)
-        tokens.index_copy_(0, agent_rows, agent_tokens)
-        tokens.index_copy_(0, lane_rows, lane_tokens)
-        positions = torch.cat([scene.agent_position_features(batch), scene.lane_position_features(batch)], dim=1)
-        tokens = tokens + self.pos_embed(positions[valid])
-
-        # agents come first in each scenario, so their ranks are those of a prefix of its tokens
-        queries = packed_index[:, FOCAL_AGENT] if focal_only else agent_rows
-        query_width = 1 if focal_only else int(agents.sum(dim=1).max())
-        query_layout = encoder_inference.PackedLayout(
-            batch_size, query_width, layout.scenario[queries], layout.rank[queries], layout.key_mask
-        )
-        for block in self.blocks[:-1]:
-            tokens = encoder_inference.block_fast(block, tokens, layout)
-        tokens = encoder_inference.block_fast(self.blocks[-1], tokens, layout, queries, query_layout)
-        tokens = self.norm(tokens)  # (queries, dim), in the order of ``queries``
-
-        if focal_only:
-            y_hat, pi = self.decoder(tokens)
-            return {"y_hat": y_hat, "pi": pi}
-        agent_index = torch.arange(num_agents, device=valid.device).expand(batch_size, num_agents)[agents]
-        focal = agent_index == FOCAL_AGENT
-        y_hat, pi = self.decoder(tokens[focal])
-        others = tokens.new_zeros(batch_size * max(0, num_agents - 1), AV2_FUTURE_NUM_TIMESTEPS * XY)
-        if num_agents > 1:
-            scenario = layout.scenario[queries][~focal]
-            others.index_copy_(0, scenario * (num_agents - 1) + agent_index[~focal] - 1,
-                               self.dense_predictor(tokens[~focal]))
-        return {"y_hat": y_hat, "pi": pi, "y_hat_others": others.view(batch_size, -1, AV2_FUTURE_NUM_TIMESTEPS, XY)}

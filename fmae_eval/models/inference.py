@@ -1,25 +1,22 @@
-"""Shared machinery of the fast inference paths (eval mode without autograd).
+"""Shared machinery of the fast inference path (eval mode without autograd).
 
-Each model part keeps its reference ``forward`` (the paper's computation, used
-for training and whenever autograd is on). When a module is in eval mode and
-``torch.is_grad_enabled()`` is false, it runs an equivalent computation instead:
-the same function of the same parameters, rewritten exactly (work whose result
-is never read is skipped, linear maps are composed, eval-mode BatchNorm is
-folded into the adjacent convolution). Outputs agree with the reference up to
-float rounding (tests/models/test_inference.py checks 1e-5).
+The models' modules hold only their reference computation (the paper's, used for
+training and evaluation). ``fmae_eval.models.fast_forecast.fast_forecaster(model)`` is the
+one way to the fast path: it computes the same function of the same parameters,
+rewritten exactly (work whose result is never read is skipped, linear maps are
+composed, eval-mode BatchNorm is folded into the adjacent convolution), with the
+parts in ``agent_inference``, ``lane_inference`` and ``encoder_inference``. Outputs
+agree with the reference up to float rounding (tests/models/test_inference.py checks 1e-5).
 
-Derived weights are built once (in float64, then cast) and cached on the
+Derived weights are built once (in float64, then cast) and cached beside the
 module, keyed by the identity and version counter of every parameter and
 buffer, so ``load_state_dict``, an optimiser step or ``.to()`` rebuild them.
-``reference_path()`` switches the fast paths off (tests and benchmarks).
 """
 
 from __future__ import annotations
 
-import contextlib
-import threading
 from itertools import chain
-from typing import Any, Callable, Iterator, TypeVar
+from typing import Any, Callable, TypeVar
 
 import torch
 from torch import Tensor, nn
@@ -29,35 +26,6 @@ T = TypeVar("T")
 
 CPU_CHUNK_ELEMENTS = 1 << 19  # floats per thread in a chunk's largest activation: about a core's L2 cache
 _CACHE_ATTR = "_fmae_inference_cache"
-
-_state = threading.local()
-
-
-def fast_path_enabled() -> bool:
-    return getattr(_state, "enabled", True)
-
-
-@contextlib.contextmanager
-def reference_path() -> Iterator[None]:
-    """Within this block every module runs its reference computation, also in eval mode."""
-    previous = fast_path_enabled()
-    _state.enabled = False
-    try:
-        yield
-    finally:
-        _state.enabled = previous
-
-
-def use_fast_path(module: nn.Module) -> bool:
-    """Eval mode (the module and all its parts), no autograd, no autocast, not in ``reference_path()``.
-
-    Under autocast the reference runs: its per-op precision choices are what it defines.
-    """
-    if torch.is_grad_enabled() or not fast_path_enabled() or any(m.training for m in module.modules()):
-        return False
-    first = next(module.parameters(), None)
-    device_type = first.device.type if first is not None else "cpu"
-    return not torch.is_autocast_enabled(device_type)
 
 
 def _tensor_key(t: Tensor) -> tuple[Any, ...] | None:

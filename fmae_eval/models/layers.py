@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
-from torch.nn import functional as F
 
 from fmae_eval.constants import XY
 from fmae_eval.models.constants import POSITION_CHANNELS
-from fmae_eval.models.inference import batchnorm_affine, cached, chunk_rows, use_fast_path
 
 
 def drop_path_rates(max_rate: float, depth: int) -> list[float]:
@@ -89,63 +87,11 @@ class LaneEmbedding(nn.Module):
 
     def forward(self, points: Tensor) -> Tensor:
         """points: (rows, P, in_channels) -> (rows, out_dim)."""
-        if use_fast_path(self) and self._folds_batchnorm():
-            return self._forward_fast(points)
         num_points = points.shape[1]
         feat = self.first_conv(points.transpose(1, 2))  # (rows, second, P)
         pooled = feat.max(dim=2, keepdim=True).values
         feat = torch.cat([pooled.expand(-1, -1, num_points), feat], dim=1)
         return self.second_conv(feat).max(dim=2).values
-
-    def _folds_batchnorm(self) -> bool:
-        return all(m.track_running_stats and m.running_mean is not None
-                   for m in (self.first_conv[1], self.second_conv[1]))
-
-    def _fast_weights(self) -> tuple[Tensor, ...]:
-        """The eval-mode PointNet as four affine maps (see ``_forward_fast``), folded in float64."""
-        conv1, bn1, _, conv2 = self.first_conv
-        conv3, bn2, _, conv4 = self.second_conv
-        dtype = conv1.weight.dtype
-
-        def affine(conv: nn.Conv1d) -> tuple[Tensor, Tensor]:
-            weight = conv.weight.double()[:, :, 0]
-            bias = conv.bias.double() if conv.bias is not None else weight.new_zeros(weight.shape[0])
-            return weight, bias
-
-        w1, b1 = affine(conv1)
-        scale1, shift1 = batchnorm_affine(bn1)
-        w1, b1 = w1 * scale1[:, None], b1 * scale1 + shift1
-        w2, b2 = affine(conv2)
-        w3, b3 = affine(conv3)
-        scale3, shift3 = batchnorm_affine(bn2)
-        w3, b3 = w3 * scale3[:, None], b3 * scale3 + shift3
-        second = w2.shape[0]
-        w3_pooled, w3_point = w3[:, :second], w3[:, second:]
-        # per point: features f = w2 h + b2 (max-pooled) and the second stage's per-point term w3_point f;
-        # both biases are constant over a lane's points, so they are added per lane (b2 after the max,
-        # w3_point b2 with the pooled term)
-        w_point = torch.cat([w2, w3_point @ w2])
-        b_lane = b3 + w3_point @ b2
-        w4, b4 = affine(conv4)
-        return tuple(t.to(dtype) for t in (w1, b1, w_point, b2, w3_pooled, b_lane, w4, b4))
-
-    def _forward_fast(self, points: Tensor) -> Tensor:
-        """Eval mode: BatchNorm folded; the pooled half of the second stage's first conv runs once
-        per lane; its per-point half is composed with the first stage's last conv; biases that do
-        not depend on the point are added per lane (the first stage's last bias after its max, as
-        max(f + b) = max(f) + b, and the last conv's bias after the final max)."""
-        w1, b1, w_point, b2, w3_pooled, b_lane, w4, b4 = cached(self, self._fast_weights)
-        second = w3_pooled.shape[1]
-        rows, num_points = points.shape[:2]
-        out = points.new_empty(rows, w4.shape[0])
-        step = chunk_rows(points, num_points * 2 * second)
-        for s in range(0, rows, step):
-            h = F.linear(points[s : s + step], w1, b1).relu_()
-            per_point = torch.matmul(h, w_point.t())  # no bias: no broadcast copy before the product
-            pooled = F.linear(per_point[..., :second].amax(dim=1).add_(b2), w3_pooled, b_lane)
-            mixed = per_point[..., second:].add_(pooled.unsqueeze(1)).relu_()
-            out[s : s + step] = torch.matmul(mixed, w4.t()).amax(dim=1).add_(b4)
-        return out
 
 
 def position_embedding(dim: int) -> nn.Sequential:

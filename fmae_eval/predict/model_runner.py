@@ -14,6 +14,7 @@ from fmae_eval.errors import FmaeError
 from fmae_eval.features import FEATURE_VERSION, extract_batch, storage_ranges
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model
+from fmae_eval.models.fast_forecast import fast_forecaster
 from fmae_eval.predict.store import RunInfo, file_sha256, predictions_table, write_run
 from fmae_eval.progress import rate_progress
 
@@ -50,7 +51,7 @@ def predict_checkpoint(db: Path, checkpoint: Path, run: str, scenario_ids: list[
     if info.feature_version is not None and str(info.feature_version) != str(FEATURE_VERSION):
         console.print(f"[yellow]note:[/] {checkpoint} was trained on features {info.feature_version}; "
                       f"this fmae extracts {FEATURE_VERSION}")
-    model.eval()
+    forecaster = fast_forecaster(model.eval())
     con = connect(db)
     try:
         ranges = storage_ranges(con)
@@ -65,7 +66,7 @@ def predict_checkpoint(db: Path, checkpoint: Path, run: str, scenario_ids: list[
                     raise FmaeError(f"cannot featurise {len(failures)} scenario(s): {failures[0].message()}")
                 for b in range(0, len(features), batch_size):
                     part = features[b : b + batch_size]
-                    out = model.forecast_focal(collate([f.to_sample() for f in part]))  # y_hat, pi only
+                    out = forecaster.forecast_focal(collate([f.to_sample() for f in part]))  # y_hat, pi only
                     origin = np.array([f.origin_xy for f in part], dtype=np.float64)
                     theta = np.array([f.theta for f in part], dtype=np.float64)
                     xy_out.append(local_to_world(out["y_hat"].double().numpy(), origin, theta))

@@ -1,25 +1,27 @@
-"""The fast inference paths (eval mode, no autograd) against the reference computation.
+"""The fast inference path (``fast_forecaster``, eval mode, no autograd) against the reference.
 
-The reference is the models' own training-time code, run with
-``inference.reference_path()``; both see the same batches, collated from
-scenarios of varied sizes so that agents and lanes are padded.
+The reference is the models' own modules, the training-time code; both see the
+same batches, collated from scenarios of varied sizes so that agents and lanes
+are padded.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import pytest
 import torch
 from torch import nn
 
-from fmae_eval.models import ForecastModel, PretrainModel, collate
+from fmae_eval.models import ForecastModel, collate, fast_forecaster
 from fmae_eval.models.agent_embedding import AgentEmbedding
-from fmae_eval.models.agent_inference import compose_head, level_lengths, plan
+from fmae_eval.models.agent_inference import agent_embedding_fast, compose_head, level_lengths, plan
 from fmae_eval.models.config import AgentEmbeddingConfig, ForecastConfig
-from fmae_eval.models.inference import reference_path, use_fast_path
+from fmae_eval.models.lane_inference import lane_embedding_fast
 from fmae_eval.models.layers import LaneEmbedding
 from fmae_eval.models.neighborhood_attention import NeighborhoodAttention1D
 
-from .helpers import TINY_ENCODER, TINY_FORECAST, TINY_PRETRAIN, official_shapes, random_sample, random_state_dict
+from .helpers import TINY_ENCODER, TINY_FORECAST, official_shapes, random_sample, random_state_dict
 
 TOLERANCE = 1e-5
 SIZES = [(1, 1), (3, 4), (8, 11), (2, 0), (13, 7), (5, 20)]  # (agents, lanes) per scenario
@@ -66,9 +68,10 @@ def _random_biases(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
 
 def _both(model, batch, method="forward"):
     with torch.inference_mode():
-        fast = getattr(model, method)(batch)
-        with reference_path():
-            reference = getattr(model, method)(batch)
+        fast = getattr(fast_forecaster(model), method)(batch)
+        reference = model(batch)
+    if method == "forecast_focal":
+        reference = {"y_hat": reference["y_hat"], "pi": reference["pi"]}
     return fast, reference
 
 
@@ -133,8 +136,9 @@ def test_fast_path_ignores_padded_garbage():
     torch.manual_seed(0)
     model = _perturb(ForecastModel(TINY_FORECAST))
     small, large = _scenes([(3, 4), (9, 12)])
+    fast = fast_forecaster(model)
     with torch.inference_mode():
-        alone = model(collate([small]))
+        alone = fast(collate([small]))
         batch = collate([small, large])
         garbage = dict(batch)
         for key in ("x", "x_centers", "x_angles", "x_velocity_diff"):
@@ -145,7 +149,7 @@ def test_fast_path_ignores_padded_garbage():
             value = batch[key].clone()
             value[batch["lane_key_padding_mask"]] = -1e3
             garbage[key] = value
-        together = model(garbage)
+        together = fast(garbage)
     _close(together["y_hat"][0], alone["y_hat"][0])
     _close(together["y_hat_others"][0, :2], alone["y_hat_others"][0])
 
@@ -157,9 +161,8 @@ def test_agent_embedding_fast_path(length, config):
     module = _perturb(AgentEmbedding(4, 32, config, drop_path=0.2))
     x = torch.randn(37, length, 4)
     with torch.no_grad():
-        fast = module(x)
-        with reference_path():
-            reference = module(x)
+        fast = agent_embedding_fast(module, x)
+        reference = module(x)
     _close(fast, reference)
 
 
@@ -169,9 +172,8 @@ def test_agent_embedding_fast_path_with_biases(length):
     module = _random_biases(_perturb(AgentEmbedding(4, 32, AgentEmbeddingConfig(), drop_path=0.2)))
     x = torch.randn(29, length, 4)
     with torch.no_grad():
-        fast = module(x)
-        with reference_path():
-            reference = module(x)
+        fast = agent_embedding_fast(module, x)
+        reference = module(x)
     _close(fast, reference)
 
 
@@ -206,7 +208,7 @@ def test_agent_embedding_head_depends_on_nothing_earlier():
     x = torch.randn(5, 50, 4)
     y = x.clone()
     y[:, :14] = torch.randn(5, 14, 4) * 10  # the tokenizer reads steps 14.. for level 0 from step 15
-    with torch.no_grad(), reference_path():
+    with torch.no_grad():
         _close(module(x), module(y), 1e-6)
 
 
@@ -215,83 +217,63 @@ def test_lane_embedding_fast_path():
     module = _perturb(LaneEmbedding(3, 32, (16, 24)))
     points = torch.randn(41, 20, 3)
     with torch.no_grad():
-        fast = module(points)
-        with reference_path():
-            reference = module(points)
+        fast = lane_embedding_fast(module, points)
+        reference = module(points)
     _close(fast, reference)
 
 
-def test_pretrain_eval_matches_reference():
-    torch.manual_seed(0)
-    model = _perturb(PretrainModel(TINY_PRETRAIN))
+def test_fast_forecaster_needs_eval_mode():
+    model = ForecastModel(TINY_FORECAST)  # training mode: drop path and BatchNorm batch statistics
     batch = collate(_scenes())
-    mask = model.sample_mask(batch, torch.Generator().manual_seed(1))
-    with torch.inference_mode():
-        fast = model(batch, mask=mask)
-        with reference_path():
-            reference = model(batch, mask=mask)
-    for key in ("loss", "x_hat", "y_hat", "lane_hat"):
-        _close(fast[key], reference[key])
+    with pytest.raises(ValueError, match="model.eval"):
+        fast_forecaster(model)(batch)
 
 
-def test_fast_path_only_in_eval_without_autograd():
-    model = ForecastModel(TINY_FORECAST)
-    assert not use_fast_path(model)  # training mode
-    model.eval()
-    assert not use_fast_path(model)  # autograd on
-    with torch.no_grad():
-        assert use_fast_path(model)
-        with reference_path():
-            assert not use_fast_path(model)
-    with torch.inference_mode():
-        assert use_fast_path(model)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            assert not use_fast_path(model)  # autocast: the reference decides each op's precision
-
-
-def test_eval_under_autocast_runs_the_reference():
+def test_under_autocast_the_fast_forecaster_runs_the_reference():
+    """Under autocast the reference decides each op's precision, so it runs as it is."""
     torch.manual_seed(0)
     model = _perturb(ForecastModel(TINY_FORECAST))
     batch = collate(_scenes())
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        out = model(batch)
-        with reference_path():
-            reference = model(batch)
+        out = fast_forecaster(model)(batch)
+        reference = model(batch)
     for key in out:
         assert torch.equal(out[key], reference[key]), key
 
 
-def test_eval_with_autograd_is_the_reference_and_differentiable():
+def test_a_padded_focal_agent_runs_the_reference():
     torch.manual_seed(0)
     model = _perturb(ForecastModel(TINY_FORECAST))
     batch = collate(_scenes())
-    out = model(batch)
-    with torch.no_grad(), reference_path():
-        reference = model(batch)
-    for key in out:
-        _close(out[key].detach(), reference[key])
-    out["y_hat"].sum().backward()
-    assert model.hist_embed.fpn_conv.weight.grad is not None
-    assert model.lane_embed.first_conv[1].weight.grad is not None
+    batch["x_key_padding_mask"][1, 0] = True  # no focal agent in scenario 1
+    fast, reference = _both(model, batch)
+    for key in fast:
+        assert torch.equal(fast[key], reference[key]), key
 
 
 def test_cache_follows_parameter_changes():
     torch.manual_seed(0)
     model = _perturb(ForecastModel(TINY_FORECAST))
     batch = collate(_scenes())
+    fast = fast_forecaster(model)
     with torch.inference_mode():
-        before = model(batch)["y_hat"]
+        before = fast(batch)["y_hat"]
     model.load_state_dict(_perturb(ForecastModel(TINY_FORECAST), seed=7).state_dict())
     with torch.no_grad():
         model.lane_embed.first_conv[1].running_var.mul_(2.0)  # an in-place change of one buffer
-    fast, reference = _both(model, batch)
-    assert not torch.allclose(before, fast["y_hat"])
-    _check_forecast(fast, reference, batch)
+    with torch.inference_mode():
+        after = fast(batch)  # the same forecaster: its derived weights follow the parameters
+        reference = model(batch)
+    assert not torch.allclose(before, after["y_hat"])
+    _check_forecast(after, reference, batch)
 
 
 def test_double_precision_fast_path():
+    """Every rewrite is exact: float64 agrees to 1e-10. Two encoder blocks, so that both the
+    all-token and the query-only block rewrites run."""
     torch.manual_seed(0)
-    model = _perturb(ForecastModel(TINY_FORECAST)).double()
+    config = dataclasses.replace(TINY_FORECAST, encoder=dataclasses.replace(TINY_ENCODER, depth=2))
+    model = _perturb(ForecastModel(config)).double()
     batch = collate(_scenes())
     for key, value in list(batch.items()):
         if isinstance(value, torch.Tensor) and value.dtype == torch.float32:

@@ -15,6 +15,7 @@ from fmae_eval.db import connect
 from fmae_eval.features import extract_batch
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model
+from fmae_eval.models.fast_forecast import fast_forecaster
 from fmae_eval.predict.model_runner import local_to_world
 from tests.models.helpers import lightning_checkpoint, random_state_dict
 
@@ -47,12 +48,13 @@ def test_paper_checkpoint_forecasts_in_world_frame(ingested: Path, paper_checkpo
     sums = con.execute("select sum(probability) from predictions group by scenario_id").fetchall()
     np.testing.assert_allclose([s[0] for s in sums], 1.0, atol=1e-9)
 
-    # the stored trajectories are the model's local outputs mapped with local @ R^T + origin
+    # the stored trajectories are the model's local outputs (its fast path, as predict runs it)
+    # mapped with local @ R^T + origin
     model, _ = load_model(paper_checkpoint)
     first_two = [r[0] for r in con.execute("select scenario_id from scenarios order by 1 limit 2").fetchall()]
     features, _ = extract_batch(con, first_two)
     with torch.inference_mode():
-        out = model.eval()(collate([f.to_sample() for f in features]))
+        out = fast_forecaster(model.eval()).forecast_focal(collate([f.to_sample() for f in features]))
     for i, feature in enumerate(features):
         local = out["y_hat"][i].double().numpy()
         theta = feature.theta

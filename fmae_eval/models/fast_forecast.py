@@ -1,0 +1,123 @@
+"""The fast inference path of a ``ForecastModel``, asked for explicitly: ``fast_forecaster(model)``.
+
+The model's own modules compute the reference (the paper's computation, for training
+and evaluation). A ``FastForecaster`` computes the same outputs from the same
+parameters in less work: the agent and lane embeddings through their exact rewrites
+(``agent_inference``, ``lane_inference``), and the Transformer encoder over the real
+tokens only, packed (``encoder_inference``), the last block only for the tokens the
+heads read. Outputs agree with the reference up to float rounding, except the rows
+of ``y_hat_others`` of padded agents (which the reference fills with forecasts of
+nothing): they are 0 here.
+
+It reads the model's parameters at every call (derived weights are cached until a
+parameter or buffer changes), so it follows ``load_state_dict`` and ``.to()``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
+from fmae_eval.models import encoder_inference, scene
+from fmae_eval.models.agent_inference import agent_embedding_fast
+from fmae_eval.models.constants import FOCAL_AGENT
+from fmae_eval.models.forecast import ForecastModel
+from fmae_eval.models.lane_inference import lane_embedding_fast
+
+
+class FastForecaster:
+    """``forward(batch)`` / ``forecast_focal(batch)`` of an eval-mode ``ForecastModel``, without autograd.
+
+    Where the rewrite does not apply (autocast, which decides each op's precision in the
+    reference; an attention layer of another kind; a scenario whose focal agent is padded),
+    the model's reference computation runs instead.
+    """
+
+    def __init__(self, model: ForecastModel) -> None:
+        self.model = model
+
+    def __call__(self, batch: scene.Batch) -> dict[str, Tensor]:
+        return self.forward(batch)
+
+    @torch.no_grad()
+    def forward(self, batch: scene.Batch) -> dict[str, Tensor]:
+        """{"y_hat", "pi", "y_hat_others"} as ``ForecastModel.forward``."""
+        if not self._applies(batch):
+            return self.model(batch)
+        return self._forward(batch, focal_only=False)
+
+    @torch.no_grad()
+    def forecast_focal(self, batch: scene.Batch) -> dict[str, Tensor]:
+        """{"y_hat", "pi"} of the focal agents only (what ``fmae predict`` needs), which is less work still."""
+        if not self._applies(batch):
+            out = self.model(batch)
+            return {"y_hat": out["y_hat"], "pi": out["pi"]}
+        return self._forward(batch, focal_only=True)
+
+    def _applies(self, batch: scene.Batch) -> bool:
+        model = self.model
+        if any(m.training for m in model.modules()):
+            raise ValueError("the fast forecaster computes the eval-mode model; call model.eval() first")
+        first = next(model.parameters(), None)
+        device_type = first.device.type if first is not None else "cpu"
+        return (
+            not torch.is_autocast_enabled(device_type)
+            and all(encoder_inference.supports_fast_path(block) for block in model.blocks)
+            and bool(scene.agent_valid(batch)[:, FOCAL_AGENT].all())
+        )
+
+    def _forward(self, batch: scene.Batch, focal_only: bool) -> dict[str, Tensor]:
+        """``forward`` over real tokens only; see ``encoder_inference``.
+
+        The last block computes outputs only for the tokens the heads read: the
+        focal agents (``focal_only``) or all real agents.
+        """
+        model = self.model
+        dim = model.config.encoder.embed_dim
+        agents, lanes = scene.agent_valid(batch), scene.lane_valid(batch)
+        batch_size, num_agents = agents.shape
+        valid = torch.cat([agents, lanes], dim=1)
+        layout = encoder_inference.pack(valid)
+        packed_index = torch.full(valid.shape, -1, dtype=torch.long, device=valid.device)
+        packed_index[valid] = torch.arange(layout.rank.shape[0], device=valid.device)
+        agent_rows, lane_rows = packed_index[:, :num_agents][agents], packed_index[:, num_agents:][lanes]
+
+        agent_tokens = agent_embedding_fast(model.hist_embed, scene.history_features(batch)[agents])
+        agent_tokens = agent_tokens + model.actor_type_embed[scene.agent_types(batch)[agents]]
+        lane_tokens = lane_embedding_fast(model.lane_embed, scene.lane_features(batch)[lanes]) + model.lane_type_embed[0]
+        tokens = agent_tokens.new_empty(layout.rank.shape[0], dim)
+        tokens.index_copy_(0, agent_rows, agent_tokens)
+        tokens.index_copy_(0, lane_rows, lane_tokens)
+        positions = torch.cat([scene.agent_position_features(batch), scene.lane_position_features(batch)], dim=1)
+        tokens = tokens + model.pos_embed(positions[valid])
+
+        # agents come first in each scenario, so their ranks are those of a prefix of its tokens
+        queries = packed_index[:, FOCAL_AGENT] if focal_only else agent_rows
+        query_width = 1 if focal_only else int(agents.sum(dim=1).max())
+        query_layout = encoder_inference.PackedLayout(
+            batch_size, query_width, layout.scenario[queries], layout.rank[queries], layout.key_mask
+        )
+        for block in model.blocks[:-1]:
+            tokens = encoder_inference.block_fast(block, tokens, layout)
+        tokens = encoder_inference.block_fast(model.blocks[-1], tokens, layout, queries, query_layout)
+        tokens = model.norm(tokens)  # (queries, dim), in the order of ``queries``
+
+        if focal_only:
+            y_hat, pi = model.decoder(tokens)
+            return {"y_hat": y_hat, "pi": pi}
+        agent_index = torch.arange(num_agents, device=valid.device).expand(batch_size, num_agents)[agents]
+        focal = agent_index == FOCAL_AGENT
+        y_hat, pi = model.decoder(tokens[focal])
+        others = tokens.new_zeros(batch_size * max(0, num_agents - 1), AV2_FUTURE_NUM_TIMESTEPS * XY)
+        if num_agents > 1:
+            scenario = layout.scenario[queries][~focal]
+            others.index_copy_(0, scenario * (num_agents - 1) + agent_index[~focal] - 1,
+                               model.dense_predictor(tokens[~focal]))
+        return {"y_hat": y_hat, "pi": pi,
+                "y_hat_others": others.view(batch_size, -1, AV2_FUTURE_NUM_TIMESTEPS, XY)}
+
+
+def fast_forecaster(model: ForecastModel) -> FastForecaster:
+    """The fast inference path of ``model`` (in eval mode); see ``FastForecaster``."""
+    return FastForecaster(model)
