@@ -9,9 +9,12 @@ import pytest
 import torch
 from av2.datasets.motion_forecasting.eval.metrics import compute_ade, compute_fde, compute_is_missed_prediction
 
-from fmae_eval.models.batch import collate, random_sample
+from fmae_eval.constants import AV2_MISS_THRESHOLD_M
+from fmae_eval.models.batch import collate
 from trainers.losses import best_mode, forecast_loss
-from trainers.metrics import MISS_THRESHOLD_M, MetricSums, constant_velocity, mode_errors
+from trainers.metrics import MetricSums, mode_errors
+
+from tests.models.helpers import random_sample
 
 T = 60
 K = 6
@@ -29,10 +32,10 @@ def test_metrics_agree_with_av2() -> None:
     for b in range(4):
         forecasts, gt = y_hat[b].numpy().astype(np.float64), y[b].numpy().astype(np.float64)
         ade, fde = compute_ade(forecasts, gt), compute_fde(forecasts, gt)
-        missed = compute_is_missed_prediction(forecasts, gt, miss_threshold_m=MISS_THRESHOLD_M)
+        missed = compute_is_missed_prediction(forecasts, gt, miss_threshold_m=AV2_MISS_THRESHOLD_M)
         top, best = int(pi[b].argmax()), int(np.argmin(fde))
-        for key, value in (("min_ade_1", ade[top]), ("min_fde_1", fde[top]), ("mr_1", missed[top]),
-                           ("min_ade_6", ade[best]), ("min_fde_6", fde[best]), ("mr_6", missed[best])):
+        for key, value in (("minADE1", ade[top]), ("minFDE1", fde[top]), ("MR1", missed[top]),
+                           ("minADE6", ade[best]), ("minFDE6", fde[best]), ("MR6", missed[best])):
             expect[key] += float(value) / 4
     assert got == pytest.approx(expect, rel=1e-5)
 
@@ -47,7 +50,7 @@ def test_metrics_by_hand_lateral_offsets() -> None:
     sums = MetricSums.zeros()
     sums.add(y_hat, pi, y, torch.ones(1, T, dtype=torch.bool))
     assert sums.as_dict() == pytest.approx(
-        {"min_ade_1": 4.0, "min_fde_1": 4.0, "mr_1": 1.0, "min_ade_6": 0.5, "min_fde_6": 0.5, "mr_6": 0.0})
+        {"minADE1": 4.0, "minFDE1": 4.0, "MR1": 1.0, "minADE6": 0.5, "minFDE6": 0.5, "MR6": 0.0})
 
 
 def test_unobserved_future_steps_are_left_out() -> None:
@@ -79,12 +82,3 @@ def test_winner_take_all_loss_by_hand() -> None:
     assert float(losses["others_loss"]) == pytest.approx(1.5)
     assert float(losses["loss"]) == pytest.approx(0.25 + math.log(K) + 1.5)
 
-
-def test_constant_velocity_moves_on_along_the_heading() -> None:
-    batch = collate([random_sample(2, 1, torch.Generator().manual_seed(1), "a")])
-    batch["x_velocity"][0, 0, 49] = 5.0
-    batch["x_angles"][0, 0, 49] = math.pi / 2
-    out = constant_velocity(batch)
-    assert out["y_hat"].shape == (1, 1, T, 2)
-    assert out["y_hat"][0, 0, -1].tolist() == pytest.approx([0.0, 30.0], abs=1e-5)
-    assert out["y_hat"][0, 0, 0].tolist() == pytest.approx([0.0, 0.5], abs=1e-6)
