@@ -7,7 +7,7 @@ from typing import Annotated
 import typer
 
 from fmae_eval import __version__
-from fmae_eval.commands import experiment, ingest, metrics, predict, sql, submission, synth, train
+from fmae_eval.commands import check, experiment, ingest, metrics, predict, sql, submission, synth, train
 from fmae_eval.commands import features
 from fmae_eval.commands.common import console
 
@@ -29,6 +29,7 @@ app.add_typer(submission.import_app, name="import")
 app.add_typer(submission.export_app, name="export")
 app.add_typer(train.app, name="train")
 app.add_typer(experiment.app, name="experiment")
+app.command("check")(check.check)
 
 
 def _version(value: bool) -> None:

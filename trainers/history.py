@@ -9,6 +9,8 @@ written stay buffered and go with the next write.
 
 from __future__ import annotations
 
+import os
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -66,6 +68,7 @@ class History:
     def start(self, run: dict[str, Any], resume_from_epoch: int | None) -> None:
         """Insert (or, resuming, update) the run's row; drop epoch rows the resumed run will redo."""
         values = [run.get(c) for c in _RUN_COLUMNS[4:-1]]
+        holder = [os.getpid(), socket.gethostname()]  # rank 0, which writes the history
 
         def write(con: duckdb.DuckDBPyConnection) -> None:
             present = con.execute("select status from train_runs where name = ?", [self.name]).fetchall()
@@ -84,16 +87,16 @@ class History:
                     "update train_runs set status = 'running', config = ?, run_dir = ?, init_checkpoint = ?, "
                     "init_format = ?, transfer_loaded = ?, transfer_left_at_init = ?, transfer_ignored = ?, "
                     "num_train_scenarios = ?, num_val_scenarios = ?, world_size = ?, device = ?, "
-                    "feature_version = ?, finished_at = null where name = ?",
-                    [run["config"], *values, self.name],
+                    "feature_version = ?, finished_at = null, holder_pid = ?, holder_host = ? where name = ?",
+                    [run["config"], *values, *holder, self.name],
                 )
                 con.execute("delete from train_epochs where run_name = ? and epoch >= ?",
                             [self.name, resume_from_epoch])
             else:
                 con.execute(
-                    f"insert into train_runs ({', '.join(_RUN_COLUMNS)}) values "
-                    f"(?, ?, 'running', ?, {', '.join('?' * len(values))}, current_timestamp)",
-                    [self.name, run["phase"], run["config"], *values],
+                    f"insert into train_runs ({', '.join(_RUN_COLUMNS)}, holder_pid, holder_host) values "
+                    f"(?, ?, 'running', ?, {', '.join('?' * len(values))}, current_timestamp, ?, ?)",
+                    [self.name, run["phase"], run["config"], *values, *holder],
                 )
 
         _with_write_connection(self.db, write, LOCK_RETRY_S)

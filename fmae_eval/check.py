@@ -1,0 +1,247 @@
+"""`fmae check`: the invariants of an fmae database, each a query that lists what breaks it.
+
+Every check is one SQL query over the tables (read-only) that returns one row per violation,
+as a one-line description naming the scenario, run or table and what is wrong. The list is
+the contract every writer (ingest, features, predict, import, train) keeps, whatever kills it.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import duckdb
+
+from fmae_eval import sql
+from fmae_eval.features.constants import FEATURE_VERSION
+
+SHOWN_PER_CHECK = 20  # violations listed per check; the rest are counted
+
+ERROR_TOLERANCE_M = 1e-9  # stored per-mode errors must equal a fresh computation to this
+
+
+@dataclass(frozen=True)
+class Violation:
+    check: str
+    detail: str
+
+    def line(self) -> str:
+        return f"{self.check}: {self.detail}"
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str
+    description: str
+    query: str  # returns one column of violation descriptions
+
+
+def _duplicates(table: str, key: tuple[str, ...]) -> Check:
+    columns = ", ".join(key)
+    shown = " || ' ' || ".join(f"'{c}=' || {c}::varchar" for c in key)
+    return Check(
+        f"duplicate_{table}",
+        f"no two {table} rows share ({columns})",
+        f"select {table!r} || ': ' || count(*)::varchar || ' rows with ' || {shown} "
+        f"from {table} group by {columns} having count(*) > 1 order by {columns}",
+    )
+
+
+def _orphans(table: str, column: str, parent: str, parent_column: str) -> Check:
+    return Check(
+        f"orphan_{table}",
+        f"every {table} row belongs to a {parent} row",
+        f"select {table!r} || ': ' || count(*)::varchar || ' rows of {column} ' || t.{column}::varchar "
+        f"|| ' which is not in {parent}' from {table} t "
+        f"where t.{column} not in (select {parent_column} from {parent}) group by t.{column} order by t.{column}",
+    )
+
+
+CHECKS: tuple[Check, ...] = (
+    Check(
+        "scenario_object_states",
+        "each scenario's object_states have its num_tracks tracks and num_timesteps timesteps",
+        """
+        with counted as (
+            select scenario_id, count(distinct track_id) as tracks, count(distinct timestep) as steps
+            from object_states group by scenario_id
+        )
+        select 'scenario ' || s.scenario_id || ': ' || coalesce(c.tracks, 0)::varchar || ' tracks and '
+               || coalesce(c.steps, 0)::varchar || ' timesteps in object_states, the scenario says '
+               || s.num_tracks::varchar || ' and ' || s.num_timesteps::varchar
+        from scenarios s left join counted c using (scenario_id)
+        where coalesce(c.tracks, 0) != s.num_tracks or coalesce(c.steps, 0) != s.num_timesteps
+        order by s.scenario_id
+        """,
+    ),
+    Check(
+        "scenario_lane_segments",
+        "each scenario has its num_lane_segments lane_segments rows",
+        """
+        with counted as (select scenario_id, count(*) as lanes from lane_segments group by scenario_id)
+        select 'scenario ' || s.scenario_id || ': ' || coalesce(c.lanes, 0)::varchar
+               || ' lane_segments rows, the scenario says ' || s.num_lane_segments::varchar
+        from scenarios s left join counted c using (scenario_id)
+        where coalesce(c.lanes, 0) != s.num_lane_segments
+        order by s.scenario_id
+        """,
+    ),
+    Check(
+        "scenario_ground_truth",
+        "a scenario has a focal_ground_truth row exactly when its focal track has the current step and "
+        "every future step",
+        """
+        with focal as (
+            select s.scenario_id,
+                   count(*) filter (where o.timestep = av2_current_timestep()) = 1
+                   and count(*) filter (where o.timestep > av2_current_timestep()
+                                        and o.timestep <= av2_last_timestep()) = av2_future_num_timesteps()
+                       as complete
+            from scenarios s
+            left join object_states o on o.scenario_id = s.scenario_id and o.track_id = s.focal_track_id
+            group by s.scenario_id
+        )
+        select 'scenario ' || f.scenario_id || ': '
+               || case when f.complete then 'its focal track has a full future but no focal_ground_truth row'
+                       else 'has a focal_ground_truth row but its focal track has no full future' end
+        from focal f left join focal_ground_truth g using (scenario_id)
+        where f.complete != (g.scenario_id is not null)
+        order by f.scenario_id
+        """,
+    ),
+    _duplicates("object_states", ("scenario_id", "track_id", "timestep")),
+    _duplicates("lane_segments", ("scenario_id", "lane_id")),
+    _duplicates("focal_ground_truth", ("scenario_id",)),
+    _duplicates("scenario_features", ("scenario_id",)),
+    _duplicates("predictions", ("run", "scenario_id", "mode")),
+    _duplicates("train_epochs", ("run_name", "epoch")),
+    _orphans("object_states", "scenario_id", "scenarios", "scenario_id"),
+    _orphans("lane_segments", "scenario_id", "scenarios", "scenario_id"),
+    _orphans("focal_ground_truth", "scenario_id", "scenarios", "scenario_id"),
+    _orphans("scenario_features", "scenario_id", "scenarios", "scenario_id"),
+    _orphans("predictions", "run", "runs", "run"),
+    _orphans("train_epochs", "run_name", "train_runs", "name"),
+    Check(
+        "run_counts",
+        "each run's num_scenarios and num_modes match its predictions",
+        """
+        with counted as (
+            select run, count(distinct scenario_id) as scenarios, max(mode) + 1 as modes
+            from predictions group by run
+        )
+        select 'run ' || r.run || ': ' || coalesce(c.scenarios, 0)::varchar || ' scenarios and '
+               || coalesce(c.modes, 0)::varchar || ' modes in predictions, the run says '
+               || r.num_scenarios::varchar || ' and ' || r.num_modes::varchar
+        from runs r left join counted c using (run)
+        where coalesce(c.scenarios, 0) != r.num_scenarios or coalesce(c.modes, 0) != r.num_modes
+        order by r.run
+        """,
+    ),
+    Check(
+        "prediction_errors_current",
+        "every stored per-mode error (predictions.ade_m / fde_m) is the one against the current ground truth",
+        """
+        with staged_predictions as (
+            select run, scenario_id, track_id, mode, probability, x, y from predictions
+        ),
+        fresh as ({prediction_errors})
+        select 'run ' || p.run || ', scenario ' || p.scenario_id || ': ' || count(*)::varchar
+               || ' modes were scored against a ground truth that has changed since; re-run fmae predict '
+               || '(or fmae ingest --replace the scenario again)'
+        from predictions p join fresh f using (run, scenario_id, mode)
+        where (p.fde_m is null) != (f.fde_m is null)
+           or abs(p.fde_m - f.fde_m) > {tolerance} or abs(p.ade_m - f.ade_m) > {tolerance}
+        group by p.run, p.scenario_id
+        order by p.run, p.scenario_id
+        """,
+    ),
+    Check(
+        "feature_rows",
+        "a cached feature row is from the scenario's latest ingest or older (then stale, rebuilt on the next "
+        "build), never from the future nor of an unknown extractor version",
+        """
+        select 'scenario ' || f.scenario_id || ': '
+               || case when f.feature_version > {feature_version}
+                       then 'features of extractor version ' || f.feature_version::varchar
+                            || ', newer than this fmae''s {feature_version}'
+                       else 'features built from an ingest newer than the scenario''s own' end
+        from scenario_features f join scenarios s using (scenario_id)
+        where f.feature_version > {feature_version} or f.source_ingested_at > s.ingested_at
+        order by f.scenario_id
+        """,
+    ),
+    Check(
+        "finished_trainings",
+        "a finished training has one train_epochs row per completed epoch",
+        """
+        with counted as (select run_name as name, count(*) as epochs from train_epochs group by run_name)
+        select 'training ' || t.name || ': finished with ' || coalesce(t.epochs_completed, 0)::varchar
+               || ' epochs completed but ' || coalesce(c.epochs, 0)::varchar || ' train_epochs rows'
+        from train_runs t left join counted c using (name)
+        where t.status = 'finished' and coalesce(c.epochs, 0) != coalesce(t.epochs_completed, 0)
+        order by t.name
+        """,
+    ),
+)
+
+
+def _format(check: Check) -> str:
+    return check.query.format(prediction_errors=sql.internal("prediction_errors"), tolerance=ERROR_TOLERANCE_M,
+                              feature_version=int(FEATURE_VERSION))
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _abandoned_trainings(con: duckdb.DuckDBPyConnection) -> list[str]:
+    """Trainings marked running whose recorded process (on this host) is gone."""
+    columns = {r[0] for r in con.execute("describe train_runs").fetchall()}
+    if not {"holder_pid", "holder_host"} <= columns:
+        return []
+    rows = con.execute("select name, run_dir, holder_pid, holder_host from train_runs where status = 'running' "
+                       "order by name").fetchall()
+    here = socket.gethostname()
+    found = []
+    for name, run_dir, pid, host in rows:
+        if pid is None or (host == here and not _process_alive(pid)):
+            held = f"PID {pid} is gone" if pid is not None else "no process is recorded"
+            found.append(f"training {name}: marked running but {held}; continue it with the same command and "
+                         f"--resume (run folder {run_dir})")
+    return found
+
+
+PYTHON_CHECKS: tuple[tuple[str, str, Callable[[duckdb.DuckDBPyConnection], list[str]]], ...] = (
+    ("running_trainings", "a training marked running is held by a live process", _abandoned_trainings),
+)
+
+
+def check_database(con: duckdb.DuckDBPyConnection) -> tuple[list[Violation], int]:
+    """All violations (at most SHOWN_PER_CHECK listed per check, then a count) and the number of checks run."""
+    violations: list[Violation] = []
+    for check in CHECKS:
+        details = [row[0] for row in con.execute(_format(check)).fetchall()]
+        violations += _capped(check.name, details)
+    for name, _, run in PYTHON_CHECKS:
+        violations += _capped(name, run(con))
+    return violations, len(CHECKS) + len(PYTHON_CHECKS)
+
+
+def _capped(name: str, details: list[str]) -> list[Violation]:
+    shown = [Violation(name, d) for d in details[:SHOWN_PER_CHECK]]
+    if len(details) > SHOWN_PER_CHECK:
+        shown.append(Violation(name, f"... and {len(details) - SHOWN_PER_CHECK} more"))
+    return shown
+
+
+def descriptions() -> list[tuple[str, str]]:
+    """(name, what it checks) of every check, for --help and the README."""
+    return [(c.name, c.description) for c in CHECKS] + [(n, d) for n, d, _ in PYTHON_CHECKS]

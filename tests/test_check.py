@@ -1,0 +1,83 @@
+"""`fmae check`: a consistent database passes; each kind of broken invariant is named."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import duckdb
+import pytest
+from typer.testing import CliRunner
+
+from fmae_eval.cli import app
+from tests.consistency import assert_consistent
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def good_db(synth_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("check") / "good.duckdb"
+    for args in (["ingest", "av2", str(synth_dataset), "--workers", "1"], ["predict", "--run", "cv", "--model", "cv"],
+                 ["features", "build"]):
+        result = runner.invoke(app, [*args, "--db", str(path)])
+        assert result.exit_code == 0, result.output
+    return path
+
+
+def test_a_consistent_database_passes(good_db: Path) -> None:
+    result = runner.invoke(app, ["check", "--db", str(good_db)])
+    assert result.exit_code == 0, result.output
+    assert result.stdout == "" and "checks passed" in result.stderr
+    assert_consistent(good_db)
+
+
+def _dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+@pytest.mark.parametrize("check, corruption", [
+    ("scenario_object_states", "delete from object_states where scenario_id || '/' || track_id = "
+                               "(select min(scenario_id || '/' || track_id) from object_states)"),
+    ("scenario_lane_segments", "delete from lane_segments where rowid = (select min(rowid) from lane_segments)"),
+    ("duplicate_lane_segments", "insert into lane_segments select * from lane_segments limit 1"),
+    ("scenario_ground_truth", "delete from focal_ground_truth where rowid = (select min(rowid) from focal_ground_truth)"),
+    ("orphan_predictions", "insert into predictions select 'ghost' as run, * exclude (run) from predictions limit 1"),
+    ("run_counts", "update runs set num_scenarios = num_scenarios + 1"),
+    ("prediction_errors_current", "update focal_ground_truth set x = list_transform(x, lambda v: v + 3.0)::double[60] "
+                                  "where rowid = (select min(rowid) from focal_ground_truth)"),
+    ("feature_rows", "update scenario_features set source_ingested_at = source_ingested_at + interval 1 day "
+                     "where rowid = (select min(rowid) from scenario_features)"),
+    ("orphan_scenario_features", "insert into scenario_features select 'ghost' as scenario_id, * exclude (scenario_id) "
+                                 "from scenario_features limit 1"),
+    ("running_trainings", "insert into train_runs (name, phase, status, config, run_dir, num_train_scenarios, "
+                          "num_val_scenarios, world_size, device, started_at, holder_pid, holder_host) values "
+                          "('lost', 'scratch', 'running', '{}', 'runs/.lost.partial', 1, 1, 1, 'cpu', now(), "
+                          "{dead_pid}, '{host}')"),
+    ("finished_trainings", "insert into train_runs (name, phase, status, config, run_dir, num_train_scenarios, "
+                           "num_val_scenarios, world_size, device, started_at, epochs_completed) values "
+                           "('done', 'scratch', 'finished', '{}', 'runs/done', 1, 1, 1, 'cpu', now(), 3)"),
+])
+def test_each_broken_invariant_is_named(check: str, corruption: str, good_db: Path, tmp_path: Path) -> None:
+    import socket
+
+    db = tmp_path / "broken.duckdb"
+    shutil.copy(good_db, db)
+    con = duckdb.connect(str(db))
+    con.execute(corruption.replace("{dead_pid}", str(_dead_pid())).replace("{host}", socket.gethostname()))
+    con.close()
+    result = runner.invoke(app, ["check", "--db", str(db)])
+    assert result.exit_code == 1, result.output
+    lines = result.stdout.splitlines()
+    assert lines and any(line.startswith(f"{check}: ") for line in lines), result.stdout
+    assert "violation(s)" in result.stderr
+
+
+def test_missing_database_is_a_one_line_error(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["check", "--db", str(tmp_path / "absent.duckdb")])
+    assert result.exit_code == 2 and "no such database" in result.output
+    assert not (tmp_path / "absent.duckdb").exists()
