@@ -1,11 +1,9 @@
-"""What every command shares: consoles, the --db option, and turning errors into one line."""
+"""What every command shares: the consoles, and turning errors into one line (options: commands/options.py)."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
-from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -17,11 +15,6 @@ err_console = Console(stderr=True)
 
 EXIT_USAGE = 2  # bad input, a locked or foreign database, nothing to do
 
-DbOption = Annotated[
-    Path,
-    typer.Option("--db", help="The fmae DuckDB file (fmae ingest creates it; any command brings its schema "
-                 "up to date).", dir_okay=False),
-]
 
 
 def fail(message: str, code: int = EXIT_USAGE) -> None:

@@ -8,10 +8,27 @@ from typing import Annotated, Optional
 import typer
 
 from fmae_eval.commands.common import console, user_errors
-from fmae_eval.commands.train import Bf16, BatchSize, Cities, DbOption, Device, DropPath, Lr, Seed, Size, Split, \
-    ValCities, ValSplit, ValWhere, Where, Workers
+from fmae_eval.commands.options import (
+    Bf16Option,
+    BatchSizeOption,
+    DbOption,
+    Device,
+    DeviceOption,
+    DropPathOption,
+    LrOption,
+    ModelSize,
+    SeedOption,
+    SizeOption,
+    TrainCities,
+    TrainSplit,
+    TrainWhere,
+    ValCities,
+    ValSplit,
+    ValWhere,
+    WorkersOption,
+    selection,
+)
 from fmae_eval.errors import FmaeError
-from fmae_eval.selection import ScenarioSelection, parse_cities
 
 app = typer.Typer(help="Experiments made of several training runs.", no_args_is_help=True,
                   rich_markup_mode="markdown")
@@ -22,9 +39,9 @@ def pretrain_vs_scratch(
     db: DbOption,
     out: Annotated[Path, typer.Option("--out", help="Experiment folder to create; holds the pretrain/, finetune/ "
                                       "and scratch/ runs and results.json.", file_okay=False)],
-    split: Split = "train", cities: Cities = None, where: Where = None,
+    split: TrainSplit = "train", cities: TrainCities = None, where: TrainWhere = None,
     val_split: ValSplit = "val", val_cities: ValCities = None, val_where: ValWhere = None,
-    size: Size = "small",
+    size: SizeOption = ModelSize.small,
     pretrain_epochs: Annotated[int, typer.Option(help="Pre-training epochs.", min=1)] = 60,
     finetune_epochs: Annotated[int, typer.Option(help="Fine-tuning epochs.", min=1)] = 60,
     scratch_epochs: Annotated[Optional[int], typer.Option(
@@ -35,8 +52,8 @@ def pretrain_vs_scratch(
     time_budget_s: Annotated[Optional[float], typer.Option("--time-budget-s", help="Wall-clock budget of each "
                                                            "run: it stops after the epoch that passes it.",
                                                            min=0.0)] = None,
-    batch_size: BatchSize = 128, lr: Lr = 1e-3, drop_path: DropPath = 0.2, seed: Seed = 0, workers: Workers = 0,
-    bf16: Bf16 = False, device: Device = None,
+    batch_size: BatchSizeOption = 128, lr: LrOption = 1e-3, drop_path: DropPathOption = 0.2, seed: SeedOption = 0,
+    workers: WorkersOption = 0, bf16: Bf16Option = False, device: DeviceOption = Device.auto,
 ) -> None:
     """Pre-train + fine-tune against training from scratch on the same data and recipe.
 
@@ -56,11 +73,10 @@ def pretrain_vs_scratch(
 
             config = ExperimentConfig(
                 db=db, out=out,
-                train=ScenarioSelection(split or None, parse_cities(cities), where or None),
-                val=ScenarioSelection(val_split or None, parse_cities(val_cities), val_where or None),
-                size=size, pretrain=recipe(pretrain_epochs), finetune=recipe(finetune_epochs),
+                train=selection(split, cities, where), val=selection(val_split, val_cities, val_where),
+                size=size.value, pretrain=recipe(pretrain_epochs), finetune=recipe(finetune_epochs),
                 scratch=recipe(scratch_epochs or finetune_epochs), drop_path=drop_path, seed=seed,
-                workers=workers, bf16=bf16, device=device,
+                workers=workers, bf16=bf16, device=device.torch_device(),
             )
         except ValueError as exc:
             raise FmaeError(str(exc)) from None

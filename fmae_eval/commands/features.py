@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.options import DbOption, SplitOption
 from fmae_eval.db import connect
 from fmae_eval.errors import FmaeError
 from fmae_eval.progress import rate_progress
@@ -22,16 +23,6 @@ app = typer.Typer(
 EXIT_SOME_FAILED = 1
 SHOWN_FAILURES = 5
 
-DbOption = Annotated[
-    Path,
-    typer.Option("--db", help="The fmae DuckDB file holding the ingested scenarios (`fmae ingest av2 ... --db`).",
-                 dir_okay=False),
-]
-SplitOption = Annotated[
-    Optional[str],
-    typer.Option(help="Only scenarios of this split (as ingested: train, val, test, or your --split name); "
-                 "default: every split."),
-]
 
 
 def _open_existing(db: Path, read_only: bool):

@@ -10,7 +10,8 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.allocator import tune_for_batch_work
-from fmae_eval.commands.common import DbOption, console, err_console, user_errors
+from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.options import DbOption
 from fmae_eval.db import connect
 from fmae_eval.ingest.discover import discover_av2
 from fmae_eval.ingest.run import IngestConfig, IngestSummary, ingest_av2

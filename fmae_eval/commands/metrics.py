@@ -13,7 +13,8 @@ from rich.console import Console
 from rich.measure import Measurement
 from rich.table import Table
 
-from fmae_eval.commands.common import DbOption, console, err_console, user_errors
+from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.options import DbOption
 from fmae_eval.db import connect
 from fmae_eval.metrics import DEFAULT_CITY_GROUPS, METRIC_COLUMNS, check_runs, compute_metrics, parse_city_group
 from fmae_eval.output import OutputFormat, emit

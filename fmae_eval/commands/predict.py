@@ -9,11 +9,12 @@ from typing import Annotated, Optional
 import typer
 
 from fmae_eval.allocator import tune_for_batch_work
-from fmae_eval.commands.common import DbOption, console, user_errors
+from fmae_eval.commands.common import console, user_errors
+from fmae_eval.commands.options import CitiesOption, DbOption, SplitOption, WhereOption, selection
 from fmae_eval.db import connect
 from fmae_eval.errors import FmaeError
 from fmae_eval.predict.store import RunInfo, cv_predictions, write_run
-from fmae_eval.selection import ScenarioSelection, parse_cities, select_scenario_ids
+from fmae_eval.selection import select_scenario_ids
 
 
 class ModelKind(str, enum.Enum):
@@ -30,9 +31,9 @@ def predict(
                      exists=True, dir_okay=False),
     ] = None,
     model: Annotated[ModelKind, typer.Option(help="'cv' runs the constant-velocity baseline (no checkpoint).")] = ModelKind.checkpoint,
-    split: Annotated[Optional[str], typer.Option(help="Only scenarios of this split.")] = None,
-    cities: Annotated[Optional[str], typer.Option(help="Only these cities, comma-separated.")] = None,
-    where: Annotated[Optional[str], typer.Option(help="SQL predicate over the scenarios table, e.g. \"num_tracks > 20\".")] = None,
+    split: SplitOption = None,
+    cities: CitiesOption = None,
+    where: WhereOption = None,
     batch_size: Annotated[int, typer.Option(help="Scenarios per forward pass.", min=1)] = 32,
 ) -> None:
     """Forecast the focal track of the selected scenarios and store the run in the database.
@@ -44,12 +45,12 @@ def predict(
     """
     tune_for_batch_work()
     with user_errors():
-        selection = ScenarioSelection(split=split, cities=parse_cities(cities), where=where)
+        chosen = selection(split, cities, where)
         if model is ModelKind.cv and checkpoint is not None:
             raise FmaeError("--model cv takes no --checkpoint")
         if model is ModelKind.checkpoint and checkpoint is None:
             raise FmaeError("give --checkpoint CKPT, or --model cv for the constant-velocity baseline")
-        ids = select_scenario_ids(db, selection)
+        ids = select_scenario_ids(db, chosen)
         if model is ModelKind.cv:
             con = connect(db)
             try:
@@ -61,4 +62,4 @@ def predict(
             from fmae_eval.predict.model_runner import predict_checkpoint
 
             written = predict_checkpoint(db, checkpoint, run, ids, batch_size, console)
-    console.print(f"run [bold]{run}[/]: {written} scenarios forecast ({selection.describe()}) -> {db}")
+    console.print(f"run [bold]{run}[/]: {written} scenarios forecast ({chosen.describe()}) -> {db}")

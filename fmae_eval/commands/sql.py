@@ -8,7 +8,8 @@ from typing import Annotated, Optional
 import duckdb
 import typer
 
-from fmae_eval.commands.common import DbOption, console, fail, user_errors
+from fmae_eval.commands.common import console, fail, user_errors
+from fmae_eval.commands.options import DbOption
 from fmae_eval.db import connect
 from fmae_eval.errors import FmaeError
 from fmae_eval.output import OutputFormat, emit

@@ -8,7 +8,8 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
-from fmae_eval.commands.common import DbOption, console, err_console, user_errors
+from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.options import DbOption
 from fmae_eval.db import connect
 from fmae_eval.errors import FmaeError
 from fmae_eval.ingest.tables import IngestFailure

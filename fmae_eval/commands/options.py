@@ -1,0 +1,86 @@
+"""The options several commands share, defined once: the database, the scenario selection, training settings.
+
+Each is an `Annotated` type; a command takes it as `db: DbOption` and gives the default in its
+signature, so the help text and the checks stay the same everywhere.
+"""
+
+from __future__ import annotations
+
+import enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from fmae_eval.selection import ScenarioSelection, parse_cities
+
+WHERE_HELP = (
+    "SQL predicate over the scenarios table only (its columns, operators, functions; no subqueries, no ';'), "
+    "e.g. \"num_tracks > 20 and city != 'miami'\"."
+)
+
+DbOption = Annotated[
+    Path,
+    typer.Option("--db", help="The fmae DuckDB file (`fmae ingest av2 PATH --db FILE` creates it; any command "
+                 "that writes brings its schema up to date).", dir_okay=False),
+]
+
+# which scenarios a command works on (predict, features)
+SplitOption = Annotated[
+    Optional[str],
+    typer.Option(help="Only scenarios of this split (as ingested: train, val, test, or your --split name); "
+                 "default: every split."),
+]
+CitiesOption = Annotated[Optional[str], typer.Option(help="Only these cities, comma-separated, e.g. "
+                                                     "miami,pittsburgh,austin.")]
+WhereOption = Annotated[Optional[str], typer.Option(help="Only scenarios where this holds: " + WHERE_HELP)]
+
+# the training and validation scenarios of train and experiment
+TrainSplit = Annotated[Optional[str], typer.Option("--split", help="Training scenarios: this split ('' = any).")]
+TrainCities = Annotated[Optional[str], typer.Option("--cities", help="Training scenarios: only these cities, "
+                                                    "comma-separated, e.g. miami,pittsburgh,austin.")]
+TrainWhere = Annotated[Optional[str], typer.Option("--where", help="Training scenarios: " + WHERE_HELP)]
+ValSplit = Annotated[Optional[str], typer.Option(help="Validation scenarios: this split ('' = any).")]
+ValCities = Annotated[Optional[str], typer.Option(help="Validation scenarios: only these cities, e.g. "
+                                                  "dearborn,palo-alto,washington-dc.")]
+ValWhere = Annotated[Optional[str], typer.Option(help="Validation scenarios: " + WHERE_HELP)]
+
+
+def selection(split: str | None, cities: str | None, where: str | None) -> ScenarioSelection:
+    """The scenarios chosen by --split/--cities/--where ('' for split or where means: no filter)."""
+    return ScenarioSelection(split=split or None, cities=parse_cities(cities), where=where or None)
+
+
+class ModelSize(str, enum.Enum):
+    """The named sizes of trainers/sizes.py (`SIZES`; a test keeps the two equal). Spelled out here
+    because importing the sizes imports torch, a second the CLI should not spend on every command."""
+
+    paper = "paper"
+    small = "small"
+    tiny = "tiny"
+
+
+class Device(str, enum.Enum):
+    auto = "auto"  # the GPU when there is one, else the CPU
+    cpu = "cpu"
+    cuda = "cuda"
+
+    def torch_device(self) -> str | None:
+        """The device name training takes: None lets it choose (auto)."""
+        return None if self is Device.auto else self.value
+
+
+# training settings shared by train and experiment
+SizeOption = Annotated[ModelSize, typer.Option("--size", help="Model size: paper, small (CPU experiments) or "
+                                               "tiny (tests).")]
+BatchSizeOption = Annotated[int, typer.Option("--batch-size", help="Scenarios per optimiser step, over all "
+                                              "processes together.", min=1)]
+LrOption = Annotated[float, typer.Option("--lr", help="Peak learning rate (AdamW).", min=0.0)]
+DropPathOption = Annotated[float, typer.Option("--drop-path", help="Stochastic depth rate (rises linearly over "
+                                               "the blocks).", min=0.0, max=0.99)]
+SeedOption = Annotated[int, typer.Option("--seed", help="Random seed (model init, shuffling, drop path, masking).")]
+WorkersOption = Annotated[int, typer.Option("--workers", help="DataLoader worker processes per training process.",
+                                            min=0)]
+Bf16Option = Annotated[bool, typer.Option("--bf16", help="bfloat16 autocast (for GPUs that support it).")]
+DeviceOption = Annotated[Device, typer.Option("--device", help="Where to train; auto: the GPU when there is one, "
+                                              "else the CPU.")]
