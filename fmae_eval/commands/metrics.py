@@ -68,10 +68,12 @@ def _comparison_table(result: pa.Table, slice_name: str, runs: list[str]) -> Tab
 def metrics(
     db: DbOption,
     run: Annotated[list[str], typer.Option("--run", help="Run to score; repeat to compare runs (differences are to the first).")],
-    split: Annotated[Slice, typer.Option("--split", help="Slice the scenarios by this.")] = Slice.overall,
+    split: Annotated[Slice, typer.Option(
+        "--by", "--split", help="Slice the scenarios by this. --by and --split are the same option; --split is "
+        "kept for the scripts that already use it.")] = Slice.overall,
     city_group: Annotated[
         list[str],
-        typer.Option("--city-group", help="City group for --split city_group, as NAME=city,city (repeatable); "
+        typer.Option("--city-group", help="City group for --by city_group, as NAME=city,city (repeatable); "
                      "default: the paper's miami+pittsburgh+austin vs dearborn+palo-alto+washington-dc."),
     ] = [],
     fmt: Annotated[OutputFormat, typer.Option("--format", help="Output format.")] = OutputFormat.table,

@@ -27,9 +27,9 @@ def _parse_params(items: list[str]) -> dict[str, str]:
 
 
 def sql(
+    db: DbOption,
     query: Annotated[Optional[str], typer.Argument(help="SQL to run, e.g. \"select city, count(*) from scenarios group by city\".",
                                                    show_default=False)] = None,
-    db: DbOption = Path("fmae.duckdb"),
     name: Annotated[Optional[str], typer.Option("--query", help="Run queries/NAME.sql instead of QUERY.")] = None,
     param: Annotated[list[str], typer.Option("--param", help="Bind $NAME in the query: --param NAME=VALUE (repeatable).")] = [],
     fmt: Annotated[OutputFormat, typer.Option("--format", help="Output format.")] = OutputFormat.table,
