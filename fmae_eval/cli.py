@@ -4,15 +4,31 @@ from __future__ import annotations
 
 from typing import Annotated
 
+import click
 import typer
+from typer.core import TyperGroup
 
 from fmae_eval import __version__
 from fmae_eval.commands import experiment, ingest, metrics, predict, sql, submission, synth, train
 from fmae_eval.commands import features
 from fmae_eval.commands.common import console
 
+# `fmae --help` lists the commands in the order a user runs them
+COMMAND_ORDER = ("ingest", "features", "train", "predict", "metrics", "sql", "import", "export", "synth", "experiment")
+
+
+class PipelineOrderGroup(TyperGroup):
+    """Lists the commands in COMMAND_ORDER (Typer would list single commands before groups)."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        names = super().list_commands(ctx)
+        rank = {name: i for i, name in enumerate(COMMAND_ORDER)}
+        return sorted(names, key=lambda name: rank.get(name, len(COMMAND_ORDER)))
+
+
 app = typer.Typer(
     name="fmae",
+    cls=PipelineOrderGroup,
     help="Forecast-MAE batch inference and evaluation over DuckDB: ingest driving data, "
     "train, predict, and compute motion-forecasting metrics in SQL.",
     no_args_is_help=True,
@@ -21,13 +37,13 @@ app = typer.Typer(
 )
 app.add_typer(ingest.app, name="ingest")
 app.add_typer(features.app, name="features")
-app.command("synth")(synth.synth)
-app.command("sql")(sql.sql)
+app.add_typer(train.app, name="train")
 app.command("predict")(predict.predict)
 app.command("metrics")(metrics.metrics)
+app.command("sql")(sql.sql)
 app.add_typer(submission.import_app, name="import")
 app.add_typer(submission.export_app, name="export")
-app.add_typer(train.app, name="train")
+app.command("synth")(synth.synth)
 app.add_typer(experiment.app, name="experiment")
 
 

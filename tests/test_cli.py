@@ -39,3 +39,13 @@ def test_metrics_by_is_split(db: Path) -> None:
     assert by.exit_code == 0 and split.exit_code == 0, by.output + split.output
     assert by.stdout == split.stdout and by.stdout.startswith('"run","city","count"')
     assert "--by" in runner.invoke(app, ["metrics", "--help"]).stdout
+
+
+def test_help_lists_the_commands_in_pipeline_order() -> None:
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    panel = result.stdout[result.stdout.index("Commands"):]
+    listed = [line.strip("│ ").split()[0] for line in panel.splitlines()[1:] if line.startswith("│ ") and
+              not line.startswith("│  ")]
+    assert listed == ["ingest", "features", "train", "predict", "metrics", "sql", "import", "export", "synth",
+                      "experiment"]
