@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import csv
+import io
+import json
 from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
+from fmae_eval import __version__
 from fmae_eval.cli import app
 
 runner = CliRunner()
@@ -49,3 +53,72 @@ def test_help_lists_the_commands_in_pipeline_order() -> None:
               not line.startswith("│  ")]
     assert listed == ["ingest", "features", "train", "predict", "metrics", "sql", "import", "export", "synth",
                       "experiment"]
+
+
+# results on stdout, progress bars and notes on stderr
+
+def test_version_is_on_stdout() -> None:
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0
+    assert result.stdout == f"fmae {__version__}\n" and result.stderr == ""
+
+
+def test_ingest_reports_on_stdout_and_shows_progress_on_stderr(synth_dataset: Path, tmp_path: Path) -> None:
+    result = runner.invoke(app, ["ingest", "av2", str(synth_dataset), "--db", str(tmp_path / "i.duckdb")])
+    assert result.exit_code == 0, result.output
+    assert result.stdout.startswith("8 ingested") and "ingest av2" not in result.stdout
+    assert "ingest av2" in result.stderr and "scenarios/s" in result.stderr
+
+
+def test_features_build_reports_on_stdout_and_shows_progress_on_stderr(db: Path) -> None:
+    result = runner.invoke(app, ["features", "build", "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    assert result.stdout.strip() == "8 built"
+    assert "features" in result.stderr and "scenarios/s" in result.stderr
+
+
+def test_predict_reports_on_stdout_and_shows_progress_on_stderr(db: Path, tmp_path: Path) -> None:
+    from fmae_eval.models import ForecastModel, save_checkpoint
+    from trainers.sizes import forecast_config
+
+    model = ForecastModel(forecast_config("tiny"))
+    checkpoint = save_checkpoint(tmp_path / "tiny.ckpt", model, "forecast", model.config, None)
+    result = runner.invoke(app, ["predict", "--db", str(db), "--run", "tiny", "--checkpoint", str(checkpoint)])
+    assert result.exit_code == 0, result.output
+    assert result.stdout.startswith("run tiny: 8 scenarios forecast")
+    assert "predict tiny" not in result.stdout and "scenarios/s" not in result.stdout
+    assert "predict tiny" in result.stderr and "scenarios/s" in result.stderr
+
+
+def test_metrics_csv_is_only_the_data(db: Path) -> None:
+    result = runner.invoke(app, ["metrics", "--db", str(db), "--run", "cv", "--by", "city", "--format", "csv"])
+    assert result.exit_code == 0, result.output
+    table = list(csv.reader(io.StringIO(result.stdout)))
+    assert table[0][:3] == ["run", "city", "count"] and len(table) > 1
+    assert all(len(row) == len(table[0]) for row in table)
+
+
+def test_metrics_notes_go_to_stderr(db: Path, tmp_path: Path) -> None:
+    from fmae_eval.db import connect
+
+    copy = tmp_path / "no_truth.duckdb"
+    copy.write_bytes(db.read_bytes())
+    con = connect(copy)
+    try:
+        con.execute("delete from focal_ground_truth where scenario_id in "
+                    "(select scenario_id from scenarios where split = 'val')")
+    finally:
+        con.close()
+    assert runner.invoke(app, ["predict", "--db", str(copy), "--run", "cv", "--model", "cv"]).exit_code == 0
+    result = runner.invoke(app, ["metrics", "--db", str(copy), "--run", "cv", "--format", "json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)[0]["count"] == 6
+    assert "2 of 8 scenarios have no ground truth" in result.stderr
+
+
+def test_sql_json_is_only_the_data(db: Path) -> None:
+    result = runner.invoke(app, ["sql", "select split, count(*) as n from scenarios group by split order by split",
+                                 "--db", str(db), "--format", "json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout) == [{"split": "train", "n": 6}, {"split": "val", "n": 2}]
+    assert result.stderr == ""

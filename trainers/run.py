@@ -62,6 +62,12 @@ class RunResult:
     best: dict[str, Any]
     history: list[dict[str, Any]] = field(default_factory=list)  # epochs run by this call
     transfer: dict[str, object] | None = None
+    stop_reason: str = "epochs"  # or "time budget"
+
+    def describe(self) -> str:
+        """One line: where the run is and how it did."""
+        return (f"finished {self.out}: best {self.best['name']} {self.best['metric']:.4f} at epoch "
+                f"{self.best['epoch'] + 1} ({self.stop_reason})")
 
 
 def _on_main(dist: Dist, work: Callable[[], T]) -> T:
@@ -102,11 +108,12 @@ def train(
     """Train as ``config`` says, alone or as one process of ``torchrun``; returns on every rank.
 
     ``reader`` reads the samples (default: the database's cached features);
-    ``on_epoch_end(epoch)`` is called on every rank after each committed epoch.
+    ``on_epoch_end(epoch)`` is called on every rank after each committed epoch. Progress and
+    notes go to ``console`` (default: stderr); the caller reports the result.
     """
     dist = distributed.setup(config.device)
     try:
-        return _train(config, dist, resume, reader or data_module.read_cached_features, console or Console(),
+        return _train(config, dist, resume, reader or data_module.read_cached_features, console or Console(stderr=True),
                       on_epoch_end)
     finally:
         dist.close()
@@ -248,10 +255,7 @@ def _train(
             finish_run_folder(folder)
 
         _on_main(dist, finish)
-        if dist.is_main:
-            console.print(f"[green]finished[/] {folder.out}: best {best['name']} {best['metric']:.4f} at epoch "
-                          f"{best['epoch'] + 1} ({stop_reason})")
-        return RunResult(config.run_name, folder.out, epochs_completed, best, rows, report)
+        return RunResult(config.run_name, folder.out, epochs_completed, best, rows, report, stop_reason)
     except KeyboardInterrupt:
         if dist.is_main and owned:
             console.print(f"[yellow]interrupted[/]: {folder.work} is kept; continue with the same command and --resume")

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from fmae_eval.commands.common import console, user_errors
+from fmae_eval.commands.common import err_console, user_errors
 from fmae_eval.commands.options import (
     Bf16Option,
     BatchSizeOption,
@@ -82,4 +82,4 @@ def pretrain_vs_scratch(
             raise FmaeError(str(exc)) from None
         if not db.exists():
             raise FmaeError(f"{db}: no such database; create it with `fmae ingest av2 ... --db {db}`")
-        run_experiment(config, console=console)
+        run_experiment(config, console=err_console)

@@ -61,7 +61,7 @@ def build(
         try:
             config = FeatureBuildConfig(split=split, rebuild=rebuild, batch_size=batch_size)
             total = len(split_scenario_ids(con, split))
-            with rate_progress("scenarios", console) as progress:
+            with rate_progress("scenarios", err_console) as progress:
                 task = progress.add_task("features", total=total)
                 summary = build_features(con, None, lambda n: progress.advance(task, n), config)
         finally:
@@ -100,4 +100,4 @@ def status(db: DbOption, split: SplitOption = None) -> None:
     )
     if state.stale or state.missing:
         split_arg = f" --split {escape(split)}" if split else ""
-        console.print(f"run `fmae features build --db {escape(str(db))}{split_arg}` to build the rest")
+        err_console.print(f"run `fmae features build --db {escape(str(db))}{split_arg}` to build the rest")

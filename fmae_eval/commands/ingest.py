@@ -84,7 +84,7 @@ def av2(
         con = connect(db)
         start = time.perf_counter()
         try:
-            with rate_progress("scenarios", console) as progress:
+            with rate_progress("scenarios", err_console) as progress:
                 task = progress.add_task("ingest av2", total=len(sources))
                 summary = ingest_av2(
                     con,

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from fmae_eval.allocator import tune_for_batch_work
-from fmae_eval.commands.common import console, user_errors
+from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import CitiesOption, DbOption, SplitOption, WhereOption, selection
 from fmae_eval.db import connect
 from fmae_eval.errors import FmaeError
@@ -61,5 +61,5 @@ def predict(
         else:
             from fmae_eval.predict.model_runner import predict_checkpoint
 
-            written = predict_checkpoint(db, checkpoint, run, ids, batch_size, console)
+            written = predict_checkpoint(db, checkpoint, run, ids, batch_size, err_console)
     console.print(f"run [bold]{run}[/]: {written} scenarios forecast ({chosen.describe()}) -> {db}")

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from fmae_eval.commands.common import console, fail, user_errors
+from fmae_eval.commands.common import console, err_console, fail, user_errors
 from fmae_eval.progress import rate_progress
 
 
@@ -32,7 +32,7 @@ def synth(
 
     with user_errors():
         try:
-            with rate_progress("scenarios", console) as progress:
+            with rate_progress("scenarios", err_console) as progress:
                 task = progress.add_task("synth", total=num)
                 ids = write_synthetic_dataset(out, num, seed=seed, map_path=map_path,
                                               on_scenario=lambda _id: progress.advance(task))

@@ -14,7 +14,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from fmae_eval.commands.common import EXIT_USAGE, console, user_errors
+from fmae_eval.commands.common import EXIT_USAGE, console, err_console, user_errors
 from fmae_eval.commands.options import (
     Bf16Option,
     BatchSizeOption,
@@ -105,16 +105,18 @@ def _sized_model(size: ModelSize, drop_path: float, pretrain: bool):
 
 
 def _train(config, resume: bool) -> None:
-    """Train as `config` says (every torchrun rank runs this)."""
+    """Train as `config` says (every torchrun rank runs this); rank 0 prints the result on stdout."""
     from trainers.run import train
 
     db = config.db
     if not db.exists():
         raise FmaeError(f"{db}: no such database; create it with `fmae ingest av2 ... --db {db}`")
     try:
-        train(config, resume=resume, console=console)
+        result = train(config, resume=resume, console=err_console)
     except KeyboardInterrupt:
         raise typer.Exit(130) from None
+    if _is_main_process():
+        console.print(result.describe(), highlight=False, markup=False)
 
 
 @app.command("pretrain")

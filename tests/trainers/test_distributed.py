@@ -28,8 +28,8 @@ def test_two_processes_train_together(feature_db: Path, tmp_path: Path) -> None:
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    assert result.stdout.count("finished") == 1  # only rank 0 reports
-    assert "2 process(es)" in result.stdout
+    assert result.stdout.count("finished") == 1  # only rank 0 reports, on stdout
+    assert "2 process(es)" in result.stderr  # a note
     assert rows(feature_db, "select world_size, num_train_scenarios, num_val_scenarios, status from train_runs") == [
         (2, NUM_TRAIN, NUM_VAL, "finished")]
     logged = rows(feature_db, "select epoch, min_ade_6, min_fde_6, mr_1 from train_epochs order by epoch")
