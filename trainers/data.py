@@ -1,7 +1,8 @@
 """Training data: the selected scenarios' features, read once into memory, and their loaders.
 
-Every process reads its features through a read-only connection at the start
-and closes it, so no process holds the database while rank 0 writes the run's
+Missing or stale cached features of the selection are built first, by one
+process with the database open for writing (``build_missing_features``). Every
+process then reads its features through a read-only connection and closes it, so no process holds the database while rank 0 writes the run's
 history (DuckDB allows one writer or many readers, never both). Training
 batches come from a ``DistributedSampler`` (one shard per rank, reshuffled each
 epoch from the run's seed); validation shards are disjoint and unpadded so
@@ -17,10 +18,12 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import torch
+from rich.console import Console
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from fmae_eval.errors import FmaeError
 from fmae_eval.models.batch import collate
+from fmae_eval.progress import rate_progress
 from fmae_eval.selection import ScenarioSelection, select_scenario_ids
 from trainers.distributed import Dist
 
@@ -52,7 +55,7 @@ def feature_version() -> str | None:
 
 
 def read_cached_features(db: Path, scenario_ids: Sequence[str]) -> Samples:
-    """The default reader: the cached features of ``fmae features build``, preloaded read-only.
+    """The default reader: the cached features (``build_missing_features``, ``fmae features build``), preloaded.
 
     Raises ``FeatureError`` (an FmaeError) naming the scenarios without current features.
     """
@@ -122,7 +125,8 @@ def load_run_data(db: Path, train: ScenarioSelection, val: ScenarioSelection, re
             time.sleep(LOCK_RETRY_PAUSE_S)
 
 
-def _load_run_data(db: Path, train: ScenarioSelection, val: ScenarioSelection, reader: FeatureReader) -> RunData:
+def select_run_ids(db: Path, train: ScenarioSelection, val: ScenarioSelection) -> tuple[list[str], list[str]]:
+    """The training and the validation scenario ids; FmaeError if either is empty or they overlap."""
     train_ids = _select(db, train, "training")
     val_ids = _select(db, val, "validation")
     overlap = set(train_ids) & set(val_ids)
@@ -131,6 +135,61 @@ def _load_run_data(db: Path, train: ScenarioSelection, val: ScenarioSelection, r
             f"{len(overlap)} scenarios are in both the training and the validation selection "
             f"(e.g. {sorted(overlap)[0]}); make --split/--cities/--where and their --val-* forms disjoint"
         )
+    return train_ids, val_ids
+
+
+def _without_current_features(db: Path, scenario_ids: Sequence[str]) -> list[str]:
+    """The scenarios among ``scenario_ids`` whose cached features are missing or stale (looked up read-only)."""
+    import duckdb
+
+    from fmae_eval.db import connect
+    from fmae_eval.features.cache import current_ids
+
+    con = connect(db, read_only=True)
+    try:
+        current = current_ids(con, scenario_ids)
+    except duckdb.CatalogException:  # a database from before the feature cache: nothing is current
+        current = set()
+    finally:
+        con.close()
+    return [i for i in scenario_ids if i not in current]
+
+
+def build_missing_features(db: Path, train: ScenarioSelection, val: ScenarioSelection,
+                           console: Console) -> int:
+    """Build the cached features the selections lack (missing or stale), with a progress bar; returns how many.
+
+    The database is opened for writing only when there is something to build, and closed
+    again before anyone reads it. Batches that were built stay built; a scenario that cannot
+    be featurised stops the run with an FmaeError naming it and where the others are listed.
+    """
+    from fmae_eval.db import connect
+    from fmae_eval.features.cache import build_features
+
+    train_ids, val_ids = select_run_ids(db, train, val)
+    todo = _without_current_features(db, train_ids + val_ids)
+    if not todo:
+        return 0
+    con = connect(db)
+    try:
+        with rate_progress("scenarios", console) as progress:
+            task = progress.add_task("features", total=len(todo))
+            summary = build_features(con, todo, lambda n: progress.advance(task, n))
+    finally:
+        con.close()
+    console.print(f"features: built {summary.built} of the selection's {len(train_ids) + len(val_ids)} scenarios "
+                  "(missing or stale)", highlight=False)
+    if summary.failed:
+        raise FmaeError(
+            f"{summary.failed} selected scenarios cannot be featurised, e.g. {summary.failures[0].message()}; "
+            f"all of them: fmae sql \"select * from feature_errors\" --db {db}; fix or re-ingest them, or leave "
+            "them out with --where (the features built so far are kept)"
+        )
+    return summary.built
+
+
+def _load_run_data(db: Path, train: ScenarioSelection, val: ScenarioSelection, reader: FeatureReader) -> RunData:
+    train_ids, val_ids = select_run_ids(db, train, val)
     train_samples = reader(db, train_ids)
     val_samples = reader(db, val_ids)
     for ids, samples in ((train_ids, train_samples), (val_ids, val_samples)):

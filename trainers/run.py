@@ -1,7 +1,7 @@
 """A training run from start to finish: data, model, loop, checkpoints, history.
 
-Read top to bottom: every process selects its scenarios and reads their
-features (read-only, then closed); rank 0 takes the run folder; the model is
+Read top to bottom: rank 0 builds the features the selection lacks; every
+process selects its scenarios and reads their features (read-only, then closed); rank 0 takes the run folder; the model is
 built (fine-tuning: with the pre-trained encoder) or restored with ``--resume``;
 each epoch trains, validates, writes ``last.ckpt`` / ``best.ckpt`` / ``state.pt``
 and one ``train_epochs`` row; the finished folder is renamed into place.
@@ -107,14 +107,17 @@ def train(
 ) -> RunResult:
     """Train as ``config`` says, alone or as one process of ``torchrun``; returns on every rank.
 
-    ``reader`` reads the samples (default: the database's cached features);
-    ``on_epoch_end(epoch)`` is called on every rank after each committed epoch. Progress and
+    ``reader`` reads the samples (default: the database's cached features, after rank 0 has
+    built those the selections lack, with the other ranks waiting for it); ``on_epoch_end(epoch)`` is called on every rank after each committed epoch. Progress and
     notes go to ``console`` (default: stderr); the caller reports the result.
     """
     dist = distributed.setup(config.device)
+    console = console or Console(stderr=True)
     try:
-        return _train(config, dist, resume, reader or data_module.read_cached_features, console or Console(stderr=True),
-                      on_epoch_end)
+        if reader is None:
+            _on_main(dist, lambda: data_module.build_missing_features(config.db, config.train, config.val, console))
+            reader = data_module.read_cached_features
+        return _train(config, dist, resume, reader, console, on_epoch_end)
     finally:
         dist.close()
 

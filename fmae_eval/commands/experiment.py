@@ -57,11 +57,12 @@ def pretrain_vs_scratch(
 ) -> None:
     """Pre-train + fine-tune against training from scratch on the same data and recipe.
 
-    Prints minADE/minFDE/MR at K=6 on the validation scenarios for the constant-velocity
+    Builds the features the selections lack first. Prints minADE/minFDE/MR at K=6 on the validation scenarios for the constant-velocity
     baseline, the model trained from scratch and the fine-tuned one (each forecaster's final
     epoch), like Table 3 of the paper, and writes them to OUT/results.json. A quick CPU run on
     synthetic data: `--size small --pretrain-epochs 4 --finetune-epochs 4 --warmup-epochs 1`.
     """
+    from trainers import data as training_data
     from trainers.config import Recipe
     from trainers.experiment import ExperimentConfig, pretrain_vs_scratch as run_experiment
 
@@ -82,4 +83,5 @@ def pretrain_vs_scratch(
             raise FmaeError(str(exc)) from None
         if not db.exists():
             raise FmaeError(f"{db}: no such database; create it with `fmae ingest av2 ... --db {db}`")
+        training_data.build_missing_features(config.db, config.train, config.val, err_console)
         run_experiment(config, console=err_console)

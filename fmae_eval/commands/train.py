@@ -39,6 +39,7 @@ from fmae_eval.errors import FmaeError
 
 app = typer.Typer(
     help="Train Forecast-MAE: masked-autoencoder pre-training, fine-tuning from it, or forecasting from scratch. "
+    "The features the selected scenarios lack are built first. "
     "Runs under `torchrun --nproc_per_node N -m fmae_eval train ...` unchanged.",
     no_args_is_help=True,
     rich_markup_mode="markdown",

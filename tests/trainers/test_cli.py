@@ -21,6 +21,8 @@ TINY = ["--size", "tiny", "--batch-size", "8", "--warmup-epochs", "0"]
 @pytest.fixture
 def db(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setattr(trainers.data, "read_cached_features", random_reader)
+    # the scenarios have no object states to featurise: the random reader stands in for the cache
+    monkeypatch.setattr(trainers.data, "build_missing_features", lambda *args, **kwargs: 0)
     return make_db(tmp_path / "fmae.duckdb")
 
 

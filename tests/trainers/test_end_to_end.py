@@ -1,4 +1,4 @@
-"""synth -> ingest -> features build -> train, with the real feature cache."""
+"""synth -> ingest -> train (features built on the way, or before), with the real feature cache."""
 
 from __future__ import annotations
 
@@ -25,15 +25,53 @@ def test_synthetic_scenarios_train_end_to_end(feature_db: Path, tmp_path: Path) 
     assert rows(feature_db, "select count(*) from train_epochs where min_fde_6 > 0") == [(1,)]
 
 
-def test_a_database_without_features_is_one_clear_error(synth_root: Path, tmp_path: Path) -> None:
+def test_train_straight_after_ingest_builds_the_features(synth_root: Path, tmp_path: Path) -> None:
     db = ingest(synth_root, tmp_path / "fmae.duckdb", features=False)
+    out = tmp_path / "fresh"
+    result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(out), *TINY])
+    assert result.exit_code == 0, result.output
+    assert f"features: built {NUM_TRAIN + NUM_VAL} of the selection's {NUM_TRAIN + NUM_VAL}" in result.stderr
+    assert "scenarios/s" in result.stderr
+    assert result.stdout.startswith("finished ") and "features" not in result.stdout
+    assert rows(db, "select count(*) from scenario_features where feature_version = ?", [FEATURE_VERSION]) == [
+        (NUM_TRAIN + NUM_VAL,)]
+    assert rows(db, "select status from train_runs") == [("finished",)]
+    again = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(tmp_path / "again"), *TINY])
+    assert again.exit_code == 0, again.output
+    assert "features:" not in again.stderr  # all current: nothing built, the database not opened for writing
+
+
+def test_only_the_selection_is_built(synth_root: Path, tmp_path: Path) -> None:
+    db = ingest(synth_root, tmp_path / "fmae.duckdb", features=False)
+    val_ids = [r[0] for r in rows(db, "select scenario_id from scenarios where split = 'val' order by 1")]
+    result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(tmp_path / "part"), *TINY,
+                                 "--split", "val", "--where", f"scenario_id != '{val_ids[0]}'",
+                                 "--val-split", "val", "--val-where", f"scenario_id = '{val_ids[0]}'"])
+    assert result.exit_code == 0, result.output
+    assert rows(db, "select count(*) from scenario_features") == [(NUM_VAL,)]
+
+
+def test_a_scenario_that_cannot_be_featurised_is_one_clear_error(synth_root: Path, tmp_path: Path) -> None:
+    db = ingest(synth_root, tmp_path / "fmae.duckdb", features=False)
+    from fmae_eval.db import connect
+
+    con = connect(db)
+    try:
+        broken = con.execute("select scenario_id from scenarios where split = 'val' order by 1 limit 1").fetchall()[0][0]
+        con.execute("delete from object_states o using scenarios s where o.scenario_id = s.scenario_id "
+                    "and s.scenario_id = ? and o.track_id = s.focal_track_id and o.timestep = 49", [broken])
+    finally:
+        con.close()
     out = tmp_path / "nofeat"
     result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(out), *TINY])
     assert result.exit_code == 2
-    assert "no current features" in result.output and "fmae features build" in result.output
-    assert len(result.output.strip().splitlines()) == 1
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and result.stdout == ""
+    assert f"1 selected scenarios cannot be featurised, e.g. scenario {broken}" in errors[0]
+    assert "feature_errors" in errors[0] and "--where" in errors[0]
     assert not out.exists() and not (tmp_path / ".nofeat.partial").exists()
     assert rows(db, "select count(*) from train_runs") == [(0,)]
+    assert rows(db, "select count(*) from scenario_features") == [(NUM_TRAIN + NUM_VAL - 1,)]  # the rest is kept
 
 
 def test_trained_checkpoint_forecasts_and_sql_metrics_agree(feature_db: Path, tmp_path: Path) -> None:
@@ -79,3 +117,13 @@ def test_trained_checkpoint_forecasts_and_sql_metrics_agree(feature_db: Path, tm
     # the trainer scores in float32 in the local frame, SQL in float64 in the world frame
     assert overall["minFDE6"] == pytest.approx(logged[0], abs=1e-3)
     assert overall["minADE6"] == pytest.approx(logged[1], abs=1e-3)
+
+
+def test_experiment_straight_after_ingest_builds_the_features_once(synth_root: Path, tmp_path: Path) -> None:
+    db = ingest(synth_root, tmp_path / "fmae.duckdb", features=False)
+    result = runner.invoke(app, ["experiment", "pretrain-vs-scratch", "--db", str(db), "--out", str(tmp_path / "exp"),
+                                 "--size", "tiny", "--pretrain-epochs", "1", "--finetune-epochs", "1",
+                                 "--warmup-epochs", "0", "--batch-size", "4"])
+    assert result.exit_code == 0, result.output
+    assert result.stderr.count("features: built") == 1
+    assert (tmp_path / "exp" / "results.json").exists()
