@@ -30,7 +30,15 @@ from fmae_eval.progress import RateColumn
 from trainers import distributed
 from trainers.config import TrainConfig, config_json
 from trainers import data as data_module
-from trainers.data import FeatureReader, eval_loader, feature_version, load_run_data, per_rank_batch_size, train_loader
+from trainers.data import (
+    FeatureReader,
+    RunData,
+    eval_loader,
+    feature_version,
+    load_run_data,
+    per_rank_batch_size,
+    train_loader,
+)
 from trainers.distributed import Dist
 from trainers.engine import EpochStats, evaluate, train_one_epoch
 from trainers.finetune import transfer_encoder, transfer_report, transfer_summary
@@ -122,6 +130,33 @@ def train(
         dist.close()
 
 
+@dataclass
+class _Model:
+    """The model being trained, its optimiser and schedule, and what its init took from a checkpoint."""
+
+    raw: torch.nn.Module  # the model itself (checkpoints, validation)
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+    transfer_report: dict[str, object] | None  # fine-tuning: the encoder transfer, else None
+
+
+@dataclass
+class _Progress:
+    """Where training stands: the first epoch to run, the best so far, time spent in earlier calls."""
+
+    start_epoch: int = 0
+    best: dict[str, Any] | None = None
+    elapsed_before_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class _Epochs:
+    rows: list[dict[str, Any]]  # one per epoch run by this call
+    best: dict[str, Any]
+    completed: int
+    stop_reason: str
+
+
 def _train(
     config: TrainConfig,
     dist: Dist,
@@ -130,135 +165,23 @@ def _train(
     console: Console,
     on_epoch_end: Callable[[int], None] | None,
 ) -> RunResult:
-    recipe, phase = config.recipe, phase_for(config.model_kind)
-    per_rank_batch_size(recipe.batch_size, dist)  # fail early on an uneven split
-
-    # data: every rank reads its copy read-only and closes the database again
-    data = load_run_data(config.db, config.train, config.val, reader)
-    dist.barrier()  # nobody holds the database from here on; rank 0 may open it for writing
-    if dist.is_main:
-        console.print(f"{config.phase}: {len(data.train_ids)} training and {len(data.val_ids)} validation scenarios "
-                      f"({config.train.describe()} / {config.val.describe()}); {dist.world_size} process(es) on "
-                      f"{dist.device.type}{' with bf16 autocast' if config.bf16 else ''}")
-
-    # model (seeded identically on every rank), optimiser, schedule
-    torch.manual_seed(config.seed)
-    raw_model = build_model(config.model)
-    transfer = report = None
-    if config.init is not None:
-        transfer, init_format = transfer_encoder(raw_model, config.init, config.allow_partial_init)
-        report = transfer_report(transfer, config.init, init_format)
-        if dist.is_main:
-            console.print(f"init {config.init}: {transfer_summary(transfer)}")
-    raw_model.to(dist.device)
-    optimizer = build_optimizer(raw_model, recipe)
-    scheduler = build_scheduler(optimizer, recipe)
-    torch.manual_seed(config.seed + dist.rank)  # drop path and masking differ between ranks
+    per_rank_batch_size(config.recipe.batch_size, dist)  # fail early on an uneven split
+    data = _read_data(config, dist, reader, console)
+    model = _build(config, dist, console)
 
     key = config.resume_key()
     folder, resuming = _on_main(dist, lambda: open_run_folder(config.out, resume, key))
     history = History(config.db, config.run_name)
     owned = False
     try:
-        start_epoch, best, elapsed_before = 0, None, 0.0
-        if resuming:
-            state = load_training_state(folder.state, config.phase, dist.world_size)
-            raw_model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            scheduler.load_state_dict(state["scheduler"])
-            set_rng_state(state["rng"][dist.rank], dist.device)
-            start_epoch, best, elapsed_before = state["epoch"] + 1, state["best"], state["elapsed_s"]
-        if dist.is_main and resuming:
-            console.print(f"resuming {folder.work} after epoch {start_epoch}")
-
-        def take_run() -> None:
-            if not resuming:
-                write_run_config(folder, config.to_dict(), key)
-            if report is not None:
-                atomic_write_json(report, folder.work / TRANSFER_FILE)
-            history.start(
-                {
-                    "phase": config.phase,
-                    "config": config_json(config),
-                    "run_dir": str(folder.work.resolve()),
-                    "init_checkpoint": str(config.init) if config.init else None,
-                    "init_format": report["format"] if report else None,
-                    "transfer_loaded": report["loaded_count"] if report else None,
-                    "transfer_left_at_init": report["left_at_init_count"] if report else None,
-                    "transfer_ignored": report["ignored_count"] if report else None,
-                    "num_train_scenarios": len(data.train_ids),
-                    "num_val_scenarios": len(data.val_ids),
-                    "world_size": dist.world_size,
-                    "device": dist.device.type,
-                    "feature_version": feature_version(),
-                },
-                resume_from_epoch=start_epoch if resuming else None,
-            )
-
+        progress = _restore(config, dist, folder, model, console) if resuming else _Progress()
         owned = not resuming  # a failed fresh run is removed; a resumed one keeps its last committed epoch
-        _on_main(dist, take_run)
-
-        model = raw_model
-        if dist.distributed:
-            device_ids = [dist.device.index] if dist.device.type == "cuda" else None
-            model = DistributedDataParallel(raw_model, device_ids=device_ids, find_unused_parameters=True)
-        loader = train_loader(data.train, recipe.batch_size, dist, config.seed, config.workers)
-        val_loader = eval_loader(data.val, recipe.batch_size, dist, config.workers)
-
-        rows: list[dict[str, Any]] = []
-        stop_reason = "epochs"
-        run_start = time.perf_counter() - elapsed_before
-        epoch = start_epoch - 1
-        for epoch in range(start_epoch, recipe.epochs):
-            loader.sampler.set_epoch(epoch)
-            lr = optimizer.param_groups[0]["lr"]
-            epoch_start = time.perf_counter()
-            stats = _train_epoch(model, phase, loader, optimizer, config, dist, epoch, console, len(data.train))
-            val = evaluate(raw_model, phase, val_loader, dist, config.bf16)
-            scheduler.step()
-            metric = val[phase.best_metric]
-            is_best = best is None or metric < best["metric"]
-            if is_best:
-                best = {"epoch": epoch, "metric": metric, "name": phase.best_metric}
-            rng_states = dist.all_gather_object(rng_state(dist.device))
-            elapsed = time.perf_counter() - run_start
-            row = {"epoch": epoch, "lr": lr, "train": stats.losses, "val": val,
-                   "scenarios_per_s": stats.scenarios_per_s, "wall_s": time.perf_counter() - epoch_start,
-                   "data_wait_share": stats.data_wait_share, "is_best": is_best}
-            if dist.is_main:
-                _commit_epoch(config, folder, raw_model, optimizer, scheduler, rng_states, best, elapsed, row)
-                if not history.epoch(row):
-                    console.print(f"[yellow]{config.db} is busy; epoch {epoch + 1} will be recorded later[/]")
-                console.print(
-                    f"epoch {epoch + 1}/{recipe.epochs} lr {lr:.2e} · train {_loss_text(stats.losses)} · "
-                    f"{_describe(val, phase.kind)} · {stats.scenarios_per_s:.1f} scenarios/s · "
-                    f"data wait {100 * stats.data_wait_share:.1f}%{' · best' if is_best else ''}",
-                    highlight=False,
-                )
-            rows.append(row)
-            if on_epoch_end is not None:
-                on_epoch_end(epoch)
-            over_budget = recipe.time_budget_s is not None and elapsed > recipe.time_budget_s
-            if dist.broadcast_object(over_budget) and epoch + 1 < recipe.epochs:
-                stop_reason = "time budget"
-                break
-        epochs_completed = epoch + 1
-
-        def finish() -> None:
-            history.finish({
-                "run_dir": str(folder.out.resolve()),
-                "last_checkpoint": str((folder.out / folder.last.name).resolve()),
-                "best_checkpoint": str((folder.out / folder.best.name).resolve()),
-                "best_epoch": best["epoch"],
-                "best_metric_name": best["name"],
-                "best_metric": best["metric"],
-                "epochs_completed": epochs_completed,
-                "stop_reason": stop_reason,
-            })
-            finish_run_folder(folder)
-
-        _on_main(dist, finish)
-        return RunResult(config.run_name, folder.out, epochs_completed, best, rows, report, stop_reason)
+        _on_main(dist, lambda: _take_run(config, dist, folder, key, history, data, model.transfer_report,
+                                         progress.start_epoch if resuming else None))
+        epochs = _run_epochs(config, dist, data, model, progress, folder, history, console, on_epoch_end)
+        _on_main(dist, lambda: _finish(history, folder, epochs))
+        return RunResult(config.run_name, folder.out, epochs.completed, epochs.best, epochs.rows,
+                         model.transfer_report, epochs.stop_reason)
     except KeyboardInterrupt:
         if dist.is_main and owned:
             console.print(f"[yellow]interrupted[/]: {folder.work} is kept; continue with the same command and --resume")
@@ -269,6 +192,142 @@ def _train(
         elif dist.is_main and resuming:
             console.print(f"[yellow]the resumed run is kept at {folder.work}[/] as of its last committed epoch")
         raise
+
+
+def _read_data(config: TrainConfig, dist: Dist, reader: FeatureReader, console: Console) -> RunData:
+    """Every rank reads its copy read-only and closes the database again."""
+    data = load_run_data(config.db, config.train, config.val, reader)
+    dist.barrier()  # nobody holds the database from here on; rank 0 may open it for writing
+    if dist.is_main:
+        console.print(f"{config.phase}: {len(data.train_ids)} training and {len(data.val_ids)} validation scenarios "
+                      f"({config.train.describe()} / {config.val.describe()}); {dist.world_size} process(es) on "
+                      f"{dist.device.type}{' with bf16 autocast' if config.bf16 else ''}")
+    return data
+
+
+def _build(config: TrainConfig, dist: Dist, console: Console) -> _Model:
+    """The model (seeded identically on every rank; fine-tuning: with the pre-trained encoder), optimiser, schedule."""
+    torch.manual_seed(config.seed)
+    raw_model = build_model(config.model)
+    report = None
+    if config.init is not None:
+        transfer, init_format = transfer_encoder(raw_model, config.init, config.allow_partial_init)
+        report = transfer_report(transfer, config.init, init_format)
+        if dist.is_main:
+            console.print(f"init {config.init}: {transfer_summary(transfer)}")
+    raw_model.to(dist.device)
+    optimizer = build_optimizer(raw_model, config.recipe)
+    scheduler = build_scheduler(optimizer, config.recipe)
+    torch.manual_seed(config.seed + dist.rank)  # drop path and masking differ between ranks
+    return _Model(raw_model, optimizer, scheduler, report)
+
+
+def _restore(config: TrainConfig, dist: Dist, folder: RunFolder, model: _Model, console: Console) -> _Progress:
+    """``--resume``: the model, optimiser, schedule and this rank's RNG as of the last committed epoch."""
+    state = load_training_state(folder.state, config.phase, dist.world_size)
+    model.raw.load_state_dict(state["model"])
+    model.optimizer.load_state_dict(state["optimizer"])
+    model.scheduler.load_state_dict(state["scheduler"])
+    set_rng_state(state["rng"][dist.rank], dist.device)
+    progress = _Progress(state["epoch"] + 1, state["best"], state["elapsed_s"])
+    if dist.is_main:
+        console.print(f"resuming {folder.work} after epoch {progress.start_epoch}")
+    return progress
+
+
+def _take_run(config: TrainConfig, dist: Dist, folder: RunFolder, key: dict[str, Any], history: History,
+              data: RunData, report: dict[str, Any] | None, resume_from_epoch: int | None) -> None:
+    """Rank 0: the run's config and transfer report in its folder, its train_runs row started."""
+    if resume_from_epoch is None:
+        write_run_config(folder, config.to_dict(), key)
+    if report is not None:
+        atomic_write_json(report, folder.work / TRANSFER_FILE)
+    history.start(
+        {
+            "phase": config.phase,
+            "config": config_json(config),
+            "run_dir": str(folder.work.resolve()),
+            "init_checkpoint": str(config.init) if config.init else None,
+            "init_format": report["format"] if report else None,
+            "transfer_loaded": report["loaded_count"] if report else None,
+            "transfer_left_at_init": report["left_at_init_count"] if report else None,
+            "transfer_ignored": report["ignored_count"] if report else None,
+            "num_train_scenarios": len(data.train_ids),
+            "num_val_scenarios": len(data.val_ids),
+            "world_size": dist.world_size,
+            "device": dist.device.type,
+            "feature_version": feature_version(),
+        },
+        resume_from_epoch=resume_from_epoch,
+    )
+
+
+def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, progress: _Progress,
+                folder: RunFolder, history: History, console: Console,
+                on_epoch_end: Callable[[int], None] | None) -> _Epochs:
+    """Train, validate and commit each epoch until the epochs or the time budget run out."""
+    recipe, phase = config.recipe, phase_for(config.model_kind)
+    trained = model.raw
+    if dist.distributed:
+        device_ids = [dist.device.index] if dist.device.type == "cuda" else None
+        trained = DistributedDataParallel(model.raw, device_ids=device_ids, find_unused_parameters=True)
+    loader = train_loader(data.train, recipe.batch_size, dist, config.seed, config.workers)
+    val_loader = eval_loader(data.val, recipe.batch_size, dist, config.workers)
+
+    rows: list[dict[str, Any]] = []
+    best = progress.best
+    stop_reason = "epochs"
+    run_start = time.perf_counter() - progress.elapsed_before_s
+    epoch = progress.start_epoch - 1
+    for epoch in range(progress.start_epoch, recipe.epochs):
+        loader.sampler.set_epoch(epoch)
+        lr = model.optimizer.param_groups[0]["lr"]
+        epoch_start = time.perf_counter()
+        stats = _train_epoch(trained, phase, loader, model.optimizer, config, dist, epoch, console, len(data.train))
+        val = evaluate(model.raw, phase, val_loader, dist, config.bf16)
+        model.scheduler.step()
+        metric = val[phase.best_metric]
+        is_best = best is None or metric < best["metric"]
+        if is_best:
+            best = {"epoch": epoch, "metric": metric, "name": phase.best_metric}
+        rng_states = dist.all_gather_object(rng_state(dist.device))
+        elapsed = time.perf_counter() - run_start
+        row = {"epoch": epoch, "lr": lr, "train": stats.losses, "val": val,
+               "scenarios_per_s": stats.scenarios_per_s, "wall_s": time.perf_counter() - epoch_start,
+               "data_wait_share": stats.data_wait_share, "is_best": is_best}
+        if dist.is_main:
+            _commit_epoch(config, folder, model.raw, model.optimizer, model.scheduler, rng_states, best, elapsed, row)
+            if not history.epoch(row):
+                console.print(f"[yellow]{config.db} is busy; epoch {epoch + 1} will be recorded later[/]")
+            console.print(
+                f"epoch {epoch + 1}/{recipe.epochs} lr {lr:.2e} · train {_loss_text(stats.losses)} · "
+                f"{_describe(val, phase.kind)} · {stats.scenarios_per_s:.1f} scenarios/s · "
+                f"data wait {100 * stats.data_wait_share:.1f}%{' · best' if is_best else ''}",
+                highlight=False,
+            )
+        rows.append(row)
+        if on_epoch_end is not None:
+            on_epoch_end(epoch)
+        over_budget = recipe.time_budget_s is not None and elapsed > recipe.time_budget_s
+        if dist.broadcast_object(over_budget) and epoch + 1 < recipe.epochs:
+            stop_reason = "time budget"
+            break
+    return _Epochs(rows, best, epoch + 1, stop_reason)
+
+
+def _finish(history: History, folder: RunFolder, epochs: _Epochs) -> None:
+    """Rank 0: the train_runs row finished, the run folder renamed into place."""
+    history.finish({
+        "run_dir": str(folder.out.resolve()),
+        "last_checkpoint": str((folder.out / folder.last.name).resolve()),
+        "best_checkpoint": str((folder.out / folder.best.name).resolve()),
+        "best_epoch": epochs.best["epoch"],
+        "best_metric_name": epochs.best["name"],
+        "best_metric": epochs.best["metric"],
+        "epochs_completed": epochs.completed,
+        "stop_reason": epochs.stop_reason,
+    })
+    finish_run_folder(folder)
 
 
 def _train_epoch(model, phase, loader, optimizer, config: TrainConfig, dist: Dist, epoch: int, console: Console,
