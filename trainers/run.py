@@ -1,10 +1,11 @@
 """A training run from start to finish: data, model, loop, checkpoints, history.
 
 Read top to bottom: rank 0 builds the features the selection lacks; every
-process selects its scenarios and reads their features (read-only, then closed); rank 0 takes the run folder; the model is
-built (fine-tuning: with the pre-trained encoder) or restored with ``--resume``;
-each epoch trains, validates, writes ``last.ckpt`` / ``best.ckpt`` / ``state.pt``
-and one ``train_epochs`` row; the finished folder is renamed into place.
+process selects its scenarios and reads their features (read-only, then
+closed); the model is built (fine-tuning: with the pre-trained encoder); rank 0
+takes the run folder, and with ``--resume`` every rank restores its state; each
+epoch trains, validates, writes ``last.ckpt`` / ``best.ckpt`` / ``state.pt`` and
+one ``train_epochs`` row; the finished folder is renamed into place.
 
 A run that fails leaves nothing behind (its folder and rows are removed); one
 that is interrupted (Ctrl-C, killed) keeps its work folder for ``--resume``. A
