@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import cumlen, dedupe, total_turn, vertex_headings
+from .geometry import cumulative_lengths, dedupe, total_turn, vertex_headings
 
 
 @dataclass(eq=False)
@@ -29,13 +29,13 @@ class Lane:
     right_neighbor: int | None = None
     turn: str = "straight"  # straight / left / right, from the heading change
     length: float = 0.0
-    s: np.ndarray | None = None
-    hdg: np.ndarray | None = None
-    p0: tuple[float, float] = (0.0, 0.0)  # first / last centerline point, as floats
-    p1: tuple[float, float] = (0.0, 0.0)
-    h01: tuple[float, float] = (0.0, 0.0)  # heading at the first / last point
-    row0: int = 0  # rows [row0, row1) of MapData.table hold this lane's (s, x, y, heading)
-    row1: int = 0
+    arc_length: np.ndarray | None = None  # (n,) along the centerline, from 0
+    headings: np.ndarray | None = None  # (n,) unwrapped, at the centerline points
+    first_point: tuple[float, float] = (0.0, 0.0)  # first / last centerline point, as floats
+    last_point: tuple[float, float] = (0.0, 0.0)
+    end_headings: tuple[float, float] = (0.0, 0.0)  # heading at the first / last point
+    first_row: int = 0  # rows [first_row, end_row) of MapData.table hold this lane's (s, x, y, heading)
+    end_row: int = 0
 
 
 @dataclass(eq=False)
@@ -48,7 +48,7 @@ class MapData:
     layout: str
     json_bytes: bytes | None = None  # pre-serialised file (real maps: same for every scenario)
     ids: np.ndarray | None = None
-    mids: np.ndarray | None = None  # (L, 2) lane mid points, same order as ids
+    mid_points: np.ndarray | None = None  # (L, 2) lane mid points, same order as ids
     table: np.ndarray | None = None  # (rows, 4): (s, x, y, heading) of every lane centerline
     index: dict | None = None  # lane id -> row in ids / mids / flags
     flags: dict | None = None  # name -> (L,) bool arrays (vehicle, bike, inter, outer, ...)
@@ -56,36 +56,37 @@ class MapData:
 
     def finalize(self) -> "MapData":
         for lane in self.lanes.values():
-            lane.s = cumlen(lane.center)
-            lane.length = float(lane.s[-1])
-            lane.hdg = vertex_headings(lane.center)
-            lane.p0 = (float(lane.center[0, 0]), float(lane.center[0, 1]))
-            lane.p1 = (float(lane.center[-1, 0]), float(lane.center[-1, 1]))
-            lane.h01 = (float(lane.hdg[0]), float(lane.hdg[-1]))
-            ang = total_turn(lane.center) if len(lane.center) > 1 else 0.0
-            lane.turn = "left" if ang > 0.6 else ("right" if ang < -0.6 else "straight")
+            lane.arc_length = cumulative_lengths(lane.center)
+            lane.length = float(lane.arc_length[-1])
+            lane.headings = vertex_headings(lane.center)
+            lane.first_point = (float(lane.center[0, 0]), float(lane.center[0, 1]))
+            lane.last_point = (float(lane.center[-1, 0]), float(lane.center[-1, 1]))
+            lane.end_headings = (float(lane.headings[0]), float(lane.headings[-1]))
+            turn = total_turn(lane.center) if len(lane.center) > 1 else 0.0
+            lane.turn = "left" if turn > 0.6 else ("right" if turn < -0.6 else "straight")
         lanes = list(self.lanes.values())
         row = 0
         for lane in lanes:
-            lane.row0, lane.row1 = row, row + len(lane.center)
-            row = lane.row1
-        self.table = np.concatenate([np.column_stack([ln.s, ln.center, ln.hdg]) for ln in lanes])
-        self.ids = np.array([ln.id for ln in lanes], dtype=np.int64)
-        self.index = {ln.id: k for k, ln in enumerate(lanes)}
-        self.mids = np.array([ln.center[len(ln.center) // 2] for ln in lanes])
+            lane.first_row, lane.end_row = row, row + len(lane.center)
+            row = lane.end_row
+        self.table = np.concatenate([np.column_stack([lane.arc_length, lane.center, lane.headings])
+                                     for lane in lanes])
+        self.ids = np.array([lane.id for lane in lanes], dtype=np.int64)
+        self.index = {lane.id: k for k, lane in enumerate(lanes)}
+        self.mid_points = np.array([lane.center[len(lane.center) // 2] for lane in lanes])
         self.flags = {
-            "vehicle": np.array([ln.lane_type in ("VEHICLE", "BUS") for ln in lanes]),
-            "bike": np.array([ln.lane_type == "BIKE" for ln in lanes]),
-            "inter": np.array([ln.is_intersection for ln in lanes]),
-            "outer": np.array([not ln.is_intersection and ln.right_neighbor is None
-                               for ln in lanes]),
-            "left": np.array([ln.turn == "left" for ln in lanes]),
-            "right": np.array([ln.turn == "right" for ln in lanes]),
-            "long": np.array([ln.length > 6.0 for ln in lanes]),
-            "to_inter": np.array([any(self.lanes[i].is_intersection for i in ln.successors
-                                      if i in self.lanes) for ln in lanes]),
+            "vehicle": np.array([lane.lane_type in ("VEHICLE", "BUS") for lane in lanes]),
+            "bike": np.array([lane.lane_type == "BIKE" for lane in lanes]),
+            "inter": np.array([lane.is_intersection for lane in lanes]),
+            "outer": np.array([not lane.is_intersection and lane.right_neighbor is None
+                               for lane in lanes]),
+            "left": np.array([lane.turn == "left" for lane in lanes]),
+            "right": np.array([lane.turn == "right" for lane in lanes]),
+            "long": np.array([lane.length > 6.0 for lane in lanes]),
+            "to_inter": np.array([any(self.lanes[i].is_intersection for i in lane.successors
+                                      if i in self.lanes) for lane in lanes]),
         }
-        gaps = {side: np.array([self._gap(ln, side) for ln in lanes]) for side in ("left", "right")}
+        gaps = {side: np.array([self._gap(lane, side) for lane in lanes]) for side in ("left", "right")}
         self.flags["lc_left"] = ~np.isnan(gaps["left"])
         self.flags["lc_right"] = ~np.isnan(gaps["right"])
         self._near_cache = {}
@@ -93,34 +94,34 @@ class MapData:
 
     def _gap(self, lane: Lane, side: str) -> float:
         """Distance to a same-direction neighbour lane on `side` (nan: none to change into)."""
-        nb = lane.left_neighbor if side == "left" else lane.right_neighbor
-        other = self.lanes.get(nb) if nb is not None else None
+        neighbour_id = lane.left_neighbor if side == "left" else lane.right_neighbor
+        other = self.lanes.get(neighbour_id) if neighbour_id is not None else None
         if other is None or other.lane_type != lane.lane_type or other.is_intersection \
                 or lane.is_intersection:
             return np.nan
-        p = lane.center[len(lane.center) // 2]
-        d = np.hypot(*(other.center - p).T)
-        j = int(np.argmin(d))
-        t0 = lane.center[-1] - lane.center[0]
-        t1 = other.center[-1] - other.center[0]
-        if float(np.dot(t0, t1)) <= 0 or not 2.0 < d[j] < 6.0:
+        middle = lane.center[len(lane.center) // 2]
+        distances = np.hypot(*(other.center - middle).T)
+        j = int(np.argmin(distances))
+        direction = lane.center[-1] - lane.center[0]
+        other_direction = other.center[-1] - other.center[0]
+        if float(np.dot(direction, other_direction)) <= 0 or not 2.0 < distances[j] < 6.0:
             return np.nan
-        return float(d[j])
+        return float(distances[j])
 
-    def near(self, p: np.ndarray, radius: float, *flags: str) -> list[Lane]:
-        """Lanes whose mid point is within radius of p and that have all `flags` (a leading
-        "!" negates one), e.g. near(p, 60, "vehicle", "!inter"). Cached for the last p."""
-        key = (float(p[0]), float(p[1]), radius, flags)
-        hit = self._near_cache.get(key)
-        if hit is not None:
-            return hit
+    def near(self, point: np.ndarray, radius: float, *flags: str) -> list[Lane]:
+        """Lanes whose mid point is within radius of point and that have all `flags` (a leading
+        "!" negates one), e.g. near(point, 60, "vehicle", "!inter"). Cached for the last points."""
+        key = (float(point[0]), float(point[1]), radius, flags)
+        cached = self._near_cache.get(key)
+        if cached is not None:
+            return cached
         if len(self._near_cache) > 64:
             self._near_cache.clear()
-        sel = np.hypot(self.mids[:, 0] - p[0], self.mids[:, 1] - p[1]) < radius
-        for f in flags:
-            sel &= ~self.flags[f[1:]] if f[0] == "!" else self.flags[f]
-        out = self._near_cache[key] = [self.lanes[int(i)] for i in self.ids[sel]]
-        return out
+        selected = np.hypot(self.mid_points[:, 0] - point[0], self.mid_points[:, 1] - point[1]) < radius
+        for flag in flags:
+            selected &= ~self.flags[flag[1:]] if flag[0] == "!" else self.flags[flag]
+        lanes = self._near_cache[key] = [self.lanes[int(i)] for i in self.ids[selected]]
+        return lanes
 
 
 @dataclass(eq=False)
@@ -139,70 +140,70 @@ class Route:
     lanes: list[tuple[int, float, float]] = field(default_factory=list)  # (id, s0, s1)
 
     def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        xy, h = eval_routes([self], np.asarray(s, dtype=float)[None])
-        return xy[0], h[0]
+        positions, headings = eval_routes([self], np.asarray(s, dtype=float)[None])
+        return positions[0], headings[0]
 
-    def lane_turns(self, m: MapData, s0: float, s1: float) -> list[str]:
-        return [m.lanes[i].turn for i, a, b in self.lanes if b > s0 and a < s1]
+    def lane_turns(self, map_data: MapData, s_from: float, s_to: float) -> list[str]:
+        return [map_data.lanes[i].turn for i, start, end in self.lanes if end > s_from and start < s_to]
 
 
-_BIG = 1.0e5  # s spacing between routes packed into one interpolation table
+_ROUTE_SPACING_M = 1.0e5  # s spacing between routes packed into one interpolation table
 
 
 @dataclass(eq=False)
-class Packed:
-    """Many routes packed into one (s, x, y, heading) table; route k's s is shifted by k*_BIG."""
+class PackedRoutes:
+    """Many routes packed into one (s, x, y, heading) table; route k's s is shifted by k * _ROUTE_SPACING_M."""
 
-    ss: np.ndarray
+    arc_lengths: np.ndarray
     xs: np.ndarray
     ys: np.ndarray
-    hh: np.ndarray
-    lo: np.ndarray  # (n, 1) real s range of each route
-    hi: np.ndarray
-    off: np.ndarray  # (n, 1) k * _BIG
+    headings: np.ndarray
+    s_min: np.ndarray  # (n, 1) real s range of each route
+    s_max: np.ndarray
+    arc_offsets: np.ndarray  # (n, 1) k * _ROUTE_SPACING_M
 
     def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (n, T, 2) and path headings (n, T); beyond a route's ends it continues
         straight along the end heading."""
-        sc = np.clip(s, self.lo, self.hi)
-        q = (sc + self.off).ravel()
-        x = np.interp(q, self.ss, self.xs).reshape(s.shape)
-        y = np.interp(q, self.ss, self.ys).reshape(s.shape)
-        h = np.interp(q, self.ss, self.hh).reshape(s.shape)
-        beyond = s - sc
-        return np.stack([x + beyond * np.cos(h), y + beyond * np.sin(h)], axis=-1), h
+        clipped = np.clip(s, self.s_min, self.s_max)
+        query = (clipped + self.arc_offsets).ravel()
+        x = np.interp(query, self.arc_lengths, self.xs).reshape(s.shape)
+        y = np.interp(query, self.arc_lengths, self.ys).reshape(s.shape)
+        heading = np.interp(query, self.arc_lengths, self.headings).reshape(s.shape)
+        beyond = s - clipped
+        return np.stack([x + beyond * np.cos(heading), y + beyond * np.sin(heading)], axis=-1), heading
 
     def sample(self, s: np.ndarray, values: np.ndarray) -> np.ndarray:
         """Interpolate a per-row quantity of the packed table at arc lengths s (n, T)."""
-        q = (np.clip(s, self.lo, self.hi) + self.off).ravel()
-        return np.interp(q, self.ss, values).reshape(s.shape)
+        query = (np.clip(s, self.s_min, self.s_max) + self.arc_offsets).ravel()
+        return np.interp(query, self.arc_lengths, values).reshape(s.shape)
 
 
-def pack_routes(routes: list[Route]) -> Packed:
-    srcs: dict[int, tuple[np.ndarray, int]] = {}
-    base = 0
-    starts, counts, soff, hoff = [], [], [], []
-    for k, r in enumerate(routes):
-        for tab, a, b, so, ho in r.pieces:
-            key = id(tab)
-            if key not in srcs:
-                srcs[key] = (tab, base)
-                base += len(tab)
-            starts.append(srcs[key][1] + a)
-            counts.append(b - a)
-            soff.append(so + k * _BIG)
-            hoff.append(ho)
-    tables = [t for t, _ in srcs.values()]
-    big = tables[0] if len(tables) == 1 else np.concatenate(tables)
-    counts_a = np.array(counts)
-    first = np.cumsum(counts_a) - counts_a
-    idx = np.repeat(np.array(starts) - first, counts_a) + np.arange(int(counts_a.sum()))
-    tab = big[idx]
-    return Packed(tab[:, 0] + np.repeat(np.array(soff), counts_a), tab[:, 1], tab[:, 2],
-                  tab[:, 3] + np.repeat(np.array(hoff), counts_a),
-                  np.array([r.s_min for r in routes])[:, None],
-                  np.array([r.s_max for r in routes])[:, None],
-                  (np.arange(len(routes)) * _BIG)[:, None])
+def pack_routes(routes: list[Route]) -> PackedRoutes:
+    sources: dict[int, tuple[np.ndarray, int]] = {}  # id(table) -> (table, its first row in the packed table)
+    packed_rows = 0
+    starts, counts, arc_offsets, heading_offsets = [], [], [], []
+    for k, route in enumerate(routes):
+        for table, first_row, end_row, arc_offset, heading_offset in route.pieces:
+            key = id(table)
+            if key not in sources:
+                sources[key] = (table, packed_rows)
+                packed_rows += len(table)
+            starts.append(sources[key][1] + first_row)
+            counts.append(end_row - first_row)
+            arc_offsets.append(arc_offset + k * _ROUTE_SPACING_M)
+            heading_offsets.append(heading_offset)
+    tables = [table for table, _ in sources.values()]
+    all_rows = tables[0] if len(tables) == 1 else np.concatenate(tables)
+    count_array = np.array(counts)
+    first = np.cumsum(count_array) - count_array
+    rows = np.repeat(np.array(starts) - first, count_array) + np.arange(int(count_array.sum()))
+    packed = all_rows[rows]
+    return PackedRoutes(packed[:, 0] + np.repeat(np.array(arc_offsets), count_array), packed[:, 1], packed[:, 2],
+                        packed[:, 3] + np.repeat(np.array(heading_offsets), count_array),
+                        np.array([route.s_min for route in routes])[:, None],
+                        np.array([route.s_max for route in routes])[:, None],
+                        (np.arange(len(routes)) * _ROUTE_SPACING_M)[:, None])
 
 
 def eval_routes(routes: list[Route], s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -210,82 +211,81 @@ def eval_routes(routes: list[Route], s: np.ndarray) -> tuple[np.ndarray, np.ndar
     return pack_routes(routes).at(s)
 
 
-def polyline_route(pts: np.ndarray, s_anchor_at: float = 0.0) -> Route:
+def polyline_route(points: np.ndarray, s_anchor_at: float = 0.0) -> Route:
     """Route along an arbitrary polyline (pedestrian paths), s = 0 at arc length s_anchor_at."""
-    pts = dedupe(pts)
-    s = cumlen(pts)
-    tab = np.column_stack([s, pts[:, 0], pts[:, 1], vertex_headings(pts)])
-    return Route([(tab, 0, len(tab), -s_anchor_at, 0.0)], -s_anchor_at,
+    points = dedupe(points)
+    s = cumulative_lengths(points)
+    table = np.column_stack([s, points[:, 0], points[:, 1], vertex_headings(points)])
+    return Route([(table, 0, len(table), -s_anchor_at, 0.0)], -s_anchor_at,
                  float(s[-1]) - s_anchor_at)
 
 
-def _pick(m: MapData, cands: list[int], rng: np.random.Generator, prefer: str | None) -> int:
+def _pick(map_data: MapData, candidates: list[int], rng: np.random.Generator, prefer: str | None) -> int:
     if prefer is not None:
-        good = [c for c in cands if m.lanes[c].turn == prefer]
-        if good:
-            cands = good
-    return cands[int(rng.integers(len(cands)))] if len(cands) > 1 else cands[0]
+        preferred = [c for c in candidates if map_data.lanes[c].turn == prefer]
+        if preferred:
+            candidates = preferred
+    return candidates[int(rng.integers(len(candidates)))] if len(candidates) > 1 else candidates[0]
 
 
-def lane_route(m: MapData, lane_id: int, rng: np.random.Generator, back_m: float = 150.0,
-               fwd_m: float = 220.0, prefer: str | None = "straight",
+def lane_route(map_data: MapData, lane_id: int, rng: np.random.Generator, back_m: float = 150.0,
+               forward_m: float = 220.0, prefer: str | None = "straight",
                same_type: bool = True) -> Route:
-    """Route through `lane_id`, walking predecessors back_m metres and successors fwd_m metres.
+    """Route through `lane_id`, walking predecessors back_m metres and successors forward_m metres.
 
     `prefer` picks successors with that turn when several exist (None: any at random).
     s = 0 at the start of `lane_id`.
     """
-    start = m.lanes[lane_id]
-    kind = start.lane_type
+    start = map_data.lanes[lane_id]
+    bike = start.lane_type == "BIKE"
 
-    bike = kind == "BIKE"
+    def allowed(i: int) -> bool:  # bikes stay on bike lanes, vehicles on VEHICLE / BUS lanes
+        lane = map_data.lanes[i]
+        return not same_type or lane.is_intersection or (lane.lane_type == "BIKE") == bike
 
-    def ok(i: int) -> bool:  # bikes stay on bike lanes, vehicles on VEHICLE / BUS lanes
-        ln = m.lanes[i]
-        return not same_type or ln.is_intersection or (ln.lane_type == "BIKE") == bike
-
-    seq_back: list[Lane] = []
+    behind: list[Lane] = []
     seen = {lane_id}
-    cur, acc = start, 0.0
-    while acc < back_m:
-        preds = [p for p in cur.predecessors if p in m.lanes and p not in seen and ok(p)]
-        if not preds:
+    current, travelled = start, 0.0
+    while travelled < back_m:
+        predecessors = [i for i in current.predecessors if i in map_data.lanes and i not in seen and allowed(i)]
+        if not predecessors:
             break
-        cur = m.lanes[_pick(m, preds, rng, "straight")]
-        seen.add(cur.id)
-        seq_back.append(cur)
-        acc += cur.length
-    seq_fwd: list[Lane] = [start]
-    cur, acc = start, start.length
-    while acc < fwd_m:
-        succ = [p for p in cur.successors if p in m.lanes and p not in seen and ok(p)]
-        if not succ:
+        current = map_data.lanes[_pick(map_data, predecessors, rng, "straight")]
+        seen.add(current.id)
+        behind.append(current)
+        travelled += current.length
+    ahead: list[Lane] = [start]
+    current, travelled = start, start.length
+    while travelled < forward_m:
+        successors = [i for i in current.successors if i in map_data.lanes and i not in seen and allowed(i)]
+        if not successors:
             break
-        cur = m.lanes[_pick(m, succ, rng, prefer)]
-        seen.add(cur.id)
-        seq_fwd.append(cur)
-        acc += cur.length
-    seq = seq_back[::-1] + seq_fwd
-    raw = []
+        current = map_data.lanes[_pick(map_data, successors, rng, prefer)]
+        seen.add(current.id)
+        ahead.append(current)
+        travelled += current.length
+    sequence = behind[::-1] + ahead
+    placed = []  # (lane, first centerline point used, s of its start, heading offset)
     lanes = []
     total, origin = 0.0, 0.0
-    px = py = ph = 0.0
-    for j, ln in enumerate(seq):
-        i0, k = 0, 0
+    previous_x = previous_y = previous_heading = 0.0
+    for j, lane in enumerate(sequence):
+        first_point, turns = 0, 0
         if j:
-            g = math.hypot(px - ln.p0[0], py - ln.p0[1])
-            if g < 0.5:
-                i0, g = 1, 0.0
-            k = round((ph - ln.h01[0]) / (2 * math.pi))
-            total += g
-        if ln is start:
+            gap = math.hypot(previous_x - lane.first_point[0], previous_y - lane.first_point[1])
+            if gap < 0.5:
+                first_point, gap = 1, 0.0
+            turns = round((previous_heading - lane.end_headings[0]) / (2 * math.pi))
+            total += gap
+        if lane is start:
             origin = total
-        raw.append((ln, i0, total, 2 * math.pi * k))
-        lanes.append((ln.id, total, total + ln.length))
-        total += ln.length
-        px, py = ln.p1
-        ph = ln.h01[1] + 2 * math.pi * k
-    tab = m.table
-    pieces = [(tab, ln.row0 + i0, ln.row1, off - origin, ho) for ln, i0, off, ho in raw]
+        placed.append((lane, first_point, total, 2 * math.pi * turns))
+        lanes.append((lane.id, total, total + lane.length))
+        total += lane.length
+        previous_x, previous_y = lane.last_point
+        previous_heading = lane.end_headings[1] + 2 * math.pi * turns
+    table = map_data.table
+    pieces = [(table, lane.first_row + first_point, lane.end_row, offset - origin, heading_offset)
+              for lane, first_point, offset, heading_offset in placed]
     return Route(pieces, -origin, total - origin,
-                 [(i, a - origin, b - origin) for i, a, b in lanes])
+                 [(i, start_s - origin, end_s - origin) for i, start_s, end_s in lanes])

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from . import agents as A
-from .geometry import rot
+from . import agents
+from .geometry import rotation
 from .lanes import MapData
 from .mapjson import MapTemplate, build_template, render
 from .procedural import build_procedural_map
@@ -24,8 +24,9 @@ CITY_BOX = {"austin": (-1500, 3500, -1000, 4000), "dearborn": (-500, 5000, 0, 40
             "miami": (-3000, 4500, -2000, 6000), "pittsburgh": (0, 7000, 0, 4000),
             "palo-alto": (-2000, 2000, -1000, 3000), "washington-dc": (-1000, 8000, 0, 5000)}
 POOL = 128  # procedural map templates per seed (each scenario re-places one in a city frame)
-N = A.N_STEPS
+NUM_STEPS = agents.NUM_STEPS
 OBSERVED_STEPS = 50  # AV2: timesteps 0..49 observed, 50..109 to predict
+CURRENT_STEP = OBSERVED_STEPS - 1
 
 SCHEMA = pa.schema([
     ("observed", pa.bool_()), ("track_id", pa.string()), ("object_type", pa.string()),
@@ -61,21 +62,22 @@ class SynthScenario:
     labels: list[TrackLabel]
 
 
-_CUM: dict[int, tuple[list[str], list[float]]] = {}
+_CUMULATIVE_WEIGHTS: dict[int, tuple[list[str], list[float]]] = {}
 
 
-def _w(rng: np.random.Generator, table: dict[str, float]) -> str:
-    """Weighted random key of `table`."""
-    hit = _CUM.get(id(table))
-    if hit is None:
-        keys = list(table)
-        c = np.cumsum([table[k] for k in keys])
-        hit = _CUM[id(table)] = (keys, (c / c[-1]).tolist())
-    keys, cum = hit
-    return keys[min(bisect.bisect_right(cum, rng.random()), len(keys) - 1)]
+def _weighted_choice(rng: np.random.Generator, weights: dict[str, float]) -> str:
+    """A random key of `weights`, drawn in proportion to its weight."""
+    cached = _CUMULATIVE_WEIGHTS.get(id(weights))
+    if cached is None:
+        keys = list(weights)
+        cumulative = np.cumsum([weights[k] for k in keys])
+        cached = _CUMULATIVE_WEIGHTS[id(weights)] = (keys, (cumulative / cumulative[-1]).tolist())
+    keys, cumulative_share = cached
+    return keys[min(bisect.bisect_right(cumulative_share, rng.random()), len(keys) - 1)]
 
 
-FOCAL_BEH = {
+# behaviour and object type weights (relative frequencies)
+FOCAL_BEHAVIOURS = {
     "intersection": {"turn_left": 28, "turn_right": 22, "cruise": 20, "brake_stop": 15,
                      "accelerate": 15},
     "road": {"cruise": 25, "accelerate": 20, "brake_stop": 15, "lane_change_left": 20,
@@ -83,83 +85,239 @@ FOCAL_BEH = {
     "real": {"turn_left": 20, "turn_right": 15, "cruise": 20, "brake_stop": 10,
              "accelerate": 15, "lane_change_left": 10, "lane_change_right": 10},
 }
-AV_BEH = {"cruise": 2, "accelerate": 1, "brake_stop": 1}
-FULL_TYPES = {"vehicle": 70, "pedestrian": 12, "bus": 5, "cyclist": 5, "static": 5,
-              "motorcyclist": 3}
-FRAG_TYPES = {"vehicle": 45, "pedestrian": 25, "static": 10, "cyclist": 5, "bus": 3,
-              "background": 5, "riderless_bicycle": 4, "motorcyclist": 1, "construction": 2}
-VEH_BEH = {"cruise": 22, "accelerate": 10, "brake_stop": 10, "stopped": 8, "turn_left": 8,
-           "turn_right": 8, "lane_change_left": 6, "lane_change_right": 6, "parked": 22}
-BUS_BEH = {"cruise": 50, "brake_stop": 25, "accelerate": 15, "stopped": 10}
-RIDER_BEH = {"cruise": 70, "accelerate": 15, "brake_stop": 15}
-PED_BEH = {"walk": 55, "cross": 20, "stand": 25}
-STATIC_OFF = {"static": (1.8, 4.5), "construction": (-0.5, 1.5), "background": (2.0, 6.0),
-              "riderless_bicycle": (2.5, 5.0)}
+AV_BEHAVIOURS = {"cruise": 2, "accelerate": 1, "brake_stop": 1}
+FULL_TRACK_TYPES = {"vehicle": 70, "pedestrian": 12, "bus": 5, "cyclist": 5, "static": 5,
+                    "motorcyclist": 3}
+FRAGMENT_TYPES = {"vehicle": 45, "pedestrian": 25, "static": 10, "cyclist": 5, "bus": 3,
+                  "background": 5, "riderless_bicycle": 4, "motorcyclist": 1, "construction": 2}
+VEHICLE_BEHAVIOURS = {"cruise": 22, "accelerate": 10, "brake_stop": 10, "stopped": 8, "turn_left": 8,
+                      "turn_right": 8, "lane_change_left": 6, "lane_change_right": 6, "parked": 22}
+BUS_BEHAVIOURS = {"cruise": 50, "brake_stop": 25, "accelerate": 15, "stopped": 10}
+RIDER_BEHAVIOURS = {"cruise": 70, "accelerate": 15, "brake_stop": 15}
+PEDESTRIAN_BEHAVIOURS = {"walk": 55, "cross": 20, "stand": 25}
+# static objects: range (m) of their offset to the right of an outer lane's kerb
+STATIC_OFFSETS_M = {"static": (1.8, 4.5), "construction": (-0.5, 1.5), "background": (2.0, 6.0),
+                    "riderless_bicycle": (2.5, 5.0)}
+
+# track categories (AV2's object_category)
+TRACK_FRAGMENT, UNSCORED_TRACK, SCORED_TRACK, FOCAL_TRACK = 0, 1, 2, 3
 
 
-def _make(m: MapData, rng: np.random.Generator, otype: str, ref: np.ndarray,
-          radius: float) -> A.Agent | None:
-    if otype == "vehicle":
-        beh = _w(rng, VEH_BEH)
-        if beh == "parked":
-            return A.parked(m, rng, "vehicle", "parked", ref, radius, 0.6, 1.9)
-        ag = A.lane_follower(m, rng, beh, "vehicle", ref, radius)
-        return ag or A.lane_follower(m, rng, "cruise", "vehicle", ref, radius)
-    if otype == "bus":
-        return A.lane_follower(m, rng, _w(rng, BUS_BEH), "bus", ref, radius)
-    if otype == "motorcyclist":
-        return A.lane_follower(m, rng, _w(rng, RIDER_BEH), "motorcyclist", ref, radius)
-    if otype == "cyclist":
-        return A.cyclist(m, rng, _w(rng, RIDER_BEH), ref, radius)
-    if otype == "pedestrian":
-        return A.pedestrian(m, rng, _w(rng, PED_BEH), ref, radius)
-    lo, hi = STATIC_OFF[otype]
-    return A.parked(m, rng, otype, "static", ref, radius, lo, hi)
+def _make_agent(map_data: MapData, rng: np.random.Generator, object_type: str, reference: np.ndarray,
+                radius: float) -> agents.Agent | None:
+    if object_type == "vehicle":
+        behaviour = _weighted_choice(rng, VEHICLE_BEHAVIOURS)
+        if behaviour == "parked":
+            return agents.parked(map_data, rng, "vehicle", "parked", reference, radius, 0.6, 1.9)
+        agent = agents.lane_follower(map_data, rng, behaviour, "vehicle", reference, radius)
+        return agent or agents.lane_follower(map_data, rng, "cruise", "vehicle", reference, radius)
+    if object_type == "bus":
+        return agents.lane_follower(map_data, rng, _weighted_choice(rng, BUS_BEHAVIOURS), "bus", reference, radius)
+    if object_type == "motorcyclist":
+        return agents.lane_follower(map_data, rng, _weighted_choice(rng, RIDER_BEHAVIOURS), "motorcyclist",
+                                    reference, radius)
+    if object_type == "cyclist":
+        return agents.cyclist(map_data, rng, _weighted_choice(rng, RIDER_BEHAVIOURS), reference, radius)
+    if object_type == "pedestrian":
+        return agents.pedestrian(map_data, rng, _weighted_choice(rng, PEDESTRIAN_BEHAVIOURS), reference, radius)
+    low, high = STATIC_OFFSETS_M[object_type]
+    return agents.parked(map_data, rng, object_type, "static", reference, radius, low, high)
 
 
-def _focal(m: MapData, rng: np.random.Generator, center: np.ndarray) -> A.Agent:
+def _focal_agent(map_data: MapData, rng: np.random.Generator, center: np.ndarray) -> agents.Agent:
     """The focal agent: moving, near `center`, on mapped lanes for all 110 steps if possible."""
-    kind = "real" if m.layout == "real" else (
-        "intersection" if m.layout.startswith("intersection") else "road")
-    best, best_cov = None, -1
+    kind = "real" if map_data.layout == "real" else (
+        "intersection" if map_data.layout.startswith("intersection") else "road")
+    best, best_coverage = None, -1
     for attempt in range(12):
-        beh = _w(rng, FOCAL_BEH[kind])
+        behaviour = _weighted_choice(rng, FOCAL_BEHAVIOURS[kind])
         radius = 35.0 if attempt < 6 else 80.0
-        r = rng.random()
-        otype = "vehicle" if r < 0.9 else ("bus" if r < 0.95 else (
-            "cyclist" if r < 0.98 else "motorcyclist"))
-        if otype == "cyclist":
-            ag = A.cyclist(m, rng, _w(rng, RIDER_BEH), center, radius)
+        draw = rng.random()
+        object_type = "vehicle" if draw < 0.9 else ("bus" if draw < 0.95 else (
+            "cyclist" if draw < 0.98 else "motorcyclist"))
+        if object_type == "cyclist":
+            agent = agents.cyclist(map_data, rng, _weighted_choice(rng, RIDER_BEHAVIOURS), center, radius)
         else:
-            window = (35, 66) if beh.startswith("turn") else (40, 76)
-            ag = A.lane_follower(m, rng, beh, otype, center, radius, t_window=window, tries=6)
-        if ag is None or abs(float(ag.s[-1] - ag.s[0])) <= 5.0:
+            window = (35, 66) if behaviour.startswith("turn") else (40, 76)
+            agent = agents.lane_follower(map_data, rng, behaviour, object_type, center, radius,
+                                         anchor_steps=window, tries=6)
+        if agent is None or abs(float(agent.arc_length[-1] - agent.arc_length[0])) <= 5.0:
             continue
-        cov = A.coverage(ag)
-        if cov > best_cov:
-            best, best_cov = ag, cov
-        if cov == N:
+        coverage = agents.coverage(agent)
+        if coverage > best_coverage:
+            best, best_coverage = agent, coverage
+        if coverage == NUM_STEPS:
             break
     if best is None:
-        best = A.lane_follower(m, rng, "cruise", "vehicle", center, 1e9, tries=8)
+        best = agents.lane_follower(map_data, rng, "cruise", "vehicle", center, 1e9, tries=8)
     if best is None:
         raise ValueError("map has no VEHICLE lane segment for the focal agent")
-    A.realise_all([best])
+    agents.realise_all([best])
     return best
 
 
-def _window(rng: np.random.Generator) -> tuple[int, int]:
+def _fragment_window(rng: np.random.Generator) -> tuple[int, int]:
     """Steps (first, last) a track fragment is observed: 5..100 steps, mostly short."""
-    n = min(100, int(rng.gamma(1.6, 22.0)) + 5)
-    a = int(rng.random() * (N - n + 1))
-    return a, a + n - 1
+    length = min(100, int(rng.gamma(1.6, 22.0)) + 5)
+    first = int(rng.random() * (NUM_STEPS - length + 1))
+    return first, first + length - 1
 
 
 @lru_cache(maxsize=256)
 def _pool_map(seed: int, k: int) -> tuple[MapData, MapTemplate, int]:
     rng = np.random.default_rng([seed, k, 0x5EED])
-    m = build_procedural_map(rng)
-    return m, build_template(m), int(rng.integers(10_000, 100_000))
+    map_data = build_procedural_map(rng)
+    return map_data, build_template(map_data), int(rng.integers(10_000, 100_000))
+
+
+@dataclass(frozen=True)
+class _Placement:
+    """A scenario's map and where it lies in the city frame (world = local @ rotation.T + offset)."""
+
+    map_data: MapData
+    city: str
+    map_id: int
+    rotation: np.ndarray  # (2, 2)
+    offset: np.ndarray  # (2,)
+    center: np.ndarray  # (2,) local point the focal agent starts near
+    map_bytes: bytes
+
+
+def _place_real_map(rng: np.random.Generator, city: str, real_map: MapData,
+                    map_path: Path | None) -> _Placement:
+    """The real map in its own frame; city and map id from its file name when it has them."""
+    map_city, map_id = city_and_map_id(map_path) if map_path is not None else (None, None)
+    map_id = map_id if map_id is not None else int(rng.integers(10_000, 100_000))
+    mid_points = real_map.mid_points
+    center = 0.5 * (mid_points.min(0) + mid_points.max(0))
+    center = center + rng.uniform(-40, 40, size=2)
+    return _Placement(real_map, map_city or city, map_id, np.eye(2), np.zeros(2), center, real_map.json_bytes)
+
+
+def _place_procedural_map(rng: np.random.Generator, seed: int, city: str) -> _Placement:
+    """One of the seed's procedural maps, turned and moved to a random place in the city's frame."""
+    map_data, template, map_id = _pool_map(seed, int(rng.integers(POOL)))
+    theta = rng.uniform(-np.pi, np.pi)
+    x0, x1, y0, y1 = CITY_BOX[city]
+    rotation_matrix, offset = rotation(theta), np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+    center = rng.uniform(-15, 15, size=2)
+    return _Placement(map_data, city, map_id, rotation_matrix, offset, center,
+                      render(template, rotation_matrix, offset))
+
+
+@dataclass
+class _Tracks:
+    """The scenario's agents (focal first, then the AV), each with its observed steps and category."""
+
+    agents: list[agents.Agent]
+    windows: list[tuple[int, int]]  # (first, last) observed step
+    categories: list[int]
+
+
+def _populate(map_data: MapData, rng: np.random.Generator, focal: agents.Agent, reference: np.ndarray) -> _Tracks:
+    """The AV and the other agents around `reference`, the focal agent's current position."""
+    av = agents.lane_follower(map_data, rng, _weighted_choice(rng, AV_BEHAVIOURS), "vehicle", reference, 40.0,
+                              tries=6) or agents.lane_follower(map_data, rng, "cruise", "vehicle", reference, 1e9)
+    if av is None:
+        raise ValueError("map has no non-intersection VEHICLE lane for the AV")
+    num_total = int(np.clip(rng.normal(42, 14), 15, 80))
+    num_full = int(min(rng.integers(4, 14), num_total - 2))
+    tracks = _Tracks([focal, av], [(0, NUM_STEPS - 1), (0, NUM_STEPS - 1)], [FOCAL_TRACK, UNSCORED_TRACK])
+    made_full = 0
+    attempts = 0
+    while len(tracks.agents) < num_total and attempts < 4 * num_total:
+        attempts += 1
+        full = made_full < num_full
+        object_type = _weighted_choice(rng, FULL_TRACK_TYPES if full else FRAGMENT_TYPES)
+        agent = _make_agent(map_data, rng, object_type, reference, 60.0 if full else 90.0)
+        if agent is None:
+            continue
+        # tracks only exist while on mapped lanes (a route running off the map ends the track)
+        first, last = agents.covered_run(agent)
+        if full and (first, last) == (0, NUM_STEPS - 1):
+            made_full += 1
+            window, category = (first, last), UNSCORED_TRACK
+        else:
+            window_first, window_last = _fragment_window(rng)
+            if full or window_last < first or window_first > last:
+                window_first, window_last = first, last
+            window, category = (max(window_first, first), min(window_last, last)), TRACK_FRAGMENT
+            if window[1] - window[0] < 4:
+                continue
+        tracks.agents.append(agent)
+        tracks.windows.append(window)
+        tracks.categories.append(category)
+    return tracks
+
+
+def _mark_scored(rng: np.random.Generator, tracks: _Tracks, reference: np.ndarray) -> None:
+    """Scored: ~60% of the full, non-static tracks near the focal agent (after the noise is added)."""
+    for k in range(2, len(tracks.agents)):
+        agent = tracks.agents[k]
+        if tracks.categories[k] == UNSCORED_TRACK and agent.object_type != "static" and rng.random() < 0.6 and \
+                float(np.hypot(*(agent.positions[CURRENT_STEP] - reference))) < 45.0:
+            tracks.categories[k] = SCORED_TRACK
+
+
+def _track_ids(rng: np.random.Generator, windows: list[tuple[int, int]]) -> list[str]:
+    """Numeric strings growing with first appearance (as in AV2); the AV (index 1) is "AV"."""
+    count = len(windows)
+    first_seen = np.array([w[0] for w in windows], dtype=float) + rng.random(count) * 0.5
+    first_seen[1] = np.inf
+    order_seen = np.argsort(first_seen, kind="stable")
+    track_number = int(rng.integers(100_000, 890_000))
+    ids = [""] * count
+    for i in order_seen:
+        if i == 1:
+            continue
+        track_number += int(rng.integers(1, 60))
+        ids[i] = str(track_number)
+    ids[1] = "AV"
+    return ids
+
+
+def _repeated_string(value: str, length: int) -> pa.Array:
+    """A string column holding `value` `length` times (built from buffers, without a Python list)."""
+    encoded = value.encode("utf-8")
+    offsets = np.arange(length + 1, dtype=np.int32) * len(encoded)
+    return pa.Array.from_buffers(pa.string(), length, [None, pa.py_buffer(offsets), pa.py_buffer(encoded * length)])
+
+
+def _track_table(rng: np.random.Generator, tracks: _Tracks, ids: list[str], order: list[int],
+                 placement: _Placement, scenario_id: str, slice_id: str) -> pa.Table:
+    """One row per observed (track, step), in the city frame, in AV2's column order (SCHEMA)."""
+    rotation_matrix, offset = placement.rotation, placement.offset
+    ordered = [tracks.agents[i] for i in order]
+    positions = np.stack([a.positions for a in ordered]) @ rotation_matrix.T + offset
+    velocities = np.stack([a.velocities for a in ordered]) @ rotation_matrix.T
+    map_heading = float(np.arctan2(rotation_matrix[1, 0], rotation_matrix[0, 0]))
+    headings = np.stack([a.heading for a in ordered]) + map_heading
+    headings = (headings + np.pi) % (2 * np.pi) - np.pi
+    steps = np.arange(NUM_STEPS)
+    windows = np.array([tracks.windows[i] for i in order])
+    observed = (steps >= windows[:, :1]) & (steps <= windows[:, 1:])
+    rows = np.flatnonzero(observed.ravel())
+    track_index = pa.array(np.repeat(np.arange(len(order), dtype=np.int32), observed.sum(axis=1)))
+    timesteps = np.tile(steps, len(order))[rows]
+    num_rows = len(rows)
+    start_ns = int(rng.integers(315_900_000, 317_000_000)) * 1_000_000_000 + int(
+        rng.integers(0, 1_000_000_000))
+    columns = [
+        pa.array(timesteps < OBSERVED_STEPS),
+        pa.array([ids[i] for i in order], pa.string()).take(track_index),
+        pa.array([a.object_type for a in ordered], pa.string()).take(track_index),
+        pa.array(np.array([tracks.categories[i] for i in order], dtype=np.int64)).take(track_index),
+        pa.array(timesteps.astype(np.int64)),
+        pa.array(positions[..., 0].ravel()[rows]), pa.array(positions[..., 1].ravel()[rows]),
+        pa.array(headings.ravel()[rows]),
+        pa.array(velocities[..., 0].ravel()[rows]), pa.array(velocities[..., 1].ravel()[rows]),
+        _repeated_string(scenario_id, num_rows),
+        pa.array(np.full(num_rows, float(start_ns))),
+        pa.array(np.full(num_rows, float(start_ns + (NUM_STEPS - 1) * 100_000_000))),
+        pa.array(np.full(num_rows, NUM_STEPS, dtype=np.int64)),
+        _repeated_string(ids[0], num_rows), _repeated_string(placement.city, num_rows),
+        pa.array(np.full(num_rows, placement.map_id, dtype=np.uint64)), _repeated_string(slice_id, num_rows)]
+    return pa.Table.from_arrays(columns, schema=SCHEMA)
 
 
 def generate_scenario(index: int, seed: int = 0, real_map: MapData | None = None,
@@ -167,124 +325,23 @@ def generate_scenario(index: int, seed: int = 0, real_map: MapData | None = None
     """Scenario number `index` of the dataset for `seed` (independent of how many are made)."""
     seed = int(seed) % (1 << 64)
     rng = np.random.default_rng([seed, int(index)])
-    sid = str(uuid.UUID(bytes=rng.bytes(16), version=4))
+    scenario_id = str(uuid.UUID(bytes=rng.bytes(16), version=4))
     slice_id = str(uuid.UUID(bytes=rng.bytes(16), version=4))
     city = CITIES[(index + seed) % len(CITIES)]
     if real_map is not None:
-        m = real_map
-        rt, off = np.eye(2), np.zeros(2)
-        mcity, map_id = city_and_map_id(map_path) if map_path is not None else (None, None)
-        city = mcity or city
-        map_id = map_id if map_id is not None else int(rng.integers(10_000, 100_000))
-        xs = m.mids
-        center = 0.5 * (xs.min(0) + xs.max(0))
-        center = center + rng.uniform(-40, 40, size=2)
-        map_bytes = m.json_bytes
+        placement = _place_real_map(rng, city, real_map, map_path)
     else:
-        m, tmpl, map_id = _pool_map(seed, int(rng.integers(POOL)))
-        theta = rng.uniform(-np.pi, np.pi)
-        x0, x1, y0, y1 = CITY_BOX[city]
-        rt, off = rot(theta), np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
-        center = rng.uniform(-15, 15, size=2)
-        map_bytes = render(tmpl, rt, off)
+        placement = _place_procedural_map(rng, seed, city)
 
-    focal = _focal(m, rng, center)
-    ref = focal.pos[49]
-    av = A.lane_follower(m, rng, _w(rng, AV_BEH), "vehicle", ref, 40.0, tries=6) or \
-        A.lane_follower(m, rng, "cruise", "vehicle", ref, 1e9)
-    if av is None:
-        raise ValueError("map has no non-intersection VEHICLE lane for the AV")
-    n_total = int(np.clip(rng.normal(42, 14), 15, 80))
-    n_full = int(min(rng.integers(4, 14), n_total - 2))
-    agents = [focal, av]
-    windows = [(0, N - 1), (0, N - 1)]
-    cats = [3, 1]
-    made_full = 0
-    attempts = 0
-    while len(agents) < n_total and attempts < 4 * n_total:
-        attempts += 1
-        full = made_full < n_full
-        otype = _w(rng, FULL_TYPES if full else FRAG_TYPES)
-        ag = _make(m, rng, otype, ref, 60.0 if full else 90.0)
-        if ag is None:
-            continue
-        # tracks only exist while on mapped lanes (a route running off the map ends the track)
-        a, b = A.covered_run(ag)
-        if full and (a, b) == (0, N - 1):
-            made_full += 1
-            window, cat = (a, b), 1
-        else:
-            w0, w1 = _window(rng)
-            if full or w1 < a or w0 > b:
-                w0, w1 = a, b
-            window, cat = (max(w0, a), min(w1, b)), 0
-            if window[1] - window[0] < 4:
-                continue
-        agents.append(ag)
-        windows.append(window)
-        cats.append(cat)
-
-    A.finish_all(rng, agents)
-    for k in range(2, len(agents)):  # scored: ~60% of the full tracks near the focal agent
-        if cats[k] == 1 and agents[k].object_type != "static" and rng.random() < 0.6 and \
-                float(np.hypot(*(agents[k].pos[49] - ref))) < 45.0:
-            cats[k] = 2
-
-    # track ids: numeric strings growing with first appearance (as in AV2), plus "AV"
-    n = len(agents)
-    first = np.array([w[0] for w in windows], dtype=float) + rng.random(n) * 0.5
-    first[1] = np.inf
-    order_seen = np.argsort(first, kind="stable")
-    base = int(rng.integers(100_000, 890_000))
-    ids = [""] * n
-    step = base
-    for i in order_seen:
-        if i == 1:
-            continue
-        step += int(rng.integers(1, 60))
-        ids[i] = str(step)
-    ids[1] = "AV"
-    order = sorted(range(n), key=lambda i: ids[i])
-
-    pos = np.stack([agents[i].pos for i in order]) @ rt.T + off
-    vel = np.stack([agents[i].vel for i in order]) @ rt.T
-    theta_map = float(np.arctan2(rt[1, 0], rt[0, 0]))
-    hdg = np.stack([agents[i].heading for i in order]) + theta_map
-    hdg = (hdg + np.pi) % (2 * np.pi) - np.pi
-    steps = np.arange(N)
-    w = np.array([windows[i] for i in order])
-    mask = (steps >= w[:, :1]) & (steps <= w[:, 1:])
-    flat = np.flatnonzero(mask.ravel())
-    counts = mask.sum(axis=1)
-    track_idx = pa.array(np.repeat(np.arange(n, dtype=np.int32), counts))
-    ts = np.tile(steps, n)[flat]
-    nrow = len(flat)
-    start_ns = int(rng.integers(315_900_000, 317_000_000)) * 1_000_000_000 + int(
-        rng.integers(0, 1_000_000_000))
-
-    def const(v: str) -> pa.Array:  # a string column repeating one value
-        b = v.encode("utf-8")
-        offsets = np.arange(nrow + 1, dtype=np.int32) * len(b)
-        return pa.Array.from_buffers(pa.string(), nrow,
-                                     [None, pa.py_buffer(offsets), pa.py_buffer(b * nrow)])
-
-    otypes = [agents[i].object_type for i in order]
-    cols = [
-        pa.array(ts < OBSERVED_STEPS),
-        pa.array([ids[i] for i in order], pa.string()).take(track_idx),
-        pa.array(otypes, pa.string()).take(track_idx),
-        pa.array(np.array([cats[i] for i in order], dtype=np.int64)).take(track_idx),
-        pa.array(ts.astype(np.int64)),
-        pa.array(pos[..., 0].ravel()[flat]), pa.array(pos[..., 1].ravel()[flat]),
-        pa.array(hdg.ravel()[flat]),
-        pa.array(vel[..., 0].ravel()[flat]), pa.array(vel[..., 1].ravel()[flat]),
-        const(sid),
-        pa.array(np.full(nrow, float(start_ns))),
-        pa.array(np.full(nrow, float(start_ns + (N - 1) * 100_000_000))),
-        pa.array(np.full(nrow, N, dtype=np.int64)),
-        const(ids[0]), const(city),
-        pa.array(np.full(nrow, map_id, dtype=np.uint64)), const(slice_id)]
-    table = pa.Table.from_arrays(cols, schema=SCHEMA)
-    labels = [TrackLabel(ids[i], agents[i].object_type, cats[i], agents[i].behaviour,
-                         windows[i][0], windows[i][1]) for i in order]
-    return SynthScenario(sid, city, m.layout, map_id, table, map_bytes, labels)
+    focal = _focal_agent(placement.map_data, rng, placement.center)
+    reference = focal.positions[CURRENT_STEP]  # the focal agent's current position, before the noise
+    tracks = _populate(placement.map_data, rng, focal, reference)
+    agents.finish_all(rng, tracks.agents)
+    _mark_scored(rng, tracks, reference)
+    ids = _track_ids(rng, tracks.windows)
+    order = sorted(range(len(ids)), key=lambda i: ids[i])
+    table = _track_table(rng, tracks, ids, order, placement, scenario_id, slice_id)
+    labels = [TrackLabel(ids[i], tracks.agents[i].object_type, tracks.categories[i], tracks.agents[i].behaviour,
+                         tracks.windows[i][0], tracks.windows[i][1]) for i in order]
+    return SynthScenario(scenario_id, placement.city, placement.map_data.layout, placement.map_id, table,
+                         placement.map_bytes, labels)
