@@ -21,16 +21,15 @@ import numpy as np
 from .geometry import resample
 from .lanes import MapData
 
-_P = "\x00"
-_PT3 = '{"x": \x00, "y": \x00, "z": \x00}'
-_PT2 = '{"x": \x00, "y": \x00, "z": 0.0}'
-_W = 14  # sign + 10 integer digits + "." + 2 decimals
-_POW = 10 ** np.arange(1, 11, dtype=np.int64)
+_WAYPOINT_3D = '{"x": \x00, "y": \x00, "z": \x00}'  # NUL: a number goes here
+_WAYPOINT_2D = '{"x": \x00, "y": \x00, "z": 0.0}'
+_NUMBER_WIDTH = 14  # sign + 10 integer digits + "." + 2 decimals
+_POWERS_OF_10 = 10 ** np.arange(1, 11, dtype=np.int64)
 
 
 @lru_cache(maxsize=512)
-def _tmpl(n: int, flat: bool) -> str:
-    return "[" + ", ".join([_PT2 if flat else _PT3] * n) + "]"
+def _waypoints_template(count: int, flat: bool) -> str:
+    return "[" + ", ".join([_WAYPOINT_2D if flat else _WAYPOINT_3D] * count) + "]"
 
 
 def json_centerline(center: np.ndarray, length: float) -> np.ndarray:
@@ -41,7 +40,7 @@ def json_centerline(center: np.ndarray, length: float) -> np.ndarray:
 @dataclass(eq=False)
 class MapTemplate:
     skeleton: np.ndarray  # uint8 text with NUL where numbers go
-    ph_pos: np.ndarray  # indices of placeholders
+    placeholders: np.ndarray  # indices of the NULs
     xy: np.ndarray  # (P, 2) local coordinates of every waypoint, in file order
     z: np.ndarray  # (Q,) z of the waypoints that have one
     x_slot: np.ndarray  # (P,) number index of each waypoint's x (y is x_slot + 1)
@@ -50,121 +49,123 @@ class MapTemplate:
     expanded: dict = field(default_factory=dict)  # width -> (skeleton with wide slots, slots)
 
 
-def _ids(v: list[int]) -> str:
-    return "[" + ", ".join(map(str, v)) + "]"
+def _id_list(ids: list[int]) -> str:
+    return "[" + ", ".join(map(str, ids)) + "]"
 
 
-def _opt(v: int | None) -> str:
-    return "null" if v is None else str(v)
+def _optional_id(lane_id: int | None) -> str:
+    return "null" if lane_id is None else str(lane_id)
 
 
-def build_template(m: MapData) -> MapTemplate:
+def build_template(map_data: MapData) -> MapTemplate:
     """Text skeleton and coordinate arrays of a map (local frame)."""
-    polys: list[np.ndarray] = []
+    polylines: list[np.ndarray] = []
 
-    def P(a: np.ndarray) -> str:
-        polys.append(a)
-        return _tmpl(len(a), a.shape[1] == 2)
+    def placeholders(waypoints: np.ndarray) -> str:
+        polylines.append(waypoints)
+        return _waypoints_template(len(waypoints), waypoints.shape[1] == 2)
 
     parts = ['{"drivable_areas": {']
     parts.append(", ".join(
-        f'"{i}": {{"area_boundary": {P(poly)}, "id": {i}}}' for i, poly in m.areas))
+        f'"{i}": {{"area_boundary": {placeholders(boundary)}, "id": {i}}}' for i, boundary in map_data.areas))
     parts.append('}, "lane_segments": {')
-    lane_strs = []
-    for ln in m.lanes.values():
-        c = P(json_centerline(ln.center, ln.length))
-        lb = P(ln.left)
-        lane_strs.append(
-            f'"{ln.id}": {{"centerline": {c}, "id": {ln.id}, '
-            f'"is_intersection": {"true" if ln.is_intersection else "false"}, '
-            f'"lane_type": "{ln.lane_type}", "left_lane_boundary": {lb}, '
-            f'"left_lane_mark_type": "{ln.left_mark}", "left_neighbor_id": '
-            f'{_opt(ln.left_neighbor)}, "predecessors": {_ids(ln.predecessors)}, '
-            f'"right_lane_boundary": {P(ln.right)}, "right_lane_mark_type": '
-            f'"{ln.right_mark}", "right_neighbor_id": {_opt(ln.right_neighbor)}, '
-            f'"successors": {_ids(ln.successors)}}}')
-    parts.append(", ".join(lane_strs))
+    lane_texts = []
+    for lane in map_data.lanes.values():
+        centerline = placeholders(json_centerline(lane.center, lane.length))
+        left_boundary = placeholders(lane.left)
+        lane_texts.append(
+            f'"{lane.id}": {{"centerline": {centerline}, "id": {lane.id}, '
+            f'"is_intersection": {"true" if lane.is_intersection else "false"}, '
+            f'"lane_type": "{lane.lane_type}", "left_lane_boundary": {left_boundary}, '
+            f'"left_lane_mark_type": "{lane.left_mark}", "left_neighbor_id": '
+            f'{_optional_id(lane.left_neighbor)}, "predecessors": {_id_list(lane.predecessors)}, '
+            f'"right_lane_boundary": {placeholders(lane.right)}, "right_lane_mark_type": '
+            f'"{lane.right_mark}", "right_neighbor_id": {_optional_id(lane.right_neighbor)}, '
+            f'"successors": {_id_list(lane.successors)}}}')
+    parts.append(", ".join(lane_texts))
     parts.append('}, "pedestrian_crossings": {')
-    crossing_strs = []
-    for i, e1, e2 in m.crossings:
-        a = P(e1)
-        crossing_strs.append(f'"{i}": {{"edge1": {a}, "edge2": {P(e2)}, "id": {i}}}')
-    parts.append(", ".join(crossing_strs))
+    crossing_texts = []
+    for i, edge1, edge2 in map_data.crossings:
+        first_edge = placeholders(edge1)
+        crossing_texts.append(f'"{i}": {{"edge1": {first_edge}, "edge2": {placeholders(edge2)}, "id": {i}}}')
+    parts.append(", ".join(crossing_texts))
     parts.append("}}")
-    sk = np.frombuffer("".join(parts).encode("ascii"), dtype=np.uint8)
-    ph = np.flatnonzero(sk == 0)
-    xy = np.vstack([p[:, :2] for p in polys])
-    has_z = np.concatenate([np.full(len(p), p.shape[1] == 3) for p in polys])
-    per = np.where(has_z, 3, 2)
-    x_slot = np.concatenate([[0], np.cumsum(per)[:-1]])
-    z = np.concatenate([p[:, 2] for p in polys if p.shape[1] == 3]) if has_z.any() else np.zeros(0)
-    tmpl = MapTemplate(sk, ph, xy, z, x_slot, x_slot[has_z] + 2, int(per.sum()))
-    assert tmpl.n_numbers == len(ph)
-    return tmpl
+    skeleton = np.frombuffer("".join(parts).encode("ascii"), dtype=np.uint8)
+    placeholder_positions = np.flatnonzero(skeleton == 0)
+    xy = np.vstack([p[:, :2] for p in polylines])
+    has_z = np.concatenate([np.full(len(p), p.shape[1] == 3) for p in polylines])
+    numbers_per_waypoint = np.where(has_z, 3, 2)
+    x_slot = np.concatenate([[0], np.cumsum(numbers_per_waypoint)[:-1]])
+    z = np.concatenate([p[:, 2] for p in polylines if p.shape[1] == 3]) if has_z.any() else np.zeros(0)
+    template = MapTemplate(skeleton, placeholder_positions, xy, z, x_slot, x_slot[has_z] + 2,
+                           int(numbers_per_waypoint.sum()))
+    assert template.n_numbers == len(placeholder_positions)
+    return template
 
 
-def format_fixed2(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def format_fixed2(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """ASCII of each value with 2 decimals, right-aligned in (N, 14) uint8 (filler-padded on
     the left), and the lengths."""
-    if not np.all(np.isfinite(v)) or np.abs(v).max(initial=0.0) >= 1e10:
+    if not np.all(np.isfinite(values)) or np.abs(values).max(initial=0.0) >= 1e10:
         raise ValueError("map coordinates must be finite and below 1e10")
-    c = np.rint(np.abs(v) * 100.0).astype(np.int64)
-    neg = (v < 0) & (c > 0)
-    ip, fr = np.divmod(c, 100)
-    nd = 1 + np.searchsorted(_POW, ip, side="right")
-    out = np.full((len(v), _W), _FILL, dtype=np.uint8)
-    out[:, _W - 1] = 48 + fr % 10
-    out[:, _W - 2] = 48 + fr // 10
-    out[:, _W - 3] = 46
-    rest = ip
-    out[:, _W - 4] = 48 + rest % 10
-    for k in range(1, int(nd.max(initial=1))):
+    width = _NUMBER_WIDTH
+    cents = np.rint(np.abs(values) * 100.0).astype(np.int64)
+    negative = (values < 0) & (cents > 0)
+    integer_part, fraction = np.divmod(cents, 100)
+    integer_digits = 1 + np.searchsorted(_POWERS_OF_10, integer_part, side="right")
+    out = np.full((len(values), width), _FILL, dtype=np.uint8)
+    out[:, width - 1] = 48 + fraction % 10  # 48: "0"
+    out[:, width - 2] = 48 + fraction // 10
+    out[:, width - 3] = 46  # "."
+    rest = integer_part
+    out[:, width - 4] = 48 + rest % 10
+    for k in range(1, int(integer_digits.max(initial=1))):
         rest = rest // 10
-        out[:, _W - 4 - k] = np.where(k < nd, 48 + rest % 10, _FILL)
-    rows = np.flatnonzero(neg)
-    out[rows, _W - 4 - nd[rows]] = 45
-    return out, 3 + nd + neg
+        out[:, width - 4 - k] = np.where(k < integer_digits, 48 + rest % 10, _FILL)
+    rows = np.flatnonzero(negative)
+    out[rows, width - 4 - integer_digits[rows]] = 45  # "-"
+    return out, 3 + integer_digits + negative
 
 
-def _expanded(t: MapTemplate, width: int) -> tuple[np.ndarray, np.ndarray]:
+def _expanded(template: MapTemplate, width: int) -> tuple[np.ndarray, np.ndarray]:
     """Skeleton with each placeholder widened to `width` filler bytes, and the slot indices."""
-    hit = t.expanded.get(width)
-    if hit is None:
-        n = len(t.ph_pos)
-        seg_starts = t.ph_pos + np.arange(n) * (width - 1)  # where each number slot begins
-        out = np.full(len(t.skeleton) + n * (width - 1), _FILL, dtype=np.uint8)
-        shift = np.zeros(len(t.skeleton), dtype=np.int64)
-        shift[t.ph_pos] = width - 1
+    cached = template.expanded.get(width)
+    if cached is None:
+        count = len(template.placeholders)
+        slot_starts = template.placeholders + np.arange(count) * (width - 1)  # where each number slot begins
+        out = np.full(len(template.skeleton) + count * (width - 1), _FILL, dtype=np.uint8)
+        shift = np.zeros(len(template.skeleton), dtype=np.int64)
+        shift[template.placeholders] = width - 1
         shift = np.cumsum(shift) - shift
-        keep = np.flatnonzero(t.skeleton != 0)
-        out[keep + shift[keep]] = t.skeleton[keep]
-        slots = (seg_starts[:, None] + np.arange(width)[None, :]).ravel().astype(np.int32)
-        hit = t.expanded[width] = (out, slots)
-    return hit
+        keep = np.flatnonzero(template.skeleton != 0)
+        out[keep + shift[keep]] = template.skeleton[keep]
+        slots = (slot_starts[:, None] + np.arange(width)[None, :]).ravel().astype(np.int32)
+        cached = template.expanded[width] = (out, slots)
+    return cached
 
 
 _FILL = 1  # filler byte, removed after the numbers are written
 
 
-def render(t: MapTemplate, rotation: np.ndarray | None = None,
+def render(template: MapTemplate, rotation: np.ndarray | None = None,
            offset: np.ndarray | None = None) -> bytes:
     """File bytes with coordinates moved by `xy @ rotation.T + offset`."""
-    xy = t.xy if rotation is None else t.xy @ rotation.T
+    xy = template.xy if rotation is None else template.xy @ rotation.T
     if offset is not None:
         xy = xy + offset
-    vals = np.empty(t.n_numbers)
-    vals[t.x_slot] = xy[:, 0]
-    vals[t.x_slot + 1] = xy[:, 1]
-    vals[t.z_slot] = t.z
-    chars, lens = format_fixed2(vals)
-    width = int(lens.max())
-    base, slots = _expanded(t, width)
-    out = base.copy()
-    out[slots] = chars[:, _W - width:].ravel()
+    values = np.empty(template.n_numbers)
+    values[template.x_slot] = xy[:, 0]
+    values[template.x_slot + 1] = xy[:, 1]
+    values[template.z_slot] = template.z
+    characters, lengths = format_fixed2(values)
+    width = int(lengths.max())
+    skeleton, slots = _expanded(template, width)
+    out = skeleton.copy()
+    out[slots] = characters[:, _NUMBER_WIDTH - width:].ravel()
     return out[out != _FILL].tobytes()
 
 
-def map_to_json(m: MapData, rotation: np.ndarray | None = None,
+def map_to_json(map_data: MapData, rotation: np.ndarray | None = None,
                 offset: np.ndarray | None = None) -> str:
     """Serialise a map to AV2 JSON text (convenience wrapper around build_template/render)."""
-    return render(build_template(m), rotation, offset).decode("ascii")
+    return render(build_template(map_data), rotation, offset).decode("ascii")

@@ -33,9 +33,9 @@ def iter_scenarios(num: int, seed: int = 0, map_path: Path | None = None
 
     The map file is validated immediately (ValueError), scenarios are generated lazily.
     """
-    mp = Path(map_path) if map_path is not None else None
-    real = load_real_map(mp) if mp is not None else None
-    return (generate_scenario(i, seed, real_map=real, map_path=mp) for i in range(int(num)))
+    path = Path(map_path) if map_path is not None else None
+    real_map = load_real_map(path) if path is not None else None
+    return (generate_scenario(i, seed, real_map=real_map, map_path=path) for i in range(int(num)))
 
 
 def write_synthetic_dataset(out_dir: Path, num: int, seed: int = 0, map_path: Path | None = None,
@@ -55,20 +55,20 @@ def write_synthetic_dataset(out_dir: Path, num: int, seed: int = 0, map_path: Pa
     scenarios = iter_scenarios(int(num), seed, map_path)  # validates map_path first
     _check_out_dir(out_dir)
     ids: list[str] = []
-    for sc in scenarios:
-        d = out_dir / sc.scenario_id
+    for scenario in scenarios:
+        folder = out_dir / scenario.scenario_id
         try:
-            d.mkdir(exist_ok=True)
+            folder.mkdir(exist_ok=True)
             # snappy + PLAIN encoding like the released files; no column statistics or
             # ARROW:schema blob (types come from the parquet logical types), for speed
-            pq.write_table(sc.table, d / f"scenario_{sc.scenario_id}.parquet",
+            pq.write_table(scenario.table, folder / f"scenario_{scenario.scenario_id}.parquet",
                            compression="snappy", use_dictionary=False, write_statistics=False,
                            store_schema=False)
-            (d / f"log_map_archive_{sc.scenario_id}.json").write_bytes(sc.map_json)
+            (folder / f"log_map_archive_{scenario.scenario_id}.json").write_bytes(scenario.map_json)
         except OSError as e:
-            raise ValueError(f"{d}: cannot write scenario files ({e.strerror or e}); "
+            raise ValueError(f"{folder}: cannot write scenario files ({e.strerror or e}); "
                              f"check free space and permissions of {out_dir}") from None
-        ids.append(sc.scenario_id)
+        ids.append(scenario.scenario_id)
         if on_scenario is not None:
-            on_scenario(sc.scenario_id)
+            on_scenario(scenario.scenario_id)
     return ids
