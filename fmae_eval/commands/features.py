@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.options import DbOption, SplitOption
 from fmae_eval.db import Database
-from fmae_eval.errors import FmaeError
 from fmae_eval.progress import rate_progress
 
 app = typer.Typer(
@@ -22,16 +22,6 @@ app = typer.Typer(
 EXIT_SOME_FAILED = 1
 SHOWN_FAILURES = 5
 
-DbOption = Annotated[
-    Path,
-    typer.Option("--db", help="The fmae DuckDB file holding the ingested scenarios (`fmae ingest av2 ... --db`).",
-                 dir_okay=False),
-]
-SplitOption = Annotated[
-    Optional[str],
-    typer.Option(help="Only scenarios of this split (as ingested: train, val, test, or your --split name); "
-                 "default: every split."),
-]
 
 
 def _open_existing(db: Path, read_only: bool):
@@ -68,7 +58,7 @@ def build(
         try:
             config = FeatureBuildConfig(split=split, rebuild=rebuild, batch_size=batch_size)
             total = len(split_scenario_ids(con, split))
-            with rate_progress("scenarios", console) as progress:
+            with rate_progress("scenarios", err_console) as progress:
                 task = progress.add_task("features", total=total)
                 summary = build_features(con, None, lambda n: progress.advance(task, n), config)
         finally:
@@ -107,4 +97,4 @@ def status(db: DbOption, split: SplitOption = None) -> None:
     )
     if state.stale or state.missing:
         split_arg = f" --split {escape(split)}" if split else ""
-        console.print(f"run `fmae features build --db {escape(str(db))}{split_arg}` to build the rest")
+        err_console.print(f"run `fmae features build --db {escape(str(db))}{split_arg}` to build the rest")

@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 from rich.markup import escape
 
-from fmae_eval.allocator import tune_for_batch_work
-from fmae_eval.commands.common import DbOption, console, err_console, user_errors
-from fmae_eval.db import Database
-from fmae_eval.ingest.discover import discover_av2
-from fmae_eval.ingest.run import IngestConfig, IngestSummary, ingest_av2
+from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.options import DbOption
+from fmae_eval.ingest.run import IngestConfig, IngestSummary
 from fmae_eval.progress import rate_progress
 
 app = typer.Typer(help="Read driving data into the raw DuckDB tables.", no_args_is_help=True,
@@ -75,17 +72,18 @@ def av2(
     Exit codes: 0 every scenario ingested or already present; 1 some scenarios failed (see
     ingest_errors); 2 nothing matched, or the database could not be opened.
     """
-    tune_for_batch_work()
-    with user_errors():
-        config = IngestConfig(replace=replace, workers=workers, batch_size=batch_size, memory_limit=memory_limit)
-        config.check()
-        database = Database(db)
-        database.check_file()  # before discovery, which can take long
-        sources = discover_av2(paths, split)
-        start = time.perf_counter()
-        with database.writer() as con, rate_progress("scenarios", console) as progress:
-            task = progress.add_task("ingest av2", total=len(sources))
-            summary = ingest_av2(con, sources, config, on_done=lambda n: progress.advance(task, n))
-    print_summary(summary, db, time.perf_counter() - start)
+    from fmae_eval import api
+
+    with user_errors(), rate_progress("scenarios", err_console) as progress:
+        task = progress.add_task("ingest av2", total=None, start=False)
+
+        def found(total: int) -> None:
+            progress.update(task, total=total)
+            progress.start_task(task)
+
+        summary = api.ingest(paths, db, split=split, replace=replace, workers=workers, batch_size=batch_size,
+                             memory_limit=memory_limit, on_start=found,
+                             on_progress=lambda n: progress.advance(task, n))
+    print_summary(summary, db, summary.seconds)
     if summary.failed:
         raise typer.Exit(EXIT_SOME_FAILED)

@@ -9,7 +9,8 @@ from typing import Annotated, Optional
 import duckdb
 import typer
 
-from fmae_eval.commands.common import DbOption, console, fail, user_errors
+from fmae_eval.commands.common import console, fail, user_errors
+from fmae_eval.commands.options import DbOption
 from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.output import OutputFormat, emit
@@ -34,9 +35,9 @@ def _parse_params(items: list[str]) -> dict[str, object]:
 
 
 def sql(
+    db: DbOption,
     query: Annotated[Optional[str], typer.Argument(help="SQL to run, e.g. \"select city, count(*) from scenarios group by city\".",
                                                    show_default=False)] = None,
-    db: DbOption = Path("fmae.duckdb"),
     name: Annotated[Optional[str], typer.Option("--query", help="Run queries/NAME.sql instead of QUERY.")] = None,
     param: Annotated[list[str], typer.Option("--param", help="Bind $NAME in the query: --param NAME=VALUE (repeatable); "
                                              "a JSON array binds a list, e.g. --param 'runs=[\"cv\"]'.")] = [],

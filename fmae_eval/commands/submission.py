@@ -8,9 +8,9 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
-from fmae_eval.commands.common import DbOption, console, err_console, user_errors
+from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.options import DbOption
 from fmae_eval.db import Database
-from fmae_eval.errors import FmaeError
 from fmae_eval.ingest.tables import IngestFailure
 from fmae_eval.ingest.writer import record_failures
 from fmae_eval.predict.store import RunInfo, file_sha256, write_run
