@@ -89,7 +89,7 @@ def main() -> int:
     args = parser.parse_args()
 
     from trainers.config import Recipe
-    from trainers.experiment import ExperimentConfig, pretrain_vs_scratch
+    from trainers.experiment import ExperimentConfig, pretrain_vs_scratch, results_table
 
     console = Console()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -107,6 +107,7 @@ def main() -> int:
     )
     start = time.perf_counter()
     results = pretrain_vs_scratch(config, console=console)
+    console.print(results_table(results["rows"], config))
     console.print(f"experiment took {time.perf_counter() - start:.0f} s; results in {config.out / 'results.json'}")
 
     console.print("run, epoch, data_wait_share, scenarios/s, wall s:")

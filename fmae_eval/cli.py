@@ -14,7 +14,9 @@ from fmae_eval.commands import features
 from fmae_eval.commands.common import console
 
 # `fmae --help` lists the commands in the order a user runs them
-COMMAND_ORDER = ("ingest", "features", "train", "predict", "metrics", "sql", "import", "export", "synth", "experiment")
+COMMAND_ORDER = (
+    "ingest", "features", "train", "predict", "metrics", "sql", "import", "export", "synth", "experiment", "check",
+)
 
 
 class PipelineOrderGroup(TyperGroup):

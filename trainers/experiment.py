@@ -120,7 +120,8 @@ def _run(config: ExperimentConfig, phase: str, model, recipe: Recipe, reader: Fe
 def pretrain_vs_scratch(
     config: ExperimentConfig, reader: FeatureReader | None = None, console: Console | None = None
 ) -> dict[str, Any]:
-    """Run the three trainings, print the table, write ``results.json``; returns the results."""
+    """Run the three trainings (progress on `console`), write ``results.json``; returns the results
+    (`results_table(results["rows"], config)` is the table to show)."""
     console = console or Console()
     reader = reader or data_module.read_cached_features
     if config.out.exists():
@@ -160,7 +161,6 @@ def pretrain_vs_scratch(
         "transfer": fine.transfer,
     }
     atomic_write_json(results, config.out / "results.json")
-    console.print(results_table(rows, config))
     return results
 
 

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from fmae_eval.commands.common import err_console, user_errors
+from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import (
     Bf16Option,
     BatchSizeOption,
@@ -65,7 +65,7 @@ def pretrain_vs_scratch(
     """
     from trainers import data as training_data
     from trainers.config import Recipe
-    from trainers.experiment import ExperimentConfig, pretrain_vs_scratch as run_experiment
+    from trainers.experiment import ExperimentConfig, pretrain_vs_scratch as run_experiment, results_table
 
     with user_errors():
         try:
@@ -84,4 +84,5 @@ def pretrain_vs_scratch(
             raise FmaeError(str(exc)) from None
         Database(db).require()
         training_data.build_missing_features(config.db, config.train, config.val, err_console)
-        run_experiment(config, console=err_console)
+        results = run_experiment(config, console=err_console)
+    console.print(results_table(results["rows"], config))

@@ -75,7 +75,8 @@ def test_experiment_prints_the_table(db: Path, tmp_path: Path) -> None:
                                  "--warmup-epochs", "0", "--batch-size", "8"])
     assert result.exit_code == 0, result.output
     for label in ("constant velocity", "scratch", "pretrain + finetune", "minADE6", "minFDE6", "MR6"):
-        assert label in result.output
+        assert label in result.stdout  # the result table is the command's result: stdout
+    assert "epoch 1/1" not in result.stdout  # progress is on stderr
     results = json.loads((out / "results.json").read_text())
     assert [r["method"] for r in results["rows"]] == ["constant velocity", "scratch", "pretrain + finetune"]
     assert results["transfer"]["loaded_count"] > 0
