@@ -32,7 +32,7 @@ class RateColumn(ProgressColumn):
 
 def rate_progress(unit: str, console: Console | None = None) -> Progress:
     return Progress(
-        TextColumn("[bold]{task.description}"),
+        TextColumn("{task.description}", style="bold", markup=False),  # descriptions hold data (run names)
         BarColumn(),
         MofNCompleteColumn(),
         RateColumn(unit),

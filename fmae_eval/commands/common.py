@@ -10,11 +10,13 @@ from rich.console import Console
 
 from fmae_eval.errors import FmaeError
 
-console = Console()
-err_console = Console(stderr=True)
+# Messages are markup for their styling only: every piece of data in one goes through
+# rich.markup.escape, so a run name like "[/bold]" prints as it is. soft_wrap keeps a result
+# line whole when stdout is a pipe.
+console = Console(soft_wrap=True)
+err_console = Console(stderr=True, soft_wrap=True)
 
 EXIT_USAGE = 2  # bad input, a locked or foreign database, nothing to do
-
 
 
 def fail(message: str, code: int = EXIT_USAGE) -> None:

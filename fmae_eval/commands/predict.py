@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import CitiesOption, DbOption, SplitOption, WhereOption, selection
@@ -49,4 +50,5 @@ def predict(
             raise FmaeError("give --checkpoint CKPT, or --model cv for the constant-velocity baseline")
         written = api.predict(db, run, checkpoint=checkpoint, cv=model is ModelKind.cv, split=chosen.split,
                               cities=chosen.cities, where=chosen.where, batch_size=batch_size, console=err_console)
-    console.print(f"run [bold]{run}[/]: {written} scenarios forecast ({chosen.describe()}) -> {db}")
+    console.print(f"run [bold]{escape(run)}[/]: {written} scenarios forecast ({escape(chosen.describe())}) -> "
+                  f"{escape(str(db))}")

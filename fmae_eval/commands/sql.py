@@ -8,8 +8,9 @@ from typing import Annotated, Optional
 
 import duckdb
 import typer
+from rich.markup import escape
 
-from fmae_eval.commands.common import console, fail, user_errors
+from fmae_eval.commands.common import console, err_console, fail, user_errors
 from fmae_eval.commands.options import DbOption
 from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError, first_line
@@ -78,4 +79,4 @@ def sql(
                 fail(f"query failed: {first_line(exc)}")
         emit(result, fmt, out, console, title=name)
         if out is not None:
-            console.print(f"wrote {result.num_rows} rows to {out}")
+            err_console.print(f"wrote {result.num_rows} rows to {escape(str(out))}")

@@ -43,7 +43,7 @@ def import_submission(
                                              checkpoint_sha256=file_sha256(file)), rows)
             record_failures(con, [IngestFailure(str(file.resolve()), p.scenario_id, "import_submission", p.reason)
                                   for p in problems])
-    console.print(f"run [bold]{run}[/]: {written} scenarios imported from {file}")
+    console.print(f"run [bold]{escape(run)}[/]: {written} scenarios imported from {escape(str(file))}")
     if problems:
         err_console.print(f"[red]{len(problems)} scenarios rejected:[/]")
         for p in problems[:SHOWN_PROBLEMS]:
@@ -65,4 +65,4 @@ def export_submission(
         database.refuse_as_output(out)
         with database.reader() as con:
             written = write_submission(con, run, out)
-    console.print(f"wrote {written} scenarios of run {run} to {out}")
+    console.print(f"wrote {written} scenarios of run {escape(run)} to {escape(str(out))}")

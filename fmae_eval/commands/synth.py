@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, fail, user_errors
 from fmae_eval.progress import rate_progress
@@ -38,4 +39,4 @@ def synth(
                                               on_scenario=lambda _id: progress.advance(task))
         except ValueError as exc:
             fail(str(exc))
-    console.print(f"wrote {len(ids)} scenarios to {out}")
+    console.print(f"wrote {len(ids)} scenarios to {escape(str(out))}")

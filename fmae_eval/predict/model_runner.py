@@ -6,6 +6,7 @@ from dataclasses import asdict, is_dataclass
 from pathlib import Path
 
 import numpy as np
+from rich.markup import escape
 import torch
 from rich.console import Console
 
@@ -49,7 +50,7 @@ def predict_checkpoint(db: Database, checkpoint: Path, run: str, scenario_ids: l
         raise FmaeError(f"{checkpoint}: a {info.model_kind} checkpoint cannot forecast; fine-tune it first "
                         "(`fmae train finetune --init ...`)")
     if info.feature_version is not None and str(info.feature_version) != str(FEATURE_VERSION):
-        console.print(f"[yellow]note:[/] {checkpoint} was trained on features {info.feature_version}; "
+        console.print(f"[yellow]note:[/] {escape(str(checkpoint))} was trained on features {info.feature_version}; "
                       f"this fmae extracts {FEATURE_VERSION}")
     forecaster = fast_forecaster(model.eval())
     with db.writer() as con:
