@@ -1,0 +1,173 @@
+"""The fmae MCAP profile (version 1): what `fmae export mcap` writes and `fmae ingest mcap` reads.
+
+A log in the profile has, through the `mcap` package's Writer (any MCAP writer will do):
+
+- a metadata record named ``fmae`` with ``profile_version`` ("1"), ``city`` and ``log_id``;
+- a tracked-objects channel (default topic ``/fmae/objects``, schema ``fmae.TrackedObjects``,
+  schema encoding ``jsonschema``, message encoding ``json``): one message per frame, log time =
+  frame time, the frame's objects as parallel arrays (track_id, object_type, optional
+  object_category, position_x, position_y, heading, velocity_x, velocity_y; map frame, metres,
+  radians, metres per second) -- columns, as Argoverse 2's own parquet files are, which decode
+  straight into arrays without a Python object per object;
+- a map channel (default topic ``/fmae/map``, schema ``fmae.LaneMap``, same encodings),
+  latched: one message at the start and another whenever the map changes, each holding the lane
+  segments with the field names of an AV2 map archive (id, lane_type, is_intersection,
+  left/right_lane_boundary as x/y/z points, left/right_lane_mark_type, successors,
+  predecessors, left/right_neighbor_id).
+
+The JSON Schemas are the files ``schemas/mcap/fmae.TrackedObjects.json`` and
+``schemas/mcap/fmae.LaneMap.json``; they are stored in every log this module writes.
+JSON rather than protobuf: msgspec decodes a 50-object frame in a few microseconds into typed
+columns (validated as it goes), no code generation is needed, and any stack can write it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from importlib.resources import files
+from typing import IO, Any
+
+import msgspec
+
+PROFILE_NAME = "fmae"
+PROFILE_VERSION = "1"
+METADATA_NAME = "fmae"
+OBJECTS_TOPIC = "/fmae/objects"
+MAP_TOPIC = "/fmae/map"
+OBJECTS_SCHEMA = "fmae.TrackedObjects"
+MAP_SCHEMA = "fmae.LaneMap"
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "json"
+
+
+class Frame(msgspec.Struct, forbid_unknown_fields=False):
+    """One message of the objects topic: the frame's objects, one index per object in every list."""
+
+    timestamp_ns: int
+    track_id: list[str]
+    object_type: list[str]
+    position_x: list[float]
+    position_y: list[float]
+    heading: list[float]
+    velocity_x: list[float]
+    velocity_y: list[float]
+    object_category: list[int] | None = None
+
+    def __len__(self) -> int:
+        return len(self.track_id)
+
+    def check(self) -> str | None:
+        """Why the frame is malformed (lists of different lengths, a repeated track id), or None."""
+        lengths = {name: len(getattr(self, name)) for name in ("object_type", "position_x", "position_y",
+                                                                "heading", "velocity_x", "velocity_y")}
+        if self.object_category is not None:
+            lengths["object_category"] = len(self.object_category)
+        wrong = {name: n for name, n in lengths.items() if n != len(self.track_id)}
+        if wrong:
+            name, n = next(iter(wrong.items()))
+            return f"{name} has {n} entries but track_id has {len(self.track_id)}"
+        if len(set(self.track_id)) != len(self.track_id):
+            seen: set[str] = set()
+            repeated = next(t for t in self.track_id if t in seen or seen.add(t))
+            return f"track id {repeated} appears twice in one frame"
+        return None
+
+
+class Point(msgspec.Struct, array_like=False):
+    x: float
+    y: float
+    z: float
+
+
+class LaneSegment(msgspec.Struct, forbid_unknown_fields=False):
+    """One lane segment of the map topic (the field names of an AV2 map archive)."""
+
+    id: int
+    is_intersection: bool
+    lane_type: str
+    left_lane_boundary: list[Point]
+    right_lane_boundary: list[Point]
+    successors: list[int]
+    predecessors: list[int]
+    left_lane_mark_type: str | None = None
+    right_lane_mark_type: str | None = None
+    left_neighbor_id: int | None = None
+    right_neighbor_id: int | None = None
+
+
+class LaneMap(msgspec.Struct, forbid_unknown_fields=False):
+    """One message of the map topic: the whole lane graph from its log time on."""
+
+    lane_segments: list[LaneSegment]
+
+
+FRAME_DECODER = msgspec.json.Decoder(Frame)
+MAP_DECODER = msgspec.json.Decoder(LaneMap)
+_ENCODER = msgspec.json.Encoder()
+
+
+def schema_text(name: str) -> bytes:
+    """The JSON Schema of `name` (OBJECTS_SCHEMA or MAP_SCHEMA), as stored in the logs."""
+    return files("fmae_eval.sql").joinpath("schemas", "mcap", f"{name}.json").read_bytes()
+
+
+def encode(message: Frame | LaneMap) -> bytes:
+    return _ENCODER.encode(message)
+
+
+def metadata(city: str, log_id: str) -> dict[str, str]:
+    return {"profile_version": PROFILE_VERSION, "city": city, "log_id": log_id}
+
+
+class ProfileWriter:
+    """Writes a log in the profile with the mcap package's Writer.
+
+        with open(path, "wb") as stream:
+            log = ProfileWriter(stream, city="austin", log_id="drive-1")
+            log.write_map(lanes, log_time_ns=t0)
+            for frame in frames:
+                log.write_frame(frame)
+            log.finish()
+    """
+
+    def __init__(self, stream: IO[bytes], city: str, log_id: str, objects_topic: str = OBJECTS_TOPIC,
+                 map_topic: str = MAP_TOPIC) -> None:
+        from mcap.writer import Writer
+
+        self.writer = Writer(stream)
+        self.writer.start(profile=PROFILE_NAME, library=f"fmae (mcap profile {PROFILE_VERSION})")
+        objects_schema = self.writer.register_schema(OBJECTS_SCHEMA, SCHEMA_ENCODING, schema_text(OBJECTS_SCHEMA))
+        map_schema = self.writer.register_schema(MAP_SCHEMA, SCHEMA_ENCODING, schema_text(MAP_SCHEMA))
+        self.objects_channel = self.writer.register_channel(objects_topic, MESSAGE_ENCODING, objects_schema)
+        self.map_channel = self.writer.register_channel(map_topic, MESSAGE_ENCODING, map_schema,
+                                                        metadata={"latched": "true"})
+        self.writer.add_metadata(METADATA_NAME, metadata(city, log_id))
+        self._sequence = 0
+
+    def _add(self, channel: int, log_time_ns: int, data: bytes) -> None:
+        self.writer.add_message(channel, log_time=log_time_ns, data=data, publish_time=log_time_ns,
+                                sequence=self._sequence)
+        self._sequence += 1
+
+    def write_frame(self, frame: Frame) -> None:
+        self._add(self.objects_channel, frame.timestamp_ns, encode(frame))
+
+    def write_map(self, lanes: Sequence[LaneSegment], log_time_ns: int) -> None:
+        self._add(self.map_channel, log_time_ns, encode(LaneMap(list(lanes))))
+
+    def add_channel(self, topic: str, schema_name: str, schema_encoding: str, schema: bytes,
+                    message_encoding: str) -> int:
+        """Another channel beside the profile's (e.g. Foxglove scene updates of forecasts)."""
+        schema_id = self.writer.register_schema(schema_name, schema_encoding, schema)
+        return self.writer.register_channel(topic, message_encoding, schema_id)
+
+    def write(self, channel: int, log_time_ns: int, data: bytes) -> None:
+        self._add(channel, log_time_ns, data)
+
+    def finish(self) -> None:
+        self.writer.finish()
+
+
+def frame_columns(frame: Frame) -> dict[str, Any]:
+    """The frame as plain columns (the names of object_states)."""
+    return {name: getattr(frame, name) for name in Frame.__struct_fields__}
