@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 from typing import Annotated, Optional
@@ -10,11 +11,12 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.allocator import tune_for_batch_work
-from fmae_eval.commands.common import DbOption, console, err_console, user_errors
+from fmae_eval.commands.common import DbOption, console, err_console, fail, user_errors
 from fmae_eval.db import connect
 from fmae_eval.ingest.discover import discover_av2
-from fmae_eval.ingest.run import IngestConfig, IngestSummary, ingest_av2
+from fmae_eval.ingest.run import IngestConfig, IngestStopped, IngestSummary, ingest_av2
 from fmae_eval.progress import rate_progress
+from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE
 
 app = typer.Typer(help="Read driving data into the raw DuckDB tables.", no_args_is_help=True,
                   rich_markup_mode="markdown")
@@ -72,10 +74,27 @@ def av2(
     focal track not observed at the current step, non-finite values, duplicate rows) never stops
     the run: each case is recorded in the ingest_errors table with the file and a reason.
 
+    Ctrl-C (or SIGTERM) stops the run after the batch being written; the scenarios committed
+    are kept, and running the same command again goes on from there.
+
     Exit codes: 0 every scenario ingested or already present; 1 some scenarios failed (see
-    ingest_errors); 2 nothing matched, or the database could not be opened.
+    ingest_errors); 2 nothing matched, the database could not be opened, or it could not be
+    written (a full disk); 130 interrupted (Ctrl-C); 143 stopped by SIGTERM.
     """
     tune_for_batch_work()
+    try:
+        summary, seconds = _run(paths, db, split, replace, workers, batch_size, memory_limit)
+    except IngestStopped as stopped:
+        fail(escape(str(stopped)), stopped.exit_code)
+    except KeyboardInterrupt:  # before the ingest itself began
+        fail("interrupted (Ctrl-C) before any scenario was written", EXIT_BY_SIGNAL_BASE + signal.SIGINT)
+    print_summary(summary, db, seconds)
+    if summary.failed:
+        raise typer.Exit(EXIT_SOME_FAILED)
+
+
+def _run(paths: list[Path], db: Path, split: Optional[str], replace: bool, workers: int, batch_size: int,
+         memory_limit: str) -> tuple[IngestSummary, float]:
     with user_errors():
         config = IngestConfig(replace=replace, workers=workers, batch_size=batch_size, memory_limit=memory_limit)
         config.check()
@@ -93,6 +112,4 @@ def av2(
                 )
         finally:
             con.close()
-    print_summary(summary, db, time.perf_counter() - start)
-    if summary.failed:
-        raise typer.Exit(EXIT_SOME_FAILED)
+    return summary, time.perf_counter() - start

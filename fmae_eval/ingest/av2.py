@@ -28,7 +28,9 @@ from fmae_eval.ingest.tables import (
     dictionary_column,
     index_within,
     one_line,
+    scenarios_table,
 )
+from fmae_eval.narrow import OutOfRange, narrow
 
 TRACK_COLUMNS: tuple[str, ...] = (
     "observed",
@@ -46,7 +48,6 @@ TRACK_COLUMNS: tuple[str, ...] = (
     "city",
 )
 DICTIONARY_COLUMNS: tuple[str, ...] = ("track_id", "object_type", "scenario_id", "focal_track_id", "city")
-MAX_TIMESTEP_SPAN = 100_000  # AV2 uses 0..109; anything wider is not a scenario
 OPTIONAL_TRACK_COLUMNS: tuple[str, ...] = ("start_timestamp", "end_timestamp")
 FLOAT_COLUMNS: tuple[str, ...] = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 
@@ -139,7 +140,13 @@ def _read_tracks(source: ScenarioSource) -> tuple[_Tracks, dict]:
     tracks = _dictionary(table.column("track_id"))
     track_code = tracks.indices.to_numpy()
     track_names = tracks.dictionary
-    timestep = table.column("timestep").cast(pa.int64()).to_numpy()
+    try:
+        # checked against the columns' types before anything is narrowed (a wrapped timestep is a
+        # plausible, wrong one); a non-integer value is refused here too
+        timestep = narrow(table.column("timestep"), pa.int16(), "timestep").to_numpy()
+        category = narrow(table.column("object_category"), pa.int8(), "object_category").to_numpy()
+    except OutOfRange as exc:
+        raise BadInput("validate", str(exc))
     floats = tuple(table.column(name).cast(pa.float64()).to_numpy() for name in FLOAT_COLUMNS)
     for name, values in zip(FLOAT_COLUMNS, floats):
         bad = ~np.isfinite(values)
@@ -150,14 +157,13 @@ def _read_tracks(source: ScenarioSource) -> tuple[_Tracks, dict]:
                 f"{int(bad.sum())} non-finite {name} values "
                 f"(first: track {track_names[track_code[row]]}, timestep {timestep[row]})",
             )
-    category = table.column("object_category").cast(pa.int64()).to_numpy()
-    if category.min() < 0 or category.max() > 127:
+    if category.min() < 0:
         raise BadInput("validate", f"object_category values run from {category.min()} to {category.max()}; expected 0..3")
     first_step = int(timestep.min())
     span = int(timestep.max()) - first_step + 1
-    if first_step < 0 or span > MAX_TIMESTEP_SPAN:
+    if first_step < 0:
         raise BadInput("validate", f"timestep values run from {first_step} to {first_step + span - 1}; expected 0..109")
-    step_offset = timestep - first_step
+    step_offset = timestep.astype(np.int64) - first_step
     steps = np.flatnonzero(np.bincount(step_offset, minlength=span)) + first_step
     rows_per_key = np.bincount(track_code.astype(np.int64) * span + step_offset)
     if rows_per_key.max() > 1:
@@ -212,20 +218,23 @@ def _states_table(parts: Sequence[_Part]) -> pa.Table:
         "scenario_id": pa.DictionaryArray.from_arrays(
             pa.array(np.repeat(np.arange(len(parts), dtype=np.int32), counts)), ids
         ),
-        "track_id": dictionary_column([t.track_codes for t in tracks], [t.track_names for t in tracks]),
-        "timestep": pa.array(np.concatenate([t.timestep for t in tracks]).astype(np.int16)),
+        "track_id": dictionary_column([t.track_codes for t in tracks], [t.track_names for t in tracks], "track_id"),
+        # timestep and object_category were narrowed (range-checked) per scenario by _read_tracks
+        "timestep": pa.array(np.concatenate([t.timestep for t in tracks])),
         "observed": pa.array(np.concatenate([t.observed for t in tracks])),
-        "object_type": dictionary_column([t.type_codes for t in tracks], [t.type_names for t in tracks]),
-        "object_category": pa.array(np.concatenate([t.category for t in tracks]).astype(np.int8)),
+        "object_type": dictionary_column([t.type_codes for t in tracks], [t.type_names for t in tracks], "object_type"),
+        "object_category": pa.array(np.concatenate([t.category for t in tracks])),
     }
     for i, name in enumerate(FLOAT_COLUMNS):
         columns[name] = pa.array(np.concatenate([t.floats[i] for t in tracks]))
-    columns["row_index"] = pa.array(index_within(counts))
+    columns["row_index"] = index_within(counts, "row_index")
     return pa.table(columns)
 
 
-def _failure(source: ScenarioSource, stage: str, error: str) -> IngestFailure:
-    uri = source.map_path if stage == "read_map" and source.map_path is not None else source.parquet_path
+def _failure(source: ScenarioSource, stage: str, error: str, in_map: bool | None = None) -> IngestFailure:
+    """A scenario's failure, naming the file at fault: its map for map stages (`in_map`), else its tracks."""
+    in_map = stage == "read_map" if in_map is None else in_map
+    uri = source.map_path if in_map and source.map_path is not None else source.parquet_path
     return IngestFailure(str(uri), source.scenario_id, stage, error)
 
 
@@ -241,18 +250,38 @@ def _read_part(source: ScenarioSource) -> _Part | IngestFailure:
 
 
 def _assemble(parts: list[_Part], failures: list[IngestFailure]) -> TableBatch | None:
-    """The parts' tables; scenarios whose maps turn out bad are moved to `failures`."""
+    """The parts' tables; scenarios whose maps turn out bad are moved to `failures`.
+
+    Raises whatever an unforeseen problem raises: the caller then assembles scenario by scenario.
+    """
     while parts:
         lanes, bad = lanes_table([p.map for p in parts], [p.source.scenario_id for p in parts])
         if not bad:
             break
-        failures.extend(_failure(parts[i].source, "read_map", reason) for i, reason in sorted(bad.items()))
+        failures.extend(_failure(parts[i].source, b.stage, b.error, in_map=True) for i, b in sorted(bad.items()))
         parts = [p for i, p in enumerate(parts) if i not in bad]
     if not parts:
         return None
     counts = tuple(len(p.map.lanes) for p in parts)
     scenarios = tuple(p.scenario | {"num_lane_segments": n} for p, n in zip(parts, counts))
+    scenarios_table(scenarios)  # every value fits its column (raises OutOfRange), as the writer will need
     return TableBatch(scenarios, _states_table(parts), lanes, tuple(len(p.tracks) for p in parts), counts)
+
+
+def _assemble_alone(part: _Part, failures: list[IngestFailure]) -> TableBatch | None:
+    """One scenario's tables; whatever goes wrong becomes its failure, in the stage it happened in."""
+    try:
+        lanes_table([part.map], [part.source.scenario_id])
+    except Exception as exc:  # noqa: BLE001 - one scenario's failure, not the run's
+        failures.append(_failure(part.source, "read_map", one_line(exc)))
+        return None
+    try:
+        return _assemble([part], failures)
+    except OutOfRange as exc:
+        failures.append(_failure(part.source, "validate", str(exc)))
+    except Exception as exc:  # noqa: BLE001
+        failures.append(_failure(part.source, "read_tracks", one_line(exc)))
+    return None
 
 
 @contextlib.contextmanager
@@ -285,22 +314,14 @@ def _read_chunk(sources: Sequence[ScenarioSource]) -> tuple[TableBatch | None, l
     for source in sources:
         part = _read_part(source)
         (failures if isinstance(part, IngestFailure) else parts).append(part)
+    found: list[IngestFailure] = []
     try:
-        return _assemble(parts, failures), failures
-    except Exception as exc:  # noqa: BLE001 - something unforeseen broke the chunk
-        if len(parts) == 1:
-            return None, [*failures, _failure(parts[0].source, "read_map", one_line(exc))]
-    # build it scenario by scenario, so that only the culprit fails
-    batches = []
-    for part in parts:
-        try:
-            batch = _assemble([part], failures)
-        except Exception as exc:  # noqa: BLE001 - one scenario's failure, not the run's
-            failures.append(_failure(part.source, "read_map", one_line(exc)))
-            continue
-        if batch is not None:
-            batches.append(batch)
-    return (TableBatch.of(batches) if batches else None), failures
+        batch = _assemble(parts, found)
+        return batch, failures + found
+    except Exception:  # noqa: BLE001 - something unforeseen broke the chunk: find the culprits
+        pass
+    batches = [b for b in (_assemble_alone(part, failures) for part in parts) if b is not None]
+    return TableBatch.concat(batches), failures
 
 
 def read_av2_scenario(source: ScenarioSource) -> ScenarioTables | IngestFailure:

@@ -17,6 +17,7 @@ from fmae_eval.constants import CENTERLINE_NUM_POINTS
 from fmae_eval.geometry import midpoint_lines
 from fmae_eval.ingest.discover import ScenarioSource
 from fmae_eval.ingest.tables import BadInput, index_within, one_line
+from fmae_eval.narrow import OutOfRange, narrow
 
 LANE_KEYS: tuple[str, ...] = (
     "id",
@@ -78,7 +79,8 @@ def _boundaries(boundaries: list[list[dict[str, float]]], side: str) -> tuple[np
 def _lane_columns(lanes: list[_LaneSegment]) -> dict[str, object]:
     """Columns of lane segments (boundaries as numpy, the rest as Arrow arrays).
 
-    Raises ValueError/ArrowException on a waypoint without x, y and z.
+    Raises ValueError/ArrowException on a waypoint without x, y and z, and OutOfRange (a
+    ValueError) on an id that does not fit the bigint columns.
     """
     left, left_len = _boundaries([lane.left_lane_boundary for lane in lanes], "left_lane_boundary")
     right, right_len = _boundaries([lane.right_lane_boundary for lane in lanes], "right_lane_boundary")
@@ -87,15 +89,15 @@ def _lane_columns(lanes: list[_LaneSegment]) -> dict[str, object]:
         "right": right,
         "left_len": left_len,
         "right_len": right_len,
-        "lane_id": pa.array([lane.id for lane in lanes], pa.int64()),
+        "lane_id": narrow([lane.id for lane in lanes], pa.int64(), "lane_id"),
         "lane_type": pa.array([lane.lane_type for lane in lanes], pa.string()),
         "is_intersection": pa.array([lane.is_intersection for lane in lanes], pa.bool_()),
         "left_lane_mark_type": pa.array([lane.left_lane_mark_type for lane in lanes], pa.string()),
         "right_lane_mark_type": pa.array([lane.right_lane_mark_type for lane in lanes], pa.string()),
-        "successors": pa.array([lane.successors for lane in lanes], pa.list_(pa.int64())),
-        "predecessors": pa.array([lane.predecessors for lane in lanes], pa.list_(pa.int64())),
-        "left_neighbor_id": pa.array([lane.left_neighbor_id for lane in lanes], pa.int64()),
-        "right_neighbor_id": pa.array([lane.right_neighbor_id for lane in lanes], pa.int64()),
+        "successors": narrow([lane.successors for lane in lanes], pa.list_(pa.int64()), "successors"),
+        "predecessors": narrow([lane.predecessors for lane in lanes], pa.list_(pa.int64()), "predecessors"),
+        "left_neighbor_id": narrow([lane.left_neighbor_id for lane in lanes], pa.int64(), "left_neighbor_id"),
+        "right_neighbor_id": narrow([lane.right_neighbor_id for lane in lanes], pa.int64(), "right_neighbor_id"),
     }
 
 
@@ -158,8 +160,30 @@ def read_map(source: ScenarioSource) -> ParsedMap:
     return ParsedMap(map_name, list(decoded.lane_segments.values()))
 
 
-def lanes_table(maps: Sequence[ParsedMap], scenario_ids: Sequence[str]) -> tuple[pa.Table | None, dict[int, str]]:
-    """lane_segments rows of the scenarios' maps, or (None, reason by map index) if some are bad.
+def _malformed(m: ParsedMap, why: str) -> BadInput:
+    return BadInput("read_map", f"malformed map {m.name}: {why}")
+
+
+def _why_lanes_fail(m: ParsedMap, exc: Exception) -> BadInput:
+    if isinstance(exc, OutOfRange):
+        # the value is the map's, the limit the table's: a validation error naming the column
+        return BadInput("validate", f"map {m.name}: lane_segments.{exc}")
+    described = _describe_bad_waypoints(m)
+    return BadInput("read_map", described) if described else _malformed(m, one_line(exc))
+
+
+def _degenerate(m: ParsedMap, lane: _LaneSegment, why: str) -> BadInput:
+    return BadInput(
+        "validate",
+        f"map {m.name}: lane segment {lane.id} is degenerate ({why}, so it has no centerline or width); "
+        "fix or remove that lane segment in the map",
+    )
+
+
+def lanes_table(
+    maps: Sequence[ParsedMap], scenario_ids: Sequence[str]
+) -> tuple[pa.Table | None, dict[int, BadInput]]:
+    """lane_segments rows of the scenarios' maps, or (None, what is wrong by map index) if some are bad.
 
     The columns of all the chunk's lanes are converted in one go; only when that fails is each
     map converted alone, to find the bad ones.
@@ -172,37 +196,56 @@ def lanes_table(maps: Sequence[ParsedMap], scenario_ids: Sequence[str]) -> tuple
             try:
                 _lane_columns(m.lanes)
             except _MALFORMED_LANE as exc:
-                bad[i] = _describe_bad_waypoints(m) or f"malformed map {m.name}: {one_line(exc)}"
+                bad[i] = _why_lanes_fail(m, exc)
         if not bad:
             raise
         return None, bad
     counts = np.array([len(m.lanes) for m in maps], dtype=np.int64)
     scenario_of_lane = np.repeat(np.arange(len(maps)), counts)
     left, right, left_len, right_len = cols["left"], cols["right"], cols["left_len"], cols["right_len"]
-    bad: dict[int, str] = {}
-    for i in np.unique(scenario_of_lane[(left_len == 0) | (right_len == 0)]):
-        lanes = maps[i].lanes
-        lane = next(lane for lane in lanes if not (lane.left_lane_boundary and lane.right_lane_boundary))
+    bad: dict[int, BadInput] = {}
+
+    def first_lane(i: int, lane_is_bad: np.ndarray):
+        """The map's first lane segment flagged in `lane_is_bad` (one flag per lane of the chunk)."""
+        start = int(counts[:i].sum())
+        return maps[i].lanes[int(np.argmax(lane_is_bad[start : start + counts[i]]))]
+
+    empty = (left_len == 0) | (right_len == 0)
+    for i in np.unique(scenario_of_lane[empty]):
+        lane = first_lane(int(i), empty)
         side = "right_lane_boundary" if lane.left_lane_boundary else "left_lane_boundary"
-        bad.setdefault(int(i), f"malformed map {maps[i].name}: lane segment {lane.id} has an empty {side}")
+        bad.setdefault(int(i), _malformed(maps[i], f"lane segment {lane.id} has an empty {side}"))
     lane_ids = cols["lane_id"].to_numpy(zero_copy_only=False)
     end = np.cumsum(counts)
     for i, m in enumerate(maps):
         if len(np.unique(lane_ids[end[i] - counts[i] : end[i]])) != counts[i]:
-            bad.setdefault(i, f"malformed map {m.name}: repeated lane segment ids")
+            bad.setdefault(i, _malformed(m, "repeated lane segment ids"))
     for xyz, lengths in ((left, left_len), (right, right_len)):
         bad_points = ~np.isfinite(xyz).all(axis=1)
         if bad_points.any():
             lane_of_point = np.repeat(np.arange(len(lengths)), lengths)
             for i in np.unique(scenario_of_lane[lane_of_point[bad_points]]):
-                bad.setdefault(int(i), f"malformed map {maps[i].name}: non-finite boundary coordinates")
+                bad.setdefault(int(i), _malformed(maps[i], "non-finite boundary coordinates"))
+    # a lane whose two boundaries are single waypoints is a point: it has no centerline at all
+    # (av2's compute_midpoint_line fails on it)
+    point_lanes = (left_len == 1) & (right_len == 1)
+    for i in np.unique(scenario_of_lane[point_lanes]):
+        bad.setdefault(int(i), _degenerate(maps[int(i)], first_lane(int(i), point_lanes), "both boundaries are single waypoints"))
     if bad:
         return None, bad
     centerline, width = midpoint_lines(left, left_len, right, right_len)
+    # boundary waypoints that coincide (a zero-length boundary, or a zero-length chord at one of
+    # its ends) give av2's interpolation 0/0: NaN centerline points or width, which features pass
+    # on to the model as they are (the paper's code does the same); such a map is refused here
+    degenerate = ~(np.isfinite(centerline).all(axis=(1, 2)) & np.isfinite(width))
+    for i in np.unique(scenario_of_lane[degenerate]):
+        bad.setdefault(int(i), _degenerate(maps[int(i)], first_lane(int(i), degenerate), "boundary waypoints coincide"))
+    if bad:
+        return None, bad
 
     def ragged(values: np.ndarray, lengths: np.ndarray) -> pa.ListArray:
-        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
-        return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values))
+        offsets = narrow(np.concatenate([[0], np.cumsum(lengths)]), pa.int32(), "lane boundary offsets")
+        return pa.ListArray.from_arrays(offsets, pa.array(values))
 
     def fixed(values: np.ndarray) -> pa.FixedSizeListArray:
         return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), CENTERLINE_NUM_POINTS)
@@ -212,7 +255,7 @@ def lanes_table(maps: Sequence[ParsedMap], scenario_ids: Sequence[str]) -> tuple
         {
             "scenario_id": pa.DictionaryArray.from_arrays(pa.array(scenario_of_lane.astype(np.int32)), ids),
             "lane_id": cols["lane_id"],
-            "lane_index": pa.array(index_within(counts)),
+            "lane_index": index_within(counts, "lane_index"),
             "lane_type": cols["lane_type"],
             "is_intersection": cols["is_intersection"],
             "left_lane_mark_type": cols["left_lane_mark_type"],

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fmae_eval.errors import FmaeError
+from fmae_eval.ingest.tables import IngestFailure
 
 AV2_SPLIT_NAMES = ("train", "val", "test")
 UNSPLIT = "unsplit"
@@ -80,3 +81,30 @@ def discover_av2(paths: list[Path], split: str | None = None) -> list[ScenarioSo
                 ScenarioSource(scenario_id, parquet, _map_for(parquet, scenario_id), _split_for(parquet, root, split))
             )
     return sources
+
+
+def display_path(path: Path | str) -> str:
+    """A path as valid text: bytes of a name that are not UTF-8 shown as \\xNN escapes."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
+
+
+def _is_text(path: Path) -> bool:
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:  # the OS gave bytes that are not UTF-8 (decoded as surrogates)
+        return False
+    return True
+
+
+def unusable_name(source: ScenarioSource) -> IngestFailure | None:
+    """A discover failure when a path of the scenario is not UTF-8 text, which the database's
+    text columns (source_uri, map_uri, scenario_id) cannot hold; None when it is usable."""
+    for path in (source.parquet_path, source.map_path):
+        if path is not None and not _is_text(path):
+            return IngestFailure(
+                display_path(source.parquet_path),
+                display_path(source.scenario_id),
+                "discover",
+                f"the path {display_path(path)} is not valid UTF-8 (shown with \\x escapes); rename it",
+            )
+    return None

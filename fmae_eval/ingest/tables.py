@@ -8,6 +8,26 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
+from fmae_eval.narrow import narrow
+
+# The columns of a `scenarios` row a reader produces (ingested_at is the writer's) and their types
+# (schemas/001_scenarios.sql): every value is checked against its type when the row is built.
+SCENARIO_TYPES: dict[str, pa.DataType] = {
+    "scenario_id": pa.string(),
+    "split": pa.string(),
+    "city": pa.string(),
+    "focal_track_id": pa.string(),
+    "source": pa.string(),
+    "source_uri": pa.string(),
+    "map_uri": pa.string(),
+    "num_timesteps": pa.int32(),
+    "num_tracks": pa.int32(),
+    "num_lane_segments": pa.int32(),
+    "start_timestamp_ns": pa.int64(),
+    "end_timestamp_ns": pa.int64(),
+}
+SCENARIO_COLUMNS: tuple[str, ...] = tuple(SCENARIO_TYPES)
+
 
 @dataclass(frozen=True)
 class ScenarioTables:
@@ -39,6 +59,18 @@ class TableBatch:
             tuple(n for p in parts for n in p.object_rows),
             tuple(n for p in parts for n in p.lane_rows),
         )
+
+    @classmethod
+    def concat(cls, batches: Sequence[TableBatch]) -> TableBatch | None:
+        """Batches as one, each column in one chunk with one dictionary (as an Arrow IPC file needs
+        it); None when there are none."""
+        if not batches:
+            return None
+        if len(batches) == 1:
+            return batches[0]
+        joined = cls.of(batches)
+        return cls(joined.scenarios, joined.object_states.combine_chunks(), joined.lane_segments.combine_chunks(),
+                   joined.object_rows, joined.lane_rows)
 
     @classmethod
     def _single(cls, t: ScenarioTables) -> TableBatch:
@@ -81,14 +113,19 @@ def one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
-def dictionary_column(codes: Sequence[np.ndarray], names: Sequence[pa.Array]) -> pa.DictionaryArray:
+def scenarios_table(scenarios: Sequence[dict]) -> pa.Table:
+    """`scenarios` rows as a table of SCENARIO_TYPES; raises OutOfRange naming a value that does not fit."""
+    return pa.table({c: narrow([s[c] for s in scenarios], t, c) for c, t in SCENARIO_TYPES.items()})
+
+
+def dictionary_column(codes: Sequence[np.ndarray], names: Sequence[pa.Array], column: str) -> pa.DictionaryArray:
     """Per-scenario dictionary codes and values as one dictionary array (values may repeat)."""
     offset = np.cumsum([0] + [len(n) for n in names[:-1]])
-    indices = np.concatenate([c.astype(np.int32) + np.int32(o) for c, o in zip(codes, offset)])
-    return pa.DictionaryArray.from_arrays(pa.array(indices), pa.concat_arrays(list(names)))
+    indices = np.concatenate([c.astype(np.int64) + o for c, o in zip(codes, offset)])
+    return pa.DictionaryArray.from_arrays(narrow(indices, pa.int32(), column), pa.concat_arrays(list(names)))
 
 
-def index_within(counts: np.ndarray) -> np.ndarray:
-    """0..n_i-1 for each group of n_i consecutive rows."""
+def index_within(counts: np.ndarray, column: str) -> pa.Array:
+    """0..n_i-1 for each group of n_i consecutive rows, as an int32 column."""
     starts = np.cumsum(counts) - counts
-    return (np.arange(int(counts.sum())) - np.repeat(starts, counts)).astype(np.int32)
+    return narrow(np.arange(int(counts.sum())) - np.repeat(starts, counts), pa.int32(), column)

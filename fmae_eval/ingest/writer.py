@@ -1,29 +1,24 @@
-"""Writing ingested scenarios into DuckDB in batches, each scenario whole or not at all."""
+"""Writing ingested scenarios into DuckDB in batches, each scenario whole or not at all.
+
+A write that fails because of one scenario's rows (a constraint, a value the table refuses)
+fails that scenario alone. A write that fails because of the database or its disk (an I/O
+error, a full disk, a database DuckDB has invalidated) raises `DatabaseWriteFailed`: no
+scenario is to blame, and every later write would fail the same way.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import duckdb
 import pyarrow as pa
 
-from fmae_eval.ingest.tables import IngestFailure, TableBatch
+from fmae_eval.errors import FmaeError
+from fmae_eval.ingest.tables import IngestFailure, TableBatch, one_line, scenarios_table
+from fmae_eval.narrow import OutOfRange
 
-SCENARIO_COLUMNS: tuple[str, ...] = (
-    "scenario_id",
-    "split",
-    "city",
-    "focal_track_id",
-    "source",
-    "source_uri",
-    "map_uri",
-    "num_timesteps",
-    "num_tracks",
-    "num_lane_segments",
-    "start_timestamp_ns",
-    "end_timestamp_ns",
-)
 CHILD_TABLES: tuple[str, ...] = ("object_states", "lane_segments", "focal_ground_truth")
 
 # The focal track's current state and 60-step future, from the batch's own object_states.
@@ -63,21 +58,87 @@ def existing_scenario_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Iterable
     return {r[0] for r in rows}
 
 
-def record_failures(con: duckdb.DuckDBPyConnection, failures: list[IngestFailure]) -> None:
+class DatabaseWriteFailed(FmaeError):
+    """Writing failed because of the database or its storage, not because of the data written.
+
+    `committed`: scenarios of the batch that were committed before it failed (one at a time).
+    """
+
+    def __init__(self, message: str, committed: int = 0) -> None:
+        super().__init__(message)
+        self.committed = committed
+
+
+# what DuckDB says when the storage, not the data, is at fault (DuckDB raises some of these as
+# TransactionException, e.g. "Failed to commit: Could not write file ...: No space left on device")
+_STORAGE_FAILURE_TEXTS = (
+    "no space left",
+    "disk full",
+    "could not write",
+    "could not read",
+    "failed to commit",
+    "database has been invalidated",
+    "i/o error",
+    "input/output error",
+)
+
+
+def is_storage_failure(exc: BaseException) -> bool:
+    """Whether a DuckDB error is about the database or its disk rather than about the rows written."""
+    if isinstance(exc, (duckdb.IOException, duckdb.FatalException)):
+        return True
+    text = str(exc).lower()
+    return isinstance(exc, duckdb.Error) and any(t in text for t in _STORAGE_FAILURE_TEXTS)
+
+
+def _storage_failure(exc: BaseException, doing: str, committed: int = 0) -> DatabaseWriteFailed:
+    return DatabaseWriteFailed(f"{doing} failed: {one_line(exc)}", committed)
+
+
+_ERRORS_VIEW = "_fmae_ingest_errors"
+_ERROR_COLUMNS = ("source_uri", "scenario_id", "stage", "error")
+
+
+def _text_column(values: list) -> pa.Array:
+    try:
+        return pa.array(values, pa.string())
+    except (UnicodeEncodeError, pa.ArrowException):  # a file name that is not UTF-8, shown escaped
+        return pa.array(
+            [v if v is None else v.encode("utf-8", "backslashreplace").decode("utf-8") for v in values], pa.string()
+        )
+
+
+def record_failures(con: duckdb.DuckDBPyConnection, failures: Sequence[IngestFailure]) -> None:
+    """Appends `failures` to ingest_errors in one insert (one statement, so whole or not at all).
+
+    Raises DatabaseWriteFailed when the database cannot be written.
+    """
     if not failures:
         return
     now = dt.datetime.now()
-    con.executemany(
-        'insert into ingest_errors (source_uri, scenario_id, stage, error, "at") values (?, ?, ?, ?, ?)',
-        [[f.source_uri, f.scenario_id, f.stage, f.error, now] for f in failures],
+    rows = pa.table(
+        {c: _text_column([getattr(f, c) for f in failures]) for c in _ERROR_COLUMNS}
+        | {"at": pa.array([now] * len(failures), pa.timestamp("us"))}
     )
+    con.register(_ERRORS_VIEW, rows)
+    try:
+        con.execute(
+            f'insert into ingest_errors (source_uri, scenario_id, stage, error, "at") '
+            f'select source_uri, scenario_id, stage, error, "at" from {_ERRORS_VIEW}'
+        )
+    except duckdb.Error as exc:
+        if is_storage_failure(exc):
+            raise _storage_failure(exc, f"recording {len(failures)} ingest errors") from exc
+        raise
+    finally:
+        with contextlib.suppress(duckdb.Error):
+            con.unregister(_ERRORS_VIEW)
 
 
 def _insert(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool) -> None:
     now = dt.datetime.now()
-    scenarios = pa.table(
-        {c: [s[c] for s in batch.scenarios] for c in SCENARIO_COLUMNS}
-        | {"ingested_at": pa.array([now] * len(batch), pa.timestamp("us"))}
+    scenarios = scenarios_table(batch.scenarios).append_column(
+        "ingested_at", pa.array([now] * len(batch), pa.timestamp("us"))
     )
     children = {"object_states": batch.object_states, "lane_segments": batch.lane_segments}
     con.execute("begin transaction")
@@ -98,34 +159,43 @@ def _insert(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool) ->
         con.execute(FOCAL_GROUND_TRUTH_SQL)
         con.execute("commit")
     except BaseException:
-        con.execute("rollback")
+        # a failed commit has ended the transaction already ("cannot rollback - no transaction is
+        # active"): that must not hide the error that matters
+        with contextlib.suppress(duckdb.Error):
+            con.execute("rollback")
         raise
     finally:
         for name in ("_fmae_scenarios", *(f"_fmae_{t}" for t in children)):
-            try:
+            with contextlib.suppress(duckdb.Error):
                 con.unregister(name)
-            except duckdb.Error:
-                pass
 
 
 def write_batch(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool) -> list[IngestFailure]:
     """Inserts a batch in one transaction; if that fails, retries scenario by scenario.
 
     Returns the scenarios that could not be written (recorded by the caller), so one bad
-    scenario never costs the rest of the batch and none is ever half written.
+    scenario never costs the rest of the batch and none is ever half written. Raises
+    DatabaseWriteFailed, having written nothing of the batch, when the database or its disk
+    fails. Callers that count what was committed write inside `stopping.signals_deferred()`,
+    counting included, so that Ctrl-C never lands between a commit and its count.
     """
     if not len(batch):
         return []
     try:
         _insert(con, batch, replace)
         return []
-    except duckdb.Error:
-        pass
-    failures = []
-    for scenario in batch.split():
+    except (duckdb.Error, OutOfRange) as exc:
+        if is_storage_failure(exc):
+            raise _storage_failure(exc, f"writing a batch of {len(batch)} scenarios") from exc
+    failures: list[IngestFailure] = []
+    for n, scenario in enumerate(batch.split()):
         try:
             _insert(con, TableBatch.of([scenario]), replace)
+        except OutOfRange as exc:
+            failures.append(IngestFailure(scenario.scenario["source_uri"], scenario.scenario_id, "validate", str(exc)))
         except duckdb.Error as exc:
+            if is_storage_failure(exc):
+                raise _storage_failure(exc, f"writing scenario {scenario.scenario_id}", n - len(failures)) from exc
             reason = str(exc).strip().splitlines()[0]
             failures.append(IngestFailure(scenario.scenario["source_uri"], scenario.scenario_id, "write", reason))
     return failures

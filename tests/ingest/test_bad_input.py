@@ -134,6 +134,53 @@ def duplicate_rows(d: Path) -> None:
     _rewrite(d, lambda t: pa.concat_tables([t, t.slice(5, 1)]))
 
 
+def timestep_beyond_smallint(d: Path) -> None:
+    """object_states.timestep is a smallint: 40000 would be stored as -25536."""
+    def change(t: pa.Table) -> pa.Table:
+        values = t.column("timestep").to_pylist()
+        late = max(range(len(values)), key=lambda i: values[i])  # the last step of some track
+        values[late] = 40_000
+        return t.set_column(t.column_names.index("timestep"), "timestep", pa.array(values, pa.int64()))
+
+    _rewrite(d, change)
+
+
+def timestamp_beyond_bigint(d: Path) -> None:
+    def change(t: pa.Table) -> pa.Table:
+        values = pa.array([2**63 + 5] * t.num_rows, pa.uint64())
+        if "start_timestamp" in t.column_names:
+            return t.set_column(t.column_names.index("start_timestamp"), "start_timestamp", values)
+        return t.append_column("start_timestamp", values)
+
+    _rewrite(d, change)
+
+
+def _first_lane_of(d: Path) -> tuple[dict, dict]:
+    raw = json.loads(_map(d).read_text())
+    return raw, next(iter(raw["lane_segments"].values()))
+
+
+def lane_id_beyond_bigint(d: Path) -> None:
+    text = _map(d).read_text()
+    _, lane = _first_lane_of(d)
+    _map(d).write_text(text.replace(str(lane["id"]), str(2**63 + 5)))  # its id, and where others name it
+
+
+def lane_of_single_waypoints(d: Path) -> None:
+    raw, lane = _first_lane_of(d)
+    lane["left_lane_boundary"] = lane["left_lane_boundary"][:1]
+    lane["right_lane_boundary"] = lane["right_lane_boundary"][:1]
+    _map(d).write_text(json.dumps(raw))
+
+
+def lane_with_coinciding_waypoints(d: Path) -> None:
+    """A boundary whose waypoints are all one point: av2's interpolation gives a NaN centerline."""
+    raw, lane = _first_lane_of(d)
+    point = lane["left_lane_boundary"][0]
+    lane["left_lane_boundary"] = [dict(point) for _ in lane["left_lane_boundary"]]
+    _map(d).write_text(json.dumps(raw))
+
+
 CASES = [
     (truncated_parquet, "read_tracks", "unreadable parquet"),
     (foreign_parquet, "read_tracks", "unreadable parquet"),
@@ -151,7 +198,13 @@ CASES = [
     (non_finite_position, "validate", "non-finite position_y"),
     (duplicate_rows, "validate", "duplicate (track, timestep) rows"),
     (null_timestep, "validate", "null values in columns timestep"),
+    (timestep_beyond_smallint, "validate", "timestep: value 40000 (row "),
+    (timestamp_beyond_bigint, "validate", f"start_timestamp_ns: value {2**63 + 5} (row 0) does not fit bigint"),
+    (lane_id_beyond_bigint, "validate", f"lane_segments.lane_id: value {2**63 + 5} (row 0) does not fit bigint"),
+    (lane_of_single_waypoints, "validate", "is degenerate (both boundaries are single waypoints"),
+    (lane_with_coinciding_waypoints, "validate", "is degenerate (boundary waypoints coincide"),
 ]
+IN_MAP = {"read_map", "lane_id_beyond_bigint", "lane_of_single_waypoints", "lane_with_coinciding_waypoints"}
 
 
 @pytest.mark.parametrize("corrupt, stage, reason", CASES, ids=[c[0].__name__ for c in CASES])
@@ -170,6 +223,8 @@ def test_bad_scenario_is_recorded_and_skipped(corrupt, stage, reason, scenario_c
     assert scenario_id == bad_id and got_stage == stage
     assert reason in error and "\n" not in error
     assert Path(uri).parent == bad_dir.absolute()
+    in_map = bool({stage, corrupt.__name__} & IN_MAP) and corrupt is not missing_map  # no map: its parquet
+    assert Path(uri).suffix == (".json" if in_map else ".parquet")
     for table in ("scenarios", "object_states", "lane_segments"):
         assert con.execute(f"select count(*) from {table} where scenario_id = ?", [bad_id]).fetchall()[0][0] == 0
     assert con.execute("select count(*) from scenarios").fetchall()[0][0] == 2

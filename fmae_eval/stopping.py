@@ -1,0 +1,96 @@
+"""Stopping long work cleanly on Ctrl-C (SIGINT) or SIGTERM.
+
+Inside `stop_on_signals()` either signal raises `Stopped`, a BaseException like
+KeyboardInterrupt, so `except Exception` handlers never take it for a data problem. A
+transaction written inside `signals_deferred()` is never cut short: a signal that arrives
+meanwhile takes effect right after it, so the work stops between transactions and can say
+exactly what it kept.
+
+DuckDB turns an exception raised by a signal handler during a query into its own
+`RuntimeError: Query interrupted`; `stopped_by` recognises it for what it is.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+EXIT_BY_SIGNAL_BASE = 128  # the shell's convention: 130 after SIGINT, 143 after SIGTERM
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Stopped(BaseException):
+    """The user (Ctrl-C) or the system (SIGTERM) asked the work to stop."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_BY_SIGNAL_BASE + self.signum
+
+    @property
+    def how(self) -> str:
+        return "interrupted (Ctrl-C)" if self.signum == signal.SIGINT else f"stopped by {signal.Signals(self.signum).name}"
+
+
+@dataclass
+class StopRequest:
+    signum: int | None = None  # the first stop signal received, if any
+
+
+def _in_main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[StopRequest]:
+    """SIGINT and SIGTERM raise Stopped inside (main thread only; elsewhere a no-op)."""
+    request = StopRequest()
+    if not _in_main_thread():
+        yield request
+        return
+
+    def handler(signum: int, frame) -> None:
+        if request.signum is None:
+            request.signum = signum
+        raise Stopped(signum)
+
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield request
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """A stop signal received inside takes effect (through the handler installed before) on the way out."""
+    if not _in_main_thread():
+        yield
+        return
+    received: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: received.append(signum)) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if received:
+            signal.raise_signal(received[0])  # handled at once, by the handler just restored
+
+
+def stopped_by(exc: BaseException, request: StopRequest) -> Stopped | None:
+    """The stop behind `exc`: exc itself, KeyboardInterrupt, or an error DuckDB raised for an interrupted query."""
+    if isinstance(exc, Stopped):
+        return exc
+    if isinstance(exc, KeyboardInterrupt):
+        return Stopped(signal.SIGINT)
+    if request.signum is not None and "interrupted" in str(exc).lower():
+        return Stopped(request.signum)
+    return None
