@@ -6,8 +6,9 @@ transaction written inside `signals_deferred()` is never cut short: a signal tha
 meanwhile takes effect right after it, so the work stops between transactions and can say
 exactly what it kept.
 
-DuckDB turns an exception raised by a signal handler during a query into its own
-`RuntimeError: Query interrupted`; `stopped_by` recognises it for what it is.
+DuckDB turns an exception raised by a signal handler during a query into an error of its own
+(`RuntimeError: Query interrupted`, or an InvalidInputException naming the Arrow scan it
+stopped); `stopped_by` recognises it for what it is.
 """
 
 from __future__ import annotations
@@ -60,7 +61,8 @@ def stop_on_signals() -> Iterator[StopRequest]:
             request.signum = signum
         raise Stopped(signum)
 
-    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    # a signal ignored by whoever started us (nohup, a background job) stays ignored
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS if signal.getsignal(s) is not signal.SIG_IGN}
     try:
         yield request
     finally:
@@ -75,7 +77,11 @@ def signals_deferred() -> Iterator[None]:
         yield
         return
     received: list[int] = []
-    previous = {s: signal.signal(s, lambda signum, frame: received.append(signum)) for s in STOP_SIGNALS}
+    previous = {
+        s: signal.signal(s, lambda signum, frame: received.append(signum))
+        for s in STOP_SIGNALS
+        if signal.getsignal(s) is not signal.SIG_IGN
+    }
     try:
         yield
     finally:
@@ -86,11 +92,13 @@ def signals_deferred() -> Iterator[None]:
 
 
 def stopped_by(exc: BaseException, request: StopRequest) -> Stopped | None:
-    """The stop behind `exc`: exc itself, KeyboardInterrupt, or an error DuckDB raised for an interrupted query."""
+    """The stop behind `exc`: exc itself, KeyboardInterrupt, or whatever error a stop signal caused
+    on its way out (DuckDB wraps an exception raised in a query, "Query interrupted" or
+    "... failed: Stopped: SIGINT"): once a stop was asked for, stopping is the story."""
     if isinstance(exc, Stopped):
         return exc
     if isinstance(exc, KeyboardInterrupt):
         return Stopped(signal.SIGINT)
-    if request.signum is not None and "interrupted" in str(exc).lower():
+    if request.signum is not None:
         return Stopped(request.signum)
     return None
