@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 from rich.markup import escape
 
-from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.common import console, err_console, fail, user_errors
 from fmae_eval.db import connect
 from fmae_eval.errors import FmaeError
 from fmae_eval.progress import rate_progress
+from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE
 
 app = typer.Typer(
     help="Model inputs (Forecast-MAE features) computed from the ingested tables and cached in the database.",
@@ -61,8 +63,22 @@ def build(
     step) does not stop the run: it is listed below and recorded in the feature_errors table.
 
     Needs the database to itself (DuckDB allows one writer): stop trainings or predictions
-    reading it first. Exit codes: 0 all built or current; 1 some scenarios failed; 2 bad input.
+    reading it first. Ctrl-C (or SIGTERM) stops after the batch being written, which is kept.
+    Exit codes: 0 all built or current; 1 some scenarios failed; 2 bad input; 130 interrupted
+    (Ctrl-C); 143 stopped by SIGTERM.
     """
+    from fmae_eval.features.cache import FeatureBuildStopped
+
+    try:
+        summary = _build(db, split, rebuild, batch_size)
+    except FeatureBuildStopped as stopped:
+        fail(escape(str(stopped)), stopped.exit_code)
+    except KeyboardInterrupt:  # before the build itself began
+        fail("interrupted (Ctrl-C) before any features were written", EXIT_BY_SIGNAL_BASE + signal.SIGINT)
+    _print_build_summary(db, summary)
+
+
+def _build(db: Path, split: Optional[str], rebuild: bool, batch_size: int):
     from fmae_eval.features.cache import FeatureBuildConfig, build_features, split_scenario_ids
 
     with user_errors():
@@ -75,6 +91,10 @@ def build(
                 summary = build_features(con, None, lambda n: progress.advance(task, n), config)
         finally:
             con.close()
+    return summary
+
+
+def _print_build_summary(db: Path, summary) -> None:
     parts = [f"[green]{summary.built} built[/]"]
     if summary.skipped_current:
         parts.append(f"{summary.skipped_current} already current (use --rebuild to recompute)")

@@ -9,6 +9,7 @@ all, and a build stopped half way keeps the batches it committed.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ from fmae_eval.features import constants
 from fmae_eval.features.extract import ScenarioFeatures, extract_batch
 from fmae_eval.features.fetch import unregister_relations, storage_ranges
 from fmae_eval.features.sample import FeatureFailure, encode_tensors
+from fmae_eval.stopping import signals_deferred, stop_on_signals, stopped_by
 
 _IDS = "_fmae_feature_build_ids"
 _ROWS = "_fmae_feature_rows"
@@ -33,6 +35,14 @@ class FeatureBuildConfig:
     split: str | None = None  # only scenarios of this split; None: every split
     rebuild: bool = False  # recompute scenarios whose cached features are current too
     batch_size: int = DEFAULT_BATCH_SIZE  # scenarios per SQL fetch and per write transaction
+
+
+class FeatureBuildStopped(Exception):
+    """Ctrl-C or SIGTERM stopped the build between two batches; the message says what was kept."""
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 @dataclass
@@ -124,7 +134,8 @@ def _write_batch(con: duckdb.DuckDBPyConnection, batch_ids: list[str], features:
         )
         con.execute("commit")
     except duckdb.Error as exc:
-        con.execute("rollback")
+        with contextlib.suppress(duckdb.Error):  # a failed commit has ended the transaction already
+            con.execute("rollback")
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise FmaeError(
             f"writing the features of {len(batch_ids)} scenarios (first {batch_ids[0]}) failed: {first}; "
@@ -166,14 +177,25 @@ def build_features(
     ranges = storage_ranges(con) if ids else None
     if ranges is not None:
         ids = ranges.storage_order(ids)  # batches of scenarios stored together read few row groups
-    for start in range(0, len(ids), config.batch_size):
-        batch = ids[start : start + config.batch_size]
-        features, failures = extract_batch(con, batch, ranges)
-        _write_batch(con, batch, features, failures)
-        summary.built += len(features)
-        summary.failures.extend(failures)
-        if on_progress:
-            on_progress(len(batch))
+    with stop_on_signals() as stop:
+        try:
+            for start in range(0, len(ids), config.batch_size):
+                batch = ids[start : start + config.batch_size]
+                features, failures = extract_batch(con, batch, ranges)
+                with signals_deferred():  # Ctrl-C never lands between a commit and its count
+                    _write_batch(con, batch, features, failures)
+                    summary.built += len(features)
+                    summary.failures.extend(failures)
+                    if on_progress:
+                        on_progress(len(batch))
+        except BaseException as exc:
+            stopped = stopped_by(exc, stop)
+            if stopped is None:
+                raise
+            raise FeatureBuildStopped(
+                f"{stopped.how}: the features of {summary.built} scenarios built by this run are committed and "
+                "kept; run the same command again to build the rest", stopped.exit_code
+            ) from None
     return summary
 
 
