@@ -180,6 +180,20 @@ def _degenerate(m: ParsedMap, lane: _LaneSegment, why: str) -> BadInput:
     )
 
 
+def _lane_query_can_select(left_xy: np.ndarray, right_xy: np.ndarray) -> bool:
+    """Whether av2's lane query (``LaneSegment.is_within_l_infinity_norm_radius``) can select a lane
+    for some query point: it tests each boundary resampled to 50 points by ``interp_arc``, and a
+    NaN among them makes that boundary's minimum distance NaN, never within the radius; a
+    one-waypoint boundary makes interp_arc raise, and both boundaries' raw waypoints are tested."""
+    if len(left_xy) < 2 or len(right_xy) < 2:
+        return True
+    from av2.geometry.interpolate import interp_arc  # rare path: only for degenerate lanes
+    from av2.map.lane_segment import WPT_INFINITY_NORM_INTERP_NUM
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return any(np.isfinite(interp_arc(WPT_INFINITY_NORM_INTERP_NUM, xy)).all() for xy in (left_xy, right_xy))
+
+
 def lanes_table(
     maps: Sequence[ParsedMap], scenario_ids: Sequence[str]
 ) -> tuple[pa.Table | None, dict[int, BadInput]]:
@@ -234,12 +248,21 @@ def lanes_table(
     if bad:
         return None, bad
     centerline, width = midpoint_lines(left, left_len, right, right_len)
-    # boundary waypoints that coincide (a zero-length boundary, or a zero-length chord at one of
-    # its ends) give av2's interpolation 0/0: NaN centerline points or width, which features pass
-    # on to the model as they are (the paper's code does the same); such a map is refused here
+    # Boundary waypoints that coincide (a zero-length boundary, or a zero-length chord at one of
+    # its ends) give av2's interpolation 0/0: NaN centerline points or width. The paper's code
+    # gives the model such a lane as it is (NaN forecasts) whenever av2's lane query selects it;
+    # that query never selects a lane whose two boundaries both resample with a NaN, so only
+    # the maps with a selectable degenerate lane are refused (the others behave as in the paper).
     degenerate = ~(np.isfinite(centerline).all(axis=(1, 2)) & np.isfinite(width))
-    for i in np.unique(scenario_of_lane[degenerate]):
-        bad.setdefault(int(i), _degenerate(maps[int(i)], first_lane(int(i), degenerate), "boundary waypoints coincide"))
+    if degenerate.any():
+        left_start, right_start = np.cumsum(left_len) - left_len, np.cumsum(right_len) - right_len
+        for lane in np.flatnonzero(degenerate):
+            i = int(scenario_of_lane[lane])
+            left_xy = left[left_start[lane] : left_start[lane] + left_len[lane], :2]
+            right_xy = right[right_start[lane] : right_start[lane] + right_len[lane], :2]
+            if i not in bad and _lane_query_can_select(left_xy, right_xy):
+                start = int(counts[:i].sum())
+                bad[i] = _degenerate(maps[i], maps[i].lanes[lane - start], "boundary waypoints coincide")
     if bad:
         return None, bad
 

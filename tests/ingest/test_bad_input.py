@@ -346,3 +346,28 @@ def test_reader_process_that_dies(tmp_path: Path, monkeypatch) -> None:
     con.close()
     if Path("/dev/shm").is_dir():
         assert set(Path("/dev/shm").glob("fmae-ingest-*")) == spill_dirs_before
+
+
+def test_degenerate_lane_that_the_lane_query_never_selects_is_kept(scenario_copy, tmp_path: Path) -> None:
+    """Both boundaries start with a repeated waypoint: av2's centerline has a NaN point, but av2's
+    lane query (and so the paper's code and fmae features) never selects the lane, so the
+    scenario is well defined and kept, with finite features."""
+    import numpy as np
+    import torch
+
+    from fmae_eval.features import extract_features
+
+    d, scenario_id = scenario_copy("kept")
+    raw, lane = _first_lane_of(d)
+    for side in ("left_lane_boundary", "right_lane_boundary"):
+        lane[side].insert(0, dict(lane[side][0]))
+    _map(d).write_text(json.dumps(raw))
+    db = tmp_path / "k.duckdb"
+    result = runner.invoke(app, ["ingest", "av2", str(d), "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    con = connect(db, read_only=True)
+    centerline = con.execute("select centerline_x from lane_segments where lane_id = ?", [lane["id"]]).fetchall()[0][0]
+    assert np.isnan(centerline[0])  # stored as av2 computes it
+    sample = extract_features(con, [scenario_id])[0]
+    floats = [v for v in sample.values() if isinstance(v, torch.Tensor) and v.is_floating_point()]
+    assert floats and all(torch.isfinite(v).all() for v in floats)
