@@ -8,7 +8,13 @@ import signal
 import duckdb
 import pytest
 
-from fmae_eval.stopping import StopRequest, Stopped, signals_deferred, stop_on_signals, stopped_by
+from fmae_eval.stopping import (
+    Stopped,
+    StopRequest,
+    signals_deferred,
+    stop_on_signals,
+    stopped_by,
+)
 
 
 def test_a_deferred_signal_takes_effect_on_the_way_out() -> None:
@@ -25,9 +31,8 @@ def test_a_deferred_signal_takes_effect_on_the_way_out() -> None:
 
 def test_handlers_are_restored() -> None:
     before = signal.getsignal(signal.SIGINT)
-    with stop_on_signals():
-        with signals_deferred():
-            pass
+    with stop_on_signals(), signals_deferred():
+        pass
     assert signal.getsignal(signal.SIGINT) is before
     with pytest.raises(KeyboardInterrupt):  # the usual Ctrl-C again
         os.kill(os.getpid(), signal.SIGINT)

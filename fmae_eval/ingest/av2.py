@@ -315,11 +315,8 @@ def _read_chunk(sources: Sequence[ScenarioSource]) -> tuple[TableBatch | None, l
         part = _read_part(source)
         (failures if isinstance(part, IngestFailure) else parts).append(part)
     found: list[IngestFailure] = []
-    try:
-        batch = _assemble(parts, found)
-        return batch, failures + found
-    except Exception:  # noqa: BLE001 - something unforeseen broke the chunk: find the culprits
-        pass
+    with contextlib.suppress(Exception):  # something unforeseen broke the chunk: find the culprits below
+        return _assemble(parts, found), failures + found
     batches = [b for b in (_assemble_alone(part, failures) for part in parts) if b is not None]
     return TableBatch.concat(batches), failures
 

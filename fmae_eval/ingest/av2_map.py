@@ -187,7 +187,8 @@ def _lane_query_can_select(left_xy: np.ndarray, right_xy: np.ndarray) -> bool:
     one-waypoint boundary makes interp_arc raise, and both boundaries' raw waypoints are tested."""
     if len(left_xy) < 2 or len(right_xy) < 2:
         return True
-    from av2.geometry.interpolate import interp_arc  # rare path: only for degenerate lanes
+    # imported here: this is the rare path, for degenerate lanes only
+    from av2.geometry.interpolate import interp_arc
     from av2.map.lane_segment import WPT_INFINITY_NORM_INTERP_NUM
 
     with np.errstate(invalid="ignore", divide="ignore"):

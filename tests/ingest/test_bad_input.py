@@ -314,20 +314,20 @@ def test_reader_process_that_dies(tmp_path: Path, monkeypatch) -> None:
     whole committed batches are in the database and no spill folder is left behind."""
     import os
 
-    from fmae_eval.ingest import run
+    from fmae_eval.ingest import readers, run
     from fmae_eval.synth import write_synthetic_dataset
 
     data = tmp_path / "data"
     write_synthetic_dataset(data, 3 * run.READ_CHUNK, seed=3)
     doomed = sorted(p.name for p in data.iterdir())[2 * run.READ_CHUNK]
-    read_chunk = run.read_av2_chunk
+    read_chunk = readers.read_av2_chunk
 
     def dies_on_doomed(sources):
         if any(s.scenario_id == doomed for s in sources):
             os._exit(9)  # as a killed process would: no exception, no cleanup
         return read_chunk(sources)
 
-    monkeypatch.setattr(run, "read_av2_chunk", dies_on_doomed)  # inherited by the forked readers
+    monkeypatch.setattr(readers, "read_av2_chunk", dies_on_doomed)  # inherited by the forked readers
     spill_dirs_before = set(Path("/dev/shm").glob("fmae-ingest-*")) if Path("/dev/shm").is_dir() else set()
     db = tmp_path / "d.duckdb"
     args = ["ingest", "av2", str(data), "--db", str(db), "--workers", "2", "--batch-size", str(run.READ_CHUNK)]

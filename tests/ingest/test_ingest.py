@@ -128,7 +128,7 @@ def test_chunk_tables_equal_one_scenario_at_a_time(synth_dataset: Path) -> None:
 def test_full_shared_memory_falls_back_to_pickling(tmp_path: Path, monkeypatch) -> None:
     """A reader that cannot write its chunk files (a small /dev/shm in a container) sends the
     chunk back pickled instead: same rows, nothing left behind."""
-    from fmae_eval.ingest import run
+    from fmae_eval.ingest import readers, run
     from fmae_eval.ingest.discover import discover_av2
     from fmae_eval.synth import write_synthetic_dataset
 
@@ -142,7 +142,7 @@ def test_full_shared_memory_falls_back_to_pickling(tmp_path: Path, monkeypatch) 
 
     expected = connect(tmp_path / "a.duckdb")
     assert run.ingest_av2(expected, sources, run.IngestConfig(workers=1)).ingested == len(sources)
-    monkeypatch.setattr(run, "_write_ipc", no_space)  # inherited by the forked readers
+    monkeypatch.setattr(readers, "_write_ipc", no_space)  # inherited by the forked readers
     con = connect(tmp_path / "b.duckdb")
     summary = run.ingest_av2(con, sources, run.IngestConfig(workers=2))
     assert summary.ingested == len(sources) and summary.failed == 0
@@ -152,10 +152,10 @@ def test_full_shared_memory_falls_back_to_pickling(tmp_path: Path, monkeypatch) 
 
 
 def test_spill_folder_avoids_a_small_shared_memory(tmp_path: Path, monkeypatch) -> None:
-    from fmae_eval.ingest import run
+    from fmae_eval.ingest import readers
 
-    with run._spill_folder(shm=tmp_path) as folder:
+    with readers._spill_folder(shm=tmp_path) as folder:
         assert Path(folder).parent == tmp_path
-    monkeypatch.setattr(run, "SHM_MIN_FREE_BYTES", 2**62)
-    with run._spill_folder(shm=tmp_path) as folder:
+    monkeypatch.setattr(readers, "SHM_MIN_FREE_BYTES", 2**62)
+    with readers._spill_folder(shm=tmp_path) as folder:
         assert Path(folder).parent != tmp_path

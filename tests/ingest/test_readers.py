@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from fmae_eval.cli import app
 from fmae_eval.db import connect
-from fmae_eval.ingest import av2, run
+from fmae_eval.ingest import av2, readers, run
 from tests.ingest.test_bad_input import lane_id_beyond_bigint, lane_of_single_waypoints
 
 runner = CliRunner()
@@ -65,14 +65,14 @@ def test_unforeseen_failure_building_a_chunk(two_chunks: Path, tmp_path: Path, m
 def test_unforeseen_failure_reading_a_chunk(two_chunks: Path, tmp_path: Path, monkeypatch, workers: int) -> None:
     """A reader task that raises (a bug in reading, not bad input) fails only the scenario that made it raise."""
     doomed = sorted(p.name for p in two_chunks.iterdir())[run.READ_CHUNK + 2]
-    read_chunk = run.read_av2_chunk
+    read_chunk = readers.read_av2_chunk
 
     def raises_on_doomed(sources):
         if any(s.scenario_id == doomed for s in sources):
             raise KeyError("unforeseen")
         return read_chunk(sources)
 
-    monkeypatch.setattr(run, "read_av2_chunk", raises_on_doomed)
+    monkeypatch.setattr(readers, "read_av2_chunk", raises_on_doomed)
     code, errors, landed = _ingest(two_chunks, tmp_path / "d.duckdb", workers)
     assert code == 1
     assert [e[:2] for e in errors] == [(doomed, "read_tracks")] and "KeyError" in errors[0][2]

@@ -15,7 +15,6 @@ from fmae_eval.ingest.discover import discover_av2
 from tests.ingest.conftest import message_lines, start_fmae
 
 
-
 def _counts(db: Path) -> tuple[int, int]:
     con = connect(db, read_only=True)
     try:
@@ -31,14 +30,14 @@ def small_disk(tmp_path: Path):
     mount_point = tmp_path / f"disk-{uuid.uuid4().hex[:8]}"
     mount_point.mkdir()
     mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=12m", "tmpfs", str(mount_point)],
-                             capture_output=True, text=True)
+                             capture_output=True, text=True, check=False)
     if mounted.returncode != 0:
         pytest.skip(f"cannot mount a small tmpfs here ({mounted.stderr.strip() or 'mount failed'}); "
                     "the injected-error test covers the same path")
     try:
         yield mount_point
     finally:
-        subprocess.run(["umount", "-l", str(mount_point)], capture_output=True)
+        subprocess.run(["umount", "-l", str(mount_point)], capture_output=True, check=False)
 
 
 def test_disk_full_during_ingest(long_run: Path, small_disk: Path) -> None:
