@@ -31,8 +31,8 @@ def fail(message: str, code: int = EXIT_USAGE) -> None:
 
 @contextmanager
 def user_errors() -> Iterator[None]:
-    """FmaeError raised inside becomes `error: <message>` on stderr and exit code 2."""
+    """FmaeError raised inside becomes `error: <message>` on stderr and its exit code (2 for most)."""
     try:
         yield
     except FmaeError as exc:
-        fail(str(exc).replace("[", r"\["))
+        fail(str(exc).replace("[", r"\["), exc.exit_code)

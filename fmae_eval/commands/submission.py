@@ -12,9 +12,8 @@ from fmae_eval.commands.common import DbOption, console, err_console, user_error
 from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.ingest.tables import IngestFailure
-from fmae_eval.ingest.writer import record_failures
-from fmae_eval.predict.store import RunInfo, file_sha256, write_run
-from fmae_eval.predict.submission import read_submission, write_submission
+from fmae_eval.predict.store import EmptyRunError, RunInfo, file_sha256, write_run
+from fmae_eval.predict.submission import SubmissionProblem, read_submission, write_submission
 
 import_app = typer.Typer(help="Bring forecasts made elsewhere into the database.", no_args_is_help=True)
 export_app = typer.Typer(help="Write forecasts out in other tools' formats.", no_args_is_help=True)
@@ -34,23 +33,33 @@ def import_submission(
     Columns: scenario_id, track_id, probability, predicted_trajectory_x, predicted_trajectory_y.
     Scenarios with unknown ids, a non-focal track, wrong shapes or probabilities that do not sum
     to 1 are not imported; each is listed, recorded in ingest_errors (stage import_submission),
-    and the exit code is 1.
+    and the exit code is 1. With no valid scenario at all, an existing run of that name is kept.
     """
     with user_errors():
         with Database(db).require().writer() as con:
             rows, problems = read_submission(con, file)
-            written = write_run(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
-                                             checkpoint_sha256=file_sha256(file)), rows)
-            record_failures(con, [IngestFailure(str(file.resolve()), p.scenario_id, "import_submission", p.reason)
-                                  for p in problems])
+            rejected = [IngestFailure(str(file.resolve()), p.scenario_id, "import_submission", p.reason)
+                        for p in problems]
+            try:
+                written = write_run(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
+                                                 checkpoint_sha256=file_sha256(file)), rows, rejected)
+            except EmptyRunError:
+                _list_rejected(problems)
+                raise
     console.print(f"run [bold]{run}[/]: {written} scenarios imported from {file}")
     if problems:
-        err_console.print(f"[red]{len(problems)} scenarios rejected:[/]")
-        for p in problems[:SHOWN_PROBLEMS]:
-            err_console.print(f"  [red]✗[/] {escape(p.scenario_id)}: {escape(p.reason)}", highlight=False)
-        if len(problems) > SHOWN_PROBLEMS:
-            err_console.print(f"  ... {len(problems) - SHOWN_PROBLEMS} more in ingest_errors", highlight=False)
+        _list_rejected(problems)
         raise typer.Exit(EXIT_SOME_REJECTED)
+
+
+def _list_rejected(problems: list[SubmissionProblem]) -> None:
+    if not problems:
+        return
+    err_console.print(f"[red]{len(problems)} scenarios rejected:[/]")
+    for p in problems[:SHOWN_PROBLEMS]:
+        err_console.print(f"  [red]✗[/] {escape(p.scenario_id)}: {escape(p.reason)}", highlight=False)
+    if len(problems) > SHOWN_PROBLEMS:
+        err_console.print(f"  ... {len(problems) - SHOWN_PROBLEMS} more in ingest_errors", highlight=False)
 
 
 @export_app.command("submission")

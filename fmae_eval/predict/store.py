@@ -2,6 +2,8 @@
 
 An interrupted run leaves nothing visible under its name: the old rows (if any) are deleted
 and the new ones inserted in the same transaction, so readers see the old run or the new one.
+A run is only ever replaced by one with at least one scenario: with nothing to write, the old
+run stays and `EmptyRunError` says so.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +22,8 @@ import pyarrow as pa
 from fmae_eval import __version__, sql
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
 from fmae_eval.db import registered, transaction
+from fmae_eval.errors import FmaeError
+from fmae_eval.ingest.tables import IngestFailure
 
 PREDICTION_COLUMNS: tuple[str, ...] = ("scenario_id", "track_id", "mode", "probability", "x", "y")
 
@@ -30,6 +35,30 @@ class RunInfo:
     checkpoint_path: str | None = None
     checkpoint_sha256: str | None = None
     model_config: dict | None = None
+
+
+@dataclass(frozen=True)
+class RunWrite:
+    """What `store_run` did: the scenarios written and those left out (recorded in ingest_errors)."""
+
+    scenarios: int
+    rejected: tuple[IngestFailure, ...]
+
+
+class EmptyRunError(FmaeError):
+    """Nothing valid to write: the run of that name (if any) is left as it was. The rejections
+    (in `rejected`) are recorded in ingest_errors all the same."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, rejected: Sequence[IngestFailure]) -> None:
+        super().__init__(message)
+        self.rejected = tuple(rejected)
+
+
+def failure_stage(kind: str) -> str:
+    """The ingest_errors stage of a run's rejected scenarios."""
+    return "import_submission" if kind == "submission" else "predict"
 
 
 def file_sha256(path: Path) -> str:
@@ -70,20 +99,32 @@ def predictions_table(
     )
 
 
-def write_run(con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table) -> int:
+def store_run(
+    con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table, rejected: Sequence[IngestFailure] = ()
+) -> RunWrite:
     """Replaces run `info.run` with `rows` (columns PREDICTION_COLUMNS) in one transaction.
+
+    `rejected` are scenarios the caller already left out; they are recorded in ingest_errors in
+    the same transaction. With no scenario to write the old run stays, the rejections are
+    recorded, and `EmptyRunError` is raised.
 
     Per-mode displacement errors against the focal ground truth are computed on the way in
     (fmae_eval/sql/internal/prediction_errors.sql) and again whenever a re-ingest replaces a
     scenario (`rescore_predictions`), so they never describe an old ground truth.
-    Returns the number of scenarios written.
     """
+    from fmae_eval.ingest.writer import record_failures  # the ingest writer imports this module
+
+    rejected = tuple(rejected)
     rows = rows.select(list(PREDICTION_COLUMNS))
-    staged = rows.append_column("run", pa.array([info.run] * rows.num_rows, pa.string()))
     num_scenarios = len(set(rows.column("scenario_id").to_pylist()))
-    num_modes = 0
-    if rows.num_rows:
-        num_modes = int(np.max(rows.column("mode").to_numpy()) + 1)
+    if num_scenarios == 0:
+        with transaction(con):
+            record_failures(con, list(rejected))
+        why = f"all {len(rejected)} scenarios were rejected" if rejected else "the input has no forecasts"
+        raise EmptyRunError(f"run {info.run}: nothing to write ({why}); an existing run of that name is left as it was",
+                            rejected)
+    staged = rows.append_column("run", pa.array([info.run] * rows.num_rows, pa.string()))
+    num_modes = int(np.max(rows.column("mode").to_numpy()) + 1)
     with transaction(con), registered(con, staged_predictions=staged):
         con.execute("delete from predictions where run = ?", [info.run])
         con.execute("delete from runs where run = ?", [info.run])
@@ -106,7 +147,15 @@ def write_run(con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table) -> 
             "insert into predictions (run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m) "
             + sql.internal("prediction_errors")
         )
-    return num_scenarios
+        record_failures(con, list(rejected))
+    return RunWrite(num_scenarios, rejected)
+
+
+def write_run(
+    con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table, rejected: Sequence[IngestFailure] = ()
+) -> int:
+    """`store_run`, returning only the number of scenarios written."""
+    return store_run(con, info, rows, rejected).scenarios
 
 
 def cv_predictions(con: duckdb.DuckDBPyConnection, scenario_ids: list[str]) -> pa.Table:

@@ -10,10 +10,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
+from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
 from fmae_eval.db import registered
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.files import atomic_write
+from fmae_eval.predict.store import predictions_table
 
 SUBMISSION_COLUMNS: tuple[str, ...] = (
     "scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y",
@@ -93,6 +94,8 @@ def read_submission(
     if missing:
         raise FmaeError(f"{path}: missing columns {', '.join(missing)}; expected the av2 ChallengeSubmission layout")
     table = table.select(list(SUBMISSION_COLUMNS))
+    if table.num_rows == 0:  # av2 writes an empty submission with untyped (null) columns
+        return predictions_table([], [], np.zeros((0, 0, AV2_FUTURE_NUM_TIMESTEPS, XY)), np.zeros((0, 0))), []
     try:
         with registered(con, staged_submission=table):
             checks = con.sql(_CHECK_SQL).to_arrow_table().to_pylist()
