@@ -57,7 +57,7 @@ def _list_rejected(problems: list[SubmissionProblem]) -> None:
         return
     err_console.print(f"[red]{len(problems)} scenarios rejected:[/]")
     for p in problems[:SHOWN_PROBLEMS]:
-        err_console.print(f"  [red]✗[/] {escape(p.scenario_id)}: {escape(p.reason)}", highlight=False)
+        err_console.print(f"  [red]✗[/] {escape(p.scenario_id or '(no scenario id)')}: {escape(p.reason)}", highlight=False)
     if len(problems) > SHOWN_PROBLEMS:
         err_console.print(f"  ... {len(problems) - SHOWN_PROBLEMS} more in ingest_errors", highlight=False)
 

@@ -20,12 +20,14 @@ SUBMISSION_COLUMNS: tuple[str, ...] = (
     "scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y",
 )
 MAX_MODES = 6
+SHOWN_ROW_NUMBERS = 10  # row numbers named in a rejection
 
-# One row per submitted scenario with every check the import makes; reads staged_submission.
+# One row per submitted scenario with every check the import makes (rows of a NULL scenario id
+# form one group); reads staged_submission, whose row_number column is the row's place in the file.
 _CHECK_SQL = f"""
 with rows as (
     select
-        row_number() over () - 1 as row_number,
+        row_number,
         scenario_id::varchar as scenario_id,
         track_id::varchar as track_id,
         probability::double as probability,
@@ -40,6 +42,10 @@ select
     any_value(r.track_id) as track_id,
     any_value(s.focal_track_id) as focal_track_id,
     bool_and(s.scenario_id is not null) as known,
+    bool_or(r.track_id is null) as null_track_id,
+    bool_or(r.probability is null) as null_probability,
+    bool_or(r.px is null or r.py is null) as null_trajectory,
+    bool_or(list_count(r.px) < len(r.px) or list_count(r.py) < len(r.py)) as null_points,
     sum(r.probability) as probability_sum,
     bool_and(isfinite(r.probability) and r.probability >= 0 and r.probability <= 1) as probabilities_valid,
     bool_and(len(r.px) = {AV2_FUTURE_NUM_TIMESTEPS} and len(r.py) = {AV2_FUTURE_NUM_TIMESTEPS}) as shapes_valid,
@@ -57,11 +63,23 @@ order by r.scenario_id
 
 @dataclass(frozen=True)
 class SubmissionProblem:
-    scenario_id: str
+    scenario_id: str | None  # None: rows without a scenario id (the reason names them)
     reason: str
 
 
 def _problem(row: dict) -> str | None:
+    # NULLs first: SQL's aggregates and list functions skip them, so the checks below would not see them
+    if row["scenario_id"] is None:
+        numbers = row["row_numbers"]
+        shown = ", ".join(str(n) for n in numbers[:SHOWN_ROW_NUMBERS])
+        more = f" and {len(numbers) - SHOWN_ROW_NUMBERS} more" if len(numbers) > SHOWN_ROW_NUMBERS else ""
+        return f"NULL scenario_id in rows {shown}{more} (counted from 0)"
+    for column, flag in (("track_id", "null_track_id"), ("probability", "null_probability"),
+                         ("predicted_trajectory_x/y", "null_trajectory")):
+        if row[flag]:
+            return f"NULL {column}"
+    if row["null_points"]:
+        return "NULL points inside a trajectory"
     if not row["known"]:
         return "unknown scenario id (not in the scenarios table); ingest it first"
     if row["tracks"] != 1 or row["track_id"] != row["focal_track_id"]:
@@ -84,7 +102,8 @@ def read_submission(
 ) -> tuple[pa.Table, list[SubmissionProblem]]:
     """The valid scenarios of a submission file as prediction rows, and a problem per invalid one.
 
-    Modes are numbered in file order within each scenario.
+    Modes are numbered in file order within each scenario. Nothing is written: every check,
+    NULLs included, happens here, so the rows returned can be written as they are.
     """
     try:
         table = pq.read_table(path)
@@ -96,8 +115,9 @@ def read_submission(
     table = table.select(list(SUBMISSION_COLUMNS))
     if table.num_rows == 0:  # av2 writes an empty submission with untyped (null) columns
         return predictions_table([], [], np.zeros((0, 0, AV2_FUTURE_NUM_TIMESTEPS, XY)), np.zeros((0, 0))), []
+    numbered = table.append_column("row_number", pa.array(np.arange(table.num_rows, dtype=np.int64)))
     try:
-        with registered(con, staged_submission=table):
+        with registered(con, staged_submission=numbered):
             checks = con.sql(_CHECK_SQL).to_arrow_table().to_pylist()
     except duckdb.Error as exc:
         raise FmaeError(f"{path}: unexpected column types ({first_line(exc)})") from exc

@@ -116,3 +116,40 @@ def test_rerun_replaces_atomically(tmp_path: Path, monkeypatch) -> None:
         store.write_run(con, store.RunInfo("r", "cv"), broken)
     assert con.execute("select scenario_id from predictions where run = 'r'").fetchall() == [("sc0",)]
     assert con.execute("select count(*) from runs").fetchall() == [(1,)]
+
+
+def test_nulls_are_rejected_per_scenario_before_anything_is_written(tmp_path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    db, gts = _db_with_truth(tmp_path)
+    line = [0.0] * 60
+    holed = line[:30] + [None] + line[31:]
+    rows = [  # (scenario_id, track_id, probability, x, y)
+        ("sc0", "f0", 0.5, line, line), ("sc0", "f0", 0.5, line, line),  # fine
+        ("sc1", "f1", 0.5, line, line), ("sc1", "f1", 0.5, holed, line),  # a NULL point
+        ("sc2", "f2", 1.0, line, line), ("sc2", "f2", None, line, line),  # a NULL probability
+        ("sc3", "f3", 0.5, line, line), ("sc3", None, 0.5, line, line),  # a NULL track id
+        ("sc4", "f4", 1.0, None, line),  # a NULL trajectory
+        (None, "f0", 1.0, line, line), (None, "f1", 1.0, line, line),  # rows 9 and 10: no scenario id
+    ]
+    columns = list(zip(*rows))
+    path = tmp_path / "nulls.parquet"
+    pq.write_table(pa.table({
+        "scenario_id": pa.array(columns[0], pa.string()), "track_id": pa.array(columns[1], pa.string()),
+        "probability": pa.array(columns[2], pa.float64()),
+        "predicted_trajectory_x": pa.array(columns[3], pa.list_(pa.float64())),
+        "predicted_trajectory_y": pa.array(columns[4], pa.list_(pa.float64())),
+    }), path)
+    result = runner.invoke(app, ["import", "submission", str(path), "--db", str(db), "--run", "nulls"])
+    assert result.exit_code == 1, result.output
+    assert "5 scenarios rejected" in result.output and "(no scenario id)" in result.output
+    con = connect(db, read_only=True)
+    recorded = {r[0]: r[1] for r in con.execute(
+        "select scenario_id, error from ingest_errors where stage = 'import_submission'").fetchall()}
+    assert set(recorded) == {"sc1", "sc2", "sc3", "sc4", None}
+    assert "NULL points" in recorded["sc1"] and "NULL probability" in recorded["sc2"]
+    assert "NULL track_id" in recorded["sc3"] and "NULL predicted_trajectory" in recorded["sc4"]
+    assert "NULL scenario_id in rows 9, 10" in recorded[None]
+    assert con.execute("select scenario_id, count(*) from predictions where run = 'nulls' group by all").fetchall() == [("sc0", 2)]
+    assert con.execute("select num_scenarios from runs where run = 'nulls'").fetchall() == [(1,)]
