@@ -15,6 +15,7 @@ DISPLACEMENT_METRIC_COLUMNS: tuple[str, ...] = ("minADE1", "minFDE1", "MR1", "mi
 """ADE, FDE and miss rate at K=1 and K=6; training validation computes these too (``train_epochs``)."""
 METRIC_COLUMNS: tuple[str, ...] = (*DISPLACEMENT_METRIC_COLUMNS, "brier_minFDE6")
 """The leaderboard metrics, spelled as the ``scenario_metrics`` view and ``queries/metrics.sql`` name them."""
+UNGROUPED = "other"  # the city_group of cities in no group (queries/metrics.sql)
 # The paper's generalisation split: train on the first group, evaluate on the second.
 DEFAULT_CITY_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("miami+pittsburgh+austin", ("miami", "pittsburgh", "austin")),
@@ -36,6 +37,27 @@ def parse_city_group(value: str) -> tuple[str, tuple[str, ...]]:
     if not sep or not name.strip() or not parsed:
         raise FmaeError(f"--city-group {value!r}: expected NAME=city,city,...")
     return name.strip(), parsed
+
+
+def check_city_groups(city_groups: tuple[tuple[str, tuple[str, ...]], ...]) -> None:
+    """FmaeError unless the groups partition their cities: each city in one group, each name used once.
+
+    A city in two groups would count its scenarios in both and inflate every count.
+    """
+    owner: dict[str, str] = {}
+    names: set[str] = set()
+    for name, cities in city_groups:
+        if name == UNGROUPED:
+            raise FmaeError(f"--city-group {name!r}: the name {UNGROUPED!r} is kept for the cities in no group; "
+                            "choose another")
+        if name in names:
+            raise FmaeError(f"--city-group: two groups are named {name!r}; give each group its own name")
+        names.add(name)
+        for city in cities:
+            if city in owner:
+                where = f"twice in group {name!r}" if owner[city] == name else f"in both {owner[city]!r} and {name!r}"
+                raise FmaeError(f"--city-group: city {city!r} is {where}; a city belongs to one group only")
+            owner[city] = name
 
 
 def check_runs(con: duckdb.DuckDBPyConnection, runs: list[str]) -> list[RunCoverage]:
@@ -66,6 +88,7 @@ def compute_metrics(
     """
     if slice_name not in SLICES:
         raise FmaeError(f"--split {slice_name!r}: choose one of {', '.join(SLICES)}")
+    check_city_groups(city_groups)
     params = {
         "runs": list(runs),
         "slice": slice_name,

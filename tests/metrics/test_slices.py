@@ -100,3 +100,24 @@ def test_cli_json_rows_and_comparison(metrics_db, tmp_path) -> None:
     assert table.exit_code == 0 and "zeros" in table.output
     missing = runner.invoke(app, ["metrics", "--db", db, "--run", "nope"])
     assert missing.exit_code == 2 and "no run named nope" in missing.output
+
+
+def test_overlapping_or_duplicate_city_groups_are_refused(metrics_db) -> None:
+    _fill(metrics_db)
+    db = metrics_db.execute("select path from duckdb_databases() where database_name = current_database()").fetchall()[0][0]
+    metrics_db.close()
+    runner = CliRunner()
+    base = ["metrics", "--db", db, "--run", "model", "--split", "city_group"]
+    cases = {
+        ("a=miami,austin", "b=austin,dearborn"): "city 'austin' is in both 'a' and 'b'",
+        ("a=miami,miami",): "city 'miami' is twice in group 'a'",
+        ("a=miami", "a=austin"): "two groups are named 'a'",
+        ("other=miami",): "'other' is kept for the cities in no group",
+    }
+    for groups, message in cases.items():
+        result = runner.invoke(app, base + [arg for g in groups for arg in ("--city-group", g)])
+        assert result.exit_code == 2, (groups, result.output)
+        assert message in result.output and len(result.output.strip().splitlines()) == 1, result.output
+    fine = runner.invoke(app, base + ["--city-group", "a=miami,austin", "--city-group", "b=dearborn", "--format", "json"])
+    assert fine.exit_code == 0, fine.output
+    assert sum(row["count"] for row in json.loads(fine.stdout)) == 60
