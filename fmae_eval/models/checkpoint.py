@@ -24,14 +24,17 @@ import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+import math
 from typing import Any, Mapping
 
 import torch
 from torch import Tensor, nn
+from torch.overrides import TorchFunctionMode
 
+from fmae_eval.constants import AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.errors import FmaeError
 from fmae_eval.models.config import ModelConfig, config_class, config_from_dict, config_to_dict
-from fmae_eval.models.constants import MODEL_KINDS
+from fmae_eval.models.constants import MODEL_KINDS, NUM_MODES
 from fmae_eval.models.forecast import ForecastModel
 from fmae_eval.models.pretrain import PretrainModel
 
@@ -47,6 +50,33 @@ _KIND_MARKERS = {
     "pretrain": ("future_embed", "decoder_blocks", "decoder_embed", "history_mask_token", "lane_pred"),
     "forecast": ("decoder", "dense_predictor"),
 }
+# What a stored model_config may ask for: (lowest, highest) of each size, per element for tuples.
+# Generous (the paper's model is far inside) yet bounded, so a crafted or damaged checkpoint cannot
+# ask for a model that does not fit in memory. Step counts are not configurable: the models take
+# them from fmae_eval.constants, and a checkpoint trained for others fails the shape comparison.
+_MAX_WIDTH = 4096
+CONFIG_BOUNDS: dict[str, tuple[float, float]] = {
+    "encoder.embed_dim": (1, 1024),
+    "encoder.depth": (1, 32),
+    "encoder.num_heads": (1, 64),
+    "encoder.mlp_ratio": (0.0, 16.0),
+    "encoder.drop_path": (0.0, 1.0),
+    "encoder.agent_embedding.dims": (1, 1024),
+    "encoder.agent_embedding.depths": (1, 16),
+    "encoder.agent_embedding.kernel_sizes": (1, AV2_HISTORY_NUM_TIMESTEPS),
+    "encoder.agent_embedding.num_heads": (1, 64),
+    "encoder.agent_embedding.mlp_ratio": (0.0, 16.0),
+    "encoder.lane_embedding.hidden_dims": (1, _MAX_WIDTH),
+    "num_modes": (1, NUM_MODES),  # the av2 challenge scores at most 6
+    "head_hidden_dim": (1, _MAX_WIDTH),
+    "decoder_depth": (1, 32),
+    "history_mask_ratio": (0.0, 1.0),
+    "lane_mask_ratio": (0.0, 1.0),
+    "loss_weights": (0.0, 1000.0),
+}
+MAX_PYRAMID_LEVELS = 6  # each level halves the 50 history steps
+MAX_MODEL_PARAMETERS = 100_000_000  # the paper's models have 1.9 M (forecast) and 3.1 M (pretrain)
+
 # Top-level names of the encoder shared by both kinds (what fine-tuning takes from pre-training).
 ENCODER_MODULES = ("actor_type_embed", "lane_type_embed", "hist_embed", "lane_embed", "pos_embed", "blocks", "norm")
 
@@ -192,11 +222,76 @@ def _own_format(obj: Mapping[str, Any], source: str, path: Path | None) -> Loade
         raise CheckpointError(f"{source}: model_config is missing, so the model cannot be rebuilt")
     try:
         config = config_from_dict(config_class(kind), obj["model_config"])
-    except (TypeError, ValueError) as err:
+    except (TypeError, ValueError, AttributeError) as err:
         raise CheckpointError(f"{source}: stored model_config is invalid: {err}") from None
+    check_config_bounds(config, source)
     state = _tensor_dict(obj.get("state_dict"), source)
     info = CheckpointInfo(path, FORMAT, kind, config, obj.get("feature_version"), obj.get("train_run"))
     return LoadedCheckpoint(info, state)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def check_config_bounds(config: ModelConfig, source: str) -> None:
+    """CheckpointError naming the field unless every size of ``config`` lies within CONFIG_BOUNDS."""
+    for path, (lowest, highest) in CONFIG_BOUNDS.items():
+        node: Any = config
+        for part in path.split("."):
+            node = getattr(node, part, None)
+        if node is None:
+            continue  # a field of the other kind's config
+        values = node if isinstance(node, tuple) else (node,)
+        integral = _is_int(lowest)
+        if isinstance(node, tuple) and path.startswith("encoder.agent_embedding.") and len(node) > MAX_PYRAMID_LEVELS:
+            raise CheckpointError(f"{source}: model_config {path} has {len(node)} levels, at most "
+                                  f"{MAX_PYRAMID_LEVELS}; the checkpoint is damaged or was not written by fmae")
+        for value in values:
+            kind_ok = _is_int(value) if integral else (isinstance(value, (int, float)) and not isinstance(value, bool))
+            if not kind_ok or not (lowest <= value <= highest) or (not integral and not math.isfinite(value)):
+                what = "an integer" if integral else "a number"
+                raise CheckpointError(
+                    f"{source}: model_config {path} = {node!r} is not {what} in {lowest}..{highest}; "
+                    "the checkpoint is damaged or was not written by fmae"
+                )
+
+
+class _SkipInitOnMeta(TorchFunctionMode):
+    """``torch.nn.init`` functions leave meta tensors alone: they have no values to initialise.
+
+    (Run on meta, ``normal_`` falls back to a Python decomposition that imports torch._dynamo,
+    about a second and a half; the shapes do not depend on it.)
+    """
+
+    def __torch_function__(self, func: Any, types: Any, args: tuple = (), kwargs: dict | None = None) -> Any:
+        kwargs = kwargs or {}
+        if getattr(func, "__module__", None) == "torch.nn.init":
+            target = args[0] if args else kwargs.get("tensor")
+            if isinstance(target, Tensor) and target.is_meta:
+                return target
+        return func(*args, **kwargs)
+
+
+def expected_shapes(kind: str, config: ModelConfig) -> dict[str, tuple[int, ...]]:
+    """Names and shapes of the state dict of a ``kind`` model built from ``config``, without allocating it."""
+    with torch.device("meta"), _SkipInitOnMeta():
+        model = build_model(kind, config)
+    return {name: tuple(t.shape) for name, t in model.state_dict().items()}
+
+
+def check_checkpoint_shapes(loaded: LoadedCheckpoint, source: str) -> None:
+    """Before any model is built: the model the checkpoint's config describes is of a sane size,
+    and the checkpoint's tensors match its names and shapes (``CheckpointMismatchError`` otherwise)."""
+    info = loaded.info
+    expected = expected_shapes(info.model_kind, info.model_config)
+    parameters = sum(math.prod(shape) for shape in expected.values())
+    if parameters > MAX_MODEL_PARAMETERS:
+        raise CheckpointError(
+            f"{source}: model_config describes a model of {parameters:,} parameters, more than the "
+            f"{MAX_MODEL_PARAMETERS:,} accepted; the checkpoint is damaged or was not written by fmae"
+        )
+    compare_shapes(expected, loaded.state_dict, source, MODEL_CLASSES[info.model_kind].__name__)
 
 
 def read_checkpoint(path: str | os.PathLike[str]) -> LoadedCheckpoint:
@@ -205,15 +300,22 @@ def read_checkpoint(path: str | os.PathLike[str]) -> LoadedCheckpoint:
     return interpret_checkpoint(_torch_load(path), str(path), path)
 
 
-def compare_state_dict(model: nn.Module, state_dict: Mapping[str, Tensor], source: str) -> None:
-    """Raise ``CheckpointMismatchError`` unless names and shapes match the model exactly."""
-    expected = {name: tuple(t.shape) for name, t in model.state_dict().items()}
+def compare_shapes(
+    expected: Mapping[str, tuple[int, ...]], state_dict: Mapping[str, Tensor], source: str, target: str
+) -> None:
+    """Raise ``CheckpointMismatchError`` unless names and shapes are exactly ``expected``."""
     found = {name: tuple(t.shape) for name, t in state_dict.items()}
     missing = [(n, s) for n, s in expected.items() if n not in found]
     unexpected = [(n, s) for n, s in found.items() if n not in expected]
     mismatched = [(n, found[n], s) for n, s in expected.items() if n in found and found[n] != s]
     if missing or unexpected or mismatched:
-        raise CheckpointMismatchError(source, type(model).__name__, missing, unexpected, mismatched)
+        raise CheckpointMismatchError(source, target, missing, unexpected, mismatched)
+
+
+def compare_state_dict(model: nn.Module, state_dict: Mapping[str, Tensor], source: str) -> None:
+    """Raise ``CheckpointMismatchError`` unless names and shapes match the model exactly."""
+    expected = {name: tuple(t.shape) for name, t in model.state_dict().items()}
+    compare_shapes(expected, state_dict, source, type(model).__name__)
 
 
 def load_state_dict_strict(model: nn.Module, state_dict: Mapping[str, Tensor], source: str) -> None:
@@ -224,8 +326,12 @@ def load_state_dict_strict(model: nn.Module, state_dict: Mapping[str, Tensor], s
 
 
 def load_model(path: str | os.PathLike[str]) -> tuple[nn.Module, CheckpointInfo]:
-    """Rebuild the model a checkpoint describes and load it strictly; returned in eval mode."""
+    """Rebuild the model a checkpoint describes and load it strictly; returned in eval mode.
+
+    The config's sizes and the tensors' shapes are checked before the model is built.
+    """
     loaded = read_checkpoint(path)
+    check_checkpoint_shapes(loaded, str(path))
     model = build_model(loaded.info.model_kind, loaded.info.model_config)
     load_state_dict_strict(model, loaded.state_dict, str(path))
     return model.eval(), loaded.info

@@ -11,7 +11,7 @@ from fmae_eval.models.constants import POSITION_CHANNELS
 
 def drop_path_rates(max_rate: float, depth: int) -> list[float]:
     """Stochastic-depth rates rising linearly from 0 to ``max_rate`` over ``depth`` blocks."""
-    return [float(r) for r in torch.linspace(0.0, max_rate, depth)]
+    return [float(r) for r in torch.linspace(0.0, max_rate, depth, device="cpu")]  # cpu: also under a meta device
 
 
 class DropPath(nn.Module):
