@@ -188,7 +188,8 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
 
     from fmae_eval.predict.model_runner import predict_checkpoint
 
-    return predict_checkpoint(database, Path(checkpoint), run, ids, batch_size, console or Console(stderr=True))
+    written = predict_checkpoint(database, Path(checkpoint), run, ids, batch_size, console or Console(stderr=True))
+    return written.scenarios  # scenarios left out (non-finite forecasts) are in ingest_errors
 
 
 def train(config: "TrainConfig", *, resume: bool = False, console: "Console | None" = None) -> "RunResult":

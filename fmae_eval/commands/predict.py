@@ -9,10 +9,10 @@ from typing import Annotated, Optional
 import typer
 
 from fmae_eval.allocator import tune_for_batch_work
-from fmae_eval.commands.common import DbOption, console, user_errors
+from fmae_eval.commands.common import DbOption, console, err_console, user_errors
 from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
-from fmae_eval.predict.store import RunInfo, cv_predictions, write_run
+from fmae_eval.predict.store import RunInfo, cv_predictions, rejection_note, store_run
 from fmae_eval.selection import ScenarioSelection, parse_cities, select_scenario_ids
 
 
@@ -40,7 +40,8 @@ def predict(
     Forecasts are stored in the world (city) frame, 6 modes x 60 steps with probabilities
     (one mode with probability 1 for the constant-velocity baseline). The run is written in one
     transaction: an interrupted predict leaves the previous run of that name (if any) intact and
-    no partial rows.
+    no partial rows. Scenarios with non-finite forecasts are left out, named on stderr and
+    recorded in ingest_errors (stage predict); the exit code is then 1.
     """
     tune_for_batch_work()
     with user_errors():
@@ -54,9 +55,12 @@ def predict(
         if model is ModelKind.cv:
             with database.writer() as con:
                 rows = cv_predictions(con, ids)
-                written = write_run(con, RunInfo(run=run, kind="cv"), rows)
+                written = store_run(con, RunInfo(run=run, kind="cv"), rows)
         else:
             from fmae_eval.predict.model_runner import predict_checkpoint
 
             written = predict_checkpoint(database, checkpoint, run, ids, batch_size, console)
-    console.print(f"run [bold]{run}[/]: {written} scenarios forecast ({selection.describe()}) -> {db}")
+    console.print(f"run [bold]{run}[/]: {written.scenarios} scenarios forecast ({selection.describe()}) -> {db}")
+    if written.rejected:
+        err_console.print(rejection_note(run, written.rejected), markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(1)

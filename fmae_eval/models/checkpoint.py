@@ -294,6 +294,19 @@ def check_checkpoint_shapes(loaded: LoadedCheckpoint, source: str) -> None:
     compare_shapes(expected, loaded.state_dict, source, MODEL_CLASSES[info.model_kind].__name__)
 
 
+def check_finite(state_dict: Mapping[str, Tensor], source: str) -> None:
+    """CheckpointError naming the first tensor holding a NaN or an infinity (after the shape check:
+    the shapes are then the model's, so this allocates nothing unexpected)."""
+    for name, tensor in state_dict.items():
+        if tensor.is_floating_point() or tensor.is_complex():
+            bad = int((~torch.isfinite(tensor)).sum())
+            if bad:
+                raise CheckpointError(
+                    f"{source}: tensor {name} holds {bad} non-finite value(s) (NaN or infinite); the file is damaged "
+                    "or its training diverged: use an earlier checkpoint"
+                )
+
+
 def read_checkpoint(path: str | os.PathLike[str]) -> LoadedCheckpoint:
     """Load a checkpoint file (weights only) and normalise its layout; no model is built."""
     path = Path(path)
@@ -328,10 +341,12 @@ def load_state_dict_strict(model: nn.Module, state_dict: Mapping[str, Tensor], s
 def load_model(path: str | os.PathLike[str]) -> tuple[nn.Module, CheckpointInfo]:
     """Rebuild the model a checkpoint describes and load it strictly; returned in eval mode.
 
-    The config's sizes and the tensors' shapes are checked before the model is built.
+    The config's sizes and the tensors' shapes are checked before the model is built, and
+    every tensor must be finite.
     """
     loaded = read_checkpoint(path)
     check_checkpoint_shapes(loaded, str(path))
+    check_finite(loaded.state_dict, str(path))
     model = build_model(loaded.info.model_kind, loaded.info.model_config)
     load_state_dict_strict(model, loaded.state_dict, str(path))
     return model.eval(), loaded.info
@@ -439,6 +454,7 @@ def load_pretrained_encoder(
     if mismatched or not taken or (missing and not allow_partial):
         note = "no encoder tensor matched" if not taken else ""
         raise CheckpointMismatchError(name, "the forecasting model's encoder", missing, [], mismatched, note)
+    check_finite(taken, name)
     left = tuple(sorted(n for n in target if n not in taken))
     result = model.load_state_dict(taken, strict=False)
     if sorted(result.missing_keys) != list(left) or result.unexpected_keys:

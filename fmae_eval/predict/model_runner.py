@@ -15,7 +15,7 @@ from fmae_eval.features import FEATURE_VERSION, extract_batch, storage_ranges
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model
 from fmae_eval.models.fast_forecast import fast_forecaster
-from fmae_eval.predict.store import RunInfo, file_sha256, predictions_table, write_run
+from fmae_eval.predict.store import RunInfo, RunWrite, file_sha256, predictions_table, store_run
 from fmae_eval.progress import rate_progress
 
 FEATURE_CHUNK = 256  # scenarios featurised per SQL round trip
@@ -42,8 +42,13 @@ def _plain(config: object) -> object:
 
 
 def predict_checkpoint(db: Database, checkpoint: Path, run: str, scenario_ids: list[str], batch_size: int,
-                       console: Console) -> int:
-    """Forecasts the focal track of `scenario_ids` with `checkpoint` and writes run `run`; returns its size."""
+                       console: Console) -> RunWrite:
+    """Forecasts the focal track of `scenario_ids` with `checkpoint` and writes run `run`.
+
+    A scenario whose forecast is not finite (NaN or infinite positions or probabilities) is left
+    out of the run and recorded in ingest_errors (stage predict, source the checkpoint); the
+    result lists them. With none left, the old run stays (`EmptyRunError`).
+    """
     model, info = load_model(checkpoint)
     if info.model_kind != "forecast":
         raise FmaeError(f"{checkpoint}: a {info.model_kind} checkpoint cannot forecast; fine-tune it first "
@@ -78,4 +83,4 @@ def predict_checkpoint(db: Database, checkpoint: Path, run: str, scenario_ids: l
                            checkpoint_sha256=file_sha256(checkpoint),
                            model_config={"kind": info.model_kind, "format": info.source_format,
                                          "config": _plain(info.model_config), "feature_version": info.feature_version})
-        return write_run(con, info_row, rows)
+        return store_run(con, info_row, rows)

@@ -3,7 +3,8 @@
 An interrupted run leaves nothing visible under its name: the old rows (if any) are deleted
 and the new ones inserted in the same transaction, so readers see the old run or the new one.
 A run is only ever replaced by one with at least one scenario: with nothing to write, the old
-run stays and `EmptyRunError` says so.
+run stays and `EmptyRunError` says so. A scenario with a non-finite (or missing) probability or
+position is never written, whoever the writer: it would make every aggregate of its run NaN.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 import duckdb
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from fmae_eval import __version__, sql
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
@@ -26,6 +28,7 @@ from fmae_eval.errors import FmaeError
 from fmae_eval.ingest.tables import IngestFailure
 
 PREDICTION_COLUMNS: tuple[str, ...] = ("scenario_id", "track_id", "mode", "probability", "x", "y")
+NAMED_REJECTIONS = 5  # scenario ids a one-line note names
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,53 @@ class EmptyRunError(FmaeError):
 def failure_stage(kind: str) -> str:
     """The ingest_errors stage of a run's rejected scenarios."""
     return "import_submission" if kind == "submission" else "predict"
+
+
+def _naming(rejected: Sequence[IngestFailure]) -> str:
+    ids = [str(f.scenario_id) for f in rejected]
+    more = f" and {len(ids) - NAMED_REJECTIONS} more" if len(ids) > NAMED_REJECTIONS else ""
+    return f"{', '.join(ids[:NAMED_REJECTIONS])}{more} (first reason: {rejected[0].error})"
+
+
+def rejection_note(run: str, rejected: Sequence[IngestFailure]) -> str:
+    """One line naming the scenarios left out of `run`, with the first reason."""
+    return (f"note: {len(rejected)} scenario(s) left out of run {run}: {_naming(rejected)}; "
+            f"recorded in ingest_errors (stage {rejected[0].stage})")
+
+
+def _finite_steps(column: pa.ChunkedArray) -> np.ndarray:
+    """(R,) True where a row's trajectory is AV2_FUTURE_NUM_TIMESTEPS finite values (NULLs are not)."""
+    array = column.combine_chunks()
+    lengths = pc.fill_null(pc.list_value_length(array), 0).to_numpy()
+    finite = np.isfinite(pc.list_flatten(array).to_numpy(zero_copy_only=False))
+    if (lengths == AV2_FUTURE_NUM_TIMESTEPS).all():
+        return finite.reshape(-1, AV2_FUTURE_NUM_TIMESTEPS).all(axis=1)
+    row_of_value = np.repeat(np.arange(len(lengths)), lengths)
+    bad_values = np.bincount(row_of_value[~finite], minlength=len(lengths))
+    return (lengths == AV2_FUTURE_NUM_TIMESTEPS) & (bad_values == 0)
+
+
+def _non_finite(rows: pa.Table, info: RunInfo) -> tuple[pa.Table, list[IngestFailure]]:
+    """`rows` without the scenarios that have a non-finite or missing probability or position, and a
+    failure for each of those."""
+    if rows.num_rows == 0:
+        return rows, []
+    probability_ok = np.isfinite(rows.column("probability").to_numpy())  # NULL -> NaN
+    positions_ok = _finite_steps(rows.column("x")) & _finite_steps(rows.column("y"))
+    if probability_ok.all() and positions_ok.all():
+        return rows, []
+    bad_rows = ~(probability_ok & positions_ok)
+    ids = rows.column("scenario_id").filter(pa.array(bad_rows)).to_pylist()
+    what: dict[str, set[str]] = {}
+    for scenario_id, p_ok, xy_ok in zip(ids, probability_ok[bad_rows], positions_ok[bad_rows]):
+        parts = what.setdefault(scenario_id, set())
+        parts.update(([] if p_ok else ["probabilities"]) + ([] if xy_ok else ["positions"]))
+    source = info.checkpoint_path or info.kind
+    failures = [IngestFailure(source, scenario_id, failure_stage(info.kind),
+                              f"non-finite forecast: NaN, infinite or missing {' and '.join(sorted(parts))}")
+                for scenario_id, parts in what.items()]
+    keep = pc.invert(pc.is_in(rows.column("scenario_id"), value_set=pa.array(list(what), pa.string())))
+    return rows.filter(keep), failures
 
 
 def file_sha256(path: Path) -> str:
@@ -105,8 +155,10 @@ def store_run(
     """Replaces run `info.run` with `rows` (columns PREDICTION_COLUMNS) in one transaction.
 
     `rejected` are scenarios the caller already left out; they are recorded in ingest_errors in
-    the same transaction. With no scenario to write the old run stays, the rejections are
-    recorded, and `EmptyRunError` is raised.
+    the same transaction, with the scenarios this write leaves out: those with a non-finite (or
+    NULL) probability or position (source_uri = the checkpoint or file, else the run's kind).
+    With no scenario to write the old run stays, the rejections are recorded, and
+    `EmptyRunError` is raised.
 
     Per-mode displacement errors against the focal ground truth are computed on the way in
     (fmae_eval/sql/internal/prediction_errors.sql) and again whenever a re-ingest replaces a
@@ -114,13 +166,14 @@ def store_run(
     """
     from fmae_eval.ingest.writer import record_failures  # the ingest writer imports this module
 
-    rejected = tuple(rejected)
-    rows = rows.select(list(PREDICTION_COLUMNS))
-    num_scenarios = len(set(rows.column("scenario_id").to_pylist()))
+    rows, non_finite = _non_finite(rows.select(list(PREDICTION_COLUMNS)), info)
+    rejected = (*rejected, *non_finite)
+    num_scenarios = pc.count_distinct(rows.column("scenario_id")).as_py()
     if num_scenarios == 0:
         with transaction(con):
             record_failures(con, list(rejected))
-        why = f"all {len(rejected)} scenarios were rejected" if rejected else "the input has no forecasts"
+        why = ("the input has no forecasts" if not rejected else
+               f"all {len(rejected)} scenarios were rejected: {_naming(rejected)}")
         raise EmptyRunError(f"run {info.run}: nothing to write ({why}); an existing run of that name is left as it was",
                             rejected)
     staged = rows.append_column("run", pa.array([info.run] * rows.num_rows, pa.string()))
