@@ -18,13 +18,13 @@ A file that needs arbitrary unpickling is refused (``UnsafeCheckpointError``).
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import pickle
 import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-import math
 from typing import Any, Mapping
 
 import torch

@@ -122,7 +122,7 @@ def test_nulls_are_rejected_per_scenario_before_anything_is_written(tmp_path: Pa
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    db, gts = _db_with_truth(tmp_path)
+    db, _ = _db_with_truth(tmp_path)
     line = [0.0] * 60
     holed = line[:30] + [None] + line[31:]
     rows = [  # (scenario_id, track_id, probability, x, y)

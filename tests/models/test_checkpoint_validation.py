@@ -46,9 +46,15 @@ def test_config_asking_for_huge_sizes_fails_fast_naming_the_field(tmp_path, monk
     path = _crafted(tmp_path, edit)
     assert path.stat().st_size < 4096
     built = []
+
+    def recording(cls):
+        def build(config):
+            built.append(config)
+            return cls(config)
+        return build
+
     monkeypatch.setattr(checkpoint_module, "MODEL_CLASSES",
-                        {k: (lambda cls: lambda c: built.append(c) or cls(c))(v)
-                         for k, v in checkpoint_module.MODEL_CLASSES.items()})
+                        {kind: recording(cls) for kind, cls in checkpoint_module.MODEL_CLASSES.items()})
     start = time.perf_counter()
     with pytest.raises(CheckpointError) as err:
         load_model(path)
