@@ -38,6 +38,8 @@ if TYPE_CHECKING:
     from rich.console import Console
 
     from fmae_eval.ingest.run import IngestSummary
+    from fmae_eval.predict.store import RunWrite
+    from fmae_eval.predict.store import RunWrite
     from trainers.config import TrainConfig
     from trainers.run import RunResult
 
@@ -60,7 +62,7 @@ class Workspace:
         """`fmae ingest av2` into this database; options as `ingest`."""
         return ingest(paths, self.db, **options)
 
-    def predict(self, run: str, **options: Any) -> int:
+    def predict(self, run: str, **options: Any) -> "RunWrite":
         """`fmae predict` over this database; options as `predict`."""
         return predict(self.db, run, **options)
 
@@ -167,14 +169,17 @@ def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str
 
 def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | None = None, cv: bool = False,
             split: str | None = None, cities: Sequence[str] = (), where: str | None = None, batch_size: int = 32,
-            console: "Console | None" = None) -> int:
-    """`fmae predict`: forecasts of the selected scenarios written as run `run`; returns its size.
+            console: "Console | None" = None) -> "RunWrite":
+    """`fmae predict`: forecasts of the selected scenarios written as run `run`.
+
+    Returns what was written: `.scenarios` forecast, and `.rejected`, the scenarios left out
+    because their forecasts were not finite (also recorded in ingest_errors, stage predict).
 
     Give a `checkpoint` (fmae's own, the paper's Lightning file, or a bare state dict), or
     `cv=True` for the constant-velocity baseline. An existing run of that name is replaced.
     """
     from fmae_eval.allocator import tune_for_batch_work
-    from fmae_eval.predict.store import RunInfo, cv_predictions, write_run
+    from fmae_eval.predict.store import RunInfo, cv_predictions, store_run
 
     if cv == (checkpoint is not None):
         raise FmaeError("give a checkpoint, or cv=True (--model cv) for the constant-velocity baseline, not both")
@@ -183,7 +188,7 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
     ids = select_scenario_ids(database, ScenarioSelection(split=split, cities=tuple(cities), where=where))
     if cv:
         with database.writer() as con:
-            return write_run(con, RunInfo(run=run, kind="cv"), cv_predictions(con, ids))
+            return store_run(con, RunInfo(run=run, kind="cv"), cv_predictions(con, ids))
     from rich.console import Console
 
     from fmae_eval.predict.model_runner import predict_checkpoint

@@ -25,8 +25,8 @@ def db(synth_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     ws = fmae.open(path, create=True)
     summary = ws.ingest([synth_dataset], workers=1, on_progress=seen.append)
     assert (summary.ingested, summary.failed) == (8, 0) and sum(seen) == 8 and summary.seconds > 0
-    assert ws.predict("cv", cv=True) == 8
-    assert api.predict(path, "cv_val", cv=True, split="val") == 2
+    assert ws.predict("cv", cv=True).scenarios == 8
+    assert api.predict(path, "cv_val", cv=True, split="val").scenarios == 2
     return path
 
 

@@ -12,6 +12,7 @@ from rich.markup import escape
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import CitiesOption, DbOption, SplitOption, WhereOption, selection
 from fmae_eval.errors import FmaeError
+from fmae_eval.predict.store import rejection_note
 
 
 class ModelKind(str, enum.Enum):
@@ -38,7 +39,8 @@ def predict(
     Forecasts are stored in the world (city) frame, 6 modes x 60 steps with probabilities
     (one mode with probability 1 for the constant-velocity baseline). The run is written in one
     transaction: an interrupted predict leaves the previous run of that name (if any) intact and
-    no partial rows.
+    no partial rows. Scenarios with non-finite forecasts are left out, named on stderr and
+    recorded in ingest_errors (stage predict); the exit code is then 1.
     """
     from fmae_eval import api
 
@@ -50,5 +52,8 @@ def predict(
             raise FmaeError("give --checkpoint CKPT, or --model cv for the constant-velocity baseline")
         written = api.predict(db, run, checkpoint=checkpoint, cv=model is ModelKind.cv, split=chosen.split,
                               cities=chosen.cities, where=chosen.where, batch_size=batch_size, console=err_console)
-    console.print(f"run [bold]{escape(run)}[/]: {written} scenarios forecast ({escape(chosen.describe())}) -> "
-                  f"{escape(str(db))}")
+    console.print(f"run [bold]{escape(run)}[/]: {written.scenarios} scenarios forecast ({escape(chosen.describe())}) "
+                  f"-> {escape(str(db))}")
+    if written.rejected:
+        err_console.print(rejection_note(run, written.rejected), markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(1)

@@ -2,6 +2,9 @@
 
 An interrupted run leaves nothing visible under its name: the old rows (if any) are deleted
 and the new ones inserted in the same transaction, so readers see the old run or the new one.
+A run is only ever replaced by one with at least one scenario: with nothing to write, the old
+run stays and `EmptyRunError` says so. A scenario with a non-finite (or missing) probability or
+position is never written, whoever the writer: it would make every aggregate of its run NaN.
 """
 
 from __future__ import annotations
@@ -9,18 +12,23 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import duckdb
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from fmae_eval import __version__, sql
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
 from fmae_eval.db import registered, transaction
+from fmae_eval.errors import FmaeError
+from fmae_eval.ingest.tables import IngestFailure
 
 PREDICTION_COLUMNS: tuple[str, ...] = ("scenario_id", "track_id", "mode", "probability", "x", "y")
+NAMED_REJECTIONS = 5  # scenario ids a one-line note names
 
 
 @dataclass(frozen=True)
@@ -30,6 +38,77 @@ class RunInfo:
     checkpoint_path: str | None = None
     checkpoint_sha256: str | None = None
     model_config: dict | None = None
+
+
+@dataclass(frozen=True)
+class RunWrite:
+    """What `store_run` did: the scenarios written and those left out (recorded in ingest_errors)."""
+
+    scenarios: int
+    rejected: tuple[IngestFailure, ...]
+
+
+class EmptyRunError(FmaeError):
+    """Nothing valid to write: the run of that name (if any) is left as it was. The rejections
+    (in `rejected`) are recorded in ingest_errors all the same."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, rejected: Sequence[IngestFailure]) -> None:
+        super().__init__(message)
+        self.rejected = tuple(rejected)
+
+
+def failure_stage(kind: str) -> str:
+    """The ingest_errors stage of a run's rejected scenarios."""
+    return "import_submission" if kind == "submission" else "predict"
+
+
+def _naming(rejected: Sequence[IngestFailure]) -> str:
+    ids = [str(f.scenario_id) for f in rejected]
+    more = f" and {len(ids) - NAMED_REJECTIONS} more" if len(ids) > NAMED_REJECTIONS else ""
+    return f"{', '.join(ids[:NAMED_REJECTIONS])}{more} (first reason: {rejected[0].error})"
+
+
+def rejection_note(run: str, rejected: Sequence[IngestFailure]) -> str:
+    """One line naming the scenarios left out of `run`, with the first reason."""
+    return (f"note: {len(rejected)} scenario(s) left out of run {run}: {_naming(rejected)}; "
+            f"recorded in ingest_errors (stage {rejected[0].stage})")
+
+
+def _finite_steps(column: pa.ChunkedArray) -> np.ndarray:
+    """(R,) True where a row's trajectory is AV2_FUTURE_NUM_TIMESTEPS finite values (NULLs are not)."""
+    array = column.combine_chunks()
+    lengths = pc.fill_null(pc.list_value_length(array), 0).to_numpy()
+    finite = np.isfinite(pc.list_flatten(array).to_numpy(zero_copy_only=False))
+    if (lengths == AV2_FUTURE_NUM_TIMESTEPS).all():
+        return finite.reshape(-1, AV2_FUTURE_NUM_TIMESTEPS).all(axis=1)
+    row_of_value = np.repeat(np.arange(len(lengths)), lengths)
+    bad_values = np.bincount(row_of_value[~finite], minlength=len(lengths))
+    return (lengths == AV2_FUTURE_NUM_TIMESTEPS) & (bad_values == 0)
+
+
+def _non_finite(rows: pa.Table, info: RunInfo) -> tuple[pa.Table, list[IngestFailure]]:
+    """`rows` without the scenarios that have a non-finite or missing probability or position, and a
+    failure for each of those."""
+    if rows.num_rows == 0:
+        return rows, []
+    probability_ok = np.isfinite(rows.column("probability").to_numpy())  # NULL -> NaN
+    positions_ok = _finite_steps(rows.column("x")) & _finite_steps(rows.column("y"))
+    if probability_ok.all() and positions_ok.all():
+        return rows, []
+    bad_rows = ~(probability_ok & positions_ok)
+    ids = rows.column("scenario_id").filter(pa.array(bad_rows)).to_pylist()
+    what: dict[str, set[str]] = {}
+    for scenario_id, p_ok, xy_ok in zip(ids, probability_ok[bad_rows], positions_ok[bad_rows]):
+        parts = what.setdefault(scenario_id, set())
+        parts.update(([] if p_ok else ["probabilities"]) + ([] if xy_ok else ["positions"]))
+    source = info.checkpoint_path or info.kind
+    failures = [IngestFailure(source, scenario_id, failure_stage(info.kind),
+                              f"non-finite forecast: NaN, infinite or missing {' and '.join(sorted(parts))}")
+                for scenario_id, parts in what.items()]
+    keep = pc.invert(pc.is_in(rows.column("scenario_id"), value_set=pa.array(list(what), pa.string())))
+    return rows.filter(keep), failures
 
 
 def file_sha256(path: Path) -> str:
@@ -70,20 +149,35 @@ def predictions_table(
     )
 
 
-def write_run(con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table) -> int:
+def store_run(
+    con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table, rejected: Sequence[IngestFailure] = ()
+) -> RunWrite:
     """Replaces run `info.run` with `rows` (columns PREDICTION_COLUMNS) in one transaction.
+
+    `rejected` are scenarios the caller already left out; they are recorded in ingest_errors in
+    the same transaction, with the scenarios this write leaves out: those with a non-finite (or
+    NULL) probability or position (source_uri = the checkpoint or file, else the run's kind).
+    With no scenario to write the old run stays, the rejections are recorded, and
+    `EmptyRunError` is raised.
 
     Per-mode displacement errors against the focal ground truth are computed on the way in
     (fmae_eval/sql/internal/prediction_errors.sql) and again whenever a re-ingest replaces a
     scenario (`rescore_predictions`), so they never describe an old ground truth.
-    Returns the number of scenarios written.
     """
-    rows = rows.select(list(PREDICTION_COLUMNS))
+    from fmae_eval.ingest.writer import record_failures  # the ingest writer imports this module
+
+    rows, non_finite = _non_finite(rows.select(list(PREDICTION_COLUMNS)), info)
+    rejected = (*rejected, *non_finite)
+    num_scenarios = pc.count_distinct(rows.column("scenario_id")).as_py()
+    if num_scenarios == 0:
+        with transaction(con):
+            record_failures(con, list(rejected))
+        why = ("the input has no forecasts" if not rejected else
+               f"all {len(rejected)} scenarios were rejected: {_naming(rejected)}")
+        raise EmptyRunError(f"run {info.run}: nothing to write ({why}); an existing run of that name is left as it was",
+                            rejected)
     staged = rows.append_column("run", pa.array([info.run] * rows.num_rows, pa.string()))
-    num_scenarios = len(set(rows.column("scenario_id").to_pylist()))
-    num_modes = 0
-    if rows.num_rows:
-        num_modes = int(np.max(rows.column("mode").to_numpy()) + 1)
+    num_modes = int(np.max(rows.column("mode").to_numpy()) + 1)
     with transaction(con), registered(con, staged_predictions=staged):
         con.execute("delete from predictions where run = ?", [info.run])
         con.execute("delete from runs where run = ?", [info.run])
@@ -106,7 +200,15 @@ def write_run(con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table) -> 
             "insert into predictions (run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m) "
             + sql.internal("prediction_errors")
         )
-    return num_scenarios
+        record_failures(con, list(rejected))
+    return RunWrite(num_scenarios, rejected)
+
+
+def write_run(
+    con: duckdb.DuckDBPyConnection, info: RunInfo, rows: pa.Table, rejected: Sequence[IngestFailure] = ()
+) -> int:
+    """`store_run`, returning only the number of scenarios written."""
+    return store_run(con, info, rows, rejected).scenarios
 
 
 def cv_predictions(con: duckdb.DuckDBPyConnection, scenario_ids: list[str]) -> pa.Table:
