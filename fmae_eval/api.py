@@ -39,7 +39,6 @@ if TYPE_CHECKING:
 
     from fmae_eval.ingest.run import IngestSummary
     from fmae_eval.predict.store import RunWrite
-    from fmae_eval.predict.store import RunWrite
     from trainers.config import TrainConfig
     from trainers.run import RunResult
 
