@@ -1,14 +1,21 @@
-"""Shared fixtures: the real AV2 data (through FMAE_SHARED_DATA) and small synthetic datasets."""
+"""Shared fixtures: the real AV2 data (found through FMAE_SHARED_DATA only) and synthetic datasets.
+
+Every test that needs real data asks for `shared_data` (or `real_scenario_dir`, `real_map_files`),
+which skip with the reason when the folder is absent; every test that needs synthetic AV2 files
+asks for `synthetic_datasets` (or `synth_dataset`, the small default), which writes each distinct
+dataset once per session. Helpers that are not fixtures live in the helpers modules.
+"""
 
 from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-REAL_SCENARIO_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+from tests.helpers import REAL_SCENARIO_ID
 
 
 def _shared_data() -> Path | None:
@@ -37,14 +44,39 @@ def real_scenario_dir(shared_data: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
-def synth_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An AV2-layout root with train/ (6 scenarios) and val/ (2), generated once per session."""
+def real_map_files(shared_data: Path) -> list[Path]:
+    """The two real Pittsburgh maps (log_map_archive JSON, no tracks)."""
+    files = sorted((shared_data / "av2" / "maps").glob("log_map_archive_*.json"))
+    if not files:
+        pytest.skip(f"no real AV2 map under {shared_data / 'av2' / 'maps'}")
+    return files
+
+
+@pytest.fixture(scope="session")
+def synthetic_datasets(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
+    """`make(train=(count, seed), val=(count, seed), ...)`: an AV2-layout root with one folder per
+    split; `make(flat=(count, seed))`: one folder of scenarios. Each distinct request is written
+    once per session; treat it as read-only (copy it before changing files)."""
     from fmae_eval.synth import write_synthetic_dataset
 
-    root = tmp_path_factory.mktemp("synth_av2")
-    write_synthetic_dataset(root / "train", 6, seed=11)
-    write_synthetic_dataset(root / "val", 2, seed=12)
-    return root
+    made: dict[tuple, Path] = {}
+
+    def make(**splits: tuple[int, int]) -> Path:
+        key = tuple(sorted(splits.items()))
+        if key not in made:
+            root = tmp_path_factory.mktemp("synth_" + "_".join(f"{name}{n}" for name, (n, _) in key))
+            for name, (count, seed) in key:
+                write_synthetic_dataset(root if name == "flat" else root / name, count, seed=seed)
+            made[key] = root
+        return made[key]
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def synth_dataset(synthetic_datasets: Callable[..., Path]) -> Path:
+    """The small default: train/ (6 scenarios) and val/ (2)."""
+    return synthetic_datasets(train=(6, 11), val=(2, 12))
 
 
 @pytest.fixture

@@ -16,6 +16,8 @@ from fmae_eval.stopping import (
     stopped_by,
 )
 
+pytestmark = pytest.mark.slow  # signals
+
 
 def test_a_deferred_signal_takes_effect_on_the_way_out() -> None:
     done = []

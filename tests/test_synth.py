@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import uuid
 from pathlib import Path
 
@@ -12,25 +11,6 @@ import pyarrow.parquet as pq
 import pytest
 
 from fmae_eval.synth import CITIES, generate_scenario, iter_scenarios, write_synthetic_dataset
-
-REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("FMAE_SHARED_DATA", REPO.parent / "shared" / "data"))
-AV2 = SHARED / "av2"
-
-
-def _real_scenario() -> Path:
-    files = sorted((AV2 / "forecasting").glob("*/scenario_*.parquet"))
-    if not files:
-        pytest.skip(f"no real AV2 scenario under {AV2 / 'forecasting'} (set FMAE_SHARED_DATA)")
-    return files[0]
-
-
-def _real_maps() -> list[Path]:
-    files = sorted((AV2 / "maps").glob("log_map_archive_*.json"))
-    if not files:
-        pytest.skip(f"no real AV2 map under {AV2 / 'maps'} (set FMAE_SHARED_DATA)")
-    return files
-
 
 def _files(root: Path, sid: str) -> tuple[Path, Path]:
     return root / sid / f"scenario_{sid}.parquet", root / sid / f"log_map_archive_{sid}.json"
@@ -108,8 +88,8 @@ def test_map_json_structure(dataset):
     assert len(counts) > 5, "boundary point counts should vary like AV2's"
 
 
-def test_schema_matches_real_parquet(dataset):
-    real = pq.read_table(_real_scenario())
+def test_schema_matches_real_parquet(dataset, real_scenario_dir):
+    real = pq.read_table(next(real_scenario_dir.glob("scenario_*.parquet")))
     root, ids = dataset
     for sid in ids[:3]:
         t = pq.read_table(_files(root, sid)[0])
@@ -234,14 +214,14 @@ def test_behaviour_mix_and_labels(mix):
     assert {"vehicle", "pedestrian", "cyclist", "bus", "static"} <= types
 
 
-def test_real_map_mode(tmp_path):
+def test_real_map_mode(tmp_path, real_map_files):
     from av2.datasets.motion_forecasting.scenario_serialization import (
         load_argoverse_scenario_parquet)
     from av2.geometry.interpolate import compute_midpoint_line
     from av2.map.map_api import ArgoverseStaticMap
     from scipy.spatial import cKDTree
 
-    map_file = _real_maps()[0]
+    map_file = real_map_files[0]
     real = ArgoverseStaticMap.from_json(map_file)
     centers = cKDTree(np.vstack([compute_midpoint_line(ls.left_lane_boundary.xyz,
                                                        ls.right_lane_boundary.xyz, 60)[0][:, :2]

@@ -6,19 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from fmae_eval.db import connect
-from fmae_eval.ingest.discover import discover_av2
-from fmae_eval.ingest.run import IngestConfig, ingest_av2
-
-
-def ingest_into(db: Path, *paths: Path, split: str | None = None) -> Path:
-    con = connect(db)
-    try:
-        summary = ingest_av2(con, discover_av2(list(paths), split), IngestConfig(workers=1))
-    finally:
-        con.close()
-    assert summary.failed == 0, summary.failures
-    return db
+from tests.helpers import ingest_into
 
 
 @pytest.fixture(scope="session")
@@ -31,7 +19,3 @@ def real_db(real_scenario_dir: Path, tmp_path_factory: pytest.TempPathFactory) -
 def synth_db(synth_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A database holding the 8 synthetic scenarios (train 6, val 2)."""
     return ingest_into(tmp_path_factory.mktemp("features_synth") / "synth.duckdb", synth_dataset)
-
-
-def synth_scenario_dirs(synth_dataset: Path) -> list[Path]:
-    return sorted(p for split in ("train", "val") for p in (synth_dataset / split).iterdir())

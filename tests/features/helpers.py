@@ -28,3 +28,8 @@ def assert_matches_reference(sample: dict, expected: dict) -> None:
     # float32 origin: about 1e-4 m of rounding at city coordinates of a few km
     np.testing.assert_allclose(sample["origin"].double().numpy(), expected["origin"], rtol=1e-6, atol=0)
     assert abs(float(sample["theta"]) - expected["theta"]) < 1e-6
+
+
+def synth_scenario_dirs(synth_dataset) -> list:
+    """The synthetic dataset's scenario folders, train then val, sorted."""
+    return sorted(p for split in ("train", "val") for p in (synth_dataset / split).iterdir())

@@ -13,6 +13,8 @@ import pytest
 from fmae_eval.db import connect
 from fmae_eval.features.cache import FeatureBuildConfig, FeatureBuildStopped, build_features
 
+pytestmark = pytest.mark.slow  # subprocesses and signals
+
 
 class _InterruptedOnCommit:
     """A connection on which Ctrl-C lands during the first commit (just as it completes)."""

@@ -10,7 +10,7 @@ import torch
 
 from fmae_eval.features import extract_features
 from fmae_eval.db import connect
-from tests.conftest import REAL_SCENARIO_ID
+from tests.helpers import REAL_SCENARIO_ID
 from tests.features.helpers import assert_matches_reference
 from tests.features.reference import reference_features
 

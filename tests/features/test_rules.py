@@ -20,7 +20,7 @@ from fmae_eval.db import connect
 from fmae_eval.features import extract_features
 from fmae_eval.features.constants import LANE_SEARCH_INTERP_POINTS, SCENE_RADIUS_M
 from fmae_eval.features.lanes import interp_boundaries, lanes_in_box
-from tests.features.conftest import ingest_into
+from tests.helpers import ingest_into
 from tests.features.helpers import assert_matches_reference
 from tests.features.reference import reference_features
 from tests.features.stress import RADIUS_TARGETS, off_lane_points, write_stress_scenario

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from fmae_eval.cli import app
 from fmae_eval.db import connect
-from tests.conftest import REAL_SCENARIO_ID
+from tests.helpers import REAL_SCENARIO_ID
 
 
 def test_real_scenario_counts(real_scenario_dir: Path, tmp_path: Path) -> None:

@@ -14,7 +14,9 @@ import pytest
 from fmae_eval.db import connect
 from fmae_eval.ingest import run
 from fmae_eval.ingest.discover import discover_av2
-from tests.ingest.conftest import message_lines, start_fmae
+from tests.helpers import message_lines, start_fmae
+
+pytestmark = pytest.mark.slow  # subprocesses and signals
 
 SPILL_BASES = (run.SHM, Path(os.environ.get("TMPDIR", "/tmp")))
 

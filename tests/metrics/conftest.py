@@ -1,33 +1,12 @@
-"""A database with hand-made ground truth: real tables, rows inserted directly."""
+"""A database with hand-made ground truth (rows through tests/metrics/helpers.py)."""
 
 from __future__ import annotations
 
-import datetime as dt
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from fmae_eval.db import connect
-
-CITIES = ("austin", "dearborn", "miami", "palo-alto", "pittsburgh", "washington-dc")
-
-
-def add_scenario(con, scenario_id: str, gt: np.ndarray | None, city: str = "austin", focal: str = "focal",
-                 object_type: str = "vehicle", current=(0.0, 0.0, 0.0, 1.0, 0.0), final_heading: float = 0.0) -> None:
-    """A scenarios row and, when gt (60, 2) is given, its focal_ground_truth row."""
-    con.execute(
-        "insert into scenarios (scenario_id, split, city, focal_track_id, source, source_uri, num_timesteps, "
-        "num_tracks, num_lane_segments, ingested_at) values (?, 'val', ?, ?, 'av2', 'test', 110, 1, 0, ?)",
-        [scenario_id, city, focal, dt.datetime.now()],
-    )
-    if gt is not None:
-        cx, cy, heading, vx, vy = current
-        con.execute(
-            "insert into focal_ground_truth values (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            [scenario_id, focal, object_type, cx, cy, heading, vx, vy, final_heading,
-             [float(v) for v in gt[:, 0]], [float(v) for v in gt[:, 1]]],
-        )
 
 
 @pytest.fixture

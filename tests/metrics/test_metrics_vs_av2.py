@@ -13,7 +13,7 @@ from av2.datasets.motion_forecasting.eval.metrics import (
 
 from fmae_eval.metrics import compute_metrics
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
-from tests.metrics.conftest import CITIES, add_scenario
+from tests.metrics.helpers import CITIES, add_scenario
 
 TOL = 1e-6
 

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from fmae_eval.cli import app
 from fmae_eval.metrics import SLICES, compute_metrics
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
-from tests.metrics.conftest import CITIES, add_scenario
+from tests.metrics.helpers import CITIES, add_scenario
 
 
 def _fill(con, num: int = 60) -> list[str]:

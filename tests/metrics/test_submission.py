@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from fmae_eval.cli import app
 from fmae_eval.db import connect
 from fmae_eval.metrics import compute_metrics
-from tests.metrics.conftest import add_scenario
+from tests.metrics.helpers import add_scenario
 
 runner = CliRunner()
 

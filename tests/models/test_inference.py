@@ -84,7 +84,8 @@ def _check_forecast(fast, reference, batch, tolerance=TOLERANCE):
     assert torch.all(fast["y_hat_others"][~real_others] == 0)
 
 
-@pytest.mark.parametrize("config", [TINY_FORECAST, ForecastConfig()], ids=["tiny", "paper"])
+@pytest.mark.parametrize("config", [TINY_FORECAST, pytest.param(ForecastConfig(), marks=pytest.mark.slow)],
+                         ids=["tiny", "paper"])
 @pytest.mark.parametrize("batch_size", [1, 2, 6])
 def test_forecast_fast_path_matches_reference(config, batch_size):
     torch.manual_seed(0)

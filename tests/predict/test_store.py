@@ -14,7 +14,7 @@ from fmae_eval.cli import app
 from fmae_eval.db import connect
 from fmae_eval.ingest.tables import IngestFailure
 from fmae_eval.predict import store
-from tests.metrics.conftest import add_scenario
+from tests.metrics.helpers import add_scenario
 
 runner = CliRunner()
 SUBMISSION_COLUMNS = ["scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y"]

@@ -1,0 +1,39 @@
+"""Helpers every test package shares (fixtures stay in the conftest modules)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+REAL_SCENARIO_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"  # the real scenario in the shared data
+
+
+def ingest_into(db: Path, *paths: Path, split: str | None = None, features: bool = False) -> Path:
+    """Ingests AV2 `paths` into `db` in this process (one reader), building the features too if asked."""
+    from fmae_eval.db import Database
+    from fmae_eval.features.cache import build_features
+    from fmae_eval.ingest.discover import discover_av2
+    from fmae_eval.ingest.run import IngestConfig, ingest_av2
+
+    with Database(db).writer() as con:
+        summary = ingest_av2(con, discover_av2(list(paths), split), IngestConfig(workers=1))
+        assert summary.failed == 0, summary.failures
+        if features:
+            built = build_features(con)
+            assert built.failed == 0, built.failures
+    return db
+
+
+def start_fmae(*args: str) -> subprocess.Popen:
+    """`fmae ARGS...` as a subprocess of this checkout, its output piped (text)."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+    return subprocess.Popen([sys.executable, "-m", "fmae_eval", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=REPO_ROOT)
+
+
+def message_lines(stderr: str) -> list[str]:
+    """stderr without the progress bar's lines."""
+    return [line for line in stderr.splitlines() if line.strip() and "scenarios/s" not in line]

@@ -1,0 +1,28 @@
+"""Hand-made ground truth for the metrics tests: rows inserted into the real tables."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+import numpy as np
+
+CITIES = ("austin", "dearborn", "miami", "palo-alto", "pittsburgh", "washington-dc")
+
+
+def add_scenario(con, scenario_id: str, gt: np.ndarray | None, city: str = "austin", focal: str = "focal",
+                 object_type: str = "vehicle", current=(0.0, 0.0, 0.0, 1.0, 0.0), final_heading: float = 0.0) -> None:
+    """A scenarios row and, when gt (60, 2) is given, its focal_ground_truth row."""
+    con.execute(
+        "insert into scenarios (scenario_id, split, city, focal_track_id, source, source_uri, num_timesteps, "
+        "num_tracks, num_lane_segments, ingested_at) values (?, 'val', ?, ?, 'av2', 'test', 110, 1, 0, ?)",
+        [scenario_id, city, focal, dt.datetime.now()],
+    )
+    if gt is not None:
+        cx, cy, heading, vx, vy = current
+        con.execute(
+            "insert into focal_ground_truth (scenario_id, track_id, object_type, current_x, current_y, "
+            "current_heading, current_velocity_x, current_velocity_y, final_heading, x, y) "
+            "values (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [scenario_id, focal, object_type, cx, cy, heading, vx, vy, final_heading,
+             [float(v) for v in gt[:, 0]], [float(v) for v in gt[:, 1]]],
+        )
