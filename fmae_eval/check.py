@@ -7,8 +7,6 @@ the contract every writer (ingest, features, predict, import, train) keeps, what
 
 from __future__ import annotations
 
-import os
-import socket
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -16,6 +14,7 @@ import duckdb
 
 from fmae_eval import sql
 from fmae_eval.features.constants import FEATURE_VERSION
+from fmae_eval.holders import holder_gone
 
 SHOWN_PER_CHECK = 20  # violations listed per check; the rest are counted
 
@@ -192,16 +191,6 @@ def _format(check: Check) -> str:
                               feature_version=int(FEATURE_VERSION))
 
 
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _abandoned_trainings(con: duckdb.DuckDBPyConnection) -> list[str]:
     """Trainings marked running whose recorded process (on this host) is gone."""
     columns = {r[0] for r in con.execute("describe train_runs").fetchall()}
@@ -209,10 +198,9 @@ def _abandoned_trainings(con: duckdb.DuckDBPyConnection) -> list[str]:
         return []
     rows = con.execute("select name, run_dir, holder_pid, holder_host from train_runs where status = 'running' "
                        "order by name").fetchall()
-    here = socket.gethostname()
     found = []
     for name, run_dir, pid, host in rows:
-        if pid is None or (host == here and not _process_alive(pid)):
+        if holder_gone(pid, host):
             held = f"PID {pid} is gone" if pid is not None else "no process is recorded"
             found.append(f"training {name}: marked running but {held}; continue it with the same command and "
                          f"--resume (run folder {run_dir})")
