@@ -4,27 +4,27 @@ Only rank 0 writes, and only with the database opened briefly (one write
 connection per epoch, closed at once): training reads its features into memory
 at the start, so no process of the run holds the file meanwhile. If another
 process holds it, a write is retried for a while; epochs that still cannot be
-written stay buffered and go with the next write.
+written stay buffered and go with the next write. The run folder's ``state.pt``
+keeps every committed epoch's row as well, so a run that stops before its rows
+reach the database (a lock held to the end, a crash) writes them on ``--resume``.
 """
 
 from __future__ import annotations
 
-import os
-import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import duckdb
 
-from fmae_eval.db import connect
+from fmae_eval.db import Database, DatabaseLockedError, transaction
 from fmae_eval.errors import FmaeError
+from fmae_eval.holders import this_holder
 from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS
 
 LOCK_RETRY_S = 30.0  # how long one write waits for another process to release the database
-FINAL_LOCK_RETRY_S = 120.0
+FINAL_LOCK_RETRY_S = 120.0  # the run's last write (its buffered epochs and its finished row)
 RETRY_PAUSE_S = 0.5
 
 _RUN_COLUMNS = (
@@ -34,23 +34,20 @@ _RUN_COLUMNS = (
 )
 
 
-def _with_write_connection(db: Path, work: Callable[[duckdb.DuckDBPyConnection], None], wait_s: float) -> None:
+def _with_write_connection(db: Database, work: Callable[[duckdb.DuckDBPyConnection], None], wait_s: float) -> None:
+    """``work`` in one transaction of a write connection, waiting up to ``wait_s`` for a lock held elsewhere."""
     deadline = time.monotonic() + wait_s
     while True:
         try:
-            con = connect(db)
-        except FmaeError as exc:
-            if "locked" not in str(exc) or time.monotonic() > deadline:
+            con = db.connect(read_only=False)
+        except DatabaseLockedError:
+            if time.monotonic() > deadline:
                 raise
             time.sleep(RETRY_PAUSE_S)
             continue
         try:
-            con.execute("begin transaction")
-            work(con)
-            con.execute("commit")
-        except BaseException:
-            con.execute("rollback")
-            raise
+            with transaction(con):
+                work(con)
         finally:
             con.close()
         return
@@ -60,18 +57,28 @@ def _with_write_connection(db: Path, work: Callable[[duckdb.DuckDBPyConnection],
 class History:
     """Rank 0's writer for one run. ``start`` before the first epoch, ``epoch`` after each, then ``finish``."""
 
-    db: Path
+    db: Database
     name: str
     pending: list[list[Any]] = field(default_factory=list)
     started: bool = False  # this writer inserted or took over the run's row
 
-    def start(self, run: dict[str, Any], resume_from_epoch: int | None) -> None:
-        """Insert (or, resuming, update) the run's row; drop epoch rows the resumed run will redo."""
+    def __post_init__(self) -> None:
+        if not isinstance(self.db, Database):
+            self.db = Database(self.db)
+
+    def start(self, run: dict[str, Any], resume_from_epoch: int | None,
+              committed: Sequence[dict[str, Any]] | None = None) -> None:
+        """Insert (or, resuming, update) the run's row; drop epoch rows the resumed run will redo.
+
+        ``committed``: resuming, the rows of the epochs the run folder holds (from its state); those
+        the database lacks are written.
+        """
         values = [run.get(c) for c in _RUN_COLUMNS[4:-1]]
-        holder = [os.getpid(), socket.gethostname()]  # rank 0, which writes the history
+        holder = list(this_holder())  # rank 0, which writes the history
 
         def write(con: duckdb.DuckDBPyConnection) -> None:
-            present = con.execute("select status from train_runs where name = ?", [self.name]).fetchall()
+            present = con.execute("select status, run_dir, holder_pid, holder_host from train_runs where name = ?",
+                                  [self.name]).fetchall()
             if present and present[0][0] == "finished":
                 raise FmaeError(
                     f"{self.db}: a finished run named {self.name!r} is already recorded in train_runs; pass another "
@@ -98,32 +105,31 @@ class History:
                     f"(?, ?, 'running', ?, {', '.join('?' * len(values))}, current_timestamp, ?, ?)",
                     [self.name, run["phase"], run["config"], *values, *holder],
                 )
+            if committed:
+                recorded = {r[0] for r in con.execute("select epoch from train_epochs where run_name = ?",
+                                                      [self.name]).fetchall()}
+                for row in sorted(committed, key=lambda r: r["epoch"]):
+                    if row["epoch"] not in recorded and (resume_from_epoch is None or row["epoch"] < resume_from_epoch):
+                        _insert_epoch(con, epoch_values(self.name, row))
 
         _with_write_connection(self.db, write, LOCK_RETRY_S)
         self.started = True
 
     def epoch(self, row: dict[str, Any]) -> bool:
         """Record one epoch; returns False if the database stayed busy (the row stays buffered)."""
-        train_terms = {k: v for k, v in row["train"].items() if k != "loss"}
-        val = dict(row["val"])
-        val_loss = val.pop("val_loss")
-        metrics = [val.pop(m, None) for m in DISPLACEMENT_METRIC_COLUMNS]
-        val_terms = {k.removeprefix("val_"): v for k, v in val.items()}
-        self.pending.append([
-            self.name, row["epoch"], row["lr"], row["train"]["loss"], list(train_terms), list(train_terms.values()),
-            val_loss, list(val_terms), list(val_terms.values()), *metrics, row["scenarios_per_s"], row["wall_s"],
-            row["data_wait_share"], row["is_best"],
-        ])
+        self.pending.append(epoch_values(self.name, row))
         try:
             self._flush(LOCK_RETRY_S)
-        except FmaeError as exc:
-            if "locked" not in str(exc):
-                raise
+        except DatabaseLockedError:
             return False
         return True
 
     def finish(self, run: dict[str, Any]) -> None:
-        """Mark the run finished with its final checkpoint paths; buffered epochs go first."""
+        """Mark the run finished with its final checkpoint paths; buffered epochs go first.
+
+        Raises `DatabaseLockedError` if another process holds the database throughout
+        ``FINAL_LOCK_RETRY_S``; the run stays recorded as running, its epochs buffered.
+        """
 
         def write(con: duckdb.DuckDBPyConnection) -> None:
             con.execute(
@@ -137,7 +143,7 @@ class History:
         self._flush(FINAL_LOCK_RETRY_S, then=write)
 
     def discard(self) -> None:
-        """Remove every trace of the run (used when it fails); nothing if ``start`` never succeeded."""
+        """Remove every trace of the run (a fresh run that failed before its first epoch committed)."""
         self.pending.clear()
         if not self.started:
             return
@@ -146,7 +152,7 @@ class History:
             con.execute("delete from train_epochs where run_name = ?", [self.name])
             con.execute("delete from train_runs where name = ?", [self.name])
 
-        _with_write_connection(self.db, write, FINAL_LOCK_RETRY_S)
+        _with_write_connection(self.db, write, LOCK_RETRY_S)
 
     def _flush(self, wait_s: float, then: Callable[[duckdb.DuckDBPyConnection], None] | None = None) -> None:
         rows = list(self.pending)
@@ -159,6 +165,31 @@ class History:
 
         _with_write_connection(self.db, write, wait_s)
         self.pending.clear()
+
+
+def plain_epoch_row(row: dict[str, Any]) -> dict[str, Any]:
+    """An epoch's row with plain Python values (it is stored in ``state.pt`` and read back weights-only)."""
+    return {
+        "epoch": int(row["epoch"]), "lr": float(row["lr"]),
+        "train": {k: float(v) for k, v in row["train"].items()},
+        "val": {k: float(v) for k, v in row["val"].items()},
+        "scenarios_per_s": float(row["scenarios_per_s"]), "wall_s": float(row["wall_s"]),
+        "data_wait_share": float(row["data_wait_share"]), "is_best": bool(row["is_best"]),
+    }
+
+
+def epoch_values(name: str, row: dict[str, Any]) -> list[Any]:
+    """The ``train_epochs`` values of one epoch's row, in `_insert_epoch`'s order."""
+    train_terms = {k: v for k, v in row["train"].items() if k != "loss"}
+    val = dict(row["val"])
+    val_loss = val.pop("val_loss")
+    metrics = [val.pop(m, None) for m in DISPLACEMENT_METRIC_COLUMNS]
+    val_terms = {k.removeprefix("val_"): v for k, v in val.items()}
+    return [
+        name, row["epoch"], row["lr"], row["train"]["loss"], list(train_terms), list(train_terms.values()),
+        val_loss, list(val_terms), list(val_terms.values()), *metrics, row["scenarios_per_s"], row["wall_s"],
+        row["data_wait_share"], row["is_best"],
+    ]
 
 
 def _insert_epoch(con: duckdb.DuckDBPyConnection, values: list[Any]) -> None:

@@ -7,21 +7,27 @@ takes the run folder, and with ``--resume`` every rank restores its state; each
 epoch trains, validates, writes ``last.ckpt`` / ``best.ckpt`` / ``state.pt`` and
 one ``train_epochs`` row; the finished folder is renamed into place.
 
-A run that fails leaves nothing behind (its folder and rows are removed); one
-that is interrupted (Ctrl-C, killed) keeps its work folder for ``--resume``. A
-resumed run that fails is left as it was after its last committed epoch.
+A failure never deletes a committed epoch: once ``state.pt`` is written, a run
+that fails (a full disk, a database locked to the end, a bug), is interrupted
+(Ctrl-C) or is killed keeps its work folder and its ``train_runs`` row, and says
+in one line where it is and that ``--resume`` continues it (rows the database
+could not take are written then, from ``state.pt``). Only a fresh run that fails
+before its first epoch commits removes its folder and rows.
 """
 
 from __future__ import annotations
 
+import errno
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
 import torch
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch.nn.parallel import DistributedDataParallel
 
@@ -43,7 +49,7 @@ from trainers.data import (
 from trainers.distributed import Dist
 from trainers.engine import EpochStats, evaluate, train_one_epoch
 from trainers.finetune import transfer_encoder, transfer_report, transfer_summary
-from trainers.history import History
+from trainers.history import History, plain_epoch_row
 from trainers.optim import build_optimizer, build_scheduler
 from trainers.phases import build_model, phase_for
 from trainers.state import (
@@ -61,6 +67,14 @@ from trainers.state import (
 )
 
 T = TypeVar("T")
+
+
+class RunKeptError(FmaeError):
+    """A run failed after committing an epoch; its work folder ``work`` is kept for ``--resume``."""
+
+    def __init__(self, message: str, work: Path) -> None:
+        super().__init__(message)
+        self.work = work
 
 
 @dataclass(frozen=True)
@@ -148,6 +162,8 @@ class _Progress:
     start_epoch: int = 0
     best: dict[str, Any] | None = None
     elapsed_before_s: float = 0.0
+    history: list[dict[str, Any]] | None = None  # every committed epoch's row (None: a state that lacks them)
+    committed_epoch: int = -1  # the last epoch whose state.pt is written (-1: none yet)
 
 
 @dataclass(frozen=True)
@@ -173,26 +189,38 @@ def _train(
     key = config.resume_key()
     folder, resuming = _on_main(dist, lambda: open_run_folder(config.out, resume, key))
     history = History(config.db, config.run_name)
-    owned = False
+    progress = _restore(config, dist, folder, model, console) if resuming else _Progress()
     try:
-        progress = _restore(config, dist, folder, model, console) if resuming else _Progress()
-        owned = not resuming  # a failed fresh run is removed; a resumed one keeps its last committed epoch
         _on_main(dist, lambda: _take_run(config, dist, folder, key, history, data, model.transfer_report,
-                                         progress.start_epoch if resuming else None))
+                                         progress, resuming, console))
         epochs = _run_epochs(config, dist, data, model, progress, folder, history, console, on_epoch_end)
         _on_main(dist, lambda: _finish(history, folder, epochs))
         return RunResult(config.run_name, folder.out, epochs.completed, epochs.best, epochs.rows,
                          model.transfer_report, epochs.stop_reason)
     except KeyboardInterrupt:
-        if dist.is_main and owned:
-            console.print(f"[yellow]interrupted[/]: {folder.work} is kept; continue with the same command and --resume")
+        if dist.is_main:
+            console.print(f"[yellow]interrupted[/]: {escape(_kept(folder, progress, config))}", highlight=False, soft_wrap=True)
         raise
-    except BaseException:
-        if dist.is_main and owned:
+    except BaseException as exc:
+        if not dist.is_main:
+            raise
+        if not resuming and not folder.state.exists():  # nothing committed: a fresh run cleans up after itself
             _discard(history, folder, console)
-        elif dist.is_main and resuming:
-            console.print(f"[yellow]the resumed run is kept at {folder.work}[/] as of its last committed epoch")
+            raise
+        kept = _kept(folder, progress, config)
+        if isinstance(exc, FmaeError):
+            raise RunKeptError(f"{exc}; {kept}", folder.work) from exc
+        console.print(f"[red]failed[/]: {escape(kept)}", highlight=False, soft_wrap=True)
         raise
+
+
+def _kept(folder: RunFolder, progress: _Progress, config: TrainConfig) -> str:
+    """One line: what of the run is kept, and how to continue it."""
+    if progress.committed_epoch < 0:
+        what = "before its first epoch committed"
+    else:
+        what = f"after epoch {progress.committed_epoch + 1} of {config.recipe.epochs} (state.pt)"
+    return f"the run is kept at {folder.work} {what}; continue it with the same command and --resume"
 
 
 def _read_data(config: TrainConfig, dist: Dist, reader: FeatureReader, console: Console) -> RunData:
@@ -230,16 +258,19 @@ def _restore(config: TrainConfig, dist: Dist, folder: RunFolder, model: _Model, 
     model.optimizer.load_state_dict(state["optimizer"])
     model.scheduler.load_state_dict(state["scheduler"])
     set_rng_state(state["rng"][dist.rank], dist.device)
-    progress = _Progress(state["epoch"] + 1, state["best"], state["elapsed_s"])
+    progress = _Progress(state["epoch"] + 1, state["best"], state["elapsed_s"], state.get("history"),
+                         committed_epoch=state["epoch"])
     if dist.is_main:
-        console.print(f"resuming {folder.work} after epoch {progress.start_epoch}")
+        console.print(f"resuming {escape(str(folder.work))} after epoch {progress.start_epoch}", highlight=False)
     return progress
 
 
 def _take_run(config: TrainConfig, dist: Dist, folder: RunFolder, key: dict[str, Any], history: History,
-              data: RunData, report: dict[str, Any] | None, resume_from_epoch: int | None) -> None:
-    """Rank 0: the run's config and transfer report in its folder, its train_runs row started."""
-    if resume_from_epoch is None:
+              data: RunData, report: dict[str, Any] | None, progress: _Progress, resuming: bool,
+              console: Console) -> None:
+    """Rank 0: the run's config and transfer report in its folder, its train_runs row started (resuming:
+    with the committed epochs' rows the database lacks)."""
+    if not resuming:
         write_run_config(folder, config.to_dict(), key)
     if report is not None:
         atomic_write_json(report, folder.work / TRANSFER_FILE)
@@ -259,7 +290,8 @@ def _take_run(config: TrainConfig, dist: Dist, folder: RunFolder, key: dict[str,
             "device": dist.device.type,
             "feature_version": feature_version(),
         },
-        resume_from_epoch=resume_from_epoch,
+        resume_from_epoch=progress.start_epoch if resuming else None,
+        committed=progress.history,
     )
 
 
@@ -276,10 +308,13 @@ def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, p
     val_loader = eval_loader(data.val, recipe.batch_size, dist, config.workers)
 
     rows: list[dict[str, Any]] = []
+    committed = list(progress.history or [])  # every committed epoch's row, earlier calls' included
     best = progress.best
     stop_reason = "epochs"
     run_start = time.perf_counter() - progress.elapsed_before_s
     epoch = progress.start_epoch - 1
+    if progress.start_epoch > 0 and recipe.time_budget_s is not None and progress.elapsed_before_s > recipe.time_budget_s:
+        return _Epochs(rows, best, progress.start_epoch, "time budget")  # resumed after the budget was spent
     for epoch in range(progress.start_epoch, recipe.epochs):
         loader.sampler.set_epoch(epoch)
         lr = model.optimizer.param_groups[0]["lr"]
@@ -297,9 +332,13 @@ def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, p
                "scenarios_per_s": stats.scenarios_per_s, "wall_s": time.perf_counter() - epoch_start,
                "data_wait_share": stats.data_wait_share, "is_best": is_best}
         if dist.is_main:
-            _commit_epoch(config, folder, model.raw, model.optimizer, model.scheduler, rng_states, best, elapsed, row)
+            committed.append(plain_epoch_row(row))
+            _commit_epoch(config, folder, model.raw, model.optimizer, model.scheduler, rng_states, best, elapsed,
+                          row, committed)
+            progress.committed_epoch = epoch
             if not history.epoch(row):
-                console.print(f"[yellow]{config.db} is busy; epoch {epoch + 1} will be recorded later[/]")
+                console.print(f"[yellow]{escape(str(config.db))} is busy; epoch {epoch + 1} will be recorded later[/]",
+                              highlight=False)
             console.print(
                 f"epoch {epoch + 1}/{recipe.epochs} lr {lr:.2e} · train {_loss_text(stats.losses)} · "
                 f"{_describe(val, phase.kind)} · {stats.scenarios_per_s:.1f} scenarios/s · "
@@ -358,21 +397,39 @@ def _epoch_progress(console: Console) -> Progress:
 
 
 def _commit_epoch(config: TrainConfig, folder: RunFolder, model, optimizer, scheduler, rng_states, best, elapsed,
-                  row: dict[str, Any]) -> None:
-    """last.ckpt, best.ckpt if it is, then state.pt (the commit point of the epoch)."""
+                  row: dict[str, Any], committed: list[dict[str, Any]]) -> None:
+    """last.ckpt, best.ckpt if it is, then state.pt (the commit point of the epoch, with every committed row)."""
     epoch = row["epoch"]
     train_run = {"name": config.run_name, "phase": config.phase, "epoch": epoch, "val": row["val"]}
     version = feature_version()
-    save_checkpoint(folder.last, model, config.model_kind, model.config, version, train_run)
+    with _writing(folder.last):
+        save_checkpoint(folder.last, model, config.model_kind, model.config, version, train_run)
     if row["is_best"]:
-        save_checkpoint(folder.best, model, config.model_kind, model.config, version, train_run)
-    save_training_state(folder.state, phase=config.phase, epoch=epoch, model=model, optimizer=optimizer,
-                        scheduler=scheduler, rng_states=rng_states, best=best, elapsed_s=elapsed)
+        with _writing(folder.best):
+            save_checkpoint(folder.best, model, config.model_kind, model.config, version, train_run)
+    with _writing(folder.state):
+        save_training_state(folder.state, phase=config.phase, epoch=epoch, model=model, optimizer=optimizer,
+                            scheduler=scheduler, rng_states=rng_states, best=best, elapsed_s=elapsed,
+                            history=committed)
+
+
+@contextmanager
+def _writing(path: Path) -> Iterator[None]:
+    """An OSError writing ``path`` becomes one line naming it (the file itself is left as it was)."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno == errno.ENOSPC:
+            advice = "the disk is full; free some space"
+        else:
+            advice = f"{exc.strerror or exc}; check the folder"
+        raise FmaeError(f"{path}: cannot be written ({advice})") from exc
 
 
 def _discard(history: History, folder: RunFolder, console: Console) -> None:
     try:
         history.discard()
     except FmaeError as exc:
-        console.print(f"[red]could not remove the failed run's rows[/]: {exc}")
+        console.print(f"[red]could not remove the failed run's train_runs row[/] (running the command again "
+                      f"replaces it): {escape(str(exc))}", highlight=False)
     discard_run_folder(folder)

@@ -7,7 +7,8 @@ finishes, so a folder at ``--out`` is always a complete run. Inside:
 - ``last.ckpt`` / ``best.ckpt``: model checkpoints in the project's format
   (``fmae_eval.models.save_checkpoint``), the latest epoch and the best by validation;
 - ``state.pt``: what ``--resume`` needs: model, optimiser, schedule, every
-  rank's RNG state, the epoch, the best so far. It is written last each epoch,
+  rank's RNG state, the epoch, the best so far, and every committed epoch's
+  history row (so rows the database could not take are written on resume). It is written last each epoch,
   so it is the commit point: resuming repeats the epoch whose state was not
   written, with the same result;
 - ``transfer.json`` (fine-tuning): which tensors came from the pre-trained checkpoint.
@@ -136,8 +137,11 @@ def save_training_state(
     rng_states: list[dict[str, torch.Tensor]],
     best: dict[str, Any] | None,
     elapsed_s: float,
+    history: list[dict[str, Any]],
 ) -> None:
-    """``epoch`` = the last completed epoch (0-based); ``rng_states`` one per rank."""
+    """``epoch`` = the last completed epoch (0-based); ``rng_states`` one per rank; ``history`` the
+    ``train_epochs`` row of every epoch up to ``epoch`` (plain values), written again on ``--resume``
+    where the database lacks them."""
     atomic_torch_save(
         {
             "format": STATE_FORMAT,
@@ -150,6 +154,7 @@ def save_training_state(
             "rng": rng_states,
             "best": best,
             "elapsed_s": elapsed_s,
+            "history": history,
         },
         path,
     )

@@ -1,0 +1,128 @@
+"""Faults during training (issue 10): each keeps committed work, says how to continue, and leaves the
+database consistent (`assert_consistent`, fmae check's invariants) before and after continuing."""
+
+from __future__ import annotations
+
+import errno
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+import trainers.history
+import trainers.run
+from fmae_eval.cli import app
+from fmae_eval.errors import FmaeError
+from tests.consistency import assert_consistent
+from tests.trainers.helpers import rows, tiny_config
+from trainers.run import RunKeptError, train
+from trainers.state import partial_dir
+
+runner = CliRunner()
+EPOCH_SQL = "select epoch, train_loss, is_best from train_epochs where run_name = ? order by epoch"
+
+
+@pytest.fixture
+def db(feature_db: Path) -> Path:
+    """The synthetic database with its features (consistent, unlike a bare scenarios table)."""
+    return feature_db
+
+
+@contextmanager
+def lock_holder(db: Path) -> Iterator[subprocess.Popen]:
+    """Another process (a DuckDB shell, a notebook) with the database open until the block ends."""
+    code = "import duckdb, sys, time; con = duckdb.connect(sys.argv[1]); print('held', flush=True); time.sleep(600)"
+    proc = subprocess.Popen([sys.executable, "-c", code, str(db)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        yield proc
+    finally:
+        proc.kill()
+        proc.wait()
+        proc.stdout.close()
+
+
+def test_a_lock_held_to_the_end_keeps_the_run_and_resume_records_it(db: Path, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(trainers.history, "LOCK_RETRY_S", 0.2)
+    monkeypatch.setattr(trainers.history, "FINAL_LOCK_RETRY_S", 0.5)
+    out = tmp_path / "runs" / "locked"
+    config = tiny_config(db, out, epochs=2)
+    with ExitStack() as stack:
+        def lock_after_first(epoch: int) -> None:
+            if epoch == 0:  # epoch 1's row and the finished row meet a held database
+                stack.enter_context(lock_holder(db))
+
+        with pytest.raises(RunKeptError) as failure:
+            train(config, on_epoch_end=lock_after_first)
+    message = str(failure.value)
+    assert "locked by another process" in message
+    assert f"the run is kept at {partial_dir(out)} after epoch 2 of 2 (state.pt)" in message
+    assert message.endswith("continue it with the same command and --resume") and "\n" not in message
+    assert not out.exists() and (partial_dir(out) / "state.pt").exists()
+    assert rows(db, "select status from train_runs where name = 'locked'") == [("running",)]
+    assert [r[0] for r in rows(db, EPOCH_SQL, ["locked"])] == [0]  # epoch 1 stayed buffered (in state.pt)
+    assert_consistent(db)
+
+    resumed = train(config, resume=True)
+    assert resumed.epochs_completed == 2 and resumed.history == []
+    assert rows(db, "select status, epochs_completed, run_dir from train_runs where name = 'locked'") == [
+        ("finished", 2, str(out.resolve()))]
+    whole = train(tiny_config(db, tmp_path / "runs" / "whole", epochs=2))
+    assert rows(db, EPOCH_SQL, ["locked"]) == rows(db, EPOCH_SQL, ["whole"])
+    assert whole.epochs_completed == 2
+    assert_consistent(db)
+
+
+def test_a_full_disk_at_a_checkpoint_keeps_the_committed_epochs(db: Path, tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    real_save = trainers.run.save_checkpoint
+
+    def disk_fills_in_epoch_2(path, model, kind, config, version, train_run):
+        if train_run["epoch"] == 1:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        return real_save(path, model, kind, config, version, train_run)
+
+    monkeypatch.setattr(trainers.run, "save_checkpoint", disk_fills_in_epoch_2)
+    out = tmp_path / "runs" / "full"
+    args = ["train", "scratch", "--db", str(db), "--out", str(out), "--size", "tiny", "--batch-size", "4",
+            "--warmup-epochs", "0", "--epochs", "2"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and result.stdout == ""
+    assert "last.ckpt: cannot be written (the disk is full; free some space)" in errors[0]
+    assert f"kept at {partial_dir(out)} after epoch 1 of 2 (state.pt); continue it with the same command and " \
+           "--resume" in errors[0]
+    kept = partial_dir(out)
+    assert sorted(p.name for p in kept.iterdir()) == ["best.ckpt", "config.json", "last.ckpt", "state.pt"]
+    assert rows(db, "select status from train_runs") == [("running",)]
+    assert [r[0] for r in rows(db, EPOCH_SQL, ["full"])] == [0]
+    assert_consistent(db)
+
+    monkeypatch.setattr(trainers.run, "save_checkpoint", real_save)
+    resumed = runner.invoke(app, [*args, "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    assert rows(db, "select status, epochs_completed from train_runs") == [("finished", 2)]
+    assert [r[0] for r in rows(db, EPOCH_SQL, ["full"])] == [0, 1]
+    assert_consistent(db)
+
+
+def test_a_failure_before_the_first_commit_leaves_nothing(db: Path, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_space(path, *args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+    monkeypatch.setattr(trainers.run, "save_checkpoint", no_space)
+    out = tmp_path / "first"
+    with pytest.raises(FmaeError, match="the disk is full") as failure:
+        train(tiny_config(db, out))
+    assert not isinstance(failure.value, RunKeptError)
+    assert not out.exists() and not partial_dir(out).exists()
+    assert rows(db, "select count(*) from train_runs") == [(0,)]
+    assert_consistent(db)
