@@ -7,6 +7,10 @@ process holds it, a write is retried for a while; epochs that still cannot be
 written stay buffered and go with the next write. The run folder's ``state.pt``
 keeps every committed epoch's row as well, so a run that stops before its rows
 reach the database (a lock held to the end, a crash) writes them on ``--resume``.
+
+A run name is one run at a time: a row marked running is taken over only by a
+``--resume`` of the same run folder, or once the process recorded as its holder
+is gone.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import duckdb
 
 from fmae_eval.db import Database, DatabaseLockedError, transaction
 from fmae_eval.errors import FmaeError
-from fmae_eval.holders import this_holder
+from fmae_eval.holders import holder_gone, this_holder
 from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS
 
 LOCK_RETRY_S = 30.0  # how long one write waits for another process to release the database
@@ -32,6 +36,10 @@ _RUN_COLUMNS = (
     "transfer_left_at_init", "transfer_ignored", "num_train_scenarios", "num_val_scenarios", "world_size",
     "device", "feature_version", "started_at",
 )
+
+
+class RunNameTakenError(FmaeError):
+    """Another live training records its history under the same run name."""
 
 
 def _with_write_connection(db: Database, work: Callable[[duckdb.DuckDBPyConnection], None], wait_s: float) -> None:
@@ -67,14 +75,17 @@ class History:
             self.db = Database(self.db)
 
     def start(self, run: dict[str, Any], resume_from_epoch: int | None,
-              committed: Sequence[dict[str, Any]] | None = None) -> None:
+              committed: Sequence[dict[str, Any]] | None = None) -> str | None:
         """Insert (or, resuming, update) the run's row; drop epoch rows the resumed run will redo.
 
         ``committed``: resuming, the rows of the epochs the run folder holds (from its state); those
-        the database lacks are written.
+        the database lacks are written. Returns the run folder of an abandoned run of the same name
+        whose row this one replaced, else None. Raises `RunNameTakenError` when a live process
+        trains under this name.
         """
         values = [run.get(c) for c in _RUN_COLUMNS[4:-1]]
         holder = list(this_holder())  # rank 0, which writes the history
+        replaced: list[str] = []
 
         def write(con: duckdb.DuckDBPyConnection) -> None:
             present = con.execute("select status, run_dir, holder_pid, holder_host from train_runs where name = ?",
@@ -85,10 +96,17 @@ class History:
                     f"--name, or delete it (delete from train_epochs where run_name = '{self.name}'; "
                     f"delete from train_runs where name = '{self.name}')"
                 )
-            if present and resume_from_epoch is None:  # a run of this name that died before it could resume
-                con.execute("delete from train_epochs where run_name = ?", [self.name])
-                con.execute("delete from train_runs where name = ?", [self.name])
-                present = []
+            if present:
+                _, other_dir, pid, host = present[0]
+                same_folder = resume_from_epoch is not None and other_dir == run["run_dir"]
+                if not same_folder:
+                    self._refuse_if_held(other_dir, pid, host, resume_from_epoch is not None)
+                    # a run of this name that died: its rows give way to this run's
+                    con.execute("delete from train_epochs where run_name = ?", [self.name])
+                    con.execute("delete from train_runs where name = ?", [self.name])
+                    if other_dir != run["run_dir"]:
+                        replaced.append(other_dir)
+                    present = []
             if present:
                 con.execute(
                     "update train_runs set status = 'running', config = ?, run_dir = ?, init_checkpoint = ?, "
@@ -114,6 +132,18 @@ class History:
 
         _with_write_connection(self.db, write, LOCK_RETRY_S)
         self.started = True
+        return replaced[0] if replaced else None
+
+    def _refuse_if_held(self, other_dir: str, pid: int | None, host: str | None, resuming: bool) -> None:
+        if holder_gone(pid, host) or (pid, host) == this_holder():  # this process's earlier training has ended
+            return
+        if resuming:
+            advice = "wait for it to finish or stop it, then resume"
+        else:
+            advice = "pass --name to record this run under another name"
+        raise RunNameTakenError(
+            f"{self.db}: a training named {self.name!r} is running (PID {pid} on {host}, run folder {other_dir}); "
+            f"{advice}")
 
     def epoch(self, row: dict[str, Any]) -> bool:
         """Record one epoch; returns False if the database stayed busy (the row stays buffered)."""

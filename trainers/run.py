@@ -274,7 +274,7 @@ def _take_run(config: TrainConfig, dist: Dist, folder: RunFolder, key: dict[str,
         write_run_config(folder, config.to_dict(), key)
     if report is not None:
         atomic_write_json(report, folder.work / TRANSFER_FILE)
-    history.start(
+    replaced = history.start(
         {
             "phase": config.phase,
             "config": config_json(config),
@@ -293,6 +293,9 @@ def _take_run(config: TrainConfig, dist: Dist, folder: RunFolder, key: dict[str,
         resume_from_epoch=progress.start_epoch if resuming else None,
         committed=progress.history,
     )
+    if replaced is not None:
+        console.print(f"[yellow]note[/]: train_runs row {escape(repr(config.run_name))} belonged to {escape(replaced)}, "
+                      "whose process is gone; this run replaces its history", highlight=False, soft_wrap=True)
 
 
 def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, progress: _Progress,

@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 import trainers.history
 import trainers.run
 from fmae_eval.cli import app
+from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from tests.consistency import assert_consistent
 from tests.trainers.helpers import rows, tiny_config
@@ -125,4 +126,39 @@ def test_a_failure_before_the_first_commit_leaves_nothing(db: Path, tmp_path: Pa
     assert not isinstance(failure.value, RunKeptError)
     assert not out.exists() and not partial_dir(out).exists()
     assert rows(db, "select count(*) from train_runs") == [(0,)]
+    assert_consistent(db)
+
+
+def test_a_run_name_a_live_training_holds_is_refused(db: Path, tmp_path: Path) -> None:
+    first = tiny_config(db, tmp_path / "a" / "model", epochs=2)
+
+    def stop(epoch: int) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(first, on_epoch_end=stop)
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    try:
+        with Database(db).writer() as con:  # the first run, as if a live process still trained it
+            con.execute("update train_runs set holder_pid = ? where name = 'model'", [live.pid])
+        second = tiny_config(db, tmp_path / "b" / "model", epochs=1)
+        first_work = str(partial_dir(first.out).resolve())
+        with pytest.raises(FmaeError, match=rf"a training named 'model' is running \(PID {live.pid} on .*, run folder "
+                                            rf"{first_work}\); pass --name to record this run under another name"):
+            train(second)
+        assert not second.out.exists() and not partial_dir(second.out).exists()
+        assert rows(db, "select run_dir, status from train_runs") == [(first_work, "running")]
+        assert [r[0] for r in rows(db, EPOCH_SQL, ["model"])] == [0]
+        assert_consistent(db)
+
+        resumed = train(first, resume=True)  # the same run folder may continue
+        assert resumed.epochs_completed == 2
+        assert [r[0] for r in rows(db, EPOCH_SQL, ["model"])] == [0, 1]
+        with pytest.raises(FmaeError, match="a finished run named 'model'"):
+            train(second)
+        other = train(tiny_config(db, second.out, epochs=1, name="model-b"))
+        assert other.epochs_completed == 1
+    finally:
+        live.kill()
+        live.wait()
     assert_consistent(db)
