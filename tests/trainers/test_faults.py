@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import errno
 import os
+import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -24,6 +26,7 @@ from tests.trainers.helpers import rows, tiny_config
 from trainers.run import RunKeptError, train
 from trainers.state import partial_dir
 
+REPO = Path(__file__).resolve().parents[2]
 runner = CliRunner()
 EPOCH_SQL = "select epoch, train_loss, is_best from train_epochs where run_name = ? order by epoch"
 
@@ -162,3 +165,44 @@ def test_a_run_name_a_live_training_holds_is_refused(db: Path, tmp_path: Path) -
         live.kill()
         live.wait()
     assert_consistent(db)
+
+
+def _block_and_kill(args: list[str], block_epoch: int, marker: Path) -> int:
+    """Start `fmae ARGS` in a process that stops before epoch ``block_epoch``; kill -9 it there; its PID."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "tests.trainers.block_in_epoch", str(block_epoch), str(marker),
+                             *args], cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 180
+    while not marker.exists():
+        if proc.poll() is not None:
+            raise AssertionError(f"training ended before epoch {block_epoch}: {proc.stderr.read().decode()[-2000:]}")
+        assert time.monotonic() < deadline, "training did not reach the epoch"
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    proc.stderr.close()
+    return proc.pid
+
+
+@pytest.mark.parametrize("block_epoch", [0, 1], ids=["in-the-first-epoch", "after-an-epoch-committed"])
+def test_a_killed_training_is_reported_by_check_and_resumes(feature_db: Path, tmp_path: Path,
+                                                           block_epoch: int) -> None:
+    out = tmp_path / "runs" / "killed"
+    args = ["train", "scratch", "--db", str(feature_db), "--out", str(out), "--size", "tiny", "--epochs", "2",
+            "--batch-size", "4", "--warmup-epochs", "0"]
+    pid = _block_and_kill(args, block_epoch, tmp_path / "blocked")
+    assert (partial_dir(out) / "state.pt").exists() == (block_epoch == 1)
+    assert rows(feature_db, "select status, holder_pid from train_runs") == [("running", pid)]
+
+    check = runner.invoke(app, ["check", "--db", str(feature_db)])
+    assert check.exit_code == 1
+    assert (f"running_trainings: training killed: marked running but PID {pid} is gone; continue it with the same "
+            "command and --resume") in check.stdout
+
+    resumed = runner.invoke(app, [*args, "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    assert rows(feature_db, "select status, epochs_completed from train_runs") == [("finished", 2)]
+    assert [r[0] for r in rows(feature_db, EPOCH_SQL, ["killed"])] == [0, 1]
+    assert (out / "best.ckpt").exists() and not partial_dir(out).exists()
+    assert runner.invoke(app, ["check", "--db", str(feature_db)]).exit_code == 0
+    assert_consistent(feature_db)
