@@ -14,6 +14,8 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
+from fmae_eval.errors import FmaeError
+
 
 @dataclass(frozen=True)
 class Dist:
@@ -71,14 +73,31 @@ class Dist:
 
 
 def _pick_device(requested: str | None, local_rank: int) -> torch.device:
-    if requested:
+    """The device asked for, checked to exist here (raises FmaeError naming it), or the GPU if any, else the CPU."""
+    if not requested:
+        if torch.cuda.is_available():
+            return torch.device("cuda", local_rank % torch.cuda.device_count())
+        return torch.device("cpu")
+    try:
         device = torch.device(requested)
-        if device.type == "cuda" and device.index is None:
-            device = torch.device("cuda", local_rank)
+    except RuntimeError:
+        raise FmaeError(f"--device {requested}: not a device; use auto, cpu or cuda") from None
+    if device.type == "cpu":
         return device
-    if torch.cuda.is_available():
-        return torch.device("cuda", local_rank % torch.cuda.device_count())
-    return torch.device("cpu")
+    if device.type != "cuda":
+        raise FmaeError(f"--device {requested}: fmae trains on cpu or cuda; use auto, cpu or cuda")
+    if not torch.cuda.is_available():
+        raise FmaeError(f"--device {requested}: no CUDA GPU is usable on this machine; use --device cpu, or auto "
+                        "(the GPU when there is one)")
+    count = torch.cuda.device_count()
+    if device.index is None:
+        if local_rank >= count:
+            raise FmaeError(f"--device {requested}: process LOCAL_RANK {local_rank} needs GPU {local_rank}, but this "
+                            f"machine has {count}; start at most {count} processes per node")
+        device = torch.device("cuda", local_rank)
+    if device.index >= count:
+        raise FmaeError(f"--device {requested}: this machine has {count} GPU(s), numbered from 0")
+    return device
 
 
 def setup(requested_device: str | None = None) -> Dist:

@@ -56,6 +56,7 @@ from trainers.state import (
     TRANSFER_FILE,
     RunFolder,
     atomic_write_json,
+    check_run_folder,
     discard_run_folder,
     finish_run_folder,
     load_training_state,
@@ -137,6 +138,8 @@ def train(
     dist = distributed.setup(config.device)
     console = console or Console(stderr=True)
     try:
+        # --out taken, or --resume with other settings: refused before any feature is built or read
+        _on_main(dist, lambda: check_run_folder(config.out, resume, config.resume_key()))
         if reader is None:
             _on_main(dist, lambda: data_module.build_missing_features(config.db, config.train, config.val, console))
             reader = data_module.read_cached_features
@@ -199,7 +202,8 @@ def _train(
                          model.transfer_report, epochs.stop_reason)
     except KeyboardInterrupt:
         if dist.is_main:
-            console.print(f"[yellow]interrupted[/]: {escape(_kept(folder, progress, config))}", highlight=False, soft_wrap=True)
+            console.print(f"[yellow]interrupted[/]: {escape(_kept(folder, progress, config))}", highlight=False,
+                          soft_wrap=True)
         raise
     except BaseException as exc:
         if not dist.is_main:
@@ -294,8 +298,9 @@ def _take_run(config: TrainConfig, dist: Dist, folder: RunFolder, key: dict[str,
         committed=progress.history,
     )
     if replaced is not None:
-        console.print(f"[yellow]note[/]: train_runs row {escape(repr(config.run_name))} belonged to {escape(replaced)}, "
-                      "whose process is gone; this run replaces its history", highlight=False, soft_wrap=True)
+        console.print(f"[yellow]note[/]: train_runs row {escape(repr(config.run_name))} belonged to "
+                      f"{escape(replaced)}, whose process is gone; this run replaces its history",
+                      highlight=False, soft_wrap=True)
 
 
 def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, progress: _Progress,
@@ -316,7 +321,8 @@ def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, p
     stop_reason = "epochs"
     run_start = time.perf_counter() - progress.elapsed_before_s
     epoch = progress.start_epoch - 1
-    if progress.start_epoch > 0 and recipe.time_budget_s is not None and progress.elapsed_before_s > recipe.time_budget_s:
+    budget_spent = recipe.time_budget_s is not None and progress.elapsed_before_s > recipe.time_budget_s
+    if progress.start_epoch > 0 and budget_spent:
         return _Epochs(rows, best, progress.start_epoch, "time budget")  # resumed after the budget was spent
     for epoch in range(progress.start_epoch, recipe.epochs):
         loader.sampler.set_epoch(epoch)

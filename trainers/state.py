@@ -70,33 +70,71 @@ class RunFolder:
         return self.work / BEST_CHECKPOINT
 
 
-def open_run_folder(out: Path, resume: bool, config_key: dict[str, Any]) -> tuple[RunFolder, bool]:
-    """Check ``out`` and make (or find, with ``resume``) its work folder; returns (folder, resuming).
+def check_run_folder(out: Path, resume: bool, config_key: dict[str, Any]) -> None:
+    """Raise unless ``out`` can be started (or, with ``resume``, continued with ``config_key``); makes nothing.
 
-    ``config_key`` is ``TrainConfig.resume_key()``: a resumed run must match it.
+    ``config_key`` is ``TrainConfig.resume_key()``: a resumed run must match it. Called before the
+    features are read, so a refusal comes at once; `open_run_folder` checks again.
     """
     out = Path(out)
     work = partial_dir(out)
     if out.exists():
         raise FmaeError(f"{out}: already exists (a finished run); pass another --out or delete it")
-    out.parent.mkdir(parents=True, exist_ok=True)  # e.g. runs/ on a first run
-    folder = RunFolder(out, work)
     if work.exists():
         if not resume:
             raise FmaeError(f"{work}: an unfinished run of {out} is there; pass --resume to continue it, "
                             "or delete that folder to start over")
-        saved_config = work / CONFIG_FILE
-        if not saved_config.exists():
-            raise FmaeError(f"{work}: has no {CONFIG_FILE}, so it cannot be resumed; delete it and start over")
-        saved = json.loads(saved_config.read_text()).get("resume_key")
-        if saved != config_key:
-            keys = sorted(set(saved or {}) | set(config_key))
-            differ = [k for k in keys if (saved or {}).get(k) != config_key.get(k)]
+        saved = _saved_resume_key(work / CONFIG_FILE)
+        differ = settings_differences(saved, config_key)
+        if differ:
             raise FmaeError(f"{work}: --resume needs the same settings as the run it continues; these differ: "
-                            f"{', '.join(differ)}")
+                            f"{'; '.join(differ)}")
+
+
+def open_run_folder(out: Path, resume: bool, config_key: dict[str, Any]) -> tuple[RunFolder, bool]:
+    """`check_run_folder`, then make (or find, with ``resume``) the work folder; returns (folder, resuming)."""
+    check_run_folder(out, resume, config_key)
+    folder = RunFolder(Path(out), partial_dir(Path(out)))
+    if folder.work.exists():
         return folder, folder.state.exists()
-    work.mkdir()
+    folder.out.parent.mkdir(parents=True, exist_ok=True)  # e.g. runs/ on a first run
+    folder.work.mkdir()
     return folder, False
+
+
+def _saved_resume_key(path: Path) -> dict[str, Any]:
+    """The settings recorded in a run folder's config.json (raises, naming the file, when it is unreadable)."""
+    if not path.exists():
+        raise FmaeError(f"{path.parent}: has no {CONFIG_FILE}, so it cannot be resumed; delete it and start over")
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) else f"not valid JSON: {exc}"
+        raise FmaeError(f"{path}: cannot read the run's settings ({reason}); restore the file, or delete "
+                        f"{path.parent} to start over") from None
+    if not isinstance(saved, dict) or not isinstance(saved.get("resume_key"), dict):
+        raise FmaeError(f"{path}: has no resume_key object, so the run's settings cannot be checked; restore the "
+                        f"file, or delete {path.parent} to start over")
+    return saved["resume_key"]
+
+
+_UNSET = object()
+
+
+def settings_differences(saved: Any, now: Any, where: str = "") -> list[str]:
+    """Each setting that differs, as ``recipe.lr (0.001 in the run, 0.002 now)``; nested dicts by dotted name."""
+    if isinstance(saved, dict) and isinstance(now, dict):
+        found: list[str] = []
+        for key in sorted(set(saved) | set(now), key=str):
+            found += settings_differences(saved.get(key, _UNSET), now.get(key, _UNSET), f"{where}{key}.")
+        return found
+    if saved == now:
+        return []
+    return [f"{where.rstrip('.')} ({_setting_text(saved)} in the run, {_setting_text(now)} now)"]
+
+
+def _setting_text(value: Any) -> str:
+    return "unset" if value is _UNSET else json.dumps(value)
 
 
 def write_run_config(folder: RunFolder, config: dict[str, Any], config_key: dict[str, Any]) -> None:

@@ -82,3 +82,73 @@ def test_experiment_prints_the_table(db: Path, tmp_path: Path) -> None:
     assert results["transfer"]["loaded_count"] > 0
     assert sorted(r[0] for r in rows(db, "select name from train_runs")) == ["exp-finetune", "exp-pretrain",
                                                                            "exp-scratch"]
+
+
+def _error_line(result) -> str:
+    """The one `error:` line of a failed command, the last on stderr (progress may precede it)."""
+    assert result.exit_code == 2, result.output
+    lines = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert len(lines) == 1 and result.stderr.rstrip().endswith(lines[0]), result.stderr
+    assert "Traceback" not in result.output and result.stdout == ""
+    return lines[0]
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")
+def test_a_device_this_machine_lacks_is_one_line(db: Path, tmp_path: Path) -> None:
+    line = _error_line(runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(tmp_path / "gpu"), *TINY,
+                                           "--device", "cuda"]))
+    assert "--device cuda: no CUDA GPU is usable on this machine; use --device cpu" in line
+    assert not (tmp_path / ".gpu.partial").exists()
+    from fmae_eval.errors import FmaeError
+    from tests.trainers.helpers import tiny_config
+    from trainers.run import train
+
+    with pytest.raises(FmaeError, match="--device tpu: not a device; use auto, cpu or cuda"):
+        train(tiny_config(db, tmp_path / "tpu", device="tpu"), reader=random_reader)
+
+
+def _interrupted_run(db: Path, out: Path, monkeypatch: pytest.MonkeyPatch):
+    """`fmae train scratch` stopped by Ctrl-C in its second epoch (the first committed); its arguments and result."""
+    import trainers.run
+
+    real = trainers.run._train_epoch
+
+    def ctrl_c_in_epoch_2(*args, **kwargs):
+        if args[6] == 1:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    args = ["train", "scratch", "--db", str(db), "--out", str(out), *TINY, "--epochs", "2"]
+    with monkeypatch.context() as patch:
+        patch.setattr(trainers.run, "_train_epoch", ctrl_c_in_epoch_2)
+        result = runner.invoke(app, args)
+    assert result.exit_code == 130, result.output
+    assert (out.parent / f".{out.name}.partial" / "state.pt").exists()
+    return args, result
+
+
+def test_resume_names_each_differing_setting_with_both_values(db: Path, tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    args, _ = _interrupted_run(db, tmp_path / "run", monkeypatch)
+    line = _error_line(runner.invoke(app, [*args, "--resume", "--seed", "7", "--lr", "0.002"]))
+    assert "--resume needs the same settings as the run it continues; these differ: " in line
+    assert "recipe.lr (0.001 in the run, 0.002 now); seed (0 in the run, 7 now)" in line
+    assert runner.invoke(app, [*args, "--resume"]).exit_code == 0
+
+
+@pytest.mark.parametrize(("text", "reason"), [("{not json", "not valid JSON"), ("[]", "has no resume_key object")])
+def test_resume_with_a_damaged_config_json_is_one_line(db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                      text: str, reason: str) -> None:
+    out = tmp_path / "run"
+    args, _ = _interrupted_run(db, out, monkeypatch)
+    config = tmp_path / ".run.partial" / "config.json"
+    config.write_text(text)
+    line = _error_line(runner.invoke(app, [*args, "--resume"]))
+    assert f"{config}: " in line and reason in line and "restore the file, or delete" in line
+    assert (tmp_path / ".run.partial" / "state.pt").exists()  # refused, nothing removed
+
+
+def test_ctrl_c_says_in_one_line_what_is_kept(db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    _, result = _interrupted_run(db, tmp_path / "run", monkeypatch)
+    assert (f"interrupted: the run is kept at {tmp_path / '.run.partial'} after epoch 1 of 2 (state.pt); continue it "
+            "with the same command and --resume") in result.stderr.splitlines()
