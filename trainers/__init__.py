@@ -8,5 +8,6 @@
 - ``data`` / ``distributed``: in-memory features, samplers, torchrun process groups;
 - ``state`` / ``history``: the run folder, resumable state, ``train_runs`` / ``train_epochs``;
 - ``finetune``: the pre-trained encoder's transfer;
-- ``run``: a whole run, top to bottom (``train``); ``experiment``: pre-training vs scratch.
+- ``run``: a whole run, top to bottom (``train``); ``report``: what it prints per epoch;
+- ``experiment``: pre-training vs scratch.
 """

@@ -17,10 +17,8 @@ before its first epoch commits removes its folder and rows.
 
 from __future__ import annotations
 
-import errno
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -28,12 +26,10 @@ from typing import Any, TypeVar
 import torch
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch.nn.parallel import DistributedDataParallel
 
 from fmae_eval.errors import FmaeError
 from fmae_eval.models import save_checkpoint
-from fmae_eval.progress import RateColumn
 from trainers import distributed
 from trainers.config import TrainConfig, config_json
 from trainers import data as data_module
@@ -52,6 +48,7 @@ from trainers.finetune import transfer_encoder, transfer_report, transfer_summar
 from trainers.history import History, plain_epoch_row
 from trainers.optim import build_optimizer, build_scheduler
 from trainers.phases import build_model, phase_for
+from trainers.report import describe_validation, epoch_progress, loss_text
 from trainers.state import (
     TRANSFER_FILE,
     RunFolder,
@@ -64,6 +61,7 @@ from trainers.state import (
     rng_state,
     save_training_state,
     set_rng_state,
+    write_errors,
     write_run_config,
 )
 
@@ -107,18 +105,6 @@ def _on_main(dist: Dist, work: Callable[[], T]) -> T:
     if error is not None:
         raise FmaeError(error)
     return result
-
-
-def _describe(val: dict[str, float], kind: str) -> str:
-    if kind == "forecast":
-        return (f"val minADE6 {val['minADE6']:.3f} minFDE6 {val['minFDE6']:.3f} MR6 {val['MR6']:.3f} · "
-                f"minADE1 {val['minADE1']:.3f} minFDE1 {val['minFDE1']:.3f} MR1 {val['MR1']:.3f}")
-    return f"val loss {val['val_loss']:.4f}"
-
-
-def _loss_text(losses: dict[str, float]) -> str:
-    return " ".join(f"{name.removesuffix('_loss') if name != 'loss' else 'loss'} {value:.3f}"
-                    for name, value in losses.items())
 
 
 def train(
@@ -349,8 +335,8 @@ def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, p
                 console.print(f"[yellow]{escape(str(config.db))} is busy; epoch {epoch + 1} will be recorded later[/]",
                               highlight=False)
             console.print(
-                f"epoch {epoch + 1}/{recipe.epochs} lr {lr:.2e} · train {_loss_text(stats.losses)} · "
-                f"{_describe(val, phase.kind)} · {stats.scenarios_per_s:.1f} scenarios/s · "
+                f"epoch {epoch + 1}/{recipe.epochs} lr {lr:.2e} · train {loss_text(stats.losses)} · "
+                f"{describe_validation(val, phase.kind)} · {stats.scenarios_per_s:.1f} scenarios/s · "
                 f"data wait {100 * stats.data_wait_share:.1f}%{' · best' if is_best else ''}",
                 highlight=False,
             )
@@ -383,26 +369,13 @@ def _train_epoch(model, phase, loader, optimizer, config: TrainConfig, dist: Dis
                  total: int) -> EpochStats:
     if not dist.is_main:
         return train_one_epoch(model, phase, loader, optimizer, config.recipe, dist, epoch, config.bf16)
-    with _epoch_progress(console) as progress:
+    with epoch_progress(console) as progress:
         task = progress.add_task(f"epoch {epoch + 1}/{config.recipe.epochs}", total=total, losses="")
 
         def on_step(scenarios: int, losses: dict[str, float]) -> None:
-            progress.update(task, advance=scenarios, losses=_loss_text(losses))
+            progress.update(task, advance=scenarios, losses=loss_text(losses))
 
         return train_one_epoch(model, phase, loader, optimizer, config.recipe, dist, epoch, config.bf16, on_step)
-
-
-def _epoch_progress(console: Console) -> Progress:
-    """The shared rate bar's columns, then the running loss terms."""
-    return Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(bar_width=24),
-        MofNCompleteColumn(),
-        RateColumn("scenarios"),
-        TimeElapsedColumn(),
-        TextColumn("{task.fields[losses]}"),
-        console=console,
-    )
 
 
 def _commit_epoch(config: TrainConfig, folder: RunFolder, model, optimizer, scheduler, rng_states, best, elapsed,
@@ -411,28 +384,15 @@ def _commit_epoch(config: TrainConfig, folder: RunFolder, model, optimizer, sche
     epoch = row["epoch"]
     train_run = {"name": config.run_name, "phase": config.phase, "epoch": epoch, "val": row["val"]}
     version = feature_version()
-    with _writing(folder.last):
+    with write_errors(folder.last):
         save_checkpoint(folder.last, model, config.model_kind, model.config, version, train_run)
     if row["is_best"]:
-        with _writing(folder.best):
+        with write_errors(folder.best):
             save_checkpoint(folder.best, model, config.model_kind, model.config, version, train_run)
-    with _writing(folder.state):
+    with write_errors(folder.state):
         save_training_state(folder.state, phase=config.phase, epoch=epoch, model=model, optimizer=optimizer,
                             scheduler=scheduler, rng_states=rng_states, best=best, elapsed_s=elapsed,
                             history=committed)
-
-
-@contextmanager
-def _writing(path: Path) -> Iterator[None]:
-    """An OSError writing ``path`` becomes one line naming it (the file itself is left as it was)."""
-    try:
-        yield
-    except OSError as exc:
-        if exc.errno == errno.ENOSPC:
-            advice = "the disk is full; free some space"
-        else:
-            advice = f"{exc.strerror or exc}; check the folder"
-        raise FmaeError(f"{path}: cannot be written ({advice})") from exc
 
 
 def _discard(history: History, folder: RunFolder, console: Console) -> None:

@@ -18,9 +18,12 @@ Every file is written to a temp file in the same folder, fsynced, and renamed.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -149,6 +152,19 @@ def finish_run_folder(folder: RunFolder) -> None:
 
 def discard_run_folder(folder: RunFolder) -> None:
     shutil.rmtree(folder.work, ignore_errors=True)
+
+
+@contextmanager
+def write_errors(path: Path) -> Iterator[None]:
+    """An OSError writing ``path`` becomes an FmaeError naming it (atomic writes leave the file as it was)."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno == errno.ENOSPC:
+            advice = "the disk is full; free some space"
+        else:
+            advice = f"{exc.strerror or exc}; check the folder"
+        raise FmaeError(f"{path}: cannot be written ({advice})") from exc
 
 
 def rng_state(device: torch.device) -> dict[str, torch.Tensor]:

@@ -23,6 +23,7 @@ from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from tests.consistency import assert_consistent
 from tests.trainers.helpers import rows, tiny_config
+from trainers.config import Recipe
 from trainers.run import RunKeptError, train
 from trainers.state import partial_dir
 
@@ -80,6 +81,20 @@ def test_a_lock_held_to_the_end_keeps_the_run_and_resume_records_it(db: Path, tm
     whole = train(tiny_config(db, tmp_path / "runs" / "whole", epochs=2))
     assert rows(db, EPOCH_SQL, ["locked"]) == rows(db, EPOCH_SQL, ["whole"])
     assert whole.epochs_completed == 2
+    assert_consistent(db)
+
+
+def test_a_run_its_time_budget_stopped_resumes_to_the_same_end(db: Path, tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(trainers.history, "FINAL_LOCK_RETRY_S", 0.3)
+    out = tmp_path / "budget"
+    config = tiny_config(db, out, epochs=5, recipe=Recipe(epochs=5, batch_size=8, warmup_epochs=1, time_budget_s=0.0))
+    with ExitStack() as stack:
+        with pytest.raises(RunKeptError, match="after epoch 1 of 5"):
+            train(config, on_epoch_end=lambda epoch: stack.enter_context(lock_holder(db)))
+    resumed = train(config, resume=True)  # the budget was spent: it records the run, training nothing more
+    assert (resumed.epochs_completed, resumed.stop_reason, resumed.history) == (1, "time budget", [])
+    assert rows(db, "select status, epochs_completed, stop_reason from train_runs") == [("finished", 1, "time budget")]
     assert_consistent(db)
 
 

@@ -1,0 +1,33 @@
+"""What a run prints: the epoch's progress bar, its loss terms and validation metrics."""
+
+from __future__ import annotations
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from fmae_eval.progress import RateColumn
+
+
+def describe_validation(val: dict[str, float], kind: str) -> str:
+    if kind == "forecast":
+        return (f"val minADE6 {val['minADE6']:.3f} minFDE6 {val['minFDE6']:.3f} MR6 {val['MR6']:.3f} · "
+                f"minADE1 {val['minADE1']:.3f} minFDE1 {val['minFDE1']:.3f} MR1 {val['MR1']:.3f}")
+    return f"val loss {val['val_loss']:.4f}"
+
+
+def loss_text(losses: dict[str, float]) -> str:
+    return " ".join(f"{name.removesuffix('_loss') if name != 'loss' else 'loss'} {value:.3f}"
+                    for name, value in losses.items())
+
+
+def epoch_progress(console: Console) -> Progress:
+    """The shared rate bar's columns, then the running loss terms."""
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(bar_width=24),
+        MofNCompleteColumn(),
+        RateColumn("scenarios"),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[losses]}"),
+        console=console,
+    )
