@@ -27,8 +27,9 @@ def make_db(path: Path, num_train: int = 24, num_val: int = 8) -> Path:
     try:
         for i in range(num_train + num_val):
             con.execute(
-                "insert into scenarios values (?, ?, ?, 'focal', 'av2', 'memory', null, 110, 1, 1, null, null, "
-                "current_timestamp)",
+                "insert into scenarios (scenario_id, split, city, focal_track_id, source, source_uri, map_uri, "
+                "num_timesteps, num_tracks, num_lane_segments, start_timestamp_ns, end_timestamp_ns, ingested_at) "
+                "values (?, ?, ?, 'focal', 'av2', 'memory', null, 110, 1, 1, null, null, current_timestamp)",
                 [f"s{i:03d}", "train" if i < num_train else "val", CITIES[i % len(CITIES)]],
             )
     finally:

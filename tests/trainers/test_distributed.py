@@ -18,6 +18,8 @@ from tests.trainers.conftest import NUM_TRAIN, NUM_VAL
 from tests.trainers.helpers import rows
 from trainers.metrics import MetricSums
 
+pytestmark = pytest.mark.slow  # subprocesses (torchrun, kills)
+
 
 def test_two_processes_train_together(feature_db: Path, tmp_path: Path) -> None:
     out = tmp_path / "ddp"

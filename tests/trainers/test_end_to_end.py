@@ -8,7 +8,8 @@ from typer.testing import CliRunner
 
 from fmae_eval.cli import app
 from fmae_eval.features.constants import FEATURE_VERSION
-from tests.trainers.conftest import NUM_TRAIN, NUM_VAL, ingest
+from tests.helpers import ingest_into
+from tests.trainers.conftest import NUM_TRAIN, NUM_VAL
 from tests.trainers.helpers import rows
 
 runner = CliRunner()
@@ -26,7 +27,7 @@ def test_synthetic_scenarios_train_end_to_end(feature_db: Path, tmp_path: Path) 
 
 
 def test_train_straight_after_ingest_builds_the_features(synth_root: Path, tmp_path: Path) -> None:
-    db = ingest(synth_root, tmp_path / "fmae.duckdb", features=False)
+    db = ingest_into(tmp_path / "fmae.duckdb", synth_root)
     out = tmp_path / "fresh"
     result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(out), *TINY])
     assert result.exit_code == 0, result.output
@@ -42,7 +43,7 @@ def test_train_straight_after_ingest_builds_the_features(synth_root: Path, tmp_p
 
 
 def test_only_the_selection_is_built(synth_root: Path, tmp_path: Path) -> None:
-    db = ingest(synth_root, tmp_path / "fmae.duckdb", features=False)
+    db = ingest_into(tmp_path / "fmae.duckdb", synth_root)
     val_ids = [r[0] for r in rows(db, "select scenario_id from scenarios where split = 'val' order by 1")]
     result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(tmp_path / "part"), *TINY,
                                  "--split", "val", "--where", f"scenario_id != '{val_ids[0]}'",
@@ -52,7 +53,7 @@ def test_only_the_selection_is_built(synth_root: Path, tmp_path: Path) -> None:
 
 
 def test_a_scenario_that_cannot_be_featurised_is_one_clear_error(synth_root: Path, tmp_path: Path) -> None:
-    db = ingest(synth_root, tmp_path / "fmae.duckdb", features=False)
+    db = ingest_into(tmp_path / "fmae.duckdb", synth_root)
     from fmae_eval.db import connect
 
     con = connect(db)
@@ -120,7 +121,7 @@ def test_trained_checkpoint_forecasts_and_sql_metrics_agree(feature_db: Path, tm
 
 
 def test_experiment_straight_after_ingest_builds_the_features_once(synth_root: Path, tmp_path: Path) -> None:
-    db = ingest(synth_root, tmp_path / "fmae.duckdb", features=False)
+    db = ingest_into(tmp_path / "fmae.duckdb", synth_root)
     result = runner.invoke(app, ["experiment", "pretrain-vs-scratch", "--db", str(db), "--out", str(tmp_path / "exp"),
                                  "--size", "tiny", "--pretrain-epochs", "1", "--finetune-epochs", "1",
                                  "--warmup-epochs", "0", "--batch-size", "4"])

@@ -27,6 +27,8 @@ from trainers.config import Recipe
 from trainers.run import RunKeptError, train
 from trainers.state import partial_dir
 
+pytestmark = pytest.mark.slow  # subprocesses (torchrun, kills)
+
 REPO = Path(__file__).resolve().parents[2]
 runner = CliRunner()
 EPOCH_SQL = "select epoch, train_loss, is_best from train_epochs where run_name = ? order by epoch"
