@@ -93,12 +93,18 @@ def _run(paths: list[Path], db: Path, split: Optional[str], replace: bool, worke
          memory_limit: str) -> IngestSummary:
     from fmae_eval import api
 
-    with user_errors(), rate_progress("scenarios", err_console) as progress:
-        task = progress.add_task("ingest av2", total=None, start=False)
+    progress = rate_progress("scenarios", err_console)
+    tasks = []
 
-        def found(total: int) -> None:
-            progress.update(task, total=total)
-            progress.start_task(task)
+    def found(total: int) -> None:  # the bar appears once the options are checked and the scenarios found
+        progress.start()
+        tasks.append(progress.add_task("ingest av2", total=total))
 
-        return api.ingest(paths, db, split=split, replace=replace, workers=workers, batch_size=batch_size,
-                          memory_limit=memory_limit, on_start=found, on_progress=lambda n: progress.advance(task, n))
+    with user_errors():
+        try:
+            return api.ingest(paths, db, split=split, replace=replace, workers=workers, batch_size=batch_size,
+                              memory_limit=memory_limit, on_start=found,
+                              on_progress=lambda n: progress.advance(tasks[0], n))
+        finally:
+            if tasks:
+                progress.stop()

@@ -49,6 +49,10 @@ class IngestStopped(Exception):
         self.exit_code = exit_code
 
 
+MIN_MEMORY_LIMIT_BYTES = 16e6  # below this DuckDB cannot insert a batch of lane segments
+MAX_MEMORY_LIMIT_BYTES = 1e12
+
+
 @dataclass(frozen=True)
 class IngestConfig:
     replace: bool = False
@@ -59,8 +63,15 @@ class IngestConfig:
     checkpoint_threshold: str = "256MB"  # WAL size that triggers a checkpoint during ingest
 
     def check(self) -> None:
-        if not re.fullmatch(r"\d+(\.\d+)?\s*[KMGT]i?B", self.memory_limit.strip(), flags=re.IGNORECASE):
+        match = re.fullmatch(r"(\d+(?:\.\d+)?)\s*([KMGT]?)(i?)B", self.memory_limit.strip(), flags=re.IGNORECASE)
+        if match is None:
             raise FmaeError(f"--memory-limit {self.memory_limit!r} is not a size such as 128MB or 1GB")
+        number, prefix, binary = match.groups()
+        power = "KMGT".index(prefix.upper()) + 1 if prefix else 0
+        size = float(number) * (1024 if binary else 1000) ** power
+        if not MIN_MEMORY_LIMIT_BYTES <= size <= MAX_MEMORY_LIMIT_BYTES:
+            raise FmaeError(f"--memory-limit {self.memory_limit!r}: give between 16MB and 1TB (default "
+                            f"{IngestConfig.memory_limit}; DuckDB needs some room to insert a batch)")
 
 
 @dataclass
