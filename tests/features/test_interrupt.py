@@ -11,7 +11,12 @@ from pathlib import Path
 import pytest
 
 from fmae_eval.db import connect
-from fmae_eval.features.cache import FeatureBuildConfig, FeatureBuildStopped, build_features
+from fmae_eval.features.cache import (
+    FeatureBuildConfig,
+    FeatureBuildStopped,
+    build_features,
+)
+from tests.consistency import assert_consistent
 
 pytestmark = pytest.mark.slow  # subprocesses and signals
 
@@ -44,6 +49,10 @@ def test_ctrl_c_on_a_commit_keeps_that_batch_and_stops(synth_db: Path, tmp_path:
     assert str(stopped.value).startswith("interrupted (Ctrl-C): the features of 3 scenarios")
     assert con.execute("select count(*) from scenario_features").fetchall() == [(3,)]
     assert con.execute("select count(*) from feature_errors").fetchall() == [(0,)]
+    con.close()
+    assert_consistent(db)
+    con = connect(db)
     summary = build_features(con, None, None, FeatureBuildConfig(batch_size=3))  # goes on
     assert (summary.built, summary.skipped_current, summary.failed) == (5, 3, 0)
     con.close()
+    assert_consistent(db)

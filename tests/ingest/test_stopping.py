@@ -14,6 +14,7 @@ import pytest
 from fmae_eval.db import connect
 from fmae_eval.ingest import run
 from fmae_eval.ingest.discover import discover_av2
+from tests.consistency import assert_consistent
 from tests.helpers import message_lines, start_fmae
 
 pytestmark = pytest.mark.slow  # subprocesses and signals
@@ -121,6 +122,7 @@ def test_sigterm_cleans_up_and_says_what_was_kept(long_run, tmp_path) -> None:
     _assert_gone(readers)
     assert _spill_folders(process.pid) == []
     assert _counts(db) == (kept, 0)
+    assert_consistent(db)
 
 
 @pytest.mark.parametrize("delay_s", [0.0, 0.25, 0.6])
@@ -134,18 +136,21 @@ def test_ctrl_c_at_any_point(long_run, tmp_path, delay_s: float) -> None:
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
     if process.returncode == 0:
         assert _counts(db) == (240, 0)  # it finished first
+        assert_consistent(db)
     else:
         assert process.returncode == 130, stderr
         lines = message_lines(stderr)
         assert len(lines) == 1 and lines[0].startswith("error: interrupted (Ctrl-C): "), stderr
         kept = int(lines[0].split(": ")[2].split(" ")[0])
         assert _counts(db) == (kept, 0)
+        assert_consistent(db)
     _assert_gone(readers)
     assert _spill_folders(process.pid) == []
     again = _ingest(long_run, db)  # goes on: what was committed is skipped, nothing is a failure
     stdout, stderr = again.communicate(timeout=60)
     assert again.returncode == 0, stdout + stderr
     assert _counts(db) == (240, 0)
+    assert_consistent(db)
 
 
 class _InterruptedOnCommit:
@@ -178,3 +183,4 @@ def test_ctrl_c_on_a_commit_counts_that_batch(two_chunks: Path, tmp_path: Path, 
     assert str(stopped.value).startswith(f"interrupted (Ctrl-C): {run.READ_CHUNK} scenarios committed by this run")
     con.close()
     assert _counts(db) == (run.READ_CHUNK, 0)
+    assert_consistent(db)

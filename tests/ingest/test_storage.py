@@ -12,6 +12,7 @@ import pytest
 from fmae_eval.db import connect
 from fmae_eval.ingest import run
 from fmae_eval.ingest.discover import discover_av2
+from tests.consistency import assert_consistent
 from tests.helpers import message_lines, start_fmae
 
 pytestmark = pytest.mark.slow  # subprocesses and signals
@@ -52,6 +53,7 @@ def test_disk_full_during_ingest(long_run: Path, small_disk: Path) -> None:
     assert "No space left on device" in lines[0] and "cannot rollback" not in lines[0]
     kept = int(lines[0].split(" scenarios committed by this run are kept")[0].rsplit(" ", 1)[1])
     assert _counts(db) == (kept, 0)  # the committed batches, and no false error rows
+    assert_consistent(db)
 
 
 class _FailingConnection:
@@ -96,3 +98,4 @@ def test_write_failure_of_the_database_stops_the_run(two_chunks: Path, tmp_path:
     assert f"{run.READ_CHUNK} scenarios committed by this run are kept" in message
     con.close()
     assert _counts(tmp_path / "f.duckdb") == (run.READ_CHUNK, 0)
+    assert_consistent(tmp_path / "f.duckdb")
