@@ -37,3 +37,12 @@ def start_fmae(*args: str) -> subprocess.Popen:
 def message_lines(stderr: str) -> list[str]:
     """stderr without the progress bar's lines."""
     return [line for line in stderr.splitlines() if line.strip() and "scenarios/s" not in line]
+
+
+def scenario_and_error_counts(db: Path) -> tuple[int, int]:
+    """(scenarios, ingest_errors) rows in `db`."""
+    from fmae_eval.db import Database
+
+    with Database(db).reader() as con:
+        return (con.execute("select count(*) from scenarios").fetchall()[0][0],
+                con.execute("select count(*) from ingest_errors").fetchall()[0][0])

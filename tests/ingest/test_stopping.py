@@ -15,7 +15,7 @@ from fmae_eval.db import connect
 from fmae_eval.ingest import run
 from fmae_eval.ingest.discover import discover_av2
 from tests.consistency import assert_consistent
-from tests.helpers import message_lines, start_fmae
+from tests.helpers import message_lines, scenario_and_error_counts, start_fmae
 
 pytestmark = pytest.mark.slow  # subprocesses and signals
 
@@ -65,15 +65,6 @@ def _assert_gone(pids: set[int], within_s: float = 5.0) -> None:
     assert not [p for p in pids if _running(p)], "reader processes outlived the ingest"
 
 
-def _counts(db: Path) -> tuple[int, int]:
-    con = connect(db, read_only=True)
-    try:
-        return (con.execute("select count(*) from scenarios").fetchall()[0][0],
-                con.execute("select count(*) from ingest_errors").fetchall()[0][0])
-    finally:
-        con.close()
-
-
 def _ingest(data: Path, db: Path):
     return start_fmae("ingest", "av2", str(data), "--db", str(db), "--workers", "2", "--batch-size", "32")
 
@@ -121,7 +112,7 @@ def test_sigterm_cleans_up_and_says_what_was_kept(long_run, tmp_path) -> None:
     kept = int(lines[0].split(": ")[2].split(" ")[0])
     _assert_gone(readers)
     assert _spill_folders(process.pid) == []
-    assert _counts(db) == (kept, 0)
+    assert scenario_and_error_counts(db) == (kept, 0)
     assert_consistent(db)
 
 
@@ -135,21 +126,21 @@ def test_ctrl_c_at_any_point(long_run, tmp_path, delay_s: float) -> None:
     _, stderr = process.communicate(timeout=60)
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
     if process.returncode == 0:
-        assert _counts(db) == (240, 0)  # it finished first
+        assert scenario_and_error_counts(db) == (240, 0)  # it finished first
         assert_consistent(db)
     else:
         assert process.returncode == 130, stderr
         lines = message_lines(stderr)
         assert len(lines) == 1 and lines[0].startswith("error: interrupted (Ctrl-C): "), stderr
         kept = int(lines[0].split(": ")[2].split(" ")[0])
-        assert _counts(db) == (kept, 0)
+        assert scenario_and_error_counts(db) == (kept, 0)
         assert_consistent(db)
     _assert_gone(readers)
     assert _spill_folders(process.pid) == []
     again = _ingest(long_run, db)  # goes on: what was committed is skipped, nothing is a failure
     stdout, stderr = again.communicate(timeout=60)
     assert again.returncode == 0, stdout + stderr
-    assert _counts(db) == (240, 0)
+    assert scenario_and_error_counts(db) == (240, 0)
     assert_consistent(db)
 
 
@@ -182,5 +173,5 @@ def test_ctrl_c_on_a_commit_counts_that_batch(two_chunks: Path, tmp_path: Path, 
     assert stopped.value.exit_code == 130
     assert str(stopped.value).startswith(f"interrupted (Ctrl-C): {run.READ_CHUNK} scenarios committed by this run")
     con.close()
-    assert _counts(db) == (run.READ_CHUNK, 0)
+    assert scenario_and_error_counts(db) == (run.READ_CHUNK, 0)
     assert_consistent(db)

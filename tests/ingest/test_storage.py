@@ -13,18 +13,9 @@ from fmae_eval.db import connect
 from fmae_eval.ingest import run
 from fmae_eval.ingest.discover import discover_av2
 from tests.consistency import assert_consistent
-from tests.helpers import message_lines, start_fmae
+from tests.helpers import message_lines, scenario_and_error_counts, start_fmae
 
 pytestmark = pytest.mark.slow  # subprocesses and signals
-
-
-def _counts(db: Path) -> tuple[int, int]:
-    con = connect(db, read_only=True)
-    try:
-        return (con.execute("select count(*) from scenarios").fetchall()[0][0],
-                con.execute("select count(*) from ingest_errors").fetchall()[0][0])
-    finally:
-        con.close()
 
 
 @pytest.fixture
@@ -52,7 +43,7 @@ def test_disk_full_during_ingest(long_run: Path, small_disk: Path) -> None:
     assert len(lines) == 1 and lines[0].startswith("error:"), stderr
     assert "No space left on device" in lines[0] and "cannot rollback" not in lines[0]
     kept = int(lines[0].split(" scenarios committed by this run are kept")[0].rsplit(" ", 1)[1])
-    assert _counts(db) == (kept, 0)  # the committed batches, and no false error rows
+    assert scenario_and_error_counts(db) == (kept, 0)  # the committed batches, and no false error rows
     assert_consistent(db)
 
 
@@ -97,5 +88,5 @@ def test_write_failure_of_the_database_stops_the_run(two_chunks: Path, tmp_path:
     assert "No space left on device" in message and "invalidated" not in message and "rollback" not in message
     assert f"{run.READ_CHUNK} scenarios committed by this run are kept" in message
     con.close()
-    assert _counts(tmp_path / "f.duckdb") == (run.READ_CHUNK, 0)
+    assert scenario_and_error_counts(tmp_path / "f.duckdb") == (run.READ_CHUNK, 0)
     assert_consistent(tmp_path / "f.duckdb")
