@@ -58,3 +58,48 @@ def test_errors_a_stop_caused_are_the_stop() -> None:
     assert stopped_by(RuntimeError("Query interrupted"), asked).exit_code == 130
     assert stopped_by(KeyboardInterrupt(), StopRequest()).exit_code == 130
     assert stopped_by(ValueError("a real error"), StopRequest()) is None
+
+
+
+@pytest.mark.parametrize("raised", [KeyboardInterrupt(), duckdb.InterruptException("INTERRUPT Error"),
+                                    RuntimeError("Query interrupted")], ids=["python", "duckdb", "duckdb-arrow"])
+def test_ctrl_c_inside_a_command_is_one_line(raised: BaseException, capsys) -> None:
+    """However Ctrl-C surfaces (Python, or DuckDB mid-query), a command's user_errors says it in one line."""
+    import typer
+
+    from fmae_eval.commands.common import user_errors
+
+    with pytest.raises(typer.Exit) as leaving:
+        with user_errors(interrupted="the query was stopped"):
+            raise raised
+    assert leaving.value.exit_code == 130
+    assert capsys.readouterr().err.strip() == "error: interrupted (Ctrl-C): the query was stopped"
+
+
+def test_other_errors_are_not_taken_for_ctrl_c() -> None:
+    from fmae_eval.commands.common import user_errors
+
+    with pytest.raises(RuntimeError, match="something else"):
+        with user_errors(interrupted="the query was stopped"):
+            raise RuntimeError("something else")
+
+
+def test_ctrl_c_while_starting_is_one_line(monkeypatch, capsys) -> None:
+    """Ctrl-C during the command line's imports (they take a moment) ends in one line, exit 130."""
+    import importlib.abc
+    import sys
+
+    from fmae_eval.__main__ import main
+
+    class Interrupting(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name == "fmae_eval.cli":
+                raise KeyboardInterrupt
+            return None
+
+    monkeypatch.delitem(sys.modules, "fmae_eval.cli", raising=False)
+    monkeypatch.setattr(sys, "meta_path", [Interrupting(), *sys.meta_path])
+    with pytest.raises(SystemExit) as leaving:
+        main()
+    assert leaving.value.code == 130
+    assert capsys.readouterr().err == "error: interrupted (Ctrl-C) while starting; nothing was done\n"

@@ -25,7 +25,7 @@ def _help() -> str:
 def check(
     db: Annotated[Path, typer.Option("--db", help="The fmae DuckDB file to check.", dir_okay=False)],
 ) -> None:
-    with user_errors():
+    with user_errors(interrupted="nothing was changed (fmae check only reads)"):
         with Database(db).require().reader() as con:
             violations, checks = check_database(con)
     for violation in violations:

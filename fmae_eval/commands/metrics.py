@@ -85,7 +85,7 @@ def metrics(
     error), and brier-minFDE at K=6; MR counts final errors over 2.0 m. Scenarios without
     ground truth are left out and counted in a note.
     """
-    with user_errors():
+    with user_errors(interrupted="nothing was written"):
         groups = tuple(parse_city_group(g) for g in city_group) or DEFAULT_CITY_GROUPS
         database = Database(db)
         if out is not None:

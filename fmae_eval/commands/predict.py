@@ -44,7 +44,8 @@ def predict(
     """
     from fmae_eval import api
 
-    with user_errors():
+    with user_errors(interrupted="the run was not written (a run is written whole or not at all); an "
+                     "existing run of that name is unchanged"):
         chosen = selection(split, cities, where)
         if model is ModelKind.cv and checkpoint is not None:
             raise FmaeError("--model cv takes no --checkpoint")

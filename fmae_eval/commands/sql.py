@@ -53,7 +53,7 @@ def sql(
     The database is a plain DuckDB file: `duckdb fmae.duckdb` or `duckdb.connect("fmae.duckdb")`
     in Python open it too. Tables: scenarios, object_states, lane_segments, ingest_errors.
     """
-    with user_errors():
+    with user_errors(interrupted="the query was stopped; a single statement is undone whole"):
         if (query is None) == (name is None):
             raise FmaeError("give either a QUERY or --query NAME (see queries/)")
         text = load_query(name) if name is not None else query

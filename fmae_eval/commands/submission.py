@@ -35,7 +35,7 @@ def import_submission(
     to 1 are not imported; each is listed, recorded in ingest_errors (stage import_submission),
     and the exit code is 1. With no valid scenario at all, an existing run of that name is kept.
     """
-    with user_errors():
+    with user_errors(interrupted="nothing was imported; an existing run of that name is unchanged"):
         with Database(db).require().writer() as con:
             rows, problems = read_submission(con, file)
             rejected = [IngestFailure(str(file.resolve()), p.scenario_id, "import_submission", p.reason)
@@ -69,7 +69,7 @@ def export_submission(
     out: Annotated[Path, typer.Option("--out", help="The parquet file to write.", dir_okay=False)],
 ) -> None:
     """Write a run as an Argoverse 2 challenge submission parquet (av2's ChallengeSubmission.from_parquet reads it)."""
-    with user_errors():
+    with user_errors(interrupted="no file was written"):
         database = Database(db)
         database.refuse_as_output(out)
         with database.reader() as con:

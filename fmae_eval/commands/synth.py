@@ -31,7 +31,8 @@ def synth(
     """
     from fmae_eval.synth import write_synthetic_dataset
 
-    with user_errors():
+    with user_errors(interrupted="the scenarios written so far are kept, the last may be incomplete; the same "
+                     "command writes the same files again"):
         try:
             with rate_progress("scenarios", err_console) as progress:
                 task = progress.add_task("synth", total=num)
