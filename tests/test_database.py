@@ -162,6 +162,9 @@ def test_a_missing_or_empty_schema_folder_is_an_error(monkeypatch: pytest.Monkey
     ["metrics", "--run", "cv", "--format", "csv", "--out", "{db}"],
     ["export", "submission", "--run", "cv", "--out", "{db}"],
     ["export", "submission", "--run", "cv", "--out", "{link}"],
+    ["export", "mcap", "--split", "val", "--run", "cv", "--out", "{db}"],
+    ["export", "mcap", "--split", "val", "--out", "{db}.wal"],
+    ["export", "mcap", "--split", "val", "--out", "{link}"],
 ])
 def test_an_output_that_is_the_database_is_refused(command: list[str], scored_db: Path, tmp_path: Path) -> None:
     db = _copy(scored_db, tmp_path)

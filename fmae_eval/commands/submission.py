@@ -1,4 +1,5 @@
-"""`fmae import submission` and `fmae export submission`: Argoverse 2 challenge files."""
+"""`fmae import submission` and `fmae export submission`: Argoverse 2 challenge files; the `fmae export` group
+(`fmae export mcap` is in commands/export_mcap.py)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.export_mcap import export_mcap
 from fmae_eval.commands.options import DbOption
 from fmae_eval.db import Database
 from fmae_eval.ingest.tables import IngestFailure
@@ -16,7 +18,8 @@ from fmae_eval.predict.store import EmptyRunError, RunInfo, file_sha256, write_r
 from fmae_eval.predict.submission import SubmissionProblem, read_submission, write_submission
 
 import_app = typer.Typer(help="Bring forecasts made elsewhere into the database.", no_args_is_help=True)
-export_app = typer.Typer(help="Write forecasts out in other tools' formats.", no_args_is_help=True)
+export_app = typer.Typer(help="Write runs and scenarios out in other tools' formats: Argoverse 2 submissions, "
+                         "MCAP logs for Foxglove.", no_args_is_help=True)
 
 EXIT_SOME_REJECTED = 1
 SHOWN_PROBLEMS = 10
@@ -75,3 +78,6 @@ def export_submission(
         with database.reader() as con:
             written = write_submission(con, run, out)
     console.print(f"wrote {written} scenarios of run {escape(run)} to {escape(str(out))}")
+
+
+export_app.command("mcap")(export_mcap)

@@ -1,0 +1,67 @@
+"""`fmae export mcap`: scenarios (and runs) as an MCAP log in the fmae profile, for Foxglove and `fmae ingest mcap`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.markup import escape
+
+from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.options import DbOption
+from fmae_eval.db import Database
+from fmae_eval.mcap.profile import MAP_TOPIC, OBJECTS_TOPIC
+from fmae_eval.progress import rate_progress
+
+
+def export_mcap(
+    db: DbOption,
+    out: Annotated[Path, typer.Option("--out", help="The .mcap file to write (replaced whole when the export "
+                                      "finishes; never the database).", dir_okay=False)],
+    scenario: Annotated[Optional[list[str]], typer.Option(
+        "--scenario", help="A scenario id to export (repeat for more; written in the order given).")] = None,
+    split: Annotated[Optional[str], typer.Option(
+        help="Export every scenario of this split instead (in start-time order).")] = None,
+    city: Annotated[Optional[str], typer.Option(
+        help="With --split: only this city's scenarios (a log is in one city).")] = None,
+    run: Annotated[Optional[list[str]], typer.Option(
+        "--run", help="Draw this run's forecasts (repeat for more), on the topic /fmae/forecasts/RUN.")] = None,
+    log_id: Annotated[Optional[str], typer.Option(
+        help="The log id in the fmae metadata; default: the scenario id for one scenario, else fmae-export- and a hash of "
+        "the ids.")] = None,
+    scene: Annotated[bool, typer.Option(
+        "--scene/--no-scene", help="Also write the Foxglove scene (lanes, agent cubes, the focal frame).")] = True,
+    objects_topic: Annotated[str, typer.Option(help="Topic of the tracked objects.")] = OBJECTS_TOPIC,
+    map_topic: Annotated[str, typer.Option(help="Topic of the latched lane map.")] = MAP_TOPIC,
+) -> None:
+    """Write ingested scenarios as one MCAP log in the fmae profile, with forecasts drawn for Foxglove.
+
+    The scenarios follow one another on one 10 Hz timeline, each starting 15 s after the previous
+    one (110 steps and 4 s of frames without objects), so `fmae ingest mcap` cuts each back out as
+    a window. All must be in one city (the log's fmae metadata names one): use --city with
+    --split. With --run, each run's modes are drawn at the current step (49) for the 6 s of the
+    future, beside the ground truth. Open the file in Foxglove (File > Open local file) and add a
+    3D panel; choose the frame `focal` to follow the focal track.
+    """
+    from fmae_eval.mcap.export import (
+        ExportConfig,
+        missing_forecasts_note,
+        plan_export,
+        write_export,
+    )
+
+    with user_errors():
+        config = ExportConfig(db=Database(db), out=out, scenario_ids=tuple(scenario or ()), split=split, city=city,
+                              runs=tuple(run or ()), log_id=log_id, scene=scene, objects_topic=objects_topic,
+                              map_topic=map_topic)
+        plan = plan_export(config)
+        with rate_progress("scenarios", err_console) as progress:
+            task = progress.add_task("export mcap", total=len(plan.placements))
+            summary = write_export(plan, on_progress=lambda n: progress.advance(task, n))
+    runs = "".join(f", {escape(r)} forecasts for {n}" for r, n in summary.forecasts.items())
+    console.print(f"wrote {summary.scenarios} scenarios ({summary.frames} frames, city {escape(summary.city)}, "
+                  f"log id {escape(summary.log_id)}{runs}) to {escape(str(out))}", highlight=False)
+    note = missing_forecasts_note(summary)
+    if note:
+        err_console.print(note, markup=False, highlight=False)
