@@ -143,6 +143,7 @@ class ProfileWriter:
                                                         metadata={"latched": "true"})
         self.writer.add_metadata(METADATA_NAME, metadata(city, log_id))
         self._sequence = 0
+        self._schemas: dict[tuple[str, str, bytes], int] = {}
 
     def _add(self, channel: int, log_time_ns: int, data: bytes) -> None:
         self.writer.add_message(channel, log_time=log_time_ns, data=data, publish_time=log_time_ns,
@@ -157,8 +158,12 @@ class ProfileWriter:
 
     def add_channel(self, topic: str, schema_name: str, schema_encoding: str, schema: bytes,
                     message_encoding: str) -> int:
-        """Another channel beside the profile's (e.g. Foxglove scene updates of forecasts)."""
-        schema_id = self.writer.register_schema(schema_name, schema_encoding, schema)
+        """Another channel beside the profile's (e.g. Foxglove scene updates of forecasts); channels
+        with the same schema share one schema record."""
+        key = (schema_name, schema_encoding, schema)
+        schema_id = self._schemas.get(key)
+        if schema_id is None:
+            schema_id = self._schemas[key] = self.writer.register_schema(schema_name, schema_encoding, schema)
         return self.writer.register_channel(topic, message_encoding, schema_id)
 
     def write(self, channel: int, log_time_ns: int, data: bytes) -> None:

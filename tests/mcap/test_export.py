@@ -277,3 +277,30 @@ def test_markup_in_run_names_and_log_ids_is_printed_verbatim(synth_db: Path, tmp
     assert result.exit_code == 0, result.output
     assert f"log id {hostile}, {hostile} forecasts for 2) to {out}" in result.stdout
     assert foxglove.FORECASTS_TOPIC_PREFIX + hostile in read_log(out).channels
+
+
+def test_the_protobuf_schemas_are_self_contained(real_db: Path, tmp_path: Path) -> None:
+    """A reader with nothing but the log (as Foxglove) builds the message classes from the stored
+    FileDescriptorSets and decodes every scene message."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from mcap.reader import make_reader
+
+    out = tmp_path / "schemas.mcap"
+    export(real_db, out, "--scenario", REAL_SCENARIO_ID, "--run", "six")
+    decoded = 0
+    with open(out, "rb") as stream:
+        reader = make_reader(stream)
+        classes = {}
+        for schema, channel, message in reader.iter_messages():
+            if channel.message_encoding != "protobuf":
+                continue
+            assert schema.encoding == "protobuf"
+            if schema.id not in classes:
+                pool = descriptor_pool.DescriptorPool()  # empty: only what the log holds
+                for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+                    pool.Add(file)
+                classes[schema.id] = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+            parsed = classes[schema.id].FromString(message.data)
+            assert parsed.ByteSize() == len(message.data)
+            decoded += 1
+    assert decoded > 110 and len(classes) == 2  # SceneUpdate and FrameTransform
