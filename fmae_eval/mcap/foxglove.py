@@ -187,9 +187,10 @@ def agents_update(scenario_id: str, track_id: Sequence[str], object_type: Sequen
                   heading: Sequence[float], log_time_ns: int, lifetime_ns: int) -> SceneUpdate:
     """One cube per object of a frame, oriented by its heading, coloured by its AV2 category."""
     entity = _entity("agents", log_time_ns, lifetime_ns, {"scenario_id": scenario_id})
-    for track, kind, category, px, py, yaw in zip(track_id, object_type, object_category, x, y, heading):
+    colours = {category: _colour(rgba) for category, rgba in CATEGORY_COLOURS.items()}
+    for kind, category, px, py, yaw in zip(object_type, object_category, x, y, heading):
         length, width, height = OBJECT_SIZES_M.get(kind, DEFAULT_SIZE_M)
-        cube = entity.cubes.add(color=_colour(CATEGORY_COLOURS.get(category, CATEGORY_COLOURS[0])))
+        cube = entity.cubes.add(color=colours.get(category, colours[0]))
         cube.pose.position.x, cube.pose.position.y, cube.pose.position.z = px, py, height / 2
         cube.pose.orientation.z, cube.pose.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
         cube.size.x, cube.size.y, cube.size.z = length, width, height

@@ -304,3 +304,16 @@ def test_the_protobuf_schemas_are_self_contained(real_db: Path, tmp_path: Path) 
             assert parsed.ByteSize() == len(message.data)
             decoded += 1
     assert decoded > 110 and len(classes) == 2  # SceneUpdate and FrameTransform
+
+
+def test_the_timeline_slots_scenarios_on_stride_starts() -> None:
+    from fmae_eval.mcap.export import plan_timeline
+
+    rows = [("a", "test", "austin", "f", "av2", "a.parquet", 50, None),  # unknown start: the log starts at 0
+            ("b", "val", "austin", "f", "av2", "b.parquet", 110, 7),
+            ("c", "val", "austin", "f", "mcap", "c.mcap", 110, 3)]
+    placements = plan_timeline(rows)
+    assert [p.start_ns for p in placements] == [0, 100 * STEP_NS, 250 * STEP_NS]  # slots of 100 and 150 steps
+    assert placements[2].time_ns(49) == (250 + 49) * STEP_NS
+    assert plan_timeline(rows[1:])[0].start_ns == 7 and plan_timeline(rows[1:])[1].start_ns == 7 + 150 * STEP_NS
+    assert [slot_num_timesteps(n) for n in (1, 10, 50, 60, 110, 111)] == [50, 50, 100, 100, 150, 200]
