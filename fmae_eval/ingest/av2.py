@@ -21,12 +21,13 @@ from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX
 from fmae_eval.ingest.av2_map import ParsedMap, lanes_table, read_map
 from fmae_eval.ingest.discover import ScenarioSource
 from fmae_eval.ingest.tables import (
+    FLOAT_COLUMNS,
     BadInput,
     IngestFailure,
     ScenarioTables,
     TableBatch,
-    dictionary_column,
-    index_within,
+    TrackRows,
+    object_states_table,
     one_line,
     scenarios_table,
 )
@@ -49,7 +50,6 @@ TRACK_COLUMNS: tuple[str, ...] = (
 )
 DICTIONARY_COLUMNS: tuple[str, ...] = ("track_id", "object_type", "scenario_id", "focal_track_id", "city")
 OPTIONAL_TRACK_COLUMNS: tuple[str, ...] = ("start_timestamp", "end_timestamp")
-FLOAT_COLUMNS: tuple[str, ...] = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 
 
 def _single_value(table: pa.Table, column: str) -> str:
@@ -87,31 +87,14 @@ def _dictionary(column: pa.ChunkedArray) -> pa.DictionaryArray:
 
 
 @dataclass(frozen=True)
-class _Tracks:
-    """One scenario's validated object rows as arrays; tables are built once per chunk."""
-
-    track_codes: np.ndarray  # indices into track_names
-    track_names: pa.Array
-    type_codes: np.ndarray  # indices into type_names
-    type_names: pa.Array
-    timestep: np.ndarray
-    observed: np.ndarray
-    category: np.ndarray
-    floats: tuple[np.ndarray, ...]  # FLOAT_COLUMNS, in order
-
-    def __len__(self) -> int:
-        return len(self.timestep)
-
-
-@dataclass(frozen=True)
 class _Part:
     source: ScenarioSource
     scenario: dict
-    tracks: _Tracks
+    tracks: TrackRows
     map: ParsedMap
 
 
-def _read_tracks(source: ScenarioSource) -> tuple[_Tracks, dict]:
+def _read_tracks(source: ScenarioSource) -> tuple[TrackRows, dict]:
     try:
         # string columns come back dictionary-encoded straight from the parquet pages; one thread,
         # no pre-buffering: these files are small and each reader process has a core of its own
@@ -184,7 +167,7 @@ def _read_tracks(source: ScenarioSource) -> tuple[_Tracks, dict]:
         raise BadInput("validate", f"focal track {focal} has no row at the current timestep {current}")
 
     types = _dictionary(table.column("object_type"))
-    rows = _Tracks(
+    rows = TrackRows(
         track_codes=track_code,
         track_names=track_names,
         type_codes=types.indices.to_numpy(),
@@ -211,24 +194,8 @@ def _read_tracks(source: ScenarioSource) -> tuple[_Tracks, dict]:
 
 
 def _states_table(parts: Sequence[_Part]) -> pa.Table:
-    tracks = [p.tracks for p in parts]
-    counts = np.array([len(t) for t in tracks], dtype=np.int64)
-    ids = pa.array([p.source.scenario_id for p in parts], pa.string())
-    columns = {
-        "scenario_id": pa.DictionaryArray.from_arrays(
-            pa.array(np.repeat(np.arange(len(parts), dtype=np.int32), counts)), ids
-        ),
-        "track_id": dictionary_column([t.track_codes for t in tracks], [t.track_names for t in tracks], "track_id"),
-        # timestep and object_category were narrowed (range-checked) per scenario by _read_tracks
-        "timestep": pa.array(np.concatenate([t.timestep for t in tracks])),
-        "observed": pa.array(np.concatenate([t.observed for t in tracks])),
-        "object_type": dictionary_column([t.type_codes for t in tracks], [t.type_names for t in tracks], "object_type"),
-        "object_category": pa.array(np.concatenate([t.category for t in tracks])),
-    }
-    for i, name in enumerate(FLOAT_COLUMNS):
-        columns[name] = pa.array(np.concatenate([t.floats[i] for t in tracks]))
-    columns["row_index"] = index_within(counts, "row_index")
-    return pa.table(columns)
+    # timestep and object_category were narrowed (range-checked) per scenario by _read_tracks
+    return object_states_table([p.source.scenario_id for p in parts], [p.tracks for p in parts])
 
 
 def _failure(source: ScenarioSource, stage: str, error: str, in_map: bool | None = None) -> IngestFailure:

@@ -1,4 +1,5 @@
-"""`fmae ingest av2`: read scenarios in worker processes (readers.py), write them in batches.
+"""`fmae ingest`: scenarios read by a source (AV2 files in worker processes, readers.py; windows
+of MCAP logs, fmae_eval/mcap/ingest.py) and written in batches by one loop (`run_ingest`).
 
 Stopping: Ctrl-C or SIGTERM stops the run between two batch transactions (a batch being
 written is finished first) and `IngestStopped` says how many scenarios were committed; so does
@@ -13,11 +14,12 @@ import os
 import re
 import threading
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import duckdb
 
+from fmae_eval.constants import AV2_SCENARIO_NUM_TIMESTEPS
 from fmae_eval.errors import FmaeError
 from fmae_eval.ingest.discover import ScenarioSource, unusable_name
 from fmae_eval.ingest.readers import (  # noqa: F401 - READ_CHUNK, SHM, SPILL_PREFIX: part of this module's interface
@@ -69,6 +71,9 @@ class IngestSummary:
     skipped_present: int = 0
     failures: list[IngestFailure] = field(default_factory=list)
     seconds: float = 0.0  # from opening the database to closing it
+    inference_only: int = 0  # of the ingested, scenarios without a future (no ground truth)
+    no_focal: int = 0  # windows of logs without an eligible focal track (not errors; not written)
+    frames: int = 0  # frames of logs read
 
     @property
     def failed(self) -> int:
@@ -76,6 +81,23 @@ class IngestSummary:
 
     def failures_by_stage(self) -> Counter:
         return Counter(f.stage for f in self.failures)
+
+
+@dataclass
+class ReadChunk:
+    """What a source hands the writing loop: scenarios read (or None), failures found, and counts.
+
+    `done`: progress units finished with this chunk (scenarios for AV2, frames for a log);
+    `at_once`: write what is pending now (failures found before any reading).
+    """
+
+    tables: TableBatch | None
+    failures: list[IngestFailure]
+    done: int
+    skipped_present: int = 0
+    no_focal: int = 0
+    frames: int = 0
+    at_once: bool = False
 
 
 def default_workers() -> int:
@@ -111,11 +133,26 @@ def ingest_av2(
     config.check()
     remove_stale_spill_folders()
     warm_up = _import_in_background("pandas")
+    return run_ingest(con, config, lambda: _av2_chunks(con, sources, config, warm_up), on_done)
+
+
+def run_ingest(
+    con: duckdb.DuckDBPyConnection,
+    config: IngestConfig,
+    chunks: Callable[[], Iterable[ReadChunk]],
+    on_done: Callable[[int], None] | None = None,
+) -> IngestSummary:
+    """Writes the scenarios of `chunks()` in batches of config.batch_size, one transaction each,
+    recording every failure in ingest_errors; the one writing loop of every source.
+
+    Raises IngestStopped as `ingest_av2` says.
+    """
+    config.check()
     summary = IngestSummary()
     with stop_on_signals() as stop:
         try:
             with _ingest_settings(con, config):
-                return _ingest(con, sources, config, on_done, warm_up, summary)
+                return _write_all(con, chunks(), config, on_done, summary)
         except DatabaseWriteFailed as exc:
             raise IngestStopped(
                 f"{exc}; {_kept(summary)}; free space or fix the disk, then run the same command again to go on",
@@ -205,34 +242,40 @@ def _discover_failures(sources: list[ScenarioSource]) -> tuple[list[ScenarioSour
     return todo, failures
 
 
-def _ingest(
+def _av2_chunks(
     con: duckdb.DuckDBPyConnection,
     sources: list[ScenarioSource],
     config: IngestConfig,
-    on_done: Callable[[int], None] | None,
     warm_up: threading.Thread,
-    summary: IngestSummary,
-) -> IngestSummary:
+) -> Iterator[ReadChunk]:
     todo, found = _discover_failures(sources)
+    skipped = 0
     if not config.replace:
         present = existing_scenario_ids(con, (s.scenario_id for s in todo))
-        summary.skipped_present = len(present)
+        skipped = len(present)
         todo = [s for s in todo if s.scenario_id not in present]
-    with signals_deferred():
-        record_failures(con, found)
-        summary.failures.extend(found)
-    if on_done and (summary.failures or summary.skipped_present):
-        on_done(len(summary.failures) + summary.skipped_present)
-
+    if found or skipped:
+        yield ReadChunk(None, found, len(found) + skipped, skipped_present=skipped, at_once=True)
     workers = config.workers or default_workers()
+    for tables, failures, num_sources in read_all(todo, workers, warm_up):
+        yield ReadChunk(tables, failures, num_sources)
+
+
+def _write_all(
+    con: duckdb.DuckDBPyConnection,
+    chunks: Iterable[ReadChunk],
+    config: IngestConfig,
+    on_done: Callable[[int], None] | None,
+    summary: IngestSummary,
+) -> IngestSummary:
     pending: list[TableBatch] = []
     pending_failures: list[IngestFailure] = []
-    pending_sources = 0
+    pending_done = 0
 
     def flush() -> None:
         """Writes the pending scenarios and records the pending failures with them, in one go
         that Ctrl-C does not cut: the summary always counts exactly what was committed."""
-        nonlocal pending, pending_failures, pending_sources
+        nonlocal pending, pending_failures, pending_done
         with signals_deferred():
             if pending:
                 batch = TableBatch.of(pending)
@@ -242,20 +285,28 @@ def _ingest(
                     summary.ingested += exc.committed
                     raise
                 summary.ingested += len(batch) - len(write_failures)
+                failed = {f.scenario_id for f in write_failures}
+                summary.inference_only += sum(
+                    1 for s in batch.scenarios
+                    if s["scenario_id"] not in failed and s["num_timesteps"] < AV2_SCENARIO_NUM_TIMESTEPS
+                )
                 pending_failures.extend(write_failures)
             record_failures(con, pending_failures)  # one insert per batch, however many failed
             summary.failures.extend(pending_failures)
             if on_done:
-                on_done(pending_sources)
-            pending, pending_failures, pending_sources = [], [], 0
+                on_done(pending_done)
+            pending, pending_failures, pending_done = [], [], 0
 
-    for tables, failures, num_sources in read_all(todo, workers, warm_up):
-        pending_failures.extend(failures)
-        if tables is not None:
-            pending.append(tables)
-        pending_sources += num_sources
-        if sum(len(p) for p in pending) >= config.batch_size:
+    for chunk in chunks:
+        pending_failures.extend(chunk.failures)
+        if chunk.tables is not None:
+            pending.append(chunk.tables)
+        pending_done += chunk.done
+        summary.skipped_present += chunk.skipped_present
+        summary.no_focal += chunk.no_focal
+        summary.frames += chunk.frames
+        if chunk.at_once or sum(len(p) for p in pending) >= config.batch_size:
             flush()
-    if pending_sources:
+    if pending_done or pending_failures:
         flush()
     return summary

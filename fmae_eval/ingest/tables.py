@@ -10,6 +10,8 @@ import pyarrow as pa
 
 from fmae_eval.narrow import narrow
 
+FLOAT_COLUMNS: tuple[str, ...] = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+
 # The columns of a `scenarios` row a reader produces (ingested_at is the writer's) and their types
 # (schemas/001_scenarios.sql): every value is checked against its type when the row is built.
 SCENARIO_TYPES: dict[str, pa.DataType] = {
@@ -129,3 +131,41 @@ def index_within(counts: np.ndarray, column: str) -> pa.Array:
     """0..n_i-1 for each group of n_i consecutive rows, as an int32 column."""
     starts = np.cumsum(counts) - counts
     return narrow(np.arange(int(counts.sum())) - np.repeat(starts, counts), pa.int32(), column)
+
+
+@dataclass(frozen=True)
+class TrackRows:
+    """One scenario's validated object rows as arrays; the object_states table is built once per
+    chunk of scenarios (`object_states_table`), whatever source they were read from."""
+
+    track_codes: np.ndarray  # indices into track_names
+    track_names: pa.Array
+    type_codes: np.ndarray  # indices into type_names
+    type_names: pa.Array
+    timestep: np.ndarray  # int16, range-checked
+    observed: np.ndarray
+    category: np.ndarray  # int8, range-checked
+    floats: tuple[np.ndarray, ...]  # FLOAT_COLUMNS, in order
+
+    def __len__(self) -> int:
+        return len(self.timestep)
+
+
+def object_states_table(scenario_ids: Sequence[str], tracks: Sequence[TrackRows]) -> pa.Table:
+    """object_states rows of several scenarios (row_index: each row's position in its scenario)."""
+    counts = np.array([len(t) for t in tracks], dtype=np.int64)
+    ids = pa.array(list(scenario_ids), pa.string())
+    columns = {
+        "scenario_id": pa.DictionaryArray.from_arrays(
+            pa.array(np.repeat(np.arange(len(tracks), dtype=np.int32), counts)), ids
+        ),
+        "track_id": dictionary_column([t.track_codes for t in tracks], [t.track_names for t in tracks], "track_id"),
+        "timestep": pa.array(np.concatenate([t.timestep for t in tracks])),
+        "observed": pa.array(np.concatenate([t.observed for t in tracks])),
+        "object_type": dictionary_column([t.type_codes for t in tracks], [t.type_names for t in tracks], "object_type"),
+        "object_category": pa.array(np.concatenate([t.category for t in tracks])),
+    }
+    for i, name in enumerate(FLOAT_COLUMNS):
+        columns[name] = pa.array(np.concatenate([t.floats[i] for t in tracks]))
+    columns["row_index"] = index_within(counts, "row_index")
+    return pa.table(columns)
