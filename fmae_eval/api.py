@@ -166,6 +166,45 @@ def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str
     return summary
 
 
+def ingest_mcap(paths: Sequence[str | Path], db: str | Path | Database, *, split: str | None = None,
+                stride: int | None = None, focal: str = "auto", city: str | None = None,
+                objects_topic: str | None = None, map_topic: str | None = None, replace: bool = False,
+                batch_size: int = 64, memory_limit: str | None = None,
+                on_progress: Callable[[int], None] | None = None,
+                on_start: Callable[[int | None], None] | None = None) -> "IngestSummary":
+    """`fmae ingest mcap`: the windows of MCAP logs (files or folders of them) into `db`.
+
+    `focal`: "auto" or a track id; `city` overrides the logs' metadata. `on_start(total)` gets the
+    logs' frame count (None when a log has no summary), `on_progress(n)` frames as they are done.
+    Returns the summary (`.no_focal`: windows without an eligible focal track; `.inference_only`).
+    """
+    from fmae_eval.allocator import tune_for_batch_work
+    from fmae_eval.ingest.discover import UNSPLIT
+    from fmae_eval.ingest.run import IngestConfig
+    from fmae_eval.mcap.ingest import McapOptions, count_frames, discover_logs
+    from fmae_eval.mcap.ingest import ingest_mcap as run_mcap
+
+    tune_for_batch_work()
+    options = {"memory_limit": memory_limit} if memory_limit is not None else {}
+    config = IngestConfig(replace=replace, workers=1, batch_size=batch_size, **options)
+    config.check()
+    defaults = McapOptions()
+    mcap_options = McapOptions(split=split or UNSPLIT, stride=stride or defaults.stride, focal=focal, city=city,
+                               objects_topic=objects_topic or defaults.objects_topic,
+                               map_topic=map_topic or defaults.map_topic)
+    mcap_options.check()
+    database = db if isinstance(db, Database) else Database(db)
+    database.check_file()
+    logs = discover_logs([Path(p) for p in paths])
+    if on_start:
+        on_start(count_frames(logs, mcap_options.objects_topic))
+    start = time.perf_counter()
+    with database.writer() as con:
+        summary = run_mcap(con, logs, config, mcap_options, on_done=on_progress)
+    summary.seconds = time.perf_counter() - start
+    return summary
+
+
 def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | None = None, cv: bool = False,
             split: str | None = None, cities: Sequence[str] = (), where: str | None = None, batch_size: int = 32,
             console: "Console | None" = None) -> "RunWrite":

@@ -1,4 +1,4 @@
-"""`fmae ingest av2`: Argoverse 2 scenario files into the raw DuckDB tables."""
+"""`fmae ingest av2` and `fmae ingest mcap`: Argoverse 2 scenario files and MCAP drive logs into the raw tables."""
 
 from __future__ import annotations
 
@@ -22,9 +22,16 @@ EXIT_SOME_FAILED = 1
 SHOWN_FAILURES = 5
 
 
-def print_summary(summary: IngestSummary, db: Path, seconds: float) -> None:
-    rate = f" in {seconds:.1f} s ({summary.ingested / seconds:.0f} scenarios/s)" if summary.ingested and seconds else ""
-    parts = [f"[green]{summary.ingested} ingested[/]{rate}"]
+def print_summary(summary: IngestSummary, db: Path, seconds: float, what: str = "scenarios") -> None:
+    rate = f" in {seconds:.1f} s ({summary.ingested / seconds:.0f} {what}/s)" if summary.ingested and seconds else ""
+    if summary.frames and seconds:
+        rate += f", {summary.frames} frames ({summary.frames / seconds:.0f} frames/s)"
+    label = "ingested" if what == "scenarios" else f"{what} ingested"
+    parts = [f"[green]{summary.ingested} {label}[/]{rate}"]
+    if summary.inference_only:
+        parts.append(f"{summary.inference_only} without a future (inference only)")
+    if summary.no_focal:
+        parts.append(f"{summary.no_focal} windows without an eligible focal track (not written)")
     if summary.skipped_present:
         parts.append(f"{summary.skipped_present} already present (use --replace to re-ingest)")
     if summary.failed:
@@ -102,3 +109,66 @@ def _run(paths: list[Path], db: Path, split: Optional[str], replace: bool, worke
 
         return api.ingest(paths, db, split=split, replace=replace, workers=workers, batch_size=batch_size,
                           memory_limit=memory_limit, on_start=found, on_progress=lambda n: progress.advance(task, n))
+
+
+@app.command("mcap")
+def mcap(
+    logs: Annotated[
+        list[Path],
+        typer.Argument(help="MCAP drive logs (`.mcap`) in the fmae profile, or folders of them.", show_default=False),
+    ],
+    db: DbOption,
+    split: Annotated[Optional[str], typer.Option(help="Split name of every window (default: 'unsplit').")] = None,
+    stride: Annotated[
+        int, typer.Option(help="10 Hz steps from one window's start to the next (50 = 5 s; 110 = no overlap).", min=1)
+    ] = 50,
+    focal: Annotated[
+        str,
+        typer.Option(help="Focal track of each window: auto (a moving vehicle observed at all its steps, the "
+                     "closest to the ego at step 49; see the README) or a track id."),
+    ] = "auto",
+    city: Annotated[Optional[str], typer.Option(help="City of every window (default: the log's fmae metadata).")] = None,
+    objects_topic: Annotated[str, typer.Option(help="Topic of the tracked-object frames.")] = "/fmae/objects",
+    map_topic: Annotated[str, typer.Option(help="Topic of the lane map.")] = "/fmae/map",
+    replace: Annotated[bool, typer.Option("--replace", help="Re-ingest windows already in the database.")] = False,
+    batch_size: Annotated[int, typer.Option(help="Windows per write transaction.", min=1)] = 64,
+    memory_limit: Annotated[
+        str, typer.Option(help="DuckDB's buffer pool during ingest (e.g. 128MB, 1GB).")
+    ] = IngestConfig.memory_limit,
+) -> None:
+    """Ingest MCAP drive logs: each log is cut into scenario windows that land beside AV2 scenarios.
+
+    Frames are aligned to 10 Hz (the nearest frame within 30 ms of each step; a step without one is
+    unobserved). Windows are 110 steps (50 history + 60 future) every --stride steps, plus one
+    inference-only window of the log's last 50 steps. Each window's map is the log's lane map
+    cropped to 200 m around its focal track. A window is one scenario (source 'mcap'): the
+    same tables, checks, ingest_errors rows and batches as `fmae ingest av2`; its id comes from
+    the log id and the window's start, so ingesting a log again skips what is there.
+
+    A damaged log (truncated, corrupt, log times going back, a schema fmae does not read) keeps
+    every window before the damage and is named with where it stopped, in ingest_errors.
+
+    Exit codes as `fmae ingest av2`: 0 all windows ingested or present; 1 some windows or logs
+    failed; 2 nothing to read or the database could not be used; 130 Ctrl-C; 143 SIGTERM.
+    """
+    from fmae_eval import api
+
+    try:
+        with user_errors(), rate_progress("frames", err_console) as progress:
+            task = progress.add_task("ingest mcap", total=None, start=False)
+
+            def found(total: int | None) -> None:
+                progress.update(task, total=total)
+                progress.start_task(task)
+
+            summary = api.ingest_mcap(logs, db, split=split, stride=stride, focal=focal, city=city,
+                                      objects_topic=objects_topic, map_topic=map_topic, replace=replace,
+                                      batch_size=batch_size, memory_limit=memory_limit, on_start=found,
+                                      on_progress=lambda n: progress.advance(task, n))
+    except IngestStopped as stopped:
+        fail(escape(str(stopped)), stopped.exit_code)
+    except KeyboardInterrupt:
+        fail("interrupted (Ctrl-C) before any window was written", EXIT_BY_SIGNAL_BASE + signal.SIGINT)
+    print_summary(summary, db, summary.seconds, what="windows")
+    if summary.failed:
+        raise typer.Exit(EXIT_SOME_FAILED)

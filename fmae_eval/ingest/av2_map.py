@@ -41,7 +41,7 @@ class ParsedMap:
 _POINT = pa.struct([("x", pa.float64()), ("y", pa.float64()), ("z", pa.float64())])
 
 
-class _LaneSegment(msgspec.Struct):
+class LaneFields(msgspec.Struct):
     """The parts of a map's lane segment that ingest keeps; decoding into these skips the rest of
     the file (given centerlines, drivable areas, crossings) without building objects for it."""
 
@@ -59,7 +59,7 @@ class _LaneSegment(msgspec.Struct):
 
 
 class _MapFile(msgspec.Struct):
-    lane_segments: dict[str, _LaneSegment]
+    lane_segments: dict[str, LaneFields]
 
 
 _MAP_DECODER = msgspec.json.Decoder(_MapFile)
@@ -76,7 +76,7 @@ def _boundaries(boundaries: list[list[dict[str, float]]], side: str) -> tuple[np
     return xyz, lengths
 
 
-def _lane_columns(lanes: list[_LaneSegment]) -> dict[str, object]:
+def _lane_columns(lanes: list[LaneFields]) -> dict[str, object]:
     """Columns of lane segments (boundaries as numpy, the rest as Arrow arrays).
 
     Raises ValueError/ArrowException on a waypoint without x, y and z, and OutOfRange (a
@@ -172,7 +172,7 @@ def _why_lanes_fail(m: ParsedMap, exc: Exception) -> BadInput:
     return BadInput("read_map", described) if described else _malformed(m, one_line(exc))
 
 
-def _degenerate(m: ParsedMap, lane: _LaneSegment, why: str) -> BadInput:
+def _degenerate(m: ParsedMap, lane: LaneFields, why: str) -> BadInput:
     return BadInput(
         "validate",
         f"map {m.name}: lane segment {lane.id} is degenerate ({why}, so it has no centerline or width); "
