@@ -15,7 +15,12 @@ from fmae_eval.cli import app
 from fmae_eval.db import connect
 from fmae_eval.mcap.export import SCENARIO_METADATA
 from tests.mcap.conftest import read_log
-from tests.mcap.test_round_trip import LANE_COLUMNS, _assert_same_states, _features, _lanes
+from tests.mcap.test_round_trip import (
+    LANE_COLUMNS,
+    _assert_same_states,
+    _features,
+    _lanes,
+)
 
 runner = CliRunner()
 
