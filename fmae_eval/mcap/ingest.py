@@ -161,7 +161,7 @@ class _LogIngest:
         except LogProblem as problem:
             if pending:
                 yield self._chunk(pending)
-            kept = f"; the {self.windows_cut} windows before it were read" if self.windows_cut else ""
+            kept = f"; the {self.windows_cut} windows that end before it were cut as usual" if self.windows_cut else ""
             frames = self._frames_done()
             yield ReadChunk(None, [IngestFailure(self.name, None, problem.stage, f"{problem.error}{kept}")],
                             frames, frames=frames)

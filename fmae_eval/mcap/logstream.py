@@ -6,11 +6,12 @@ decoded by the decoder (decoders.py) of their channel's schema and put in log-ti
 bounded buffer (REORDER_BUFFER_MESSAGES); one whose log time is earlier than a message already
 taken out of the buffer stops the log there.
 
-Alignment: the first frame's log time t0 starts a grid of steps every 100 ms (AV2's 10 Hz);
-a frame belongs to the nearest step when it is within ALIGN_TOLERANCE_NS of it, and is left out
+Alignment: a grid of steps every 100 ms (AV2's 10 Hz) starts at the first frame, shifted by the
+mean phase of the first frames on that grid (at most half a step); a frame belongs to the nearest step when it is within ALIGN_TOLERANCE_NS of it, and is left out
 (counted) otherwise; of two frames for one step the nearer is kept. A step without a frame is
-a step at which every track is unobserved. Before anything is aligned, the median interval of
-the first RATE_CHECK_FRAMES frames must be within FRAME_RATE_TOLERANCE of 100 ms.
+a step at which every track is unobserved. Before anything is aligned, the frame interval of
+the first RATE_CHECK_FRAMES frames (a median over 10 frames at a time) must be within
+FRAME_RATE_TOLERANCE of 100 ms.
 """
 
 from __future__ import annotations
@@ -235,17 +236,23 @@ class LogReader:
         rank = {MAP: 0, OBJECTS: 1}
         heap: list = []
         released: int | None = None
-        for time_ns, offset, sequence, kind, decoded, why in self._messages():
-            if released is not None and time_ns < released:
-                raise LogProblem("read_log", f"log time goes back to {time_ns} ns at byte offset {offset}, "
-                                             f"{(released - time_ns) / 1e9:.3f} s before a message already taken "
-                                             f"in order (log times are sorted within {REORDER_BUFFER_MESSAGES} "
-                                             "messages); write the log in log-time order")
-            heapq.heappush(heap, (time_ns, rank[kind], sequence, offset, kind, decoded, why))
-            if len(heap) > REORDER_BUFFER_MESSAGES:
-                item = heapq.heappop(heap)
-                released = item[0]
-                yield item
+        try:
+            for time_ns, offset, sequence, kind, decoded, why in self._messages():
+                if released is not None and time_ns < released:
+                    raise LogProblem("read_log", f"log time goes back to {time_ns} ns at byte offset {offset}, "
+                                                 f"{(released - time_ns) / 1e9:.3f} s before a message already "
+                                                 f"taken in order (log times are sorted within "
+                                                 f"{REORDER_BUFFER_MESSAGES} messages); write the log in log-time "
+                                                 "order")
+                heapq.heappush(heap, (time_ns, rank[kind], sequence, offset, kind, decoded, why))
+                if len(heap) > REORDER_BUFFER_MESSAGES:
+                    item = heapq.heappop(heap)
+                    released = item[0]
+                    yield item
+        except LogProblem:
+            while heap:  # the messages read before the problem are good
+                yield heapq.heappop(heap)
+            raise
         while heap:
             yield heapq.heappop(heap)
         for kind in (OBJECTS, MAP):
@@ -260,39 +267,66 @@ class LogReader:
         held: list = []  # messages until the frame rate is checked
         checked = False
         aligner = _Aligner(self.counts)
-        for item in self._sorted():
-            time_ns, _, _, offset, kind, decoded, why = item
-            if kind == OBJECTS:
-                self.counts.frames += 1
-            if not checked:
-                held.append(item)
-                if sum(1 for h in held if h[4] == OBJECTS) < RATE_CHECK_FRAMES:
-                    continue
-                _check_rate([h[0] for h in held if h[4] == OBJECTS])
-                checked = True
-                for time_ns, _, _, offset, kind, decoded, why in held:
+        problem: LogProblem | None = None
+
+        def check(items: list) -> None:
+            times = [h[0] for h in items if h[4] == OBJECTS]
+            _check_rate(times)
+            aligner.t0 = _grid_origin(times)
+
+        try:
+            for item in self._sorted():
+                if item[4] == OBJECTS:
+                    self.counts.frames += 1
+                if not checked:
+                    held.append(item)
+                    if sum(1 for h in held if h[4] == OBJECTS) < RATE_CHECK_FRAMES:
+                        continue
+                    check(held)
+                    checked, items = True, held
+                    held = []
+                else:
+                    items = [item]
+                for time_ns, _, _, offset, kind, decoded, why in items:
                     yield from aligner.take(time_ns, offset, kind, decoded, why)
-                held = []
-                continue
-            yield from aligner.take(time_ns, offset, kind, decoded, why)
+        except LogProblem as exc:
+            problem = exc  # reported after what was read before it (a rate far from 10 Hz comes first)
         if not checked:
-            _check_rate([h[0] for h in held if h[4] == OBJECTS])
+            check(held)
             for time_ns, _, _, offset, kind, decoded, why in held:
                 yield from aligner.take(time_ns, offset, kind, decoded, why)
-        yield from aligner.finish()
+        yield from aligner.finish()  # what was read before a problem is good
+        if problem is not None:
+            raise problem
+
+
+RATE_LAG_FRAMES = 10  # the rate is measured over 10 frames at a time: timing jitter averages out
 
 
 def _check_rate(frame_times: list[int]) -> None:
-    intervals = np.diff(np.array(frame_times, dtype=np.int64))
-    intervals = intervals[intervals > 0]
-    if not len(intervals):
+    """LogProblem unless the frames come at 10 Hz: the median over the frames of the time to the frame
+    RATE_LAG_FRAMES later, divided by that lag (robust to jitter, and to the odd missing frame)."""
+    times = np.unique(np.array(frame_times, dtype=np.int64))
+    lag = min(RATE_LAG_FRAMES, len(times) - 1)
+    if lag < 1:
         return  # one frame, or all at one time: too short, which the windows say
-    median = float(np.median(intervals))
+    median = float(np.median((times[lag:] - times[:-lag]) / lag))
     if abs(median - STEP_NS) > FRAME_RATE_TOLERANCE * STEP_NS:
-        raise LogProblem("validate", f"frames come every {median / 1e6:.1f} ms ({1e9 / median:.2f} Hz; median of "
-                                     f"the first {len(intervals)} intervals); fmae ingest mcap needs 10 Hz frames "
-                                     f"(a median interval of {STEP_NS * (1 - FRAME_RATE_TOLERANCE) / 1e6:.0f}-"
+        raise LogProblem("validate", f"frames come every {median / 1e6:.1f} ms ({1e9 / median:.2f} Hz, over the "
+                                     f"first {len(times)} frames); fmae ingest mcap needs 10 Hz frames (every "
+                                     f"{STEP_NS * (1 - FRAME_RATE_TOLERANCE) / 1e6:.0f}-"
                                      f"{STEP_NS * (1 + FRAME_RATE_TOLERANCE) / 1e6:.0f} ms): resample the log")
+
+
+def _grid_origin(frame_times: list[int]) -> int | None:
+    """The time of step 0: the first frame's time moved by the frames' mean phase on the 100 ms grid
+    (a circular mean), so that jitter either way of the grid never pushes half the frames off it."""
+    if not frame_times:
+        return None
+    first = min(frame_times)
+    angle = 2 * np.pi * ((np.array(frame_times, dtype=np.int64) - first) % STEP_NS) / STEP_NS
+    phase = float(np.angle(np.exp(1j * angle).mean()))
+    return first + round(phase / (2 * np.pi) * STEP_NS)
 
 
 class _Aligner:
@@ -308,8 +342,6 @@ class _Aligner:
         if kind == MAP:
             yield MapVersion(time_ns, offset, decoded, why)
             return
-        if self.t0 is None:
-            self.t0 = time_ns
         index, off = divmod(time_ns - self.t0 + STEP_NS // 2, STEP_NS)
         distance = abs(off - STEP_NS // 2)
         if distance > ALIGN_TOLERANCE_NS:

@@ -131,10 +131,11 @@ class ProfileWriter:
     """
 
     def __init__(self, stream: IO[bytes], city: str, log_id: str, objects_topic: str = OBJECTS_TOPIC,
-                 map_topic: str = MAP_TOPIC) -> None:
+                 map_topic: str = MAP_TOPIC, **writer_options: Any) -> None:
+        """`writer_options` go to mcap's Writer (e.g. chunk_size, compression)."""
         from mcap.writer import Writer
 
-        self.writer = Writer(stream)
+        self.writer = Writer(stream, **writer_options)
         self.writer.start(profile=PROFILE_NAME, library=f"fmae (mcap profile {PROFILE_VERSION})")
         objects_schema = self.writer.register_schema(OBJECTS_SCHEMA, SCHEMA_ENCODING, schema_text(OBJECTS_SCHEMA))
         map_schema = self.writer.register_schema(MAP_SCHEMA, SCHEMA_ENCODING, schema_text(MAP_SCHEMA))

@@ -62,3 +62,59 @@ def write_av2_log(scenario_dir: Path, out: Path, log_id: str | None = None, with
             log.write_frame(frame)
         log.finish()
     return facts
+
+
+# -- a small scene for the bad-input tests ------------------------------------------------------
+
+ROAD_SEGMENT_M = 20.0
+ROAD_LENGTH_M = 600.0
+
+
+def road_lanes() -> list[profile.LaneSegment]:
+    """A straight two-lane road along +x, ROAD_LENGTH_M long, in ROAD_SEGMENT_M segments."""
+    lanes = []
+    num = int(ROAD_LENGTH_M / ROAD_SEGMENT_M)
+    for lane, (y_right, y_left) in enumerate(((-3.5, 0.0), (0.0, 3.5))):
+        for j in range(num):
+            x0, x1 = j * ROAD_SEGMENT_M - 100.0, (j + 1) * ROAD_SEGMENT_M - 100.0
+            lane_id = 1000 * (lane + 1) + j
+            lanes.append(profile.LaneSegment(
+                id=lane_id, is_intersection=False, lane_type="VEHICLE",
+                left_lane_boundary=[profile.Point(x0, y_left, 0.0), profile.Point(x1, y_left, 0.0)],
+                right_lane_boundary=[profile.Point(x0, y_right, 0.0), profile.Point(x1, y_right, 0.0)],
+                successors=[lane_id + 1] if j + 1 < num else [], predecessors=[lane_id - 1] if j else [],
+                left_neighbor_id=2000 + j if lane == 0 else None, right_neighbor_id=1000 + j if lane == 1 else None))
+    return lanes
+
+
+T0_NS = 1_650_000_000_000_000_000
+
+
+def road_frames(num: int, t0_ns: int = T0_NS, step_ns: int = STEP_NS) -> list[profile.Frame]:
+    """The AV and four vehicles driving along the road, and a parked car, one frame every step_ns."""
+    frames = []
+    speeds = {"AV": 8.0, "11": 9.0, "12": 7.0, "13": 10.0, "14": 6.0, "15": 0.0}
+    start = {"AV": 0.0, "11": 15.0, "12": -20.0, "13": 40.0, "14": 60.0, "15": 30.0}
+    lane_y = {"AV": -1.75, "11": -1.75, "12": 1.75, "13": 1.75, "14": -1.75, "15": -5.0}
+    for k in range(num):
+        t = k * step_ns / 1e9
+        ids = list(speeds)
+        frames.append(profile.Frame(
+            timestamp_ns=t0_ns + k * step_ns, track_id=ids,
+            object_type=["vehicle"] * len(ids),
+            position_x=[start[i] + speeds[i] * t for i in ids], position_y=[lane_y[i] for i in ids],
+            heading=[0.0] * len(ids), velocity_x=[speeds[i] for i in ids], velocity_y=[0.0] * len(ids)))
+    return frames
+
+
+def write_road_log(path: Path, frames: list[profile.Frame], with_map: bool = True, chunk_size: int = 16_384,
+                   **options) -> Path:
+    """The frames (and the road's map) through ProfileWriter, in small chunks."""
+    with open(path, "wb") as stream:
+        log = profile.ProfileWriter(stream, city="austin", log_id=path.stem, chunk_size=chunk_size, **options)
+        if with_map:
+            log.write_map(road_lanes(), log_time_ns=frames[0].timestamp_ns if frames else T0_NS)
+        for frame in frames:
+            log.write_frame(frame)
+        log.finish()
+    return path
