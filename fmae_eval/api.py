@@ -90,7 +90,7 @@ class Workspace:
                 city_groups: dict[str, Sequence[str]] | None = None) -> pl.DataFrame:
         """The leaderboard metrics of `runs` (what `fmae metrics` prints), overall or by a slice.
 
-        `by`: one of overall, city, city_group, object_type, trajectory_type, difficulty.
+        `by`: one of overall, city, city_group, object_type, trajectory_type, difficulty, source (av2 / mcap).
         `city_groups`: name -> cities for by="city_group" (default: the paper's two groups).
         """
         names = [runs] if isinstance(runs, str) else list(runs)

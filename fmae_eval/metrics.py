@@ -10,7 +10,7 @@ import pyarrow as pa
 from fmae_eval.errors import FmaeError
 from fmae_eval.sql import load_query
 
-SLICES: tuple[str, ...] = ("overall", "city", "city_group", "object_type", "trajectory_type", "difficulty")
+SLICES: tuple[str, ...] = ("overall", "city", "city_group", "object_type", "trajectory_type", "difficulty", "source")
 DISPLACEMENT_METRIC_COLUMNS: tuple[str, ...] = ("minADE1", "minFDE1", "MR1", "minADE6", "minFDE6", "MR6")
 """ADE, FDE and miss rate at K=1 and K=6; training validation computes these too (``train_epochs``)."""
 METRIC_COLUMNS: tuple[str, ...] = (*DISPLACEMENT_METRIC_COLUMNS, "brier_minFDE6")

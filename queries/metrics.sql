@@ -1,6 +1,6 @@
 -- Argoverse 2 leaderboard metrics of each run, over one slice of the scored scenarios.
--- $runs: run names; $slice: overall, city, city_group, object_type, trajectory_type or
--- difficulty; $group_names / $group_cities: the city groups (one name and one city list each;
+-- $runs: run names; $slice: overall, city, city_group, object_type, trajectory_type,
+-- difficulty or source (av2 / mcap); $group_names / $group_cities: the city groups (one name and one city list each;
 -- cities in no group count as 'other'). Difficulty is the tertile (easy, medium, hard) of
 -- the constant-velocity baseline's FDE among the scenarios each run scored.
 with groups as (
@@ -18,6 +18,7 @@ scored as (
         v.city,
         v.object_type,
         v.trajectory_type,
+        v.source,
         coalesce(g.city_group, 'other') as city_group,
         coalesce(g.group_order, 1000) as group_order,
         ntile(3) over (partition by m.run order by v.cv_fde_m, m.scenario_id) as cv_tertile
@@ -37,6 +38,7 @@ sliced as (
             when 'object_type' then object_type
             when 'trajectory_type' then trajectory_type
             when 'difficulty' then ['easy', 'medium', 'hard'][cv_tertile]
+            when 'source' then source
         end as slice,
         case $slice
             when 'city_group' then group_order

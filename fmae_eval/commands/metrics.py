@@ -27,6 +27,7 @@ class Slice(str, enum.Enum):
     object_type = "object_type"
     trajectory_type = "trajectory_type"
     difficulty = "difficulty"
+    source = "source"
 
 
 SHORT_NAMES = {"minADE1": "ADE1", "minFDE1": "FDE1", "MR1": "MR1", "minADE6": "ADE6", "minFDE6": "FDE6",

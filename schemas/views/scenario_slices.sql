@@ -1,4 +1,5 @@
--- What metrics can be sliced by, per scenario with ground truth: city, the focal object type,
+-- What metrics can be sliced by, per scenario with ground truth: city, source (av2 files or
+-- windows of mcap logs), the focal object type,
 -- the focal trajectory type derived from the ground truth, and the constant-velocity
 -- baseline's final displacement error (whose tertiles are the 'difficulty' slice).
 --
@@ -31,6 +32,7 @@ with motion as (
 select
     m.scenario_id,
     s.city,
+    s.source,
     m.object_type,
     case
         when sqrt(m.dx ^ 2 + m.dy ^ 2) < 2.0 then 'stationary'
