@@ -74,3 +74,30 @@ def test_a_log_goes_through_ingest_predict_and_metrics(drive: Path, synth_datase
     rows = {line[1]: line[2] for line in lines[1:]}
     assert rows == {"av2": "2", "mcap": str(len(windows) - 1)}  # the history-only window has no ground truth
     assert runner.invoke(app, ["check", "--db", str(db)]).exit_code == 0
+
+
+def test_ctrl_c_keeps_the_committed_windows_and_a_rerun_goes_on(tmp_path: Path) -> None:
+    import os
+    import signal
+
+    from fmae_eval import api
+    from fmae_eval.ingest.run import IngestStopped
+    from tests.mcap.helpers import road_frames, write_road_log
+
+    drive = write_road_log(tmp_path / "long.mcap", road_frames(1200))  # 22 full windows and the history-only one: two chunks
+    db = tmp_path / "stop.duckdb"
+    calls = []
+
+    def interrupt(frames: int) -> None:
+        calls.append(frames)
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(IngestStopped) as stopped:
+        api.ingest_mcap([drive], db, batch_size=2, on_progress=interrupt)
+    assert stopped.value.exit_code == 130 and "committed by this run are kept" in str(stopped.value)
+    kept = _sql(db, "select count(*) from scenarios")[0][0]
+    assert kept == 16
+    assert runner.invoke(app, ["check", "--db", str(db)]).exit_code == 0
+    rerun = api.ingest_mcap([drive], db)
+    assert rerun.skipped_present == kept and rerun.failed == 0 and rerun.ingested == 23 - kept
