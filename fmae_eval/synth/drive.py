@@ -248,6 +248,9 @@ def write_synthetic_log(out: Path, duration_s: float, seed: int = 0, city: str |
                 if on_frame:
                     on_frame(k)
             log.finish()
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(partial, 0o666 & ~umask)  # as a file opened for writing would be, not mkstemp's 0600
         os.replace(partial, out)
     except BaseException:
         Path(partial).unlink(missing_ok=True)
