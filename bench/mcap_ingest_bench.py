@@ -23,7 +23,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from bench.ingest_bench import _tree_memory_bytes  # noqa: E402 - after the path is set
+from bench.ingest_bench import _tree_memory_bytes
 
 
 def run(cmd: list[str]) -> tuple[float, float, tuple[int, int], str]:

@@ -21,11 +21,19 @@ from fmae_eval.errors import FmaeError
 from fmae_eval.ingest.av2_map import ParsedMap, lanes_table
 from fmae_eval.ingest.discover import UNSPLIT, display_path
 from fmae_eval.ingest.run import IngestConfig, IngestSummary, ReadChunk, run_ingest
-from fmae_eval.ingest.tables import BadInput, IngestFailure, TableBatch, object_states_table, one_line, scenarios_table
+from fmae_eval.ingest.tables import (
+    BadInput,
+    IngestFailure,
+    TableBatch,
+    object_states_table,
+    one_line,
+    scenarios_table,
+)
 from fmae_eval.ingest.writer import existing_scenario_ids
 from fmae_eval.mcap import profile
 from fmae_eval.mcap.logstream import LogProblem, LogReader, LogSettings, MapVersion, at
 from fmae_eval.mcap.windows import (
+    CURRENT_STEP,
     DEFAULT_EGO_TRACK_ID,
     DEFAULT_STRIDE_STEPS,
     HISTORY_STEPS,
@@ -82,7 +90,7 @@ def count_frames(logs: list[Path], objects_topic: str) -> int | None:
         try:
             with open(log, "rb") as stream:
                 summary = SeekingReader(stream).get_summary()
-        except Exception:  # noqa: BLE001 - no usable summary: reading the log will say what is wrong
+        except Exception:
             return None
         if summary is None or summary.statistics is None:
             return None
@@ -226,7 +234,7 @@ class _LogIngest:
     def _prepared(self, version: MapVersion | None, cut: _Cut) -> PreparedMap | IngestFailure:
         if version is None:
             return self._failure(cut, "read_map", f"no lane map on {self.options.map_topic} at or before the "
-                                                  f"window's current step ({cut.window.steps[-1].time_ns} ns)")
+                                                  f"window's current step ({cut.window.steps[CURRENT_STEP].time_ns} ns)")
         prepared = next((p for v, p in self.prepared if v is version), None)
         if prepared is None:
             prepared = self._prepare(version)
@@ -241,7 +249,7 @@ class _LogIngest:
             return BadInput("read_map", version.bad or where)
         try:
             table, bad = lanes_table([ParsedMap(where, version.lanes)], [""])
-        except Exception as exc:  # noqa: BLE001 - a map no check foresaw is still this map's failure
+        except Exception as exc:
             return BadInput("read_map", f"malformed {where}: {one_line(exc)}")
         if bad:
             return bad[0]

@@ -30,7 +30,15 @@ from fmae_eval.ingest.av2_map import LaneFields
 from fmae_eval.ingest.discover import display_path
 from fmae_eval.ingest.tables import one_line
 from fmae_eval.mcap import profile
-from fmae_eval.mcap.decoders import MAP, OBJECTS, BadMessage, Decoder, FrameData, decoder_for, known_schemas
+from fmae_eval.mcap.decoders import (
+    MAP,
+    OBJECTS,
+    BadMessage,
+    Decoder,
+    FrameData,
+    decoder_for,
+    known_schemas,
+)
 
 STEP_NS = round(1e9 / AV2_SAMPLING_HZ)  # 100 ms
 ALIGN_TOLERANCE_NS = 30_000_000  # a frame further than 30 ms from every 10 Hz step is left out
@@ -108,19 +116,19 @@ class LogReader:
     def open(self) -> None:
         """Opens the file and checks what its summary says, if it has one; raises LogProblem."""
         try:
-            self._stream = open(self.path, "rb")  # noqa: SIM115 - closed by close()
+            self._stream = open(self.path, "rb")
         except OSError as exc:
             raise LogProblem("read_log", f"cannot open {self.name} ({one_line(exc)})")
         from mcap.reader import SeekingReader
 
         try:
             reader = SeekingReader(self._stream, record_size_limit=RECORD_SIZE_LIMIT_BYTES)
-        except Exception as exc:  # noqa: BLE001 - mcap raises InvalidMagic, struct errors, EndOfFile
+        except Exception as exc:
             raise LogProblem("read_log", f"not an MCAP file ({one_line(exc)})")
         try:
             summary = reader.get_summary()
             metadata = [m for m in reader.iter_metadata() if m.name == profile.METADATA_NAME] if summary else []
-        except Exception:  # noqa: BLE001 - no usable summary (a truncated file): the stream says it all
+        except Exception:
             summary, metadata = None, []
         self._stream.seek(0)
         if metadata:
@@ -192,7 +200,7 @@ class LogReader:
                 record = next(records)
             except StopIteration:
                 return
-            except Exception as exc:  # noqa: BLE001 - whatever the reader raises, the file ends being usable here
+            except Exception as exc:
                 raise LogProblem("read_log", f"the log is truncated or corrupt at byte offset {before} "
                                              f"({one_line(exc)}); it was read up to there")
             if stream.tell() != before:

@@ -32,7 +32,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_HISTORY_NUM_TIMESTEPS, AV2_SCENARIO_NUM_TIMESTEPS
+from fmae_eval.constants import (
+    AV2_CURRENT_TIMESTEP_INDEX,
+    AV2_HISTORY_NUM_TIMESTEPS,
+    AV2_SCENARIO_NUM_TIMESTEPS,
+)
 from fmae_eval.ingest.tables import FLOAT_COLUMNS, TrackRows
 from fmae_eval.mcap.logstream import MapVersion, Step
 from fmae_eval.narrow import narrow

@@ -88,7 +88,7 @@ _MARKS = {0: ("DOUBLE_SOLID_YELLOW", "DASHED_WHITE"), 1: ("DASHED_WHITE", "SOLID
 
 def _lane_map(ring: _Ring, rng: np.random.Generator, place) -> list[profile.LaneSegment]:
     """The ring's lane segments: every lane cut every SEGMENT_LENGTH_M, waypoints every ~5 m."""
-    num = int(round(ring.length / SEGMENT_LENGTH_M))
+    num = round(ring.length / SEGMENT_LENGTH_M)
     cuts = np.linspace(0.0, ring.length, num + 1)
     base = int(rng.integers(20_000_000, 300_000_000))
     ids = base + np.arange(len(_LANES) * num).reshape(len(_LANES), num) * 7
@@ -215,7 +215,7 @@ def write_synthetic_log(out: Path, duration_s: float, seed: int = 0, city: str |
     lanes = _lane_map(ring, rng, place)
     traffic = _traffic(rng, ring)
     log_id = f"synth-drive-{seed}"
-    num_frames = int(round(duration_s * 10))
+    num_frames = round(duration_s * 10)
     start_ns = int(rng.integers(1_600_000_000, 1_700_000_000)) * 1_000_000_000
     ids = np.zeros(len(traffic.s0), dtype=np.int64)  # current track number, 0 while out of range
     next_id = int(rng.integers(100_000, 900_000))
