@@ -2,7 +2,8 @@
 
 A log in the profile has, through the `mcap` package's Writer (any MCAP writer will do):
 
-- a metadata record named ``fmae`` with ``profile_version`` ("1"), ``city`` and ``log_id``;
+- a metadata record named ``fmae`` with ``profile_version`` ("1"), ``city`` and ``log_id``, and
+  optionally ``ego_track_id`` (the track id of the recording vehicle; "AV" when absent, as in AV2);
 - a tracked-objects channel (default topic ``/fmae/objects``, schema ``fmae.TrackedObjects``,
   schema encoding ``jsonschema``, message encoding ``json``): one message per frame, log time =
   frame time, the frame's objects as parallel arrays (track_id, object_type, optional
@@ -115,8 +116,9 @@ def encode(message: Frame | LaneMap) -> bytes:
     return _ENCODER.encode(message)
 
 
-def metadata(city: str, log_id: str) -> dict[str, str]:
-    return {"profile_version": PROFILE_VERSION, "city": city, "log_id": log_id}
+def metadata(city: str, log_id: str, ego_track_id: str | None = None) -> dict[str, str]:
+    values = {"profile_version": PROFILE_VERSION, "city": city, "log_id": log_id}
+    return values if ego_track_id is None else values | {"ego_track_id": ego_track_id}
 
 
 class ProfileWriter:
@@ -131,7 +133,7 @@ class ProfileWriter:
     """
 
     def __init__(self, stream: IO[bytes], city: str, log_id: str, objects_topic: str = OBJECTS_TOPIC,
-                 map_topic: str = MAP_TOPIC, **writer_options: Any) -> None:
+                 map_topic: str = MAP_TOPIC, ego_track_id: str | None = None, **writer_options: Any) -> None:
         """`writer_options` go to mcap's Writer (e.g. chunk_size, compression)."""
         from mcap.writer import Writer
 
@@ -142,7 +144,7 @@ class ProfileWriter:
         self.objects_channel = self.writer.register_channel(objects_topic, MESSAGE_ENCODING, objects_schema)
         self.map_channel = self.writer.register_channel(map_topic, MESSAGE_ENCODING, map_schema,
                                                         metadata={"latched": "true"})
-        self.writer.add_metadata(METADATA_NAME, metadata(city, log_id))
+        self.writer.add_metadata(METADATA_NAME, metadata(city, log_id, ego_track_id))
         self._sequence = 0
 
     def _add(self, channel: int, log_time_ns: int, data: bytes) -> None:

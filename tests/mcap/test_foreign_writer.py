@@ -92,3 +92,26 @@ def test_a_log_from_the_plain_mcap_writer_ingests(tmp_path: Path) -> None:
     assert categories == {"near": 3, "AV": 2, "oncoming": 2, "walker": 2, "parked": 2, "late": 1}
     assert at_49 == ["AV", "near", "oncoming", "parked", "walker", "late"]  # the frame's order at step 49
     assert truth == 1  # the full window has ground truth, the history-only one none
+
+
+def test_the_ego_named_in_the_metadata_is_never_the_focal_track(tmp_path: Path) -> None:
+    from fmae_eval.mcap import profile
+    from tests.mcap.helpers import road_frames, road_lanes
+
+    frames = road_frames(110)
+    for frame in frames:  # the recording vehicle is "11" here; "AV" is just another car
+        frame.track_id[:2] = ["ego", "AV"]
+    log = tmp_path / "ego.mcap"
+    with open(log, "wb") as stream:
+        writer = profile.ProfileWriter(stream, city="austin", log_id="ego", ego_track_id="ego")
+        writer.write_map(road_lanes(), log_time_ns=frames[0].timestamp_ns)
+        for frame in frames:
+            writer.write_frame(frame)
+        writer.finish()
+    assert api.ingest_mcap([log], tmp_path / "e.duckdb").ingested == 2
+    con = connect(tmp_path / "e.duckdb", read_only=True)
+    try:
+        focal = con.execute("select focal_track_id from scenarios order by start_timestamp_ns").fetchall()
+    finally:
+        con.close()
+    assert focal[0] == ("AV",)  # closest to the ego at step 49 (19.9 m), the ego itself excluded
