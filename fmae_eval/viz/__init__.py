@@ -1,0 +1,11 @@
+"""Figures of scenarios, forecasts, metrics and training, drawn with matplotlib's object API.
+
+- `data`: what a figure draws, read from an open connection (scenes, worst scenarios, history);
+- `draw`: one scene on an Axes (lanes, agents, ground truth, each run's modes, scale bar);
+- `scenes`: the scenario figure and contact sheets; `charts`: metric bars and training curves;
+- `reconstruct`: the paper's Figure 1 from a pre-training checkpoint;
+- `output`: figure making and saving (PNG or SVG by the suffix, written atomically), colours.
+
+`fmae viz ...` (fmae_eval/commands/viz.py) and `fmae report` (fmae_eval/report/) use these;
+nothing here opens the database itself, and importing this package does not import matplotlib.
+"""

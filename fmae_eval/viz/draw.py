@@ -1,0 +1,167 @@
+"""Drawing one scene on a matplotlib Axes: lanes, agents, the focal track, its ground truth and
+each run's forecast modes. Shared by `fmae viz scenario`, the contact sheet of `fmae viz worst`
+and the report's gallery."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX
+from fmae_eval.viz.data import Forecast, Scene
+from fmae_eval.viz.output import (
+    AGENT_COLOR,
+    CENTERLINE_COLOR,
+    DRIVABLE_COLOR,
+    HISTORY_COLOR,
+    TRUTH_COLOR,
+    run_color,
+)
+
+if TYPE_CHECKING:
+    from matplotlib.artist import Artist
+    from matplotlib.axes import Axes
+
+VIEW_MARGIN_M = 10.0  # around the focal track's history, future and forecasts
+VIEW_MIN_EXTENT_M = 50.0  # a parked car's scene still shows its street
+MIN_MODE_ALPHA = 0.3  # the least probable mode stays visible
+SCALE_BAR_STEPS_M = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+EMPTY = np.zeros((0, 2))
+
+
+def _history(xy: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    return xy[steps <= AV2_CURRENT_TIMESTEP_INDEX]
+
+
+def _now(xy: np.ndarray, steps: np.ndarray) -> np.ndarray | None:
+    at = np.flatnonzero(steps == AV2_CURRENT_TIMESTEP_INDEX)
+    return xy[at[0]] if at.size else None
+
+
+def scene_view(scene: Scene) -> tuple[float, float, float, float]:
+    """A square window (x0, x1, y0, y1) around what matters: the focal track and the forecasts."""
+    focal = scene.focal
+    parts = [EMPTY if focal is None else _history(focal.xy, focal.steps)]
+    parts += [EMPTY if scene.future is None else scene.future]
+    parts += [f.xy.reshape(-1, 2) for f in scene.forecasts]
+    points = np.concatenate([p for p in parts if len(p)] or [EMPTY])
+    points = points[np.isfinite(points).all(axis=1)]
+    if not len(points):  # no focal track stored: fall back to whatever there is
+        points = np.concatenate([t.xy for t in scene.tracks] + [lane.centerline for lane in scene.lanes] + [EMPTY])
+    if not len(points):
+        return -VIEW_MIN_EXTENT_M / 2, VIEW_MIN_EXTENT_M / 2, -VIEW_MIN_EXTENT_M / 2, VIEW_MIN_EXTENT_M / 2
+    low, high = points.min(axis=0), points.max(axis=0)
+    center = (low + high) / 2
+    half = max(float((high - low).max()) / 2 + VIEW_MARGIN_M, VIEW_MIN_EXTENT_M / 2)
+    return center[0] - half, center[0] + half, center[1] - half, center[1] + half
+
+
+def scale_bar_length(extent_m: float) -> int:
+    """The longest of 1, 2, 5 x 10^k metres that fits in a fifth of the view."""
+    fitting = [s for s in SCALE_BAR_STEPS_M if s <= extent_m / 5]
+    return fitting[-1] if fitting else SCALE_BAR_STEPS_M[0]
+
+
+def add_scale_bar(ax: "Axes", extent_m: float, fontsize: float = 8) -> None:
+    from matplotlib.font_manager import FontProperties
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+
+    length = scale_bar_length(extent_m)
+    bar = AnchoredSizeBar(ax.transData, length, f"{length} m", "lower right", pad=0.4, borderpad=0.6, sep=3,
+                          frameon=True, size_vertical=extent_m / 250, fontproperties=FontProperties(size=fontsize))
+    bar.patch.set(facecolor="white", alpha=0.85, edgecolor="none")
+    ax.add_artist(bar)
+
+
+def _draw_lanes(ax: "Axes", scene: Scene, thumb: bool) -> None:
+    from matplotlib.collections import LineCollection, PolyCollection
+
+    polygons = [np.concatenate([lane.left, lane.right[::-1]]) for lane in scene.lanes if len(lane.left)]
+    ax.add_collection(PolyCollection(polygons, facecolors=DRIVABLE_COLOR, edgecolors="#dadada",
+                                     linewidths=0.3 if thumb else 0.5, zorder=0))
+    ax.add_collection(LineCollection([lane.centerline for lane in scene.lanes], colors=CENTERLINE_COLOR,
+                                     linewidths=0.5 if thumb else 0.7, linestyles=(0, (4, 3)), zorder=1))
+
+
+def _draw_agents(ax: "Axes", scene: Scene, thumb: bool) -> list["Artist"]:
+    from matplotlib.collections import LineCollection
+    from matplotlib.lines import Line2D
+
+    others = [t for t in scene.tracks if t.track_id != scene.focal_track_id]
+    lines = [h for h in (_history(t.xy, t.steps) for t in others) if len(h) > 1]
+    ax.add_collection(LineCollection(lines, colors=AGENT_COLOR, linewidths=0.8 if thumb else 1.1, alpha=0.8,
+                                     zorder=2))
+    now = np.array([p for p in (_now(t.xy, t.steps) for t in others) if p is not None]).reshape(-1, 2)
+    ax.scatter(now[:, 0], now[:, 1], s=6 if thumb else 14, color=AGENT_COLOR, zorder=2, linewidths=0)
+    handles: list[Artist] = [Line2D([], [], color=AGENT_COLOR, lw=1.1, marker="o", ms=3.5, gid="agents",
+                                    label="other agents: history, position now")]
+    focal = scene.focal
+    if focal is not None:
+        history = _history(focal.xy, focal.steps)
+        ax.plot(history[:, 0], history[:, 1], color=HISTORY_COLOR, lw=1.6 if thumb else 2.2, zorder=4,
+                solid_capstyle="round")
+        current = _now(focal.xy, focal.steps)
+        if current is not None:
+            ax.scatter([current[0]], [current[1]], s=22 if thumb else 50, color="white", edgecolors=HISTORY_COLOR,
+                       linewidths=1.4, zorder=7)
+        handles.insert(0, Line2D([], [], color=HISTORY_COLOR, lw=2.2, marker="o", mfc="white", ms=6, gid="focal",
+                                 label=f"focal track {focal.track_id}: history, position now"))
+    return handles
+
+
+def _draw_forecast(ax: "Axes", forecast: Forecast, color: str, thumb: bool) -> None:
+    p = forecast.probability
+    top = int(np.argmax(p)) if len(p) else -1
+    peak = float(p.max()) if len(p) and p.max() > 0 else 1.0
+    for mode in np.argsort(p, kind="stable"):  # the most probable mode drawn last, on top
+        xy = forecast.xy[mode]
+        alpha = MIN_MODE_ALPHA + (1 - MIN_MODE_ALPHA) * float(p[mode]) / peak
+        width = (1.6 if thumb else 2.4) if mode == top else (0.9 if thumb else 1.3)
+        ax.plot(xy[:, 0], xy[:, 1], color=color, lw=width, alpha=alpha, zorder=6, solid_capstyle="round")
+        ax.scatter([xy[-1, 0]], [xy[-1, 1]], s=(18 if thumb else 36) if mode == top else (6 if thumb else 12),
+                   color=color, alpha=alpha, zorder=6, linewidths=0)
+
+
+def forecast_label(forecast: Forecast) -> str:
+    m = forecast.metrics
+    scores = (f"minFDE6 {m['minFDE6']:.2f} m, minADE6 {m['minADE6']:.2f} m" if "minFDE6" in m
+              else "no ground truth to score")
+    modes = len(forecast.probability)
+    return f"{forecast.run}: {scores} ({modes} mode{'' if modes == 1 else 's'})"
+
+
+def draw_scene(ax: "Axes", scene: Scene, thumb: bool = False, runs: list[str] | None = None) -> list["Artist"]:
+    """Draws `scene` on `ax` (equal scale, square window, scale bar); returns the legend handles,
+    each with a gid saying what it stands for: focal, agents, truth or run:NAME.
+
+    A run's colour is its position in `runs` (default: the scene's forecasts), so it stays the
+    same in every panel even where another run has no forecast.
+    """
+    from matplotlib.lines import Line2D
+
+    _draw_lanes(ax, scene, thumb)
+    handles = _draw_agents(ax, scene, thumb)
+    if scene.future is not None:
+        ax.plot(scene.future[:, 0], scene.future[:, 1], color=TRUTH_COLOR, lw=2.0 if thumb else 3.0, zorder=5,
+                solid_capstyle="round")
+        ax.scatter([scene.future[-1, 0]], [scene.future[-1, 1]], marker="*", s=50 if thumb else 110,
+                   color=TRUTH_COLOR, zorder=5, linewidths=0)
+        handles.append(Line2D([], [], color=TRUTH_COLOR, lw=3.0, marker="*", ms=9, gid="truth",
+                              label="ground truth (6 s)"))
+    order = runs if runs is not None else [f.run for f in scene.forecasts]
+    for forecast in scene.forecasts:
+        color = run_color(order.index(forecast.run) if forecast.run in order else len(order))
+        _draw_forecast(ax, forecast, color, thumb)
+        handles.append(Line2D([], [], color=color, lw=2.4, marker="o", ms=5, gid=f"run:{forecast.run}",
+                              label=forecast_label(forecast)))
+    x0, x1, y0, y1 = scene_view(scene)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    for spine in ax.spines.values():
+        spine.set_color("#bbbbbb")
+    add_scale_bar(ax, x1 - x0, fontsize=6 if thumb else 8)
+    return handles

@@ -1,0 +1,102 @@
+"""Databases for the figure and report tests: the real scenario and the synthetic set, each with
+the constant-velocity run, a tiny (random-weight) 6-mode model run and its training history."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from fmae_eval import api
+from fmae_eval.db import connect
+from fmae_eval.models import ForecastModel, PretrainModel, save_checkpoint
+from fmae_eval.models.sizes import forecast_config, pretrain_config
+
+from tests.conftest import REAL_SCENARIO_ID
+
+EPOCHS = 4
+
+
+def add_history(db: Path, name: str, phase: str, checkpoint: Path | None) -> None:
+    """A finished training run with EPOCHS epochs, as `fmae train` records it (losses falling)."""
+    forecasting = phase != "pretrain"
+    con = connect(db)
+    try:
+        con.execute(
+            "insert into train_runs (name, phase, status, config, run_dir, num_train_scenarios, num_val_scenarios, "
+            "world_size, device, started_at, finished_at, best_checkpoint, last_checkpoint, best_epoch, "
+            "best_metric_name, best_metric, epochs_completed, stop_reason) values (?, ?, 'finished', ?, ?, 6, 2, 1, "
+            "'cpu', current_timestamp, current_timestamp, ?, ?, ?, ?, ?, ?, 'epochs')",
+            [name, phase, json.dumps({"phase": phase}), str(db.parent), None if checkpoint is None else
+             str(checkpoint.resolve()), None, EPOCHS - 2, "minFDE6" if forecasting else "val_loss", 1.5, EPOCHS],
+        )
+        for epoch in range(EPOCHS):
+            loss = 5.0 / (1 + epoch)
+            metrics = [loss, loss * 2, 0.5, loss / 2, loss, 0.25] if forecasting else [None] * 6
+            con.execute(
+                "insert into train_epochs (run_name, epoch, lr, train_loss, train_terms, val_loss, val_terms, minADE1, "
+                "minFDE1, MR1, minADE6, minFDE6, MR6, scenarios_per_s, wall_s, data_wait_share, is_best, recorded_at) "
+                "values (?, ?, ?, ?, map(), ?, map(), ?, ?, ?, ?, ?, ?, 10.0, 1.0, 0.01, ?, current_timestamp)",
+                [name, epoch, 1e-3 * (epoch + 1) / EPOCHS, loss, loss * 1.1, *metrics, epoch == EPOCHS - 2],
+            )
+    finally:
+        con.close()
+
+
+def _database(folder: Path, sources: list[Path]) -> Path:
+    db = folder / "fmae.duckdb"
+    api.ingest(sources, db, split="val")
+    api.predict(db, "cv", cv=True)
+    torch.manual_seed(0)
+    model = ForecastModel(forecast_config("tiny"))
+    checkpoint = save_checkpoint(folder / "tiny.ckpt", model, "forecast", model.config, None)
+    api.predict(db, "tiny", checkpoint=checkpoint)
+    add_history(db, "tiny-train", "scratch", checkpoint)
+    add_history(db, "tiny-pretrain", "pretrain", None)  # not behind any run: the report shows it on request
+    return db
+
+
+@pytest.fixture(scope="session")
+def real_db(real_scenario_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _database(tmp_path_factory.mktemp("viz_real"), [real_scenario_dir])
+
+
+@pytest.fixture(scope="session")
+def synth_db(synth_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _database(tmp_path_factory.mktemp("viz_synth"), [synth_dataset / "train", synth_dataset / "val"])
+
+
+@pytest.fixture(params=["real", "synth"])
+def any_db(request: pytest.FixtureRequest) -> tuple[Path, str]:
+    """(database, a scenario id in it) for the real scenario and for synthetic data."""
+    db = request.getfixturevalue(f"{request.param}_db")
+    if request.param == "real":
+        return db, REAL_SCENARIO_ID
+    con = connect(db, read_only=True)
+    try:
+        scenario = con.execute("select min(scenario_id) from scenarios").fetchall()[0][0]
+    finally:
+        con.close()
+    return db, scenario
+
+
+@pytest.fixture(scope="session")
+def pretrain_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    model = PretrainModel(pretrain_config("tiny"))
+    return save_checkpoint(tmp_path_factory.mktemp("viz_ckpt") / "mae.ckpt", model, "pretrain", model.config, None)
+
+
+@pytest.fixture
+def db_copy(tmp_path: Path):
+    """A private copy of a session database, for tests that write."""
+
+    def make(db: Path) -> Path:
+        target = tmp_path / "copy.duckdb"
+        shutil.copy(db, target)
+        return target
+
+    return make

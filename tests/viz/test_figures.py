@@ -1,0 +1,165 @@
+"""`fmae viz ...`: every figure, for the real scenario and for synthetic data, as a valid PNG or SVG
+that is not empty (the runs' colours are in it), and the errors a user can make."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib.image import imread
+from typer.testing import CliRunner
+
+from fmae_eval.cli import app
+from fmae_eval.viz.output import RUN_COLORS, TRUTH_COLOR
+
+runner = CliRunner()
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+SVG_NS = "{http://www.w3.org/2000/svg}"
+
+
+def invoke(*args: str):
+    result = runner.invoke(app, [str(a) for a in args])
+    return result
+
+
+def pixels_of(png: Path, hex_color: str, tolerance: float = 0.02) -> int:
+    """How many pixels of the PNG have this colour."""
+    image = imread(png)[..., :3]
+    rgb = np.array([int(hex_color[i:i + 2], 16) / 255 for i in (1, 3, 5)])
+    return int((np.abs(image - rgb).max(axis=-1) < tolerance).sum())
+
+
+def assert_png(path: Path, min_side: int = 300) -> np.ndarray:
+    assert path.read_bytes()[:8] == PNG_MAGIC
+    image = imread(path)
+    assert min(image.shape[:2]) >= min_side
+    assert (image[..., :3] < 0.9).any(axis=-1).mean() > 0.01, "the figure is (almost) blank"
+    return image
+
+
+def svg_text(path: Path) -> str:
+    root = ET.parse(path).getroot()
+    assert root.tag == f"{SVG_NS}svg"
+    return " ".join(t.strip() for t in root.itertext() if t.strip())
+
+
+def test_scenario_png_and_svg(any_db: tuple[Path, str], tmp_path: Path) -> None:
+    db, scenario = any_db
+    result = invoke("viz", "scenario", "--db", db, "--scenario", scenario, "--out", tmp_path / "s.png")
+    assert result.exit_code == 0, result.output
+    assert result.stdout.strip() == str(tmp_path / "s.png")
+    assert_png(tmp_path / "s.png")
+    assert pixels_of(tmp_path / "s.png", TRUTH_COLOR) > 50  # the ground truth is drawn
+    assert pixels_of(tmp_path / "s.png", RUN_COLORS[0]) > 50 and pixels_of(tmp_path / "s.png", RUN_COLORS[1]) > 50
+
+    result = invoke("viz", "scenario", "--db", db, "--scenario", scenario, "--run", "tiny", "--run", "cv",
+                    "--out", tmp_path / "s.svg")
+    assert result.exit_code == 0, result.output
+    text = svg_text(tmp_path / "s.svg")
+    assert scenario in text and "minFDE6" in text and "minADE6" in text
+    assert text.index("tiny:") < text.index("cv:")  # the legend follows --run
+    assert " m" in text  # the scale bar's label
+
+
+def test_scenario_legend_numbers_are_the_scenario_metrics(real_db: Path, tmp_path: Path) -> None:
+    from fmae_eval import api
+    from tests.conftest import REAL_SCENARIO_ID
+
+    row = api.open(real_db).scenario_metrics("cv").row(0, named=True)
+    invoke("viz", "scenario", "--db", real_db, "--scenario", REAL_SCENARIO_ID, "--run", "cv", "--out",
+           tmp_path / "s.svg")
+    assert f"cv: minFDE6 {row['minFDE6']:.2f} m, minADE6 {row['minADE6']:.2f} m" in svg_text(tmp_path / "s.svg")
+
+
+def test_reconstruct(any_db: tuple[Path, str], pretrain_checkpoint: Path, tmp_path: Path) -> None:
+    db, scenario = any_db
+    out = tmp_path / "r.png"
+    result = invoke("viz", "reconstruct", "--db", db, "--checkpoint", pretrain_checkpoint, "--scenario", scenario,
+                    "--seed", "3", "--out", out)
+    assert result.exit_code == 0, result.output
+    image = assert_png(out)
+    assert image.shape[1] > 2 * image.shape[0]  # three panels side by side
+    from fmae_eval.viz.reconstruct import RECONSTRUCTED_COLOR
+
+    assert pixels_of(out, RECONSTRUCTED_COLOR) > 50
+
+    svg = tmp_path / "r.svg"
+    assert invoke("viz", "reconstruct", "--db", db, "--checkpoint", pretrain_checkpoint, "--scenario", scenario,
+                  "--seed", "3", "--out", svg).exit_code == 0
+    text = svg_text(svg)
+    assert "original scene" in text and "masked input" in text and "reconstruction" in text and "seed 3" in text
+
+
+def test_reconstruct_refuses_a_forecasting_checkpoint(real_db: Path, tmp_path: Path) -> None:
+    from tests.conftest import REAL_SCENARIO_ID
+
+    result = invoke("viz", "reconstruct", "--db", real_db, "--checkpoint", real_db.parent / "tiny.ckpt",
+                    "--scenario", REAL_SCENARIO_ID, "--out", tmp_path / "r.png")
+    assert result.exit_code == 2 and "forecast checkpoint has no decoder" in result.stderr
+    assert not (tmp_path / "r.png").exists()
+
+
+@pytest.mark.parametrize("split", ["city", "difficulty", "overall"])
+def test_metrics_chart(any_db: tuple[Path, str], tmp_path: Path, split: str) -> None:
+    db, _ = any_db
+    result = invoke("viz", "metrics", "--db", db, "--run", "cv", "--run", "tiny", "--split", split,
+                    "--out", tmp_path / "m.svg")
+    assert result.exit_code == 0, result.output
+    text = svg_text(tmp_path / "m.svg")
+    assert "cv" in text and "tiny" in text and "minFDE6" in text and "MR6" in text and "n=" in text
+    assert invoke("viz", "metrics", "--db", db, "--run", "cv", "--run", "tiny", "--split", split,
+                  "--out", tmp_path / "m.png").exit_code == 0
+    assert pixels_of(tmp_path / "m.png", RUN_COLORS[0]) > 200 and pixels_of(tmp_path / "m.png", RUN_COLORS[1]) > 200
+
+
+def test_worst_sheet_and_folder(any_db: tuple[Path, str], tmp_path: Path) -> None:
+    from fmae_eval import api
+
+    db, _ = any_db
+    worst = api.open(db).scenario_metrics("tiny").sort(["minFDE6", "scenario_id"], descending=[True, False])
+    result = invoke("viz", "worst", "--db", db, "--run", "tiny", "-n", "3", "--out", tmp_path / "w.svg")
+    assert result.exit_code == 0, result.output
+    text = svg_text(tmp_path / "w.svg")
+    shown = min(3, worst.height)
+    for rank, scenario in enumerate(worst["scenario_id"][:shown], start=1):
+        assert f"#{rank} {scenario}" in text
+    result = invoke("viz", "worst", "--db", db, "--run", "tiny", "-n", "2", "--by", "minADE6", "--out",
+                    tmp_path / "folder")
+    assert result.exit_code == 0, result.output
+    written = [Path(p) for p in result.stdout.split()]
+    assert written[0] == tmp_path / "folder" / "worst.png" and len(written) == 1 + min(2, worst.height)
+    for path in written:
+        assert_png(path)
+
+
+def test_training_curves(real_db: Path, tmp_path: Path) -> None:
+    result = invoke("viz", "training", "--db", real_db, "--train-run", "tiny-train", "--train-run", "tiny-pretrain",
+                    "--out", tmp_path / "t.svg")
+    assert result.exit_code == 0, result.output
+    text = svg_text(tmp_path / "t.svg")
+    assert "tiny-train (scratch)" in text and "tiny-pretrain (pretrain)" in text and "learning rate" in text
+    assert "validation minFDE6" in text
+    assert invoke("viz", "training", "--db", real_db, "--train-run", "tiny-train", "--out", tmp_path / "t.png"
+                  ).exit_code == 0
+    assert_png(tmp_path / "t.png")
+
+
+def test_errors_name_what_to_do(real_db: Path, tmp_path: Path) -> None:
+    from tests.conftest import REAL_SCENARIO_ID
+
+    jpg = invoke("viz", "scenario", "--db", real_db, "--scenario", REAL_SCENARIO_ID, "--out", tmp_path / "s.jpg")
+    assert jpg.exit_code == 2 and "use .png or .svg" in jpg.stderr
+    unknown = invoke("viz", "scenario", "--db", real_db, "--scenario", "nope", "--out", tmp_path / "s.png")
+    assert unknown.exit_code == 2 and "no scenario nope" in unknown.stderr
+    run = invoke("viz", "metrics", "--db", real_db, "--run", "missing", "--out", tmp_path / "m.png")
+    assert run.exit_code == 2 and "no run named missing" in run.stderr and "cv" in run.stderr
+    training = invoke("viz", "training", "--db", real_db, "--train-run", "missing", "--out", tmp_path / "t.png")
+    assert training.exit_code == 2 and "no training run named missing" in training.stderr
+    before = real_db.read_bytes()
+    over = invoke("viz", "metrics", "--db", real_db, "--run", "cv", "--out", real_db.with_suffix(".png"))
+    assert over.exit_code == 0  # a sibling is fine
+    itself = invoke("viz", "scenario", "--db", real_db, "--scenario", REAL_SCENARIO_ID, "--out", real_db)
+    assert itself.exit_code == 2 and real_db.read_bytes() == before
+    assert not list(tmp_path.iterdir())
