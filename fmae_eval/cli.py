@@ -9,13 +9,14 @@ import typer
 from typer.core import TyperGroup
 
 from fmae_eval import __version__
-from fmae_eval.commands import check, experiment, ingest, metrics, predict, sql, submission, synth, train
+from fmae_eval.commands import check, experiment, ingest, metrics, predict, report, sql, submission, synth, train, viz
 from fmae_eval.commands import features
 from fmae_eval.commands.common import console
 
 # `fmae --help` lists the commands in the order a user runs them
 COMMAND_ORDER = (
-    "ingest", "features", "train", "predict", "metrics", "sql", "import", "export", "synth", "experiment", "check",
+    "ingest", "features", "train", "predict", "metrics", "viz", "report", "sql", "import", "export", "synth",
+    "experiment", "check",
 )
 
 
@@ -42,6 +43,8 @@ app.add_typer(features.app, name="features")
 app.add_typer(train.app, name="train")
 app.command("predict")(predict.predict)
 app.command("metrics")(metrics.metrics)
+app.add_typer(viz.app, name="viz")
+app.command("report")(report.report)
 app.command("sql")(sql.sql)
 app.add_typer(submission.import_app, name="import")
 app.add_typer(submission.export_app, name="export")

@@ -51,8 +51,8 @@ def test_help_lists_the_commands_in_pipeline_order() -> None:
     panel = result.stdout[result.stdout.index("Commands"):]
     listed = [line.strip("│ ").split()[0] for line in panel.splitlines()[1:] if line.startswith("│ ") and
               not line.startswith("│  ")]
-    assert listed == ["ingest", "features", "train", "predict", "metrics", "sql", "import", "export", "synth",
-                      "experiment", "check"]
+    assert listed == ["ingest", "features", "train", "predict", "metrics", "viz", "report", "sql", "import",
+                      "export", "synth", "experiment", "check"]
 
 
 # results on stdout, progress bars and notes on stderr

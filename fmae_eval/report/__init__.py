@@ -1,0 +1,81 @@
+"""`fmae report`: one self-contained HTML page comparing runs.
+
+- `collect`: the numbers and scenes, read through one read-only connection;
+- `render`: the HTML (report.css and report.js are inlined; figures are inline SVG and PNG);
+- `build_report`: collect, draw, render, write atomically.
+
+The page needs no server and loads nothing at view time: its content security policy allows
+only what is inline. Its size does not grow with the database: the tables hold one row per
+run and slice value, the worst-scenarios table and the gallery a fixed number of scenarios.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from fmae_eval.db import Database
+from fmae_eval.files import atomic_write
+from fmae_eval.metrics import SLICES
+from fmae_eval.report.collect import GalleryEntry, ReportConfig, ReportData, collect
+
+GALLERY_FIGURE_IN = 4.5
+GALLERY_DPI = 120  # 540 pixels: sharp when enlarged
+
+__all__ = ["ReportConfig", "ReportResult", "build_report"]
+
+
+@dataclass(frozen=True)
+class ReportResult:
+    out: Path
+    bytes: int
+    scored: int  # scenarios scored by at least one run
+    gallery: int  # scenarios drawn
+    training_runs: tuple[str, ...]
+
+
+def build_report(db: Database, config: ReportConfig, out: Path,
+                 on_start: Callable[[int], None] | None = None,
+                 on_step: Callable[[], None] | None = None) -> ReportResult:
+    """Writes the report of `config.runs` to `out`.
+
+    Progress: `on_start(total)` with the number of steps (gallery scenes read, figures drawn),
+    called again with the exact number once the gallery is chosen; `on_step()` after each.
+    """
+    from fmae_eval.report.render import render
+    from fmae_eval.viz.charts import metrics_chart, training_figure
+    from fmae_eval.viz.output import figure_bytes
+    from fmae_eval.viz.scenes import scene_panel
+
+    db.refuse_as_output(out)
+    total = config.gallery_worst + config.gallery_sample
+    if on_start:
+        on_start(2 * total + len(SLICES) + 1)
+    with db.reader() as con:
+        data: ReportData = collect(con, str(db.path), config, on_scene=on_step)
+    drawn = len(data.worst_gallery) + len(data.sample_gallery)
+    if on_start:
+        on_start(2 * drawn + len(SLICES) + 1)
+    step = on_step or (lambda: None)
+    charts = {}
+    for slice_name in SLICES:
+        charts[slice_name] = figure_bytes(metrics_chart(data.metrics[slice_name], slice_name, config.runs), "svg")
+        step()
+    training = figure_bytes(training_figure(data.histories), "svg") if data.histories else None
+    step()
+    images: dict[int, bytes] = {}
+    for entry in [*data.worst_gallery, *data.sample_gallery]:
+        images[id(entry)] = figure_bytes(scene_panel(entry.scene, config.runs, GALLERY_FIGURE_IN), "png",
+                                         dpi=GALLERY_DPI)
+        step()
+
+    def image(entry: GalleryEntry) -> bytes:
+        return images[id(entry)]
+
+    page = render(data, charts, training, image, dt.datetime.now())
+    encoded = page.encode("utf-8")
+    atomic_write(out, lambda tmp: Path(tmp).write_bytes(encoded))
+    return ReportResult(Path(out), len(encoded), data.scored, len(images),
+                        tuple(h.name for h in data.histories))

@@ -1,0 +1,125 @@
+"""Everything the report shows, read through one read-only connection: the runs, their metrics
+overall and for every slice, the training runs behind them, and the scenes of the gallery."""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import duckdb
+import pyarrow as pa
+
+from fmae_eval.errors import FmaeError
+from fmae_eval.features.fetch import storage_ranges
+from fmae_eval.metrics import DEFAULT_CITY_GROUPS, SLICES, RunCoverage, check_runs, compute_metrics
+from fmae_eval.viz.data import Scene, TrainingHistory, load_scene, training_history, training_runs_of
+
+GALLERY_WORST = 12  # scenarios drawn in each half of the gallery by default
+GALLERY_SAMPLE = 12
+WORST_TABLE_ROWS = 100
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    runs: tuple[str, ...]
+    city_groups: tuple[tuple[str, tuple[str, ...]], ...] = DEFAULT_CITY_GROUPS
+    gallery_worst: int = GALLERY_WORST
+    gallery_sample: int = GALLERY_SAMPLE
+    seed: int = 0  # of the random sample
+    worst_rows: int = WORST_TABLE_ROWS
+    train_runs: tuple[str, ...] = ()  # training runs to chart besides those found behind the runs
+    ranked_by: str = "minFDE6"
+
+
+@dataclass(frozen=True)
+class GalleryEntry:
+    scene: Scene
+    rank: int | None  # 1 = the worst; None for the random sample
+    trajectory_type: str
+
+
+@dataclass
+class ReportData:
+    config: ReportConfig
+    database: str
+    runs: pa.Table  # one row per run: run, kind, checkpoint_path, created_at, num_scenarios, num_modes
+    coverage: list[RunCoverage]
+    metrics: dict[str, pa.Table]  # slice name -> compute_metrics result
+    worst: pa.Table  # the first run's worst scenarios, with every run's per-scenario metrics
+    scored: int  # scenarios scored by at least one run
+    histories: list[TrainingHistory]
+    train_runs: pa.Table  # train_runs rows of the histories
+    worst_gallery: list[GalleryEntry] = field(default_factory=list)
+    sample_gallery: list[GalleryEntry] = field(default_factory=list)
+
+
+def _worst_table(con: duckdb.DuckDBPyConnection, config: ReportConfig) -> pa.Table:
+    """The first run's `worst_rows` worst scenarios by `ranked_by`, one column per run and metric."""
+    first = config.runs[0]
+    per_run = ", ".join(
+        f"max(m.minFDE6) filter (where m.run = $run{i}) as \"minFDE6 {i}\", "
+        f"max(m.minADE6) filter (where m.run = $run{i}) as \"minADE6 {i}\""
+        for i in range(len(config.runs))
+    )
+    params: dict[str, object] = {f"run{i}": run for i, run in enumerate(config.runs)}
+    params |= {"first": first, "n": config.worst_rows, "runs": list(config.runs)}
+    return con.sql(
+        f"""
+        with ranked as (
+            select scenario_id, {config.ranked_by} as value from scenario_metrics where run = $first
+            order by {config.ranked_by} desc, scenario_id limit $n
+        )
+        select r.scenario_id, v.city, v.trajectory_type, {per_run}
+        from ranked r join scenario_slices v using (scenario_id)
+        join scenario_metrics m on m.scenario_id = r.scenario_id and list_contains($runs, m.run)
+        group by r.scenario_id, r.value, v.city, v.trajectory_type
+        order by r.value desc, r.scenario_id
+        """,
+        params=params,
+    ).to_arrow_table()
+
+
+def _gallery_ids(con: duckdb.DuckDBPyConnection, config: ReportConfig) -> tuple[list[str], list[str], int]:
+    """The worst ids of the first run, a seeded random sample of the other scored ids, and how many there are."""
+    worst = [r[0] for r in con.execute(
+        f"select scenario_id from scenario_metrics where run = ? order by {config.ranked_by} desc, scenario_id "
+        "limit ?", [config.runs[0], config.gallery_worst]).fetchall()]
+    scored = [r[0] for r in con.execute(
+        "select distinct scenario_id from scenario_metrics where list_contains(?, run) order by scenario_id",
+        [list(config.runs)]).fetchall()]
+    taken = set(worst)
+    rest = [i for i in scored if i not in taken]
+    sample = random.Random(config.seed).sample(rest, min(config.gallery_sample, len(rest)))
+    return worst, sorted(sample), len(scored)
+
+
+def collect(con: duckdb.DuckDBPyConnection, database: str, config: ReportConfig,
+            on_scene: Callable[[], None] | None = None) -> ReportData:
+    """Reads the report's data; `on_scene()` is called after each gallery scene is read."""
+    coverage = check_runs(con, list(config.runs))
+    if not any(c.scored for c in coverage):
+        raise FmaeError(f"no scored scenario in run(s) {', '.join(config.runs)}: none has ground truth")
+    metrics = {s: compute_metrics(con, list(config.runs), s, config.city_groups) for s in SLICES}
+    runs = con.sql("select run, kind, checkpoint_path, created_at, num_scenarios, num_modes from runs "
+                   "where list_contains($runs, run) order by list_position($runs, run)",
+                   params={"runs": list(config.runs)}).to_arrow_table()
+    names = list(dict.fromkeys([*training_runs_of(con, config.runs), *config.train_runs]))
+    histories = training_history(con, names) if names else []
+    train_runs = con.sql(
+        "select name, phase, status, epochs_completed, best_epoch, best_metric_name, best_metric, num_train_scenarios, "
+        "num_val_scenarios, device, started_at from train_runs where list_contains($names, name) "
+        "order by list_position($names, name)", params={"names": names}).to_arrow_table()
+    worst_ids, sample_ids, scored = _gallery_ids(con, config)
+    data = ReportData(config, database, runs, coverage, metrics, _worst_table(con, config), scored, histories,
+                      train_runs)
+    types = dict(con.execute("select scenario_id, trajectory_type from scenario_slices where list_contains(?, "
+                             "scenario_id)", [worst_ids + sample_ids]).fetchall())
+    ranges = storage_ranges(con) if worst_ids or sample_ids else None
+    for ids, entries, ranked in ((worst_ids, data.worst_gallery, True), (sample_ids, data.sample_gallery, False)):
+        for rank, scenario_id in enumerate(ids, start=1):
+            scene = load_scene(con, scenario_id, config.runs, ranges)
+            entries.append(GalleryEntry(scene, rank if ranked else None, types.get(scenario_id, "")))
+            if on_scene:
+                on_scene()
+    return data

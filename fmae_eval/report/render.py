@@ -1,0 +1,263 @@
+"""The report's HTML: one self-contained page (styles, script and figures inline; a content
+security policy forbids loading anything else), every piece of data escaped.
+
+Metric cells carry the exact value in ``data-value`` and show it to 3 decimals; a later run's
+cell adds its difference to the first run's on the same slice value (green when lower).
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import math
+import re
+from collections.abc import Callable, Iterable, Sequence
+from html import escape
+from importlib import resources
+
+import pyarrow as pa
+
+from fmae_eval import __version__
+from fmae_eval.metrics import METRIC_COLUMNS, SLICES
+from fmae_eval.report.collect import GalleryEntry, ReportData
+from fmae_eval.viz.output import AGENT_COLOR, HISTORY_COLOR, TRUTH_COLOR, run_color
+
+CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"
+SLICE_TITLES = {"overall": "Overall", "city": "By city", "city_group": "By city group",
+                "object_type": "By object type", "trajectory_type": "By trajectory type",
+                "difficulty": "By difficulty"}
+SLICE_NOTES = {
+    "city_group": "City groups: {groups}; cities in no group count as 'other'.",
+    "trajectory_type": "The focal track's ground-truth motion (thresholds in schemas/views/scenario_slices.sql).",
+    "difficulty": "Tertiles of the constant-velocity baseline's FDE over the scenarios each run scored.",
+}
+METRIC_NOTES = ("minADE/minFDE: average/final displacement error in metres of the best of K modes (K=6: the "
+                "mode with the smallest FDE; K=1: the most probable mode); MR: share of scenarios whose FDE "
+                "exceeds 2 m; brier_minFDE6 adds (1 - p)² of the K=6 mode. Lower is better everywhere.")
+
+
+def _asset(name: str) -> str:
+    return resources.files("fmae_eval.report").joinpath(name).read_text(encoding="utf-8")
+
+
+def _fmt(value: object) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, float):
+        return "–" if not math.isfinite(value) else f"{value:.3f}"
+    if isinstance(value, int):
+        return f"{value:,}"
+    if isinstance(value, dt.datetime):
+        return value.strftime("%Y-%m-%d %H:%M")
+    return str(value)
+
+
+def _num(value: float | int | None, extra: str = "", metric: str | None = None, best: bool = False) -> str:
+    """A numeric cell: the exact value in data-value (what sorting and tests read), 3 decimals shown."""
+    attrs = "" if value is None else f' data-value="{value!r}"'
+    attrs += "" if metric is None else f' data-metric="{metric}"'
+    return f'<td class="num{" best" if best else ""}"{attrs}><span class="v">{escape(_fmt(value))}</span>{extra}</td>'
+
+
+def _delta(value: float, base: float | None) -> str:
+    if base is None or value is None:
+        return ""
+    d = value - base
+    kind = "better" if d < 0 else "worse" if d > 0 else "same"
+    return f'<span class="delta {kind}" title="difference to the first run">{d:+.3f}</span>'
+
+
+def _table(head: Sequence[str], rows: Iterable[str], cls: str = "", caption: str = "",
+           numeric: Sequence[bool] = (), attrs: str = "") -> str:
+    ths = "".join(
+        f'<th scope="col"{" class=num" if i < len(numeric) and numeric[i] else ""}>'
+        f'<button type="button">{escape(h)}</button></th>' for i, h in enumerate(head))
+    cap = f"<caption>{escape(caption)}</caption>" if caption else ""
+    return (f'<div class="scroll"><table class="sortable {cls}"{attrs}>{cap}<thead><tr>{ths}</tr></thead>'
+            f"<tbody>{''.join(rows)}</tbody></table></div>")
+
+
+def metric_table(result: pa.Table, slice_name: str, runs: Sequence[str]) -> str:
+    """One row per slice value and run: count and METRIC_COLUMNS, differences to the first run."""
+    rows = result.to_pylist()
+    key = (lambda r: "all") if slice_name == "overall" else (lambda r: r[slice_name])
+    first = {key(r): r for r in rows if r["run"] == runs[0]}
+    best: dict[tuple[object, str], float] = {}
+    for r in rows:
+        for m in METRIC_COLUMNS:
+            best[(key(r), m)] = min(best.get((key(r), m), math.inf), r[m])
+    out = []
+    for r in rows:
+        base = first.get(key(r)) if r["run"] != runs[0] else None
+        cells = [] if slice_name == "overall" else [f"<td>{escape(str(key(r)))}</td>"]
+        cells += [f'<td class="run">{_swatch(runs.index(r["run"]))}{escape(r["run"])}</td>',
+                  _num(r["count"], metric="count")]
+        for m in METRIC_COLUMNS:
+            cells.append(_num(r[m], extra=_delta(r[m], None if base is None else base[m]), metric=m,
+                              best=len(runs) > 1 and r[m] == best[(key(r), m)]))
+        out.append(f'<tr data-run="{escape(r["run"])}" data-key="{escape(str(key(r)))}">{"".join(cells)}</tr>')
+    head = ([] if slice_name == "overall" else [slice_name]) + ["run", "count", *METRIC_COLUMNS]
+    numeric = ([] if slice_name == "overall" else [False]) + [False] + [True] * (1 + len(METRIC_COLUMNS))
+    return _table(head, out, cls="metrics", numeric=numeric, attrs=f' data-slice="{slice_name}"')
+
+
+def _svg(data: bytes, prefix: str) -> str:
+    """An SVG file as inline markup: no XML prolog, doctype or metadata, its ids prefixed so that
+    several charts in one page never share one (matplotlib names clip paths and markers by content)."""
+    text = data.decode("utf-8")
+    text = re.sub(r"<metadata>.*?</metadata>", "", text[text.index("<svg"):], flags=re.DOTALL)
+    text = re.sub(r'\bid="([^"]+)"', rf'id="{prefix}-\1"', text)
+    text = re.sub(r'((?:xlink:)?href)="#([^"]+)"', rf'\1="#{prefix}-\2"', text)
+    return re.sub(r"url\(#([^)]+)\)", rf"url(#{prefix}-\1)", text)
+
+
+def _png(data: bytes, alt: str) -> str:
+    return f'<img src="data:image/png;base64,{base64.b64encode(data).decode()}" alt="{escape(alt)}">'
+
+
+def _runs_section(data: ReportData) -> str:
+    coverage = {c.run: c for c in data.coverage}
+    rows = []
+    for r in data.runs.to_pylist():
+        c = coverage[r["run"]]
+        rows.append(f'<tr><td class="run">{escape(r["run"])}</td><td>{escape(r["kind"])}</td>'
+                    f'{_num(c.predicted)}{_num(c.scored)}{_num(r["num_modes"])}'
+                    f'<td class="path">{escape(r["checkpoint_path"] or "–")}</td><td>{escape(_fmt(r["created_at"]))}</td></tr>')
+    head = ["run", "kind", "scenarios forecast", "scored (with ground truth)", "modes", "checkpoint or file", "created"]
+    return _table(head, rows, numeric=[False, False, True, True, True, False, False])
+
+
+def _slice_section(data: ReportData, slice_name: str, chart: str) -> str:
+    groups = "; ".join(f"{name} = {', '.join(cities)}" for name, cities in data.config.city_groups)
+    note = SLICE_NOTES.get(slice_name, "").format(groups=groups)
+    note_html = f'<p class="note">{escape(note)}</p>' if note else ""
+    table = metric_table(data.metrics[slice_name], slice_name, data.config.runs)
+    return (f'<section id="slice-{slice_name}"><h2>{SLICE_TITLES[slice_name]}</h2>{note_html}{table}'
+            f'<div class="chart">{chart}</div></section>')
+
+
+def _training_section(data: ReportData, chart: str | None) -> str:
+    if not data.histories:
+        return ('<section id="training"><h2>Training</h2><p class="note">No training history recorded for these '
+                "runs (none was predicted from a checkpoint that <code>fmae train</code> wrote into this database; "
+                "<code>--train-run NAME</code> adds one).</p></section>")
+    rows = []
+    for r in data.train_runs.to_pylist():
+        rows.append(f'<tr><td class="run">{escape(r["name"])}</td><td>{escape(r["phase"])}</td>'
+                    f'<td>{escape(r["status"])}</td>{_num(r["epochs_completed"])}{_num(r["best_epoch"])}'
+                    f'<td>{escape(r["best_metric_name"] or "–")}</td>{_num(r["best_metric"])}'
+                    f'{_num(r["num_train_scenarios"])}{_num(r["num_val_scenarios"])}<td>{escape(r["device"])}</td></tr>')
+    head = ["training run", "phase", "status", "epochs", "best epoch", "best by", "best value", "training scenarios",
+            "validation scenarios", "device"]
+    table = _table(head, rows, numeric=[False, False, False, True, True, False, True, True, True, False])
+    return f'<section id="training"><h2>Training</h2>{table}<div class="chart">{chart}</div></section>'
+
+
+def _worst_section(data: ReportData) -> str:
+    runs = data.config.runs
+    rows = []
+    for rank, r in enumerate(data.worst.to_pylist(), start=1):
+        cells = [_num(rank), f'<td><code class="sid">{escape(r["scenario_id"])}</code></td>',
+                 f"<td>{escape(r['city'])}</td><td>{escape(r['trajectory_type'])}</td>"]
+        for i in range(len(runs)):
+            cells += [_num(r[f"minFDE6 {i}"]), _num(r[f"minADE6 {i}"])]
+        rows.append(f"<tr>{''.join(cells)}</tr>")
+    head = ["rank", "scenario", "city", "trajectory type"]
+    for run in runs:
+        head += [f"{run} minFDE6", f"{run} minADE6"]
+    numeric = [True, False, False, False] + [True] * (2 * len(runs))
+    caption = (f"The {_plural(data.worst.num_rows, 'scenario')} with the highest {data.config.ranked_by} of run {runs[0]}, "
+               f"of {data.scored:,} scored.")
+    return (f'<section id="worst"><h2>Worst scenarios</h2><p class="note">{escape(caption)} Paste an id into '
+            f"<code>fmae viz scenario --scenario ID</code> to draw it.</p>{_table(head, rows, numeric=numeric)}"
+            "</section>")
+
+
+def _card(entry: GalleryEntry, image: str, runs: Sequence[str]) -> str:
+    scene = entry.scene
+    label = f"#{entry.rank} worst" if entry.rank is not None else "random"
+    rows = "".join(
+        f'<tr><td class="run">{_swatch(list(runs).index(f.run))}{escape(f.run)}</td>{_num(f.metrics.get("minFDE6"))}'
+        f'{_num(f.metrics.get("minADE6"))}</tr>' for f in scene.forecasts)
+    return (f'<figure class="card" id="scenario-{escape(scene.scenario_id)}">{image}<figcaption>'
+            f'<div><span class="tag">{escape(label)}</span> <code class="sid">{escape(scene.scenario_id)}</code></div>'
+            f"<div>{escape(scene.city)} · {escape(entry.trajectory_type)} · {escape(scene.source)}</div>"
+            f'<table class="mini"><thead><tr><th>run</th><th class="num">minFDE6</th><th class="num">minADE6</th>'
+            f"</tr></thead><tbody>{rows}</tbody></table></figcaption></figure>")
+
+
+def _plural(count: int, noun: str) -> str:
+    return f"{count:,} {noun}{'' if count == 1 else 's'}"
+
+
+def _swatch(index: int) -> str:
+    return f'<span class="swatch" style="background:{run_color(index)}"></span>'
+
+
+def _gallery_legend(runs: Sequence[str]) -> str:
+    items = [f'<span><span class="swatch line" style="background:{HISTORY_COLOR}"></span>focal track history, '
+             "○ its position now</span>",
+             f'<span><span class="swatch line" style="background:{TRUTH_COLOR}"></span>ground truth (6 s), ★ its end'
+             "</span>",
+             f'<span><span class="swatch line" style="background:{AGENT_COLOR}"></span>other agents</span>']
+    items += [f"<span>{_swatch(i)}{escape(run)}</span>" for i, run in enumerate(runs)]
+    return (f'<p class="legend">{"".join(items)}</p><p class="note">Each run\'s modes: width and opacity by '
+            "probability, the most probable mode thickest with a large end dot.</p>")
+
+
+def _cards(entries: Sequence[GalleryEntry], images: Callable[[GalleryEntry], bytes], runs: Sequence[str],
+           empty: str) -> str:
+    if not entries:
+        return f'<p class="note">{escape(empty)}</p>'
+    cards = "".join(_card(e, _png(images(e), f"scenario {e.scene.scenario_id}"), runs) for e in entries)
+    return f'<div class="gallery">{cards}</div>'
+
+
+def _gallery_section(data: ReportData, images: Callable[[GalleryEntry], bytes]) -> str:
+    c = data.config
+    others = max(0, data.scored - len(data.worst_gallery))
+    worst = _cards(data.worst_gallery, images, c.runs, "None asked for (--worst 0).")
+    sample = _cards(data.sample_gallery, images, c.runs,
+                    "None: every scored scenario is among the worst above." if c.gallery_sample else
+                    "None asked for (--sample 0).")
+    return (f'<section id="gallery"><h2>Gallery</h2><p class="note">A sample, not every scenario: the '
+            f"{len(data.worst_gallery)} worst by {c.ranked_by} of run {escape(c.runs[0])}, then "
+            f"{len(data.sample_gallery)} drawn at random (seed {c.seed}) from the other "
+            f"{_plural(others, 'scored scenario')}. Click a picture to enlarge it.</p>{_gallery_legend(c.runs)}"
+            f"<h3>Worst</h3>{worst}<h3>Random sample</h3>{sample}</section>")
+
+
+def render(data: ReportData, charts: dict[str, bytes], training_chart: bytes | None,
+           images: Callable[[GalleryEntry], bytes], generated_at: dt.datetime) -> str:
+    """The page. `charts`: slice name -> SVG of its metric chart; `images(entry)`: its PNG."""
+    runs = data.config.runs
+    nav = "".join(f'<a href="#slice-{s}">{SLICE_TITLES[s]}</a>' for s in SLICES)
+    slices = "".join(_slice_section(data, s, _svg(charts[s], f"chart-{s}")) for s in SLICES)
+    training = _training_section(data, _svg(training_chart, "chart-training") if training_chart else None)
+    title = f"fmae report: {' vs '.join(runs)}"
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8">
+<meta http-equiv="Content-Security-Policy" content="{CSP}">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<link rel="icon" href="data:,">
+<title>{escape(title)}</title>
+<style>{_asset("report.css")}</style></head>
+<body>
+<header><h1>{escape(title)}</h1>
+<p class="meta">Database <code>{escape(data.database)}</code> · {_plural(data.scored, "scored scenario")} · generated
+{escape(generated_at.strftime("%Y-%m-%d %H:%M"))} by fmae {escape(__version__)}</p>
+<nav><a href="#runs">Runs</a>{nav}<a href="#training">Training</a><a href="#worst">Worst scenarios</a>
+<a href="#gallery">Gallery</a></nav></header>
+<main>
+<section id="runs"><h2>Runs</h2>{_runs_section(data)}
+<p class="note">{escape(METRIC_NOTES)} Differences (small, under a value) are to the first run, {escape(runs[0])};
+the lowest value of each row group is bold. Click a column heading to sort.</p></section>
+{slices}
+{training}
+{_worst_section(data)}
+{_gallery_section(data, images)}
+</main>
+<div id="lightbox" hidden></div>
+<script>{_asset("report.js")}</script>
+</body></html>
+"""
