@@ -21,8 +21,8 @@ from fmae_eval.files import atomic_write
 from fmae_eval.metrics import SLICES
 from fmae_eval.report.collect import GalleryEntry, ReportConfig, ReportData, collect
 
-GALLERY_FIGURE_IN = 4.5
-GALLERY_DPI = 120  # 540 pixels: sharp when enlarged
+GALLERY_FIGURE_IN = 3.4  # shown about 300 pixels wide: the scale bar stays legible
+GALLERY_DPI = 160  # 544 pixels: sharp when enlarged
 
 __all__ = ["ReportConfig", "ReportResult", "build_report"]
 

@@ -180,8 +180,8 @@ def _card(entry: GalleryEntry, image: str, runs: Sequence[str]) -> str:
         f'<tr><td class="run">{_swatch(list(runs).index(f.run))}{escape(f.run)}</td>{_num(f.metrics.get("minFDE6"))}'
         f'{_num(f.metrics.get("minADE6"))}</tr>' for f in scene.forecasts)
     return (f'<figure class="card" id="scenario-{escape(scene.scenario_id)}">{image}<figcaption>'
-            f'<div><span class="tag">{escape(label)}</span> <code class="sid">{escape(scene.scenario_id)}</code></div>'
-            f"<div>{escape(scene.city)} · {escape(entry.trajectory_type)} · {escape(scene.source)}</div>"
+            f'<div><span class="tag">{escape(label)}</span> {escape(scene.city)} · {escape(entry.trajectory_type)} · '
+            f'{escape(scene.source)}</div><div><code class="sid">{escape(scene.scenario_id)}</code></div>'
             f'<table class="mini"><thead><tr><th>run</th><th class="num">minFDE6</th><th class="num">minADE6</th>'
             f"</tr></thead><tbody>{rows}</tbody></table></figcaption></figure>")
 

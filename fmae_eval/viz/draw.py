@@ -27,6 +27,10 @@ VIEW_MARGIN_M = 10.0  # around the focal track's history, future and forecasts
 VIEW_MIN_EXTENT_M = 50.0  # a parked car's scene still shows its street
 MIN_MODE_ALPHA = 0.3  # the least probable mode stays visible
 SCALE_BAR_STEPS_M = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+INSET_WHEN_FUTURE_BELOW = 0.3  # of the view: a future this small (a stop, a slow turn) gets a zoomed inset
+INSET_MARGIN_M = 2.0
+INSET_MIN_EXTENT_M = 6.0
+INSET_SIZE = 0.42  # of the axes
 EMPTY = np.zeros((0, 2))
 
 
@@ -103,8 +107,9 @@ def _draw_agents(ax: "Axes", scene: Scene, thumb: bool) -> list["Artist"]:
                 solid_capstyle="round")
         current = _now(focal.xy, focal.steps)
         if current is not None:
+            # under the forecasts: a forecast that stays put must still show
             ax.scatter([current[0]], [current[1]], s=22 if thumb else 50, color="white", edgecolors=HISTORY_COLOR,
-                       linewidths=1.4, zorder=7)
+                       linewidths=1.4, zorder=5.5)
         handles.insert(0, Line2D([], [], color=HISTORY_COLOR, lw=2.2, marker="o", mfc="white", ms=6, gid="focal",
                                  label=f"focal track {focal.track_id}: history, position now"))
     return handles
@@ -131,13 +136,32 @@ def forecast_label(forecast: Forecast) -> str:
     return f"{forecast.run}: {scores} ({modes} mode{'' if modes == 1 else 's'})"
 
 
-def draw_scene(ax: "Axes", scene: Scene, thumb: bool = False, runs: list[str] | None = None) -> list["Artist"]:
-    """Draws `scene` on `ax` (equal scale, square window, scale bar); returns the legend handles,
-    each with a gid saying what it stands for: focal, agents, truth or run:NAME.
+def future_region(scene: Scene) -> np.ndarray | None:
+    """(2, 2) low/high corners of the focal track's position now, its ground truth and the forecasts."""
+    focal = scene.focal
+    parts = [] if focal is None or _now(focal.xy, focal.steps) is None else [_now(focal.xy, focal.steps)[None]]
+    parts += ([] if scene.future is None else [scene.future]) + [f.xy.reshape(-1, 2) for f in scene.forecasts]
+    points = np.concatenate(parts) if parts else EMPTY
+    points = points[np.isfinite(points).all(axis=1)]
+    return np.stack([points.min(axis=0), points.max(axis=0)]) if len(points) else None
 
-    A run's colour is its position in `runs` (default: the scene's forecasts), so it stays the
-    same in every panel even where another run has no forecast.
-    """
+
+def _inset_corner(ax: "Axes", scene: Scene, view: tuple[float, float, float, float]) -> list[float]:
+    """The axes corner ([x, y, w, h] in axes fractions) holding the fewest of the focal track's points."""
+    x0, x1, y0, y1 = view
+    points = [t.xy for t in scene.tracks if t.track_id == scene.focal_track_id]
+    points += [scene.future] if scene.future is not None else []
+    xy = np.concatenate(points + [f.xy.reshape(-1, 2) for f in scene.forecasts] + [EMPTY])
+    fx, fy = (xy[:, 0] - x0) / (x1 - x0), (xy[:, 1] - y0) / (y1 - y0)
+    corners = [(0.02, 1 - INSET_SIZE - 0.02), (1 - INSET_SIZE - 0.02, 1 - INSET_SIZE - 0.02), (0.02, 0.1),
+               (1 - INSET_SIZE - 0.02, 0.1)]
+    def inside(c: tuple[float, float]) -> int:
+        return int(((fx >= c[0]) & (fx <= c[0] + INSET_SIZE) & (fy >= c[1]) & (fy <= c[1] + INSET_SIZE)).sum())
+    best = min(corners, key=inside)
+    return [best[0], best[1], INSET_SIZE, INSET_SIZE]
+
+
+def _draw_layers(ax: "Axes", scene: Scene, thumb: bool, order: list[str]) -> list["Artist"]:
     from matplotlib.lines import Line2D
 
     _draw_lanes(ax, scene, thumb)
@@ -149,13 +173,16 @@ def draw_scene(ax: "Axes", scene: Scene, thumb: bool = False, runs: list[str] | 
                    color=TRUTH_COLOR, zorder=5, linewidths=0)
         handles.append(Line2D([], [], color=TRUTH_COLOR, lw=3.0, marker="*", ms=9, gid="truth",
                               label="ground truth (6 s)"))
-    order = runs if runs is not None else [f.run for f in scene.forecasts]
     for forecast in scene.forecasts:
         color = run_color(order.index(forecast.run) if forecast.run in order else len(order))
         _draw_forecast(ax, forecast, color, thumb)
         handles.append(Line2D([], [], color=color, lw=2.4, marker="o", ms=5, gid=f"run:{forecast.run}",
                               label=forecast_label(forecast)))
-    x0, x1, y0, y1 = scene_view(scene)
+    return handles
+
+
+def _frame(ax: "Axes", view: tuple[float, float, float, float], fontsize: float) -> None:
+    x0, x1, y0, y1 = view
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal", adjustable="box")
@@ -163,5 +190,41 @@ def draw_scene(ax: "Axes", scene: Scene, thumb: bool = False, runs: list[str] | 
     ax.set_yticks([])
     for spine in ax.spines.values():
         spine.set_color("#bbbbbb")
-    add_scale_bar(ax, x1 - x0, fontsize=6 if thumb else 8)
+    add_scale_bar(ax, x1 - x0, fontsize=fontsize)
+
+
+def _add_inset(ax: "Axes", scene: Scene, view: tuple[float, float, float, float], order: list[str]) -> None:
+    """A zoom on the future when it is small in the view, so a stop or a slow turn stays readable."""
+    region = future_region(scene)
+    if region is None:
+        return
+    extent = view[1] - view[0]
+    size = float((region[1] - region[0]).max())
+    if size >= INSET_WHEN_FUTURE_BELOW * extent:
+        return
+    center = region.mean(axis=0)
+    half = max(size / 2 + INSET_MARGIN_M, INSET_MIN_EXTENT_M / 2)
+    zoom = (center[0] - half, center[0] + half, center[1] - half, center[1] + half)
+    inset = ax.inset_axes(_inset_corner(ax, scene, view))
+    _draw_layers(inset, scene, False, order)
+    _frame(inset, zoom, fontsize=7)
+    inset.set_title(f"zoom ×{extent / (2 * half):.0f}: the next 6 s", fontsize=7, loc="left", pad=2)
+    for spine in inset.spines.values():
+        spine.set_color("#666666")
+    ax.indicate_inset_zoom(inset, edgecolor="#666666", alpha=0.8)
+
+
+def draw_scene(ax: "Axes", scene: Scene, thumb: bool = False, runs: list[str] | None = None) -> list["Artist"]:
+    """Draws `scene` on `ax` (equal scale, square window, scale bar); returns the legend handles,
+    each with a gid saying what it stands for: focal, agents, truth or run:NAME.
+
+    A run's colour is its position in `runs` (default: the scene's forecasts), so it stays the
+    same in every panel even where another run has no forecast.
+    """
+    order = runs if runs is not None else [f.run for f in scene.forecasts]
+    handles = _draw_layers(ax, scene, thumb, order)
+    view = scene_view(scene)
+    _frame(ax, view, fontsize=6 if thumb else 8)
+    if not thumb:
+        _add_inset(ax, scene, view, order)
     return handles
