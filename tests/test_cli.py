@@ -122,3 +122,13 @@ def test_sql_json_is_only_the_data(db: Path) -> None:
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout) == [{"split": "train", "n": 6}, {"split": "val", "n": 2}]
     assert result.stderr == ""
+
+
+def test_the_command_line_starts_without_torch() -> None:
+    """torch takes seconds to import: only the commands that run a model import it."""
+    import subprocess
+    import sys
+
+    code = "import sys, fmae_eval.cli; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "False"

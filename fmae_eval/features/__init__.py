@@ -11,18 +11,29 @@ A sample is the dict of ``fmae_eval.models.batch`` (its ``collate`` pads samples
 plus ``track_ids`` and ``city``.
 """
 
-from fmae_eval.features.cache import (
-    FeatureBuildConfig,
-    FeatureBuildSummary,
-    FeatureStatus,
-    build_features,
-    feature_status,
-)
-from fmae_eval.features.constants import FEATURE_VERSION
-from fmae_eval.features.dataset import CachedFeatures, FeatureDataset, load_features, read_cached
-from fmae_eval.features.extract import ScenarioFeatures, extract_batch, extract_features
-from fmae_eval.features.fetch import StorageRanges, storage_ranges
-from fmae_eval.features.sample import FeatureError, FeatureFailure
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+# Imported on first use (PEP 562): `fmae_eval.features.constants` and the command line must not
+# pull in torch and the extractor just to read FEATURE_VERSION.
+_HOMES = {
+    "FeatureBuildConfig": "cache", "FeatureBuildSummary": "cache", "FeatureStatus": "cache",
+    "build_features": "cache", "feature_status": "cache",
+    "FEATURE_VERSION": "constants",
+    "CachedFeatures": "dataset", "FeatureDataset": "dataset", "load_features": "dataset", "read_cached": "dataset",
+    "ScenarioFeatures": "extract", "extract_batch": "extract", "extract_features": "extract",
+    "StorageRanges": "fetch", "storage_ranges": "fetch",
+    "FeatureError": "sample", "FeatureFailure": "sample",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _HOMES:
+        return getattr(importlib.import_module(f"fmae_eval.features.{_HOMES[name]}"), name)
+    raise AttributeError(f"module 'fmae_eval.features' has no attribute {name!r}")
+
 
 __all__ = [
     "FEATURE_VERSION",

@@ -9,6 +9,7 @@ distinct timesteps, as the features do, so step AV2_CURRENT_TIMESTEP_INDEX (49) 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 from dataclasses import dataclass
 
 import duckdb
@@ -17,8 +18,10 @@ import pyarrow as pa
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
 from fmae_eval.errors import FmaeError
-from fmae_eval.features.fetch import StorageRanges
 from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS, METRIC_COLUMNS, check_runs
+
+if TYPE_CHECKING:  # the feature modules import torch: not needed to draw
+    from fmae_eval.features.fetch import StorageRanges
 
 _ALL_ROWS = {"object_lo": 0, "object_hi": (1 << 62) - 1, "lane_lo": 0, "lane_hi": (1 << 62) - 1}
 
