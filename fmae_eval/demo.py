@@ -1,11 +1,16 @@
-"""`make demo`: the tool end to end on data it generates itself.
+"""`make demo`: the whole pipeline on data the tool generates itself.
 
-Each step is a real `fmae` command, printed before it runs, so the demo doubles as a tour.
-Outputs stay in ./out/demo (replaced on every run) for you to explore afterwards.
+Each step is a real `fmae` command, printed before it runs, so the demo doubles as a tour:
+synthetic Argoverse 2 scenarios over the six cities and a synthetic drive log -> ingest ->
+masked-autoencoder pre-training, fine-tuning and training from scratch on the same budget ->
+forecasts of both models and of constant velocity -> metrics by city -> figures and the HTML
+report. Outputs stay in ./out/demo (replaced on every run) for you to explore afterwards.
+The sizes below keep it to about ten minutes on two CPU cores.
 """
 
 from __future__ import annotations
 
+import os
 import shlex
 import shutil
 import subprocess
@@ -15,18 +20,25 @@ from pathlib import Path
 
 from rich.console import Console
 
-console = Console()
+console = Console(soft_wrap=True)
 
 OUT = Path("out") / "demo"
-TRAIN_SCENARIOS = 160
-VAL_SCENARIOS = 40
-EPOCHS = 12  # the small model, about 240 optimiser steps: a couple of CPU minutes
-BATCH_SIZE = 8
+TRAIN_SCENARIOS = 2000
+VAL_SCENARIOS = 400
+LOG_SECONDS = 120  # a two-minute synthetic drive log, cut into scenario windows
+SIZE = "small"
+RUN_BUDGET_S = 110  # wall-clock budget of each of the three trainings (each stops after the epoch that passes it)
+EPOCHS = 8  # at most, per training
+BATCH_SIZE = 32
+WIDE = "120"  # columns for the steps' progress bars when the demo's output is not a terminal
 
 
 def fmae(*args: str) -> None:
-    console.print(f"\n[bold cyan]$ fmae {shlex.join(args)}[/]", highlight=False)
-    completed = subprocess.run([sys.executable, "-m", "fmae_eval", *args])
+    console.print(f"\n[bold cyan]$ fmae {shlex.join(args)}[/]", highlight=False, markup=True)
+    env = dict(os.environ)
+    if not sys.stdout.isatty():
+        env.setdefault("COLUMNS", WIDE)  # rich lays the bars out for 80 columns otherwise
+    completed = subprocess.run([sys.executable, "-m", "fmae_eval", *args], env=env)
     if completed.returncode != 0:
         console.print(f"[bold red]demo step failed with exit code {completed.returncode}[/]")
         raise SystemExit(completed.returncode)
@@ -37,31 +49,67 @@ def main() -> None:
     if OUT.exists():
         shutil.rmtree(OUT)
     OUT.mkdir(parents=True)
-    data, db = OUT / "av2", OUT / "fmae.duckdb"
-    console.rule("[bold]fmae demo: synthetic AV2 scenarios -> DuckDB -> train -> forecasts -> SQL metrics")
+    data, log, db = OUT / "av2", OUT / "drive.mcap", OUT / "fmae.duckdb"
+    figures, experiment = OUT / "figures", OUT / "experiment"
+    console.rule("[bold]fmae demo: synthetic AV2 scenarios and a drive log -> DuckDB -> pre-train, fine-tune, "
+                 "scratch -> forecasts -> SQL metrics -> figures and report")
+
     fmae("synth", "--out", str(data / "train"), "--num", str(TRAIN_SCENARIOS), "--seed", "1")
     fmae("synth", "--out", str(data / "val"), "--num", str(VAL_SCENARIOS), "--seed", "2")
+    fmae("synth", "--format", "mcap", "--duration", str(LOG_SECONDS), "--out", str(log), "--seed", "3")
     fmae("ingest", "av2", str(data), "--db", str(db))
+    fmae("ingest", "mcap", str(log), "--db", str(db), "--split", "log")
     fmae("sql", "--query", "scenarios_by_split_city", "--db", str(db))
     fmae("sql", "--query", "object_type_counts", "--db", str(db))
-    fmae("sql", "select count(*) as lane_segments, round(avg(lane_width_m), 2) as mean_width_m, "
-                "count(*) filter (where is_intersection) as in_intersections from lane_segments", "--db", str(db))
-    fmae("features", "build", "--db", str(db))
-    run_dir = OUT / "runs" / "scratch"
-    fmae("train", "scratch", "--db", str(db), "--out", str(run_dir), "--size", "small", "--epochs", str(EPOCHS),
-         "--warmup-epochs", "1", "--batch-size", str(BATCH_SIZE))
-    fmae("predict", "--db", str(db), "--checkpoint", str(run_dir / "best.ckpt"), "--run", "scratch", "--split", "val")
-    fmae("predict", "--db", str(db), "--model", "cv", "--run", "cv", "--split", "val")
-    fmae("metrics", "--db", str(db), "--run", "cv", "--run", "scratch")
-    fmae("metrics", "--db", str(db), "--run", "scratch", "--split", "city_group")
-    fmae("export", "submission", "--db", str(db), "--run", "scratch", "--out", str(OUT / "submission.parquet"))
+
+    # features are built by the first training that needs them
+    fmae("experiment", "pretrain-vs-scratch", "--db", str(db), "--out", str(experiment), "--size", SIZE,
+         "--pretrain-epochs", str(EPOCHS), "--finetune-epochs", str(EPOCHS), "--warmup-epochs", "1",
+         "--batch-size", str(BATCH_SIZE), "--time-budget-s", str(RUN_BUDGET_S))
+
+    evaluated = "split = 'val' or source = 'mcap'"  # the validation scenarios and the log's windows
+    fmae("predict", "--db", str(db), "--model", "cv", "--run", "cv", "--where", evaluated)
+    fmae("predict", "--db", str(db), "--checkpoint", str(experiment / "scratch" / "best.ckpt"), "--run", "scratch",
+         "--where", evaluated)
+    fmae("predict", "--db", str(db), "--checkpoint", str(experiment / "finetune" / "best.ckpt"), "--run",
+         "pretrain+finetune", "--where", evaluated)
+    runs = ["--run", "cv", "--run", "scratch", "--run", "pretrain+finetune"]
+    fmae("metrics", "--db", str(db), *runs)
+    fmae("metrics", "--db", str(db), *runs, "--by", "city")
+    fmae("metrics", "--db", str(db), *runs, "--by", "source")
+
+    worst = (f"select scenario_id from scenario_metrics where run = 'pretrain+finetune' "
+             f"order by minFDE6 desc limit 1")
+    fmae("viz", "metrics", "--db", str(db), *runs, "--by", "city", "--out", str(figures / "metrics_by_city.png"))
+    fmae("viz", "worst", "--db", str(db), "--run", "pretrain+finetune", "-n", "12",
+         "--out", str(figures / "worst.png"))
+    fmae("viz", "training", "--db", str(db), "--train-run", "experiment-finetune", "--train-run",
+         "experiment-scratch", "--out", str(figures / "training.png"))
+    fmae("viz", "reconstruct", "--db", str(db), "--checkpoint", str(experiment / "pretrain" / "last.ckpt"),
+         "--scenario", _first_val_scenario(db), "--out", str(figures / "reconstruction.png"))
+    fmae("report", "--db", str(db), *runs, "--out", str(OUT / "report.html"))
+    fmae("check", "--db", str(db))
+
     console.rule(f"[bold green]done in {time.perf_counter() - start:.0f} s")
-    console.print(f"scenario files: {data.resolve()}")
-    console.print(f"database:       {db.resolve()}")
-    console.print(f"checkpoint:     {(run_dir / 'best.ckpt').resolve()}")
-    console.print(f"submission:     {(OUT / 'submission.parquet').resolve()}")
-    console.print(f"try:            .venv/bin/fmae sql \"select * from scenarios limit 5\" --db {db}")
-    console.print(f"or in Python:   duckdb.connect('{db}', read_only=True).sql('from object_states limit 5')")
+    console.print(f"database:  {db.resolve()}", markup=False)
+    console.print(f"report:    {(OUT / 'report.html').resolve()}  (open it in a browser)", markup=False)
+    console.print(f"figures:   {figures.resolve()}", markup=False)
+    console.print(f"runs:      {experiment.resolve()}  (pretrain/, finetune/, scratch/, results.json)", markup=False)
+    console.print("try:", markup=False)
+    for query in (
+        "select city, count(*) as windows from scenarios where source = 'mcap' group by city",
+        "select run, s.city, round(avg(minFDE6), 2) as minFDE6 from scenario_metrics join scenarios s "
+        "using (scenario_id) group by all order by all",
+        worst,
+    ):
+        console.print(f'  .venv/bin/fmae sql "{query}" --db {db}', markup=False)  # the queries hold no "
+
+
+def _first_val_scenario(db: Path) -> str:
+    from fmae_eval.db import Database
+
+    with Database(db).reader() as con:
+        return con.execute("select min(scenario_id) from scenarios where split = 'val'").fetchall()[0][0]
 
 
 if __name__ == "__main__":

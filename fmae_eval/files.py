@@ -8,6 +8,15 @@ from collections.abc import Callable
 from pathlib import Path
 
 
+def _umask() -> int:
+    current = os.umask(0)
+    os.umask(current)
+    return current
+
+
+_CREATE_MODE = 0o666 & ~_umask()  # what open(path, "w") would give
+
+
 def atomic_write(out: Path, write: Callable[[str], object], *, durable: bool = False) -> None:
     """Calls ``write(tmp_path)`` on a temporary file beside `out`, then renames it over `out`.
 
@@ -21,6 +30,7 @@ def atomic_write(out: Path, write: Callable[[str], object], *, durable: bool = F
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, _CREATE_MODE)  # mkstemp makes it 0600; an output file gets the usual permissions
         if durable:
             handle = os.open(tmp, os.O_RDONLY)
             try:

@@ -52,3 +52,16 @@ def test_rich_table_keeps_every_value_literal() -> None:
     console.print(rich_table(pa.table({"[x]": ["[bold]b[/bold]", "[/]"]}), title="[red]t"))
     text = console.export_text()
     assert "[bold]b[/bold]" in text and "[/]" in text and "[red]t" in text and "[x]" in text
+
+
+def test_written_files_get_the_usual_permissions(tmp_path: Path) -> None:
+    import os
+    import stat
+
+    from fmae_eval.files import atomic_write
+
+    out = tmp_path / "r.txt"
+    atomic_write(out, lambda p: Path(p).write_text("x"))
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    assert stat.S_IMODE(os.stat(out).st_mode) == stat.S_IMODE(os.stat(plain).st_mode)
