@@ -94,7 +94,8 @@ class _Part:
     map: ParsedMap
 
 
-def _read_tracks(source: ScenarioSource) -> tuple[TrackRows, dict]:
+def _read_track_table(source: ScenarioSource) -> pa.Table:
+    """The scenario file's track columns, every required one present and without nulls."""
     try:
         # string columns come back dictionary-encoded straight from the parquet pages; one thread,
         # no pre-buffering: these files are small and each reader process has a core of its own
@@ -117,20 +118,23 @@ def _read_tracks(source: ScenarioSource) -> tuple[TrackRows, dict]:
     file_id = _single_value(table, "scenario_id")
     if file_id != source.scenario_id:
         raise BadInput("validate", f"scenario_id column says {file_id} but the file name says {source.scenario_id}")
-    focal = _single_value(table, "focal_track_id")
-    city = _single_value(table, "city")
+    return table
 
-    tracks = _dictionary(table.column("track_id"))
-    track_code = tracks.indices.to_numpy()
-    track_names = tracks.dictionary
+
+def _narrowed(table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
+    """(timestep int16, object_category int8), checked against the columns' types before narrowing
+    (a wrapped timestep is a plausible, wrong one); a non-integer value is refused here too."""
     try:
-        # checked against the columns' types before anything is narrowed (a wrapped timestep is a
-        # plausible, wrong one); a non-integer value is refused here too
         timestep = narrow(table.column("timestep"), pa.int16(), "timestep").to_numpy()
         category = narrow(table.column("object_category"), pa.int8(), "object_category").to_numpy()
     except OutOfRange as exc:
         raise BadInput("validate", str(exc))
-    floats = tuple(table.column(name).cast(pa.float64()).to_numpy() for name in FLOAT_COLUMNS)
+    return timestep, category
+
+
+def _check_rows(track_code: np.ndarray, track_names: pa.Array, timestep: np.ndarray, category: np.ndarray,
+                floats: tuple[np.ndarray, ...]) -> np.ndarray:
+    """The scenario's distinct timesteps, sorted, once every row is finite, in range and unique."""
     for name, values in zip(FLOAT_COLUMNS, floats):
         bad = ~np.isfinite(values)
         if bad.any():
@@ -147,7 +151,6 @@ def _read_tracks(source: ScenarioSource) -> tuple[TrackRows, dict]:
     if first_step < 0:
         raise BadInput("validate", f"timestep values run from {first_step} to {first_step + span - 1}; expected 0..109")
     step_offset = timestep.astype(np.int64) - first_step
-    steps = np.flatnonzero(np.bincount(step_offset, minlength=span)) + first_step
     rows_per_key = np.bincount(track_code.astype(np.int64) * span + step_offset)
     if rows_per_key.max() > 1:
         dup = int(np.argmax(rows_per_key > 1))
@@ -156,6 +159,12 @@ def _read_tracks(source: ScenarioSource) -> tuple[TrackRows, dict]:
             f"{int((rows_per_key[rows_per_key > 1] - 1).sum())} duplicate (track, timestep) rows "
             f"(first: track {track_names[dup // span]}, timestep {dup % span + first_step})",
         )
+    return np.flatnonzero(np.bincount(step_offset, minlength=span)) + first_step
+
+
+def _check_focal(focal: str, track_code: np.ndarray, track_names: pa.Array, timestep: np.ndarray,
+                 steps: np.ndarray) -> None:
+    """The focal track has rows, and one at the current step."""
     names = track_names.to_pylist()
     focal_code = names.index(focal) if focal in names else -1
     if focal_code < 0 or not (track_code == focal_code).any():
@@ -165,6 +174,20 @@ def _read_tracks(source: ScenarioSource) -> tuple[TrackRows, dict]:
     current = steps[AV2_CURRENT_TIMESTEP_INDEX]
     if not ((track_code == focal_code) & (timestep == current)).any():
         raise BadInput("validate", f"focal track {focal} has no row at the current timestep {current}")
+
+
+def _read_tracks(source: ScenarioSource) -> tuple[TrackRows, dict]:
+    """The scenario's track rows and its scenarios row, or BadInput naming the first problem."""
+    table = _read_track_table(source)
+    focal = _single_value(table, "focal_track_id")
+    city = _single_value(table, "city")
+    tracks = _dictionary(table.column("track_id"))
+    track_code = tracks.indices.to_numpy()
+    track_names = tracks.dictionary
+    timestep, category = _narrowed(table)
+    floats = tuple(table.column(name).cast(pa.float64()).to_numpy() for name in FLOAT_COLUMNS)
+    steps = _check_rows(track_code, track_names, timestep, category, floats)
+    _check_focal(focal, track_code, track_names, timestep, steps)
 
     types = _dictionary(table.column("object_type"))
     rows = TrackRows(
