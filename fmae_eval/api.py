@@ -171,17 +171,53 @@ def ingest_mcap(paths: Sequence[str | Path], db: str | Path | Database, *, split
                 objects_topic: str | None = None, map_topic: str | None = None, replace: bool = False,
                 batch_size: int = 64, memory_limit: str | None = None,
                 on_progress: Callable[[int], None] | None = None,
-                on_start: Callable[[int | None], None] | None = None) -> "IngestSummary":
+                on_start: Callable[[int | None], None] | None = None,
+                map_path: str | Path | None = None, map_origin: tuple[float, float] | None = None) -> "IngestSummary":
     """`fmae ingest mcap`: the windows of MCAP logs (files or folders of them) into `db`.
 
     `focal`: "auto" or a track id; `city` overrides the logs' metadata. `on_start(total)` gets the
     logs' frame count (None when a log has no summary), `on_progress(n)` frames as they are done.
-    Returns the summary (`.no_focal`: windows without an eligible focal track; `.inference_only`).
+    `map_path`: a Lanelet2 OSM map for logs that carry none (`map_origin`: LAT, LON for a map
+    without local coordinates). Returns the summary (`.no_focal`: windows without an eligible
+    focal track; `.inference_only`).
     """
+    from fmae_eval.mcap.ingest import count_frames, discover_logs
+
+    return _ingest_logs(paths, db, discover_logs, count_frames, split=split, stride=stride, focal=focal, city=city,
+                        objects_topic=objects_topic, map_topic=map_topic, replace=replace, batch_size=batch_size,
+                        memory_limit=memory_limit, on_progress=on_progress, on_start=on_start, map_path=map_path,
+                        map_origin=map_origin)
+
+
+def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_path: str | Path,
+                map_origin: tuple[float, float] | None = None, split: str | None = None, stride: int | None = None,
+                focal: str = "auto", city: str | None = None, objects_topic: str | None = None,
+                ego_topic: str | None = None, map_frame: str = "map", replace: bool = False, batch_size: int = 64,
+                memory_limit: str | None = None, on_progress: Callable[[int], None] | None = None,
+                on_start: Callable[[int | None], None] | None = None) -> "IngestSummary":
+    """`fmae ingest ros2`: the windows of ROS 2 bags (Autoware TrackedObjects and the ego's Odometry)
+    with a Lanelet2 map, into `db`, exactly as `ingest_mcap` cuts logs (source 'ros2').
+
+    `paths`: `.mcap` / `.db3` files, rosbag2 folders or folders of them. `city` defaults to the
+    map file's stem. Topics default to Autoware's.
+    """
+    from fmae_eval.ros2.bags import count_bag_frames, discover_bags
+    from fmae_eval.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
+
+    return _ingest_logs(paths, db, discover_bags, count_bag_frames, split=split, stride=stride, focal=focal,
+                        city=city or Path(map_path).stem, objects_topic=objects_topic or OBJECTS_TOPIC,
+                        map_topic=None, replace=replace, batch_size=batch_size, memory_limit=memory_limit,
+                        on_progress=on_progress, on_start=on_start, map_path=map_path, map_origin=map_origin,
+                        ego_topic=ego_topic or EGO_TOPIC, map_frame=map_frame, ros2=True)
+
+
+def _ingest_logs(paths, db, discover, count, *, split, stride, focal, city, objects_topic, map_topic, replace,
+                 batch_size, memory_limit, on_progress, on_start, map_path=None, map_origin=None, ego_topic=None,
+                 map_frame="map", ros2=False) -> "IngestSummary":
     from fmae_eval.allocator import tune_for_batch_work
     from fmae_eval.ingest.discover import UNSPLIT
     from fmae_eval.ingest.run import IngestConfig
-    from fmae_eval.mcap.ingest import McapOptions, count_frames, discover_logs
+    from fmae_eval.mcap.ingest import McapOptions
     from fmae_eval.mcap.ingest import ingest_mcap as run_mcap
 
     tune_for_batch_work()
@@ -191,16 +227,29 @@ def ingest_mcap(paths: Sequence[str | Path], db: str | Path | Database, *, split
     defaults = McapOptions()
     mcap_options = McapOptions(split=split or UNSPLIT, stride=stride or defaults.stride, focal=focal, city=city,
                                objects_topic=objects_topic or defaults.objects_topic,
-                               map_topic=map_topic or defaults.map_topic)
+                               map_topic=map_topic or defaults.map_topic, ego_topic=ego_topic, map_frame=map_frame,
+                               ros2=ros2)
     mcap_options.check()
     database = db if isinstance(db, Database) else Database(db)
     database.check_file()
-    logs = discover_logs([Path(p) for p in paths])
+    logs = discover([Path(p) for p in paths])
+    if map_path is not None:
+        from dataclasses import replace as with_fields
+
+        from fmae_eval.mcap.logstream import MapVersion
+        from fmae_eval.ros2.lanelet2 import read_lanelet2
+
+        if not Path(map_path).is_file():
+            raise FmaeError(f"--map {map_path}: no such file; give a Lanelet2 OSM map")
+        lanelets = read_lanelet2(Path(map_path), map_origin)
+        mcap_options = with_fields(mcap_options, map_file=Path(map_path), static_map=MapVersion(0, 0, lanelets.lanes))
     if on_start:
-        on_start(count_frames(logs, mcap_options.objects_topic))
+        on_start(count(logs, mcap_options.objects_topic))
     start = time.perf_counter()
     with database.writer() as con:
         summary = run_mcap(con, logs, config, mcap_options, on_done=on_progress)
+    if map_path is not None:
+        summary.notes.insert(0, f"map {Path(map_path).name}: {lanelets.describe()}")
     summary.seconds = time.perf_counter() - start
     return summary
 

@@ -1,4 +1,4 @@
-"""`fmae ingest av2` and `fmae ingest mcap`: Argoverse 2 scenario files and MCAP drive logs into the raw tables."""
+"""`fmae ingest av2|mcap|ros2`: Argoverse 2 scenario files, MCAP drive logs and ROS 2 bags into the raw tables."""
 
 from __future__ import annotations
 
@@ -39,6 +39,8 @@ def print_summary(summary: IngestSummary, db: Path, seconds: float, what: str = 
         stages = ", ".join(f"{n} {stage}" for stage, n in sorted(summary.failures_by_stage().items()))
         parts.append(f"[red]{summary.failed} failed[/] ({stages})")
     console.print(" · ".join(parts))
+    for note in summary.notes:
+        err_console.print(f"  {escape(note)}", highlight=False, soft_wrap=True)
     for failure in summary.failures[:SHOWN_FAILURES]:
         err_console.print(
             f"  [red]✗[/] {escape(failure.source_uri)}: {escape(failure.error)}", highlight=False, soft_wrap=True
@@ -142,6 +144,15 @@ def mcap(
     city: Annotated[Optional[str], typer.Option(help="City of every window (default: the log's fmae metadata).")] = None,
     objects_topic: Annotated[str, typer.Option(help="Topic of the tracked-object frames.")] = "/fmae/objects",
     map_topic: Annotated[str, typer.Option(help="Topic of the lane map.")] = "/fmae/map",
+    map_file: Annotated[
+        Optional[Path],
+        typer.Option("--map", help="A Lanelet2 OSM map for every window, for logs that carry no map (the map topic "
+                     "is then not read).", dir_okay=False),
+    ] = None,
+    map_origin: Annotated[
+        Optional[str], typer.Option(help="LAT,LON origin of a Lanelet2 map whose nodes have no local_x/local_y tags "
+                                    "(UTM around it).")
+    ] = None,
     replace: Annotated[bool, typer.Option("--replace", help="Re-ingest windows already in the database.")] = False,
     batch_size: Annotated[int, typer.Option(help="Windows per write transaction.", min=1)] = 64,
     memory_limit: Annotated[
@@ -169,6 +180,77 @@ def mcap(
         with user_errors(), _progress_once_found("frames", "ingest mcap") as (found, advance):
             summary = api.ingest_mcap(logs, db, split=split, stride=stride, focal=focal, city=city,
                                       objects_topic=objects_topic, map_topic=map_topic, replace=replace,
+                                      batch_size=batch_size, memory_limit=memory_limit, on_start=found,
+                                      on_progress=advance, map_path=map_file, map_origin=_origin(map_origin))
+    except IngestStopped as stopped:
+        fail(escape(str(stopped)), stopped.exit_code)
+    except KeyboardInterrupt:
+        fail("interrupted (Ctrl-C) before any window was written", EXIT_BY_SIGNAL_BASE + signal.SIGINT)
+    print_summary(summary, db, summary.seconds, what="windows")
+    if summary.failed:
+        raise typer.Exit(EXIT_SOME_FAILED)
+
+
+def _origin(text: Optional[str]) -> tuple[float, float] | None:
+    from fmae_eval.ros2.lanelet2 import parse_origin
+
+    return None if text is None else parse_origin(text)
+
+
+@app.command("ros2")
+def ros2(
+    bags: Annotated[
+        list[Path],
+        typer.Argument(help="ROS 2 bags: `.mcap` or `.db3` files, rosbag2 folders (metadata.yaml + their files), or "
+                       "folders of them.", show_default=False),
+    ],
+    map_file: Annotated[
+        Path, typer.Option("--map", help="The Lanelet2 OSM map of the drive (as Autoware loads it).", dir_okay=False,
+                           show_default=False)
+    ],
+    db: DbOption,
+    map_origin: Annotated[
+        Optional[str], typer.Option(help="LAT,LON origin of a map whose nodes have no local_x/local_y tags (UTM "
+                                    "around it); e.g. 35.6812,139.7671.")
+    ] = None,
+    objects_topic: Annotated[
+        str, typer.Option(help="Topic of autoware_perception_msgs/TrackedObjects (or autoware_auto's).")
+    ] = "/perception/object_recognition/tracking/objects",
+    ego_topic: Annotated[str, typer.Option(help="Topic of the ego's nav_msgs/Odometry (track AV).")
+                         ] = "/localization/kinematic_state",
+    map_frame: Annotated[str, typer.Option(help="The frame positions must be in (header.frame_id).")] = "map",
+    city: Annotated[Optional[str], typer.Option(help="City of every window (default: the map file's name).")] = None,
+    split: Annotated[Optional[str], typer.Option(help="Split name of every window (default: 'unsplit').")] = None,
+    stride: Annotated[
+        int, typer.Option(help="10 Hz steps from one window's start to the next (50 = 5 s; 110 = no overlap).", min=1)
+    ] = 50,
+    focal: Annotated[
+        str, typer.Option(help="Focal track of each window: auto (as `fmae ingest mcap`) or a track id (an object's "
+                          "UUID, 8-4-4-4-12 hex).")
+    ] = "auto",
+    replace: Annotated[bool, typer.Option("--replace", help="Re-ingest windows already in the database.")] = False,
+    batch_size: Annotated[int, typer.Option(help="Windows per write transaction.", min=1)] = 64,
+    memory_limit: Annotated[
+        str, typer.Option(help="DuckDB's buffer pool during ingest (e.g. 128MB, 1GB).")
+    ] = IngestConfig.memory_limit,
+) -> None:
+    """Ingest ROS 2 drive logs (Autoware perception bags) with their Lanelet2 map, as `fmae ingest mcap` does.
+
+    Tracked objects become tracks named by their UUID, the odometry the track AV; every message is
+    decoded from the definition the bag stores (ros2msg or ros2idl; the shipped Autoware ones for a
+    .db3 bag without). Frame time is header.stamp. Windows, focal tracks, categories, map crop,
+    ids, ingest_errors and exit codes are those of `fmae ingest mcap` (source 'ros2').
+
+    Exit codes: 0 all windows ingested or present; 1 some windows or bags failed; 2 nothing to
+    read, an unusable map, or the database could not be used; 130 Ctrl-C; 143 SIGTERM.
+    """
+    from fmae_eval import api
+
+    try:
+        with user_errors(), _progress_once_found("frames", "ingest ros2") as (found, advance):
+            summary = api.ingest_ros2(bags, db, map_path=map_file, map_origin=_origin(map_origin), split=split,
+                                      stride=stride, focal=focal, city=city, objects_topic=objects_topic,
+                                      ego_topic=ego_topic, map_frame=map_frame, replace=replace,
                                       batch_size=batch_size, memory_limit=memory_limit, on_start=found,
                                       on_progress=advance)
     except IngestStopped as stopped:

@@ -85,6 +85,7 @@ class IngestSummary:
     inference_only: int = 0  # of the ingested, scenarios without a future (no ground truth)
     no_focal: int = 0  # windows of logs without an eligible focal track (not errors; not written)
     frames: int = 0  # frames of logs read
+    notes: list[str] = field(default_factory=list)  # what the summary says beside the counts (a log without an ego)
 
     @property
     def failed(self) -> int:
@@ -109,6 +110,7 @@ class ReadChunk:
     no_focal: int = 0
     frames: int = 0
     at_once: bool = False
+    notes: list[str] = field(default_factory=list)
 
 
 def default_workers() -> int:
@@ -316,6 +318,7 @@ def _write_all(
         summary.skipped_present += chunk.skipped_present
         summary.no_focal += chunk.no_focal
         summary.frames += chunk.frames
+        summary.notes.extend(chunk.notes)
         if chunk.at_once or sum(len(p) for p in pending) >= config.batch_size:
             flush()
     if pending_done or pending_failures:

@@ -4,7 +4,8 @@ The log reader (`logstream.py`) knows a profile only through `Decoder`: whether 
 channel's schema as objects or as a map, and how a message of that channel becomes a `FrameData` (the tracked objects of
 one frame, as columns) or lane segments with AV2's fields (`LaneFields`). The fmae profile is
 the first decoder; another profile (ROS 2 Autoware TrackedObjects and Lanelet2 maps) is one
-more class with the same methods, added to DECODERS.
+more class with the same methods (fmae_eval/ros2/decoders.py), with `bind` to build a channel's
+decoder from the definition the log stores, and `ego` for an ego topic (EGO).
 """
 
 from __future__ import annotations
@@ -21,12 +22,17 @@ from fmae_eval.ingest.av2_map import LaneFields
 from fmae_eval.ingest.tables import FLOAT_COLUMNS, one_line
 from fmae_eval.mcap import profile
 
-OBJECTS, MAP = "objects", "map"  # what a channel holds
+OBJECTS, MAP, EGO = "objects", "map", "ego"  # what a channel holds
 AV2_CATEGORY_MAX = 3  # object_category: 0 fragment, 1 unscored, 2 scored, 3 focal
 
 
 class BadMessage(Exception):
     """A message that cannot be used: a one-line reason (the reader adds the log time and offset)."""
+
+
+class StopLog(Exception):
+    """A message that means the log cannot be used from here on (objects in a frame other than the
+    map's): a one-line reason; the windows before it are kept."""
 
 
 @dataclass(frozen=True)
@@ -37,6 +43,7 @@ class FrameData:
     object_type: list[str]
     object_category: np.ndarray | None  # (n,) int64, or None when the frame carries no categories
     values: np.ndarray  # (n, 5) float64: FLOAT_COLUMNS (map frame; metres, radians, metres per second)
+    stamp_ns: int | None = None  # the frame's own time (a ROS header.stamp); None: the message's log time
 
     def __len__(self) -> int:
         return len(self.track_id)
@@ -128,12 +135,23 @@ class FmaeProfileDecoder:
 DECODERS: tuple[Decoder, ...] = (FmaeProfileDecoder(),)
 
 
+def _decoders() -> tuple[Decoder, ...]:
+    from fmae_eval.ros2.decoders import AUTOWARE  # imports nothing heavy until a channel is bound
+
+    return (*DECODERS, AUTOWARE)
+
+
 def decoder_for(kind: str, schema_name: str, schema_encoding: str, message_encoding: str) -> Decoder | None:
     """The first decoder that reads a channel with this schema as `kind`, or None."""
-    return next((d for d in DECODERS if d.reads(kind, schema_name, schema_encoding, message_encoding)), None)
+    return next((d for d in _decoders() if d.reads(kind, schema_name, schema_encoding, message_encoding)), None)
 
 
 def known_schemas(kind: str) -> str:
     """The schemas the decoders read as `kind`, for error messages."""
+    from fmae_eval.ros2.decoders import AUTOWARE
+
+    if kind == EGO:
+        return AUTOWARE.known(kind)
     name = profile.OBJECTS_SCHEMA if kind == OBJECTS else profile.MAP_SCHEMA
-    return f"{name} ({profile.SCHEMA_ENCODING} schema, {profile.MESSAGE_ENCODING} messages)"
+    fmae = f"{name} ({profile.SCHEMA_ENCODING} schema, {profile.MESSAGE_ENCODING} messages)"
+    return f"{fmae} or {AUTOWARE.known(kind)}" if kind == OBJECTS else fmae

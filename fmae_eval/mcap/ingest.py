@@ -60,6 +60,15 @@ class McapOptions:
     city: str | None = None  # overrides the log's metadata
     objects_topic: str = profile.OBJECTS_TOPIC
     map_topic: str = profile.MAP_TOPIC
+    ego_topic: str | None = None  # ROS 2: the ego's odometry, as track ego_track_id
+    map_file: Path | None = None  # a Lanelet2 map for every window (then no map topic is read)
+    static_map: MapVersion | None = None  # that map, read (api: once per run)
+    map_frame: str = "map"
+    ros2: bool = False  # bags (BagReader): .mcap, .db3 or rosbag2 folders; source 'ros2'
+
+    @property
+    def source(self) -> str:
+        return "ros2" if self.ros2 else SOURCE
 
     def check(self) -> None:
         if self.stride < 1:
@@ -129,7 +138,14 @@ class _LogIngest:
     city: str | None = None
 
     def __post_init__(self) -> None:
-        self.reader = LogReader(self.path, LogSettings(self.options.objects_topic, self.options.map_topic))
+        settings = LogSettings(self.options.objects_topic, self.options.map_topic, ego_topic=self.options.ego_topic,
+                               static_map=self.options.static_map, map_frame=self.options.map_frame)
+        if self.options.ros2:
+            from fmae_eval.ros2.bags import BagReader
+
+            self.reader = BagReader(self.path, settings)
+        else:
+            self.reader = LogReader(self.path, settings)
         self.name = display_path(self.path)
 
     # -- identity, known once the metadata is ----------------------------------------------------
@@ -137,6 +153,8 @@ class _LogIngest:
     def _city(self) -> str:
         city = self.options.city or (self.reader.metadata or {}).get("city")
         if not city:
+            if self.options.ros2:
+                raise LogProblem("validate", "no city: a ROS 2 bag names none; pass --city")
             raise LogProblem("validate", f"no city: the log has no {profile.METADATA_NAME} metadata record with a "
                                          "city (before its frames); pass --city")
         return city
@@ -172,7 +190,10 @@ class _LogIngest:
             kept = f"; the {self.windows_cut} windows that end before it were cut as usual" if self.windows_cut else ""
             frames = self._frames_done()
             yield ReadChunk(None, [IngestFailure(self.name, None, problem.stage, f"{problem.error}{kept}")],
-                            frames, frames=frames)
+                            frames, frames=frames, notes=self.reader.notes)
+        else:
+            if self.reader.notes:
+                yield ReadChunk(None, [], 0, notes=self.reader.notes)
         finally:
             self.reader.close()
 
@@ -228,6 +249,11 @@ class _LogIngest:
         frames = self._frames_done()
         return ReadChunk(tables, failures, frames, skipped_present=skipped, no_focal=no_focal, frames=frames)
 
+    def _map_uri(self, cut: _Cut) -> str:
+        if self.options.map_file is not None:
+            return display_path(self.options.map_file)
+        return f"{self.name}#{self.options.map_topic}@{cut.window.map.time_ns}"
+
     def _failure(self, cut: _Cut, stage: str, error: str) -> IngestFailure:
         return IngestFailure(cut.source_uri, cut.scenario_id, stage, error)
 
@@ -244,7 +270,8 @@ class _LogIngest:
         return prepared
 
     def _prepare(self, version: MapVersion) -> PreparedMap | BadInput:
-        where = f"map {self.options.map_topic} at {at(version.time_ns, version.offset)}"
+        where = (display_path(self.options.map_file) if self.options.map_file is not None else
+                 f"map {self.options.map_topic} at {at(version.time_ns, version.offset)}")
         if version.lanes is None:
             return BadInput("read_map", version.bad or where)
         try:
@@ -267,9 +294,9 @@ class _LogIngest:
                 "split": self.options.split,
                 "city": self.city,
                 "focal_track_id": rows.focal_track_id,
-                "source": SOURCE,
+                "source": self.options.source,
                 "source_uri": cut.source_uri,
-                "map_uri": f"{self.name}#{self.options.map_topic}@{cut.window.map.time_ns}",
+                "map_uri": self._map_uri(cut),
                 "num_timesteps": len(np.unique(rows.rows.timestep)),
                 "num_tracks": rows.num_tracks,
                 "num_lane_segments": len(crop),

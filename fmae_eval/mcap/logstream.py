@@ -31,11 +31,13 @@ from fmae_eval.ingest.discover import display_path
 from fmae_eval.ingest.tables import one_line
 from fmae_eval.mcap import profile
 from fmae_eval.mcap.decoders import (
+    EGO,
     MAP,
     OBJECTS,
     BadMessage,
     Decoder,
     FrameData,
+    StopLog,
     decoder_for,
     known_schemas,
 )
@@ -62,6 +64,18 @@ class LogProblem(Exception):
 class LogSettings:
     objects_topic: str = profile.OBJECTS_TOPIC
     map_topic: str = profile.MAP_TOPIC
+    ego_topic: str | None = None  # a topic whose messages are the ego's state (ROS 2 Odometry): track ego_track_id
+    static_map: MapVersion | None = None  # the map from a file (Lanelet2): then no map topic is read
+    map_frame: str = "map"  # the frame ROS 2 positions must be in
+    ego_track_id: str = "AV"
+
+    def topics(self) -> dict[str, str]:
+        topics = {OBJECTS: self.objects_topic}
+        if self.static_map is None:
+            topics[MAP] = self.map_topic
+        if self.ego_topic:
+            topics[EGO] = self.ego_topic
+        return topics
 
 
 @dataclass(frozen=True)
@@ -91,8 +105,8 @@ class LogCounts:
     duplicates: int = 0  # frames for a step that already had a nearer one
 
 
-def at(time_ns: int, offset: int) -> str:
-    return f"log time {time_ns} ns (byte offset {offset})"
+def at(time_ns: int, offset: int, unit: str = "byte offset") -> str:
+    return f"log time {time_ns} ns ({unit} {offset})"
 
 
 class LogReader:
@@ -106,10 +120,13 @@ class LogReader:
         self.total_frames: int | None = None  # from the summary's statistics, when it has them
         self.counts = LogCounts()
         self._stream: io.BufferedReader | None = None
-        self._decoders: dict[int, tuple[str, Decoder]] = {}  # channel id -> (OBJECTS or MAP, decoder)
+        self._decoders: dict[int, tuple[str, Decoder]] = {}  # channel id -> (OBJECTS, MAP or EGO, decoder)
         self._schemas: dict[int, object] = {}
-        self._seen: dict[str, bool] = {OBJECTS: False, MAP: False}
+        self._seen: dict[str, bool] = {OBJECTS: False, MAP: False, EGO: False}
         self._map_messages = 0
+        self.notes: list[str] = []  # said in the summary (no ego topic)
+        self.offset_unit = "byte offset"  # what `offset` counts in the messages (a .db3 bag: message row id)
+        self.part_name: str | None = None  # the file of a bag of several, named in where a message was
 
     # -- opening ---------------------------------------------------------------------------------
 
@@ -139,15 +156,17 @@ class LogReader:
     def _check_summary(self, summary) -> None:
         topics = {c.topic: c for c in summary.channels.values()}
         counts = summary.statistics.channel_message_counts if summary.statistics else {}
-        for kind, topic in ((OBJECTS, self.settings.objects_topic), (MAP, self.settings.map_topic)):
+        for kind, topic in self.settings.topics().items():
             channel = topics.get(topic)
             if channel is None:
+                if kind == EGO:
+                    continue  # said once the log is read
                 raise self._missing(kind, sorted(topics))
             self._decoder(kind, channel, summary.schemas.get(channel.schema_id), offset=None)
         objects = topics[self.settings.objects_topic]
         if summary.statistics is not None:
             self.total_frames = counts.get(objects.id, 0)
-            if counts.get(topics[self.settings.map_topic].id, 0) == 0:
+            if self.settings.static_map is None and counts.get(topics[self.settings.map_topic].id, 0) == 0:
                 raise self._missing(MAP, None)
 
     def _missing(self, kind: str, topics: list[str] | None) -> LogProblem:
@@ -163,12 +182,25 @@ class LogReader:
         name = getattr(schema, "name", "") or "(none)"
         encoding = getattr(schema, "encoding", "")
         decoder = decoder_for(kind, name, encoding, channel.message_encoding)
+        where = f" at {self._where()}{self.offset_unit} {offset}" if offset is not None else ""
         if decoder is None:
-            where = f" at byte offset {offset}" if offset is not None else ""
             raise LogProblem("read_log", f"topic {channel.topic} has schema {name} ({encoding or 'no'} schema "
                                          f"encoding, {channel.message_encoding} messages){where}; fmae reads "
                                          f"{known_schemas(kind)} there: pass the right topic")
+        bind = getattr(decoder, "bind", None)
+        if bind is not None:  # a decoder built from the definition the log stores
+            try:
+                decoder = bind(kind, name, encoding, bytes(getattr(schema, "data", b"") or b""), self.settings.map_frame)
+            except BadMessage as bad:
+                raise LogProblem("read_log", f"topic {channel.topic}{where}: {bad}")
         return decoder
+
+    def _where(self) -> str:
+        return f"{self.part_name} " if self.part_name else ""
+
+    def _at(self, time_ns: int, offset: int) -> str:
+        return f"{self._where()}{at(time_ns, offset, self.offset_unit)}" if self.part_name else at(
+            time_ns, offset, self.offset_unit)
 
     def _take_metadata(self, values: dict[str, str]) -> None:
         if self.metadata is not None:
@@ -188,10 +220,12 @@ class LogReader:
     def _records(self) -> Iterator[tuple[object, int]]:
         """(record, byte offset of the record or of the chunk holding it); raises LogProblem where the
         file cannot be read on (truncated, a bad CRC, a record that does not parse)."""
+        return self._mcap_records(self._stream)
+
+    def _mcap_records(self, stream) -> Iterator[tuple[object, int]]:
         from mcap.records import Footer
         from mcap.stream_reader import StreamReader
 
-        stream = self._stream
         records = StreamReader(stream, validate_crcs=True, record_size_limit=RECORD_SIZE_LIMIT_BYTES).records
         offset = 0
         while True:
@@ -201,8 +235,8 @@ class LogReader:
             except StopIteration:
                 return
             except Exception as exc:
-                raise LogProblem("read_log", f"the log is truncated or corrupt at byte offset {before} "
-                                             f"({one_line(exc)}); it was read up to there")
+                raise LogProblem("read_log", f"the log is truncated or corrupt at {self._where()}byte offset "
+                                             f"{before} ({one_line(exc)}); it was read up to there")
             if stream.tell() != before:
                 offset = before
             yield record, offset
@@ -215,7 +249,7 @@ class LogReader:
         from mcap.records import Channel, Message, Metadata, Schema
 
         sequence = itertools.count()
-        topics = {OBJECTS: self.settings.objects_topic, MAP: self.settings.map_topic}
+        topics = self.settings.topics()
         for record, offset in self._records():
             if isinstance(record, Message):
                 found = self._decoders.get(record.channel_id)
@@ -223,15 +257,27 @@ class LogReader:
                     continue
                 kind, decoder = found
                 self._seen[kind] = True
+                time_ns = record.log_time
                 try:
-                    decoded = decoder.frame(record.data) if kind == OBJECTS else decoder.lane_map(record.data)
+                    if kind == OBJECTS:
+                        decoded = decoder.frame(record.data)
+                    elif kind == EGO:
+                        decoded = decoder.ego(record.data)
+                    else:
+                        decoded = decoder.lane_map(record.data)
                     why = None
+                    stamp = getattr(decoded, "stamp_ns", None)
+                    if stamp is not None:
+                        time_ns = stamp  # the frame's own time (header.stamp)
                 except BadMessage as bad:
-                    decoded, why = None, f"message at {at(record.log_time, offset)} on {topics[kind]}: {bad}"
-                yield record.log_time, offset, next(sequence), kind, decoded, why
+                    decoded, why = None, f"message at {self._at(record.log_time, offset)} on {topics[kind]}: {bad}"
+                except StopLog as stop:
+                    raise LogProblem("validate", f"message at {self._at(record.log_time, offset)} on {topics[kind]}: "
+                                                 f"{stop}")
+                yield time_ns, offset, next(sequence), kind, decoded, why
             elif isinstance(record, Schema):
                 self._schemas[record.id] = record
-            elif isinstance(record, Channel):
+            elif isinstance(record, Channel) and record.id not in self._decoders:
                 for kind, topic in topics.items():
                     if record.topic == topic:
                         decoder = self._decoder(kind, record, self._schemas.get(record.schema_id), offset)
@@ -241,13 +287,14 @@ class LogReader:
 
     def _sorted(self) -> Iterator[tuple[int, int, int, str, object, str | None]]:
         """The messages in log-time order (maps before frames of the same time), through a bounded buffer."""
-        rank = {MAP: 0, OBJECTS: 1}
+        rank = {MAP: 0, EGO: 1, OBJECTS: 2}
         heap: list = []
         released: int | None = None
         try:
             for time_ns, offset, sequence, kind, decoded, why in self._messages():
                 if released is not None and time_ns < released:
-                    raise LogProblem("read_log", f"log time goes back to {time_ns} ns at byte offset {offset}, "
+                    raise LogProblem("read_log", f"{self._time_name} goes back to {time_ns} ns at "
+                                                 f"{self._where()}{self.offset_unit} {offset}, "
                                                  f"{(released - time_ns) / 1e9:.3f} s before a message already "
                                                  f"taken in order (log times are sorted within "
                                                  f"{REORDER_BUFFER_MESSAGES} messages); write the log in log-time "
@@ -263,9 +310,16 @@ class LogReader:
             raise
         while heap:
             yield heapq.heappop(heap)
-        for kind in (OBJECTS, MAP):
+        if self.settings.ego_topic and not self._seen[EGO]:
+            self.notes.append(f"no ego on {self.settings.ego_topic} in {self.name}: its windows have no "
+                              f"{self.settings.ego_track_id} track (the focal rule measures from the tracks' mean)")
+        for kind in (OBJECTS, MAP) if self.settings.static_map is None else (OBJECTS,):
             if not self._seen[kind]:
                 raise self._missing(kind, None)
+
+    @property
+    def _time_name(self) -> str:
+        return "frame time (header.stamp)" if self.settings.ego_topic or self.settings.static_map else "log time"
 
     def events(self) -> Iterator[Step | MapVersion]:
         """The log's steps (every index from 0, missing frames included) and map versions, in time order.
@@ -274,8 +328,10 @@ class LogReader:
         """
         held: list = []  # messages until the frame rate is checked
         checked = False
-        aligner = _Aligner(self.counts)
+        aligner = _Aligner(self.counts, self.settings.ego_track_id)
         problem: LogProblem | None = None
+        if self.settings.static_map is not None:
+            yield self.settings.static_map
 
         def check(items: list) -> None:
             times = [h[0] for h in items if h[4] == OBJECTS]
@@ -340,10 +396,12 @@ def _grid_origin(frame_times: list[int]) -> int | None:
 class _Aligner:
     """Frames onto the 10 Hz grid of the first frame; steps come out in order, gaps as empty steps."""
 
-    def __init__(self, counts: LogCounts) -> None:
+    def __init__(self, counts: LogCounts, ego_track_id: str = "AV") -> None:
         self.counts = counts
+        self.ego_track_id = ego_track_id
         self.t0: int | None = None
         self.pending: tuple[int, int, FrameData | None, str | None] | None = None  # (step, |offset|, frame, bad)
+        self.ego: dict[int, tuple[int, object, str | None]] = {}  # step -> (|offset|, ego state, bad)
         self.next_index = 0
 
     def take(self, time_ns: int, offset: int, kind: str, decoded, why: str | None) -> Iterator[Step | MapVersion]:
@@ -352,6 +410,11 @@ class _Aligner:
             return
         index, off = divmod(time_ns - self.t0 + STEP_NS // 2, STEP_NS)
         distance = abs(off - STEP_NS // 2)
+        if kind == EGO:  # the ego's nearest state within the tolerance of each step (odometry comes at 50 Hz)
+            held = self.ego.get(index)
+            if distance <= ALIGN_TOLERANCE_NS and index >= self.next_index and (held is None or distance < held[0]):
+                self.ego[index] = (distance, decoded, why)
+            return
         if distance > ALIGN_TOLERANCE_NS:
             self.counts.off_grid += 1
             return
@@ -366,12 +429,36 @@ class _Aligner:
     def _emit(self) -> Iterator[Step]:
         index, _, frame, bad = self.pending
         while self.next_index < index:
-            yield Step(self.next_index, self.t0 + self.next_index * STEP_NS, None)
+            yield self._step(self.next_index, None, None)
             self.next_index += 1
-        yield Step(index, self.t0 + index * STEP_NS, frame, bad)
+        yield self._step(index, frame, bad)
         self.next_index = index + 1
         self.pending = None
+
+    def _step(self, index: int, frame: FrameData | None, bad: str | None) -> Step:
+        if self.ego:
+            held = self.ego.pop(index, None)
+            for old in [i for i in self.ego if i < index]:
+                del self.ego[old]
+            if held is not None:
+                _, state, ego_bad = held
+                bad = bad or ego_bad
+                if state is not None:
+                    frame = _with_ego(frame, state.values, self.ego_track_id)
+        return Step(index, self.t0 + index * STEP_NS, frame, bad)
 
     def finish(self) -> Iterator[Step]:
         if self.pending is not None:
             yield from self._emit()
+
+
+def _with_ego(frame: FrameData | None, values: np.ndarray, ego_track_id: str) -> FrameData:
+    """The step's frame with the ego as its first object (a vehicle)."""
+    ego = values.reshape(1, -1)
+    if frame is None:
+        return FrameData([ego_track_id], ["vehicle"], None, ego)
+    category = None
+    if frame.object_category is not None:
+        category = np.concatenate([np.array([2], dtype=np.int64), frame.object_category])
+    return FrameData([ego_track_id, *frame.track_id], ["vehicle", *frame.object_type], category,
+                     np.concatenate([ego, frame.values]), frame.stamp_ns)

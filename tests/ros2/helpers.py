@@ -1,0 +1,86 @@
+"""Autoware-style bags and Lanelet2 maps built from AV2 scenarios, for the ROS 2 tests."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from fmae_eval.ros2 import msgs
+from fmae_eval.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC, PREDICTIONS_TOPIC
+from fmae_eval.ros2.write import (
+    BagWriter,
+    auto_typestore,
+    odometry,
+    track_uuid,
+    tracked_objects,
+    write_lanelet2,
+    write_metadata,
+)
+
+STEP_NS = 100_000_000
+OBJECTS_LATENCY_NS = 50_000_000  # log time = header.stamp + this: ingest must use the stamp
+EGO_LATENCY_NS = 5_000_000
+
+
+def scenario_rows(scenario_dir: Path) -> list[dict]:
+    return pq.read_table(next(scenario_dir.glob("scenario_*.parquet"))).to_pylist()
+
+
+def scenario_lanes(scenario_dir: Path) -> list[dict]:
+    return list(json.loads(next(scenario_dir.glob("log_map_archive_*.json")).read_text())["lane_segments"].values())
+
+
+def write_scenario_map(scenario_dir: Path, out: Path, origin: tuple[float, float] | None = None) -> Path:
+    write_lanelet2(scenario_lanes(scenario_dir), out, origin)
+    return out
+
+
+def write_scenario_bag(scenario_dir: Path, out: Path, *, frame_id: str = "map", idl: bool = False,
+                       definitions: bool = True, predictions: dict[int, bytes] | None = None) -> dict:
+    """The AV2 scenario as an Autoware bag: its AV as Odometry, the other tracks as TrackedObjects
+    (one message per timestep, stamped start + step * 100 ms, logged 50 ms later), to `out`
+    (`.mcap`, `.db3`, or a folder: a rosbag2 folder holding one .mcap). `idl`: autoware_auto
+    TrackedObjects with an IDL schema. `predictions`: step -> a PredictedObjects message logged then."""
+    rows = scenario_rows(scenario_dir)
+    start = int(rows[0]["start_timestamp"])
+    by_step: dict[int, list[dict]] = {}
+    for row in rows:
+        by_step.setdefault(row["timestep"], []).append(row)
+    folder = None
+    if out.suffix not in (".mcap", ".db3"):
+        folder = out
+        folder.mkdir(parents=True, exist_ok=True)
+        out = folder / f"{folder.name}_0.mcap"
+    store = auto_typestore() if idl else msgs.typestore()
+    bag = BagWriter(out, definitions=definitions)
+    if idl:
+        bag.add(OBJECTS_TOPIC, msgs.AUTO_TRACKED_OBJECTS, "ros2idl", msgs.auto_idl_schema())
+    else:
+        bag.add(OBJECTS_TOPIC, msgs.TRACKED_OBJECTS)
+    bag.add(EGO_TOPIC, msgs.ODOMETRY)
+    if predictions is not None:
+        bag.add(PREDICTIONS_TOPIC, msgs.PREDICTED_OBJECTS)
+    package = msgs.AUTO_PERCEPTION if idl else msgs.PERCEPTION
+    messages = []
+    for step in sorted(by_step):
+        stamp = start + step * STEP_NS
+        objects = []
+        for row in by_step[step]:
+            values = (row["position_x"], row["position_y"], row["heading"], row["velocity_x"], row["velocity_y"])
+            if row["track_id"] == "AV":
+                messages.append((stamp + EGO_LATENCY_NS, EGO_TOPIC, odometry(store, stamp, *values, frame_id=frame_id)))
+            else:
+                objects.append((track_uuid(row["track_id"]), row["object_type"], *values))
+        messages.append((stamp + OBJECTS_LATENCY_NS, OBJECTS_TOPIC,
+                         tracked_objects(store, stamp, objects, frame_id=frame_id, package=package)))
+        if predictions is not None and step in predictions:
+            messages.append((stamp + OBJECTS_LATENCY_NS + 1, PREDICTIONS_TOPIC, predictions[step]))
+    for log_time, topic, data in sorted(messages, key=lambda m: m[0]):
+        bag.write(topic, log_time, data)
+    bag.close()
+    if folder is not None:
+        write_metadata(folder, [out.name])
+    return {"city": rows[0]["city"], "focal": rows[0]["focal_track_id"], "start_ns": start,
+            "scenario_id": rows[0]["scenario_id"], "focal_uuid": str(track_uuid(rows[0]["focal_track_id"]))}
