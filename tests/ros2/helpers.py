@@ -84,3 +84,36 @@ def write_scenario_bag(scenario_dir: Path, out: Path, *, frame_id: str = "map", 
         write_metadata(folder, [out.name])
     return {"city": rows[0]["city"], "focal": rows[0]["focal_track_id"], "start_ns": start,
             "scenario_id": rows[0]["scenario_id"], "focal_uuid": str(track_uuid(rows[0]["focal_track_id"]))}
+
+
+def write_frames_bag(frames, out: Path, chunk_size: int = 16_384, ego: str = "AV", frame_id: str = "map") -> Path:
+    """fmae-profile frames (tests.mcap.helpers.road_frames) as an Autoware .mcap bag: `ego` as Odometry."""
+    store = msgs.typestore()
+    bag = BagWriter(out, chunk_size=chunk_size)
+    bag.add(OBJECTS_TOPIC, msgs.TRACKED_OBJECTS)
+    bag.add(EGO_TOPIC, msgs.ODOMETRY)
+    for frame in frames:
+        stamp = frame.timestamp_ns
+        objects = []
+        for i, track in enumerate(frame.track_id):
+            values = (frame.position_x[i], frame.position_y[i], frame.heading[i], frame.velocity_x[i],
+                      frame.velocity_y[i])
+            if track == ego:
+                bag.write(EGO_TOPIC, stamp + EGO_LATENCY_NS, odometry(store, stamp, *values, frame_id=frame_id))
+            else:
+                objects.append((track_uuid(track), frame.object_type[i], *values))
+        bag.write(OBJECTS_TOPIC, stamp + OBJECTS_LATENCY_NS, tracked_objects(store, stamp, objects, frame_id=frame_id))
+    bag.close()
+    return out
+
+
+def lane_dicts(lanes) -> list[dict]:
+    """profile.LaneSegment objects as AV2 map-archive dicts."""
+    def points(boundary):
+        return [{"x": p.x, "y": p.y, "z": p.z} for p in boundary]
+
+    return [{"id": lane.id, "is_intersection": lane.is_intersection, "lane_type": lane.lane_type,
+             "left_lane_boundary": points(lane.left_lane_boundary), "right_lane_boundary": points(lane.right_lane_boundary),
+             "successors": lane.successors, "predecessors": lane.predecessors,
+             "left_lane_mark_type": lane.left_lane_mark_type, "right_lane_mark_type": lane.right_lane_mark_type,
+             "left_neighbor_id": lane.left_neighbor_id, "right_neighbor_id": lane.right_neighbor_id} for lane in lanes]
