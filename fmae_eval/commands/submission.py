@@ -1,4 +1,5 @@
-"""`fmae import submission` and `fmae export submission`: Argoverse 2 challenge files; the `fmae export` group
+"""`fmae import submission|ros2-predictions` and `fmae export submission`: Argoverse 2 challenge files and
+Autoware's recorded forecasts; the `fmae export` group
 (`fmae export mcap` is in commands/export_mcap.py)."""
 
 from __future__ import annotations
@@ -81,3 +82,41 @@ def export_submission(
 
 
 export_app.command("mcap")(export_mcap)
+
+
+@import_app.command("ros2-predictions")
+def import_ros2_predictions(
+    bags: Annotated[list[Path], typer.Argument(help="The ROS 2 bags the windows were ingested from (as given to "
+                                               "`fmae ingest ros2`).", exists=True, show_default=False)],
+    db: DbOption,
+    run: Annotated[str, typer.Option("--run", help="Name of the run; an existing run of that name is replaced.")],
+    topic: Annotated[str, typer.Option(help="Topic of autoware_perception_msgs/PredictedObjects.")
+                     ] = "/perception/object_recognition/objects",
+) -> None:
+    """Import the forecasts an Autoware stack recorded (PredictedObjects) as a run, scored like any model's.
+
+    For each window of the bags: the message nearest its current step (within 30 ms), the focal
+    track's object by UUID, its 6 most confident paths that last 6 s, resampled to the 60 future
+    steps at 10 Hz from each path's time_step; probabilities are the confidences normalised.
+    Windows without them are rejected, listed, recorded in ingest_errors (stage
+    import_ros2_predictions), and the exit code is 1. Then `fmae metrics --run NAME --run OTHER`.
+    """
+    from fmae_eval.ros2.bags import discover_bags
+    from fmae_eval.ros2.predictions import read_predictions
+
+    with user_errors(interrupted="nothing was imported; an existing run of that name is unchanged"):
+        found = discover_bags(bags)
+        with Database(db).require().writer() as con:
+            imported = read_predictions(con, found, topic)
+            problems = [SubmissionProblem(f.scenario_id, f.error) for f in imported.rejected]
+            try:
+                written = write_run(con, RunInfo(run=run, kind="ros2", checkpoint_path=", ".join(map(str, found))),
+                                    imported.rows, imported.rejected)
+            except EmptyRunError:
+                _list_rejected(problems)
+                raise
+    console.print(f"run [bold]{escape(run)}[/]: {written} of {imported.windows} windows imported from "
+                  f"{len(found)} bag{'s' if len(found) != 1 else ''}")
+    if problems:
+        _list_rejected(problems)
+        raise typer.Exit(EXIT_SOME_REJECTED)

@@ -61,7 +61,7 @@ class EmptyRunError(FmaeError):
 
 def failure_stage(kind: str) -> str:
     """The ingest_errors stage of a run's rejected scenarios."""
-    return "import_submission" if kind == "submission" else "predict"
+    return {"submission": "import_submission", "ros2": "import_ros2_predictions"}.get(kind, "predict")
 
 
 def _naming(rejected: Sequence[IngestFailure]) -> str:
