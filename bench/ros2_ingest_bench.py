@@ -1,0 +1,102 @@
+"""`fmae ingest ros2` throughput and peak memory: `python bench/ros2_ingest_bench.py [--minutes 10 60]`.
+
+For each length: a synthetic drive (`fmae synth --format mcap`: 10 Hz, about 50 objects per frame,
+a ring road of 400 lane segments) converted to an Autoware bag (TrackedObjects with
+autoware_perception_msgs definitions, the ego as nav_msgs/Odometry, CDR written with rosbags,
+one .mcap) and its map to a Lanelet2 OSM file; then `fmae ingest ros2` in a subprocess: frames/s,
+windows/s, the multiple of real time, CPU of the process tree and its peak RSS / PSS (sampled
+every 100 ms, as bench/mcap_ingest_bench.py does), and the machine's load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from bench.mcap_ingest_bench import run  # noqa: E402
+
+
+def convert(log: Path, bag: Path, osm: Path) -> tuple[int, int]:
+    """The fmae-profile drive as an Autoware bag and a Lanelet2 map; (frames, lane segments)."""
+    from mcap.reader import make_reader
+
+    from fmae_eval.mcap import profile
+    from fmae_eval.ros2 import msgs
+    from fmae_eval.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
+    from fmae_eval.ros2.write import BagWriter, odometry, track_uuid, tracked_objects, write_lanelet2
+
+    store = msgs.typestore()
+    writer = BagWriter(bag, chunk_size=4 << 20)
+    writer.add(OBJECTS_TOPIC, msgs.TRACKED_OBJECTS)
+    writer.add(EGO_TOPIC, msgs.ODOMETRY)
+    frames = lanes = 0
+    uuids: dict[str, object] = {}
+    with open(log, "rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages():
+            if channel.topic == profile.MAP_TOPIC:
+                segments = json.loads(message.data)["lane_segments"]
+                write_lanelet2(segments, osm)
+                lanes = len(segments)
+                continue
+            frame = profile.FRAME_DECODER.decode(message.data)
+            stamp, objects = frame.timestamp_ns, []
+            for i, track in enumerate(frame.track_id):
+                values = (frame.position_x[i], frame.position_y[i], frame.heading[i], frame.velocity_x[i],
+                          frame.velocity_y[i])
+                if track == "AV":
+                    writer.write(EGO_TOPIC, stamp + 5_000_000, odometry(store, stamp, *values))
+                else:
+                    object_uuid = uuids.get(track) or uuids.setdefault(track, track_uuid(track))
+                    objects.append((object_uuid, frame.object_type[i], *values))
+            writer.write(OBJECTS_TOPIC, stamp + 50_000_000, tracked_objects(store, stamp, objects))
+            frames += 1
+    writer.close()
+    return frames, lanes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, nargs="+", default=[10, 60])
+    parser.add_argument("--keep", type=Path, default=None, help="folder to keep (and reuse) the bags in")
+    args = parser.parse_args()
+    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}")
+    fmae = [sys.executable, "-m", "fmae_eval"]
+    with tempfile.TemporaryDirectory(prefix="fmae-ros2-bench-") as tmp:
+        folder = args.keep or Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        for minutes in args.minutes:
+            bag, osm = folder / f"drive-{minutes:g}min.mcap", folder / f"drive-{minutes:g}min.osm"
+            if not bag.exists() or not osm.exists():
+                t0 = time.perf_counter()
+                log = Path(tmp) / "profile.mcap"
+                subprocess.run([*fmae, "synth", "--format", "mcap", "--duration", str(minutes * 60), "--seed", "7",
+                                "--out", str(log)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                frames, lanes = convert(log, bag, osm)
+                log.unlink()
+                print(f"{minutes:g} min: wrote a {bag.stat().st_size / 2**20:.0f} MiB bag ({frames} frames) and a "
+                      f"Lanelet2 map of {lanes} lanelets in {time.perf_counter() - t0:.0f} s")
+            db = Path(tmp) / f"bench-{minutes:g}.duckdb"
+            load_before = os.getloadavg()[0]
+            elapsed, cpu, peak, output = run([*fmae, "ingest", "ros2", str(bag), "--map", str(osm), "--db", str(db),
+                                              "--city", "bench"])
+            load_after = os.getloadavg()[0]
+            frames = int(minutes * 60 * 10)
+            windows = output.split(" windows ingested")[0].split()[-1] if " windows ingested" in output else "?"
+            print(f"{minutes:g} min: {elapsed:.1f} s wall, {frames / elapsed:.0f} frames/s, {windows} windows, "
+                  f"{minutes * 60 / elapsed:.1f}x real time, CPU {cpu:.1f} s, peak RSS {peak[0] / 2**20:.0f} MiB, "
+                  f"PSS {peak[1] / 2**20:.0f} MiB, load {load_before:.1f} -> {load_after:.1f}")
+            db.unlink(missing_ok=True)
+
+
+if __name__ == "__main__":
+    main()
