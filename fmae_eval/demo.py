@@ -78,8 +78,8 @@ def main() -> None:
     fmae("metrics", "--db", str(db), *runs, "--by", "city")
     fmae("metrics", "--db", str(db), *runs, "--by", "source")
 
-    worst = (f"select scenario_id from scenario_metrics where run = 'pretrain+finetune' "
-             f"order by minFDE6 desc limit 1")
+    worst = ("select scenario_id from scenario_metrics where run = 'pretrain+finetune' "
+             "order by minFDE6 desc limit 1")
     fmae("viz", "metrics", "--db", str(db), *runs, "--by", "city", "--out", str(figures / "metrics_by_city.png"))
     fmae("viz", "worst", "--db", str(db), "--run", "pretrain+finetune", "-n", "12",
          "--out", str(figures / "worst.png"))
