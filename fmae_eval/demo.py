@@ -33,8 +33,15 @@ BATCH_SIZE = 32
 WIDE = "120"  # columns for the steps' progress bars when the demo's output is not a terminal
 
 
+def _shown(arg: str) -> str:
+    """An argument as a user would type it (SQL with single quotes goes in double quotes)."""
+    if "'" in arg and not any(c in arg for c in '"$`\\'):
+        return f'"{arg}"'
+    return shlex.quote(arg)
+
+
 def fmae(*args: str) -> None:
-    console.print(f"\n[bold cyan]$ fmae {shlex.join(args)}[/]", highlight=False, markup=True)
+    console.print(f"\n$ fmae {' '.join(_shown(a) for a in args)}", style="bold cyan", highlight=False, markup=False)
     env = dict(os.environ)
     if not sys.stdout.isatty():
         env.setdefault("COLUMNS", WIDE)  # rich lays the bars out for 80 columns otherwise
