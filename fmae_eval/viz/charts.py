@@ -26,7 +26,23 @@ MAX_LABELLED_BARS = 40  # more bars than this: the values are left to the axis
 LOG_SCALE_RATIO = 20.0  # losses spanning more than this get a log axis
 
 
+LABEL_LINE_CHARACTERS = 14  # a longer slice value (a city group's name) breaks after its "+"s
+
+
+def _wrapped(value: str) -> str:
+    lines, line = [], ""
+    for part in value.split("+"):
+        piece = part if not line else "+" + part
+        if line and len(line) + len(piece) > LABEL_LINE_CHARACTERS:
+            lines.append(line + "+")
+            line = part
+        else:
+            line += piece
+    return "\n".join([*lines, line])
+
+
 def _counts_label(value: str, counts: Sequence[int | None]) -> str:
+    value = _wrapped(value)
     known = [c for c in counts if c is not None]
     if known and all(c == known[0] for c in known):
         return f"{value}\nn={known[0]:,}"
