@@ -84,3 +84,11 @@ WorkersOption = Annotated[int, typer.Option("--workers", help="DataLoader worker
 Bf16Option = Annotated[bool, typer.Option("--bf16", help="bfloat16 autocast (for GPUs that support it).")]
 DeviceOption = Annotated[Device, typer.Option("--device", help="Where to train; auto: the GPU when there is one, "
                                               "else the CPU.")]
+BnRealLanesOption = Annotated[bool, typer.Option(
+    "--bn-real-lanes-only", help="Training: the lane embedding's BatchNorm statistics over the real lanes only. "
+    "Default: the paper's code, whose statistics include the batch's zero-filled padded lane slots (README "
+    "\"Where the paper's code departs from its text\"). Recorded in the checkpoints and train_runs.")]
+MaeExcludePaddingOption = Annotated[bool, typer.Option(
+    "--mae-exclude-padding", help="Pre-training: the encoder ignores the padded slots of the packed visible "
+    "tokens. Default: the paper's code, which attends to them with +1 added to their scores (a float "
+    "padding mask). Recorded in the checkpoints and train_runs.")]

@@ -18,11 +18,13 @@ from fmae_eval.commands.common import EXIT_USAGE, console, err_console, user_err
 from fmae_eval.commands.options import (
     Bf16Option,
     BatchSizeOption,
+    BnRealLanesOption,
     DbOption,
     Device,
     DeviceOption,
     DropPathOption,
     LrOption,
+    MaeExcludePaddingOption,
     ModelSize,
     SeedOption,
     SizeOption,
@@ -105,6 +107,18 @@ def _sized_model(size: ModelSize, drop_path: float, pretrain: bool):
         raise FmaeError(f"--size {size.value}: {exc}") from None
 
 
+def _with_training_options(model, bn_real_lanes_only: bool, mae_exclude_padding: bool = False):
+    """The model config with the options that choose between the paper code's training computation and
+    the corrected one (``EncoderConfig.bn_real_lanes_only``, ``PretrainConfig.mae_exclude_padding``)."""
+    import dataclasses
+
+    model = dataclasses.replace(model, encoder=dataclasses.replace(model.encoder,
+                                                                   bn_real_lanes_only=bn_real_lanes_only))
+    if hasattr(model, "mae_exclude_padding"):
+        model = dataclasses.replace(model, mae_exclude_padding=mae_exclude_padding)
+    return model
+
+
 def _train(config, resume: bool) -> None:
     """Train as `config` says (every torchrun rank runs this); rank 0 prints the result on stdout."""
     from fmae_eval import api
@@ -127,6 +141,7 @@ def pretrain(
     min_lr: MinLr = 1e-6, weight_decay: WeightDecay = 1e-4, warmup_epochs: Warmup = 10, grad_clip: GradClip = 5.0,
     drop_path: DropPathOption = 0.2, time_budget_s: TimeBudget = None, seed: SeedOption = 0,
     workers: WorkersOption = 0, bf16: Bf16Option = False, device: DeviceOption = Device.auto, resume: Resume = False,
+    bn_real_lanes_only: BnRealLanesOption = False, mae_exclude_padding: MaeExcludePaddingOption = False,
 ) -> None:
     """Pre-train the masked autoencoder (history / future / lane reconstruction).
 
@@ -140,7 +155,9 @@ def pretrain(
     with _errors():
         with _option_errors():
             config = TrainConfig(
-                phase="pretrain", db=db, out=out, model=_sized_model(size, drop_path, pretrain=True), name=name,
+                phase="pretrain", db=db, out=out, name=name,
+                model=_with_training_options(_sized_model(size, drop_path, pretrain=True), bn_real_lanes_only,
+                                             mae_exclude_padding),
                 train=selection(split, cities, where), val=selection(val_split, val_cities, val_where),
                 recipe=_recipe(epochs, batch_size, lr, min_lr, weight_decay, warmup_epochs, grad_clip,
                                time_budget_s),
@@ -163,6 +180,7 @@ def finetune(
     weight_decay: WeightDecay = 1e-4, warmup_epochs: Warmup = 10, grad_clip: GradClip = 5.0,
     drop_path: DropPathOption = 0.2, time_budget_s: TimeBudget = None, seed: SeedOption = 0,
     workers: WorkersOption = 0, bf16: Bf16Option = False, device: DeviceOption = Device.auto, resume: Resume = False,
+    bn_real_lanes_only: BnRealLanesOption = False,
 ) -> None:
     """Fine-tune the forecasting model from a pre-trained encoder.
 
@@ -176,7 +194,7 @@ def finetune(
     from trainers.finetune import read_init
 
     with _errors():
-        model = read_init(init, drop_path).model_config
+        model = _with_training_options(read_init(init, drop_path).model_config, bn_real_lanes_only)
         with _option_errors():
             config = TrainConfig(
                 phase="finetune", db=db, out=out, model=model, name=name,
@@ -198,6 +216,7 @@ def scratch(
     min_lr: MinLr = 1e-6, weight_decay: WeightDecay = 1e-4, warmup_epochs: Warmup = 10, grad_clip: GradClip = 5.0,
     drop_path: DropPathOption = 0.2, time_budget_s: TimeBudget = None, seed: SeedOption = 0,
     workers: WorkersOption = 0, bf16: Bf16Option = False, device: DeviceOption = Device.auto, resume: Resume = False,
+    bn_real_lanes_only: BnRealLanesOption = False,
 ) -> None:
     """Train the forecasting model from random initialisation (the paper's baseline).
 
@@ -209,7 +228,8 @@ def scratch(
     with _errors():
         with _option_errors():
             config = TrainConfig(
-                phase="scratch", db=db, out=out, model=_sized_model(size, drop_path, pretrain=False), name=name,
+                phase="scratch", db=db, out=out, name=name,
+                model=_with_training_options(_sized_model(size, drop_path, pretrain=False), bn_real_lanes_only),
                 train=selection(split, cities, where), val=selection(val_split, val_cities, val_where),
                 recipe=_recipe(epochs, batch_size, lr, min_lr, weight_decay, warmup_epochs, grad_clip,
                                time_budget_s),

@@ -69,8 +69,13 @@ class EncoderConfig:
     drop_path: float = 0.2  # rises linearly from 0 over the blocks (and the pyramid)
     agent_embedding: AgentEmbeddingConfig = field(default_factory=AgentEmbeddingConfig)
     lane_embedding: LaneEmbeddingConfig = field(default_factory=LaneEmbeddingConfig)
+    # Training only: the lane embedding's BatchNorm takes its batch statistics from the real lanes
+    # alone. False is the paper's code, whose statistics include every zero-filled padded lane slot
+    # of the batch (README "Where the paper's code departs from its text"). Eval mode is unaffected.
+    bn_real_lanes_only: bool = False
 
     def __post_init__(self) -> None:
+        _check(isinstance(self.bn_real_lanes_only, bool), "bn_real_lanes_only must be true or false")
         _check(self.embed_dim % self.num_heads == 0, "embed_dim must be divisible by num_heads")
         _check(self.depth >= 1, "encoder depth must be positive")
         _check(0.0 <= self.drop_path < 1.0, "drop_path must be in [0, 1)")
@@ -93,6 +98,11 @@ class PretrainConfig:
     history is hidden (they show their future instead; rounded down).
     ``lane_mask_ratio`` is the share of real lane segments hidden (rounded down).
     ``loss_weights`` weight the (future L1, history L1, lane MSE) losses.
+    ``mae_exclude_padding``: the encoder ignores the padded slots of its packed visible tokens.
+    False is the paper's code: each token group (histories, futures, lanes) is packed and
+    zero-padded on its own, and the padded slots are attended with +1 added to their scores
+    (a float key-padding mask of 1.0), not excluded (README "Where the paper's code departs
+    from its text").
     """
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -100,8 +110,10 @@ class PretrainConfig:
     history_mask_ratio: float = 0.5
     lane_mask_ratio: float = 0.5
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 0.35)
+    mae_exclude_padding: bool = False
 
     def __post_init__(self) -> None:
+        _check(isinstance(self.mae_exclude_padding, bool), "mae_exclude_padding must be true or false")
         _check(0.0 <= self.history_mask_ratio <= 1.0, "history_mask_ratio must be in [0, 1]")
         _check(0.0 <= self.lane_mask_ratio <= 1.0, "lane_mask_ratio must be in [0, 1]")
         _check(len(self.loss_weights) == 3, "loss_weights are (future, history, lane)")

@@ -72,13 +72,18 @@ class ForecastModel(nn.Module):
         nn.init.normal_(self.lane_type_embed, std=TYPE_EMBED_STD)
         self.apply(init_weights)
 
+    def lane_bn_over_all_slots(self) -> bool:
+        """In training, the lane BatchNorm's statistics include the padded lane slots (the paper's code)
+        unless ``bn_real_lanes_only``; in eval mode only real lanes are embedded (running statistics)."""
+        return self.training and not self.config.encoder.bn_real_lanes_only
+
     def encode(self, batch: scene.Batch) -> tuple[Tensor, Tensor]:
         """Encoded tokens (B, N + M, dim), agents first, and their key padding mask (B, N + M)."""
         dim = self.config.encoder.embed_dim
         agents = scene.agent_valid(batch)
         lanes = scene.lane_valid(batch)
         agent_tokens = scene.embed_rows(self.hist_embed, scene.history_features(batch), agents, dim)
-        lane_tokens = scene.embed_rows(self.lane_embed, scene.lane_features(batch), lanes, dim)
+        lane_tokens = scene.embed_lanes(self.lane_embed, batch, dim, self.lane_bn_over_all_slots())
         agent_tokens = agent_tokens + self.actor_type_embed[scene.agent_types(batch)]
         lane_tokens = lane_tokens + self.lane_type_embed
         tokens = torch.cat([agent_tokens, lane_tokens], dim=1)

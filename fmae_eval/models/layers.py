@@ -59,7 +59,8 @@ class TransformerBlock(nn.Module):
         self.drop_path2 = DropPath(drop_path)
 
     def forward(self, x: Tensor, key_padding_mask: Tensor) -> Tensor:
-        """x: (B, T, dim); key_padding_mask: (B, T) bool, True = ignore that token as a key."""
+        """x: (B, T, dim); key_padding_mask: (B, T) bool, True = ignore that token as a key, or float,
+        added to the attention scores of each key (as ``nn.MultiheadAttention`` does)."""
         h = self.norm1(x)
         h = self.attn(h, h, h, key_padding_mask=key_padding_mask, need_weights=False)[0]
         x = x + self.drop_path1(h)

@@ -94,3 +94,20 @@ def unpack_into(full: Tensor, packed: Tensor, layout: PackedTokens) -> Tensor:
     rows = torch.arange(full.shape[0], device=full.device).unsqueeze(1).expand_as(layout.source_index)
     full = full.to(packed.dtype)  # under autocast the encoder's output dtype may differ from full's
     return full.index_put((rows[real], layout.source_index[real]), packed[real])
+
+
+def pack_visible_by_group(tokens: Tensor, visible: Tensor, group_sizes: tuple[int, ...]) -> PackedTokens:
+    """The paper code's packing: each group of consecutive tokens (histories, futures, lanes) packed on
+    its own to its largest visible count, one after the other, padded slots holding zeros.
+
+    ``key_padding_mask`` is True on the padded slots; ``source_index`` is into the full sequence.
+    """
+    parts, paddings, sources = [], [], []
+    start = 0
+    for size in group_sizes:
+        group = pack_visible(tokens[:, start : start + size], visible[:, start : start + size])
+        parts.append(group.tokens.masked_fill(group.key_padding_mask.unsqueeze(-1), 0.0))
+        paddings.append(group.key_padding_mask)
+        sources.append(group.source_index + start)
+        start += size
+    return PackedTokens(torch.cat(parts, dim=1), torch.cat(paddings, dim=1), torch.cat(sources, dim=1))

@@ -3,6 +3,8 @@
 Each real agent has a history token and, when it has a valid future, a future
 token; each lane segment has a lane token. A complementary random mask (see
 ``masking.py``) picks the visible tokens; only those go through the encoder.
+(In the paper's code the encoder also attends to the zero-filled padded slots of
+each group, with a +1 score bonus: ``PretrainConfig.mae_exclude_padding``.)
 The asymmetric decoder sees every token: encoded ones (after a linear
 projection) and learned mask tokens for the hidden ones, each with a decoder
 position embedding. Linear heads reconstruct hidden histories (50 x 2, relative
@@ -28,7 +30,7 @@ from fmae_eval.models.constants import (
 )
 from fmae_eval.models.forecast import TYPE_EMBED_STD, encoder_blocks
 from fmae_eval.models.layers import LaneEmbedding, init_weights, position_embedding
-from fmae_eval.models.masking import SceneMask, pack_visible, sample_scene_mask, unpack_into
+from fmae_eval.models.masking import SceneMask, pack_visible, pack_visible_by_group, sample_scene_mask, unpack_into
 
 
 def masked_l1(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
@@ -116,7 +118,8 @@ class PretrainModel(nn.Module):
         agents = scene.agent_valid(batch)
         hist = scene.embed_rows(self.hist_embed, scene.history_features(batch), agents, dim)
         fut = scene.embed_rows(self.future_embed, scene.future_features(batch), scene.has_future(batch), dim)
-        lanes = scene.embed_rows(self.lane_embed, scene.lane_features(batch), scene.lane_valid(batch), dim)
+        all_slots = self.training and not self.config.encoder.bn_real_lanes_only  # see ForecastModel
+        lanes = scene.embed_lanes(self.lane_embed, batch, dim, all_slots)
         types = self.actor_type_embed[scene.agent_types(batch)]
         tokens = torch.cat([hist + types, fut + types, lanes + self.lane_type_embed], dim=1)
         agent_pos = scene.agent_position_features(batch)
@@ -139,10 +142,15 @@ class PretrainModel(nn.Module):
             _check_mask(mask, agents, with_future, lanes)
 
         tokens, positions = self.embed_tokens(batch)
-        layout = pack_visible(tokens, mask.token_visible())
+        if self.config.mae_exclude_padding:
+            layout = pack_visible(tokens, mask.token_visible())
+            encoder_padding = layout.key_padding_mask
+        else:  # the paper's code: groups packed apart, padded slots zero and attended with +1
+            layout = pack_visible_by_group(tokens, mask.token_visible(), (num_agents, num_agents, num_lanes))
+            encoder_padding = layout.key_padding_mask.to(tokens.dtype)
         encoded = layout.tokens
         for block in self.blocks:
-            encoded = block(encoded, layout.key_padding_mask)
+            encoded = block(encoded, encoder_padding)
         encoded = self.decoder_embed(self.norm(encoded))
 
         batch_size, dim = tokens.shape[0], tokens.shape[-1]

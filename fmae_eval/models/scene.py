@@ -102,3 +102,25 @@ def embed_rows(module: nn.Module, features: Tensor, valid: Tensor, out_dim: int)
     out = embedded.new_zeros(batch * count, out_dim)
     out = out.index_put((flat_valid.nonzero(as_tuple=True)[0],), embedded)
     return out.view(batch, count, out_dim)
+
+
+def embed_all_slots(module: nn.Module, features: Tensor, valid: Tensor) -> Tensor:
+    """Run ``module`` on every slot of (B, K, ...) ``features``, padded ones as zero inputs.
+
+    What the paper's code does with the lane embedding: its BatchNorm, in training, then takes its
+    statistics over every slot of the padded batch. A collated batch's padded lane slots are zeros
+    already; zeroing them here makes whatever a padded slot holds irrelevant. Returns (B, K, out).
+    """
+    batch, count = valid.shape
+    zeroed = features.masked_fill(~valid.view(batch, count, *(1,) * (features.ndim - 2)), 0.0)
+    embedded = module(zeroed.reshape(batch * count, *features.shape[2:]))
+    return embedded.view(batch, count, -1)
+
+
+def embed_lanes(module: nn.Module, batch: Batch, out_dim: int, all_slots: bool) -> Tensor:
+    """(B, M, out_dim) lane tokens: over every lane slot (``all_slots``, see ``embed_all_slots``) or
+    the real lanes only (padded slots zero)."""
+    features, lanes = lane_features(batch), lane_valid(batch)
+    if all_slots:
+        return embed_all_slots(module, features, lanes)
+    return embed_rows(module, features, lanes, out_dim)

@@ -62,9 +62,9 @@ def pretrain_config(size: str, drop_path: float = PAPER_DROP_PATH) -> PretrainCo
 
 
 def size_of(encoder: EncoderConfig) -> str | None:
-    """The named size whose encoder this is (drop path aside), or None."""
+    """The named size whose encoder this is (drop path and training options aside), or None."""
     for size, known in _ENCODERS.items():
-        if dataclasses.replace(known, drop_path=encoder.drop_path) == encoder:
+        if dataclasses.replace(known, drop_path=encoder.drop_path, bn_real_lanes_only=encoder.bn_real_lanes_only) == encoder:
             return size
     return None
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -75,10 +77,14 @@ def _pad_mask(mask: SceneMask, agents: int, lanes: int) -> SceneMask:
     return SceneMask(pad(mask.history_visible, agents), pad(mask.future_visible, agents), pad(mask.lane_visible, lanes))
 
 
-def test_pretrain_padding_does_not_change_real_outputs(scenes):
+@pytest.mark.parametrize("exclude_padding", [True, False])
+def test_pretrain_padding_does_not_change_real_outputs(scenes, exclude_padding):
+    """With ``mae_exclude_padding``; the paper code's encoder (the default) attends to padded slots
+    with a +1 bonus (README "Where the paper's code departs from its text"), so there it does."""
     small, large = scenes
     torch.manual_seed(0)
-    model = PretrainModel(TINY_PRETRAIN).eval()
+    config = dataclasses.replace(TINY_PRETRAIN, mae_exclude_padding=exclude_padding)
+    model = PretrainModel(config).eval()
     with torch.no_grad():
         small_batch, large_batch = collate([small]), collate([large])
         small_mask = model.sample_mask(small_batch, torch.Generator().manual_seed(4))
@@ -92,6 +98,9 @@ def test_pretrain_padding_does_not_change_real_outputs(scenes):
             (large_mask.history_visible, large_mask.future_visible, large_mask.lane_visible),
         )))
         together = model(batch, mask=mask)
+    if not exclude_padding:
+        assert not torch.allclose(together["x_hat"][0, :3], alone["x_hat"][0], atol=TOLERANCE, rtol=TOLERANCE)
+        return
     _close(together["x_hat"][0, :3], alone["x_hat"][0])
     _close(together["y_hat"][0, :3], alone["y_hat"][0])
     _close(together["lane_hat"][0, :4], alone["lane_hat"][0])

@@ -152,3 +152,29 @@ def test_ctrl_c_says_in_one_line_what_is_kept(db: Path, tmp_path: Path, monkeypa
     _, result = _interrupted_run(db, tmp_path / "run", monkeypatch)
     assert (f"interrupted: the run is kept at {tmp_path / '.run.partial'} after epoch 1 of 2 (state.pt); continue it "
             "with the same command and --resume") in result.stderr.splitlines()
+
+
+def test_training_semantics_options_are_recorded(db: Path, tmp_path: Path) -> None:
+    from fmae_eval.models import read_checkpoint
+
+    out = tmp_path / "mae"
+    result = runner.invoke(app, ["train", "pretrain", "--db", str(db), "--out", str(out), "--epochs", "1", *TINY,
+                                 "--bn-real-lanes-only", "--mae-exclude-padding"])
+    assert result.exit_code == 0, result.output
+    config = read_checkpoint(out / "last.ckpt").info.model_config
+    assert config.encoder.bn_real_lanes_only and config.mae_exclude_padding
+    [(stored,)] = rows(db, "select config from train_runs")
+    model = json.loads(stored)["model"]
+    assert model["encoder"]["bn_real_lanes_only"] is True and model["mae_exclude_padding"] is True
+
+    plain = tmp_path / "scratch"
+    result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(plain), "--epochs", "1", *TINY])
+    assert result.exit_code == 0, result.output
+    config = read_checkpoint(plain / "last.ckpt").info.model_config
+    assert config.encoder.bn_real_lanes_only is False  # the paper's code by default
+
+    tuned = tmp_path / "ft"
+    result = runner.invoke(app, ["train", "finetune", "--db", str(db), "--out", str(tuned), "--epochs", "1",
+                                 "--batch-size", "8", "--warmup-epochs", "0", "--init", str(out / "last.ckpt")])
+    assert result.exit_code == 0, result.output
+    assert read_checkpoint(tuned / "last.ckpt").info.model_config.encoder.bn_real_lanes_only is False
