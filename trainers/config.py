@@ -73,6 +73,9 @@ class TrainConfig:
     workers: int = 0  # DataLoader worker processes per training process
     bf16: bool = False  # bfloat16 autocast (GPU or CPU)
     device: str | None = None  # None: the GPU when there is one, else the CPU
+    # the models' reference training computation instead of its exact fast rewrite
+    # (fmae_eval/models/train_fast.py); the same losses and gradients up to float rounding
+    reference_step: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.db, Database):
@@ -109,7 +112,7 @@ class TrainConfig:
     def resume_key(self) -> dict[str, Any]:
         """The settings a resumed run must share with the run it continues."""
         values = self.to_dict()
-        for transient in ("workers", "device", "db", "out"):
+        for transient in ("workers", "device", "db", "out", "reference_step"):
             values.pop(transient)
         return json.loads(json.dumps(values))  # tuples -> lists, as read back from config.json
 

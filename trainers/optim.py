@@ -20,6 +20,7 @@ from torch import nn
 
 from trainers.config import Recipe
 
+FUSED_DEVICES = ("cpu", "cuda")  # where torch has the fused AdamW kernel
 DECAYED_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.MultiheadAttention)
 
 
@@ -46,7 +47,10 @@ def build_optimizer(model: nn.Module, recipe: Recipe) -> torch.optim.AdamW:
         {"params": [params[n] for n in decayed], "weight_decay": recipe.weight_decay},
         {"params": [params[n] for n in undecayed], "weight_decay": 0.0},
     ]
-    return torch.optim.AdamW(groups, lr=recipe.lr, betas=recipe.betas)
+    # the fused kernel: one op per parameter instead of about ten (on a busy CPU the optimiser step of
+    # the per-op loop took a sixth of a training step); the same update, up to float rounding
+    fused = all(p.is_floating_point() and p.device.type in FUSED_DEVICES for p in params.values())
+    return torch.optim.AdamW(groups, lr=recipe.lr, betas=recipe.betas, fused=fused or None)
 
 
 def lr_at(epoch: int, recipe: Recipe) -> float:

@@ -228,6 +228,7 @@ def _build(config: TrainConfig, dist: Dist, console: Console) -> _Model:
     """The model (seeded identically on every rank; fine-tuning: with the pre-trained encoder), optimiser, schedule."""
     torch.manual_seed(config.seed)
     raw_model = build_model(config.model)
+    raw_model.fast_training = not config.reference_step
     report = None
     if config.init is not None:
         transfer, init_format = transfer_encoder(raw_model, config.init, config.allow_partial_init)

@@ -92,3 +92,7 @@ MaeExcludePaddingOption = Annotated[bool, typer.Option(
     "--mae-exclude-padding", help="Pre-training: the encoder ignores the padded slots of the packed visible "
     "tokens. Default: the paper's code, which attends to them with +1 added to their scores (a float "
     "padding mask). Recorded in the checkpoints and train_runs.")]
+ReferenceStepOption = Annotated[bool, typer.Option(
+    "--reference-step", help="Train with the models' reference computation (the paper code's, module by "
+    "module) instead of its exact rewrite, which computes the same losses and gradients up to float "
+    "rounding in about half the time.")]

@@ -25,6 +25,7 @@ from fmae_eval.commands.options import (
     DropPathOption,
     LrOption,
     MaeExcludePaddingOption,
+    ReferenceStepOption,
     ModelSize,
     SeedOption,
     SizeOption,
@@ -142,6 +143,7 @@ def pretrain(
     drop_path: DropPathOption = 0.2, time_budget_s: TimeBudget = None, seed: SeedOption = 0,
     workers: WorkersOption = 0, bf16: Bf16Option = False, device: DeviceOption = Device.auto, resume: Resume = False,
     bn_real_lanes_only: BnRealLanesOption = False, mae_exclude_padding: MaeExcludePaddingOption = False,
+    reference_step: ReferenceStepOption = False,
 ) -> None:
     """Pre-train the masked autoencoder (history / future / lane reconstruction).
 
@@ -162,6 +164,7 @@ def pretrain(
                 recipe=_recipe(epochs, batch_size, lr, min_lr, weight_decay, warmup_epochs, grad_clip,
                                time_budget_s),
                 seed=seed, workers=workers, bf16=bf16, device=device.torch_device(),
+                reference_step=reference_step,
             )
         _train(config, resume)
 
@@ -180,7 +183,7 @@ def finetune(
     weight_decay: WeightDecay = 1e-4, warmup_epochs: Warmup = 10, grad_clip: GradClip = 5.0,
     drop_path: DropPathOption = 0.2, time_budget_s: TimeBudget = None, seed: SeedOption = 0,
     workers: WorkersOption = 0, bf16: Bf16Option = False, device: DeviceOption = Device.auto, resume: Resume = False,
-    bn_real_lanes_only: BnRealLanesOption = False,
+    bn_real_lanes_only: BnRealLanesOption = False, reference_step: ReferenceStepOption = False,
 ) -> None:
     """Fine-tune the forecasting model from a pre-trained encoder.
 
@@ -202,7 +205,7 @@ def finetune(
                 recipe=_recipe(epochs, batch_size, lr, min_lr, weight_decay, warmup_epochs, grad_clip,
                                time_budget_s),
                 init=init, allow_partial_init=allow_partial_init, seed=seed, workers=workers, bf16=bf16,
-                device=device.torch_device(),
+                device=device.torch_device(), reference_step=reference_step,
             )
         _train(config, resume)
 
@@ -216,7 +219,7 @@ def scratch(
     min_lr: MinLr = 1e-6, weight_decay: WeightDecay = 1e-4, warmup_epochs: Warmup = 10, grad_clip: GradClip = 5.0,
     drop_path: DropPathOption = 0.2, time_budget_s: TimeBudget = None, seed: SeedOption = 0,
     workers: WorkersOption = 0, bf16: Bf16Option = False, device: DeviceOption = Device.auto, resume: Resume = False,
-    bn_real_lanes_only: BnRealLanesOption = False,
+    bn_real_lanes_only: BnRealLanesOption = False, reference_step: ReferenceStepOption = False,
 ) -> None:
     """Train the forecasting model from random initialisation (the paper's baseline).
 
@@ -234,5 +237,6 @@ def scratch(
                 recipe=_recipe(epochs, batch_size, lr, min_lr, weight_decay, warmup_epochs, grad_clip,
                                time_budget_s),
                 seed=seed, workers=workers, bf16=bf16, device=device.torch_device(),
+                reference_step=reference_step,
             )
         _train(config, resume)

@@ -80,22 +80,24 @@ class HeadLevel:
     weight: Tensor  # (out_dim, len(positions) * level dim), float64
 
 
-def compose_head(module: AgentEmbedding, lengths: list[int]) -> tuple[list[HeadLevel], Tensor]:
-    """Laterals + top-down upsampling + final conv at the last step, as one affine map (float64)."""
+def compose_head(module: AgentEmbedding, lengths: list[int],
+                 dtype: torch.dtype = torch.float64) -> tuple[list[HeadLevel], Tensor]:
+    """Laterals + top-down upsampling + final conv at the last step, as one affine map (in ``dtype``;
+    differentiable in the weights when run with autograd)."""
     fpn = module.fpn_conv
-    fpn_weight = fpn.weight.double()
-    bias = fpn.bias.double().clone() if fpn.bias is not None else fpn_weight.new_zeros(fpn_weight.shape[0])
+    fpn_weight = fpn.weight.to(dtype)
+    bias = fpn.bias.to(dtype).clone() if fpn.bias is not None else fpn_weight.new_zeros(fpn_weight.shape[0])
     carried: dict[int, Tensor] = {}  # summed-lateral position -> (out, out) coefficient
     for w, p in _conv_taps(lengths[0] - 1, lengths[0]):
         _accumulate(carried, p, fpn_weight[:, :, w])
     levels = []
     for i, length in enumerate(lengths):
         lateral = module.lateral_convs[i]
-        weight = lateral.weight.double()
+        weight = lateral.weight.to(dtype)
         per_position: dict[int, Tensor] = {}
         for t, coef in carried.items():
             if lateral.bias is not None:
-                bias += coef @ lateral.bias.double()
+                bias += coef @ lateral.bias.to(dtype)
             for w, p in _conv_taps(t, length):
                 _accumulate(per_position, p, coef @ weight[:, :, w])
         positions = tuple(sorted(per_position))
@@ -105,7 +107,7 @@ def compose_head(module: AgentEmbedding, lengths: list[int]) -> tuple[list[HeadL
             coarser: dict[int, Tensor] = {}
             for t, coef in carried.items():
                 for u in up[t].nonzero().flatten().tolist():
-                    _accumulate(coarser, u, up[t, u] * coef)
+                    _accumulate(coarser, u, float(up[t, u]) * coef)
             carried = coarser
     return levels, bias
 

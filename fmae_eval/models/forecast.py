@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
-from fmae_eval.models import scene
+from fmae_eval.models import scene, train_fast
 from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import EncoderConfig, ForecastConfig
 from fmae_eval.models.constants import (
@@ -51,7 +51,9 @@ class ForecastModel(nn.Module):
 
     This is the reference computation, for training and evaluation; inference
     asks for the faster, equivalent one explicitly:
-    ``fmae_eval.models.fast_forecast.fast_forecaster(model)``.
+    ``fmae_eval.models.fast_forecast.fast_forecaster(model)``, and training with
+    ``fast_training = True`` (``fmae_eval.models.train_fast``; padded agents' rows of
+    ``y_hat_others`` are 0 there).
     """
 
     def __init__(self, config: ForecastConfig | None = None) -> None:
@@ -71,6 +73,8 @@ class ForecastModel(nn.Module):
         nn.init.normal_(self.actor_type_embed, std=TYPE_EMBED_STD)
         nn.init.normal_(self.lane_type_embed, std=TYPE_EMBED_STD)
         self.apply(init_weights)
+        # train mode: the exact fast rewrite (train_fast.py) instead of the modules' reference computation
+        self.fast_training = False
 
     def lane_bn_over_all_slots(self) -> bool:
         """In training, the lane BatchNorm's statistics include the padded lane slots (the paper's code)
@@ -102,6 +106,9 @@ class ForecastModel(nn.Module):
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
 
     def forward(self, batch: scene.Batch) -> dict[str, Tensor]:
+        if self.fast_training and self.training:
+            if train_fast.applies(self, batch):
+                return train_fast.forecast_forward(self, batch)
         tokens, _ = self.encode(batch)
         num_agents = scene.agent_valid(batch).shape[1]
         return self.decode(tokens, num_agents)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from fmae_eval.models import scene
+from fmae_eval.models import scene, train_fast
 from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import PretrainConfig
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_HISTORY_NUM_TIMESTEPS, CENTERLINE_NUM_POINTS, XY
@@ -101,6 +101,8 @@ class PretrainModel(nn.Module):
         ):
             nn.init.normal_(token, std=TYPE_EMBED_STD)
         self.apply(init_weights)
+        # train mode: the exact fast rewrite (train_fast.py) instead of the modules' reference computation
+        self.fast_training = False
 
     def sample_mask(self, batch: scene.Batch, generator: torch.Generator | None = None) -> SceneMask:
         return sample_scene_mask(
@@ -140,6 +142,9 @@ class PretrainModel(nn.Module):
             mask = self.sample_mask(batch, generator)
         else:
             _check_mask(mask, agents, with_future, lanes)
+        if self.fast_training and self.training:
+            if train_fast.applies(self, batch):
+                return train_fast.pretrain_forward(self, batch, mask)
 
         tokens, positions = self.embed_tokens(batch)
         if self.config.mae_exclude_padding:

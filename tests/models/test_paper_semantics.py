@@ -1,5 +1,6 @@
 """Training on mixed-size batches computes what the paper's code computes (README "Where the paper's
-code departs from its text"), and the two options change it.
+code departs from its text"), and the two options change it; for both training paths, the models'
+reference modules and their fast rewrite (``fast_training``, what the trainers run).
 
 The references below are written from the description of the paper's code, with the models'
 modules (whose parameters are the paper's): the lane embedding runs over every lane slot of the
@@ -19,13 +20,32 @@ from torch import Tensor
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.models import ForecastModel, PretrainModel, collate
+from fmae_eval.models.train_fast import zero_gradient_parameters
 from trainers.losses import forecast_loss
 
 from .helpers import TINY_FORECAST, TINY_PRETRAIN, random_sample
 
 LOSS_RTOL = 1e-5
 GRAD_RTOL = 1e-3
+# Gradients that are zero in exact arithmetic (train_fast.zero_gradient_parameters: biases before a
+# train-mode BatchNorm, the mode-logit bias) must be below this share of the largest gradient norm.
+ZERO_GRAD = 1e-5
 SEED = 7  # drop path (and nothing else) draws from the global RNG
+
+
+@pytest.fixture(params=["reference", "fast"], autouse=True)
+def training_path(request, monkeypatch):
+    """Every model the tests build trains on this path."""
+    fast = request.param == "fast"
+    for cls in (ForecastModel, PretrainModel):
+        original = cls.__init__
+
+        def init(self, *args, _original=original, **kwargs):
+            _original(self, *args, **kwargs)
+            self.fast_training = fast
+
+        monkeypatch.setattr(cls, "__init__", init)
+    return request.param
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +175,7 @@ def paper_pretrain(model: PretrainModel, batch, mask, every_lane_slot: bool = Tr
 
 # ---- comparisons ----
 
-def _step(model, loss_of) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]]:
+def _step(model, loss_of) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor], set[str]]:
     """Losses, gradients and BatchNorm running statistics after one train-mode forward + backward."""
     model.train()
     model.zero_grad(set_to_none=True)
@@ -164,7 +184,8 @@ def _step(model, loss_of) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[st
     losses["loss"].backward()
     grads = {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
     stats = {name: b.clone() for name, b in model.named_buffers() if "running" in name}
-    return {k: v.detach() for k, v in losses.items() if k.endswith("loss")}, grads, stats
+    return ({k: v.detach() for k, v in losses.items() if k.endswith("loss")}, grads, stats,
+            zero_gradient_parameters(model))
 
 
 def _copies(cls, config, *more_configs):
@@ -179,23 +200,27 @@ def _copies(cls, config, *more_configs):
 
 
 def _assert_same(a, b) -> None:
-    losses_a, grads_a, stats_a = a
-    losses_b, grads_b, stats_b = b
+    losses_a, grads_a, stats_a, _ = a
+    losses_b, grads_b, stats_b, zeros = b
     for key in losses_b:
         torch.testing.assert_close(losses_a[key], losses_b[key], rtol=LOSS_RTOL, atol=1e-7)
     assert grads_a.keys() == grads_b.keys()
+    zero = ZERO_GRAD * max(float(g.norm()) for g in grads_b.values())
     for name in grads_b:
+        if name in zeros:
+            assert max(float(grads_a[name].norm()), float(grads_b[name].norm())) < zero, f"{name}: not zero"
+            continue
         err = float((grads_a[name] - grads_b[name]).norm())
-        assert err <= GRAD_RTOL * float(grads_b[name].norm()) + 1e-9, f"{name}: gradient differs by {err:.3g}"
+        assert err <= GRAD_RTOL * float(grads_b[name].norm()), f"{name}: gradient differs by {err:.3g}"
     for name in stats_b:
         torch.testing.assert_close(stats_a[name], stats_b[name], rtol=1e-5, atol=1e-6)
 
 
 def _assert_differ(a, b, grad_prefix: str) -> None:
-    losses_a, grads_a, _ = a
-    losses_b, grads_b, _ = b
+    losses_a, grads_a, _, _ = a
+    losses_b, grads_b, _, zeros = b
     assert not torch.allclose(losses_a["loss"], losses_b["loss"], rtol=LOSS_RTOL, atol=0.0)
-    changed = [n for n in grads_b if n.startswith(grad_prefix)
+    changed = [n for n in grads_b if n.startswith(grad_prefix) and n not in zeros
                and float((grads_a[n] - grads_b[n]).norm()) > GRAD_RTOL * float(grads_b[n].norm())]
     assert changed, f"no gradient of {grad_prefix}* changed"
 
@@ -275,3 +300,12 @@ def test_eval_mode_is_the_same_whatever_the_options(batch):
         a, b = default.eval()(batch), corrected.eval()(batch)
     torch.testing.assert_close(a["y_hat"], b["y_hat"])
     torch.testing.assert_close(a["pi"], b["pi"])
+
+
+def test_the_fast_path_is_the_one_taken(batch, training_path):
+    from fmae_eval.models import train_fast
+
+    for cls, config in ((ForecastModel, TINY_FORECAST), (PretrainModel, TINY_PRETRAIN)):
+        model = cls(config).train()
+        assert model.fast_training == (training_path == "fast")
+        assert train_fast.applies(model, batch)

@@ -178,3 +178,24 @@ def test_training_semantics_options_are_recorded(db: Path, tmp_path: Path) -> No
                                  "--batch-size", "8", "--warmup-epochs", "0", "--init", str(out / "last.ckpt")])
     assert result.exit_code == 0, result.output
     assert read_checkpoint(tuned / "last.ckpt").info.model_config.encoder.bn_real_lanes_only is False
+
+
+@pytest.mark.parametrize("flag", [[], ["--reference-step"]])
+def test_training_takes_the_fast_path_unless_told(db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                  flag: list[str]) -> None:
+    import trainers.run
+
+    built = []
+    original = trainers.run.build_model
+
+    def capture(config):
+        built.append(original(config))
+        return built[-1]
+
+    monkeypatch.setattr(trainers.run, "build_model", capture)
+    out = tmp_path / "run"
+    result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(out), "--epochs", "1", *TINY, *flag])
+    assert result.exit_code == 0, result.output
+    assert [m.fast_training for m in built] == [not flag]
+    [(stored,)] = rows(db, "select config from train_runs")
+    assert json.loads(stored)["reference_step"] is bool(flag)

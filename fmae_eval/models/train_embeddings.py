@@ -1,0 +1,137 @@
+"""The fast training path of the agent and lane embeddings: the same function, with autograd.
+
+Exact rewrites of the train-mode modules (see ``train_fast``), computed from the modules'
+own parameters at every call, so gradients reach them as in the reference:
+
+- ``lane_embedding_train``: the mini-PointNet's 1x1 convolutions as matrix products over
+  (rows, points, channels); the second stage's first convolution split into its pooled half
+  (once per lane) and its per-point half, so the [pooled, per-point] concatenation is never
+  built. Padded lane slots whose statistics the BatchNorms must include (the paper's code embeds
+  every slot of the padded batch, padded ones as zero inputs) are not computed point by point:
+  a zero input gives the same vector at each of their points, so they enter the statistics in
+  closed form, as one vector counted ``padded points`` times.
+- ``agent_embedding_train``: the pyramid on the suffix of each level its output reads (see
+  ``agent_inference``; unread positions have zero gradient), neighbourhood attention as a banded
+  softmax (no gathers, so no scatters in backward), convolutions as matrix products, and the
+  laterals, upsampling and final convolution composed into one affine map built from the weights
+  in the graph.
+
+Drop path draws from the global RNG exactly as the reference does (one mask per call, of the
+same shape), so both paths agree sample by sample.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from fmae_eval.models.agent_embedding import CONV_PADDING, DOWNSAMPLE_STRIDE, AgentEmbedding, NALayer
+from fmae_eval.models.agent_inference import band_mask, compose_head, level_lengths, plan
+from fmae_eval.models.inference import conv1d_channels_last, conv_weight_as_linear
+from fmae_eval.models.layers import LaneEmbedding
+
+
+def _bn_train(bn: nn.BatchNorm1d, x: Tensor, constant: Tensor, constant_count: int) -> tuple[Tensor, Tensor]:
+    """Train-mode BatchNorm over the rows of ``x`` (n, C) plus ``constant_count`` more rows equal to
+    ``constant`` (C,); updates the running statistics as ``bn`` would. Returns both normalised."""
+    count = x.shape[0] + constant_count
+    if constant_count == 0 and bn.momentum is not None:
+        y = F.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, True, bn.momentum, bn.eps)
+        if bn.track_running_stats and bn.num_batches_tracked is not None:
+            bn.num_batches_tracked.add_(1)
+        return y, constant
+    mean = (x.sum(dim=0) + constant_count * constant) / count
+    var = ((x - mean).square().sum(dim=0) + constant_count * (constant - mean).square()) / count
+    scale = torch.rsqrt(var + bn.eps)
+    if bn.weight is not None:
+        scale = scale * bn.weight
+    shift = -mean * scale if bn.bias is None else bn.bias - mean * scale
+    if bn.track_running_stats and bn.running_mean is not None:
+        with torch.no_grad():
+            bn.num_batches_tracked.add_(1)
+            factor = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
+            bn.running_mean.mul_(1.0 - factor).add_(mean.detach(), alpha=factor)
+            unbiased = var.detach() * (count / max(count - 1, 1))
+            bn.running_var.mul_(1.0 - factor).add_(unbiased, alpha=factor)
+    return torch.addcmul(shift, x, scale), torch.addcmul(shift, constant, scale)
+
+
+def lane_embedding_train(module: LaneEmbedding, points: Tensor, padded_slots: int) -> Tensor:
+    """Train-mode ``module`` over (rows, P, in) real lanes, its BatchNorm statistics also counting
+    ``padded_slots`` zero-input lane slots (whose outputs are not returned). -> (rows, out)."""
+    conv1, bn1, _, conv2 = module.first_conv
+    conv3, bn2, _, conv4 = module.second_conv
+    rows, num_points = points.shape[:2]
+    padded_points = padded_slots * num_points
+    if rows == 0 and padded_points == 0:
+        return points.new_zeros(0, conv4.out_channels)
+    second = conv2.out_channels
+    w3 = conv3.weight[:, :, 0]
+    h = F.linear(points, conv1.weight[:, :, 0], conv1.bias).flatten(0, 1)
+    pad_h = conv1.bias if conv1.bias is not None else points.new_zeros(conv1.out_channels)
+    h, pad_h = _bn_train(bn1, h, pad_h, padded_points)
+    f = F.linear(h.relu(), conv2.weight[:, :, 0], conv2.bias).view(rows, num_points, second)
+    pad_f = F.linear(pad_h.relu(), conv2.weight[:, :, 0], conv2.bias)
+    # conv3 over [pooled, per point] = its pooled half once per lane + its per-point half
+    lane_term = F.linear(f.amax(dim=1), w3[:, :second], conv3.bias)
+    g = (F.linear(f, w3[:, second:]) + lane_term.unsqueeze(1)).flatten(0, 1)
+    pad_g = F.linear(pad_f, w3[:, second:]) + F.linear(pad_f, w3[:, :second], conv3.bias)
+    g, _ = _bn_train(bn2, g, pad_g, padded_points)
+    out = F.linear(g.relu().view(rows, num_points, -1), conv4.weight[:, :, 0]).amax(dim=1)
+    return out if conv4.bias is None else out + conv4.bias
+
+
+def _drop_path(module: nn.Module, x: Tensor) -> Tensor:
+    """``DropPath.forward`` of ``module`` (the same draw from the global RNG)."""
+    return module(x)
+
+
+def _na_block_train(block: NALayer, mask: Tensor, x: Tensor, skip: int) -> Tensor:
+    """An NA block on a suffix: ``x`` from its first window start; outputs from ``skip`` positions later."""
+    attn = block.attn
+    heads, head_dim = attn.num_heads, attn.head_dim
+    dim = heads * head_dim
+    rows = x.shape[0]
+    qkv = F.linear(block.norm1(x), attn.qkv.weight, attn.qkv.bias)
+    q = (qkv[:, skip:, :dim] * attn.scale).unflatten(-1, (heads, head_dim)).transpose(1, 2)
+    k = qkv[:, :, dim : 2 * dim].unflatten(-1, (heads, head_dim)).transpose(1, 2)
+    v = qkv[:, :, 2 * dim :].unflatten(-1, (heads, head_dim)).transpose(1, 2)
+    weights = (torch.matmul(q, k.transpose(-1, -2)) + mask).softmax(dim=-1)
+    mixed = torch.matmul(weights, v).transpose(1, 2).reshape(rows, -1, dim)
+    x = x[:, skip:] + _drop_path(block.drop_path, attn.proj(mixed))
+    return x + _drop_path(block.drop_path, block.mlp(block.norm2(x)))
+
+
+def agent_embedding_train(module: AgentEmbedding, x: Tensor) -> Tensor:
+    """Train-mode ``module.forward(x)``: (rows, L, in_channels) -> (rows, out_dim)."""
+    length = x.shape[1]
+    lengths = level_lengths(length, len(module.levels))
+    head, head_bias = compose_head(module, lengths, x.dtype)  # in the graph of the lateral and fpn weights
+    levels = plan(module, length, head)
+    dtype = x.dtype
+    h = conv1d_channels_last(x, 0, length, conv_weight_as_linear(module.embed.proj.weight), module.embed.proj.bias,
+                             1, CONV_PADDING, levels[0].starts[0], length)
+    features = []
+    for i, (level, level_plan) in enumerate(zip(module.levels, levels)):
+        if level_plan.full:
+            for block in level.blocks:
+                h = block(h)
+        else:
+            starts = level_plan.starts
+            for d, block in enumerate(level.blocks):
+                mask = band_mask(block.attn.rpb, level_plan.length, block.attn.kernel_size, starts[d], starts[d + 1])
+                h = _na_block_train(block, mask, h, starts[d + 1] - starts[d])
+        out_start = level_plan.starts[-1]
+        positions = head[i].positions
+        if positions:
+            index = torch.tensor([p - out_start for p in positions], device=h.device)
+            features.append(module.level_norm(i)(h.index_select(1, index)).flatten(1))
+        if level.downsample is not None:
+            nxt = levels[i + 1]
+            weight = conv_weight_as_linear(level.downsample.reduction.weight)
+            h = conv1d_channels_last(h, out_start, level_plan.length, weight, level.downsample.reduction.bias,
+                                     DOWNSAMPLE_STRIDE, CONV_PADDING, nxt.starts[0], nxt.length)
+            h = level.downsample.norm(h)
+    head_weight = torch.cat([part.weight for part in head], dim=1).to(dtype)
+    return F.linear(torch.cat(features, dim=1), head_weight, head_bias.to(dtype))
