@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
-from fmae_eval.models import scene
+from fmae_eval.models import scene, train_fast
 from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import EncoderConfig, ForecastConfig
 from fmae_eval.models.constants import (
@@ -51,7 +51,9 @@ class ForecastModel(nn.Module):
 
     This is the reference computation, for training and evaluation; inference
     asks for the faster, equivalent one explicitly:
-    ``fmae_eval.models.fast_forecast.fast_forecaster(model)``.
+    ``fmae_eval.models.fast_forecast.fast_forecaster(model)``, and training with
+    ``fast_training = True`` (``fmae_eval.models.train_fast``; padded agents' rows of
+    ``y_hat_others`` are 0 there).
     """
 
     def __init__(self, config: ForecastConfig | None = None) -> None:
@@ -71,6 +73,13 @@ class ForecastModel(nn.Module):
         nn.init.normal_(self.actor_type_embed, std=TYPE_EMBED_STD)
         nn.init.normal_(self.lane_type_embed, std=TYPE_EMBED_STD)
         self.apply(init_weights)
+        # train mode: the exact fast rewrite (train_fast.py) instead of the modules' reference computation
+        self.fast_training = False
+
+    def lane_bn_over_all_slots(self) -> bool:
+        """In training, the lane BatchNorm's statistics include the padded lane slots (the paper's code)
+        unless ``bn_real_lanes_only``; in eval mode only real lanes are embedded (running statistics)."""
+        return self.training and not self.config.encoder.bn_real_lanes_only
 
     def encode(self, batch: scene.Batch) -> tuple[Tensor, Tensor]:
         """Encoded tokens (B, N + M, dim), agents first, and their key padding mask (B, N + M)."""
@@ -78,7 +87,7 @@ class ForecastModel(nn.Module):
         agents = scene.agent_valid(batch)
         lanes = scene.lane_valid(batch)
         agent_tokens = scene.embed_rows(self.hist_embed, scene.history_features(batch), agents, dim)
-        lane_tokens = scene.embed_rows(self.lane_embed, scene.lane_features(batch), lanes, dim)
+        lane_tokens = scene.embed_lanes(self.lane_embed, batch, dim, self.lane_bn_over_all_slots())
         agent_tokens = agent_tokens + self.actor_type_embed[scene.agent_types(batch)]
         lane_tokens = lane_tokens + self.lane_type_embed
         tokens = torch.cat([agent_tokens, lane_tokens], dim=1)
@@ -97,6 +106,9 @@ class ForecastModel(nn.Module):
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
 
     def forward(self, batch: scene.Batch) -> dict[str, Tensor]:
+        if self.fast_training and self.training:
+            if train_fast.applies(self, batch):
+                return train_fast.forecast_forward(self, batch)
         tokens, _ = self.encode(batch)
         num_agents = scene.agent_valid(batch).shape[1]
         return self.decode(tokens, num_agents)
