@@ -168,7 +168,7 @@ def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str
 
 def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | None = None, cv: bool = False,
             split: str | None = None, cities: Sequence[str] = (), where: str | None = None, batch_size: int = 32,
-            console: "Console | None" = None) -> "RunWrite":
+            lock_wait_s: float | None = None, console: "Console | None" = None) -> "RunWrite":
     """`fmae predict`: forecasts of the selected scenarios written as run `run`.
 
     Returns what was written: `.scenarios` forecast, and `.rejected`, the scenarios left out
@@ -176,23 +176,30 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
 
     Give a `checkpoint` (fmae's own, the paper's Lightning file, or a bare state dict), or
     `cv=True` for the constant-velocity baseline. An existing run of that name is replaced.
+    The database is read in short read-only spans and written once at the end; a lock held by
+    another process is waited for up to `lock_wait_s` seconds (default 60) each time.
+    Under torchrun every rank calls this; the selection is split over the ranks.
     """
+    from rich.console import Console
+
     from fmae_eval.allocator import tune_for_batch_work
-    from fmae_eval.predict.store import RunInfo, cv_predictions, store_run
+    from fmae_eval.lockwait import LOCK_WAIT_S
+    from fmae_eval.predict.staged import staged_predict
+    from fmae_eval.predict.store import RunInfo, cv_predictions
 
     if cv == (checkpoint is not None):
         raise FmaeError("give a checkpoint, or cv=True (--model cv) for the constant-velocity baseline, not both")
     tune_for_batch_work()
     database = db if isinstance(db, Database) else Database(db)
+    wait_s = LOCK_WAIT_S if lock_wait_s is None else lock_wait_s
     ids = select_scenario_ids(database, ScenarioSelection(split=split, cities=tuple(cities), where=where))
+    console = console or Console(stderr=True)
     if cv:
-        with database.writer() as con:
-            return store_run(con, RunInfo(run=run, kind="cv"), cv_predictions(con, ids))
-    from rich.console import Console
-
+        return staged_predict(database, RunInfo(run=run, kind="cv"), ids, lambda con, chunk, _: cv_predictions(con, chunk),
+                              lambda rows: rows, console, wait_s)
     from fmae_eval.predict.model_runner import predict_checkpoint
 
-    return predict_checkpoint(database, Path(checkpoint), run, ids, batch_size, console or Console(stderr=True))
+    return predict_checkpoint(database, Path(checkpoint), run, ids, batch_size, console, wait_s)
 
 
 def train(config: "TrainConfig", *, resume: bool = False, console: "Console | None" = None) -> "RunResult":

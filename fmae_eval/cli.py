@@ -10,7 +10,7 @@ from typer.core import TyperGroup
 
 from fmae_eval import __version__
 from fmae_eval.commands import check, experiment, ingest, metrics, predict, sql, submission, synth, train
-from fmae_eval.commands import features
+from fmae_eval.commands import features, parts
 from fmae_eval.commands.common import console
 
 # `fmae --help` lists the commands in the order a user runs them
@@ -43,6 +43,7 @@ app.add_typer(train.app, name="train")
 app.command("predict")(predict.predict)
 app.command("metrics")(metrics.metrics)
 app.command("sql")(sql.sql)
+submission.import_app.command("parts")(parts.import_parts)
 app.add_typer(submission.import_app, name="import")
 app.add_typer(submission.export_app, name="export")
 app.command("synth")(synth.synth)

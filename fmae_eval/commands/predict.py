@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import enum
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -13,6 +16,15 @@ from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import CitiesOption, DbOption, SplitOption, WhereOption, selection
 from fmae_eval.errors import FmaeError
 from fmae_eval.predict.store import rejection_note
+
+
+@contextmanager
+def _quiet_errors() -> Iterator[None]:
+    """A torchrun rank other than 0: the same exit code as rank 0, which prints the message."""
+    try:
+        yield
+    except FmaeError as exc:
+        raise typer.Exit(exc.exit_code) from None
 
 
 class ModelKind(str, enum.Enum):
@@ -33,6 +45,8 @@ def predict(
     cities: CitiesOption = None,
     where: WhereOption = None,
     batch_size: Annotated[int, typer.Option(help="Scenarios per forward pass.", min=1)] = 32,
+    lock_wait: Annotated[float, typer.Option("--lock-wait", help="Seconds to wait, at each open, while another "
+                                             "process holds the database.", min=0.0)] = 60.0,
 ) -> None:
     """Forecast the focal track of the selected scenarios and store the run in the database.
 
@@ -41,17 +55,26 @@ def predict(
     transaction: an interrupted predict leaves the previous run of that name (if any) intact and
     no partial rows. Scenarios with non-finite forecasts are left out, named on stderr and
     recorded in ingest_errors (stage predict); the exit code is then 1.
+
+    The database is read in short read-only spans and written only by that final transaction,
+    so other processes can write it meanwhile; forecasts are staged in a folder beside the
+    database until then. Under `torchrun --nproc_per_node N -m fmae_eval predict ...` the
+    selection is split over the processes and rank 0 writes the run.
     """
     from fmae_eval import api
 
-    with user_errors():
+    main = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 reports
+    with user_errors() if main else _quiet_errors():
         chosen = selection(split, cities, where)
         if model is ModelKind.cv and checkpoint is not None:
             raise FmaeError("--model cv takes no --checkpoint")
         if model is ModelKind.checkpoint and checkpoint is None:
             raise FmaeError("give --checkpoint CKPT, or --model cv for the constant-velocity baseline")
         written = api.predict(db, run, checkpoint=checkpoint, cv=model is ModelKind.cv, split=chosen.split,
-                              cities=chosen.cities, where=chosen.where, batch_size=batch_size, console=err_console)
+                              cities=chosen.cities, where=chosen.where, batch_size=batch_size, lock_wait_s=lock_wait,
+                              console=err_console)
+    if not main:
+        return
     console.print(f"run [bold]{escape(run)}[/]: {written.scenarios} scenarios forecast ({escape(chosen.describe())}) "
                   f"-> {escape(str(db))}")
     if written.rejected:

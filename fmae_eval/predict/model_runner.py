@@ -1,4 +1,4 @@
-"""Batched inference of a forecasting checkpoint over scenarios of the database."""
+"""Batched inference of a forecasting checkpoint over scenarios of the database (run by `staged_predict`)."""
 
 from __future__ import annotations
 
@@ -10,16 +10,19 @@ from rich.markup import escape
 import torch
 from rich.console import Console
 
+import duckdb
+import pyarrow as pa
+
 from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
-from fmae_eval.features import FEATURE_VERSION, extract_batch, storage_ranges
+from fmae_eval.features import FEATURE_VERSION, extract_batch
+from fmae_eval.features.fetch import StorageRanges
+from fmae_eval.lockwait import LOCK_WAIT_S
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model
 from fmae_eval.models.fast_forecast import fast_forecaster
-from fmae_eval.predict.store import RunInfo, RunWrite, file_sha256, predictions_table, store_run
-from fmae_eval.progress import rate_progress
-
-FEATURE_CHUNK = 256  # scenarios featurised per SQL round trip
+from fmae_eval.predict.staged import staged_predict
+from fmae_eval.predict.store import RunInfo, RunWrite, file_sha256, predictions_table
 
 
 def local_to_world(local_xy: np.ndarray, origin_xy: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -43,9 +46,11 @@ def _plain(config: object) -> object:
 
 
 def predict_checkpoint(db: Database, checkpoint: Path, run: str, scenario_ids: list[str], batch_size: int,
-                       console: Console) -> RunWrite:
+                       console: Console, lock_wait_s: float = LOCK_WAIT_S) -> RunWrite:
     """Forecasts the focal track of `scenario_ids` with `checkpoint` and writes run `run`.
 
+    Features are extracted through short read-only connections and the forecasts staged on disk
+    (`staged_predict`), so other processes can write the database while the model runs.
     A scenario whose forecast is not finite (NaN or infinite positions or probabilities) is left
     out of the run and recorded in ingest_errors (stage predict, source the checkpoint); the
     result lists them. With none left, the old run stays (`EmptyRunError`).
@@ -58,30 +63,29 @@ def predict_checkpoint(db: Database, checkpoint: Path, run: str, scenario_ids: l
         console.print(f"[yellow]note:[/] {escape(str(checkpoint))} was trained on features {info.feature_version}; "
                       f"this fmae extracts {FEATURE_VERSION}")
     forecaster = fast_forecaster(model.eval())
-    with db.writer() as con:
-        ranges = storage_ranges(con)
-        scenario_ids = ranges.storage_order(scenario_ids)  # neighbours on disk share a scan
+    info_row = RunInfo(run=run, kind="checkpoint", checkpoint_path=str(Path(checkpoint).resolve()),
+                       checkpoint_sha256=file_sha256(checkpoint),
+                       model_config={"kind": info.model_kind, "format": info.source_format,
+                                     "config": _plain(info.model_config), "feature_version": info.feature_version})
+
+    def read(con: duckdb.DuckDBPyConnection, chunk: list[str], ranges: StorageRanges) -> list:
+        features, failures = extract_batch(con, chunk, ranges)
+        if failures:
+            raise FmaeError(f"cannot featurise {len(failures)} scenario(s): {failures[0].message()}")
+        return features
+
+    def forecast(features: list) -> pa.Table:
         ids_out, tracks_out, xy_out, prob_out = [], [], [], []
-        with torch.inference_mode(), rate_progress("scenarios", console) as progress:
-            task = progress.add_task(f"predict {run}", total=len(scenario_ids))
-            for start in range(0, len(scenario_ids), FEATURE_CHUNK):
-                chunk = scenario_ids[start : start + FEATURE_CHUNK]
-                features, failures = extract_batch(con, chunk, ranges)
-                if failures:
-                    raise FmaeError(f"cannot featurise {len(failures)} scenario(s): {failures[0].message()}")
-                for b in range(0, len(features), batch_size):
-                    part = features[b : b + batch_size]
-                    out = forecaster.forecast_focal(collate([f.to_sample() for f in part]))  # y_hat, pi only
-                    origin = np.array([f.origin_xy for f in part], dtype=np.float64)
-                    theta = np.array([f.theta for f in part], dtype=np.float64)
-                    xy_out.append(local_to_world(out["y_hat"].double().numpy(), origin, theta))
-                    prob_out.append(torch.softmax(out["pi"].double(), dim=-1).numpy())
-                    ids_out.extend(f.scenario_id for f in part)
-                    tracks_out.extend(f.focal_track_id for f in part)
-                    progress.advance(task, len(part))
-        rows = predictions_table(ids_out, tracks_out, np.concatenate(xy_out), np.concatenate(prob_out))
-        info_row = RunInfo(run=run, kind="checkpoint", checkpoint_path=str(Path(checkpoint).resolve()),
-                           checkpoint_sha256=file_sha256(checkpoint),
-                           model_config={"kind": info.model_kind, "format": info.source_format,
-                                         "config": _plain(info.model_config), "feature_version": info.feature_version})
-        return store_run(con, info_row, rows)
+        with torch.inference_mode():
+            for b in range(0, len(features), batch_size):
+                part = features[b : b + batch_size]
+                out = forecaster.forecast_focal(collate([f.to_sample() for f in part]))  # y_hat, pi only
+                origin = np.array([f.origin_xy for f in part], dtype=np.float64)
+                theta = np.array([f.theta for f in part], dtype=np.float64)
+                xy_out.append(local_to_world(out["y_hat"].double().numpy(), origin, theta))
+                prob_out.append(torch.softmax(out["pi"].double(), dim=-1).numpy())
+                ids_out.extend(f.scenario_id for f in part)
+                tracks_out.extend(f.focal_track_id for f in part)
+        return predictions_table(ids_out, tracks_out, np.concatenate(xy_out), np.concatenate(prob_out))
+
+    return staged_predict(db, info_row, scenario_ids, read, forecast, console, lock_wait_s)

@@ -20,6 +20,7 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.dataset as ds
 
 from fmae_eval import __version__, sql
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
@@ -179,29 +180,85 @@ def store_run(
     staged = rows.append_column("run", pa.array([info.run] * rows.num_rows, pa.string()))
     num_modes = int(np.max(rows.column("mode").to_numpy()) + 1)
     with transaction(con), registered(con, staged_predictions=staged):
-        con.execute("delete from predictions where run = ?", [info.run])
-        con.execute("delete from runs where run = ?", [info.run])
-        con.execute(
-            "insert into runs (run, kind, checkpoint_path, checkpoint_sha256, model_config, package_version, "
-            "created_at, num_scenarios, num_modes) values (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            [
-                info.run,
-                info.kind,
-                info.checkpoint_path,
-                info.checkpoint_sha256,
-                None if info.model_config is None else json.dumps(info.model_config),
-                __version__,
-                dt.datetime.now(),
-                num_scenarios,
-                num_modes,
-            ],
-        )
-        con.execute(
-            "insert into predictions (run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m) "
-            + sql.internal("prediction_errors")
-        )
-        record_failures(con, list(rejected))
+        _replace_run(con, info, num_scenarios, num_modes, rejected)
     return RunWrite(num_scenarios, rejected)
+
+
+def _replace_run(con: duckdb.DuckDBPyConnection, info: RunInfo, num_scenarios: int, num_modes: int,
+                 rejected: Sequence[IngestFailure]) -> None:
+    """Inside the caller's transaction: run `info.run` replaced by the rows of the relation staged_predictions."""
+    from fmae_eval.ingest.writer import record_failures  # the ingest writer imports this module
+
+    con.execute("delete from predictions where run = ?", [info.run])
+    con.execute("delete from runs where run = ?", [info.run])
+    con.execute(
+        "insert into runs (run, kind, checkpoint_path, checkpoint_sha256, model_config, package_version, "
+        "created_at, num_scenarios, num_modes) values (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        [
+            info.run,
+            info.kind,
+            info.checkpoint_path,
+            info.checkpoint_sha256,
+            None if info.model_config is None else json.dumps(info.model_config),
+            __version__,
+            dt.datetime.now(),
+            num_scenarios,
+            num_modes,
+        ],
+    )
+    con.execute(
+        "insert into predictions (run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m) "
+        + sql.internal("prediction_errors")
+    )
+    record_failures(con, list(rejected))
+
+
+_STAGED_SOURCE = "_fmae_staged_parts"
+_STAGED_REJECTED = "_fmae_staged_rejected"
+_STAGED_RUN = "_fmae_staged_run"
+
+
+def store_staged(
+    con: duckdb.DuckDBPyConnection, info: RunInfo, parts: ds.Dataset, rejected: Sequence[IngestFailure] = ()
+) -> RunWrite:
+    """`store_run` for rows staged on disk (Parquet parts, `fmae_eval.predict.staging`), streamed
+    into DuckDB rather than held in memory: the same checks, the same one transaction.
+
+    The parts are read twice: once in record batches for the non-finite check, then by the
+    insert itself. A scenario's rows may span several parts.
+    """
+    from fmae_eval.ingest.writer import record_failures
+
+    columns = list(PREDICTION_COLUMNS)
+    found: dict[str, IngestFailure] = {}
+    for batch in parts.to_batches(columns=columns):
+        for failure in _non_finite(pa.Table.from_batches([batch]), info)[1]:
+            found.setdefault(str(failure.scenario_id), failure)
+    rejected = (*rejected, *found.values())
+    dropped = pa.table({"scenario_id": pa.array(list(found), pa.string())})
+    run_name = pa.table({"run": pa.array([info.run], pa.string())})
+    with registered(con, **{_STAGED_SOURCE: parts, _STAGED_REJECTED: dropped, _STAGED_RUN: run_name}):
+        con.execute(f"""
+            create or replace temporary view staged_predictions as
+            select r.run, {", ".join(f"s.{c}" for c in columns)}
+            from {_STAGED_SOURCE} s cross join {_STAGED_RUN} r
+            where s.scenario_id not in (select scenario_id from {_STAGED_REJECTED})
+        """)
+        try:
+            num_scenarios, max_mode = con.execute(
+                "select count(distinct scenario_id), max(mode) from staged_predictions").fetchall()[0]
+            if num_scenarios == 0:
+                with transaction(con):
+                    record_failures(con, list(rejected))
+                why = ("the input has no forecasts" if not rejected else
+                       f"all {len(rejected)} scenarios were rejected: {_naming(rejected)}")
+                raise EmptyRunError(f"run {info.run}: nothing to write ({why}); an existing run of that name is "
+                                    "left as it was", rejected)
+            with transaction(con):
+                _replace_run(con, info, int(num_scenarios), int(max_mode) + 1, rejected)
+        finally:
+            con.execute("drop view if exists staged_predictions")
+    return RunWrite(int(num_scenarios), tuple(rejected))
 
 
 def write_run(
