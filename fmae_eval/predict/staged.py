@@ -106,7 +106,7 @@ def staged_predict(db: Database, info: RunInfo, scenario_ids: list[str], read: R
 def _staged_predict(ranks: _Ranks, db: Database, info: RunInfo, scenario_ids: list[str], read: Read,
                     forecast: Forecast, console: Console, lock_wait_s: float) -> RunWrite:
     reader = ChunkReader(db, lock_wait_s)
-    setup: tuple[list[str], str] | str
+    setup: tuple[list[str], str] | str | None = None  # rank 0's: the order and the folder, or its error
     if ranks.is_main:
         try:
             with reader.open():
