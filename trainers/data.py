@@ -1,4 +1,4 @@
-"""Training data: the selected scenarios' features, read once into memory, and their loaders.
+"""Training data: the selected scenarios' features, in memory or streamed from a feature pack, and their loaders.
 
 Missing or stale cached features of the selection are built first, by one
 process with the database open for writing (``build_missing_features``). Every
@@ -7,13 +7,23 @@ history (DuckDB allows one writer or many readers, never both). Training
 batches come from a ``DistributedSampler`` (one shard per rank, reshuffled each
 epoch from the run's seed); validation shards are disjoint and unpadded so
 summed metrics count every scenario once.
+
+Small selections are read into memory (``read_cached_features``); from
+``STREAM_MIN_SCENARIOS`` on, rank 0 packs the cached features into flat files
+beside the database once (``pack_features``) and every process, DataLoader
+workers included, reads samples from them as batches ask (``PackedReader``), so
+memory stays flat however large the selection. Both give the same samples in the
+same order, so the same seed gives the same batches.
 """
 
 from __future__ import annotations
 
+import hashlib
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import torch
@@ -54,6 +64,9 @@ def feature_version() -> str | None:
     return str(FEATURE_VERSION)
 
 
+STREAM_MIN_SCENARIOS = 4096  # selections (training + validation) this large are streamed from a pack
+
+
 def read_cached_features(db: Database, scenario_ids: Sequence[str]) -> Samples:
     """The default reader: the cached features (``build_missing_features``, ``fmae features build``), preloaded.
 
@@ -62,6 +75,67 @@ def read_cached_features(db: Database, scenario_ids: Sequence[str]) -> Samples:
     from fmae_eval.features.dataset import FeatureDataset
 
     return FeatureDataset(db, list(scenario_ids), preload=True)
+
+
+def _ids_key(scenario_ids: Sequence[str]) -> str:
+    return hashlib.sha1("\n".join(scenario_ids).encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class PackedReader:
+    """A FeatureReader over feature packs (``fmae_eval.features.packed``) in ``folder``, one per id list:
+    samples are read from files as batches ask for them, so memory does not grow with the selection."""
+
+    folder: Path
+
+    def __call__(self, db: Database, scenario_ids: Sequence[str]) -> Samples:
+        from fmae_eval.features.packed import PackedFeatures
+
+        pack = self.folder / _ids_key(scenario_ids)
+        if not pack.is_dir():
+            raise FmaeError(f"{pack}: no feature pack for these {len(scenario_ids)} scenarios (the selection "
+                            f"changed while the run started?); run the command again")
+        samples = PackedFeatures(pack)
+        if len(samples) != len(scenario_ids) or (scenario_ids and samples.scenario_id(0) != scenario_ids[0]):
+            raise FmaeError(f"{pack}: the feature pack does not hold these {len(scenario_ids)} scenarios; run the "
+                            "command again")
+        return samples
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def _pack_prefix(db: Database) -> str:
+    return f".{db.path.name}.train-features-"
+
+
+def pack_features(db: Database, train: ScenarioSelection, val: ScenarioSelection, console: Console) -> PackedReader:
+    """Packs the selections' cached features into a folder beside the database (read-only, one
+    batch in memory at a time); the caller removes it (``PackedReader.remove``) when training ends."""
+    from fmae_eval.features.packed import write_pack
+    from fmae_eval.scratch import make_folder, remove_orphans
+
+    train_ids, val_ids = select_run_ids(db, train, val)
+    remove_orphans(db.path.parent, _pack_prefix(db))
+    folder = make_folder(db.path.parent, _pack_prefix(db), "training packs its features in")
+    try:
+        with rate_progress("scenarios", console) as progress:
+            task = progress.add_task("pack features", total=len(train_ids) + len(val_ids))
+            for ids in (train_ids, val_ids):
+                write_pack(db, ids, folder / _ids_key(ids), lambda n: progress.advance(task, n))
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    return PackedReader(folder)
+
+
+def choose_reader(db: Database, train: ScenarioSelection, val: ScenarioSelection, console: Console,
+                  stream_min: int = STREAM_MIN_SCENARIOS) -> FeatureReader:
+    """In memory for a selection under ``stream_min`` scenarios (the fastest), else a feature pack."""
+    train_ids, val_ids = select_run_ids(db, train, val)
+    if len(train_ids) + len(val_ids) < stream_min:
+        return read_cached_features
+    return pack_features(db, train, val, console)
 
 
 class ScenarioSamples(Dataset):

@@ -118,19 +118,25 @@ def train(
     """Train as ``config`` says, alone or as one process of ``torchrun``; returns on every rank.
 
     ``reader`` reads the samples (default: the database's cached features, after rank 0 has
-    built those the selections lack, with the other ranks waiting for it); ``on_epoch_end(epoch)`` is called on every rank after each committed epoch. Progress and
+    built those the selections lack, with the other ranks waiting for it; in memory, or for a large
+    selection from a feature pack rank 0 writes beside the database and removes at the end); ``on_epoch_end(epoch)`` is called on every rank after each committed epoch. Progress and
     notes go to ``console`` (default: stderr); the caller reports the result.
     """
     dist = distributed.setup(config.device)
     console = console or Console(stderr=True)
+    packed: data_module.PackedReader | None = None
     try:
         # --out taken, or --resume with other settings: refused before any feature is built or read
         _on_main(dist, lambda: check_run_folder(config.out, resume, config.resume_key()))
         if reader is None:
             _on_main(dist, lambda: data_module.build_missing_features(config.db, config.train, config.val, console))
-            reader = data_module.read_cached_features
+            reader = _on_main(dist, lambda: data_module.choose_reader(config.db, config.train, config.val, console))
+            if isinstance(reader, data_module.PackedReader):
+                packed = reader
         return _train(config, dist, resume, reader, console, on_epoch_end)
     finally:
+        if packed is not None and dist.is_main:
+            packed.remove()  # the other ranks' open files stay readable until they close them
         dist.close()
 
 

@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
-import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -36,11 +34,11 @@ from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.ingest.tables import IngestFailure
 from fmae_eval.predict.store import PREDICTION_COLUMNS, RunInfo
+from fmae_eval.scratch import make_folder, remove_orphans
 
 RUN_FILE = "run.json"
 KEPT_FILE = "KEPT"
 PART_GLOB = "part-*.parquet"
-_OWNER = re.compile(r"\.predict-(\d+)-")
 PART_SCHEMA = pa.schema([
     ("scenario_id", pa.string()), ("track_id", pa.string()), ("mode", pa.int8()), ("probability", pa.float64()),
     ("x", pa.list_(pa.float64())), ("y", pa.list_(pa.float64())),
@@ -51,22 +49,9 @@ def _prefix(db: Database) -> str:
     return f".{db.path.name}.predict-"
 
 
-def _alive(pid: int) -> bool:
-    from fmae_eval.ingest.readers import _process_alive
-
-    return _process_alive(pid)
-
-
 def remove_stale_staging(db: Database) -> list[Path]:
     """Removes the staging folders beside `db` whose predict was killed (owner gone, not KEPT)."""
-    removed = []
-    for folder in db.path.parent.glob(_prefix(db) + "*"):
-        owner = _OWNER.search(folder.name)
-        if owner is None or not folder.is_dir() or (folder / KEPT_FILE).exists() or _alive(int(owner.group(1))):
-            continue
-        shutil.rmtree(folder, ignore_errors=True)
-        removed.append(folder)
-    return removed
+    return remove_orphans(db.path.parent, _prefix(db), keep=lambda folder: (folder / KEPT_FILE).exists())
 
 
 class Staging:
@@ -79,12 +64,7 @@ class Staging:
     @classmethod
     def create(cls, db: Database) -> "Staging":
         remove_stale_staging(db)
-        try:
-            folder = tempfile.mkdtemp(prefix=f"{_prefix(db)}{os.getpid()}-", dir=db.path.parent)
-        except OSError as exc:
-            raise FmaeError(f"{db.path.parent}: cannot create the folder predict stages its forecasts in "
-                            f"({exc.strerror}); check the folder's permissions and free space") from None
-        return cls(Path(folder))
+        return cls(make_folder(db.path.parent, _prefix(db), "predict stages its forecasts in"))
 
     def add(self, rows: pa.Table, rank: int = 0) -> None:
         """One chunk's prediction rows (whole scenarios), as the next part of `rank`."""
