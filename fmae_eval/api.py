@@ -140,15 +140,17 @@ def open(path: str | Path, create: bool = False) -> Workspace:  # noqa: A001 - t
 def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str | None = None, replace: bool = False,
            workers: int = 0, batch_size: int = 256, memory_limit: str | None = None,
            on_progress: Callable[[int], None] | None = None,
-           on_start: Callable[[int], None] | None = None) -> "IngestSummary":
+           on_start: Callable[[int], None] | None = None, shard: str | None = None) -> "IngestSummary":
     """`fmae ingest av2`: Argoverse 2 scenario folders (or split folders, or an AV2 root) into `db`.
 
     `on_start(total)` is called once the scenarios are found, `on_progress(n)` as they land.
+    `shard` "I/N": only the scenarios of shard I of N (`fmae_eval.shard`), for `fmae merge` later.
     Returns the summary (ingested, already present, failures with reasons; `.seconds`).
     """
     from fmae_eval.allocator import tune_for_batch_work
     from fmae_eval.ingest.discover import discover_av2
     from fmae_eval.ingest.run import IngestConfig, ingest_av2
+    from fmae_eval.shard import parse_shard
 
     tune_for_batch_work()
     options = {"memory_limit": memory_limit} if memory_limit is not None else {}
@@ -156,7 +158,10 @@ def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str
     config.check()
     database = db if isinstance(db, Database) else Database(db)
     database.check_file()  # before discovery, which can take long
+    chosen = parse_shard(shard) if shard is not None else None
     sources = discover_av2([Path(p) for p in paths], split)
+    if chosen is not None:
+        sources = [s for s in sources if s.scenario_id in chosen]
     if on_start:
         on_start(len(sources))
     start = time.perf_counter()

@@ -10,12 +10,13 @@ from typer.core import TyperGroup
 
 from fmae_eval import __version__
 from fmae_eval.commands import check, experiment, ingest, metrics, predict, sql, submission, synth, train
-from fmae_eval.commands import features, parts
+from fmae_eval.commands import features, merge, parts
 from fmae_eval.commands.common import console
 
 # `fmae --help` lists the commands in the order a user runs them
 COMMAND_ORDER = (
-    "ingest", "features", "train", "predict", "metrics", "sql", "import", "export", "synth", "experiment", "check",
+    "ingest", "merge", "features", "train", "predict", "metrics", "sql", "import", "export", "synth", "experiment",
+    "check",
 )
 
 
@@ -38,6 +39,7 @@ app = typer.Typer(
     rich_markup_mode="markdown",
 )
 app.add_typer(ingest.app, name="ingest")
+app.command("merge")(merge.merge)
 app.add_typer(features.app, name="features")
 app.add_typer(train.app, name="train")
 app.command("predict")(predict.predict)

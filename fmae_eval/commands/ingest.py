@@ -63,6 +63,8 @@ def av2(
     memory_limit: Annotated[
         str, typer.Option(help="DuckDB's buffer pool during ingest (e.g. 128MB, 1GB); memory stays flat at about this plus the readers.")
     ] = IngestConfig.memory_limit,
+    shard: Annotated[Optional[str], typer.Option(help="I/N: only shard I (0..N-1) of the inputs, split by scenario id; "
+                                                 "ingest each shard into its own --db, then `fmae merge`.")] = None,
 ) -> None:
     """Ingest Argoverse 2 motion-forecasting scenarios into DuckDB.
 
@@ -79,7 +81,7 @@ def av2(
     written (a full disk); 130 interrupted (Ctrl-C); 143 stopped by SIGTERM.
     """
     try:
-        summary = _run(paths, db, split, replace, workers, batch_size, memory_limit)
+        summary = _run(paths, db, split, replace, workers, batch_size, memory_limit, shard)
     except IngestStopped as stopped:
         fail(escape(str(stopped)), stopped.exit_code)
     except KeyboardInterrupt:  # before the ingest itself began
@@ -90,7 +92,7 @@ def av2(
 
 
 def _run(paths: list[Path], db: Path, split: Optional[str], replace: bool, workers: int, batch_size: int,
-         memory_limit: str) -> IngestSummary:
+         memory_limit: str, shard: Optional[str] = None) -> IngestSummary:
     from fmae_eval import api
 
     progress = rate_progress("scenarios", err_console)
@@ -103,7 +105,7 @@ def _run(paths: list[Path], db: Path, split: Optional[str], replace: bool, worke
     with user_errors():
         try:
             return api.ingest(paths, db, split=split, replace=replace, workers=workers, batch_size=batch_size,
-                              memory_limit=memory_limit, on_start=found,
+                              memory_limit=memory_limit, on_start=found, shard=shard,
                               on_progress=lambda n: progress.advance(tasks[0], n))
         finally:
             if tasks:
