@@ -10,7 +10,7 @@ from typer.core import TyperGroup
 
 from fmae_eval import __version__
 from fmae_eval.commands import check, experiment, ingest, metrics, predict, sql, submission, synth, train
-from fmae_eval.commands import features, merge, parts
+from fmae_eval.commands import export_parquet, features, merge, parts
 from fmae_eval.commands.common import console
 
 # `fmae --help` lists the commands in the order a user runs them
@@ -47,6 +47,7 @@ app.command("metrics")(metrics.metrics)
 app.command("sql")(sql.sql)
 submission.import_app.command("parts")(parts.import_parts)
 app.add_typer(submission.import_app, name="import")
+submission.export_app.command("parquet")(export_parquet.export_parquet)
 app.add_typer(submission.export_app, name="export")
 app.command("synth")(synth.synth)
 app.add_typer(experiment.app, name="experiment")

@@ -102,7 +102,13 @@ class Database:
         return self.path.with_name(self.path.name + ".wal")
 
     def exists(self) -> bool:
-        return self.path.is_file()
+        return self.path.is_file() or self.is_export()
+
+    def is_export(self) -> bool:
+        """A folder written by `fmae export parquet`: opened read-only, as DuckDB views over its files."""
+        from fmae_eval.export_parquet import is_export
+
+        return is_export(self.path)
 
     def require(self) -> "Database":
         """Raises unless the database exists (commands that read what ingest wrote)."""
@@ -113,6 +119,8 @@ class Database:
     def check_file(self) -> None:
         """Raises unless the path is a DuckDB file or a new file in an existing folder (opens nothing)."""
         path = self.path
+        if path.is_dir() and self.is_export():
+            return
         if path.is_dir():
             raise FmaeError(f"{path}: is a folder, not a database file; pass a file path such as {path}/fmae.duckdb")
         if not path.exists():
@@ -137,6 +145,8 @@ class Database:
         if read_only:
             self.require()
         self.check_file()
+        if self.is_export():
+            return self._open_export(read_only, external_access)
         config = {} if external_access else {"enable_external_access": False}
         try:
             con = duckdb.connect(str(self.path), read_only=read_only, config=config)
@@ -152,6 +162,18 @@ class Database:
             con.close()
             raise
         return con
+
+    def _open_export(self, read_only: bool, external_access: bool) -> duckdb.DuckDBPyConnection:
+        from fmae_eval.export_parquet import open_export, read_manifest
+
+        if not read_only:
+            raise FmaeError(f"{self.path}: is a Parquet export (`fmae export parquet`), which is read-only; write to "
+                            "the database it was exported from")
+        newer = [v for v in read_manifest(self.path).get("schema_versions", []) if v not in _known_versions()]
+        if newer and max(newer) > max(_known_versions()):
+            raise FmaeError(f"{self.path}: exported by a newer fmae (schema version {max(newer)}, this one knows up "
+                            f"to {max(_known_versions())}); upgrade fmae to read it")
+        return open_export(self.path, external_access=external_access)
 
     @contextmanager
     def reader(self, *, external_access: bool = True) -> Iterator[duckdb.DuckDBPyConnection]:

@@ -14,7 +14,7 @@ from rich.measure import Measurement
 from rich.table import Table
 
 from fmae_eval.commands.common import console, err_console, user_errors
-from fmae_eval.commands.options import DbOption
+from fmae_eval.commands.options import ReadDbOption
 from fmae_eval.db import Database
 from fmae_eval.metrics import DEFAULT_CITY_GROUPS, METRIC_COLUMNS, check_runs, compute_metrics, parse_city_group
 from fmae_eval.output import OutputFormat, emit
@@ -66,7 +66,7 @@ def _comparison_table(result: pa.Table, slice_name: str, runs: list[str]) -> Tab
 
 
 def metrics(
-    db: DbOption,
+    db: ReadDbOption,
     run: Annotated[list[str], typer.Option("--run", help="Run to score; repeat to compare runs (differences are to the first).")],
     split: Annotated[Slice, typer.Option(
         "--by", "--split", help="Slice the scenarios by this. --by and --split are the same option; --split is "

@@ -25,6 +25,13 @@ DbOption = Annotated[
                  "that writes brings its schema up to date).", dir_okay=False),
 ]
 
+# commands that only read also take a folder written by `fmae export parquet`
+ReadDbOption = Annotated[
+    Path,
+    typer.Option("--db", help="The fmae DuckDB file, or a folder written by `fmae export parquet` (read-only: "
+                 "DuckDB views over its Parquet files)."),
+]
+
 # which scenarios a command works on (predict, features)
 SplitOption = Annotated[
     Optional[str],

@@ -11,7 +11,7 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, fail, user_errors
-from fmae_eval.commands.options import DbOption
+from fmae_eval.commands.options import ReadDbOption
 from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.output import OutputFormat, emit
@@ -36,7 +36,7 @@ def _parse_params(items: list[str]) -> dict[str, object]:
 
 
 def sql(
-    db: DbOption,
+    db: ReadDbOption,
     query: Annotated[Optional[str], typer.Argument(help="SQL to run, e.g. \"select city, count(*) from scenarios group by city\".",
                                                    show_default=False)] = None,
     name: Annotated[Optional[str], typer.Option("--query", help="Run queries/NAME.sql instead of QUERY.")] = None,
