@@ -5,7 +5,8 @@
 Per size N: a database of N copies of the real AV2 scenario (split train) plus 64 (split val),
 ingested and featurised (`bench/scale_data.py`; `--work` keeps and reuses them). Then, for each
 source, a fresh process reads the whole training selection (in memory: `read_cached_features`;
-streamed: `pack_features` writes the pack, `PackedReader` reads it) and times the first
+streamed: `pack_features` writes the pack, `PackedReader` reads it) and times the data path
+alone (`--steps` batches from the DataLoader, no model: "loader scen/s"), then the first
 `--steps` training steps of an epoch of the tiny forecasting model over it (the real sampler,
 DataLoader with `--workers` workers, and engine), while /proc is sampled every 200 ms for the
 peak RSS of the training process, and the peak RSS and PSS summed over it and its workers (RSS
@@ -74,11 +75,16 @@ def child(source: str, db: Path, workers: int, batch_size: int, steps: int) -> N
         reader = pack_features(database, train_sel, val_sel, Console(stderr=True, quiet=True))
         samples = reader(database, train_ids)
     read_s = time.perf_counter() - start
+    after_read = _status_mib("VmRSS")
     torch.manual_seed(0)
     model = build_model(forecast_config("tiny", 0.2))
     recipe = Recipe(epochs=1, batch_size=batch_size, warmup_epochs=0)
     dist = Dist(0, 1, 0, torch.device("cpu"), False)
     loader = train_loader(ScenarioSamples(samples), batch_size, dist, seed=0, workers=workers)
+    loader.sampler.set_epoch(1)  # the data path alone: batches collated by the workers, no model
+    start = time.perf_counter()
+    loaded = sum(len(batch["scenario_id"]) for batch in FirstBatches(loader, steps))
+    loader_per_s = loaded / (time.perf_counter() - start)
     loader.sampler.set_epoch(0)
     try:
         stats = train_one_epoch(model, phase_for("forecast"), FirstBatches(loader, steps), build_optimizer(model, recipe),
@@ -87,7 +93,16 @@ def child(source: str, db: Path, workers: int, batch_size: int, steps: int) -> N
         if reader is not None:
             reader.remove()
     print(json.dumps({"scenarios_per_s": stats.scenarios_per_s, "data_wait_share": stats.data_wait_share,
-                      "read_s": read_s, "scenarios": stats.scenarios}))
+                      "read_s": read_s, "scenarios": stats.scenarios, "loader_per_s": loader_per_s, "rss_after_read_mib": after_read,
+                      "rss_after_steps_mib": _status_mib("VmRSS"), "peak_rss_mib": _status_mib("VmHWM")}))
+
+
+def _status_mib(field: str) -> float:
+    """This process's /proc/self/status figure (VmRSS now, VmHWM its peak) in MiB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    return 0.0
 
 
 def measure(source: str, db: Path, workers: int, batch_size: int, steps: int) -> dict:
@@ -142,14 +157,16 @@ def main() -> None:
     args = parser.parse_args()
     mib = 2**20
     print(f"load average at start: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
-    print("size  source  features/s  read s  steps scen/s  data wait  main RSS MiB  tree RSS MiB  tree PSS MiB")
+    print("size  source  features/s  read s  loader scen/s  steps scen/s  data wait  main RSS MiB: read/steps/peak  "
+          "tree RSS MiB  tree PSS MiB")
     for num in args.sizes:
         base = args.work or Path(tempfile.mkdtemp(prefix="fmae-train-bench-"))
         db, info = prepare(args.shared, base / f"n{num}", num)
         for source in ("memory", "stream"):
             r = measure(source, db, args.workers, args.batch_size, args.steps)
             print(f"{num:5d}  {source:6s}  {info['scenarios'] / info['features_s']:10.0f}  {r['read_s']:6.1f}  "
-                  f"{r['scenarios_per_s']:12.1f}  {100 * r['data_wait_share']:8.1f}%  {r['main_rss'] / mib:12.0f}  "
+                  f"{r['loader_per_s']:13.0f}  {r['scenarios_per_s']:12.1f}  {100 * r['data_wait_share']:8.1f}%  "
+                  f"{r['rss_after_read_mib']:6.0f} {r['rss_after_steps_mib']:6.0f} {r['peak_rss_mib']:6.0f}  "
                   f"{r['tree_rss'] / mib:12.0f}  {r['tree_pss'] / mib:12.0f}", flush=True)
         if args.work is None:
             import shutil
