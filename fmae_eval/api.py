@@ -189,7 +189,7 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
 
     from fmae_eval.allocator import tune_for_batch_work
     from fmae_eval.lockwait import LOCK_WAIT_S
-    from fmae_eval.predict.staged import staged_predict
+    from fmae_eval.predict.staged import SQL_CHUNK, staged_predict
     from fmae_eval.predict.store import RunInfo, cv_predictions
 
     if cv == (checkpoint is not None):
@@ -201,7 +201,7 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
     console = console or Console(stderr=True)
     if cv:
         return staged_predict(database, RunInfo(run=run, kind="cv"), ids, lambda con, chunk, _: cv_predictions(con, chunk),
-                              lambda rows: rows, console, wait_s)
+                              lambda rows: rows, console, wait_s, chunk_size=SQL_CHUNK)
     from fmae_eval.predict.model_runner import predict_checkpoint
 
     return predict_checkpoint(database, Path(checkpoint), run, ids, batch_size, console, wait_s)

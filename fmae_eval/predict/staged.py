@@ -3,7 +3,8 @@
 1. Every chunk of FEATURE_CHUNK scenarios is read through its own read-only connection,
    closed again before the chunk is forecast; a writer (another process's ingest, a training's
    history, `fmae sql --write`) gets the file between two chunks, and the next open waits for it
-   (up to the lock wait).
+   (up to the lock wait). Between two reads the file stays free at least FREE_GAP_S (or as long
+   as the last read held it, when that was shorter), which the forward pass usually covers.
 2. Each chunk's forecasts go to a Parquet part in a staging folder beside the database
    (`fmae_eval.predict.staging`); memory holds one chunk, not the run.
 3. The run is written by one `store_staged` transaction, the only time predict holds the write
@@ -17,6 +18,7 @@ and rank 0 writes the run once every rank has finished (gloo collectives on the 
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, TypeVar
@@ -33,7 +35,10 @@ from fmae_eval.predict.staging import Staging
 from fmae_eval.predict.store import RunInfo, RunWrite, store_staged
 from fmae_eval.progress import rate_progress
 
-FEATURE_CHUNK = 256  # scenarios read per connection and staged per part
+FEATURE_CHUNK = 256  # scenarios featurised per read-only connection and staged per part
+SQL_CHUNK = 32_768  # scenarios per connection when the forecast is one SQL query (cv): each is a scan
+FREE_GAP_S = 0.6  # the file is left free at least this long (or as long as it was held) between reads,
+# so a writer retrying every half second (training history, another predict's write) gets in
 
 T = TypeVar("T")
 Read = Callable[[duckdb.DuckDBPyConnection, list[str], StorageRanges], T]  # with the file open
@@ -48,17 +53,26 @@ class ChunkReader:
         self.wait_s = wait_s
         self._fingerprint: tuple | None = None
         self.ranges: StorageRanges | None = None
+        self._closed_at: float | None = None
+        self._held_s = 0.0
 
     @contextmanager
     def open(self) -> Iterator[duckdb.DuckDBPyConnection]:
-        with waiting_connection(self.db, read_only=True, wait_s=self.wait_s) as con:
-            fingerprint = con.execute(
-                "select (select count(*) from scenarios), (select max(ingested_at) from scenarios), "
-                "(select count(*) from object_states), (select count(*) from lane_segments)").fetchall()[0]
-            if fingerprint != self._fingerprint:  # an ingest wrote meanwhile: rows may lie elsewhere now
-                self.ranges = storage_ranges(con)
-                self._fingerprint = fingerprint
-            yield con
+        if self._closed_at is not None:  # the model's forward pass usually takes longer: no wait then
+            time.sleep(max(0.0, min(FREE_GAP_S, self._held_s) - (time.monotonic() - self._closed_at)))
+        opened = time.monotonic()
+        try:
+            with waiting_connection(self.db, read_only=True, wait_s=self.wait_s) as con:
+                fingerprint = con.execute(
+                    "select (select count(*) from scenarios), (select max(ingested_at) from scenarios), "
+                    "(select count(*) from object_states), (select count(*) from lane_segments)").fetchall()[0]
+                if fingerprint != self._fingerprint:  # an ingest wrote meanwhile: rows may lie elsewhere now
+                    self.ranges = storage_ranges(con)
+                    self._fingerprint = fingerprint
+                yield con
+        finally:
+            self._closed_at = time.monotonic()
+            self._held_s = self._closed_at - opened
 
 
 class _Ranks:
@@ -93,18 +107,19 @@ def _block(ids: list[str], rank: int, world_size: int) -> list[str]:
 
 
 def staged_predict(db: Database, info: RunInfo, scenario_ids: list[str], read: Read, forecast: Forecast,
-                   console: Console, lock_wait_s: float = LOCK_WAIT_S) -> RunWrite:
+                   console: Console, lock_wait_s: float = LOCK_WAIT_S, chunk_size: int | None = None) -> RunWrite:
     """Forecasts `scenario_ids` chunk by chunk (`read` then `forecast`) and writes run `info.run`; see
     the module docstring. Returns on every rank with the same result or the same FmaeError."""
     ranks = _Ranks()
     try:
-        return _staged_predict(ranks, db, info, scenario_ids, read, forecast, console, lock_wait_s)
+        return _staged_predict(ranks, db, info, scenario_ids, read, forecast, console, lock_wait_s,
+                               chunk_size or FEATURE_CHUNK)
     finally:
         ranks.close()
 
 
 def _staged_predict(ranks: _Ranks, db: Database, info: RunInfo, scenario_ids: list[str], read: Read,
-                    forecast: Forecast, console: Console, lock_wait_s: float) -> RunWrite:
+                    forecast: Forecast, console: Console, lock_wait_s: float, chunk_size: int) -> RunWrite:
     reader = ChunkReader(db, lock_wait_s)
     setup: tuple[list[str], str] | str | None = None  # rank 0's: the order and the folder, or its error
     if ranks.is_main:
@@ -122,7 +137,7 @@ def _staged_predict(ranks: _Ranks, db: Database, info: RunInfo, scenario_ids: li
     mine = _block(order, ranks.rank, ranks.world_size)
     error: str | None = None
     try:
-        _stage(reader, staging, ranks, mine, read, forecast, console, info.run)
+        _stage(reader, staging, ranks, mine, read, forecast, console, info.run, chunk_size)
     except FmaeError as exc:
         error = str(exc)
     except BaseException:
@@ -152,10 +167,10 @@ def _staged_predict(ranks: _Ranks, db: Database, info: RunInfo, scenario_ids: li
 
 
 def _stage(reader: ChunkReader, staging: Staging, ranks: _Ranks, ids: list[str], read: Read, forecast: Forecast,
-           console: Console, run: str) -> None:
+           console: Console, run: str, chunk_size: int) -> None:
     def chunks(advance: Callable[[int], None]) -> None:
-        for start in range(0, len(ids), FEATURE_CHUNK):
-            chunk = ids[start : start + FEATURE_CHUNK]
+        for start in range(0, len(ids), chunk_size):
+            chunk = ids[start : start + chunk_size]
             with reader.open() as con:
                 payload = read(con, chunk, reader.ranges)
             staging.add(forecast(payload), ranks.rank)  # the file is closed while the model runs

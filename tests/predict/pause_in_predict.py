@@ -26,7 +26,7 @@ def _pause(marker: Path, go: Path) -> None:
 
 def main() -> None:
     where, marker, go = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
-    staged.FEATURE_CHUNK = 2
+    staged.FEATURE_CHUNK = staged.SQL_CHUNK = 2
     if where == "stage":
         real_add = staged.Staging.add
 
