@@ -1,3 +1,4 @@
 from fmae_eval.cli import app
 
-app(prog_name="fmae")
+if __name__ == "__main__":  # not when a spawned process imports it as __mp_main__
+    app(prog_name="fmae")

@@ -111,8 +111,8 @@ def _pack_prefix(db: Database) -> str:
 
 def pack_features(db: Database, train: ScenarioSelection, val: ScenarioSelection, console: Console) -> PackedReader:
     """Packs the selections' cached features into a folder beside the database (read-only, one
-    batch in memory at a time); the caller removes it (``PackedReader.remove``) when training ends."""
-    from fmae_eval.features.packed import write_pack
+    batch in memory at a time, in a spawned process whose memory goes with it); the caller removes it (``PackedReader.remove``) when training ends."""
+    from fmae_eval.features.packed import write_pack_in_child
     from fmae_eval.scratch import make_folder, remove_orphans
 
     train_ids, val_ids = select_run_ids(db, train, val)
@@ -122,7 +122,7 @@ def pack_features(db: Database, train: ScenarioSelection, val: ScenarioSelection
         with rate_progress("scenarios", console) as progress:
             task = progress.add_task("pack features", total=len(train_ids) + len(val_ids))
             for ids in (train_ids, val_ids):
-                write_pack(db, ids, folder / _ids_key(ids), lambda n: progress.advance(task, n))
+                write_pack_in_child(db, ids, folder / _ids_key(ids), lambda n: progress.advance(task, n))
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
@@ -130,10 +130,10 @@ def pack_features(db: Database, train: ScenarioSelection, val: ScenarioSelection
 
 
 def choose_reader(db: Database, train: ScenarioSelection, val: ScenarioSelection, console: Console,
-                  stream_min: int = STREAM_MIN_SCENARIOS) -> FeatureReader:
-    """In memory for a selection under ``stream_min`` scenarios (the fastest), else a feature pack."""
+                  stream_min: int | None = None) -> FeatureReader:
+    """In memory for a selection under ``stream_min`` scenarios (default STREAM_MIN_SCENARIOS), else a feature pack."""
     train_ids, val_ids = select_run_ids(db, train, val)
-    if len(train_ids) + len(val_ids) < stream_min:
+    if len(train_ids) + len(val_ids) < (STREAM_MIN_SCENARIOS if stream_min is None else stream_min):
         return read_cached_features
     return pack_features(db, train, val, console)
 

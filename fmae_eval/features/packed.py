@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from fmae_eval.db import Database
+from fmae_eval.db import Database, registered
 from fmae_eval.errors import FmaeError
 from fmae_eval.features.sample import decode_tensors, make_sample
 from fmae_eval.lockwait import waiting_connection
@@ -33,7 +33,9 @@ from fmae_eval.lockwait import waiting_connection
 INDEX_FILE = "index.npy"
 TENSORS_FILE = "tensors.bin"
 META_FILE = "meta.bin"
-WRITE_BATCH = 512  # scenarios read from the cache per query while packing
+CHECK_BATCH = 8192  # scenarios whose cache state is checked per query before packing
+STREAM_ROWS = 256  # rows per record batch of the packing scan (about 16 MiB of real scenarios)
+_IDS = "_fmae_pack_ids"
 INDEX_DTYPE = np.dtype([
     ("tensor_offset", "<i8"), ("tensor_size", "<i8"), ("meta_offset", "<i8"), ("meta_size", "<i8"),
     ("num_agents", "<i4"), ("num_lanes", "<i4"), ("origin_x", "<f8"), ("origin_y", "<f8"), ("theta", "<f8"),
@@ -44,36 +46,99 @@ def write_pack(db: Database, scenario_ids: Sequence[str], folder: Path,
                on_progress: Callable[[int], None] | None = None) -> Path:
     """Packs the cached features of `scenario_ids` (in that order) into `folder` (created; must not exist).
 
-    Reads through one read-only connection, WRITE_BATCH scenarios at a time, so memory holds one
-    batch. Raises FeatureError, as `read_cached` does, when a scenario lacks current features.
+    Raises FeatureError, as `read_cached` does, when a scenario lacks current features (checked
+    first, CHECK_BATCH scenarios at a time, without reading any tensors). The tensors are then
+    read in one streaming scan of the cache (record batches of STREAM_ROWS, written in the order
+    the scan meets them; the index puts them back in selection order), through one read-only
+    connection: memory holds one record batch, and the cache is read once whatever its size.
     """
-    from fmae_eval.features.dataset import _META, _check, _query
+    from fmae_eval.features.dataset import _check, _query
 
     folder = Path(folder)
     folder.mkdir(parents=True)
+    position = {scenario_id: i for i, scenario_id in enumerate(scenario_ids)}
+    if len(position) != len(scenario_ids):
+        raise FmaeError("a feature pack needs distinct scenario ids; the selection repeats one")
     index = np.zeros(len(scenario_ids), dtype=INDEX_DTYPE)
     tensor_at = meta_at = 0
     with waiting_connection(db, read_only=True) as con, open(folder / TENSORS_FILE, "wb") as tensors, \
             open(folder / META_FILE, "wb") as meta:
-        for start in range(0, len(scenario_ids), WRITE_BATCH):
-            ids = list(scenario_ids[start : start + WRITE_BATCH])
-            table = _query(con, ids, f"{_META}, f.tensors")
-            rows = table.drop_columns(["tensors", "track_ids"]).to_pylist()
+        for start in range(0, len(scenario_ids), CHECK_BATCH):
+            rows = _query(con, scenario_ids[start : start + CHECK_BATCH], "f.num_agents").to_pylist()
             _check(rows, skip_failed=False, db_hint=str(db))
-            blobs = table.column("tensors").cast(pa.large_binary()).to_pylist()
-            track_ids = table.column("track_ids").to_pylist()
-            for j, (row, blob, tracks) in enumerate(zip(rows, blobs, track_ids)):
-                record = json.dumps([row["scenario_id"], row["city"], tracks]).encode()
-                index[start + j] = (tensor_at, len(blob), meta_at, len(record), row["num_agents"], row["num_lanes"],
-                                    row["origin_x"], row["origin_y"], row["theta"])
-                tensors.write(blob)
-                meta.write(record)
-                tensor_at += len(blob)
-                meta_at += len(record)
-            if on_progress:
-                on_progress(len(ids))
+        wanted = pa.table({"scenario_id": pa.array(list(scenario_ids), pa.string())})
+        with registered(con, **{_IDS: wanted}):
+            stream = con.sql(
+                f"""select scenario_id, city, num_agents, num_lanes, origin_x, origin_y, theta, track_ids, tensors
+                    from scenario_features where scenario_id in (select scenario_id from {_IDS})"""
+            ).to_arrow_reader(STREAM_ROWS)
+            for batch in stream:
+                columns = batch.to_pydict()
+                for j, scenario_id in enumerate(columns["scenario_id"]):
+                    blob = columns["tensors"][j]
+                    record = json.dumps([scenario_id, columns["city"][j], columns["track_ids"][j]]).encode()
+                    index[position[scenario_id]] = (
+                        tensor_at, len(blob), meta_at, len(record), columns["num_agents"][j], columns["num_lanes"][j],
+                        columns["origin_x"][j], columns["origin_y"][j], columns["theta"][j])
+                    tensors.write(blob)
+                    meta.write(record)
+                    tensor_at += len(blob)
+                    meta_at += len(record)
+                if on_progress:
+                    on_progress(batch.num_rows)
     np.save(folder / INDEX_FILE, index)
     return folder
+
+
+def write_pack_in_child(db: Database, scenario_ids: Sequence[str], folder: Path,
+                        on_progress: Callable[[int], None] | None = None) -> Path:
+    """`write_pack` in a child process (``python -m fmae_eval.features.packed``): DuckDB keeps the
+    pages its scan read (about the size of the features) until its process ends, and this way
+    that process is not a training's. The ids go through a file beside `folder`, progress and the
+    error (one line) through the child's stdout and stderr."""
+    import subprocess
+    import sys
+
+    folder = Path(folder)
+    ids_file = folder.with_name(folder.name + ".ids")
+    ids_file.write_text("\n".join(scenario_ids))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[2]),
+                                                       os.environ.get("PYTHONPATH", "")]))
+    child = subprocess.Popen([sys.executable, "-m", "fmae_eval.features.packed", str(db.path), str(folder),
+                              str(ids_file)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert child.stdout is not None
+        for line in child.stdout:
+            if on_progress and line.strip().isdigit():
+                on_progress(int(line))
+        error = child.stderr.read() if child.stderr else ""
+        child.wait()
+    except BaseException:
+        child.kill()
+        child.wait()
+        raise
+    finally:
+        ids_file.unlink(missing_ok=True)
+    if child.returncode != 0:
+        lines = [line for line in error.splitlines() if line.strip()]
+        raise FmaeError(lines[-1] if child.returncode == 2 and lines else
+                        f"{folder}: writing the feature pack failed (exit code {child.returncode}: "
+                        f"{lines[-1] if lines else 'no message'}); run the command again")
+    return folder
+
+
+def _main(argv: list[str]) -> int:
+    """``python -m fmae_eval.features.packed DB FOLDER IDS_FILE``: what write_pack_in_child runs."""
+    import sys
+
+    db, folder, ids_file = argv
+    ids = Path(ids_file).read_text().split("\n") if Path(ids_file).stat().st_size else []
+    try:
+        write_pack(Database(db), ids, Path(folder), lambda n: print(n, flush=True))
+    except FmaeError as exc:
+        print(str(exc).replace("\n", " "), file=sys.stderr)
+        return 2
+    return 0
 
 
 class PackedFeatures:
@@ -126,3 +191,9 @@ class PackedFeatures:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(state["folder"])
+
+
+if __name__ == "__main__":
+    import sys
+
+    raise SystemExit(_main(sys.argv[1:]))

@@ -96,8 +96,6 @@ def test_a_large_selection_trains_from_a_pack_that_is_removed_at_the_end(feature
         return real(self, db, ids)
 
     monkeypatch.setattr(data_module.PackedReader, "__call__", recording)
-    choose = data_module.choose_reader
-    monkeypatch.setattr(data_module, "choose_reader", lambda *a, **k: choose(*a, **{**k, "stream_min": 1}))
     result = train(tiny_config(feature_db, tmp_path / "run", epochs=1), console=QUIET)
     assert result.epochs_completed == 1 and sorted(seen) == [NUM_VAL, NUM_TRAIN]
     assert list(feature_db.parent.glob(f".{feature_db.name}.train-features-*")) == []
