@@ -8,6 +8,8 @@ feature cache into two files, read back with `os.pread`:
     tensors.bin    the cache's tensor blobs (fmae_eval.features.sample's layout), one after another
     meta.bin       per scenario a JSON list: scenario id, city, track ids (agent order)
 
+`write_pack_in_child` writes a pack from a child process, in one streaming scan of the cache
+(DuckDB keeps the pages a scan read until its process ends: that process is not a training's).
 A reader keeps only the index (memory-mapped, 48 bytes a scenario) and a file descriptor per
 process, opened on first use, so ranks and forked or spawned DataLoader workers share nothing but
 the kernel's page cache, which is not theirs: a process's memory stays the same from a thousand
