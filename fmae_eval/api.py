@@ -140,15 +140,17 @@ def open(path: str | Path, create: bool = False) -> Workspace:  # noqa: A001 - t
 def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str | None = None, replace: bool = False,
            workers: int = 0, batch_size: int = 256, memory_limit: str | None = None,
            on_progress: Callable[[int], None] | None = None,
-           on_start: Callable[[int], None] | None = None) -> "IngestSummary":
+           on_start: Callable[[int], None] | None = None, shard: str | None = None) -> "IngestSummary":
     """`fmae ingest av2`: Argoverse 2 scenario folders (or split folders, or an AV2 root) into `db`.
 
     `on_start(total)` is called once the scenarios are found, `on_progress(n)` as they land.
+    `shard` "I/N": only the scenarios of shard I of N (`fmae_eval.shard`), for `fmae merge` later.
     Returns the summary (ingested, already present, failures with reasons; `.seconds`).
     """
     from fmae_eval.allocator import tune_for_batch_work
     from fmae_eval.ingest.discover import discover_av2
     from fmae_eval.ingest.run import IngestConfig, ingest_av2
+    from fmae_eval.shard import parse_shard
 
     tune_for_batch_work()
     options = {"memory_limit": memory_limit} if memory_limit is not None else {}
@@ -156,7 +158,10 @@ def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str
     config.check()
     database = db if isinstance(db, Database) else Database(db)
     database.check_file()  # before discovery, which can take long
+    chosen = parse_shard(shard) if shard is not None else None
     sources = discover_av2([Path(p) for p in paths], split)
+    if chosen is not None:
+        sources = [s for s in sources if s.scenario_id in chosen]
     if on_start:
         on_start(len(sources))
     start = time.perf_counter()
@@ -256,7 +261,7 @@ def _ingest_logs(paths, db, discover, count, *, split, stride, focal, city, obje
 
 def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | None = None, cv: bool = False,
             split: str | None = None, cities: Sequence[str] = (), where: str | None = None, batch_size: int = 32,
-            console: "Console | None" = None) -> "RunWrite":
+            lock_wait_s: float | None = None, console: "Console | None" = None) -> "RunWrite":
     """`fmae predict`: forecasts of the selected scenarios written as run `run`.
 
     Returns what was written: `.scenarios` forecast, and `.rejected`, the scenarios left out
@@ -264,23 +269,30 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
 
     Give a `checkpoint` (fmae's own, the paper's Lightning file, or a bare state dict), or
     `cv=True` for the constant-velocity baseline. An existing run of that name is replaced.
+    The database is read in short read-only spans and written once at the end; a lock held by
+    another process is waited for up to `lock_wait_s` seconds (default 60) each time.
+    Under torchrun every rank calls this; the selection is split over the ranks.
     """
+    from rich.console import Console
+
     from fmae_eval.allocator import tune_for_batch_work
-    from fmae_eval.predict.store import RunInfo, cv_predictions, store_run
+    from fmae_eval.lockwait import LOCK_WAIT_S
+    from fmae_eval.predict.staged import SQL_CHUNK, staged_predict
+    from fmae_eval.predict.store import RunInfo, cv_predictions
 
     if cv == (checkpoint is not None):
         raise FmaeError("give a checkpoint, or cv=True (--model cv) for the constant-velocity baseline, not both")
     tune_for_batch_work()
     database = db if isinstance(db, Database) else Database(db)
+    wait_s = LOCK_WAIT_S if lock_wait_s is None else lock_wait_s
     ids = select_scenario_ids(database, ScenarioSelection(split=split, cities=tuple(cities), where=where))
+    console = console or Console(stderr=True)
     if cv:
-        with database.writer() as con:
-            return store_run(con, RunInfo(run=run, kind="cv"), cv_predictions(con, ids))
-    from rich.console import Console
-
+        return staged_predict(database, RunInfo(run=run, kind="cv"), ids, lambda con, chunk, _: cv_predictions(con, chunk),
+                              lambda rows: rows, console, wait_s, chunk_size=SQL_CHUNK)
     from fmae_eval.predict.model_runner import predict_checkpoint
 
-    return predict_checkpoint(database, Path(checkpoint), run, ids, batch_size, console or Console(stderr=True))
+    return predict_checkpoint(database, Path(checkpoint), run, ids, batch_size, console, wait_s)
 
 
 def train(config: "TrainConfig", *, resume: bool = False, console: "Console | None" = None) -> "RunResult":

@@ -10,12 +10,12 @@ from typer.core import TyperGroup
 
 from fmae_eval import __version__
 from fmae_eval.commands import check, experiment, ingest, metrics, predict, report, sql, submission, synth, train, viz
-from fmae_eval.commands import features
+from fmae_eval.commands import export_parquet, features, merge, parts
 from fmae_eval.commands.common import console
 
 # `fmae --help` lists the commands in the order a user runs them
 COMMAND_ORDER = (
-    "ingest", "features", "train", "predict", "metrics", "viz", "report", "sql", "import", "export", "synth",
+    "ingest", "merge", "features", "train", "predict", "metrics", "viz", "report", "sql", "import", "export", "synth",
     "experiment", "check",
 )
 
@@ -39,6 +39,7 @@ app = typer.Typer(
     rich_markup_mode="markdown",
 )
 app.add_typer(ingest.app, name="ingest")
+app.command("merge")(merge.merge)
 app.add_typer(features.app, name="features")
 app.add_typer(train.app, name="train")
 app.command("predict")(predict.predict)
@@ -46,7 +47,9 @@ app.command("metrics")(metrics.metrics)
 app.add_typer(viz.app, name="viz")
 app.command("report")(report.report)
 app.command("sql")(sql.sql)
+submission.import_app.command("parts")(parts.import_parts)
 app.add_typer(submission.import_app, name="import")
+submission.export_app.command("parquet")(export_parquet.export_parquet)
 app.add_typer(submission.export_app, name="export")
 app.command("synth")(synth.synth)
 app.add_typer(experiment.app, name="experiment")

@@ -73,6 +73,8 @@ def av2(
     memory_limit: Annotated[
         str, typer.Option(help="DuckDB's buffer pool during ingest (e.g. 128MB, 1GB); memory stays flat at about this plus the readers.")
     ] = IngestConfig.memory_limit,
+    shard: Annotated[Optional[str], typer.Option(help="I/N: only shard I (0..N-1) of the inputs, split by scenario id; "
+                                                 "ingest each shard into its own --db, then `fmae merge`.")] = None,
 ) -> None:
     """Ingest Argoverse 2 motion-forecasting scenarios into DuckDB.
 
@@ -89,7 +91,7 @@ def av2(
     written (a full disk); 130 interrupted (Ctrl-C); 143 stopped by SIGTERM.
     """
     try:
-        summary = _run(paths, db, split, replace, workers, batch_size, memory_limit)
+        summary = _run(paths, db, split, replace, workers, batch_size, memory_limit, shard)
     except IngestStopped as stopped:
         fail(escape(str(stopped)), stopped.exit_code)
     except KeyboardInterrupt:  # before the ingest itself began
@@ -100,12 +102,12 @@ def av2(
 
 
 def _run(paths: list[Path], db: Path, split: Optional[str], replace: bool, workers: int, batch_size: int,
-         memory_limit: str) -> IngestSummary:
+         memory_limit: str, shard: Optional[str] = None) -> IngestSummary:
     from fmae_eval import api
 
     with user_errors(), _progress_once_found("scenarios", "ingest av2") as (found, advance):
         return api.ingest(paths, db, split=split, replace=replace, workers=workers, batch_size=batch_size,
-                          memory_limit=memory_limit, on_start=found, on_progress=advance)
+                          memory_limit=memory_limit, on_start=found, on_progress=advance, shard=shard)
 
 
 @contextlib.contextmanager
