@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -90,24 +91,28 @@ def av2(
     ingest_errors); 2 nothing matched, the database could not be opened, or it could not be
     written (a full disk); 130 interrupted (Ctrl-C); 143 stopped by SIGTERM.
     """
+    from fmae_eval import api
+
+    _run_and_report(db, "scenarios", "ingest av2", "scenarios", lambda found, advance: api.ingest(
+        paths, db, split=split, replace=replace, workers=workers, batch_size=batch_size, memory_limit=memory_limit,
+        on_start=found, on_progress=advance, shard=shard))
+
+
+def _run_and_report(db: Path, unit: str, description: str, what: str,
+                    ingest: Callable[[Callable, Callable], IngestSummary]) -> None:
+    """Every ingest command's run: `ingest(found, advance)` under the progress bar, Ctrl-C and
+    SIGTERM as one line, then the summary and the exit code."""
     try:
-        summary = _run(paths, db, split, replace, workers, batch_size, memory_limit, shard)
+        with user_errors(), _progress_once_found(unit, description) as (found, advance):
+            summary = ingest(found, advance)
     except IngestStopped as stopped:
         fail(escape(str(stopped)), stopped.exit_code)
     except KeyboardInterrupt:  # before the ingest itself began
-        fail("interrupted (Ctrl-C) before any scenario was written", EXIT_BY_SIGNAL_BASE + signal.SIGINT)
-    print_summary(summary, db, summary.seconds)
+        fail(f"interrupted (Ctrl-C) before any {what.removesuffix('s')} was written",
+             EXIT_BY_SIGNAL_BASE + signal.SIGINT)
+    print_summary(summary, db, summary.seconds, what=what)
     if summary.failed:
         raise typer.Exit(EXIT_SOME_FAILED)
-
-
-def _run(paths: list[Path], db: Path, split: Optional[str], replace: bool, workers: int, batch_size: int,
-         memory_limit: str, shard: Optional[str] = None) -> IngestSummary:
-    from fmae_eval import api
-
-    with user_errors(), _progress_once_found("scenarios", "ingest av2") as (found, advance):
-        return api.ingest(paths, db, split=split, replace=replace, workers=workers, batch_size=batch_size,
-                          memory_limit=memory_limit, on_start=found, on_progress=advance, shard=shard)
 
 
 @contextlib.contextmanager
@@ -178,19 +183,10 @@ def mcap(
     """
     from fmae_eval import api
 
-    try:
-        with user_errors(), _progress_once_found("frames", "ingest mcap") as (found, advance):
-            summary = api.ingest_mcap(logs, db, split=split, stride=stride, focal=focal, city=city,
-                                      objects_topic=objects_topic, map_topic=map_topic, replace=replace,
-                                      batch_size=batch_size, memory_limit=memory_limit, on_start=found,
-                                      on_progress=advance, map_path=map_file, map_origin=_origin(map_origin))
-    except IngestStopped as stopped:
-        fail(escape(str(stopped)), stopped.exit_code)
-    except KeyboardInterrupt:
-        fail("interrupted (Ctrl-C) before any window was written", EXIT_BY_SIGNAL_BASE + signal.SIGINT)
-    print_summary(summary, db, summary.seconds, what="windows")
-    if summary.failed:
-        raise typer.Exit(EXIT_SOME_FAILED)
+    _run_and_report(db, "frames", "ingest mcap", "windows", lambda found, advance: api.ingest_mcap(
+        logs, db, split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic,
+        map_topic=map_topic, replace=replace, batch_size=batch_size, memory_limit=memory_limit, on_start=found,
+        on_progress=advance, map_path=map_file, map_origin=_origin(map_origin)))
 
 
 def _origin(text: Optional[str]) -> tuple[float, float] | None:
@@ -248,17 +244,7 @@ def ros2(
     """
     from fmae_eval import api
 
-    try:
-        with user_errors(), _progress_once_found("frames", "ingest ros2") as (found, advance):
-            summary = api.ingest_ros2(bags, db, map_path=map_file, map_origin=_origin(map_origin), split=split,
-                                      stride=stride, focal=focal, city=city, objects_topic=objects_topic,
-                                      ego_topic=ego_topic, map_frame=map_frame, replace=replace,
-                                      batch_size=batch_size, memory_limit=memory_limit, on_start=found,
-                                      on_progress=advance)
-    except IngestStopped as stopped:
-        fail(escape(str(stopped)), stopped.exit_code)
-    except KeyboardInterrupt:
-        fail("interrupted (Ctrl-C) before any window was written", EXIT_BY_SIGNAL_BASE + signal.SIGINT)
-    print_summary(summary, db, summary.seconds, what="windows")
-    if summary.failed:
-        raise typer.Exit(EXIT_SOME_FAILED)
+    _run_and_report(db, "frames", "ingest ros2", "windows", lambda found, advance: api.ingest_ros2(
+        bags, db, map_path=map_file, map_origin=_origin(map_origin), split=split, stride=stride, focal=focal,
+        city=city, objects_topic=objects_topic, ego_topic=ego_topic, map_frame=map_frame, replace=replace,
+        batch_size=batch_size, memory_limit=memory_limit, on_start=found, on_progress=advance))
