@@ -72,12 +72,11 @@ def _tree_memory_bytes(pid: int) -> tuple[int, int]:
     return rss, pss
 
 
-def run_ingest(data: Path, db: Path, workers: int, extra: list[str]) -> tuple[float, float, tuple[int, int], str]:
-    """Wall seconds, CPU seconds of the whole process tree, peak tree (RSS, PSS) bytes, summary line."""
-    cmd = [sys.executable, "-m", "fmae_eval", "ingest", "av2", str(data), "--db", str(db), "--workers", str(workers), *extra]
+def measure(cmd: list[str], stderr=subprocess.DEVNULL) -> tuple[float, float, tuple[int, int], str]:
+    """Runs `cmd`: wall seconds, CPU seconds of its whole process tree, peak tree (RSS, PSS) bytes, stdout."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True)
     peak = [0, 0]
     done = threading.Event()
 
@@ -94,10 +93,17 @@ def run_ingest(data: Path, db: Path, workers: int, extra: list[str]) -> tuple[fl
     done.set()
     sampler.join()
     if proc.returncode != 0:
-        raise SystemExit(f"ingest failed ({proc.returncode}):\n{output}")
+        raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{output}")
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return elapsed, cpu, (peak[0], peak[1]), output.strip().splitlines()[-1]
+    return elapsed, cpu, (peak[0], peak[1]), output.strip()
+
+
+def run_ingest(data: Path, db: Path, workers: int, extra: list[str]) -> tuple[float, float, tuple[int, int], str]:
+    """Wall seconds, CPU seconds of the whole process tree, peak tree (RSS, PSS) bytes, summary line."""
+    cmd = [sys.executable, "-m", "fmae_eval", "ingest", "av2", str(data), "--db", str(db), "--workers", str(workers), *extra]
+    elapsed, cpu, peak, output = measure(cmd, stderr=subprocess.STDOUT)
+    return elapsed, cpu, peak, output.splitlines()[-1]
 
 
 def main() -> None:
