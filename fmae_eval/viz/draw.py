@@ -181,7 +181,8 @@ def _draw_layers(ax: "Axes", scene: Scene, thumb: bool, order: list[str]) -> lis
     return handles
 
 
-def _frame(ax: "Axes", view: tuple[float, float, float, float], fontsize: float) -> None:
+def frame_axes(ax: "Axes", view: tuple[float, float, float, float], fontsize: float = 8) -> None:
+    """A map panel: the view (x0, x1, y0, y1) at equal scale, no ticks, a light frame, a scale bar."""
     x0, x1, y0, y1 = view
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
@@ -207,7 +208,7 @@ def _add_inset(ax: "Axes", scene: Scene, view: tuple[float, float, float, float]
     zoom = (center[0] - half, center[0] + half, center[1] - half, center[1] + half)
     inset = ax.inset_axes(_inset_corner(ax, scene, view))
     _draw_layers(inset, scene, False, order)
-    _frame(inset, zoom, fontsize=7)
+    frame_axes(inset, zoom, fontsize=7)
     inset.set_title(f"zoom ×{extent / (2 * half):.0f}: the next 6 s", fontsize=7, loc="left", pad=2)
     for spine in inset.spines.values():
         spine.set_color("#666666")
@@ -224,7 +225,7 @@ def draw_scene(ax: "Axes", scene: Scene, thumb: bool = False, runs: list[str] | 
     order = runs if runs is not None else [f.run for f in scene.forecasts]
     handles = _draw_layers(ax, scene, thumb, order)
     view = scene_view(scene)
-    _frame(ax, view, fontsize=6 if thumb else 8)
+    frame_axes(ax, view, fontsize=6 if thumb else 8)
     if not thumb:
         _add_inset(ax, scene, view, order)
     return handles

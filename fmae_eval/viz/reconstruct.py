@@ -14,7 +14,7 @@ import numpy as np
 
 from fmae_eval.constants import AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.features.constants import SCENE_RADIUS_M
-from fmae_eval.viz.draw import add_scale_bar
+from fmae_eval.viz.draw import frame_axes
 from fmae_eval.viz.output import new_figure, styled
 
 if TYPE_CHECKING:
@@ -139,15 +139,7 @@ def _panel(ax: "Axes", rec: Reconstruction, kind: str) -> None:
             _lines(ax, _segments(rec.history_hat, rec.history_valid, hidden_history), RECONSTRUCTED_COLOR, 1.8, z=4)
             _lines(ax, _segments(rec.future_hat, rec.future_valid, hidden_future), RECONSTRUCTED_COLOR, 1.8, z=4)
     ax.scatter([0.0], [0.0], s=40, color="white", edgecolors="black", linewidths=1.2, zorder=6)
-    x0, x1, y0, y1 = _view(rec)
-    ax.set_xlim(x0, x1)
-    ax.set_ylim(y0, y1)
-    ax.set_aspect("equal", adjustable="box")
-    ax.set_xticks([])
-    ax.set_yticks([])
-    for spine in ax.spines.values():
-        spine.set_color("#bbbbbb")
-    add_scale_bar(ax, x1 - x0)
+    frame_axes(ax, _view(rec))
 
 
 def reconstruction_figure(rec: Reconstruction, checkpoint_name: str) -> "Figure":

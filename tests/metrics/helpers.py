@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+from pathlib import Path
 
 import numpy as np
 
@@ -26,3 +27,15 @@ def add_scenario(con, scenario_id: str, gt: np.ndarray | None, city: str = "aust
             [scenario_id, focal, object_type, cx, cy, heading, vx, vy, final_heading,
              [float(v) for v in gt[:, 0]], [float(v) for v in gt[:, 1]]],
         )
+
+
+def db_with_ground_truth(db: Path, num: int) -> tuple[Path, np.ndarray]:
+    """A new database with `num` scenarios sc0.. (focal tracks f0..) and random-walk (60, 2) ground truths."""
+    from fmae_eval.db import connect
+
+    con = connect(db)
+    gts = np.random.default_rng(0).normal(size=(num, 60, 2)).cumsum(axis=1)
+    for i in range(num):
+        add_scenario(con, f"sc{i}", gts[i], focal=f"f{i}")
+    con.close()
+    return db, gts

@@ -13,19 +13,13 @@ from typer.testing import CliRunner
 from fmae_eval.cli import app
 from fmae_eval.db import connect
 from fmae_eval.metrics import compute_metrics
-from tests.metrics.helpers import add_scenario
+from tests.metrics.helpers import db_with_ground_truth
 
 runner = CliRunner()
 
 
 def _db_with_truth(tmp_path: Path, num: int = 5) -> tuple[Path, np.ndarray]:
-    db = tmp_path / "s.duckdb"
-    con = connect(db)
-    gts = np.random.default_rng(0).normal(size=(num, 60, 2)).cumsum(axis=1)
-    for i in range(num):
-        add_scenario(con, f"sc{i}", gts[i], focal=f"f{i}")
-    con.close()
-    return db, gts
+    return db_with_ground_truth(tmp_path / "s.duckdb", num)
 
 
 def test_round_trip_through_av2(tmp_path: Path) -> None:

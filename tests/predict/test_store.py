@@ -14,20 +14,14 @@ from fmae_eval.cli import app
 from fmae_eval.db import connect
 from fmae_eval.ingest.tables import IngestFailure
 from fmae_eval.predict import store
-from tests.metrics.helpers import add_scenario
+from tests.metrics.helpers import db_with_ground_truth
 
 runner = CliRunner()
 SUBMISSION_COLUMNS = ["scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y"]
 
 
 def _db(tmp_path: Path, num: int = 3) -> tuple[Path, np.ndarray]:
-    db = tmp_path / "runs.duckdb"
-    con = connect(db)
-    gts = np.random.default_rng(0).normal(size=(num, 60, 2)).cumsum(axis=1)
-    for i in range(num):
-        add_scenario(con, f"sc{i}", gts[i], focal=f"f{i}")
-    con.close()
-    return db, gts
+    return db_with_ground_truth(tmp_path / "runs.duckdb", num)
 
 
 def _run_rows(db: Path, run: str) -> list[tuple]:
