@@ -26,13 +26,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from metrics_bench import synthetic_ground_truth  # bench/ is the script's folder
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
-from fmae_eval.db import Database, connect
+from fmae_eval.database.db import Database, connect
 from fmae_eval.ensemble import EnsembleConfig, ensemble
 from fmae_eval.metrics import compute_metrics
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
-from metrics_bench import synthetic_ground_truth  # bench/ is the script's folder
 
 REPO = Path(__file__).resolve().parents[1]
 

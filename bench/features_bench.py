@@ -112,11 +112,12 @@ def main() -> None:
     parser.add_argument("--shared", type=Path, default=default_shared, help="folder holding av2/ (FMAE_SHARED_DATA)")
     args = parser.parse_args()
 
-    from fmae_eval.db import Database, connect
+    from fmae_eval.database.db import Database, connect
     from fmae_eval.features.cache import FeatureBuildConfig, build_features
     from fmae_eval.features.dataset import read_cached
-    from fmae_eval.ingest.discover import discover_av2
-    from fmae_eval.ingest.run import IngestConfig, ingest_av2
+    from fmae_eval.ingest.loop import IngestConfig
+    from fmae_eval.sources.av2.discover import discover_av2
+    from fmae_eval.sources.av2.ingest import ingest_av2
 
     print(f"machine: {machine()}")
     print("DuckDB limited to 1 thread; figures are per core (process CPU time); wall time beside them\n")

@@ -24,15 +24,16 @@ sys.path.insert(0, str(REPO))
 
 from rich.console import Console  # noqa: E402
 
-from fmae_eval.db import connect  # noqa: E402
-from fmae_eval.selection import ScenarioSelection  # noqa: E402
+from fmae_eval.database.db import connect  # noqa: E402
+from fmae_eval.database.selection import ScenarioSelection  # noqa: E402
 
 
 def prepare(work: Path, num_train: int, num_val: int, console: Console) -> Path:
     """Synthetic scenarios -> ingest -> features, once per --work folder."""
     from fmae_eval.features.cache import build_features
-    from fmae_eval.ingest.discover import discover_av2
-    from fmae_eval.ingest.run import IngestConfig, ingest_av2
+    from fmae_eval.ingest.loop import IngestConfig
+    from fmae_eval.sources.av2.discover import discover_av2
+    from fmae_eval.sources.av2.ingest import ingest_av2
     from fmae_eval.synth import write_synthetic_dataset
 
     db = work / "fmae.duckdb"
@@ -88,8 +89,12 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
+    from fmae_eval.experiments.pretrain_vs_scratch import (
+        ExperimentConfig,
+        pretrain_vs_scratch,
+        results_table,
+    )
     from trainers.config import Recipe
-    from trainers.experiment import ExperimentConfig, pretrain_vs_scratch, results_table
 
     console = Console()
     args.work.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,7 @@ from av2.datasets.motion_forecasting.eval.metrics import (
     compute_is_missed_prediction,
 )
 
+from fmae_eval import sql
 from fmae_eval.constants import (
     AV2_CITY_NAMES,
     AV2_FUTURE_NUM_TIMESTEPS,
@@ -39,10 +40,9 @@ from fmae_eval.constants import (
     AV2_SCENARIO_NUM_TIMESTEPS,
     XY,
 )
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.metrics import SLICES, compute_metrics
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
-from fmae_eval import sql
 
 
 def synthetic_ground_truth(con, rng: np.random.Generator, num: int,

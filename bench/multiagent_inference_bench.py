@@ -27,15 +27,16 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "bench"))
 
 from fmae_eval.allocator import tune_for_batch_work  # noqa: E402
-from fmae_eval.db import connect  # noqa: E402
+from fmae_eval.database.db import connect  # noqa: E402
 from fmae_eval.features import extract_features  # noqa: E402
-from fmae_eval.ingest.discover import discover_av2  # noqa: E402
-from fmae_eval.ingest.run import IngestConfig, ingest_av2  # noqa: E402
+from fmae_eval.ingest.loop import IngestConfig  # noqa: E402
 from fmae_eval.models.batch import collate  # noqa: E402
 from fmae_eval.models.checkpoint import build_model  # noqa: E402
 from fmae_eval.models.fast_multiagent import fast_multiagent  # noqa: E402
 from fmae_eval.models.multiagent import scored_agents  # noqa: E402
-from fmae_eval.predict.store import MULTI_AGENT  # noqa: E402
+from fmae_eval.sources.av2.discover import discover_av2  # noqa: E402
+from fmae_eval.sources.av2.ingest import ingest_av2  # noqa: E402
+from fmae_eval.tasks import MULTI_AGENT
 
 PATHS = ("reference", "fast")
 

@@ -42,9 +42,10 @@ from fmae_eval.constants import (
     AV2_SCENARIO_NUM_TIMESTEPS,
     XY,
 )
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.metrics import SLICES, compute_metrics
-from fmae_eval.predict.store import MULTI_AGENT, RunInfo, predictions_table, write_run
+from fmae_eval.predict.store import RunInfo, predictions_table, write_run
+from fmae_eval.tasks import MULTI_AGENT
 
 MIN_TRACKS, MAX_TRACKS = 2, 4  # scored tracks per scenario (focal included)
 

@@ -11,7 +11,7 @@ machine's load. `--memory-limit` is passed on (DuckDB's buffer pool, 128MB by de
 the peak that grows with the database until it reaches that limit).
 
 First, the decoders on the first 2000 messages of the first bag: microseconds per TrackedObjects and
-per Odometry message for the direct columnar reader (fmae_eval/ros2/cdr.py, the one ingest uses for
+per Odometry message for the direct columnar reader (fmae_eval/sources/ros2/cdr.py, the one ingest uses for
 these layouts) and for rosbags' generated deserializer (what any other definition goes through),
 each turned into the same columns.
 """
@@ -39,10 +39,16 @@ def convert(log: Path, bag: Path, osm: Path) -> tuple[int, int]:
     """The fmae-profile drive as an Autoware bag and a Lanelet2 map; (frames, lane segments)."""
     from mcap.reader import make_reader
 
-    from fmae_eval.mcap import profile
-    from fmae_eval.ros2 import msgs
-    from fmae_eval.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
-    from fmae_eval.ros2.write import BagWriter, odometry, track_uuid, tracked_objects, write_lanelet2
+    from fmae_eval.sources.mcap import profile
+    from fmae_eval.sources.ros2 import msgs
+    from fmae_eval.sources.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
+    from fmae_eval.synth.ros2 import (
+        BagWriter,
+        odometry,
+        track_uuid,
+        tracked_objects,
+        write_lanelet2,
+    )
 
     store = msgs.typestore()
     writer = BagWriter(bag, chunk_size=4 << 20)
@@ -77,8 +83,8 @@ def decoder_times(bag: Path, messages: int = 2000) -> str:
     """Microseconds per message: the direct reader and rosbags, TrackedObjects and Odometry."""
     from mcap.reader import make_reader
 
-    from fmae_eval.mcap.decoders import EGO, OBJECTS
-    from fmae_eval.ros2.decoders import AUTOWARE, _raw_objects, _raw_odometry
+    from fmae_eval.sources.mcap.decoders import EGO, OBJECTS
+    from fmae_eval.sources.ros2.decoders import AUTOWARE, _raw_objects, _raw_odometry
 
     channels, data = {}, {OBJECTS: [], EGO: []}
     with open(bag, "rb") as stream:

@@ -53,7 +53,7 @@ def measure(db: Path, info: dict, checkpoint: Path) -> dict:
 
     from fmae_eval import api
     from fmae_eval.check import check_database
-    from fmae_eval.db import Database
+    from fmae_eval.database.db import Database
     from fmae_eval.metrics import DEFAULT_CITY_GROUPS, SLICES, compute_metrics
 
     global QUIET

@@ -74,7 +74,7 @@ def prepare(shared: Path, work: Path, num: int) -> tuple[Path, dict]:
     found = re.search(r" in ([0-9.]+) s", out)
     ingest_s = float(found.group(1)) if found else wall_s
     sys.path.insert(0, str(REPO))
-    from fmae_eval.db import Database
+    from fmae_eval.database.db import Database
     from fmae_eval.features.cache import build_features
 
     start = time.perf_counter()

@@ -28,7 +28,6 @@ import threading
 import time
 from pathlib import Path
 
-
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ingest_bench import _tree_memory_bytes  # noqa: E402
@@ -55,12 +54,18 @@ def child(source: str, db: Path, workers: int, batch_size: int, steps: int) -> N
     import torch
     from rich.console import Console
 
-    from fmae_eval.db import Database
+    from fmae_eval.database.db import Database
+    from fmae_eval.database.selection import ScenarioSelection
+    from fmae_eval.distributed import Dist
     from fmae_eval.models.sizes import forecast_config
-    from fmae_eval.selection import ScenarioSelection
     from trainers.config import Recipe
-    from trainers.data import ScenarioSamples, pack_features, read_cached_features, select_run_ids, train_loader
-    from trainers.distributed import Dist
+    from trainers.data import (
+        ScenarioSamples,
+        pack_features,
+        read_cached_features,
+        select_run_ids,
+        train_loader,
+    )
     from trainers.engine import train_one_epoch
     from trainers.optim import build_optimizer
     from trainers.phases import build_model, phase_for

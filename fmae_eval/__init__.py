@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__version__ = "0.1.0"
+from fmae_eval.version import __version__
 
 _API = ("open", "Workspace")
 __all__ = ["__version__", *_API]

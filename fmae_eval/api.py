@@ -29,19 +29,19 @@ from typing import TYPE_CHECKING, Any
 
 import polars as pl
 
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
+from fmae_eval.database.selection import ScenarioSelection, select_scenario_ids
 from fmae_eval.errors import FmaeError
 from fmae_eval.metrics import DEFAULT_CITY_GROUPS, SLICES, check_runs, compute_metrics
-from fmae_eval.selection import ScenarioSelection, select_scenario_ids
 
 if TYPE_CHECKING:
     from rich.console import Console
 
     from fmae_eval.ensemble import EnsembleResult
-    from fmae_eval.ingest.run import IngestSummary
+    from fmae_eval.ingest.loop import IngestSummary
     from fmae_eval.predict.store import RunWrite
     from trainers.config import TrainConfig
-    from trainers.run import RunResult
+    from trainers.training import RunResult
 
 Progress = Callable[[int], None]
 
@@ -160,9 +160,10 @@ def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str
     Returns the summary (ingested, already present, failures with reasons; `.seconds`).
     """
     from fmae_eval.allocator import tune_for_batch_work
-    from fmae_eval.ingest.discover import discover_av2
-    from fmae_eval.ingest.run import IngestConfig, ingest_av2
+    from fmae_eval.ingest.loop import IngestConfig
     from fmae_eval.shard import parse_shard
+    from fmae_eval.sources.av2.discover import discover_av2
+    from fmae_eval.sources.av2.ingest import ingest_av2
 
     tune_for_batch_work()
     options = {"memory_limit": memory_limit} if memory_limit is not None else {}
@@ -198,7 +199,7 @@ def ingest_mcap(paths: Sequence[str | Path], db: str | Path | Database, *, split
     without local coordinates). Returns the summary (`.no_focal`: windows without an eligible
     focal track; `.inference_only`).
     """
-    from fmae_eval.mcap.ingest import count_frames, discover_logs
+    from fmae_eval.sources.mcap.ingest import count_frames, discover_logs
 
     return _ingest_logs(paths, db, discover_logs, count_frames, split=split, stride=stride, focal=focal, city=city,
                         objects_topic=objects_topic, map_topic=map_topic, replace=replace, batch_size=batch_size,
@@ -218,8 +219,8 @@ def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_p
     `paths`: `.mcap` / `.db3` files, rosbag2 folders or folders of them. `city` defaults to the
     map file's stem. Topics default to Autoware's.
     """
-    from fmae_eval.ros2.bags import count_bag_frames, discover_bags
-    from fmae_eval.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
+    from fmae_eval.sources.ros2.bags import count_bag_frames, discover_bags
+    from fmae_eval.sources.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
 
     return _ingest_logs(paths, db, discover_bags, count_bag_frames, split=split, stride=stride, focal=focal,
                         city=city or Path(map_path).stem, objects_topic=objects_topic or OBJECTS_TOPIC,
@@ -239,10 +240,10 @@ def _ingest_logs(paths, db, discover, count, *, split, stride, focal, city, obje
                  batch_size, memory_limit, on_progress, on_start, map_path=None, map_origin=None, ego_topic=None,
                  map_frame="map", ros2=False) -> "IngestSummary":
     from fmae_eval.allocator import tune_for_batch_work
-    from fmae_eval.ingest.discover import UNSPLIT
-    from fmae_eval.ingest.run import IngestConfig
-    from fmae_eval.mcap.ingest import McapOptions
-    from fmae_eval.mcap.ingest import ingest_mcap as run_mcap
+    from fmae_eval.ingest.loop import IngestConfig
+    from fmae_eval.sources.av2.discover import UNSPLIT
+    from fmae_eval.sources.mcap.ingest import McapOptions
+    from fmae_eval.sources.mcap.ingest import ingest_mcap as run_mcap
 
     tune_for_batch_work()
     options = {"memory_limit": memory_limit} if memory_limit is not None else {}
@@ -261,8 +262,8 @@ def _ingest_logs(paths, db, discover, count, *, split, stride, focal, city, obje
     if map_path is not None:
         from dataclasses import replace as with_fields
 
-        from fmae_eval.mcap.logstream import MapVersion
-        from fmae_eval.ros2.lanelet2 import read_lanelet2
+        from fmae_eval.sources.mcap.logstream import MapVersion
+        from fmae_eval.sources.ros2.lanelet2 import read_lanelet2
 
         if not Path(map_path).is_file():
             raise FmaeError(f"--map {map_path}: no such file; give a Lanelet2 OSM map")
@@ -302,16 +303,10 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
     from rich.console import Console
 
     from fmae_eval.allocator import tune_for_batch_work
-    from fmae_eval.lockwait import LOCK_WAIT_S
-    from fmae_eval.predict.staged import SQL_CHUNK, staged_predict
-    from fmae_eval.predict.store import (
-        MULTI_AGENT,
-        SINGLE_AGENT,
-        TASK_TABLES,
-        RunInfo,
-        cv_predictions,
-        joint_cv_predictions,
-    )
+    from fmae_eval.database.lockwait import LOCK_WAIT_S
+    from fmae_eval.predict.pipeline import SQL_CHUNK, staged_predict
+    from fmae_eval.predict.store import RunInfo, cv_predictions, joint_cv_predictions
+    from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASK_TABLES
 
     if task is not None and task not in TASK_TABLES:
         raise FmaeError(f"task={task!r}: choose one of {', '.join(TASK_TABLES)}")
@@ -346,7 +341,7 @@ def ensemble(db: str | Path | Database, runs: Sequence[str], out_run: str, *, me
     """
     from fmae_eval.ensemble import EnsembleConfig
     from fmae_eval.ensemble import ensemble as run_ensemble
-    from fmae_eval.ensemble.merge import DEFAULT_ITERATIONS, DEFAULT_RADIUS_M
+    from fmae_eval.ensemble.combine import DEFAULT_ITERATIONS, DEFAULT_RADIUS_M
 
     config = EnsembleConfig(runs=tuple(runs), out_run=out_run, method=method, modes=modes,
                             weights=None if weights is None or len(weights) == 0 else tuple(float(w) for w in weights),
@@ -360,6 +355,6 @@ def ensemble(db: str | Path | Database, runs: Sequence[str], out_run: str, *, me
 def train(config: "TrainConfig", *, resume: bool = False, console: "Console | None" = None) -> "RunResult":
     """`fmae train`: one pre-training, fine-tuning or scratch run (alone or as one process of
     torchrun); returns its result (run folder, best epoch and metric)."""
-    from trainers.run import train as run_training
+    from trainers.training import train as run_training
 
     return run_training(config, resume=resume, console=console)

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import duckdb
 
 from fmae_eval import sql
+from fmae_eval.database.holders import holder_gone
 from fmae_eval.features.constants import FEATURE_VERSION, MULTIAGENT_FEATURE_VERSION
-from fmae_eval.holders import holder_gone
 
 SHOWN_PER_CHECK = 20  # violations listed per check; the rest are counted
 

@@ -8,10 +8,26 @@ import click
 import typer
 from typer.core import TyperGroup
 
-from fmae_eval import __version__
-from fmae_eval.commands import check, experiment, ingest, metrics, predict, report, sql, submission, synth, train, viz
-from fmae_eval.commands import ensemble, export_parquet, features, merge, parts
+from fmae_eval.commands import (
+    check,
+    ensemble,
+    experiment,
+    export_parquet,
+    features,
+    ingest,
+    merge,
+    metrics,
+    parts,
+    predict,
+    report,
+    sql,
+    submission,
+    synth,
+    train,
+    viz,
+)
 from fmae_eval.commands.common import console
+from fmae_eval.version import __version__
 
 # `fmae --help` lists the commands in the order a user runs them
 COMMAND_ORDER = (

@@ -128,7 +128,7 @@ def main() -> None:
 
 
 def _first_val_scenario(db: Path) -> str:
-    from fmae_eval.db import Database
+    from fmae_eval.database.db import Database
 
     with Database(db).reader() as con:
         return con.execute("select min(scenario_id) from scenarios where split = 'val'").fetchall()[0][0]

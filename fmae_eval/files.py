@@ -41,3 +41,8 @@ def atomic_write(out: Path, write: Callable[[str], object], *, durable: bool = F
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def display_path(path: Path | str) -> str:
+    """A path as valid text: bytes of a name that are not UTF-8 shown as \\xNN escapes."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")

@@ -113,7 +113,10 @@ def midpoint_lines(
     right_start = np.concatenate([[0], np.cumsum(right_lengths)])
     irregular = np.flatnonzero(~regular)
     if len(irregular):
-        from av2.geometry.interpolate import compute_midpoint_line, interp_arc  # imports scipy: only when needed
+        from av2.geometry.interpolate import (  # imports scipy: only when needed
+            compute_midpoint_line,
+            interp_arc,
+        )
     for i in irregular:
         left_i = left[left_start[i] : left_start[i + 1]]
         right_i = right[right_start[i] : right_start[i + 1]]

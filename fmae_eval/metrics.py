@@ -10,8 +10,8 @@ import pyarrow as pa
 
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
 from fmae_eval.errors import FmaeError
-from fmae_eval.predict.store import MULTI_AGENT, SINGLE_AGENT, TASK_TABLES
 from fmae_eval.sql import load_query
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASK_TABLES
 
 SLICES: tuple[str, ...] = ("overall", "city", "city_group", "object_type", "trajectory_type", "difficulty", "source")
 DISPLACEMENT_METRIC_COLUMNS: tuple[str, ...] = ("minADE1", "minFDE1", "MR1", "minADE6", "minFDE6", "MR6")

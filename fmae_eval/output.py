@@ -18,7 +18,6 @@ from rich.text import Text
 from fmae_eval.errors import FmaeError
 from fmae_eval.files import atomic_write
 
-
 TABLE_MAX_ROWS = 50  # rows a table shows; the other formats carry every row
 
 

@@ -7,7 +7,7 @@
 -- gets no rows here and is left out of the multi-agent metrics whole, never scored on a subset
 -- of its tracks (that would choose its best joint world over other actors). On a database
 -- ingested before this migration it is filled from object_states as it is applied
--- (fmae_eval/db.py BACKFILLS).
+-- (fmae_eval/database/db.py BACKFILLS).
 create table if not exists scored_ground_truth (
     scenario_id          varchar not null,
     track_id             varchar not null,

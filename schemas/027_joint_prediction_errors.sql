@@ -4,6 +4,6 @@
 -- the ground truth), as predictions.ade_m / fde_m are for the focal track: the multi-agent
 -- metrics read them instead of recomputing 60 steps per row on every query. Null where the
 -- track has no ground truth. Rows written before this migration get theirs as it is applied
--- (fmae_eval/db.py BACKFILLS).
+-- (fmae_eval/database/db.py BACKFILLS).
 alter table joint_predictions add column ade_m double;
 alter table joint_predictions add column fde_m double;

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from fmae_eval.check import check_database
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 
 
 def assert_consistent(db: Path) -> None:

@@ -13,10 +13,11 @@ REAL_SCENARIO_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"  # the real scenario i
 
 def ingest_into(db: Path, *paths: Path, split: str | None = None, features: bool = False) -> Path:
     """Ingests AV2 `paths` into `db` in this process (one reader), building the features too if asked."""
-    from fmae_eval.db import Database
+    from fmae_eval.database.db import Database
     from fmae_eval.features.cache import build_features
-    from fmae_eval.ingest.discover import discover_av2
-    from fmae_eval.ingest.run import IngestConfig, ingest_av2
+    from fmae_eval.ingest.loop import IngestConfig
+    from fmae_eval.sources.av2.discover import discover_av2
+    from fmae_eval.sources.av2.ingest import ingest_av2
 
     with Database(db).writer() as con:
         summary = ingest_av2(con, discover_av2(list(paths), split), IngestConfig(workers=1))
@@ -41,7 +42,7 @@ def message_lines(stderr: str) -> list[str]:
 
 def scenario_and_error_counts(db: Path) -> tuple[int, int]:
     """(scenarios, ingest_errors) rows in `db`."""
-    from fmae_eval.db import Database
+    from fmae_eval.database.db import Database
 
     with Database(db).reader() as con:
         return (con.execute("select count(*) from scenarios").fetchall()[0][0],

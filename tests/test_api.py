@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 import fmae_eval as fmae
 from fmae_eval import api
 from fmae_eval.cli import app
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.errors import FmaeError
 
 runner = CliRunner()

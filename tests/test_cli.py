@@ -99,7 +99,7 @@ def test_metrics_csv_is_only_the_data(db: Path) -> None:
 
 
 def test_metrics_notes_go_to_stderr(db: Path, tmp_path: Path) -> None:
-    from fmae_eval.db import connect
+    from fmae_eval.database.db import connect
 
     copy = tmp_path / "no_truth.duckdb"
     copy.write_bytes(db.read_bytes())

@@ -13,7 +13,8 @@ from typer.testing import CliRunner
 
 from fmae_eval import constants, sql
 from fmae_eval.cli import app
-from fmae_eval.db import SQL_CONSTANTS, Database, DatabaseLockedError
+from fmae_eval.database.db import Database, DatabaseLockedError
+from fmae_eval.database.schema import SQL_CONSTANTS
 from fmae_eval.errors import FmaeError
 
 runner = CliRunner()

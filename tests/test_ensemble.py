@@ -14,10 +14,10 @@ from typer.testing import CliRunner
 
 from fmae_eval import api
 from fmae_eval.cli import app
-from fmae_eval.db import Database
-from fmae_eval.ensemble.merge import kmeans, merge, nms
+from fmae_eval.database.db import Database
+from fmae_eval.ensemble.combine import kmeans, merge, nms
+from fmae_eval.exports.submission import write_submission
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
-from fmae_eval.predict.submission import write_submission
 from tests.consistency import assert_consistent
 from tests.helpers import ingest_into
 
@@ -87,7 +87,7 @@ def test_all_scenarios_at_once_equals_one_at_a_time(method: str) -> None:
 
 def test_the_command_line_offers_the_merging_methods_and_defaults() -> None:
     from fmae_eval.commands import ensemble as command
-    from fmae_eval.ensemble import merge as merging
+    from fmae_eval.ensemble import combine as merging
 
     assert tuple(m.value for m in command.Method) == merging.METHODS
     assert (command.DEFAULT_RADIUS_M, command.DEFAULT_ITERATIONS) == (merging.DEFAULT_RADIUS_M,
@@ -304,7 +304,7 @@ def test_an_ensemble_of_three_seeds_beats_the_mean_of_its_members(synthetic_data
     """
     from tests.trainers.helpers import tiny_config
     from trainers.config import Recipe
-    from trainers.run import train
+    from trainers.training import train
 
     root = synthetic_datasets(train=(TRAIN_SCENARIOS, 41), val=(VAL_SCENARIOS, 42))
     db = ingest_into(tmp_path / "fmae.duckdb", root, features=True)

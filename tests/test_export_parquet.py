@@ -11,9 +11,9 @@ import pytest
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
+from fmae_eval.database.parquet_folder import MANIFEST
 from fmae_eval.errors import FmaeError
-from fmae_eval.export_parquet import MANIFEST
 from tests.helpers import ingest_into
 from tests.predict.helpers import tiny_forecast_checkpoint
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from tests.consistency import assert_consistent
 from tests.helpers import start_fmae
 

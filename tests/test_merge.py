@@ -8,9 +8,9 @@ import pytest
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import Database
-from fmae_eval.shard import Shard, parse_shard
+from fmae_eval.database.db import Database
 from fmae_eval.errors import FmaeError
+from fmae_eval.shard import Shard, parse_shard
 from tests.consistency import assert_consistent
 from tests.helpers import message_lines
 

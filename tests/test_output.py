@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.output import TABLE_MAX_ROWS
 
 runner = CliRunner()

@@ -7,10 +7,14 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from fmae_eval.db import Database
 from fmae_eval.cli import app
+from fmae_eval.database.db import Database
+from fmae_eval.database.selection import (
+    ScenarioSelection,
+    parse_cities,
+    select_scenario_ids,
+)
 from fmae_eval.errors import FmaeError
-from fmae_eval.selection import ScenarioSelection, parse_cities, select_scenario_ids
 
 
 @pytest.fixture(scope="module")

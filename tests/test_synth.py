@@ -10,7 +10,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from fmae_eval.synth import CITIES, generate_scenario, iter_scenarios, write_synthetic_dataset
+from fmae_eval.synth import (
+    CITIES,
+    generate_scenario,
+    iter_scenarios,
+    write_synthetic_dataset,
+)
+
 
 def _files(root: Path, sid: str) -> tuple[Path, Path]:
     return root / sid / f"scenario_{sid}.parquet", root / sid / f"log_map_archive_{sid}.json"
@@ -37,7 +43,8 @@ def _arrays(table) -> dict[str, np.ndarray]:
 
 def test_layout_ids_and_av2_loaders(dataset):
     from av2.datasets.motion_forecasting.scenario_serialization import (
-        load_argoverse_scenario_parquet)
+        load_argoverse_scenario_parquet,
+    )
     from av2.geometry.interpolate import compute_midpoint_line
     from av2.map.map_api import ArgoverseStaticMap
 
@@ -216,7 +223,8 @@ def test_behaviour_mix_and_labels(mix):
 
 def test_real_map_mode(tmp_path, real_map_files):
     from av2.datasets.motion_forecasting.scenario_serialization import (
-        load_argoverse_scenario_parquet)
+        load_argoverse_scenario_parquet,
+    )
     from av2.geometry.interpolate import compute_midpoint_line
     from av2.map.map_api import ArgoverseStaticMap
     from scipy.spatial import cKDTree

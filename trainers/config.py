@@ -13,11 +13,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fmae_eval.db import Database
-from fmae_eval.models.config import ForecastConfig, MultiAgentConfig, PretrainConfig, config_to_dict
+from fmae_eval.database.db import Database
+from fmae_eval.database.selection import ScenarioSelection
+from fmae_eval.models.config import (
+    ForecastConfig,
+    MultiAgentConfig,
+    PretrainConfig,
+    config_to_dict,
+)
 from fmae_eval.models.constants import NUM_MODES
-from fmae_eval.predict.store import MULTI_AGENT, SINGLE_AGENT
-from fmae_eval.selection import ScenarioSelection
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
 
 PHASES = ("pretrain", "finetune", "scratch")
 MODEL_KIND = {"pretrain": "pretrain", "finetune": "forecast", "scratch": "forecast"}

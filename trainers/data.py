@@ -30,13 +30,13 @@ import torch
 from rich.console import Console
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
-from fmae_eval.db import Database, DatabaseLockedError
+from fmae_eval.database.db import Database, DatabaseLockedError
+from fmae_eval.database.selection import ScenarioSelection, select_scenario_ids
+from fmae_eval.distributed import Dist
 from fmae_eval.errors import FmaeError
 from fmae_eval.models.batch import collate
-from fmae_eval.predict.store import MULTI_AGENT, SINGLE_AGENT
 from fmae_eval.progress import rate_progress
-from fmae_eval.selection import ScenarioSelection, select_scenario_ids
-from trainers.distributed import Dist
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
 
 Sample = dict[str, Any]
 LOCK_WAIT_S = 30.0  # how long reading waits for a writer of the database to finish
@@ -118,8 +118,8 @@ def _pack_prefix(db: Database) -> str:
 def pack_features(db: Database, train: ScenarioSelection, val: ScenarioSelection, console: Console) -> PackedReader:
     """Packs the selections' cached features into a folder beside the database (read-only, one
     batch in memory at a time, in a spawned process whose memory goes with it); the caller removes it (``PackedReader.remove``) when training ends."""
+    from fmae_eval.database.scratch import make_folder, remove_orphans
     from fmae_eval.features.packed import write_pack_in_child
-    from fmae_eval.scratch import make_folder, remove_orphans
 
     train_ids, val_ids = select_run_ids(db, train, val)
     remove_orphans(db.path.parent, _pack_prefix(db))

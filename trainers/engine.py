@@ -17,10 +17,10 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
+from fmae_eval.distributed import Dist
 from fmae_eval.errors import FmaeError
 from trainers.config import Recipe
 from trainers.data import to_device
-from trainers.distributed import Dist
 from trainers.optim import clip_gradients
 from trainers.phases import Phase, finish_validation
 

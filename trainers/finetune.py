@@ -13,10 +13,25 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from fmae_eval.models import ForecastConfig, ForecastModel, MultiAgentConfig, MultiAgentModel, read_checkpoint
-from fmae_eval.models.checkpoint import CheckpointError, EncoderTransfer, LoadedCheckpoint, load_pretrained_encoder
-from fmae_eval.models.sizes import PAPER_DROP_PATH, forecast_config_for_encoder, multiagent_config_for_encoder
-from fmae_eval.predict.store import MULTI_AGENT, SINGLE_AGENT
+from fmae_eval.models import (
+    ForecastConfig,
+    ForecastModel,
+    MultiAgentConfig,
+    MultiAgentModel,
+    read_checkpoint,
+)
+from fmae_eval.models.checkpoint import (
+    CheckpointError,
+    EncoderTransfer,
+    LoadedCheckpoint,
+    load_pretrained_encoder,
+)
+from fmae_eval.models.sizes import (
+    PAPER_DROP_PATH,
+    forecast_config_for_encoder,
+    multiagent_config_for_encoder,
+)
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
 
 
 @dataclass(frozen=True)

@@ -22,9 +22,10 @@ from typing import Any
 
 import duckdb
 
-from fmae_eval.db import Database, DatabaseLockedError, transaction
+from fmae_eval.database.db import Database, DatabaseLockedError
+from fmae_eval.database.holders import holder_gone, this_holder
+from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError
-from fmae_eval.holders import holder_gone, this_holder
 from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS
 
 LOCK_RETRY_S = 30.0  # how long one write waits for another process to release the database

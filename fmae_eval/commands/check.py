@@ -10,7 +10,7 @@ from rich.markup import escape
 
 from fmae_eval.check import check_database, descriptions
 from fmae_eval.commands.common import console, err_console, user_errors
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 
 EXIT_VIOLATIONS = 1
 

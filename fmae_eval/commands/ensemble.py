@@ -12,8 +12,7 @@ from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import DbOption
 from fmae_eval.constants import AV2_MISS_THRESHOLD_M
 
-
-# fmae_eval.ensemble.merge's METHODS and defaults, spelled out so the CLI need not import numpy to show
+# fmae_eval.ensemble.combine's METHODS and defaults, spelled out so the CLI need not import numpy to show
 # them (a test keeps the two equal)
 DEFAULT_RADIUS_M = AV2_MISS_THRESHOLD_M
 DEFAULT_ITERATIONS = 10

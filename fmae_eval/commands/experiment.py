@@ -11,8 +11,8 @@ import typer
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import (
-    Bf16Option,
     BatchSizeOption,
+    Bf16Option,
     DbOption,
     Device,
     DeviceOption,
@@ -30,7 +30,7 @@ from fmae_eval.commands.options import (
     WorkersOption,
     selection,
 )
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.errors import FmaeError
 
 app = typer.Typer(help="Experiments made of several training runs.", no_args_is_help=True,
@@ -65,9 +65,15 @@ def pretrain_vs_scratch(
     epoch), like Table 3 of the paper, and writes them to OUT/results.json. A quick CPU run on
     synthetic data: `--size small --pretrain-epochs 4 --finetune-epochs 4 --warmup-epochs 1`.
     """
+    from fmae_eval.experiments.pretrain_vs_scratch import (
+        ExperimentConfig,
+        results_table,
+    )
+    from fmae_eval.experiments.pretrain_vs_scratch import (
+        pretrain_vs_scratch as run_experiment,
+    )
     from trainers import data as training_data
     from trainers.config import Recipe
-    from trainers.experiment import ExperimentConfig, pretrain_vs_scratch as run_experiment, results_table
 
     with user_errors():
         try:
@@ -134,8 +140,13 @@ def sweep_command(
     and stored in the sweep_results table. Stopped (Ctrl-C, kill), the same command continues it.
     Example: `--vary history-mask-ratio=0.2,0.5,0.8 --size tiny --pretrain-epochs 2 --finetune-epochs 2`.
     """
+    from fmae_eval.experiments.sweep import (
+        SweepConfig,
+        parse_vary,
+        results_table,
+        sweep,
+    )
     from trainers.config import Recipe
-    from trainers.sweep import SweepConfig, parse_vary, results_table, sweep
 
     with user_errors():
         try:

@@ -10,9 +10,9 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import DbOption
-from fmae_eval.db import Database
-from fmae_eval.mcap.profile import MAP_TOPIC, OBJECTS_TOPIC
+from fmae_eval.database.db import Database
 from fmae_eval.progress import rate_progress
+from fmae_eval.sources.mcap.profile import MAP_TOPIC, OBJECTS_TOPIC
 
 
 def export_mcap(
@@ -44,7 +44,7 @@ def export_mcap(
     future, beside the ground truth. Open the file in Foxglove (File > Open local file) and add a
     3D panel; choose the frame `focal` to follow the focal track.
     """
-    from fmae_eval.mcap.export import (
+    from fmae_eval.exports.mcap import (
         ExportConfig,
         missing_forecasts_note,
         plan_export,

@@ -27,8 +27,8 @@ def export_parquet(
     object storage), and `fmae metrics --db OUT` / `fmae sql --db OUT` run on it read-only. The
     export is one snapshot of the database, written beside OUT and renamed into place when complete.
     """
-    from fmae_eval.db import Database
-    from fmae_eval.export_parquet import write_export
+    from fmae_eval.database.db import Database
+    from fmae_eval.exports.parquet import write_export
 
     with user_errors():
         database = Database(db).require()

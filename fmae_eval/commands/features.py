@@ -11,7 +11,7 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, fail, user_errors
 from fmae_eval.commands.options import DbOption, SplitOption, Task, TaskOption
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.progress import rate_progress
 from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE
 
@@ -72,7 +72,11 @@ def build(
 
 
 def _build(db: Path, split: Optional[str], rebuild: bool, batch_size: int, task: str):
-    from fmae_eval.features.cache import FeatureBuildConfig, build_features, split_scenario_ids
+    from fmae_eval.features.cache import (
+        FeatureBuildConfig,
+        build_features,
+        split_scenario_ids,
+    )
 
     with user_errors():
         con = _open_existing(db, read_only=False)

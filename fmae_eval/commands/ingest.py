@@ -13,7 +13,7 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, fail, user_errors
 from fmae_eval.commands.options import DbOption
-from fmae_eval.ingest.run import IngestConfig, IngestStopped, IngestSummary
+from fmae_eval.ingest.loop import IngestConfig, IngestStopped, IngestSummary
 from fmae_eval.progress import rate_progress
 from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE
 
@@ -190,7 +190,7 @@ def mcap(
 
 
 def _origin(text: Optional[str]) -> tuple[float, float] | None:
-    from fmae_eval.ros2.lanelet2 import parse_origin
+    from fmae_eval.sources.ros2.lanelet2 import parse_origin
 
     return None if text is None else parse_origin(text)
 

@@ -29,8 +29,8 @@ def merge(
     command can be run again. Prediction runs and training histories are not copied: predict and
     train on the merged database.
     """
-    from fmae_eval.db import Database
-    from fmae_eval.merge import merge as merge_parts
+    from fmae_eval.database.db import Database
+    from fmae_eval.database.merge import merge as merge_parts
 
     with user_errors():
         target = Database(db)

@@ -16,8 +16,14 @@ from rich.table import Table
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import ReadDbOption, Task, TaskOption
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
-from fmae_eval.db import Database
-from fmae_eval.metrics import DEFAULT_CITY_GROUPS, TASK_METRIC_COLUMNS, check_runs, compute_metrics, parse_city_group
+from fmae_eval.database.db import Database
+from fmae_eval.metrics import (
+    DEFAULT_CITY_GROUPS,
+    TASK_METRIC_COLUMNS,
+    check_runs,
+    compute_metrics,
+    parse_city_group,
+)
 from fmae_eval.output import OutputFormat, emit
 
 

@@ -12,8 +12,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from fmae_eval.predict.store import MULTI_AGENT, SINGLE_AGENT
-from fmae_eval.selection import ScenarioSelection, parse_cities
+from fmae_eval.database.selection import ScenarioSelection, parse_cities
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
 
 WHERE_HELP = (
     "SQL predicate over the scenarios table only (its columns, operators, functions; no subqueries, no ';'), "

@@ -10,7 +10,7 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import DbOption
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.predict.staging import KEPT_FILE, dataset_of, read_complete
 from fmae_eval.predict.store import rejection_note, store_staged
 

@@ -13,7 +13,14 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
-from fmae_eval.commands.options import CitiesOption, DbOption, SplitOption, Task, WhereOption, selection
+from fmae_eval.commands.options import (
+    CitiesOption,
+    DbOption,
+    SplitOption,
+    Task,
+    WhereOption,
+    selection,
+)
 from fmae_eval.errors import FmaeError
 from fmae_eval.predict.store import rejection_note
 

@@ -10,7 +10,7 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import DbOption
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.metrics import DEFAULT_CITY_GROUPS, parse_city_group
 from fmae_eval.progress import rate_progress

@@ -12,7 +12,7 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, fail, user_errors
 from fmae_eval.commands.options import ReadDbOption
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.output import OutputFormat, emit
 from fmae_eval.sql import load_query, query_parameters

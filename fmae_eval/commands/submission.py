@@ -13,10 +13,14 @@ from rich.markup import escape
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.export_mcap import export_mcap
 from fmae_eval.commands.options import DbOption, Task, TaskOption
-from fmae_eval.db import Database
-from fmae_eval.ingest.tables import IngestFailure
+from fmae_eval.database.db import Database
+from fmae_eval.exports.submission import (
+    SubmissionProblem,
+    read_submission,
+    write_submission,
+)
+from fmae_eval.failures import IngestFailure
 from fmae_eval.predict.store import EmptyRunError, RunInfo, file_sha256, write_run
-from fmae_eval.predict.submission import SubmissionProblem, read_submission, write_submission
 
 import_app = typer.Typer(help="Bring forecasts made elsewhere into the database.", no_args_is_help=True)
 export_app = typer.Typer(help="Write runs and scenarios out in other tools' formats: Argoverse 2 submissions, "
@@ -111,8 +115,8 @@ def import_ros2_predictions(
     Windows without them are rejected, listed, recorded in ingest_errors (stage
     import_ros2_predictions), and the exit code is 1. Then `fmae metrics --run NAME --run OTHER`.
     """
-    from fmae_eval.ros2.bags import discover_bags
-    from fmae_eval.ros2.predictions import read_predictions
+    from fmae_eval.exports.ros2_predictions import read_predictions
+    from fmae_eval.sources.ros2.bags import discover_bags
 
     with user_errors(interrupted="nothing was imported; an existing run of that name is unchanged"):
         found = discover_bags(bags)

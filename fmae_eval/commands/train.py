@@ -17,8 +17,8 @@ import typer
 
 from fmae_eval.commands.common import EXIT_USAGE, console, err_console, user_errors
 from fmae_eval.commands.options import (
-    Bf16Option,
     BatchSizeOption,
+    Bf16Option,
     BnRealLanesOption,
     DbOption,
     Device,
@@ -26,8 +26,8 @@ from fmae_eval.commands.options import (
     DropPathOption,
     LrOption,
     MaeExcludePaddingOption,
-    ReferenceStepOption,
     ModelSize,
+    ReferenceStepOption,
     SeedOption,
     SizeOption,
     Task,

@@ -6,10 +6,9 @@ atomically and prints the path of every file it wrote on stdout.
 
 from __future__ import annotations
 
-from pathlib import Path
 import enum
+from pathlib import Path
 from typing import Annotated
-
 
 import typer
 from rich.markup import escape
@@ -17,9 +16,15 @@ from rich.markup import escape
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.metrics import Slice
 from fmae_eval.commands.options import DbOption
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.errors import FmaeError
-from fmae_eval.metrics import DEFAULT_CITY_GROUPS, METRIC_COLUMNS, check_runs, compute_metrics, parse_city_group
+from fmae_eval.metrics import (
+    DEFAULT_CITY_GROUPS,
+    METRIC_COLUMNS,
+    check_runs,
+    compute_metrics,
+    parse_city_group,
+)
 from fmae_eval.progress import rate_progress
 
 app = typer.Typer(

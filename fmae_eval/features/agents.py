@@ -13,7 +13,11 @@ from fmae_eval.constants import (
     AV2_SCENARIO_NUM_TIMESTEPS,
     XY,
 )
-from fmae_eval.features.constants import COMBINED_TYPE, FIRST_NO_FUTURE_TYPE, LANE_AGENT_MAX_DISTANCE_M
+from fmae_eval.features.constants import (
+    COMBINED_TYPE,
+    FIRST_NO_FUTURE_TYPE,
+    LANE_AGENT_MAX_DISTANCE_M,
+)
 from fmae_eval.features.fetch import AgentRows
 from fmae_eval.features.lanes import LaneFeatures, to_local
 

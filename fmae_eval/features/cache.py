@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import duckdb
 import pyarrow as pa
 
-from fmae_eval.db import registered, transaction
+from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.features import constants
 from fmae_eval.features.extract import ScenarioFeatures, extract_batch

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Final
 
 from fmae_eval.constants import AV2_SCORED_CATEGORY_MIN, CENTERLINE_NUM_POINTS
-from fmae_eval.predict.store import MULTI_AGENT, SINGLE_AGENT  # the task names of runs.task
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
 
 FEATURE_VERSION: Final[int] = 1
 """Version of the extractor and of the cached tensor layout; bump on any change of either."""

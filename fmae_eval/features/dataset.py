@@ -21,7 +21,8 @@ import numpy as np
 import pyarrow as pa
 import torch.utils.data
 
-from fmae_eval.db import Database, registered
+from fmae_eval.database.db import Database
+from fmae_eval.database.transaction import registered
 from fmae_eval.features import constants
 from fmae_eval.features.cache import split_scenario_ids
 from fmae_eval.features.sample import FeatureError, decode_tensors, make_sample

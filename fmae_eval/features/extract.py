@@ -15,11 +15,24 @@ import numpy as np
 import torch
 
 from fmae_eval.features.agents import agent_features, near_lane_mask
-from fmae_eval.features.constants import LANE_TYPE_INDEX, OBJECT_TYPE_INDEX, SINGLE_AGENT, FeatureTask, feature_task
+from fmae_eval.features.constants import (
+    LANE_TYPE_INDEX,
+    OBJECT_TYPE_INDEX,
+    SINGLE_AGENT,
+    FeatureTask,
+    feature_task,
+)
 from fmae_eval.features.fetch import StorageRanges, fetch_rows, fetch_scenes
 from fmae_eval.features.lanes import lane_features
 from fmae_eval.features.multiagent import NO_SCORED_TRACK, scored_mask, unscored_scenes
-from fmae_eval.features.sample import AGENT_KEYS, LANE_KEYS, TENSOR_LAYOUT, FeatureError, FeatureFailure, make_sample
+from fmae_eval.features.sample import (
+    AGENT_KEYS,
+    LANE_KEYS,
+    TENSOR_LAYOUT,
+    FeatureError,
+    FeatureFailure,
+    make_sample,
+)
 
 
 @dataclass(frozen=True)

@@ -31,14 +31,14 @@ from fmae_eval.constants import (
     CENTERLINE_NUM_POINTS,
     XY,
 )
-from fmae_eval.db import registered
+from fmae_eval.database.transaction import registered
 from fmae_eval.features.constants import (
     AV_TRACK_ID,
     LANE_PREFILTER_MARGIN_M,
-    SCORED_CATEGORY_MIN,
     LANE_TYPE_INDEX,
     OBJECT_TYPE_INDEX,
     SCENE_RADIUS_M,
+    SCORED_CATEGORY_MIN,
     UNKNOWN_INDEX,
 )
 from fmae_eval.features.sample import FeatureFailure

@@ -27,10 +27,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from fmae_eval.db import Database, registered
+from fmae_eval.database.db import Database
+from fmae_eval.database.lockwait import waiting_connection
+from fmae_eval.database.transaction import registered
 from fmae_eval.errors import FmaeError
 from fmae_eval.features.sample import decode_tensors, make_sample
-from fmae_eval.lockwait import waiting_connection
 
 INDEX_FILE = "index.npy"
 TENSORS_FILE = "tensors.bin"

@@ -92,14 +92,6 @@ class TableBatch:
         return out
 
 
-@dataclass(frozen=True)
-class IngestFailure:
-    source_uri: str
-    scenario_id: str | None
-    stage: str
-    error: str
-
-
 class BadInput(Exception):
     """A scenario's input is bad: the stage that found it and a one-line reason."""
 
@@ -107,12 +99,6 @@ class BadInput(Exception):
         super().__init__(error)
         self.stage = stage
         self.error = error
-
-
-def one_line(exc: BaseException) -> str:
-    """An exception as one line: its type and the first line of its message."""
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
 def scenarios_table(scenarios: Sequence[dict]) -> pa.Table:

@@ -29,9 +29,12 @@ from fmae_eval.models.config import (
 )
 from fmae_eval.models.fast_forecast import FastForecaster, fast_forecaster
 from fmae_eval.models.forecast import ForecastModel
-from fmae_eval.models.multiagent import MultiAgentModel
 from fmae_eval.models.masking import SceneMask, sample_scene_mask
-from fmae_eval.models.neighborhood_attention import NeighborhoodAttention1D, neighborhood_attention_1d
+from fmae_eval.models.multiagent import MultiAgentModel
+from fmae_eval.models.neighborhood_attention import (
+    NeighborhoodAttention1D,
+    neighborhood_attention_1d,
+)
 from fmae_eval.models.pretrain import PretrainModel
 
 __all__ = [

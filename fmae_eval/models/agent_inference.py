@@ -37,7 +37,13 @@ from fmae_eval.models.agent_embedding import (
     AgentEmbedding,
     NALayer,
 )
-from fmae_eval.models.inference import cached, chunk_rows, conv1d_channels_last, conv_weight_as_linear, softmax_
+from fmae_eval.models.inference import (
+    cached,
+    chunk_rows,
+    conv1d_channels_last,
+    conv_weight_as_linear,
+    softmax_,
+)
 
 
 def window_start(query: int, length: int, kernel: int) -> int:

@@ -34,7 +34,12 @@ from torch.overrides import TorchFunctionMode
 
 from fmae_eval.constants import AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.errors import FmaeError
-from fmae_eval.models.config import ModelConfig, config_class, config_from_dict, config_to_dict
+from fmae_eval.models.config import (
+    ModelConfig,
+    config_class,
+    config_from_dict,
+    config_to_dict,
+)
 from fmae_eval.models.constants import MODEL_KINDS, NUM_MODES
 from fmae_eval.models.forecast import ForecastModel
 from fmae_eval.models.multiagent import MultiAgentModel

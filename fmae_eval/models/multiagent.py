@@ -28,7 +28,11 @@ from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_SCORED_CATEGORY_MI
 from fmae_eval.models import scene
 from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import MultiAgentConfig
-from fmae_eval.models.constants import HISTORY_TOKEN_CHANNELS, LANE_TOKEN_CHANNELS, NUM_AGENT_TYPES
+from fmae_eval.models.constants import (
+    HISTORY_TOKEN_CHANNELS,
+    LANE_TOKEN_CHANNELS,
+    NUM_AGENT_TYPES,
+)
 from fmae_eval.models.forecast import TYPE_EMBED_STD, ForecastModel, encoder_blocks
 from fmae_eval.models.layers import LaneEmbedding, init_weights, position_embedding
 

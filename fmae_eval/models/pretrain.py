@@ -20,10 +20,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from fmae_eval.constants import (
+    AV2_FUTURE_NUM_TIMESTEPS,
+    AV2_HISTORY_NUM_TIMESTEPS,
+    CENTERLINE_NUM_POINTS,
+    XY,
+)
 from fmae_eval.models import scene, train_fast
 from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import PretrainConfig
-from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_HISTORY_NUM_TIMESTEPS, CENTERLINE_NUM_POINTS, XY
 from fmae_eval.models.constants import (
     FUTURE_TOKEN_CHANNELS,
     HISTORY_TOKEN_CHANNELS,
@@ -32,7 +37,13 @@ from fmae_eval.models.constants import (
 )
 from fmae_eval.models.forecast import TYPE_EMBED_STD, encoder_blocks
 from fmae_eval.models.layers import LaneEmbedding, init_weights, position_embedding
-from fmae_eval.models.masking import SceneMask, pack_visible, pack_visible_by_group, sample_strategy_mask, unpack_into
+from fmae_eval.models.masking import (
+    SceneMask,
+    pack_visible,
+    pack_visible_by_group,
+    sample_strategy_mask,
+    unpack_into,
+)
 
 
 def masked_l1(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:

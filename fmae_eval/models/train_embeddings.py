@@ -26,8 +26,18 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from fmae_eval.models.agent_embedding import CONV_PADDING, DOWNSAMPLE_STRIDE, AgentEmbedding, NALayer
-from fmae_eval.models.agent_inference import band_mask, compose_head, level_lengths, plan
+from fmae_eval.models.agent_embedding import (
+    CONV_PADDING,
+    DOWNSAMPLE_STRIDE,
+    AgentEmbedding,
+    NALayer,
+)
+from fmae_eval.models.agent_inference import (
+    band_mask,
+    compose_head,
+    level_lengths,
+    plan,
+)
 from fmae_eval.models.inference import conv1d_channels_last, conv_weight_as_linear
 from fmae_eval.models.layers import LaneEmbedding
 

@@ -33,13 +33,21 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_HISTORY_NUM_TIMESTEPS, CENTERLINE_NUM_POINTS, XY
+from fmae_eval.constants import (
+    AV2_FUTURE_NUM_TIMESTEPS,
+    AV2_HISTORY_NUM_TIMESTEPS,
+    CENTERLINE_NUM_POINTS,
+    XY,
+)
 from fmae_eval.models import scene
 from fmae_eval.models.constants import FOCAL_AGENT
 from fmae_eval.models.encoder_inference import supports_fast_path
 from fmae_eval.models.layers import DropPath, TransformerBlock
 from fmae_eval.models.masking import SceneMask
-from fmae_eval.models.train_embeddings import agent_embedding_train, lane_embedding_train
+from fmae_eval.models.train_embeddings import (
+    agent_embedding_train,
+    lane_embedding_train,
+)
 
 
 def applies(model: nn.Module, batch: scene.Batch) -> bool:

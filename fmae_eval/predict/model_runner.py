@@ -10,37 +10,35 @@ from __future__ import annotations
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 
+import duckdb
 import numpy as np
-from rich.markup import escape
+import pyarrow as pa
 import torch
 from rich.console import Console
-
-import duckdb
-import pyarrow as pa
+from rich.markup import escape
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
+from fmae_eval.database.lockwait import LOCK_WAIT_S
 from fmae_eval.errors import FmaeError
+from fmae_eval.failures import IngestFailure
 from fmae_eval.features import FEATURE_VERSION, extract_batch
 from fmae_eval.features.constants import feature_task
 from fmae_eval.features.fetch import StorageRanges
-from fmae_eval.ingest.tables import IngestFailure
-from fmae_eval.lockwait import LOCK_WAIT_S
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model
 from fmae_eval.models.fast_forecast import fast_forecaster
 from fmae_eval.models.fast_multiagent import fast_multiagent
 from fmae_eval.models.multiagent import scored_agents
-from fmae_eval.predict.staged import staged_predict
+from fmae_eval.predict.pipeline import staged_predict
 from fmae_eval.predict.store import (
-    MULTI_AGENT,
-    SINGLE_AGENT,
     RunInfo,
     RunWrite,
     failure_stage,
     file_sha256,
     predictions_table,
 )
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
 
 MODEL_TASKS = {"forecast": SINGLE_AGENT, "multiagent": MULTI_AGENT}  # checkpoint model_kind -> the task it forecasts
 

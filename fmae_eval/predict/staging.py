@@ -30,11 +30,11 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
+from fmae_eval.database.scratch import make_folder, remove_orphans
 from fmae_eval.errors import FmaeError
-from fmae_eval.ingest.tables import IngestFailure
+from fmae_eval.failures import IngestFailure
 from fmae_eval.predict.store import PREDICTION_COLUMNS, RunInfo
-from fmae_eval.scratch import make_folder, remove_orphans
 
 RUN_FILE = "run.json"
 KEPT_FILE = "KEPT"

@@ -22,16 +22,15 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as ds
 
-from fmae_eval import __version__, sql
+from fmae_eval import sql
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
-from fmae_eval.db import registered, transaction
+from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.errors import FmaeError
-from fmae_eval.ingest.tables import IngestFailure
+from fmae_eval.failures import IngestFailure, record_failures
+from fmae_eval.tasks import SINGLE_AGENT, TASK_TABLES, TASKS
+from fmae_eval.version import __version__
 
 PREDICTION_COLUMNS: tuple[str, ...] = ("scenario_id", "track_id", "mode", "probability", "x", "y")
-SINGLE_AGENT = "single-agent"  # forecasts of the focal track, in predictions
-MULTI_AGENT = "multi-agent"  # joint forecasts of every scored track, in joint_predictions
-TASK_TABLES = {SINGLE_AGENT: "predictions", MULTI_AGENT: "joint_predictions"}
 NAMED_REJECTIONS = 5  # scenario ids a one-line note names
 
 
@@ -173,7 +172,6 @@ def store_run(
     (fmae_eval/sql/internal/prediction_errors.sql) and again whenever a re-ingest replaces a
     scenario (`rescore_predictions`), so they never describe an old ground truth.
     """
-    from fmae_eval.ingest.writer import record_failures  # the ingest writer imports this module
 
     rows, non_finite = _non_finite(rows.select(list(PREDICTION_COLUMNS)), info)
     rejected = (*rejected, *non_finite)
@@ -197,7 +195,6 @@ def _replace_run(con: duckdb.DuckDBPyConnection, info: RunInfo, num_scenarios: i
     """Inside the caller's transaction: run `info.run` replaced by the rows of the relation
     staged_predictions, in the table of the run's task (a run of the same name of the other task
     is replaced too: one run name, one run)."""
-    from fmae_eval.ingest.writer import record_failures  # the ingest writer imports this module
 
     for table in TASK_TABLES.values():
         con.execute(f"delete from {table} where run = ?", [info.run])
@@ -218,16 +215,11 @@ def _replace_run(con: duckdb.DuckDBPyConnection, info: RunInfo, num_scenarios: i
             info.task,
         ],
     )
-    if info.task == MULTI_AGENT:
-        con.execute(
-            "insert into joint_predictions (run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m) "
-            + sql.internal("joint_prediction_errors")
-        )
-    else:
-        con.execute(
-            "insert into predictions (run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m) "
-            + sql.internal("prediction_errors")
-        )
+    task = TASKS[info.task]
+    con.execute(
+        f"insert into {task.predictions_table} (run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m) "
+        + sql.internal(task.error_fragment)
+    )
     record_failures(con, list(rejected))
 
 
@@ -245,7 +237,6 @@ def store_staged(
     The parts are read twice: once in record batches for the non-finite check, then by the
     insert itself. A scenario's rows may span several parts.
     """
-    from fmae_eval.ingest.writer import record_failures
 
     columns = list(PREDICTION_COLUMNS)
     found: dict[str, IngestFailure] = {}
@@ -306,31 +297,3 @@ def joint_cv_predictions(con: duckdb.DuckDBPyConnection, scenario_ids: list[str]
     selected = pa.table({"scenario_id": pa.array(scenario_ids, pa.string())})
     with registered(con, selected_scenarios=selected):
         return con.sql(sql.internal("joint_cv_forecasts")).to_arrow_table()
-
-
-ERROR_FRAGMENTS = {"predictions": "prediction_errors", "joint_predictions": "joint_prediction_errors"}
-"""The fragment (sql/internal/) that computes each forecast table's ade_m / fde_m."""
-
-
-def rescore_predictions(con: duckdb.DuckDBPyConnection, scenarios_relation: str) -> None:
-    """Recomputes ade_m / fde_m of every stored forecast of the scenarios in `scenarios_relation`
-    (a relation with a scenario_id column) against the current ground truth: predictions against
-    focal_ground_truth, joint_predictions against scored_ground_truth.
-
-    Ingest calls it inside the transaction that replaces those scenarios' ground truth.
-    """
-    for table, fragment in ERROR_FRAGMENTS.items():
-        con.execute(f"""
-            create or replace temporary table staged_predictions as
-            select run, scenario_id, track_id, mode, probability, x, y
-            from {table} where scenario_id in (select scenario_id from {scenarios_relation})
-        """)
-        try:
-            con.execute(f"""
-                update {table} p set ade_m = e.ade_m, fde_m = e.fde_m
-                from ({sql.internal(fragment)}) e
-                where p.run = e.run and p.scenario_id = e.scenario_id and p.track_id = e.track_id
-                  and p.mode = e.mode
-            """)
-        finally:
-            con.execute("drop table if exists staged_predictions")

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.files import atomic_write
 from fmae_eval.metrics import SLICES
 from fmae_eval.report.collect import GalleryEntry, ReportConfig, ReportData, collect

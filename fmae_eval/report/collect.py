@@ -11,8 +11,20 @@ import duckdb
 import pyarrow as pa
 
 from fmae_eval.errors import FmaeError
-from fmae_eval.metrics import DEFAULT_CITY_GROUPS, SLICES, RunCoverage, check_runs, compute_metrics
-from fmae_eval.viz.data import Scene, TrainingHistory, load_scene, training_history, training_runs_of
+from fmae_eval.metrics import (
+    DEFAULT_CITY_GROUPS,
+    SLICES,
+    RunCoverage,
+    check_runs,
+    compute_metrics,
+)
+from fmae_eval.viz.data import (
+    Scene,
+    TrainingHistory,
+    load_scene,
+    training_history,
+    training_runs_of,
+)
 
 GALLERY_WORST = 12  # scenarios drawn in each half of the gallery by default
 GALLERY_SAMPLE = 12
@@ -114,7 +126,9 @@ def collect(con: duckdb.DuckDBPyConnection, database: str, config: ReportConfig,
                       train_runs)
     types = dict(con.execute("select scenario_id, trajectory_type from scenario_slices where list_contains(?, "
                              "scenario_id)", [worst_ids + sample_ids]).fetchall())
-    from fmae_eval.features.fetch import storage_ranges  # imports torch: only when scenes are drawn
+    from fmae_eval.features.fetch import (
+        storage_ranges,  # imports torch: only when scenes are drawn
+    )
 
     ranges = storage_ranges(con) if worst_ids or sample_ids else None
     for ids, entries, ranked in ((worst_ids, data.worst_gallery, True), (sample_ids, data.sample_gallery, False)):

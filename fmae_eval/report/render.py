@@ -17,9 +17,9 @@ from importlib import resources
 
 import pyarrow as pa
 
-from fmae_eval import __version__
 from fmae_eval.metrics import METRIC_COLUMNS, SLICES
 from fmae_eval.report.collect import GalleryEntry, ReportData
+from fmae_eval.version import __version__
 from fmae_eval.viz.output import AGENT_COLOR, HISTORY_COLOR, TRUTH_COLOR, run_color
 
 CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"

@@ -15,7 +15,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from .geometry import DT, smoothstep
-from .lanes import Lane, MapData, PackedRoutes, Route, lane_route, pack_routes, polyline_route
+from .lanes import (
+    Lane,
+    MapData,
+    PackedRoutes,
+    Route,
+    lane_route,
+    pack_routes,
+    polyline_route,
+)
 
 NUM_STEPS = 110
 TIMES_S = np.arange(NUM_STEPS) * DT

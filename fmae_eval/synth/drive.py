@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fmae_eval.mcap import profile
+from fmae_eval.sources.mcap import profile
 
 from .geometry import cumulative_lengths, resample, rotation
 from .scenario import CITIES, CITY_BOX

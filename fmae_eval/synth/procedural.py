@@ -8,7 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import bezier, downsample_boundary, integrate_curvature, left_normals, smoothstep
+from .geometry import (
+    bezier,
+    downsample_boundary,
+    integrate_curvature,
+    left_normals,
+    smoothstep,
+)
 from .lanes import Lane, MapData
 
 LAYOUTS = ("straight", "curve", "intersection4", "intersection3")

@@ -9,8 +9,8 @@ distinct timesteps, as the features do, so step AV2_CURRENT_TIMESTEP_INDEX (49) 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import duckdb
 import numpy as np

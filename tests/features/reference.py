@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+from av2.datasets.motion_forecasting.scenario_serialization import (
+    load_argoverse_scenario_parquet,
+)
 from av2.geometry.interpolate import compute_midpoint_line
 from av2.map.map_api import ArgoverseStaticMap
 

@@ -9,12 +9,13 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from fmae_eval.db import Database, connect
+from fmae_eval.database.db import Database, connect
 from fmae_eval.features import FeatureError, constants, extract_features
 from fmae_eval.features.cache import FeatureBuildConfig, build_features, feature_status
 from fmae_eval.features.dataset import FeatureDataset, load_features, read_cached
-from fmae_eval.ingest.discover import discover_av2
-from fmae_eval.ingest.run import IngestConfig, ingest_av2
+from fmae_eval.ingest.loop import IngestConfig
+from fmae_eval.sources.av2.discover import discover_av2
+from fmae_eval.sources.av2.ingest import ingest_av2
 
 
 def _ids(db: Path, split: str | None = None) -> list[str]:

@@ -8,7 +8,7 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 
 runner = CliRunner()
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.features.cache import (
     FeatureBuildConfig,
     FeatureBuildStopped,

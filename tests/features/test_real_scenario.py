@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from fmae_eval.database.db import connect
 from fmae_eval.features import extract_features
-from fmae_eval.db import connect
-from tests.helpers import REAL_SCENARIO_ID
 from tests.features.helpers import assert_matches_reference
 from tests.features.reference import reference_features
+from tests.helpers import REAL_SCENARIO_ID
 
 FOCAL_TRACK_ID = "138951"
 

@@ -16,14 +16,14 @@ from av2.geometry.interpolate import interp_arc
 from av2.map.lane_segment import WPT_INFINITY_NORM_INTERP_NUM, LaneSegment
 from av2.map.map_primitives import Polyline
 
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.features import extract_features
 from fmae_eval.features.constants import LANE_SEARCH_INTERP_POINTS, SCENE_RADIUS_M
 from fmae_eval.features.lanes import interp_boundaries, lanes_in_box
-from tests.helpers import ingest_into
 from tests.features.helpers import assert_matches_reference
 from tests.features.reference import reference_features
 from tests.features.stress import RADIUS_TARGETS, off_lane_points, write_stress_scenario
+from tests.helpers import ingest_into
 
 REAL_LANES = 71
 ADDED_LANES_SELECTED = 2  # the one crossing the box and the one leaving it

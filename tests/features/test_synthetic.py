@@ -6,10 +6,9 @@ from pathlib import Path
 
 import torch
 
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.features import extract_batch, extract_features, storage_ranges
-from tests.features.helpers import synth_scenario_dirs
-from tests.features.helpers import assert_matches_reference
+from tests.features.helpers import assert_matches_reference, synth_scenario_dirs
 from tests.features.reference import reference_features
 
 

@@ -10,7 +10,7 @@ import pytest
 @pytest.fixture(scope="session")
 def two_chunks(synthetic_datasets) -> Path:
     """A folder of 2 * READ_CHUNK synthetic scenarios (copy it before changing it)."""
-    from fmae_eval.ingest.run import READ_CHUNK
+    from fmae_eval.sources.av2.readers import READ_CHUNK
 
     return synthetic_datasets(flat=(2 * READ_CHUNK, 5))
 

@@ -16,7 +16,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.errors import FmaeError
 
 runner = CliRunner()
@@ -270,10 +270,10 @@ def test_database_locked_by_another_process(tmp_path: Path, synth_dataset: Path)
 
 def test_write_failure_rolls_back_only_that_scenario(tmp_path: Path, synth_dataset: Path) -> None:
     """A scenario whose rows the database rejects is recorded as a write failure; the batch's others land."""
-    from fmae_eval.ingest.av2 import read_av2_scenario
-    from fmae_eval.ingest.discover import discover_av2
     from fmae_eval.ingest.tables import ScenarioTables, TableBatch
     from fmae_eval.ingest.writer import write_batch
+    from fmae_eval.sources.av2.discover import discover_av2
+    from fmae_eval.sources.av2.scenario import read_av2_scenario
 
     con = connect(tmp_path / "w.duckdb")
     tables = [read_av2_scenario(s) for s in discover_av2([synth_dataset / "train"])[:3]]
@@ -314,12 +314,12 @@ def test_reader_process_that_dies(tmp_path: Path, monkeypatch) -> None:
     whole committed batches are in the database and no spill folder is left behind."""
     import os
 
-    from fmae_eval.ingest import readers, run
+    from fmae_eval.sources.av2 import readers
     from fmae_eval.synth import write_synthetic_dataset
 
     data = tmp_path / "data"
-    write_synthetic_dataset(data, 3 * run.READ_CHUNK, seed=3)
-    doomed = sorted(p.name for p in data.iterdir())[2 * run.READ_CHUNK]
+    write_synthetic_dataset(data, 3 * readers.READ_CHUNK, seed=3)
+    doomed = sorted(p.name for p in data.iterdir())[2 * readers.READ_CHUNK]
     read_chunk = readers.read_av2_chunk
 
     def dies_on_doomed(sources):
@@ -330,13 +330,13 @@ def test_reader_process_that_dies(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setattr(readers, "read_av2_chunk", dies_on_doomed)  # inherited by the forked readers
     spill_dirs_before = set(Path("/dev/shm").glob("fmae-ingest-*")) if Path("/dev/shm").is_dir() else set()
     db = tmp_path / "d.duckdb"
-    args = ["ingest", "av2", str(data), "--db", str(db), "--workers", "2", "--batch-size", str(run.READ_CHUNK)]
+    args = ["ingest", "av2", str(data), "--db", str(db), "--workers", "2", "--batch-size", str(readers.READ_CHUNK)]
     result = runner.invoke(app, args)
     assert result.exit_code == 2, result.output
     assert "a reader process died" in result.output and "run the same command again" in result.output
     con = connect(db, read_only=True)
     scenarios = con.execute("select count(*) from scenarios").fetchall()[0][0]
-    assert scenarios % run.READ_CHUNK == 0 and scenarios < 3 * run.READ_CHUNK
+    assert scenarios % readers.READ_CHUNK == 0 and scenarios < 3 * readers.READ_CHUNK
     whole = con.execute(
         "select count(*) from scenarios s where num_lane_segments = "
         "(select count(*) from lane_segments l where l.scenario_id = s.scenario_id) and "

@@ -10,9 +10,8 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
-from fmae_eval.ingest.tables import IngestFailure
-from fmae_eval.ingest.writer import record_failures
+from fmae_eval.database.db import connect
+from fmae_eval.failures import IngestFailure, record_failures
 
 runner = CliRunner()
 

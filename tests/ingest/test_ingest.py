@@ -8,9 +8,10 @@ import duckdb
 import numpy as np
 from typer.testing import CliRunner
 
-from fmae_eval.cli import app
 from fmae_eval import sql
-from fmae_eval.db import apply_schema, connect
+from fmae_eval.cli import app
+from fmae_eval.database.db import connect
+from fmae_eval.database.schema import apply_schema
 
 runner = CliRunner()
 
@@ -67,7 +68,7 @@ def test_reingest_is_a_noop_unless_replace(synth_dataset: Path, tmp_path: Path) 
 def test_parallel_readers_give_the_same_rows(tmp_path: Path) -> None:
     """Enough scenarios for several reader chunks, so that they go through the reader processes
     and the shared-memory hand-off; a bad scenario among them fails alone."""
-    from fmae_eval.ingest.run import READ_CHUNK
+    from fmae_eval.sources.av2.readers import READ_CHUNK
     from fmae_eval.synth import write_synthetic_dataset
 
     data = tmp_path / "data"
@@ -106,8 +107,8 @@ def test_schema_applies_once_and_records_versions(tmp_path: Path) -> None:
 
 def test_chunk_tables_equal_one_scenario_at_a_time(synth_dataset: Path) -> None:
     """Readers build tables once per chunk of scenarios; the rows are those of each scenario alone."""
-    from fmae_eval.ingest.av2 import read_av2_chunk, read_av2_scenario
-    from fmae_eval.ingest.discover import discover_av2
+    from fmae_eval.sources.av2.discover import discover_av2
+    from fmae_eval.sources.av2.scenario import read_av2_chunk, read_av2_scenario
 
     sources = discover_av2([synth_dataset])
     batch, failures = read_av2_chunk(sources)
@@ -129,12 +130,14 @@ def test_chunk_tables_equal_one_scenario_at_a_time(synth_dataset: Path) -> None:
 def test_full_shared_memory_falls_back_to_pickling(tmp_path: Path, monkeypatch) -> None:
     """A reader that cannot write its chunk files (a small /dev/shm in a container) sends the
     chunk back pickled instead: same rows, nothing left behind."""
-    from fmae_eval.ingest import readers, run
-    from fmae_eval.ingest.discover import discover_av2
+    from fmae_eval.ingest import loop as run
+    from fmae_eval.sources.av2 import ingest as av2_ingest
+    from fmae_eval.sources.av2 import readers
+    from fmae_eval.sources.av2.discover import discover_av2
     from fmae_eval.synth import write_synthetic_dataset
 
     data = tmp_path / "data"
-    write_synthetic_dataset(data, run.READ_CHUNK + 4, seed=9)
+    write_synthetic_dataset(data, readers.READ_CHUNK + 4, seed=9)
     sources = discover_av2([data])
 
     def no_space(table, path):
@@ -142,10 +145,10 @@ def test_full_shared_memory_falls_back_to_pickling(tmp_path: Path, monkeypatch) 
         raise OSError(28, "No space left on device")
 
     expected = connect(tmp_path / "a.duckdb")
-    assert run.ingest_av2(expected, sources, run.IngestConfig(workers=1)).ingested == len(sources)
+    assert av2_ingest.ingest_av2(expected, sources, run.IngestConfig(workers=1)).ingested == len(sources)
     monkeypatch.setattr(readers, "_write_ipc", no_space)  # inherited by the forked readers
     con = connect(tmp_path / "b.duckdb")
-    summary = run.ingest_av2(con, sources, run.IngestConfig(workers=2))
+    summary = av2_ingest.ingest_av2(con, sources, run.IngestConfig(workers=2))
     assert summary.ingested == len(sources) and summary.failed == 0
     for table in ("object_states", "lane_segments"):
         got = con.execute(f"select * from {table} order by all").fetchall()
@@ -153,7 +156,7 @@ def test_full_shared_memory_falls_back_to_pickling(tmp_path: Path, monkeypatch) 
 
 
 def test_spill_folder_avoids_a_small_shared_memory(tmp_path: Path, monkeypatch) -> None:
-    from fmae_eval.ingest import readers
+    from fmae_eval.sources.av2 import readers
 
     with readers._spill_folder(shm=tmp_path) as folder:
         assert Path(folder).parent == tmp_path

@@ -10,8 +10,9 @@ import pytest
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
-from fmae_eval.ingest import av2, readers, run
+from fmae_eval.database.db import connect
+from fmae_eval.sources.av2 import readers
+from fmae_eval.sources.av2 import scenario as av2
 from tests.ingest.test_bad_input import lane_id_beyond_bigint, lane_of_single_waypoints
 
 runner = CliRunner()
@@ -40,7 +41,7 @@ def test_odd_maps_in_a_chunk_of_good_scenarios(two_chunks: Path, tmp_path: Path,
     assert code == 1
     assert [(e[0], e[1]) for e in errors] == sorted([(dirs[3].name, "validate"), (dirs[7].name, "validate")])
     assert all(Path(e[3]).name.startswith("log_map_archive_") for e in errors)
-    assert landed == 2 * run.READ_CHUNK - 2
+    assert landed == 2 * readers.READ_CHUNK - 2
 
 
 @pytest.mark.parametrize("workers", [2, 1])
@@ -58,13 +59,13 @@ def test_unforeseen_failure_building_a_chunk(two_chunks: Path, tmp_path: Path, m
     code, errors, landed = _ingest(two_chunks, tmp_path / "d.duckdb", workers)
     assert code == 1
     assert [e[:3] for e in errors] == [(doomed, "read_tracks", "RuntimeError: unforeseen")]
-    assert landed == 2 * run.READ_CHUNK - 1
+    assert landed == 2 * readers.READ_CHUNK - 1
 
 
 @pytest.mark.parametrize("workers", [2, 1])
 def test_unforeseen_failure_reading_a_chunk(two_chunks: Path, tmp_path: Path, monkeypatch, workers: int) -> None:
     """A reader task that raises (a bug in reading, not bad input) fails only the scenario that made it raise."""
-    doomed = sorted(p.name for p in two_chunks.iterdir())[run.READ_CHUNK + 2]
+    doomed = sorted(p.name for p in two_chunks.iterdir())[readers.READ_CHUNK + 2]
     read_chunk = readers.read_av2_chunk
 
     def raises_on_doomed(sources):
@@ -76,4 +77,4 @@ def test_unforeseen_failure_reading_a_chunk(two_chunks: Path, tmp_path: Path, mo
     code, errors, landed = _ingest(two_chunks, tmp_path / "d.duckdb", workers)
     assert code == 1
     assert [e[:2] for e in errors] == [(doomed, "read_tracks")] and "KeyError" in errors[0][2]
-    assert landed == 2 * run.READ_CHUNK - 1
+    assert landed == 2 * readers.READ_CHUNK - 1

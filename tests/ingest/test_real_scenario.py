@@ -13,7 +13,7 @@ from av2.map.map_api import ArgoverseStaticMap
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from tests.helpers import REAL_SCENARIO_ID
 
 

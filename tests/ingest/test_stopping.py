@@ -11,15 +11,17 @@ from pathlib import Path
 
 import pytest
 
-from fmae_eval.db import connect
-from fmae_eval.ingest import run
-from fmae_eval.ingest.discover import discover_av2
+from fmae_eval.database.db import connect
+from fmae_eval.ingest import loop as run
+from fmae_eval.sources.av2 import ingest as av2_ingest
+from fmae_eval.sources.av2 import readers
+from fmae_eval.sources.av2.discover import discover_av2
 from tests.consistency import assert_consistent
 from tests.helpers import message_lines, scenario_and_error_counts, start_fmae
 
 pytestmark = pytest.mark.slow  # subprocesses and signals
 
-SPILL_BASES = (run.SHM, Path(os.environ.get("TMPDIR", "/tmp")))
+SPILL_BASES = (readers.SHM, Path(os.environ.get("TMPDIR", "/tmp")))
 
 
 def _children(pid: int) -> set[int]:
@@ -55,7 +57,7 @@ def _wait_for_readers(process, count: int = 2, timeout_s: float = 30.0) -> set[i
 
 
 def _spill_folders(pid: int) -> list[Path]:
-    return [f for base in SPILL_BASES if base.is_dir() for f in base.glob(f"{run.SPILL_PREFIX}{pid}-*")]
+    return [f for base in SPILL_BASES if base.is_dir() for f in base.glob(f"{readers.SPILL_PREFIX}{pid}-*")]
 
 
 def _assert_gone(pids: set[int], within_s: float = 5.0) -> None:
@@ -86,14 +88,14 @@ def test_sigkill_kills_the_readers_and_the_next_run_removes_the_spill_folder(lon
 
 
 def test_stale_spill_folders_of_live_processes_stay(tmp_path: Path) -> None:
-    mine = tmp_path / f"{run.SPILL_PREFIX}{os.getpid()}-abc"
-    other = tmp_path / f"{run.SPILL_PREFIX}not-a-pid"
+    mine = tmp_path / f"{readers.SPILL_PREFIX}{os.getpid()}-abc"
+    other = tmp_path / f"{readers.SPILL_PREFIX}not-a-pid"
     dead_pid = max(int(p.name) for p in Path("/proc").glob("[0-9]*")) + 10_000  # beyond any live pid
-    dead = tmp_path / f"{run.SPILL_PREFIX}{dead_pid}-abc"
+    dead = tmp_path / f"{readers.SPILL_PREFIX}{dead_pid}-abc"
     for folder in (mine, other, dead):
         folder.mkdir()
         (folder / "0-object_states.arrow").write_bytes(b"x")
-    assert run.remove_stale_spill_folders([tmp_path]) == [dead]
+    assert readers.remove_stale_spill_folders([tmp_path]) == [dead]
     assert mine.exists() and other.exists() and not dead.exists()
 
 
@@ -168,10 +170,10 @@ def test_ctrl_c_on_a_commit_counts_that_batch(two_chunks: Path, tmp_path: Path, 
     con = connect(db)
     sources = discover_av2([two_chunks])
     with pytest.raises(run.IngestStopped) as stopped:
-        run.ingest_av2(_InterruptedOnCommit(con, at=1), sources,
-                       run.IngestConfig(workers=workers, batch_size=run.READ_CHUNK))
+        av2_ingest.ingest_av2(_InterruptedOnCommit(con, at=1), sources,
+                       run.IngestConfig(workers=workers, batch_size=readers.READ_CHUNK))
     assert stopped.value.exit_code == 130
-    assert str(stopped.value).startswith(f"interrupted (Ctrl-C): {run.READ_CHUNK} scenarios committed by this run")
+    assert str(stopped.value).startswith(f"interrupted (Ctrl-C): {readers.READ_CHUNK} scenarios committed by this run")
     con.close()
-    assert scenario_and_error_counts(db) == (run.READ_CHUNK, 0)
+    assert scenario_and_error_counts(db) == (readers.READ_CHUNK, 0)
     assert_consistent(db)

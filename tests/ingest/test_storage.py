@@ -9,9 +9,11 @@ from pathlib import Path
 import duckdb
 import pytest
 
-from fmae_eval.db import connect
-from fmae_eval.ingest import run
-from fmae_eval.ingest.discover import discover_av2
+from fmae_eval.database.db import connect
+from fmae_eval.ingest import loop as run
+from fmae_eval.sources.av2 import ingest as av2_ingest
+from fmae_eval.sources.av2 import readers
+from fmae_eval.sources.av2.discover import discover_av2
 from tests.consistency import assert_consistent
 from tests.helpers import message_lines, scenario_and_error_counts, start_fmae
 
@@ -80,13 +82,13 @@ def test_write_failure_of_the_database_stops_the_run(two_chunks: Path, tmp_path:
     con = connect(tmp_path / "f.duckdb")
     failing = _FailingConnection(con, fails_at=2, error=error)
     sources = discover_av2([two_chunks])
-    config = run.IngestConfig(workers=2, batch_size=run.READ_CHUNK)
+    config = run.IngestConfig(workers=2, batch_size=readers.READ_CHUNK)
     with pytest.raises(run.IngestStopped) as stopped:
-        run.ingest_av2(failing, sources, config)
+        av2_ingest.ingest_av2(failing, sources, config)
     message = str(stopped.value)
     assert stopped.value.exit_code == 2 and "\n" not in message
     assert "No space left on device" in message and "invalidated" not in message and "rollback" not in message
-    assert f"{run.READ_CHUNK} scenarios committed by this run are kept" in message
+    assert f"{readers.READ_CHUNK} scenarios committed by this run are kept" in message
     con.close()
-    assert scenario_and_error_counts(tmp_path / "f.duckdb") == (run.READ_CHUNK, 0)
+    assert scenario_and_error_counts(tmp_path / "f.duckdb") == (readers.READ_CHUNK, 0)
     assert_consistent(tmp_path / "f.duckdb")

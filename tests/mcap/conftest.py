@@ -12,7 +12,7 @@ from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.predict.store import RunInfo, cv_predictions, store_run
 
 runner = CliRunner()

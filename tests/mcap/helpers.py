@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from fmae_eval.mcap import profile
+from fmae_eval.sources.mcap import profile
 
 STEP_NS = 100_000_000
 

@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 
 from fmae_eval.check import check_database
 from fmae_eval.cli import app
-from fmae_eval.db import connect
-from fmae_eval.mcap import profile
+from fmae_eval.database.db import connect
+from fmae_eval.sources.mcap import profile
 from tests.mcap.helpers import STEP_NS, T0_NS, road_frames, road_lanes, write_road_log
 
 runner = CliRunner()

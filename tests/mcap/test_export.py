@@ -13,10 +13,10 @@ from typer.testing import CliRunner
 
 from fmae_eval.cli import app
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_FUTURE_NUM_TIMESTEPS
-from fmae_eval.db import connect
-from fmae_eval.mcap import foxglove
-from fmae_eval.mcap.export import SCENARIO_METADATA, STEP_NS, slot_num_timesteps
-from fmae_eval.mcap.profile import (
+from fmae_eval.database.db import connect
+from fmae_eval.exports import foxglove
+from fmae_eval.exports.mcap import SCENARIO_METADATA, STEP_NS, slot_num_timesteps
+from fmae_eval.sources.mcap.profile import (
     FRAME_DECODER,
     MAP_DECODER,
     MAP_TOPIC,
@@ -249,7 +249,7 @@ def test_several_cities_are_refused(synth_dataset: Path, tmp_path: Path) -> None
 
 
 def test_a_failed_export_leaves_the_old_file(synth_db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from fmae_eval.mcap import export as export_module
+    from fmae_eval.exports import mcap as export_module
 
     out = tmp_path / "keep.mcap"
     out.write_bytes(b"old")
@@ -307,7 +307,7 @@ def test_the_protobuf_schemas_are_self_contained(real_db: Path, tmp_path: Path) 
 
 
 def test_the_timeline_slots_scenarios_on_stride_starts() -> None:
-    from fmae_eval.mcap.export import plan_timeline
+    from fmae_eval.exports.mcap import plan_timeline
 
     rows = [("a", "test", "austin", "f", "av2", "a.parquet", 50, None),  # unknown start: the log starts at 0
             ("b", "val", "austin", "f", "av2", "b.parquet", 110, 7),

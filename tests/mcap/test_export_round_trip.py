@@ -12,8 +12,8 @@ from typer.testing import CliRunner
 
 from fmae_eval import api
 from fmae_eval.cli import app
-from fmae_eval.db import connect
-from fmae_eval.mcap.export import SCENARIO_METADATA
+from fmae_eval.database.db import connect
+from fmae_eval.exports.mcap import SCENARIO_METADATA
 from tests.mcap.conftest import read_log
 from tests.mcap.test_round_trip import (
     LANE_COLUMNS,

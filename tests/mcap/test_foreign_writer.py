@@ -9,7 +9,7 @@ from pathlib import Path
 from mcap.writer import Writer
 
 from fmae_eval import api
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 
 REPO = Path(__file__).resolve().parents[2]
 T0_NS = 1_700_000_000_000_000_000
@@ -95,7 +95,7 @@ def test_a_log_from_the_plain_mcap_writer_ingests(tmp_path: Path) -> None:
 
 
 def test_the_ego_named_in_the_metadata_is_never_the_focal_track(tmp_path: Path) -> None:
-    from fmae_eval.mcap import profile
+    from fmae_eval.sources.mcap import profile
     from tests.mcap.helpers import road_frames, road_lanes
 
     frames = road_frames(110)

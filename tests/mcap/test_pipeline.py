@@ -11,8 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
-from fmae_eval.mcap.windows import window_scenario_id
+from fmae_eval.database.db import connect
+from fmae_eval.sources.mcap.windows import window_scenario_id
 
 runner = CliRunner()
 DURATION_S = 40  # 400 steps: full windows from steps 0, 50, ..., 250, and the history-only one at 350
@@ -81,7 +81,7 @@ def test_ctrl_c_keeps_the_committed_windows_and_a_rerun_goes_on(tmp_path: Path) 
     import signal
 
     from fmae_eval import api
-    from fmae_eval.ingest.run import IngestStopped
+    from fmae_eval.ingest.loop import IngestStopped
     from tests.mcap.helpers import road_frames, write_road_log
 
     drive = write_road_log(tmp_path / "long.mcap", road_frames(1200))  # 22 full windows and the history-only one: two chunks

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 
 
 @pytest.fixture

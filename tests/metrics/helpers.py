@@ -31,7 +31,7 @@ def add_scenario(con, scenario_id: str, gt: np.ndarray | None, city: str = "aust
 
 def db_with_ground_truth(db: Path, num: int) -> tuple[Path, np.ndarray]:
     """A new database with `num` scenarios sc0.. (focal tracks f0..) and random-walk (60, 2) ground truths."""
-    from fmae_eval.db import connect
+    from fmae_eval.database.db import connect
 
     con = connect(db)
     gts = np.random.default_rng(0).normal(size=(num, 60, 2)).cumsum(axis=1)

@@ -11,7 +11,7 @@ from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.metrics import compute_metrics
 from tests.metrics.helpers import db_with_ground_truth
 

@@ -18,7 +18,12 @@ from fmae_eval.constants import (
     CENTERLINE_NUM_POINTS,
     XY,
 )
-from fmae_eval.features.constants import COMBINED_TYPE, FIRST_NO_FUTURE_TYPE, LANE_TYPE_INDEX, OBJECT_TYPE_INDEX
+from fmae_eval.features.constants import (
+    COMBINED_TYPE,
+    FIRST_NO_FUTURE_TYPE,
+    LANE_TYPE_INDEX,
+    OBJECT_TYPE_INDEX,
+)
 from fmae_eval.models import sizes
 from fmae_eval.models.constants import LANE_ATTR_CHANNELS, NUM_AGENT_TYPES
 

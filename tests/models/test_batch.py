@@ -11,7 +11,13 @@ from fmae_eval.constants import (
     AV2_SCENARIO_NUM_TIMESTEPS,
     CENTERLINE_NUM_POINTS,
 )
-from fmae_eval.models.batch import AGENT_FIELDS, LANE_FIELDS, SampleError, collate, validate_sample
+from fmae_eval.models.batch import (
+    AGENT_FIELDS,
+    LANE_FIELDS,
+    SampleError,
+    collate,
+    validate_sample,
+)
 
 from .helpers import random_sample
 

@@ -23,7 +23,13 @@ from fmae_eval.models import checkpoint as checkpoint_module
 from fmae_eval.models.checkpoint import is_encoder_tensor
 from fmae_eval.models.config import ForecastConfig, PretrainConfig
 
-from .helpers import TINY_FORECAST, TINY_PRETRAIN, lightning_checkpoint, random_sample, random_state_dict
+from .helpers import (
+    TINY_FORECAST,
+    TINY_PRETRAIN,
+    lightning_checkpoint,
+    random_sample,
+    random_state_dict,
+)
 
 KINDS = [("forecast", ForecastModel, ForecastConfig), ("pretrain", PretrainModel, PretrainConfig)]
 

@@ -9,7 +9,12 @@ import torch
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.models import CheckpointError, CheckpointMismatchError, ForecastModel, load_model
+from fmae_eval.models import (
+    CheckpointError,
+    CheckpointMismatchError,
+    ForecastModel,
+    load_model,
+)
 from fmae_eval.models import checkpoint as checkpoint_module
 from fmae_eval.models.config import config_to_dict
 

@@ -15,13 +15,24 @@ from torch import nn
 
 from fmae_eval.models import ForecastModel, collate, fast_forecaster
 from fmae_eval.models.agent_embedding import AgentEmbedding
-from fmae_eval.models.agent_inference import agent_embedding_fast, compose_head, level_lengths, plan
+from fmae_eval.models.agent_inference import (
+    agent_embedding_fast,
+    compose_head,
+    level_lengths,
+    plan,
+)
 from fmae_eval.models.config import AgentEmbeddingConfig, ForecastConfig
 from fmae_eval.models.lane_inference import lane_embedding_fast
 from fmae_eval.models.layers import LaneEmbedding
 from fmae_eval.models.neighborhood_attention import NeighborhoodAttention1D
 
-from .helpers import TINY_ENCODER, TINY_FORECAST, official_shapes, random_sample, random_state_dict
+from .helpers import (
+    TINY_ENCODER,
+    TINY_FORECAST,
+    official_shapes,
+    random_sample,
+    random_state_dict,
+)
 
 TOLERANCE = 1e-5
 SIZES = [(1, 1), (3, 4), (8, 11), (2, 0), (13, 7), (5, 20)]  # (agents, lanes) per scenario

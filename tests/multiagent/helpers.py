@@ -13,8 +13,13 @@ from av2.datasets.motion_forecasting.eval.metrics import (
     compute_world_misses,
 )
 
-from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_FUTURE_NUM_TIMESTEPS, AV2_SAMPLING_HZ
-from fmae_eval.predict.store import MULTI_AGENT, RunInfo, predictions_table, write_run
+from fmae_eval.constants import (
+    AV2_CURRENT_TIMESTEP_INDEX,
+    AV2_FUTURE_NUM_TIMESTEPS,
+    AV2_SAMPLING_HZ,
+)
+from fmae_eval.predict.store import RunInfo, predictions_table, write_run
+from fmae_eval.tasks import MULTI_AGENT
 
 MISS_THRESHOLD_M = 2.0  # the leaderboard's, written out here on purpose (not imported)
 

@@ -13,9 +13,9 @@ from typer.testing import CliRunner
 
 from fmae_eval import api
 from fmae_eval.cli import app
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.metrics import SLICES, compute_metrics
-from fmae_eval.predict.store import MULTI_AGENT
+from fmae_eval.tasks import MULTI_AGENT
 from tests.helpers import ingest_into
 from tests.multiagent.helpers import (
     aggregate,

@@ -5,7 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from av2.datasets.motion_forecasting.eval.metrics import compute_world_ade, compute_world_fde, compute_world_misses
+from av2.datasets.motion_forecasting.eval.metrics import (
+    compute_world_ade,
+    compute_world_fde,
+    compute_world_misses,
+)
 from torch.nn import functional as F
 
 from fmae_eval.models import (

@@ -10,14 +10,14 @@ import pyarrow.parquet as pq
 import pytest
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.features import constants
 from fmae_eval.features.cache import FeatureBuildConfig, build_features, feature_status
 from fmae_eval.features.dataset import read_cached
 from fmae_eval.features.extract import extract_batch
 from fmae_eval.features.multiagent import NO_SCORED_TRACK
 from fmae_eval.features.sample import FeatureError
-from fmae_eval.predict.store import MULTI_AGENT, SINGLE_AGENT
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
 from tests.helpers import ingest_into
 
 MULTI = FeatureBuildConfig(task=MULTI_AGENT)

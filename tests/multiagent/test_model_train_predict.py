@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 import fmae_eval.api as fmae
 from fmae_eval.cli import app
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.features import constants
 from fmae_eval.features.extract import extract_batch
 from fmae_eval.models import PretrainModel, collate, load_model, save_checkpoint

@@ -13,11 +13,17 @@ from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.metrics import compute_metrics
-from fmae_eval.predict.store import MULTI_AGENT
+from fmae_eval.tasks import MULTI_AGENT
 from tests.helpers import ingest_into
-from tests.multiagent.helpers import aggregate, noisy_worlds, reference, scored_scenes, write_joint_run
+from tests.multiagent.helpers import (
+    aggregate,
+    noisy_worlds,
+    reference,
+    scored_scenes,
+    write_joint_run,
+)
 
 runner = CliRunner()
 COLUMNS = ["scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y"]

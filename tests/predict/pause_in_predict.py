@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from fmae_eval.predict import staged
+from fmae_eval.predict import pipeline as staged
 
 
 def _pause(marker: Path, go: Path) -> None:

@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.predict.staging import KEPT_FILE
 from tests.consistency import assert_consistent
 from tests.helpers import REPO_ROOT, ingest_into, message_lines

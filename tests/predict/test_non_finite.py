@@ -10,10 +10,16 @@ import torch
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.features import FEATURE_VERSION
 from fmae_eval.metrics import compute_metrics
-from fmae_eval.models import CheckpointError, ForecastModel, load_model, load_pretrained_encoder, save_checkpoint
+from fmae_eval.models import (
+    CheckpointError,
+    ForecastModel,
+    load_model,
+    load_pretrained_encoder,
+    save_checkpoint,
+)
 from fmae_eval.predict import model_runner, store
 from tests.metrics.helpers import add_scenario
 from tests.models.helpers import TINY_FORECAST, random_state_dict

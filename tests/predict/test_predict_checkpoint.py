@@ -11,7 +11,7 @@ from av2.datasets.motion_forecasting.eval.metrics import compute_ade, compute_fd
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.features import extract_batch
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model

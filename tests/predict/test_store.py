@@ -11,9 +11,10 @@ from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
-from fmae_eval.ingest.tables import IngestFailure
+from fmae_eval.database.db import connect
+from fmae_eval.failures import IngestFailure
 from fmae_eval.predict import store
+from fmae_eval.tasks import MULTI_AGENT
 from tests.metrics.helpers import db_with_ground_truth
 
 runner = CliRunner()
@@ -89,7 +90,7 @@ def test_a_multi_agent_run_lands_in_joint_predictions_and_replaces_a_run_of_that
         # two tracks of sc0 in two joint modes: every row of a mode carries that world's probability
         xy = np.zeros((2, 2, 60, 2))
         joint = store.predictions_table(["sc0", "sc0"], ["f0", "other"], xy, np.array([[0.7, 0.3], [0.7, 0.3]]))
-        written = store.store_run(con, store.RunInfo(run="r", kind="checkpoint", task=store.MULTI_AGENT), joint)
+        written = store.store_run(con, store.RunInfo(run="r", kind="checkpoint", task=MULTI_AGENT), joint)
         assert written.scenarios == 1
         assert con.execute("select count(*) from predictions where run = 'r'").fetchall() == [(0,)]
         assert con.execute(

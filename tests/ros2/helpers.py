@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from fmae_eval.ros2 import msgs
-from fmae_eval.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC, PREDICTIONS_TOPIC
-from fmae_eval.ros2.write import (
+from fmae_eval.sources.ros2 import msgs
+from fmae_eval.sources.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC, PREDICTIONS_TOPIC
+from fmae_eval.synth.ros2 import (
     BagWriter,
     auto_typestore,
     odometry,

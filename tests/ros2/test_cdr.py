@@ -1,4 +1,4 @@
-"""The direct columnar CDR reader (fmae_eval/ros2/cdr.py) against rosbags' deserializer: the same
+"""The direct columnar CDR reader (fmae_eval/sources/ros2/cdr.py) against rosbags' deserializer: the same
 columns on the test bags and on messages with every variable part varied; a definition it was not
 written for (an extra field) goes through rosbags and still ingests; messages it does not take
 (big-endian, cut short) go through rosbags too, with rosbags' errors."""
@@ -12,13 +12,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fmae_eval.mcap.decoders import EGO, OBJECTS, BadMessage
-from fmae_eval.ros2 import cdr, msgs
-from fmae_eval.ros2.decoders import AUTOWARE, OBJECT_TYPES, _raw_objects, _raw_odometry, best_labels
-from fmae_eval.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
-from fmae_eval.ros2.write import _header, _kinematic_parts, auto_typestore, track_uuid
+from fmae_eval.sources.mcap.decoders import EGO, OBJECTS, BadMessage
+from fmae_eval.sources.ros2 import cdr, msgs
+from fmae_eval.sources.ros2.decoders import (
+    AUTOWARE,
+    OBJECT_TYPES,
+    _raw_objects,
+    _raw_odometry,
+    best_labels,
+)
+from fmae_eval.sources.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
+from fmae_eval.synth.ros2 import _header, _kinematic_parts, auto_typestore, track_uuid
 from tests.mcap.helpers import road_frames
-from tests.ros2.helpers import bag_messages, write_frames_bag, write_messages, write_scenario_bag
+from tests.ros2.helpers import (
+    bag_messages,
+    write_frames_bag,
+    write_messages,
+    write_scenario_bag,
+)
 from tests.ros2.test_round_trip import assert_same_states, ingest_pair
 
 

@@ -11,11 +11,16 @@ from typer.testing import CliRunner
 
 from fmae_eval import api
 from fmae_eval.cli import app
-from fmae_eval.db import connect
-from fmae_eval.ros2 import msgs
-from fmae_eval.ros2.write import predicted_objects, track_uuid
+from fmae_eval.database.db import connect
+from fmae_eval.sources.ros2 import msgs
+from fmae_eval.synth.ros2 import predicted_objects, track_uuid
 from tests.consistency import assert_consistent
-from tests.ros2.helpers import STEP_NS, scenario_rows, write_scenario_bag, write_scenario_map
+from tests.ros2.helpers import (
+    STEP_NS,
+    scenario_rows,
+    write_scenario_bag,
+    write_scenario_map,
+)
 
 runner = CliRunner()
 

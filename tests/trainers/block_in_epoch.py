@@ -13,12 +13,12 @@ import sys
 import time
 from pathlib import Path
 
-import trainers.run
+import trainers.training
 
 
 def main() -> None:
     block_epoch, marker = int(sys.argv[1]), Path(sys.argv[2])
-    real = trainers.run._train_epoch
+    real = trainers.training._train_epoch
 
     def blocking(*args, **kwargs):
         epoch = args[6]
@@ -27,7 +27,7 @@ def main() -> None:
             time.sleep(600)
         return real(*args, **kwargs)
 
-    trainers.run._train_epoch = blocking
+    trainers.training._train_epoch = blocking
     from fmae_eval.cli import app
 
     app(sys.argv[3:], prog_name="fmae")

@@ -9,7 +9,6 @@ import pytest
 
 from tests.helpers import ingest_into
 
-
 NUM_TRAIN = 8
 NUM_VAL = 3  # odd, so two processes get uneven validation shards
 

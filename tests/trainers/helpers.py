@@ -9,12 +9,11 @@ from typing import Any
 
 import torch
 
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
+from fmae_eval.database.selection import ScenarioSelection
 from fmae_eval.models.sizes import forecast_config, pretrain_config
-from fmae_eval.selection import ScenarioSelection
-from trainers.config import Recipe, TrainConfig
-
 from tests.models.helpers import random_sample
+from trainers.config import Recipe, TrainConfig
 
 CITIES = ("miami", "pittsburgh", "austin", "dearborn", "palo-alto", "washington-dc")
 MAX_AGENTS = 6

@@ -101,7 +101,7 @@ def test_a_device_this_machine_lacks_is_one_line(db: Path, tmp_path: Path) -> No
     assert not (tmp_path / ".gpu.partial").exists()
     from fmae_eval.errors import FmaeError
     from tests.trainers.helpers import tiny_config
-    from trainers.run import train
+    from trainers.training import train
 
     with pytest.raises(FmaeError, match="--device tpu: not a device; use auto, cpu or cuda"):
         train(tiny_config(db, tmp_path / "tpu", device="tpu"), reader=random_reader)
@@ -109,9 +109,9 @@ def test_a_device_this_machine_lacks_is_one_line(db: Path, tmp_path: Path) -> No
 
 def _interrupted_run(db: Path, out: Path, monkeypatch: pytest.MonkeyPatch):
     """`fmae train scratch` stopped by Ctrl-C in its second epoch (the first committed); its arguments and result."""
-    import trainers.run
+    import trainers.training
 
-    real = trainers.run._train_epoch
+    real = trainers.training._train_epoch
 
     def ctrl_c_in_epoch_2(*args, **kwargs):
         if args[6] == 1:
@@ -120,7 +120,7 @@ def _interrupted_run(db: Path, out: Path, monkeypatch: pytest.MonkeyPatch):
 
     args = ["train", "scratch", "--db", str(db), "--out", str(out), *TINY, "--epochs", "2"]
     with monkeypatch.context() as patch:
-        patch.setattr(trainers.run, "_train_epoch", ctrl_c_in_epoch_2)
+        patch.setattr(trainers.training, "_train_epoch", ctrl_c_in_epoch_2)
         result = runner.invoke(app, args)
     assert result.exit_code == 130, result.output
     assert (out.parent / f".{out.name}.partial" / "state.pt").exists()
@@ -183,16 +183,16 @@ def test_training_semantics_options_are_recorded(db: Path, tmp_path: Path) -> No
 @pytest.mark.parametrize("flag", [[], ["--reference-step"]])
 def test_training_takes_the_fast_path_unless_told(db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                   flag: list[str]) -> None:
-    import trainers.run
+    import trainers.training
 
     built = []
-    original = trainers.run.build_model
+    original = trainers.training.build_model
 
     def capture(config):
         built.append(original(config))
         return built[-1]
 
-    monkeypatch.setattr(trainers.run, "build_model", capture)
+    monkeypatch.setattr(trainers.training, "build_model", capture)
     out = tmp_path / "run"
     result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(out), "--epochs", "1", *TINY, *flag])
     assert result.exit_code == 0, result.output

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.features.dataset import load_features
 from fmae_eval.models import load_model
 from fmae_eval.models.batch import collate

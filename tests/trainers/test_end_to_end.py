@@ -54,7 +54,7 @@ def test_only_the_selection_is_built(synth_root: Path, tmp_path: Path) -> None:
 
 def test_a_scenario_that_cannot_be_featurised_is_one_clear_error(synth_root: Path, tmp_path: Path) -> None:
     db = ingest_into(tmp_path / "fmae.duckdb", synth_root)
-    from fmae_eval.db import connect
+    from fmae_eval.database.db import connect
 
     con = connect(db)
     try:
@@ -86,7 +86,7 @@ def test_trained_checkpoint_forecasts_and_sql_metrics_agree(feature_db: Path, tm
         compute_is_missed_prediction,
     )
 
-    from fmae_eval.db import connect
+    from fmae_eval.database.db import connect
     from fmae_eval.metrics import compute_metrics
 
     out = tmp_path / "runs" / "scored"

@@ -7,14 +7,17 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
+from fmae_eval.database.selection import ScenarioSelection
+from fmae_eval.experiments.pretrain_vs_scratch import (
+    ExperimentConfig,
+    pretrain_vs_scratch,
+)
 from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS, compute_metrics
 from fmae_eval.models import sizes
 from fmae_eval.predict.store import RunInfo, cv_predictions, write_run
-from fmae_eval.selection import ScenarioSelection
 from tests.trainers.conftest import NUM_VAL
 from trainers.config import Recipe
-from trainers.experiment import ExperimentConfig, pretrain_vs_scratch
 
 
 def test_the_experiments_cv_row_equals_scoring_cv_predictions(feature_db: Path, tmp_path: Path) -> None:

@@ -17,15 +17,15 @@ import pytest
 from typer.testing import CliRunner
 
 import trainers.history
-import trainers.run
+import trainers.training
 from fmae_eval.cli import app
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
 from fmae_eval.errors import FmaeError
 from tests.consistency import assert_consistent
 from tests.trainers.helpers import rows, tiny_config
 from trainers.config import Recipe
-from trainers.run import RunKeptError, train
 from trainers.state import partial_dir
+from trainers.training import RunKeptError, train
 
 pytestmark = pytest.mark.slow  # subprocesses (torchrun, kills)
 
@@ -102,14 +102,14 @@ def test_a_run_its_time_budget_stopped_resumes_to_the_same_end(db: Path, tmp_pat
 
 def test_a_full_disk_at_a_checkpoint_keeps_the_committed_epochs(db: Path, tmp_path: Path,
                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
-    real_save = trainers.run.save_checkpoint
+    real_save = trainers.training.save_checkpoint
 
     def disk_fills_in_epoch_2(path, model, kind, config, version, train_run):
         if train_run["epoch"] == 1:
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
         return real_save(path, model, kind, config, version, train_run)
 
-    monkeypatch.setattr(trainers.run, "save_checkpoint", disk_fills_in_epoch_2)
+    monkeypatch.setattr(trainers.training, "save_checkpoint", disk_fills_in_epoch_2)
     out = tmp_path / "runs" / "full"
     args = ["train", "scratch", "--db", str(db), "--out", str(out), "--size", "tiny", "--batch-size", "4",
             "--warmup-epochs", "0", "--epochs", "2"]
@@ -126,7 +126,7 @@ def test_a_full_disk_at_a_checkpoint_keeps_the_committed_epochs(db: Path, tmp_pa
     assert [r[0] for r in rows(db, EPOCH_SQL, ["full"])] == [0]
     assert_consistent(db)
 
-    monkeypatch.setattr(trainers.run, "save_checkpoint", real_save)
+    monkeypatch.setattr(trainers.training, "save_checkpoint", real_save)
     resumed = runner.invoke(app, [*args, "--resume"])
     assert resumed.exit_code == 0, resumed.output
     assert rows(db, "select status, epochs_completed from train_runs") == [("finished", 2)]
@@ -139,7 +139,7 @@ def test_a_failure_before_the_first_commit_leaves_nothing(db: Path, tmp_path: Pa
     def no_space(path, *args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
-    monkeypatch.setattr(trainers.run, "save_checkpoint", no_space)
+    monkeypatch.setattr(trainers.training, "save_checkpoint", no_space)
     out = tmp_path / "first"
     with pytest.raises(FmaeError, match="the disk is full") as failure:
         train(tiny_config(db, out))

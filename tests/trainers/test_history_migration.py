@@ -7,7 +7,7 @@ from pathlib import Path
 import duckdb
 
 from fmae_eval import sql
-from fmae_eval.db import apply_schema
+from fmae_eval.database.schema import apply_schema
 from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS
 
 

@@ -7,14 +7,17 @@ import math
 import numpy as np
 import pytest
 import torch
-from av2.datasets.motion_forecasting.eval.metrics import compute_ade, compute_fde, compute_is_missed_prediction
+from av2.datasets.motion_forecasting.eval.metrics import (
+    compute_ade,
+    compute_fde,
+    compute_is_missed_prediction,
+)
 
 from fmae_eval.constants import AV2_MISS_THRESHOLD_M
 from fmae_eval.models.batch import collate
+from tests.models.helpers import random_sample
 from trainers.losses import best_mode, forecast_loss
 from trainers.metrics import MetricSums, mode_errors
-
-from tests.models.helpers import random_sample
 
 T = 60
 K = 6

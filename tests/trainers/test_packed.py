@@ -8,17 +8,23 @@ import pytest
 import torch
 from rich.console import Console
 
-from fmae_eval.db import Database
+from fmae_eval.database.db import Database
+from fmae_eval.database.selection import ScenarioSelection
+from fmae_eval.distributed import Dist
 from fmae_eval.features.dataset import read_cached
 from fmae_eval.features.packed import PackedFeatures, write_pack
 from fmae_eval.features.sample import FeatureError
-from fmae_eval.selection import ScenarioSelection
-from trainers import data as data_module
-from trainers.data import PackedReader, ScenarioSamples, choose_reader, read_cached_features, train_loader
-from trainers.distributed import Dist
-from trainers.run import train
 from tests.trainers.conftest import NUM_TRAIN, NUM_VAL
 from tests.trainers.helpers import tiny_config
+from trainers import data as data_module
+from trainers.data import (
+    PackedReader,
+    ScenarioSamples,
+    choose_reader,
+    read_cached_features,
+    train_loader,
+)
+from trainers.training import train
 
 TRAIN, VAL = ScenarioSelection(split="train"), ScenarioSelection(split="val")
 QUIET = Console(stderr=True, quiet=True)

@@ -13,15 +13,15 @@ from rich.console import Console
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
+from fmae_eval.database.selection import ScenarioSelection
+from fmae_eval.experiments.sweep import SweepConfig, parse_vary, sweep
 from fmae_eval.metrics import compute_metrics
-from fmae_eval.selection import ScenarioSelection
 from tests.consistency import assert_consistent
 from tests.helpers import start_fmae
 from tests.trainers.conftest import NUM_TRAIN, NUM_VAL
 from tests.trainers.helpers import rows
 from trainers.config import Recipe
-from trainers.sweep import SweepConfig, parse_vary, sweep
 
 runner = CliRunner()
 BUDGET = ["--size", "tiny", "--pretrain-epochs", "1", "--finetune-epochs", "1", "--scratch-epochs", "1",

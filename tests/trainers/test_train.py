@@ -8,16 +8,20 @@ from pathlib import Path
 import pytest
 import torch
 
+from fmae_eval.database.selection import ScenarioSelection
 from fmae_eval.errors import FmaeError
 from fmae_eval.models import ForecastModel, load_model, save_checkpoint
-from fmae_eval.models.checkpoint import CheckpointError, CheckpointMismatchError, is_encoder_tensor
+from fmae_eval.models.checkpoint import (
+    CheckpointError,
+    CheckpointMismatchError,
+    is_encoder_tensor,
+)
 from fmae_eval.models.sizes import forecast_config
-from fmae_eval.selection import ScenarioSelection
 from tests.models.helpers import lightning_checkpoint, random_state_dict
 from tests.trainers.helpers import make_db, random_reader, rows, sample_for, tiny_config
 from trainers.finetune import read_init, transfer_encoder
-from trainers.run import train
 from trainers.state import partial_dir
+from trainers.training import train
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ import torch
 from typer.testing import CliRunner
 
 import trainers.data
-import trainers.run
+import trainers.training
 from fmae_eval.cli import app
 from fmae_eval.commands.train import Masking
 from fmae_eval.models import PretrainModel, collate, load_model, read_checkpoint
@@ -42,13 +42,13 @@ def db(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 def built(monkeypatch: pytest.MonkeyPatch) -> list[torch.nn.Module]:
     """The models the trainer builds, in order."""
     models: list[torch.nn.Module] = []
-    original = trainers.run.build_model
+    original = trainers.training.build_model
 
     def capture(config):
         models.append(original(config))
         return models[-1]
 
-    monkeypatch.setattr(trainers.run, "build_model", capture)
+    monkeypatch.setattr(trainers.training, "build_model", capture)
     return models
 
 

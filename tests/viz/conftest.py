@@ -11,10 +11,9 @@ import pytest
 import torch
 
 from fmae_eval import api
-from fmae_eval.db import connect
+from fmae_eval.database.db import connect
 from fmae_eval.models import ForecastModel, PretrainModel, save_checkpoint
 from fmae_eval.models.sizes import forecast_config, pretrain_config
-
 from tests.conftest import REAL_SCENARIO_ID
 
 EPOCHS = 4

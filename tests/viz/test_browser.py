@@ -13,7 +13,6 @@ from matplotlib.image import imread
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-
 from tests.viz.browser import Browser, find_chromium
 from tests.viz.report_tables import TABLES_JS, assert_tables_match_metrics
 

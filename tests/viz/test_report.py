@@ -13,9 +13,12 @@ from typer.testing import CliRunner
 
 from fmae_eval import sql
 from fmae_eval.cli import app
-from fmae_eval.db import connect
-
-from tests.viz.report_tables import assert_tables_match_metrics, metric_tables, metrics_json
+from fmae_eval.database.db import connect
+from tests.viz.report_tables import (
+    assert_tables_match_metrics,
+    metric_tables,
+    metrics_json,
+)
 
 runner = CliRunner()
 LARGE_SCENARIOS = 25_000

@@ -1,0 +1,157 @@
+"""Schema application: the SQL constants and macros, the table migrations of ``schemas/`` not yet
+recorded in ``schema_version`` (each once, in its own transaction, with its backfill), then the
+views of ``schemas/views/``; and the version check that refuses a file of a newer fmae."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import duckdb
+
+from fmae_eval import constants, sql
+from fmae_eval.database.transaction import transaction
+from fmae_eval.errors import FmaeError, first_line
+
+# Constants the SQL reads as macros (`select av2_miss_threshold_m()`), from their one Python definition.
+SQL_CONSTANTS: dict[str, int | float] = {
+    "av2_current_timestep": constants.AV2_CURRENT_TIMESTEP_INDEX,
+    "av2_last_timestep": constants.AV2_SCENARIO_NUM_TIMESTEPS - 1,
+    "av2_future_num_timesteps": constants.AV2_FUTURE_NUM_TIMESTEPS,
+    "av2_sampling_hz": constants.AV2_SAMPLING_HZ,
+    "av2_miss_threshold_m": constants.AV2_MISS_THRESHOLD_M,
+}
+
+# Migration versions that once created what are now views (schemas/views/): databases made
+# before the move have them recorded, and they are not a sign of a newer fmae.
+RETIRED_MIGRATIONS: dict[int, str] = {23: "scenario_metrics", 24: "scenario_slices"}
+
+
+def known_versions() -> set[int]:
+    return {m.version for m in sql.migrations()} | set(RETIRED_MIGRATIONS)
+
+
+def _recorded_versions(con: duckdb.DuckDBPyConnection) -> set[int] | None:
+    """The schema versions an fmae database records; None for a file that is not one (yet)."""
+    has_table = con.execute(
+        "select count(*) from information_schema.tables where table_name = 'schema_version' "
+        "and table_schema = 'main'").fetchall()[0][0]
+    if not has_table:
+        return None
+    return {row[0] for row in con.execute("select version from schema_version").fetchall()}
+
+
+def check_version(con: duckdb.DuckDBPyConnection, path: Path) -> None:
+    """Refuses a database whose schema was made by a newer fmae."""
+    recorded = _recorded_versions(con)
+    if recorded is None:
+        return
+    newer = sorted(recorded - known_versions())
+    if newer and newer[-1] > max(known_versions()):
+        raise FmaeError(f"{path}: made by a newer fmae (schema version {newer[-1]}, this one knows up to "
+                        f"{max(known_versions())}); upgrade fmae to open it")
+
+
+def _define_constants(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
+    scope = "temporary " if temporary else ""
+    for name, value in SQL_CONSTANTS.items():
+        kind = "integer" if isinstance(value, int) else "double"
+        con.execute(f"create or replace {scope}macro {name}() as {value!r}::{kind}")
+
+
+def _backfill_scored_ground_truth(con: duckdb.DuckDBPyConnection) -> None:
+    """Migration 026: the scored tracks' ground truth of the scenarios already ingested, by the
+    fragment ingest runs on each batch (here over the whole object_states)."""
+    con.execute("create or replace temporary view _fmae_object_states as select * from object_states")
+    try:
+        con.execute(sql.internal("scored_ground_truth"))
+    finally:
+        con.execute("drop view if exists _fmae_object_states")
+
+
+def _backfill_joint_prediction_errors(con: duckdb.DuckDBPyConnection) -> None:
+    """Migration 027: the per-row errors of the multi-agent runs already stored."""
+    con.execute("create or replace temporary table staged_predictions as "
+                "select run, scenario_id, track_id, mode, probability, x, y from joint_predictions")
+    try:
+        con.execute(f"""
+            update joint_predictions p set ade_m = e.ade_m, fde_m = e.fde_m
+            from ({sql.internal("joint_prediction_errors")}) e
+            where p.run = e.run and p.scenario_id = e.scenario_id and p.track_id = e.track_id and p.mode = e.mode
+        """)
+    finally:
+        con.execute("drop table if exists staged_predictions")
+
+
+# Migrations whose new table or columns derive from rows the file already holds: filled in the
+# migration's own transaction, right after its DDL (the SQL constants are defined before any
+# migration runs, so the fragments can use them).
+BACKFILLS = {26: _backfill_scored_ground_truth, 27: _backfill_joint_prediction_errors}
+
+
+def pending_migrations(con: duckdb.DuckDBPyConnection) -> list[int]:
+    """The migrations an fmae database has not had yet: all of them for an empty file (what a
+    writer killed before it created anything leaves), none for a file with other tables."""
+    recorded = _recorded_versions(con)
+    if recorded is None:
+        tables = con.execute("select count(*) from information_schema.tables where table_schema = 'main'").fetchall()
+        recorded = set() if tables[0][0] == 0 else {m.version for m in sql.migrations()}
+    return sorted(m.version for m in sql.migrations() if m.version not in recorded)
+
+
+def _define_functions(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
+    """The SQL constants, then the macros of schemas/macros/ (which may use them)."""
+    _define_constants(con, temporary)
+    for macro in sql.macros():
+        text = macro.text
+        if temporary:
+            text = re.sub(r"\bcreate\s+or\s+replace\s+macro\b", "create or replace temporary macro", text,
+                          flags=re.IGNORECASE)
+        try:
+            con.execute(text)
+        except duckdb.Error as exc:
+            raise FmaeError(f"{macro.origin}: failed to create the macro: {first_line(exc)}") from exc
+
+
+def define_sql_objects(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
+    """The SQL constants and macros, then the views, from their current definitions."""
+    _define_functions(con, temporary)
+    for view in sql.views():
+        text = view.text
+        if temporary:
+            text = re.sub(r"\bcreate\s+or\s+replace\s+view\b", "create or replace temporary view", text,
+                          count=1, flags=re.IGNORECASE)
+        try:
+            con.execute(text)
+        except duckdb.Error as exc:
+            raise FmaeError(f"{view.origin}: failed to create the view: {first_line(exc)}") from exc
+
+
+def apply_schema(con: duckdb.DuckDBPyConnection, path: Path | str = "") -> list[int]:
+    """Applies the migrations not yet recorded in ``schema_version``, then the constants and
+    views; returns the versions applied."""
+    con.execute(
+        "create table if not exists schema_version ("
+        " version integer primary key, name varchar not null, applied_at timestamp not null)"
+    )
+    done = {row[0] for row in con.execute("select version from schema_version").fetchall()}
+    applied = []
+    migrations = sql.migrations()
+    with transaction(con):
+        _define_functions(con, temporary=False)  # the backfills' fragments use them
+    for migration in migrations:
+        if migration.version in done:
+            continue
+        try:
+            with transaction(con):
+                con.execute(migration.text)
+                if migration.version in BACKFILLS:
+                    BACKFILLS[migration.version](con)
+                con.execute("insert into schema_version (version, name, applied_at) values (?, ?, current_timestamp)",
+                            [migration.version, migration.name])
+        except duckdb.Error as exc:
+            raise FmaeError(f"{migration.origin}: failed to apply to {path}: {first_line(exc)}") from exc
+        applied.append(migration.version)
+    with transaction(con):
+        define_sql_objects(con, temporary=False)
+    return applied

@@ -1,0 +1,1 @@
+"""Experiments over the API: pre-training vs scratch, sweeps of one training setting."""

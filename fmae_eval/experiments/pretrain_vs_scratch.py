@@ -1,0 +1,178 @@
+"""Pre-training + fine-tuning against training from scratch, on the same data (the paper's Table 3).
+
+Three runs in one folder: ``pretrain`` (masked autoencoder), ``finetune`` (its
+last checkpoint's encoder, then the forecasting recipe) and ``scratch`` (the
+same forecasting recipe from random init). Each is a normal run (checkpoints,
+``train_runs`` / ``train_epochs`` rows named ``<experiment>-<phase>``). The
+table reports the validation metrics of each forecaster's final epoch (no
+selection on the evaluation set) and the constant-velocity baseline of ``fmae
+predict --model cv`` (``cv_predictions``) on the same validation scenarios, scored
+the same way: in each scenario's local frame against its sample's ground truth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+
+from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_FUTURE_NUM_TIMESTEPS, XY
+from fmae_eval.database.db import Database
+from fmae_eval.database.selection import ScenarioSelection
+from fmae_eval.errors import FmaeError
+from fmae_eval.features.lanes import to_local
+from fmae_eval.models import sizes
+from fmae_eval.models.batch import collate
+from fmae_eval.predict.store import cv_predictions
+from trainers import data as data_module
+from trainers.config import Recipe, TrainConfig
+from trainers.data import FeatureReader, Samples, load_run_data
+from trainers.finetune import read_init
+from trainers.metrics import MetricSums
+from trainers.state import atomic_write_json
+from trainers.training import RunResult, train
+
+EVAL_BATCH = 256
+TABLE_METRICS = ("minADE6", "minFDE6", "MR6")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    db: Database  # a Path is accepted and turned into one
+    out: Path
+    train: ScenarioSelection
+    val: ScenarioSelection
+    size: str = "small"
+    pretrain: Recipe = dataclasses.field(default_factory=Recipe)
+    finetune: Recipe = dataclasses.field(default_factory=Recipe)
+    scratch: Recipe = dataclasses.field(default_factory=Recipe)
+    drop_path: float = sizes.PAPER_DROP_PATH
+    seed: int = 0
+    workers: int = 0
+    bf16: bool = False
+    device: str | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.db, Database):
+            object.__setattr__(self, "db", Database(self.db))
+        sizes.encoder_config(self.size)  # ValueError for an unknown size
+
+
+# The local frame of a scenario's features: the focal track's state at the current step.
+_FOCAL_FRAMES_SQL = """
+select s.scenario_id, o.position_x, o.position_y, o.heading
+from scenarios s
+join object_states o on o.scenario_id = s.scenario_id and o.track_id = s.focal_track_id and o.timestep = ?
+where list_contains(?, s.scenario_id)
+"""
+
+
+def constant_velocity_metrics(db: Database, samples: Samples) -> dict[str, float | None]:
+    """minADE/minFDE/MR of the constant-velocity baseline of ``fmae predict --model cv`` on ``samples``.
+
+    The forecasts are ``cv_predictions`` (world frame), brought into each scenario's local
+    frame and scored by ``MetricSums`` against the sample's ground truth, as the forecasters'
+    validation is (one mode: K=1 and K=6 agree). Scenarios the baseline cannot forecast (no
+    focal state at the current step in the database) are left out; all None if none is left.
+    """
+    by_id = {samples[i]["scenario_id"]: samples[i] for i in range(len(samples))}
+    with db.reader() as con:
+        forecasts = cv_predictions(con, list(by_id)).to_pydict()
+        frames = {row[0]: row[1:] for row in con.execute(_FOCAL_FRAMES_SQL, [AV2_CURRENT_TIMESTEP_INDEX,
+                                                                               list(by_id)]).fetchall()}
+    ids = [sid for sid in forecasts["scenario_id"] if sid in frames]
+    rows = {sid: i for i, sid in enumerate(forecasts["scenario_id"])}
+    sums = MetricSums.zeros()
+    for start in range(0, len(ids), EVAL_BATCH):
+        chunk = ids[start : start + EVAL_BATCH]
+        world = np.stack([np.stack([forecasts["x"][rows[sid]], forecasts["y"][rows[sid]]], axis=-1)
+                          for sid in chunk])  # (B, 60, 2) float64
+        frame = np.array([frames[sid] for sid in chunk], dtype=np.float64)  # (B, [x, y, heading])
+        local = to_local(world, frame[:, None, :XY], frame[:, None, XY])
+        y_hat = torch.from_numpy(local).float().view(len(chunk), 1, AV2_FUTURE_NUM_TIMESTEPS, XY)
+        pi = torch.zeros(len(chunk), 1)  # one mode of probability 1
+        sums.add_forecast({"y_hat": y_hat, "pi": pi}, collate([by_id[sid] for sid in chunk]))
+    if float(sums.count) == 0:
+        return dict.fromkeys(sums.as_dict())
+    return sums.as_dict()
+
+
+def _run(config: ExperimentConfig, phase: str, model, recipe: Recipe, reader: FeatureReader, console: Console,
+         init: Path | None = None) -> tuple[RunResult, float]:
+    run_config = TrainConfig(
+        phase=phase, db=config.db, out=config.out / phase, model=model, train=config.train, val=config.val,
+        recipe=recipe, init=init, name=f"{config.out.name}-{phase}", seed=config.seed, workers=config.workers,
+        bf16=config.bf16, device=config.device,
+    )
+    console.rule(f"{phase}")
+    start = time.perf_counter()
+    result = train(run_config, reader=reader, console=console)
+    return result, time.perf_counter() - start
+
+
+def pretrain_vs_scratch(
+    config: ExperimentConfig, reader: FeatureReader | None = None, console: Console | None = None
+) -> dict[str, Any]:
+    """Run the three trainings (progress on `console`), write ``results.json``; returns the results
+    (`results_table(results["rows"], config)` is the table to show)."""
+    console = console or Console()
+    reader = reader or data_module.read_cached_features
+    if config.out.exists():
+        raise FmaeError(f"{config.out}: already exists; pass another --out or delete it")
+    config.out.parent.mkdir(parents=True, exist_ok=True)
+    data = load_run_data(config.db, config.train, config.val, reader)  # fails early on a bad selection
+    cv = constant_velocity_metrics(config.db, data.val.samples)
+    counts = {"num_train_scenarios": len(data.train_ids), "num_val_scenarios": len(data.val_ids)}
+    del data  # each run reads its own copy
+    config.out.mkdir()
+
+    try:
+        pre, pre_s = _run(config, "pretrain", sizes.pretrain_config(config.size, config.drop_path),
+                          config.pretrain, reader, console)
+        init = pre.out / "last.ckpt"
+        fine, fine_s = _run(config, "finetune", read_init(init, config.drop_path).model_config, config.finetune,
+                            reader, console, init=init)
+        scratch, scratch_s = _run(config, "scratch", sizes.forecast_config(config.size, config.drop_path),
+                                  config.scratch, reader, console)
+    except BaseException:
+        # the failed run removed itself; runs that finished before it stay (they are complete)
+        console.print(f"[yellow]experiment stopped[/]: finished runs are kept in {config.out}; no results.json")
+        raise
+
+    rows = [
+        {"method": "constant velocity", "epochs": 0, "train_s": 0.0, **cv},
+        {"method": "scratch", "epochs": scratch.epochs_completed, "train_s": scratch_s,
+         **scratch.history[-1]["val"]},
+        {"method": "pretrain + finetune", "epochs": f"{pre.epochs_completed} + {fine.epochs_completed}",
+         "train_s": pre_s + fine_s, **fine.history[-1]["val"]},
+    ]
+    results = {
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()}
+        | {"db": str(config.db)},
+        **counts,
+        "rows": rows,
+        "transfer": fine.transfer,
+    }
+    atomic_write_json(results, config.out / "results.json")
+    return results
+
+
+def results_table(rows: list[dict[str, Any]], config: ExperimentConfig) -> Table:
+    table = Table(title=f"pre-training vs scratch ({config.size} model; validation: {config.val.describe()})")
+    table.add_column("method")
+    for metric in TABLE_METRICS:
+        table.add_column(metric, justify="right")
+    table.add_column("epochs", justify="right")
+    table.add_column("train time", justify="right")
+    for row in rows:
+        table.add_row(row["method"], *("-" if row[metric] is None else f"{row[metric]:.3f}" for metric in TABLE_METRICS), str(row["epochs"]),
+                      f"{row['train_s']:.0f} s" if row["train_s"] else "-")
+    return table
+

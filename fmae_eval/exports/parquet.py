@@ -1,0 +1,143 @@
+"""`fmae export parquet`: every table as hive-partitioned Parquet (reading such a folder back:
+fmae_eval/database/parquet_folder.py).
+
+Layout of an export folder (what Spark, Trino, polars or DuckDB read; see the README):
+
+    _fmae_export.json                   manifest: fmae and schema versions, per table its columns
+                                        (name, DuckDB type), row count and partition columns
+    scenarios/split=S/city=C/*.parquet  the scenario-keyed tables, partitioned by the scenario's
+    object_states/split=S/city=C/...    split and city (columns of `scenarios`; for the other
+    lane_segments/..., focal_ground_truth/..., scored_ground_truth/..., scenario_features/...
+                                        (tables they are added from it)
+    predictions/run=R/*.parquet         forecasts, by run (joint_predictions/run=R/... the
+                                        multi-agent ones)
+    runs/, ingest_errors/, ...          the other tables, one file each (data_0.parquet)
+
+Partition values are written percent-encoded (a split `a/b` is the folder `split=a%2Fb`), as
+hive does. A partition column that is not a column of its table (split and city of
+object_states, say) exists only in the folder names: readers that drop it see the table's own
+columns. An empty table is one file with its columns and no rows.
+
+`open_export` gives a read-only DuckDB connection on which every table is a view over its
+Parquet files, with the columns and types of the database, and the SQL constants and views
+(`scenario_metrics`, ...) defined as on a read-only open of the database, so `fmae metrics`,
+`fmae sql` and `fmae check` run on an export as on the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import duckdb
+
+from fmae_eval.database.parquet_folder import (
+    FORMAT,
+    MANIFEST,
+    is_export,
+    quote_name,
+    sql_literal,
+)
+from fmae_eval.errors import FmaeError, first_line
+from fmae_eval.version import __version__
+
+SCENARIO_KEYED = ("scenarios", "object_states", "lane_segments", "focal_ground_truth", "scored_ground_truth",
+                  "scenario_features")
+BY_RUN_TABLES = ("predictions", "joint_predictions")  # forecasts, partitioned by run
+BY_SCENARIO = ("split", "city")
+BY_RUN = ("run",)
+
+
+def _columns(con: duckdb.DuckDBPyConnection, table: str) -> list[tuple[str, str]]:
+    return [(r[0], r[1]) for r in con.execute(
+        "select column_name, data_type from information_schema.columns where table_schema = 'main' "
+        "and table_name = ? and table_catalog = current_database() order by ordinal_position", [table]).fetchall()]
+
+
+def _partitioning(table: str, columns: list[str]) -> tuple[str, ...]:
+    if table in SCENARIO_KEYED:
+        return BY_SCENARIO
+    if "run" in columns and table in BY_RUN_TABLES:
+        return BY_RUN
+    return ()
+
+
+def _select(table: str, columns: list[str], partition_by: tuple[str, ...]) -> str:
+    """The rows to write: the table, plus the partition columns it lacks (from scenarios)."""
+    own = ", ".join(f"t.{quote_name(c)}" for c in columns)
+    added = [c for c in partition_by if c not in columns]
+    if not added:
+        return f"select {own} from main.{quote_name(table)} t"
+    extra = ", ".join(f"s.{quote_name(c)}" for c in added)
+    return (f"select {own}, {extra} from main.{quote_name(table)} t "
+            f"join main.scenarios s on s.scenario_id = t.scenario_id")
+
+
+def export_parquet(con: duckdb.DuckDBPyConnection, out: Path, schema_versions: list[int]) -> dict[str, Any]:
+    """Writes every table of the database `con` reads into the new folder `out`; returns the manifest.
+
+    `con` should be read-only: everything is read in one transaction, so the export is one
+    snapshot of the database.
+    """
+    tables = [r[0] for r in con.execute(
+        "select table_name from information_schema.tables where table_schema = 'main' and table_type = 'BASE TABLE' "
+        "and table_catalog = current_database() order by table_name").fetchall()]
+    manifest: dict[str, Any] = {"format": FORMAT, "fmae_version": __version__, "schema_versions": schema_versions,
+                                "tables": {}}
+    out.mkdir(parents=True)
+    con.execute("begin transaction")
+    try:
+        for table in tables:
+            columns = _columns(con, table)
+            names = [c for c, _ in columns]
+            rows = con.execute(f"select count(*) from main.{quote_name(table)}").fetchall()[0][0]
+            partition_by = _partitioning(table, names) if rows else ()
+            target = out / table
+            if partition_by:
+                con.execute(f"copy ({_select(table, names, partition_by)}) to {sql_literal(str(target))} "
+                            f"(format parquet, compression zstd, partition_by ({', '.join(map(quote_name, partition_by))}))")
+            else:
+                target.mkdir()
+                con.execute(f"copy ({_select(table, names, ())}) to {sql_literal(str(target / 'data_0.parquet'))} "
+                            "(format parquet, compression zstd)")
+            manifest["tables"][table] = {"columns": columns, "rows": rows, "partition_by": list(partition_by)}
+    finally:
+        con.execute("rollback")
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
+    return manifest
+
+
+def write_export(con: duckdb.DuckDBPyConnection, out: Path, schema_versions: list[int], replace: bool) -> dict:
+    """`export_parquet` into a folder beside `out`, renamed to `out` when complete (an existing
+    export there is replaced only with `replace`); nothing is left half-written."""
+    out = Path(out)
+    if out.exists() and not (replace and is_export(out)):
+        if out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        elif replace:
+            raise FmaeError(f"--out {out}: exists and is not an fmae Parquet export; choose a new folder")
+        else:
+            raise FmaeError(f"--out {out}: exists; choose a new folder, or pass --replace to replace an earlier export")
+    if not out.parent.is_dir():
+        raise FmaeError(f"--out {out}: folder {out.parent} does not exist; create it first")
+    partial = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        manifest = export_parquet(con, partial, schema_versions)
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.replace(out, old)
+            os.replace(partial, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(partial, out)
+    except duckdb.Error as exc:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise FmaeError(f"--out {out}: writing the export failed: {first_line(exc)}; nothing was written") from None
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    return manifest

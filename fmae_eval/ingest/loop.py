@@ -1,0 +1,238 @@
+"""`fmae ingest`: scenarios read by a source (fmae_eval/sources: AV2 files in worker processes,
+windows of MCAP logs and ROS 2 bags) and written in batches by one loop (`run_ingest`).
+
+Stopping: Ctrl-C or SIGTERM stops the run between two batch transactions (a batch being
+written is finished first) and `IngestStopped` says how many scenarios were committed; so does
+a database or disk that fails.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+
+import duckdb
+
+from fmae_eval.constants import AV2_SCENARIO_NUM_TIMESTEPS
+from fmae_eval.errors import FmaeError
+from fmae_eval.failures import DatabaseWriteFailed, IngestFailure, record_failures
+from fmae_eval.ingest.tables import TableBatch
+from fmae_eval.ingest.writer import write_batch
+from fmae_eval.stopping import signals_deferred, stop_on_signals, stopped_by
+
+EXIT_DATABASE_FAILED = 2
+
+
+class IngestStopped(Exception):
+    """The run stopped before the end (Ctrl-C, SIGTERM, a failing database or disk); the message
+    says what was kept. `exit_code`: 130 after Ctrl-C, 143 after SIGTERM, 2 for the database.
+    Not an FmaeError: the command reports it with its own exit code."""
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+MIN_MEMORY_LIMIT_BYTES = 16e6  # below this DuckDB cannot insert a batch of lane segments
+MAX_MEMORY_LIMIT_BYTES = 1e12
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    replace: bool = False
+    workers: int = 0  # reader processes; 0 means one per CPU core
+    batch_size: int = 256
+    memory_limit: str = "128MB"  # DuckDB's buffer pool during ingest (measured: 64MB slows the inserts, 256MB does not speed them)
+    duckdb_threads: int = 1
+    checkpoint_threshold: str = "256MB"  # WAL size that triggers a checkpoint during ingest
+
+    def check(self) -> None:
+        match = re.fullmatch(r"(\d+(?:\.\d+)?)\s*([KMGT]?)(i?)B", self.memory_limit.strip(), flags=re.IGNORECASE)
+        if match is None:
+            raise FmaeError(f"--memory-limit {self.memory_limit!r} is not a size such as 128MB or 1GB")
+        number, prefix, binary = match.groups()
+        power = "KMGT".index(prefix.upper()) + 1 if prefix else 0
+        size = float(number) * (1024 if binary else 1000) ** power
+        if not MIN_MEMORY_LIMIT_BYTES <= size <= MAX_MEMORY_LIMIT_BYTES:
+            raise FmaeError(f"--memory-limit {self.memory_limit!r}: give between 16MB and 1TB (default "
+                            f"{IngestConfig.memory_limit}; DuckDB needs some room to insert a batch)")
+
+
+@dataclass
+class IngestSummary:
+    ingested: int = 0
+    skipped_present: int = 0
+    failures: list[IngestFailure] = field(default_factory=list)
+    seconds: float = 0.0  # from opening the database to closing it
+    inference_only: int = 0  # of the ingested, scenarios without a future (no ground truth)
+    no_focal: int = 0  # windows of logs without an eligible focal track (not errors; not written)
+    frames: int = 0  # frames of logs read
+    notes: list[str] = field(default_factory=list)  # what the summary says beside the counts (a log without an ego)
+
+    @property
+    def failed(self) -> int:
+        return len(self.failures)
+
+    def failures_by_stage(self) -> Counter:
+        return Counter(f.stage for f in self.failures)
+
+
+@dataclass
+class ReadChunk:
+    """What a source hands the writing loop: scenarios read (or None), failures found, and counts.
+
+    `done`: progress units finished with this chunk (scenarios for AV2, frames for a log);
+    `at_once`: write what is pending now (failures found before any reading).
+    """
+
+    tables: TableBatch | None
+    failures: list[IngestFailure]
+    done: int
+    skipped_present: int = 0
+    no_focal: int = 0
+    frames: int = 0
+    at_once: bool = False
+    notes: list[str] = field(default_factory=list)
+
+
+def default_workers() -> int:
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+def run_ingest(
+    con: duckdb.DuckDBPyConnection,
+    config: IngestConfig,
+    chunks: Callable[[], Iterable[ReadChunk]],
+    on_done: Callable[[int], None] | None = None,
+) -> IngestSummary:
+    """Writes the scenarios of `chunks()` in batches of config.batch_size, one transaction each,
+    recording every failure in ingest_errors; the one writing loop of every source.
+
+    Raises IngestStopped (saying how many scenarios this run committed, all of them whole) on
+    Ctrl-C or SIGTERM, and when the database or its disk fails; no false failure is recorded then.
+    """
+    config.check()
+    summary = IngestSummary()
+    with stop_on_signals() as stop:
+        try:
+            with _ingest_settings(con, config):
+                return _write_all(con, chunks(), config, on_done, summary)
+        except DatabaseWriteFailed as exc:
+            raise IngestStopped(
+                f"{exc}; {_kept(summary)}; free space or fix the disk, then run the same command again to go on",
+                EXIT_DATABASE_FAILED,
+            ) from None
+        except BaseException as exc:
+            stopped = stopped_by(exc, stop)
+            if stopped is None:
+                raise
+            raise IngestStopped(
+                f"{stopped.how}: {_kept(summary)}; run the same command again to go on", stopped.exit_code
+            ) from None
+
+
+def _kept(summary: IngestSummary) -> str:
+    return (
+        f"{summary.ingested} scenarios committed by this run are kept, each whole; "
+        "the scenarios not yet committed were not written"
+    )
+
+
+@contextlib.contextmanager
+def _ingest_settings(con: duckdb.DuckDBPyConnection, config: IngestConfig) -> Iterator[None]:
+    """DuckDB settings for bulk loading, restored afterwards (the connection may go on to queries)."""
+    settings = {
+        # rows carry their source order in row_index/lane_index, so DuckDB may write them in any
+        # order, which lets large inserts go straight to the data file instead of through the WAL
+        "preserve_insertion_order": "false",
+        # written blocks need not stay cached: a bounded buffer pool keeps memory flat however
+        # many scenarios a run ingests
+        "memory_limit": config.memory_limit.strip(),
+        # the reader processes keep the cores busy; a second DuckDB thread only adds contention
+        # (measured: about 1.5 ms of CPU less per scenario with one)
+        "threads": str(config.duckdb_threads),
+        # FSST never wins on these columns (ids and categories compress as dictionaries), but
+        # its analysis costs about 0.25 ms per scenario when the rows are written
+        "disabled_compression_methods": "fsst",
+        # lane segments (too few rows per batch to bypass the WAL) would otherwise trigger a
+        # checkpoint after nearly every batch, each re-merging more of the table (measured:
+        # 311 -> 335 scenarios/s at 5,000 scenarios, same peak memory, smaller file)
+        "checkpoint_threshold": config.checkpoint_threshold,
+    }
+    previous = {
+        name: con.execute("select current_setting(?)", [name]).fetchall()[0][0] for name in settings
+    }
+
+    def restore() -> None:
+        for name, value in previous.items():
+            con.execute(f"set {name} = '{value}'")
+
+    for name, value in settings.items():
+        con.execute(f"set {name} = '{value}'")
+    try:
+        yield
+    except BaseException:
+        # on the way out of a failure (a database DuckDB invalidated refuses even this): the
+        # failure is what the user must see
+        with contextlib.suppress(Exception):
+            restore()
+        raise
+    restore()
+
+
+def _write_all(
+    con: duckdb.DuckDBPyConnection,
+    chunks: Iterable[ReadChunk],
+    config: IngestConfig,
+    on_done: Callable[[int], None] | None,
+    summary: IngestSummary,
+) -> IngestSummary:
+    pending: list[TableBatch] = []
+    pending_failures: list[IngestFailure] = []
+    pending_done = 0
+
+    def flush() -> None:
+        """Writes the pending scenarios and records the pending failures with them, in one go
+        that Ctrl-C does not cut: the summary always counts exactly what was committed."""
+        nonlocal pending, pending_failures, pending_done
+        with signals_deferred():
+            if pending:
+                batch = TableBatch.of(pending)
+                try:
+                    write_failures = write_batch(con, batch, config.replace)
+                except DatabaseWriteFailed as exc:
+                    summary.ingested += exc.committed
+                    raise
+                summary.ingested += len(batch) - len(write_failures)
+                failed = {f.scenario_id for f in write_failures}
+                summary.inference_only += sum(
+                    1 for s in batch.scenarios
+                    if s["scenario_id"] not in failed and s["num_timesteps"] < AV2_SCENARIO_NUM_TIMESTEPS
+                )
+                pending_failures.extend(write_failures)
+            record_failures(con, pending_failures)  # one insert per batch, however many failed
+            summary.failures.extend(pending_failures)
+            if on_done:
+                on_done(pending_done)
+            pending, pending_failures, pending_done = [], [], 0
+
+    for chunk in chunks:
+        pending_failures.extend(chunk.failures)
+        if chunk.tables is not None:
+            pending.append(chunk.tables)
+        pending_done += chunk.done
+        summary.skipped_present += chunk.skipped_present
+        summary.no_focal += chunk.no_focal
+        summary.frames += chunk.frames
+        summary.notes.extend(chunk.notes)
+        if chunk.at_once or sum(len(p) for p in pending) >= config.batch_size:
+            flush()
+    if pending_done or pending_failures:
+        flush()
+    return summary

@@ -1,0 +1,1 @@
+"""Argoverse 2 scenario folders: discovery, the scenario parquet and map JSON readers."""

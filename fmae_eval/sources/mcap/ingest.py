@@ -1,0 +1,331 @@
+"""`fmae ingest mcap`: each log's windows as scenarios, written by ingest's one writing loop.
+
+A log is read as steps (logstream.py), cut into windows (windows.py), and every WINDOW_CHUNK
+windows become one TableBatch: the same object_states and lane_segments builders, range checks,
+writer, error table, progress, summary and stopping as `fmae ingest av2`. Whatever stops a log
+(truncated, time going back, a schema fmae does not read) is one ingest_errors row naming the log
+and where; the windows that ended before it are written, and the next log is read.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import duckdb
+import numpy as np
+
+from fmae_eval.errors import FmaeError
+from fmae_eval.failures import IngestFailure, one_line
+from fmae_eval.files import display_path
+from fmae_eval.ingest.lanes import ParsedMap, lanes_table
+from fmae_eval.ingest.loop import IngestConfig, IngestSummary, ReadChunk, run_ingest
+from fmae_eval.ingest.tables import (
+    BadInput,
+    TableBatch,
+    object_states_table,
+    scenarios_table,
+)
+from fmae_eval.ingest.writer import existing_scenario_ids
+from fmae_eval.narrow import OutOfRange
+from fmae_eval.sources.av2.discover import UNSPLIT
+from fmae_eval.sources.mcap import profile
+from fmae_eval.sources.mcap.logstream import (
+    LogProblem,
+    LogReader,
+    LogSettings,
+    MapVersion,
+    at,
+)
+from fmae_eval.sources.mcap.windows import (
+    CURRENT_STEP,
+    DEFAULT_EGO_TRACK_ID,
+    DEFAULT_STRIDE_STEPS,
+    HISTORY_STEPS,
+    PreparedMap,
+    Window,
+    WindowCutter,
+    WindowRows,
+    cropped_lanes,
+    window_rows,
+    window_scenario_id,
+)
+
+WINDOW_CHUNK = 16  # windows whose tables are built together (as ingest av2 reads 16 scenarios at a time)
+SOURCE = "mcap"
+AUTO_FOCAL = "auto"
+
+
+@dataclass(frozen=True)
+class McapOptions:
+    split: str = UNSPLIT
+    stride: int = DEFAULT_STRIDE_STEPS
+    focal: str = AUTO_FOCAL  # or a track id
+    city: str | None = None  # overrides the log's metadata
+    objects_topic: str = profile.OBJECTS_TOPIC
+    map_topic: str = profile.MAP_TOPIC
+    ego_topic: str | None = None  # ROS 2: the ego's odometry, as track ego_track_id
+    map_file: Path | None = None  # a Lanelet2 map for every window (then no map topic is read)
+    static_map: MapVersion | None = None  # that map, read (api: once per run)
+    map_frame: str = "map"
+    ros2: bool = False  # bags (BagReader): .mcap, .db3 or rosbag2 folders; source 'ros2'
+
+    @property
+    def source(self) -> str:
+        return "ros2" if self.ros2 else SOURCE
+
+    def check(self) -> None:
+        if self.stride < 1:
+            raise FmaeError(f"--stride {self.stride}: give a number of 10 Hz steps, 1 or more")
+        if not self.focal:
+            raise FmaeError("--focal: give auto or a track id")
+
+
+def discover_logs(paths: list[Path]) -> list[Path]:
+    """The .mcap files given or inside the folders given (sorted), each once; FmaeError when none."""
+    logs: list[Path] = []
+    for path in paths:
+        if not path.exists():
+            raise FmaeError(f"{display_path(path)}: no such file or folder; give MCAP logs (.mcap) or folders of them")
+        found = sorted(path.rglob("*.mcap")) if path.is_dir() else [path]
+        if not found:
+            raise FmaeError(f"{display_path(path)}: no .mcap file in it")
+        logs.extend(Path(os.path.abspath(p)) for p in found)
+    return list(dict.fromkeys(logs))
+
+
+def count_frames(logs: list[Path], objects_topic: str) -> int | None:
+    """The logs' frames as their summaries count them (for a progress total); None if one has none."""
+    from mcap.reader import SeekingReader
+
+    total = 0
+    for log in logs:
+        try:
+            with open(log, "rb") as stream:
+                summary = SeekingReader(stream).get_summary()
+        except Exception:
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        ids = [c.id for c in summary.channels.values() if c.topic == objects_topic]
+        total += sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
+    return total
+
+
+def ingest_mcap(con: duckdb.DuckDBPyConnection, logs: list[Path], config: IngestConfig, options: McapOptions,
+                on_done: Callable[[int], None] | None = None) -> IngestSummary:
+    """Ingests the windows of `logs`; progress (`on_done`) counts frames. Raises IngestStopped as ingest_av2."""
+    options.check()
+    seen: dict[str, str] = {}  # scenario id -> log, over this run
+    return run_ingest(con, config, lambda: (c for log in logs for c in _LogIngest(con, log, config, options,
+                                                                                  seen).chunks()), on_done)
+
+
+@dataclass
+class _Cut:
+    window: Window
+    scenario_id: str
+    source_uri: str
+
+
+@dataclass
+class _LogIngest:
+    con: duckdb.DuckDBPyConnection
+    path: Path
+    config: IngestConfig
+    options: McapOptions
+    seen: dict[str, str]
+    reader: LogReader = field(init=False)
+    prepared: list[tuple[MapVersion, PreparedMap | BadInput]] = field(default_factory=list)  # the latest ones
+    frames_reported: int = 0
+    windows_cut: int = 0
+    city: str | None = None
+
+    def __post_init__(self) -> None:
+        settings = LogSettings(self.options.objects_topic, self.options.map_topic, ego_topic=self.options.ego_topic,
+                               static_map=self.options.static_map, map_frame=self.options.map_frame)
+        if self.options.ros2:
+            from fmae_eval.sources.ros2.bags import BagReader
+
+            self.reader = BagReader(self.path, settings)
+        else:
+            self.reader = LogReader(self.path, settings)
+        self.name = display_path(self.path)
+
+    # -- identity, known once the metadata is ----------------------------------------------------
+
+    def _city(self) -> str:
+        city = self.options.city or (self.reader.metadata or {}).get("city")
+        if not city:
+            if self.options.ros2:
+                raise LogProblem("validate", "no city: a ROS 2 bag names none; pass --city")
+            raise LogProblem("validate", f"no city: the log has no {profile.METADATA_NAME} metadata record with a "
+                                         "city (before its frames); pass --city")
+        return city
+
+    def _log_id(self) -> str:
+        return (self.reader.metadata or {}).get("log_id") or self.path.stem
+
+    def _ego(self) -> str:
+        return (self.reader.metadata or {}).get("ego_track_id") or DEFAULT_EGO_TRACK_ID
+
+    # -- the chunks --------------------------------------------------------------------------------
+
+    def chunks(self) -> Iterator[ReadChunk]:
+        pending: list[_Cut] = []
+        try:
+            self.reader.open()
+            cutter = WindowCutter(self.options.stride)
+            for event in self.reader.events():
+                for window in cutter.take(event):
+                    pending.append(self._cut(window))
+                    if len(pending) >= WINDOW_CHUNK:
+                        yield self._chunk(pending)
+                        pending = []
+            if cutter.num_steps < HISTORY_STEPS:
+                raise LogProblem("validate", f"the log is {cutter.num_steps} steps long at 10 Hz "
+                                             f"({self.reader.counts.frames} frames); a window needs at least "
+                                             f"{HISTORY_STEPS}")
+            pending.extend(self._cut(w) for w in cutter.finish())
+            yield self._chunk(pending)
+        except LogProblem as problem:
+            if pending:
+                yield self._chunk(pending)
+            kept = f"; the {self.windows_cut} windows that end before it were cut as usual" if self.windows_cut else ""
+            frames = self._frames_done()
+            yield ReadChunk(None, [IngestFailure(self.name, None, problem.stage, f"{problem.error}{kept}")],
+                            frames, frames=frames, notes=self.reader.notes)
+        else:
+            if self.reader.notes:
+                yield ReadChunk(None, [], 0, notes=self.reader.notes)
+        finally:
+            self.reader.close()
+
+    def _cut(self, window: Window) -> _Cut:
+        if self.city is None:
+            self.city = self._city()  # the windows need it; a log without one stops at its first window
+        self.windows_cut += 1
+        scenario_id = window_scenario_id(self._log_id(), window.start_ns, len(window.steps))
+        return _Cut(window, scenario_id, f"{self.name}#{self.options.objects_topic}@{window.start_ns}")
+
+    def _frames_done(self) -> int:
+        done = self.reader.counts.frames - self.frames_reported
+        self.frames_reported = self.reader.counts.frames
+        return done
+
+    def _chunk(self, cuts: list[_Cut]) -> ReadChunk:
+        failures: list[IngestFailure] = []
+        skipped = no_focal = 0
+        present = set()
+        if cuts and not self.config.replace:
+            present = existing_scenario_ids(self.con, (c.scenario_id for c in cuts))
+        todo = []
+        for cut in cuts:
+            other = self.seen.setdefault(cut.scenario_id, self.name)
+            if other != self.name:
+                failures.append(self._failure(cut, "discover", f"the same window (log id {self._log_id()}, start "
+                                              f"{cut.window.start_ns} ns) was cut from {other}; give each log once"))
+            elif cut.scenario_id in present:
+                skipped += 1
+            else:
+                todo.append(cut)
+        parts: list[tuple[_Cut, WindowRows, PreparedMap]] = []
+        for cut in todo:
+            window = cut.window
+            if window.bad is not None:
+                failures.append(self._failure(cut, "validate", window.bad))
+                continue
+            prepared = self._prepared(window.map, cut)
+            if isinstance(prepared, IngestFailure):
+                failures.append(prepared)
+                continue
+            try:
+                rows = window_rows(window, None if self.options.focal == AUTO_FOCAL else self.options.focal,
+                                   self._ego())
+            except OutOfRange as exc:
+                failures.append(self._failure(cut, "validate", str(exc)))
+                continue
+            if rows is None:
+                no_focal += 1
+                continue
+            parts.append((cut, rows, prepared))
+        tables = self._tables(parts, failures)
+        frames = self._frames_done()
+        return ReadChunk(tables, failures, frames, skipped_present=skipped, no_focal=no_focal, frames=frames)
+
+    def _map_uri(self, cut: _Cut) -> str:
+        if self.options.map_file is not None:
+            return display_path(self.options.map_file)
+        return f"{self.name}#{self.options.map_topic}@{cut.window.map.time_ns}"
+
+    def _failure(self, cut: _Cut, stage: str, error: str) -> IngestFailure:
+        return IngestFailure(cut.source_uri, cut.scenario_id, stage, error)
+
+    def _prepared(self, version: MapVersion | None, cut: _Cut) -> PreparedMap | IngestFailure:
+        if version is None:
+            return self._failure(cut, "read_map", f"no lane map on {self.options.map_topic} at or before the "
+                                                  f"window's current step ({cut.window.steps[CURRENT_STEP].time_ns} ns)")
+        prepared = next((p for v, p in self.prepared if v is version), None)
+        if prepared is None:
+            prepared = self._prepare(version)
+            self.prepared = [*self.prepared[-1:], (version, prepared)]  # windows only move forward in time
+        if isinstance(prepared, BadInput):
+            return self._failure(cut, prepared.stage, prepared.error)
+        return prepared
+
+    def _prepare(self, version: MapVersion) -> PreparedMap | BadInput:
+        where = (display_path(self.options.map_file) if self.options.map_file is not None else
+                 f"map {self.options.map_topic} at {at(version.time_ns, version.offset)}")
+        if version.lanes is None:
+            return BadInput("read_map", version.bad or where)
+        try:
+            table, bad = lanes_table([ParsedMap(where, version.lanes)], [""])
+        except Exception as exc:
+            return BadInput("read_map", f"malformed {where}: {one_line(exc)}")
+        if bad:
+            return bad[0]
+        return PreparedMap.of(table)
+
+    def _tables(self, parts: list[tuple[_Cut, WindowRows, PreparedMap]], failures: list[IngestFailure]) -> TableBatch | None:
+        if not parts:
+            return None
+        crops = [prepared.crop(rows.focal_xy) for _, rows, prepared in parts]
+        scenarios = []
+        for (cut, rows, _), crop in zip(parts, crops):
+            steps = cut.window.steps
+            scenarios.append({
+                "scenario_id": cut.scenario_id,
+                "split": self.options.split,
+                "city": self.city,
+                "focal_track_id": rows.focal_track_id,
+                "source": self.options.source,
+                "source_uri": cut.source_uri,
+                "map_uri": self._map_uri(cut),
+                "num_timesteps": len(np.unique(rows.rows.timestep)),
+                "num_tracks": rows.num_tracks,
+                "num_lane_segments": len(crop),
+                "start_timestamp_ns": steps[0].time_ns,
+                "end_timestamp_ns": steps[-1].time_ns,
+            })
+        try:
+            scenarios_table(scenarios)
+        except OutOfRange as exc:  # a value of one window does not fit: find it, keep the others
+            keep = []
+            for i, scenario in enumerate(scenarios):
+                try:
+                    scenarios_table([scenario])
+                    keep.append(i)
+                except OutOfRange as one:
+                    failures.append(self._failure(parts[i][0], "validate", str(one)))
+            if not keep:
+                return None
+            parts, crops, scenarios = [parts[i] for i in keep], [crops[i] for i in keep], [scenarios[i] for i in keep]
+            del exc
+        ids = [s["scenario_id"] for s in scenarios]
+        states = object_states_table(ids, [rows.rows for _, rows, _ in parts])
+        lanes = cropped_lanes([prepared for _, _, prepared in parts], crops, ids)
+        return TableBatch(tuple(scenarios), states, lanes, tuple(len(rows.rows) for _, rows, _ in parts),
+                          tuple(len(c) for c in crops))
+
