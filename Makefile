@@ -8,7 +8,7 @@ STAMP := $(VENV)/.fmae-installed
 FMAE_SHARED_DATA ?= $(abspath ../shared/data)
 export FMAE_SHARED_DATA
 
-.PHONY: demo test wheel-check bench clean install
+.PHONY: demo test test-fast lint wheel-check bench clean install
 
 install: $(STAMP)
 
@@ -23,7 +23,21 @@ demo: $(STAMP)
 	$(BIN)/python -m fmae_eval.demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=20
+
+# The tests not marked slow, on every core (pytest-xdist): the loop while working on something.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow" -n auto --durations=10
+
+# ruff (pyflakes, import order, bugbear, docstrings), mypy (the typed packages listed in
+# pyproject.toml) and the import contract (the layers of docs/ARCHITECTURE.md): all three run,
+# and lint fails if any of them failed.
+lint: $(STAMP)
+	@status=0; \
+	echo "== ruff"; $(BIN)/ruff check fmae_eval trainers tests bench || status=1; \
+	echo "== mypy"; $(BIN)/mypy || status=1; \
+	echo "== import contract"; $(BIN)/lint-imports || status=1; \
+	exit $$status
 
 # Builds the wheel and runs it from a fresh virtual environment outside the repository (CI runs it too).
 wheel-check:
