@@ -25,8 +25,8 @@ from fmae_eval.mcap.profile import (
     PROFILE_NAME,
     PROFILE_VERSION,
 )
-from tests.conftest import REAL_SCENARIO_ID
-from tests.mcap.conftest import Log, read_log
+from tests.helpers import REAL_SCENARIO_ID
+from tests.mcap.helpers import Log, add_six_mode_run, ingest, read_log
 
 runner = CliRunner()
 TOL = 1e-9
@@ -230,8 +230,6 @@ def test_unknown_scenario_or_run_is_refused_in_one_line(synth_db: Path, tmp_path
 
 
 def test_several_cities_are_refused(synth_dataset: Path, tmp_path: Path) -> None:
-    from tests.mcap.conftest import ingest
-
     db = ingest([synth_dataset], tmp_path / "cities.duckdb")
     con = connect(db)
     try:
@@ -265,8 +263,6 @@ def test_a_failed_export_leaves_the_old_file(synth_db: Path, tmp_path: Path, mon
 
 
 def test_markup_in_run_names_and_log_ids_is_printed_verbatim(synth_db: Path, tmp_path: Path) -> None:
-    from tests.mcap.conftest import add_six_mode_run
-
     hostile = "[/bold][red]x[/red]"
     db = tmp_path / "copy.duckdb"
     db.write_bytes(synth_db.read_bytes())

@@ -14,7 +14,7 @@ from fmae_eval import api
 from fmae_eval.cli import app
 from fmae_eval.db import connect
 from fmae_eval.mcap.export import SCENARIO_METADATA
-from tests.mcap.conftest import read_log
+from tests.mcap.helpers import read_log
 from tests.mcap.test_round_trip import (
     LANE_COLUMNS,
     _assert_same_states,

@@ -8,10 +8,7 @@ from pathlib import Path
 import pytest
 
 from tests.helpers import ingest_into
-
-
-NUM_TRAIN = 8
-NUM_VAL = 3  # odd, so two processes get uneven validation shards
+from tests.trainers.helpers import NUM_TRAIN, NUM_VAL
 
 
 @pytest.fixture(scope="session")

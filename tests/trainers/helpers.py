@@ -19,6 +19,8 @@ from tests.models.helpers import random_sample
 CITIES = ("miami", "pittsburgh", "austin", "dearborn", "palo-alto", "washington-dc")
 MAX_AGENTS = 6
 NUM_LANES = 4
+NUM_TRAIN = 8  # the session database of the feature_db fixture
+NUM_VAL = 3  # odd, so two processes get uneven validation shards
 
 
 def make_db(path: Path, num_train: int = 24, num_val: int = 8) -> Path:

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 from fmae_eval.cli import app
 from fmae_eval.features.constants import FEATURE_VERSION
 from tests.helpers import ingest_into
-from tests.trainers.conftest import NUM_TRAIN, NUM_VAL
+from tests.trainers.helpers import NUM_TRAIN, NUM_VAL
 from tests.trainers.helpers import rows
 
 runner = CliRunner()

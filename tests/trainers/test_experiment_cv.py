@@ -12,7 +12,7 @@ from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS, compute_metrics
 from fmae_eval.models import sizes
 from fmae_eval.predict.store import RunInfo, cv_predictions, write_run
 from fmae_eval.selection import ScenarioSelection
-from tests.trainers.conftest import NUM_VAL
+from tests.trainers.helpers import NUM_VAL
 from trainers.config import Recipe
 from trainers.experiment import ExperimentConfig, pretrain_vs_scratch
 

@@ -15,7 +15,7 @@ from fmae_eval.db import connect
 from fmae_eval.models import ForecastModel, PretrainModel, save_checkpoint
 from fmae_eval.models.sizes import forecast_config, pretrain_config
 
-from tests.conftest import REAL_SCENARIO_ID
+from tests.helpers import REAL_SCENARIO_ID
 
 EPOCHS = 4
 

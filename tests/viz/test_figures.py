@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 
 from fmae_eval.cli import app
 from fmae_eval.viz.output import RUN_COLORS, TRUTH_COLOR
+from tests.helpers import REAL_SCENARIO_ID
 
 runner = CliRunner()
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -65,7 +66,6 @@ def test_scenario_png_and_svg(any_db: tuple[Path, str], tmp_path: Path) -> None:
 
 def test_scenario_legend_numbers_are_the_scenario_metrics(real_db: Path, tmp_path: Path) -> None:
     from fmae_eval import api
-    from tests.conftest import REAL_SCENARIO_ID
 
     row = api.open(real_db).scenario_metrics("cv").row(0, named=True)
     invoke("viz", "scenario", "--db", real_db, "--scenario", REAL_SCENARIO_ID, "--run", "cv", "--out",
@@ -93,7 +93,6 @@ def test_reconstruct(any_db: tuple[Path, str], pretrain_checkpoint: Path, tmp_pa
 
 
 def test_reconstruct_refuses_a_forecasting_checkpoint(real_db: Path, tmp_path: Path) -> None:
-    from tests.conftest import REAL_SCENARIO_ID
 
     result = invoke("viz", "reconstruct", "--db", real_db, "--checkpoint", real_db.parent / "tiny.ckpt",
                     "--scenario", REAL_SCENARIO_ID, "--out", tmp_path / "r.png")
@@ -147,7 +146,6 @@ def test_training_curves(real_db: Path, tmp_path: Path) -> None:
 
 
 def test_errors_name_what_to_do(real_db: Path, tmp_path: Path) -> None:
-    from tests.conftest import REAL_SCENARIO_ID
 
     jpg = invoke("viz", "scenario", "--db", real_db, "--scenario", REAL_SCENARIO_ID, "--out", tmp_path / "s.jpg")
     assert jpg.exit_code == 2 and "use .png or .svg" in jpg.stderr
