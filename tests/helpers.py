@@ -46,3 +46,15 @@ def scenario_and_error_counts(db: Path) -> tuple[int, int]:
     with Database(db).reader() as con:
         return (con.execute("select count(*) from scenarios").fetchall()[0][0],
                 con.execute("select count(*) from ingest_errors").fetchall()[0][0])
+
+
+def approx_rows(rows: list, rel: float = 1e-12) -> list:
+    """`rows` (tuples or dicts) with each float cell as pytest.approx(cell, rel=rel): for rows of SQL
+    aggregates (sums and averages over floats), which DuckDB adds in whatever order its threads finish,
+    so the last bits vary from one query to the next."""
+    import pytest
+
+    def cell(value):
+        return pytest.approx(value, rel=rel) if isinstance(value, float) else value
+
+    return [{k: cell(v) for k, v in row.items()} if isinstance(row, dict) else tuple(map(cell, row)) for row in rows]

@@ -41,7 +41,11 @@ def test_metrics_by_is_split(db: Path) -> None:
     by = runner.invoke(app, ["metrics", "--db", str(db), "--run", "cv", "--by", "city", "--format", "csv"])
     split = runner.invoke(app, ["metrics", "--db", str(db), "--run", "cv", "--split", "city", "--format", "csv"])
     assert by.exit_code == 0 and split.exit_code == 0, by.output + split.output
-    assert by.stdout == split.stdout and by.stdout.startswith('"run","city","count"')
+    assert by.stdout.startswith('"run","city","count"')
+    by_rows, split_rows = (list(csv.reader(io.StringIO(r.stdout))) for r in (by, split))
+    assert by_rows[0] == split_rows[0] and len(by_rows) == len(split_rows)
+    for a, b in zip(by_rows[1:], split_rows[1:]):  # averages computed twice: equal to the last bits
+        assert a[:3] == b[:3] and [float(v) for v in a[3:]] == pytest.approx([float(v) for v in b[3:]], rel=1e-12)
     assert "--by" in runner.invoke(app, ["metrics", "--help"]).stdout
 
 

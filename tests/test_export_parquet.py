@@ -14,7 +14,7 @@ from fmae_eval.cli import app
 from fmae_eval.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.export_parquet import MANIFEST
-from tests.helpers import ingest_into
+from tests.helpers import approx_rows, ingest_into
 from tests.predict.helpers import tiny_forecast_checkpoint
 
 runner = CliRunner()
@@ -62,10 +62,10 @@ def test_duckdb_reads_the_folder_as_hive_partitioned_parquet(exported) -> None:
     read_states = plain.execute(
         f"select scenario_id, split, city, count(*), sum(position_x) from read_parquet('{out}/object_states/**/*.parquet',"
         " hive_partitioning = true) group by all order by 1").fetchall()
-    assert read_states == states
+    assert read_states == approx_rows(states)
     assert sorted((out / "predictions").iterdir()) == [out / "predictions" / "run=cv", out / "predictions" / "run=tiny"]
     assert plain.execute(f"select run, count(*), sum(probability) from read_parquet('{out}/predictions/**/*.parquet', "
-                         "hive_partitioning = true) group by 1 order by 1").fetchall() == predictions
+                         "hive_partitioning = true) group by 1 order by 1").fetchall() == approx_rows(predictions)
 
 
 @pytest.mark.parametrize("by", ["overall", "city", "trajectory_type", "difficulty"])

@@ -12,7 +12,7 @@ from fmae_eval.db import Database
 from fmae_eval.shard import Shard, parse_shard
 from fmae_eval.errors import FmaeError
 from tests.consistency import assert_consistent
-from tests.helpers import message_lines
+from tests.helpers import approx_rows, message_lines
 
 runner = CliRunner()
 SHARDS = 3
@@ -89,7 +89,8 @@ def test_merged_shards_equal_one_ingest(sharded, tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert "12 scenarios merged from 3 part(s)" in result.output
     for table, sql in TABLES.items():
-        assert _query(merged, sql) == _query(whole, sql), table
+        expected = _query(whole, sql)  # sums over floats: equal to the last bits, not exactly
+        assert _query(merged, sql) == (approx_rows(expected) if "sum(" in sql else expected), table
     assert _query(merged, "select source_uri, stage from ingest_errors") == [("/bad.parquet", "read_tracks")]
     features = _query(copies[0], "select count(*) from scenario_features")[0][0]
     assert features > 0 and _query(merged, "select count(*) from scenario_features")[0][0] == features

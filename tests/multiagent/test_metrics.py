@@ -16,7 +16,7 @@ from fmae_eval.cli import app
 from fmae_eval.db import Database
 from fmae_eval.metrics import SLICES, compute_metrics
 from fmae_eval.predict.store import MULTI_AGENT
-from tests.helpers import ingest_into
+from tests.helpers import approx_rows, ingest_into
 from tests.multiagent.helpers import (
     aggregate,
     cv_forecast,
@@ -252,7 +252,8 @@ def test_reingest_with_a_changed_future_rescores_stored_joint_forecasts(syntheti
     changed = scenario_dir.name
     assert after[changed] == pytest.approx(expected[changed]["AvgMinFDE6"], abs=1e-9)
     assert after[changed] != pytest.approx(before[changed], abs=1e-3)
-    assert {k: v for k, v in after.items() if k != changed} == {k: v for k, v in before.items() if k != changed}
+    assert {k: v for k, v in after.items() if k != changed} == pytest.approx(  # avg over the tracks: to the last bits
+        {k: v for k, v in before.items() if k != changed}, rel=1e-12)
     from tests.consistency import assert_consistent
 
     assert_consistent(db)
@@ -282,7 +283,8 @@ def test_a_database_from_before_the_multi_agent_migrations_is_backfilled(ma_db: 
         assert con.execute("select version from schema_version where version in (26, 27) order by 1").fetchall() == [
             (26,), (27,)]
         assert con.sql("select * from scored_ground_truth order by scenario_id, track_id").to_arrow_table() == truth
-        assert con.sql(query).to_arrow_table() == metrics
+        again = con.sql(query).to_arrow_table()  # averages over the tracks: equal to the last bits
+        assert again.schema == metrics.schema and again.to_pylist() == approx_rows(metrics.to_pylist())
     from tests.consistency import assert_consistent
 
     assert_consistent(db)

@@ -62,7 +62,8 @@ def test_a_small_sweep_runs_end_to_end_and_stores_the_papers_table(feature_db: P
         con.close()
     for row in table:
         metrics = scored[row["prediction_run"]]
-        assert [row[m] for m in METRICS] == [metrics[k] for k in ("minADE6", "minFDE6", "MR6", "brier_minFDE6")]
+        assert [row[m] for m in METRICS] == pytest.approx(
+            [metrics[k] for k in ("minADE6", "minFDE6", "MR6", "brier_minFDE6")], rel=1e-12)  # averages: to the last bits
         assert num_scenarios[row["prediction_run"]] == NUM_VAL
     # the variant reached the pre-training model; fine-tuning started from its checkpoint
     for index, alpha in ((1, 0.2), (2, 0.8)):
