@@ -7,6 +7,7 @@ import shutil
 import time
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
@@ -17,6 +18,7 @@ from fmae_eval.ingest.writer import record_failures
 runner = CliRunner()
 
 
+@pytest.mark.slow  # timed (under 2 s)
 def test_twenty_thousand_failures_in_one_insert(tmp_path: Path) -> None:
     """One row per statement cost ~1 ms a row (20,000 rejected scenarios: 18 s)."""
     con = connect(tmp_path / "e.duckdb")

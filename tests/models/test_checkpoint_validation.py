@@ -32,6 +32,7 @@ def _huge(config):
     config["head_hidden_dim"] = 1 << 22
 
 
+@pytest.mark.slow  # timed (under 0.5 s)
 @pytest.mark.parametrize("edit,field", [
     (_huge, "encoder.embed_dim"),
     (lambda c: c.update(head_hidden_dim=1 << 30), "head_hidden_dim"),
@@ -64,6 +65,7 @@ def test_config_asking_for_huge_sizes_fails_fast_naming_the_field(tmp_path, monk
     assert built == []  # no model was built, not even on the meta device
 
 
+@pytest.mark.slow  # timed (under 1 s)
 def test_sizes_within_bounds_but_too_many_parameters_together(tmp_path):
     def edit(config):
         config["encoder"].update(embed_dim=1024, depth=32, num_heads=8)

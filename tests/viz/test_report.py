@@ -125,6 +125,7 @@ def large_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return db
 
 
+@pytest.mark.slow  # timed, and 25,000 scenarios
 def test_report_of_25000_scenarios_is_quick_and_small(large_db: Path, tmp_path: Path) -> None:
     out = tmp_path / "report.html"
     start = time.perf_counter()
