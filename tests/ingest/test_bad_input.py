@@ -328,7 +328,8 @@ def test_reader_process_that_dies(tmp_path: Path, monkeypatch) -> None:
         return read_chunk(sources)
 
     monkeypatch.setattr(readers, "read_av2_chunk", dies_on_doomed)  # inherited by the forked readers
-    spill_dirs_before = set(Path("/dev/shm").glob("fmae-ingest-*")) if Path("/dev/shm").is_dir() else set()
+    # this process's spill folders only (named by its pid): other processes (xdist workers) ingest too
+    spill_dirs_before = set(Path("/dev/shm").glob(f"fmae-ingest-{os.getpid()}-*")) if Path("/dev/shm").is_dir() else set()
     db = tmp_path / "d.duckdb"
     args = ["ingest", "av2", str(data), "--db", str(db), "--workers", "2", "--batch-size", str(run.READ_CHUNK)]
     result = runner.invoke(app, args)
@@ -345,7 +346,7 @@ def test_reader_process_that_dies(tmp_path: Path, monkeypatch) -> None:
     assert whole == scenarios
     con.close()
     if Path("/dev/shm").is_dir():
-        assert set(Path("/dev/shm").glob("fmae-ingest-*")) == spill_dirs_before
+        assert set(Path("/dev/shm").glob(f"fmae-ingest-{os.getpid()}-*")) == spill_dirs_before
 
 
 def test_degenerate_lane_that_the_lane_query_never_selects_is_kept(scenario_copy, tmp_path: Path) -> None:

@@ -67,6 +67,8 @@ def test_reingest_is_a_noop_unless_replace(synth_dataset: Path, tmp_path: Path) 
 def test_parallel_readers_give_the_same_rows(tmp_path: Path) -> None:
     """Enough scenarios for several reader chunks, so that they go through the reader processes
     and the shared-memory hand-off; a bad scenario among them fails alone."""
+    import os
+
     from fmae_eval.ingest.run import READ_CHUNK
     from fmae_eval.synth import write_synthetic_dataset
 
@@ -75,13 +77,14 @@ def test_parallel_readers_give_the_same_rows(tmp_path: Path) -> None:
     broken = sorted(data.glob("*/log_map_archive_*.json"))[READ_CHUNK + 1]
     broken.write_text("{")
     serial, parallel = tmp_path / "s.duckdb", tmp_path / "p.duckdb"
-    spill_dirs_before = set(Path("/dev/shm").glob("fmae-ingest-*")) if Path("/dev/shm").is_dir() else set()
+    # this process's spill folders only (named by its pid): other processes (xdist workers) ingest too
+    spill_dirs_before = set(Path("/dev/shm").glob(f"fmae-ingest-{os.getpid()}-*")) if Path("/dev/shm").is_dir() else set()
     for db, workers in ((serial, "1"), (parallel, "2")):
         result = runner.invoke(app, ["ingest", "av2", str(data), "--db", str(db), "--workers", workers, "--batch-size", "20"])
         assert result.exit_code == 1 and f"{2 * READ_CHUNK + 2} ingested" in result.output, result.output
         assert _count(db, "select count(*) from ingest_errors where stage = 'read_map'") == 1
     if Path("/dev/shm").is_dir():
-        assert set(Path("/dev/shm").glob("fmae-ingest-*")) == spill_dirs_before
+        assert set(Path("/dev/shm").glob(f"fmae-ingest-{os.getpid()}-*")) == spill_dirs_before
     con = duckdb.connect()
     con.execute(f"attach '{serial}' as s (read_only)")
     con.execute(f"attach '{parallel}' as p (read_only)")
