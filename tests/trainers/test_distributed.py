@@ -14,8 +14,7 @@ from fmae_eval.db import Database
 from fmae_eval.features.dataset import load_features
 from fmae_eval.models import load_model
 from fmae_eval.models.batch import collate
-from tests.trainers.helpers import NUM_TRAIN, NUM_VAL
-from tests.trainers.helpers import rows
+from tests.trainers.helpers import NUM_TRAIN, NUM_VAL, rows
 from trainers.metrics import MetricSums
 
 pytestmark = pytest.mark.slow  # subprocesses (torchrun, kills)

@@ -9,8 +9,7 @@ from typer.testing import CliRunner
 from fmae_eval.cli import app
 from fmae_eval.features.constants import FEATURE_VERSION
 from tests.helpers import ingest_into
-from tests.trainers.helpers import NUM_TRAIN, NUM_VAL
-from tests.trainers.helpers import rows
+from tests.trainers.helpers import NUM_TRAIN, NUM_VAL, rows
 
 runner = CliRunner()
 TINY = ["--size", "tiny", "--epochs", "1", "--batch-size", "4", "--warmup-epochs", "0"]

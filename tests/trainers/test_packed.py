@@ -17,8 +17,7 @@ from trainers import data as data_module
 from trainers.data import PackedReader, ScenarioSamples, choose_reader, read_cached_features, train_loader
 from trainers.distributed import Dist
 from trainers.run import train
-from tests.trainers.helpers import NUM_TRAIN, NUM_VAL
-from tests.trainers.helpers import tiny_config
+from tests.trainers.helpers import NUM_TRAIN, NUM_VAL, tiny_config
 
 TRAIN, VAL = ScenarioSelection(split="train"), ScenarioSelection(split="val")
 QUIET = Console(stderr=True, quiet=True)

@@ -18,8 +18,7 @@ from fmae_eval.metrics import compute_metrics
 from fmae_eval.selection import ScenarioSelection
 from tests.consistency import assert_consistent
 from tests.helpers import start_fmae
-from tests.trainers.helpers import NUM_TRAIN, NUM_VAL
-from tests.trainers.helpers import rows
+from tests.trainers.helpers import NUM_TRAIN, NUM_VAL, rows
 from trainers.config import Recipe
 from trainers.sweep import SweepConfig, parse_vary, sweep
 
