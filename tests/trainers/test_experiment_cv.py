@@ -9,14 +9,11 @@ from rich.console import Console
 
 from fmae_eval.database.db import connect
 from fmae_eval.database.selection import ScenarioSelection
-from fmae_eval.experiments.pretrain_vs_scratch import (
-    ExperimentConfig,
-    pretrain_vs_scratch,
-)
+from fmae_eval.experiments.pretrain_vs_scratch import ExperimentConfig, pretrain_vs_scratch
 from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS, compute_metrics
 from fmae_eval.models import sizes
 from fmae_eval.predict.store import RunInfo, cv_predictions, write_run
-from tests.trainers.conftest import NUM_VAL
+from tests.trainers.helpers import NUM_VAL
 from trainers.config import Recipe
 
 

@@ -14,16 +14,9 @@ from fmae_eval.distributed import Dist
 from fmae_eval.features.dataset import read_cached
 from fmae_eval.features.packed import PackedFeatures, write_pack
 from fmae_eval.features.sample import FeatureError
-from tests.trainers.conftest import NUM_TRAIN, NUM_VAL
-from tests.trainers.helpers import tiny_config
+from tests.trainers.helpers import NUM_TRAIN, NUM_VAL, tiny_config
 from trainers import data as data_module
-from trainers.data import (
-    PackedReader,
-    ScenarioSamples,
-    choose_reader,
-    read_cached_features,
-    train_loader,
-)
+from trainers.data import PackedReader, ScenarioSamples, choose_reader, read_cached_features, train_loader
 from trainers.training import train
 
 TRAIN, VAL = ScenarioSelection(split="train"), ScenarioSelection(split="val")
