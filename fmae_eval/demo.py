@@ -20,6 +20,8 @@ from pathlib import Path
 
 from rich.console import Console
 
+from fmae_eval.database.db import Database
+
 console = Console(soft_wrap=True)
 
 OUT = Path("out") / "demo"
@@ -128,8 +130,6 @@ def main() -> None:
 
 
 def _first_val_scenario(db: Path) -> str:
-    from fmae_eval.database.db import Database
-
     with Database(db).reader() as con:
         return con.execute("select min(scenario_id) from scenarios where split = 'val'").fetchall()[0][0]
 

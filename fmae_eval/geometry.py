@@ -113,6 +113,7 @@ def midpoint_lines(
     right_start = np.concatenate([[0], np.cumsum(right_lengths)])
     irregular = np.flatnonzero(~regular)
     if len(irregular):
+        # lazy: av2's interpolation imports scipy; only the lanes that need resampling pay for it
         from av2.geometry.interpolate import (  # imports scipy: only when needed
             compute_midpoint_line,
             interp_arc,

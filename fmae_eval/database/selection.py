@@ -79,7 +79,8 @@ def validate_where(con: duckdb.DuckDBPyConnection, where: str) -> None:
 
 def select_scenario_ids(db: Database, selection: ScenarioSelection) -> list[str]:
     """The selected scenario ids, sorted. Reads `db` with external access disabled."""
-    clauses, params = ["true"], {}
+    clauses: list[str] = ["true"]
+    params: dict[str, str | list[str]] = {}
     if selection.split:
         clauses.append("split = $split")
         params["split"] = selection.split

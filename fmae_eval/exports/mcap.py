@@ -191,8 +191,12 @@ class _Scene:
     """The Foxglove channels of one log and the messages written on them."""
 
     def __init__(self, log: ProfileWriter, runs: list[str], scene: bool) -> None:
-        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import (
+            FrameTransform,  # lazy: the protobuf classes load only when a log is written
+        )
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import (
+            SceneUpdate,  # lazy: the protobuf classes load only when a log is written
+        )
 
         def channel(topic: str, message: type) -> int:
             return log.add_channel(topic, foxglove.schema_name(message), foxglove.SCHEMA_ENCODING,

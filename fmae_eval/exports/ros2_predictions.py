@@ -21,6 +21,7 @@ from pathlib import Path
 import duckdb
 import numpy as np
 import pyarrow as pa
+from mcap.records import Channel, Message, Schema
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_FUTURE_NUM_TIMESTEPS
 from fmae_eval.constants import AV2_MAX_SCORED_MODES as MAX_MODES
@@ -101,8 +102,6 @@ def _scan(bag: Path, topic: str, windows: list[_Window]) -> str | None:
     reader = BagReader(bag, LogSettings(objects_topic=topic, static_map=MapVersion(0, 0, [])))
     channels: dict[int, object] = {}
     schemas: dict[int, object] = {}
-    from mcap.records import Channel, Message, Schema
-
     try:
         reader.parts = bag_parts(bag)
         for record, _ in reader._records():

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -55,7 +57,10 @@ def write_pack(db: Database, scenario_ids: Sequence[str], folder: Path,
     the scan meets them; the index puts them back in selection order), through one read-only
     connection: memory holds one record batch, and the cache is read once whatever its size.
     """
-    from fmae_eval.features.dataset import _check, _query
+    from fmae_eval.features.dataset import (  # lazy: dataset imports torch, which the pack-writing child process never needs
+        _check,
+        _query,
+    )
 
     folder = Path(folder)
     folder.mkdir(parents=True)
@@ -99,9 +104,6 @@ def write_pack_in_child(db: Database, scenario_ids: Sequence[str], folder: Path,
     pages its scan read (about the size of the features) until its process ends, and this way
     that process is not a training's. The ids go through a file beside `folder`, progress and the
     error (one line) through the child's stdout and stderr."""
-    import subprocess
-    import sys
-
     folder = Path(folder)
     ids_file = folder.with_name(folder.name + ".ids")
     ids_file.write_text("\n".join(scenario_ids))
@@ -132,8 +134,6 @@ def write_pack_in_child(db: Database, scenario_ids: Sequence[str], folder: Path,
 
 def _main(argv: list[str]) -> int:
     """``python -m fmae_eval.features.packed DB FOLDER IDS_FILE``: what write_pack_in_child runs."""
-    import sys
-
     db, folder, ids_file = argv
     ids = Path(ids_file).read_text().split("\n") if Path(ids_file).stat().st_size else []
     try:

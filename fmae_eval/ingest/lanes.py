@@ -121,8 +121,12 @@ def _lane_query_can_select(left_xy: np.ndarray, right_xy: np.ndarray) -> bool:
     if len(left_xy) < 2 or len(right_xy) < 2:
         return True
     # imported here: this is the rare path, for degenerate lanes only
-    from av2.geometry.interpolate import interp_arc
-    from av2.map.lane_segment import WPT_INFINITY_NORM_INTERP_NUM
+    from av2.geometry.interpolate import (
+        interp_arc,  # lazy: av2's interpolation imports scipy; only the lanes that need resampling pay for it
+    )
+    from av2.map.lane_segment import (
+        WPT_INFINITY_NORM_INTERP_NUM,  # lazy: av2's map module imports scipy; only the lanes that need resampling pay for it
+    )
 
     with np.errstate(invalid="ignore", divide="ignore"):
         return any(np.isfinite(interp_arc(WPT_INFINITY_NORM_INTERP_NUM, xy)).all() for xy in (left_xy, right_xy))

@@ -86,7 +86,9 @@ class _Ranks:
         self.rank = int(os.environ.get("RANK", "0"))
         self._dist = None
         if self.world_size > 1:
-            from fmae_eval import distributed
+            from fmae_eval import (
+                distributed,  # lazy: torch.distributed, only under torchrun; constant-velocity runs import no torch
+            )
 
             self._dist = distributed.setup("cpu")  # gloo: forecasting runs on the CPU
 

@@ -44,10 +44,15 @@ def build_report(db: Database, config: ReportConfig, out: Path,
     Progress: `on_start(total)` with the number of steps (gallery scenes read, figures drawn),
     called again with the exact number once the gallery is chosen; `on_step()` after each.
     """
-    from fmae_eval.report.render import render
-    from fmae_eval.viz.charts import metrics_chart, training_figure
-    from fmae_eval.viz.output import figure_bytes
-    from fmae_eval.viz.scenes import scene_panel
+    from fmae_eval.report.render import render  # lazy: matplotlib, through the figures: only when a report is written
+    from fmae_eval.viz.charts import (  # lazy: matplotlib, through the figures: only when a report is written
+        metrics_chart,
+        training_figure,
+    )
+    from fmae_eval.viz.output import (
+        figure_bytes,  # lazy: matplotlib, through the figures: only when a report is written
+    )
+    from fmae_eval.viz.scenes import scene_panel  # lazy: matplotlib, through the figures: only when a report is written
 
     db.refuse_as_output(out)
     total = config.gallery_worst + config.gallery_sample

@@ -126,6 +126,7 @@ def collect(con: duckdb.DuckDBPyConnection, database: str, config: ReportConfig,
                       train_runs)
     types = dict(con.execute("select scenario_id, trajectory_type from scenario_slices where list_contains(?, "
                              "scenario_id)", [worst_ids + sample_ids]).fetchall())
+    # lazy: fetch imports torch: only when scenes are drawn
     from fmae_eval.features.fetch import (
         storage_ranges,  # imports torch: only when scenes are drawn
     )

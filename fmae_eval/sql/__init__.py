@@ -34,6 +34,13 @@ class SqlFile:
     version: int | None = None  # migrations only
 
 
+@dataclass(frozen=True)
+class Migration(SqlFile):
+    """A table migration of ``schemas/``: always numbered."""
+
+    version: int = 0
+
+
 def _folder(*parts: str) -> Traversable:
     folder = _ROOT.joinpath(*parts)
     if not folder.is_dir():
@@ -45,7 +52,7 @@ def _sql_files(folder: Traversable) -> list[Traversable]:
     return sorted((f for f in folder.iterdir() if f.is_file() and f.name.endswith(".sql")), key=lambda f: f.name)
 
 
-def migrations() -> list[SqlFile]:
+def migrations() -> list[Migration]:
     """The table migrations of ``schemas/``, in the order they are applied."""
     folder = _folder("schemas")
     found = []
@@ -53,7 +60,7 @@ def migrations() -> list[SqlFile]:
         match = _MIGRATION.match(entry.name)
         if match is None:
             raise FmaeError(f"{entry}: schema files must be named NNN_name.sql; rename it")
-        found.append(SqlFile(match.group(2), entry.read_text(), str(entry), int(match.group(1))))
+        found.append(Migration(match.group(2), entry.read_text(), str(entry), int(match.group(1))))
     if not found:
         raise FmaeError(f"{folder}: no schema files; the installation is incomplete, reinstall fmae")
     found.sort(key=lambda f: f.version)

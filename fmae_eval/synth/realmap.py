@@ -62,7 +62,10 @@ def parse_map(path: Path) -> MapData:
         raise _bad(path, f"cannot read JSON: {e}") from None
     if not isinstance(data, dict) or not isinstance(data.get("lane_segments"), dict):
         raise _bad(path, "no 'lane_segments' object")
-    from av2.map.lane_segment import LaneMarkType, LaneType  # what av2's loader accepts
+    from av2.map.lane_segment import (  # lazy: av2's map module (scipy): only for maps av2's loader must read
+        LaneMarkType,
+        LaneType,
+    )
 
     lane_types = {t.value for t in LaneType}
     mark_types = {t.value for t in LaneMarkType}

@@ -15,9 +15,10 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
+from mcap.writer import CompressionType, Writer
 
 from fmae_eval.sources.ros2 import msgs
-from fmae_eval.sources.ros2.decoders import LABELS
+from fmae_eval.sources.ros2.decoders import LABELS, _types_from_schema
 from fmae_eval.sources.ros2.lanelet2 import SUBTYPE_OF_LANE_TYPE, mark_tags
 
 TRACK_NAMESPACE = uuid.UUID("0b5e2d7c-2a43-5f0e-8d43-6661652d726f")
@@ -53,8 +54,6 @@ class BagWriter:
                                  "type_description_hash text not null)")
             self.definitions = definitions
         else:
-            from mcap.writer import CompressionType, Writer
-
             self.stream = open(self.path, "wb")
             self.writer = Writer(self.stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
             self.writer.start(profile="ros2", library="fmae")
@@ -187,9 +186,7 @@ def predicted_objects(store, stamp_ns: int, objects: list[tuple], frame_id: str 
 
 def auto_typestore():
     """A typestore with the autoware_auto IDL definitions (for writing old-style bags)."""
-    from rosbags.typesys import Stores, get_typestore
-
-    from fmae_eval.sources.ros2.decoders import _types_from_schema
+    from rosbags.typesys import Stores, get_typestore  # lazy: rosbags' type system: only when a bag is written
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     types = _types_from_schema(msgs.AUTO_TRACKED_OBJECTS, "ros2idl", msgs.auto_idl_schema())
@@ -210,7 +207,7 @@ def write_lanelet2(lanes: list[dict], path: Path, origin: tuple[float, float] | 
     node_elements, way_elements, relations = [], [], []
     project = None
     if origin is not None:
-        from pyproj import Transformer
+        from pyproj import Transformer  # lazy: pyproj: only for Lanelet2 maps in geographic coordinates
 
         zone = int((origin[1] + 180) // 6) % 60 + 1
         epsg = (32600 if origin[0] >= 0 else 32700) + zone

@@ -68,8 +68,10 @@ def scale_bar_length(extent_m: float) -> int:
 
 
 def add_scale_bar(ax: "Axes", extent_m: float, fontsize: float = 8) -> None:
-    from matplotlib.font_manager import FontProperties
-    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+    from matplotlib.font_manager import FontProperties  # lazy: matplotlib: only when a figure is drawn
+    from mpl_toolkits.axes_grid1.anchored_artists import (
+        AnchoredSizeBar,  # lazy: matplotlib: only when a figure is drawn
+    )
 
     length = scale_bar_length(extent_m)
     bar = AnchoredSizeBar(ax.transData, length, f"{length} m", "lower right", pad=0.4, borderpad=0.6, sep=3,
@@ -79,7 +81,7 @@ def add_scale_bar(ax: "Axes", extent_m: float, fontsize: float = 8) -> None:
 
 
 def _draw_lanes(ax: "Axes", scene: Scene, thumb: bool) -> None:
-    from matplotlib.collections import LineCollection, PolyCollection
+    from matplotlib.collections import LineCollection, PolyCollection  # lazy: matplotlib: only when a figure is drawn
 
     polygons = [np.concatenate([lane.left, lane.right[::-1]]) for lane in scene.lanes if len(lane.left)]
     ax.add_collection(PolyCollection(polygons, facecolors=DRIVABLE_COLOR, edgecolors="#dadada",
@@ -89,8 +91,8 @@ def _draw_lanes(ax: "Axes", scene: Scene, thumb: bool) -> None:
 
 
 def _draw_agents(ax: "Axes", scene: Scene, thumb: bool) -> list["Artist"]:
-    from matplotlib.collections import LineCollection
-    from matplotlib.lines import Line2D
+    from matplotlib.collections import LineCollection  # lazy: matplotlib: only when a figure is drawn
+    from matplotlib.lines import Line2D  # lazy: matplotlib: only when a figure is drawn
 
     others = [t for t in scene.tracks if t.track_id != scene.focal_track_id]
     lines = [h for h in (_history(t.xy, t.steps) for t in others) if len(h) > 1]
@@ -162,7 +164,7 @@ def _inset_corner(ax: "Axes", scene: Scene, view: tuple[float, float, float, flo
 
 
 def _draw_layers(ax: "Axes", scene: Scene, thumb: bool, order: list[str]) -> list["Artist"]:
-    from matplotlib.lines import Line2D
+    from matplotlib.lines import Line2D  # lazy: matplotlib: only when a figure is drawn
 
     _draw_lanes(ax, scene, thumb)
     handles = _draw_agents(ax, scene, thumb)

@@ -33,7 +33,7 @@ RC = {"svg.fonttype": "none", "font.size": 9, "axes.titlesize": 10, "legend.font
 @contextmanager
 def styled() -> Iterator[None]:
     """The shared look (font sizes, SVG text as text); build and save every figure inside it."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib: only when a figure is drawn
 
     with matplotlib.rc_context(RC):
         yield
@@ -53,8 +53,8 @@ def figure_format(out: Path) -> str:
 
 def new_figure(width_in: float, height_in: float) -> "Figure":
     """A figure with its own Agg canvas (nothing global is touched: safe in any process)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # lazy: matplotlib: only when a figure is drawn
+    from matplotlib.figure import Figure  # lazy: matplotlib: only when a figure is drawn
 
     fig = Figure(figsize=(width_in, height_in), layout="constrained")
     FigureCanvasAgg(fig)

@@ -65,9 +65,9 @@ class Reconstruction:
 
 def reconstruct(model: "PretrainModel", sample: dict[str, Any], seed: int) -> Reconstruction:
     """Runs the pre-training model on one featurised scenario with a mask drawn from `seed`."""
-    import torch
+    import torch  # lazy: torch: only when a reconstruction is drawn
 
-    from fmae_eval.models.batch import collate
+    from fmae_eval.models.batch import collate  # lazy: torch, through the batch: only when a reconstruction is drawn
 
     batch = collate([sample])
     with torch.no_grad():
@@ -110,7 +110,7 @@ def _view(rec: Reconstruction) -> tuple[float, float, float, float]:
 
 
 def _lines(ax: "Axes", lines: list[np.ndarray], color: str, width: float, style: str = "-", z: int = 2) -> None:
-    from matplotlib.collections import LineCollection
+    from matplotlib.collections import LineCollection  # lazy: matplotlib: only when a figure is drawn
 
     ax.add_collection(LineCollection(lines, colors=color, linewidths=width, linestyles=style, zorder=z,
                                      capstyle="round"))
@@ -144,7 +144,7 @@ def _panel(ax: "Axes", rec: Reconstruction, kind: str) -> None:
 
 def reconstruction_figure(rec: Reconstruction, checkpoint_name: str) -> "Figure":
     """Three panels side by side, as the paper's Figure 1: original, masked input, reconstruction."""
-    from matplotlib.lines import Line2D
+    from matplotlib.lines import Line2D  # lazy: matplotlib: only when a figure is drawn
 
     agents_hiding_history = int((~rec.history_visible).sum())
     lanes_hidden = int((~rec.lane_visible).sum())

@@ -66,7 +66,7 @@ def contact_sheet(scenes: Sequence[Scene], captions: Sequence[str], title: str,
 
 def _legend_for_sheet(fig: "Figure", handles: dict[str, object], runs: Sequence[str] | None) -> None:
     """What the lines are, and the run names only: each panel's numbers are in its caption."""
-    from matplotlib.lines import Line2D
+    from matplotlib.lines import Line2D  # lazy: matplotlib: only when a figure is drawn
 
     labels = {"focal": "focal track: history, position now", "agents": "other agents", "truth": "ground truth"}
     shown = []
