@@ -58,6 +58,7 @@ class DatabaseLockedError(FmaeError):
 
 
 def explain_open_error(path: Path, exc: duckdb.Error) -> FmaeError:
+    """The FmaeError for a failed DuckDB open of `path`: locked (naming the holder), not a database, or other."""
     text = str(exc)
     lock = _LOCK_HOLDER.search(text)
     if lock is not None:
@@ -93,9 +94,11 @@ class Database:
 
     @property
     def wal_path(self) -> Path:
+        """The DuckDB write-ahead log beside the file (`<name>.wal`)."""
         return self.path.with_name(self.path.name + ".wal")
 
     def exists(self) -> bool:
+        """Whether the path is a database file or a Parquet export folder."""
         return self.path.is_file() or self.is_export()
 
     def is_export(self) -> bool:
@@ -176,6 +179,7 @@ class Database:
 
     @contextmanager
     def reader(self, *, external_access: bool = True) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A read-only connection, closed on exit."""
         con = self.connect(read_only=True, external_access=external_access)
         try:
             yield con
@@ -184,6 +188,7 @@ class Database:
 
     @contextmanager
     def writer(self) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A writable connection, closed on exit."""
         con = self.connect(read_only=False)
         try:
             yield con

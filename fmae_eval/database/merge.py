@@ -27,6 +27,7 @@ NOT_MERGED = ("schema_version", "runs", "predictions", "joint_predictions", "tra
 
 @dataclass(frozen=True)
 class PartResult:
+    """One part's outcome: scenarios merged, status ("merged", "already merged", "refused") and a one-line message."""
     part: Path
     scenarios: int  # merged by this call
     status: str  # "merged", "already merged", "refused"

@@ -22,18 +22,22 @@ FORMAT = 1
 
 
 def is_export(path: Path) -> bool:
+    """Whether `path` is a folder holding an fmae export manifest."""
     return Path(path).is_dir() and (Path(path) / MANIFEST).is_file()
 
 
 def quote_name(name: str) -> str:
+    """`name` as a double-quoted SQL identifier."""
     return '"' + name.replace('"', '""') + '"'
 
 
 def sql_literal(text: str) -> str:
+    """`text` as a single-quoted SQL string literal."""
     return "'" + text.replace("'", "''") + "'"
 
 
 def read_manifest(folder: Path) -> dict[str, Any]:
+    """The export's manifest; raises FmaeError if unreadable or of another format."""
     try:
         manifest = json.loads((Path(folder) / MANIFEST).read_text())
     except (OSError, ValueError) as exc:

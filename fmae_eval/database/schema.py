@@ -28,6 +28,7 @@ RETIRED_MIGRATIONS: dict[int, str] = {23: "scenario_metrics", 24: "scenario_slic
 
 
 def known_versions() -> set[int]:
+    """Every migration version this fmae knows, retired ones included."""
     return {m.version for m in sql.migrations()} | set(RETIRED_MIGRATIONS)
 
 

@@ -19,11 +19,13 @@ from fmae_eval.errors import FmaeError, first_line
 
 @dataclass(frozen=True)
 class ScenarioSelection:
+    """Which scenarios a command works on: a split, cities and a `--where` predicate (all optional)."""
     split: str | None = None
     cities: tuple[str, ...] = ()
     where: str | None = None
 
     def describe(self) -> str:
+        """The selection in words, e.g. "split val; cities PIT" ("all scenarios" if empty)."""
         parts = []
         if self.split:
             parts.append(f"split {self.split}")

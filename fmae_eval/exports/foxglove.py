@@ -82,6 +82,7 @@ def file_descriptor_set(message: type[Message]) -> bytes:
 
 
 def schema_name(message: type[Message]) -> str:
+    """The protobuf full name of `message`, as MCAP schemas name it."""
     return message.DESCRIPTOR.full_name
 
 
@@ -90,6 +91,7 @@ def _colour(rgba: Sequence[float]) -> Color:
 
 
 def run_colour(index: int, alpha: float = 1.0) -> tuple[float, float, float, float]:
+    """The RGBA colour of the run at `index` (cycling RUN_COLOURS), with `alpha`."""
     r, g, b = RUN_COLOURS[index % len(RUN_COLOURS)]
     return (r, g, b, alpha)
 

@@ -91,6 +91,7 @@ class ExportConfig:
     map_topic: str = MAP_TOPIC
 
     def check(self) -> None:
+        """Raises FmaeError unless one of ids / split is given, `--city` goes with `--split`, `out` is no folder."""
         if bool(self.scenario_ids) == (self.split is not None):
             raise FmaeError("give the scenarios to export: --scenario ID (repeatable) or --split S, not both")
         if self.city and self.scenario_ids:
@@ -114,11 +115,13 @@ class Placement:
     start_ns: int
 
     def time_ns(self, step: int) -> int:
+        """Log time in ns of the scenario's step `step`."""
         return self.start_ns + step * STEP_NS
 
 
 @dataclass
 class ExportSummary:
+    """What an export wrote: scenarios, frames, ground truths, forecasts per run, and the seconds it took."""
     out: Path
     city: str
     log_id: str
@@ -145,6 +148,7 @@ def plan_timeline(rows: list[tuple]) -> list[Placement]:
 
 
 def default_log_id(scenario_ids: list[str]) -> str:
+    """The scenario id for one scenario, else "fmae-export-" and 16 hex digits of a hash of the ids."""
     if len(scenario_ids) == 1:
         return scenario_ids[0]
     return "fmae-export-" + hashlib.sha256("\n".join(scenario_ids).encode()).hexdigest()[:16]

@@ -32,6 +32,7 @@ class Tracks:
 
     @classmethod
     def read(cls, con: duckdb.DuckDBPyConnection, ids: list[str]) -> Tracks:
+        """The object_states rows of scenarios `ids`, in one query."""
         table = con.sql(
             "select scenario_id, timestep, track_id, object_type, object_category, position_x, position_y, heading, "
             "velocity_x, velocity_y from object_states where list_contains($ids, scenario_id) "
@@ -49,6 +50,7 @@ class Tracks:
 
 
 def read_lanes(con: duckdb.DuckDBPyConnection, ids: list[str]) -> dict[str, list[dict]]:
+    """lane_segments rows per scenario of `ids`, in lane_index order."""
     table = con.sql(
         "select * exclude (lane_width_m) from lane_segments where list_contains($ids, scenario_id) "
         "order by scenario_id, lane_index", params={"ids": ids}).to_arrow_table()
@@ -89,6 +91,7 @@ def read_forecasts(con: duckdb.DuckDBPyConnection, ids: list[str], runs: list[st
 
 
 def read_ground_truth(con: duckdb.DuckDBPyConnection, ids: list[str]) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
+    """Per scenario of `ids`: (focal track id, x, y) of its ground-truth future, float64 arrays."""
     rows = con.execute("select scenario_id, track_id, x, y from focal_ground_truth "
                        "where list_contains($ids, scenario_id)", {"ids": ids}).fetchall()
     return {r[0]: (r[1], np.array(r[2], dtype=np.float64), np.array(r[3], dtype=np.float64)) for r in rows}

@@ -52,6 +52,7 @@ class _Window:
 
 @dataclass
 class Imported:
+    """Predictions read from bags: the rows (PREDICTION_COLUMNS), rejected windows, and the windows seen."""
     rows: pa.Table  # PREDICTION_COLUMNS
     rejected: list[IngestFailure]
     windows: int  # windows of the bags in the database
@@ -66,6 +67,7 @@ def _windows(con: duckdb.DuckDBPyConnection, bag: Path) -> list[_Window]:
 
 
 def read_predictions(con: duckdb.DuckDBPyConnection, bags: list[Path], topic: str) -> Imported:
+    """The focal object's forecasts on `topic` in `bags`, one per ingested window; raises if a bag was not ingested."""
     rows = {"scenario_id": [], "track_id": [], "mode": [], "probability": [], "x": [], "y": []}
     rejected: list[IngestFailure] = []
     total = 0

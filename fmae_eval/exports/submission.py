@@ -145,6 +145,7 @@ def _tracks(ids: list[str]) -> str:
 
 @dataclass(frozen=True)
 class SubmissionProblem:
+    """A scenario left out of an imported submission and why (scenario_id None: rows without one)."""
     scenario_id: str | None  # None: rows without a scenario id (the reason names them)
     reason: str
 
