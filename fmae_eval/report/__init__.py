@@ -29,6 +29,7 @@ __all__ = ["ReportConfig", "ReportResult", "build_report"]
 
 @dataclass(frozen=True)
 class ReportResult:
+    """The report written: path, size in bytes, scenarios scored, scenarios drawn, training runs charted."""
     out: Path
     bytes: int
     scored: int  # scenarios scored by at least one run

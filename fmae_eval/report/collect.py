@@ -33,6 +33,7 @@ WORST_TABLE_ROWS = 100
 
 @dataclass(frozen=True)
 class ReportConfig:
+    """What the report shows: the runs, city groups, gallery and worst-table sizes, the seed, training runs, the ranking metric."""
     runs: tuple[str, ...]
     city_groups: tuple[tuple[str, tuple[str, ...]], ...] = DEFAULT_CITY_GROUPS
     gallery_worst: int = GALLERY_WORST
@@ -45,6 +46,7 @@ class ReportConfig:
 
 @dataclass(frozen=True)
 class GalleryEntry:
+    """A gallery scene with its rank among the worst (None in the random sample) and trajectory type."""
     scene: Scene
     rank: int | None  # 1 = the worst; None for the random sample
     trajectory_type: str
@@ -52,6 +54,7 @@ class GalleryEntry:
 
 @dataclass
 class ReportData:
+    """Everything the report draws, read from the database by `collect`."""
     config: ReportConfig
     database: str
     runs: pa.Table  # one row per run: run, kind, checkpoint_path, created_at, num_scenarios, num_modes

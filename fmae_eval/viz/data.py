@@ -28,6 +28,7 @@ _ALL_ROWS = {"object_lo": 0, "object_hi": (1 << 62) - 1, "lane_lo": 0, "lane_hi"
 
 @dataclass(frozen=True)
 class Track:
+    """One track's observed steps: its type, category (0 fragment .. 3 focal) and (T, 2) world positions."""
     track_id: str
     object_type: str
     category: int  # 0 fragment, 1 unscored, 2 scored, 3 focal
@@ -37,6 +38,7 @@ class Track:
 
 @dataclass(frozen=True)
 class Lane:
+    """One lane segment: type, intersection flag, (P, 2) / (Q, 2) boundaries and its (20, 2) centerline."""
     lane_type: str
     is_intersection: bool
     left: np.ndarray  # (P, 2) boundary waypoints
@@ -56,6 +58,7 @@ class Forecast:
 
 @dataclass(frozen=True)
 class Scene:
+    """One scenario as drawn: its tracks, lanes, the focal's (60, 2) ground truth if any, and the runs' forecasts."""
     scenario_id: str
     split: str
     city: str
@@ -68,6 +71,7 @@ class Scene:
 
     @property
     def focal(self) -> Track | None:
+        """The focal track, None if the scenario has no track of that id."""
         return next((t for t in self.tracks if t.track_id == self.focal_track_id), None)
 
 
@@ -180,6 +184,7 @@ def worst_scenarios(con: duckdb.DuckDBPyConnection, run: str, by: str, n: int) -
 
 @dataclass(frozen=True)
 class TrainingHistory:
+    """A training run's epochs (lr, losses, displacement metrics), its phase and best epoch."""
     name: str
     phase: str
     best_epoch: int | None

@@ -68,6 +68,7 @@ def scale_bar_length(extent_m: float) -> int:
 
 
 def add_scale_bar(ax: "Axes", extent_m: float, fontsize: float = 8) -> None:
+    """Draws a 1/2/5 x 10^k metre scale bar in the lower right of `ax`."""
     from matplotlib.font_manager import FontProperties
     from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
@@ -129,6 +130,7 @@ def _draw_forecast(ax: "Axes", forecast: Forecast, color: str, thumb: bool) -> N
 
 
 def forecast_label(forecast: Forecast) -> str:
+    """The legend line of a forecast: run, minFDE6 / minADE6 in metres (or no ground truth), modes."""
     m = forecast.metrics
     scores = (f"minFDE6 {m['minFDE6']:.2f} m, minADE6 {m['minADE6']:.2f} m" if "minFDE6" in m
               else "no ground truth to score")

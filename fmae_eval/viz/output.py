@@ -40,6 +40,7 @@ def styled() -> Iterator[None]:
 
 
 def run_color(index: int) -> str:
+    """The colour of the run at `index`, cycling RUN_COLORS."""
     return RUN_COLORS[index % len(RUN_COLORS)]
 
 

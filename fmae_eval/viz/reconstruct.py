@@ -60,6 +60,7 @@ class Reconstruction:
 
     @property
     def has_future(self) -> np.ndarray:
+        """(N,) bool: agents with at least one valid future step."""
         return self.future_valid.any(axis=1)
 
 

@@ -19,6 +19,7 @@ PANEL_IN = 3.2  # a contact sheet's panel, inches
 
 
 def scene_title(scene: Scene) -> str:
+    """The figure title: scenario id, then city, source and split."""
     return f"scenario {scene.scenario_id}\n{scene.city} · source {scene.source} · split {scene.split}"
 
 
