@@ -31,7 +31,7 @@ DEFAULT_ITERATIONS: Final[int] = 10
 
 @dataclass(frozen=True)
 class Merged:
-    """Per scenario and output mode: the pooled mode it takes (S, C), its probability (S, C) and whether it exists (S, C)."""
+    """(S, C) arrays: per output mode, the pooled mode it takes, its probability and whether it exists."""
     member: np.ndarray  # (S, C) int: index into N of the pooled mode whose trajectory the output mode takes
     probability: np.ndarray  # (S, C) float64: the output mode's probability (0 where not kept)
     keep: np.ndarray  # (S, C) bool: the output mode exists

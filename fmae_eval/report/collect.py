@@ -33,7 +33,7 @@ WORST_TABLE_ROWS = 100
 
 @dataclass(frozen=True)
 class ReportConfig:
-    """What the report shows: the runs, city groups, gallery and worst-table sizes, the seed, training runs, the ranking metric."""
+    """What the report shows: runs, city groups, gallery and worst-table sizes, seed, training runs, ranking metric."""
     runs: tuple[str, ...]
     city_groups: tuple[tuple[str, tuple[str, ...]], ...] = DEFAULT_CITY_GROUPS
     gallery_worst: int = GALLERY_WORST
