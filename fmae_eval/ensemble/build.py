@@ -56,7 +56,7 @@ class EnsembleConfig:
     replace: bool = False
 
     def check(self) -> None:
-        """Raises FmaeError for no or repeated runs, an out-run among them, bad method, modes, weights, radius, iterations."""
+        """Raises FmaeError on no or repeated runs, an out-run among them, bad method, modes, weights, radius..."""
         if not self.runs:
             raise FmaeError("give at least one --run to ensemble")
         repeated = sorted({r for r in self.runs if self.runs.count(r) > 1})
@@ -88,7 +88,7 @@ class EnsembleConfig:
         return weights / weights.sum()
 
     def model_config(self, members: list[dict], left_out: int) -> dict:
-        """The run's model_config: {"ensemble": method, modes, radius (iterations for kmeans), members, intersect, left out}."""
+        """The run's model_config: {"ensemble": {method, modes, radius_m[, iterations], members, intersect, ...}}."""
         parameters = {"radius_m": self.radius_m, **({"iterations": self.iterations} if self.method == "kmeans" else {})}
         return {"ensemble": {"method": self.method, "modes": self.modes, **parameters, "members": members,
                              "intersect": self.intersect, "scenarios_left_out": left_out}}

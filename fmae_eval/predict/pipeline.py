@@ -61,6 +61,7 @@ class ChunkReader:
 
     @contextmanager
     def open(self) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A short read-only connection, after a pause that lets writers in; `ranges` recomputed if an ingest wrote."""
         if self._closed_at is not None:  # the model's forward pass usually takes longer: no wait then
             time.sleep(max(0.0, min(FREE_GAP_S, self._held_s) - (time.monotonic() - self._closed_at)))
         opened = time.monotonic()

@@ -63,6 +63,7 @@ class Staging:
 
     @classmethod
     def create(cls, db: Database) -> "Staging":
+        """A new staging folder beside `db`, after removing stale ones."""
         remove_stale_staging(db)
         return cls(make_folder(db.path.parent, _prefix(db), "predict stages its forecasts in"))
 
@@ -84,19 +85,24 @@ class Staging:
         os.replace(tmp, self.folder / RUN_FILE)
 
     def parts(self) -> list[Path]:
+        """The Parquet parts written so far, sorted."""
         return sorted(self.folder.glob(PART_GLOB))
 
     def dataset(self) -> ds.Dataset:
+        """The parts as one Arrow dataset (PART_SCHEMA)."""
         return dataset_of(self.parts())
 
     def keep(self) -> None:
+        """Marks the folder KEPT, so it is not removed as stale (for `fmae import parts`)."""
         (self.folder / KEPT_FILE).write_text("kept by fmae predict: write it with `fmae import parts`\n")
 
     def remove(self) -> None:
+        """Deletes the folder and everything in it."""
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
 def dataset_of(parts: Sequence[Path]) -> ds.Dataset:
+    """The Parquet files `parts` as one Arrow dataset of PART_SCHEMA."""
     return ds.dataset([str(p) for p in parts], schema=PART_SCHEMA, format="parquet")
 
 

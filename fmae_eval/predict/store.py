@@ -36,6 +36,7 @@ NAMED_REJECTIONS = 5  # scenario ids a one-line note names
 
 @dataclass(frozen=True)
 class RunInfo:
+    """A run's row in `runs`: name, kind, checkpoint, model config and task; raises ValueError for an unknown task."""
     run: str
     kind: str  # 'checkpoint', 'cv' or 'submission'
     checkpoint_path: str | None = None
@@ -120,6 +121,7 @@ def _non_finite(rows: pa.Table, info: RunInfo) -> tuple[pa.Table, list[IngestFai
 
 
 def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of the file at `path`, read in 1 MiB blocks."""
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):

@@ -43,6 +43,7 @@ _NOISE_BASIS = _noise_basis()
 
 @dataclass(eq=False)
 class Agent:
+    """One synthetic agent: type, behaviour, its (110, 2) positions and headings, and the route it follows if any."""
     object_type: str
     behaviour: str
     positions: np.ndarray | None  # (110, 2): clean after realise_all, noisy after finish_all
@@ -348,6 +349,7 @@ def pedestrian(map_data: MapData, rng: np.random.Generator, behaviour: str, refe
 
 def cyclist(map_data: MapData, rng: np.random.Generator, behaviour: str, reference: np.ndarray,
             radius: float) -> Agent | None:
+    """A cyclist in a bike lane near `reference`, else at the kerb of an outer vehicle lane; None if neither is near."""
     bike_lanes = map_data.near(reference, radius, "bike", "!inter")
     if bike_lanes:
         return lane_follower(map_data, rng, behaviour, "cyclist", reference, radius, lanes=bike_lanes)

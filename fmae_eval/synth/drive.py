@@ -185,6 +185,7 @@ def _traffic(rng: np.random.Generator, ring: _Ring) -> _Traffic:
 
 @dataclass(frozen=True)
 class DriveLog:
+    """The drive written: path, city, log id, frames and lane segments."""
     path: Path
     city: str
     log_id: str

@@ -55,6 +55,7 @@ class MapData:
     _near_cache: dict = field(default_factory=dict)
 
     def finalize(self) -> "MapData":
+        """Fills each lane's arc lengths, headings, turn and `table` rows, the lookup arrays and flags; returns self."""
         for lane in self.lanes.values():
             lane.arc_length = cumulative_lengths(lane.center)
             lane.length = float(lane.arc_length[-1])
@@ -140,10 +141,12 @@ class Route:
     lanes: list[tuple[int, float, float]] = field(default_factory=list)  # (id, s0, s1)
 
     def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (T, 2) and path headings (T,) at arc lengths `s`."""
         positions, headings = eval_routes([self], np.asarray(s, dtype=float)[None])
         return positions[0], headings[0]
 
     def lane_turns(self, map_data: MapData, s_from: float, s_to: float) -> list[str]:
+        """The turns ("left", "right", "straight") of the route's lanes overlapping s in (s_from, s_to)."""
         return [map_data.lanes[i].turn for i, start, end in self.lanes if end > s_from and start < s_to]
 
 
@@ -180,6 +183,7 @@ class PackedRoutes:
 
 
 def pack_routes(routes: list[Route]) -> PackedRoutes:
+    """`routes` packed into one PackedRoutes table, each lane table copied once."""
     sources: dict[int, tuple[np.ndarray, int]] = {}  # id(table) -> (table, its first row in the packed table)
     packed_rows = 0
     starts, counts, arc_offsets, heading_offsets = [], [], [], []

@@ -39,6 +39,7 @@ def json_centerline(center: np.ndarray, length: float) -> np.ndarray:
 
 @dataclass(eq=False)
 class MapTemplate:
+    """A map's JSON text with a slot per number, the waypoints to fill in and where each goes."""
     skeleton: np.ndarray  # uint8 text with NUL where numbers go
     placeholders: np.ndarray  # indices of the NULs
     xy: np.ndarray  # (P, 2) local coordinates of every waypoint, in file order

@@ -104,6 +104,7 @@ class _Builder:
 
 
 def link(before: Lane, after: Lane) -> None:
+    """Makes `after` a successor of `before` (and `before` its predecessor)."""
     before.successors.append(after.id)
     after.predecessors.append(before.id)
 

@@ -61,6 +61,7 @@ class BagWriter:
             self.channels: dict[str, int] = {}
 
     def add(self, topic: str, typename: str, schema_encoding: str = "ros2msg", schema: str | None = None) -> None:
+        """Registers `topic` of message type `typename` (its schema from msgs unless given)."""
         text = schema if schema is not None else msgs.msg_schema(typename)
         if self.db3:
             topic_id = len(self.topics) + 1
@@ -74,6 +75,7 @@ class BagWriter:
             self.topics[topic] = self.writer.register_channel(topic, "cdr", schema_id)
 
     def write(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        """Writes one serialised message on `topic` at `log_time_ns`."""
         if self.db3:
             self.con.execute("insert into messages (topic_id, timestamp, data) values (?, ?, ?)",
                              [self.topics[topic], log_time_ns, bytes(data)])
@@ -82,6 +84,7 @@ class BagWriter:
                                     publish_time=log_time_ns)
 
     def close(self) -> None:
+        """Commits and closes the .db3, or finishes the MCAP file."""
         if self.db3:
             self.con.commit()
             self.con.close()
@@ -155,6 +158,7 @@ def tracked_objects(store, stamp_ns: int, objects: list[tuple], frame_id: str = 
 
 
 def odometry(store, stamp_ns: int, x: float, y: float, yaw: float, vx: float, vy: float, frame_id: str = "map"):
+    """A CDR-serialised nav_msgs Odometry at pose (x, y, yaw) with velocity (vx, vy), in `frame_id`."""
     t = store.types
     pose, twist, _ = _kinematic_parts(t, x, y, yaw, vx, vy)
     message = t[msgs.ODOMETRY](header=_header(t, stamp_ns, frame_id), child_frame_id="base_link", pose=pose,

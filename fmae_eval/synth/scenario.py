@@ -53,6 +53,7 @@ class TrackLabel:
 
 @dataclass(eq=False)
 class SynthScenario:
+    """One synthetic scenario: its AV2 track table (a row per track and step), map JSON and per-track labels."""
     scenario_id: str
     city: str
     layout: str
