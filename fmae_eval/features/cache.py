@@ -36,6 +36,7 @@ DEFAULT_BATCH_SIZE = 256
 
 @dataclass(frozen=True)
 class FeatureBuildConfig:
+    """What `fmae features` builds: a split or all, rebuild or not, scenarios per batch, and the task."""
     split: str | None = None  # only scenarios of this split; None: every split
     rebuild: bool = False  # recompute scenarios whose cached features are current too
     batch_size: int = DEFAULT_BATCH_SIZE  # scenarios per SQL fetch and per write transaction
@@ -52,6 +53,7 @@ class FeatureBuildStopped(Exception):
 
 @dataclass
 class FeatureBuildSummary:
+    """Scenarios asked for, built, skipped as already current, and the failures."""
     requested: int = 0
     built: int = 0
     skipped_current: int = 0
@@ -59,6 +61,7 @@ class FeatureBuildSummary:
 
     @property
     def failed(self) -> int:
+        """How many scenarios failed."""
         return len(self.failures)
 
 
@@ -198,6 +201,7 @@ def build_features(
 
 @dataclass(frozen=True)
 class FeatureStatus:
+    """Counts of a task's feature cache: scenarios, current, stale, missing and failed."""
     scenarios: int
     current: int
     stale: int  # built by another extractor version or before the scenario was re-ingested

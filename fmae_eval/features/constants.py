@@ -80,10 +80,12 @@ class FeatureTask:
 
     @property
     def version(self) -> int:
+        """The task's current extractor version (read from this module now)."""
         return int(globals()[self.version_name])
 
     @property
     def multi_agent(self) -> bool:
+        """Whether this is the multi-agent task."""
         return self.name == MULTI_AGENT
 
 

@@ -134,6 +134,7 @@ class CachedFeatures:
         return len(self.scenario_ids)
 
     def sample(self, i: int) -> dict[str, Any]:
+        """Sample `i` as the model contract's dict (tensors decoded from the buffer)."""
         blob = self.buffer[self.offsets[i] : self.offsets[i + 1]]
         tensors = decode_tensors(blob, int(self.num_agents[i]), int(self.num_lanes[i]), self.scenario_ids[i])
         return make_sample(tensors, scenario_id=self.scenario_ids[i], city=self.cities[i], track_ids=self.track_ids[i],
@@ -248,6 +249,7 @@ class FeatureDataset(torch.utils.data.Dataset):
         return [cached.sample(i) for i in range(len(cached))]
 
     def close(self) -> None:
+        """Closes this process's connection, if it opened one."""
         if self._con is not None and self._con_pid == os.getpid():
             self._con.close()
         self._con = None

@@ -50,13 +50,16 @@ class ScenarioFeatures:
 
     @property
     def num_agents(self) -> int:
+        """How many agents (tracks) were featurised."""
         return len(self.track_ids)
 
     @property
     def num_lanes(self) -> int:
+        """How many lane segments were featurised."""
         return int(self.arrays["lane_positions"].shape[0])
 
     def to_sample(self) -> dict[str, Any]:
+        """The model contract's sample dict, tensors sharing the numpy arrays."""
         tensors = {key: torch.from_numpy(value) for key, value in self.arrays.items()}
         return make_sample(tensors, scenario_id=self.scenario_id, city=self.city, track_ids=self.track_ids,
                            origin_xy=self.origin_xy, theta=self.theta)

@@ -156,6 +156,7 @@ class StorageRanges:
         return sorted(scenario_ids, key=lambda i: self.object_rows.get(i, (last, last))[0])
 
     def params(self, scenario_ids: list[str]) -> dict[str, int]:
+        """The rowid spans covering `scenario_ids`: object_lo/hi and lane_lo/hi ((0, -1) where none is stored)."""
         def span(ranges: dict[str, tuple[int, int]]) -> tuple[int, int]:
             known = [ranges[i] for i in scenario_ids if i in ranges]
             if not known:

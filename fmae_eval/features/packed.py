@@ -180,10 +180,12 @@ class PackedFeatures:
         return [self[i] for i in indices]
 
     def scenario_id(self, i: int) -> str:
+        """The scenario id of sample `i`, read from the metadata file only."""
         entry = self.index[i]
         return json.loads(os.pread(self._fds()[1], int(entry["meta_size"]), int(entry["meta_offset"])))[0]
 
     def close(self) -> None:
+        """Closes this process's file descriptors, if it opened them."""
         if self._files is not None and self._pid == os.getpid():
             for fd in self._files:
                 os.close(fd)

@@ -26,6 +26,7 @@ from fmae_eval.models.batch import AGENT_FIELDS, LANE_FIELDS, SCENE_FIELDS
 
 @dataclass(frozen=True)
 class TensorSpec:
+    """One stored tensor: key, what its leading dimension counts ("agents" or "lanes"), the rest of its shape, dtype."""
     key: str
     per: str  # "agents" or "lanes": what the leading dimension counts
     shape: tuple[int, ...]  # after the leading dimension
@@ -67,10 +68,12 @@ class FeatureFailure:
     error: str
 
     def message(self) -> str:
+        """The failure in one line: `scenario <id>: <error>`."""
         return f"scenario {self.scenario_id}: {self.error}"
 
 
 def blob_size(num_agents: int, num_lanes: int) -> int:
+    """Bytes of the encoded tensors of a scenario with `num_agents` agents and `num_lanes` lanes."""
     counts = {"agents": num_agents, "lanes": num_lanes}
     return sum(counts[s.per] * int(np.prod(s.shape, dtype=np.int64)) * s.dtype.itemsize for s in TENSOR_LAYOUT)
 

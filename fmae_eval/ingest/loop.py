@@ -43,6 +43,7 @@ MAX_MEMORY_LIMIT_BYTES = 1e12
 
 @dataclass(frozen=True)
 class IngestConfig:
+    """How ingest runs: replace or skip present scenarios; readers, batch size; DuckDB memory, threads, WAL limit."""
     replace: bool = False
     workers: int = 0  # reader processes; 0 means one per CPU core
     batch_size: int = 256
@@ -51,6 +52,7 @@ class IngestConfig:
     checkpoint_threshold: str = "256MB"  # WAL size that triggers a checkpoint during ingest
 
     def check(self) -> None:
+        """Raises FmaeError unless `memory_limit` is a size between 16MB and 1TB."""
         match = re.fullmatch(r"(\d+(?:\.\d+)?)\s*([KMGT]?)(i?)B", self.memory_limit.strip(), flags=re.IGNORECASE)
         if match is None:
             raise FmaeError(f"--memory-limit {self.memory_limit!r} is not a size such as 128MB or 1GB")
@@ -64,6 +66,7 @@ class IngestConfig:
 
 @dataclass
 class IngestSummary:
+    """What an ingest did: scenarios ingested, skipped, failed, seconds, and counts and notes for the summary."""
     ingested: int = 0
     skipped_present: int = 0
     failures: list[IngestFailure] = field(default_factory=list)
@@ -75,9 +78,11 @@ class IngestSummary:
 
     @property
     def failed(self) -> int:
+        """How many scenarios failed."""
         return len(self.failures)
 
     def failures_by_stage(self) -> Counter:
+        """Failures counted per stage."""
         return Counter(f.stage for f in self.failures)
 
 
@@ -100,6 +105,7 @@ class ReadChunk:
 
 
 def default_workers() -> int:
+    """The CPU cores this process may run on (at least 1)."""
     if hasattr(os, "sched_getaffinity"):
         return max(1, len(os.sched_getaffinity(0)))
     return os.cpu_count() or 1

@@ -53,6 +53,7 @@ class TableBatch:
 
     @classmethod
     def of(cls, tables: Sequence[ScenarioTables | TableBatch]) -> TableBatch:
+        """One batch of `tables`, in order (scenarios and batches alike)."""
         parts = [t if isinstance(t, TableBatch) else cls._single(t) for t in tables]
         return cls(
             tuple(s for p in parts for s in p.scenarios),

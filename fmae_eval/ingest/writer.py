@@ -24,6 +24,7 @@ from fmae_eval.scoring import rescore_predictions
 CHILD_TABLES: tuple[str, ...] = ("object_states", "lane_segments", "focal_ground_truth", "scored_ground_truth")
 
 def existing_scenario_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Iterable[str]) -> set[str]:
+    """Those of `scenario_ids` already in `scenarios`."""
     # a list parameter, not a registered Arrow table: the first Arrow scan makes DuckDB import
     # pandas, which ingest does in the background meanwhile
     rows = con.execute(
