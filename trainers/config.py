@@ -99,10 +99,12 @@ class TrainConfig:
 
     @property
     def run_name(self) -> str:
+        """The run's name in the database: `name`, else the output folder's name."""
         return self.name or self.out.name
 
     @property
     def model_kind(self) -> str:
+        """The model kind trained: "multiagent", "pretrain" or "forecast"."""
         return "multiagent" if isinstance(self.model, MultiAgentConfig) else MODEL_KIND[self.phase]
 
     @property
@@ -135,4 +137,5 @@ class TrainConfig:
 
 
 def config_json(config: TrainConfig) -> str:
+    """The config's `to_dict()` as JSON with sorted keys."""
     return json.dumps(config.to_dict(), sort_keys=True)

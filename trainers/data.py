@@ -95,6 +95,7 @@ class PackedReader:
     folder: Path
 
     def __call__(self, db: Database, scenario_ids: Sequence[str]) -> Samples:
+        """The pack of `scenario_ids`; raises FmaeError if it is missing or holds other scenarios."""
         from fmae_eval.features.packed import PackedFeatures
 
         pack = self.folder / _ids_key(scenario_ids)
@@ -108,6 +109,7 @@ class PackedReader:
         return samples
 
     def remove(self) -> None:
+        """Deletes the packs folder."""
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
@@ -178,6 +180,7 @@ class ShardSampler(Sampler[int]):
 
 @dataclass(frozen=True)
 class RunData:
+    """A run's train and validation scenario ids and their samples."""
     train_ids: tuple[str, ...]
     val_ids: tuple[str, ...]
     train: ScenarioSamples
@@ -274,6 +277,7 @@ def _load_run_data(db: Database, train: ScenarioSelection, val: ScenarioSelectio
 
 
 def per_rank_batch_size(batch_size: int, dist: Dist) -> int:
+    """`batch_size` split over the processes; raises FmaeError unless it divides evenly."""
     if batch_size % dist.world_size:
         raise FmaeError(
             f"--batch-size {batch_size} does not split evenly over {dist.world_size} processes; "
@@ -297,6 +301,7 @@ def train_loader(data: ScenarioSamples, batch_size: int, dist: Dist, seed: int, 
 
 
 def eval_loader(data: ScenarioSamples, batch_size: int, dist: Dist, workers: int) -> DataLoader:
+    """An unshuffled DataLoader over this rank's shard of `data` (per-rank batch size)."""
     return DataLoader(
         data,
         batch_size=per_rank_batch_size(batch_size, dist),
@@ -308,6 +313,7 @@ def eval_loader(data: ScenarioSamples, batch_size: int, dist: Dist, workers: int
 
 
 def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    """`batch` with its tensors moved to `device` (non-blocking; as is on CPU)."""
     if device.type == "cpu":
         return batch
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}

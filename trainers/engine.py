@@ -33,6 +33,7 @@ class NonFiniteLossError(FmaeError):
 
 @dataclass(frozen=True)
 class EpochStats:
+    """One epoch on all ranks: mean loss terms per scenario, scenarios, seconds, share of time waiting for data."""
     losses: dict[str, float]  # "loss" and the phase's terms, means per scenario over all ranks
     scenarios: int  # over all ranks
     seconds: float
@@ -40,10 +41,12 @@ class EpochStats:
 
     @property
     def scenarios_per_s(self) -> float:
+        """Scenarios trained per second (0 if no time passed)."""
         return self.scenarios / self.seconds if self.seconds > 0 else 0.0
 
 
 def autocast(device: torch.device, bf16: bool) -> contextlib.AbstractContextManager:
+    """bfloat16 autocast on `device` if `bf16`, else a no-op context."""
     if not bf16:
         return contextlib.nullcontext()
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16)

@@ -36,12 +36,14 @@ from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
 
 @dataclass(frozen=True)
 class InitCheckpoint:
+    """The checkpoint a fine-tune starts from: path, format (fmae, lightning, state_dict), the model config it fits."""
     path: Path
     source_format: str  # fmae, lightning or state_dict
     model_config: ForecastConfig | MultiAgentConfig  # the forecasting model (of the task) that fits its encoder
 
     @property
     def description(self) -> str:
+        """The checkpoint for messages: "<path> (<format> format)"."""
         return f"{self.path} ({self.source_format} format)"
 
 

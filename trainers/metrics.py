@@ -48,6 +48,7 @@ class MetricSums:
 
     @classmethod
     def zeros(cls) -> "MetricSums":
+        """Empty sums: zero metrics and count."""
         return cls(torch.zeros(len(DISPLACEMENT_METRIC_COLUMNS), dtype=torch.float64), torch.zeros((), dtype=torch.float64))
 
     def add(self, y_hat: Tensor, pi: Tensor, y: Tensor, valid: Tensor) -> None:
@@ -66,11 +67,13 @@ class MetricSums:
         self.count += scored.sum().double().cpu()
 
     def add_forecast(self, out: dict[str, Tensor], batch: scene.Batch) -> None:
+        """Adds the focal agent's forecast of `batch` (out["y_hat"], out["pi"]) against its ground truth."""
         y = scene.tensor(batch, "y")[:, FOCAL_AGENT]
         valid = scene.future_step_valid(batch)[:, FOCAL_AGENT]
         self.add(out["y_hat"], out["pi"], y, valid)
 
     def as_dict(self) -> dict[str, float]:
+        """The mean of each DISPLACEMENT_METRIC_COLUMNS metric over the scenarios added (0 for none)."""
         n = max(float(self.count), 1.0)
         return {name: float(v) / n for name, v in zip(DISPLACEMENT_METRIC_COLUMNS, self.sums)}
 

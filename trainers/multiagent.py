@@ -84,6 +84,7 @@ class MultiAgentMetricSums:
 
     @classmethod
     def zeros(cls) -> "MultiAgentMetricSums":
+        """Empty sums: zero metrics and counts."""
         return cls(torch.zeros(len(MULTIAGENT_METRIC_COLUMNS), dtype=torch.float64),
                    torch.zeros(2, dtype=torch.float64))
 
@@ -105,14 +106,17 @@ class MultiAgentMetricSums:
         self.counts += torch.stack([has.sum(), measured.sum()]).double().cpu()
 
     def add_forecast(self, out: dict[str, Tensor], batch: scene.Batch) -> None:
+        """Adds the joint forecast of `batch` (out["y_hat"]) against the scored agents' ground truth."""
         self.add(out["y_hat"], scene.tensor(batch, "y"), scene.future_step_valid(batch), scored_agents(batch))
 
     def means(self) -> list[float]:
+        """[AvgMinADE6, AvgMinFDE6, ActorMR6]: the first two per scenario, the miss rate per agent."""
         scenarios, agents = (max(float(c), 1.0) for c in self.counts)
         return [float(self.sums[0]) / scenarios, float(self.sums[1]) / scenarios, float(self.sums[2]) / agents]
 
 
 def multiagent_step(model, batch: dict) -> dict[str, Tensor]:
+    """The multi-agent loss terms of `model` on `batch`."""
     return multiagent_loss(model(batch), batch)
 
 

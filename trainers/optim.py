@@ -41,6 +41,7 @@ def decay_split(model: nn.Module) -> tuple[list[str], list[str]]:
 
 
 def build_optimizer(model: nn.Module, recipe: Recipe) -> torch.optim.AdamW:
+    """AdamW with weight decay on the decayed weights only (fused where every parameter's device allows)."""
     decayed, undecayed = decay_split(model)
     params = dict(model.named_parameters())
     groups = [

@@ -36,6 +36,7 @@ class Phase:
     validate: Callable[[nn.Module, Batches, torch.device], tuple[Tensor, Tensor]]
 
     def metric_names(self) -> list[str]:
+        """The validation metrics the phase reports: val_loss, val_<term> per loss term, then the kind's metrics."""
         metrics = {"forecast": DISPLACEMENT_METRIC_COLUMNS, "multiagent": multiagent.MULTIAGENT_METRIC_COLUMNS}
         return ["val_loss", *(f"val_{t}" for t in self.terms), *metrics.get(self.kind, ())]
 
@@ -100,10 +101,12 @@ MULTIAGENT = Phase("multiagent", multiagent.MULTIAGENT_LOSS_TERMS, multiagent.BE
 
 
 def phase_for(kind: str) -> Phase:
+    """The Phase of model kind `kind` (forecast for anything but pretrain and multiagent)."""
     return {"pretrain": PRETRAIN, "multiagent": MULTIAGENT}.get(kind, FORECAST)
 
 
 def build_model(config: ForecastConfig | PretrainConfig | MultiAgentConfig) -> nn.Module:
+    """A new, randomly initialised model for `config`."""
     if isinstance(config, MultiAgentConfig):
         return MultiAgentModel(config)
     return PretrainModel(config) if isinstance(config, PretrainConfig) else ForecastModel(config)

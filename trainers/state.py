@@ -43,33 +43,40 @@ TRANSFER_FILE = "transfer.json"
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
+    """torch.save of `obj` to `path`, atomically and durably."""
     atomic_write(path, lambda tmp: torch.save(obj, tmp), durable=True)
 
 
 def atomic_write_json(obj: Any, path: Path) -> None:
+    """Writes `obj` to `path` as indented, sorted JSON, atomically and durably."""
     text = json.dumps(obj, indent=2, sort_keys=True) + "\n"
     atomic_write(path, lambda tmp: Path(tmp).write_text(text), durable=True)
 
 
 def partial_dir(out: Path) -> Path:
+    """The hidden folder beside `out` that a run is written to until it finishes."""
     return out.parent / f".{out.name}.partial"
 
 
 @dataclass(frozen=True)
 class RunFolder:
+    """A run's final folder and the work folder it is written in meanwhile."""
     out: Path  # where the finished run goes
     work: Path  # where it is written meanwhile
 
     @property
     def state(self) -> Path:
+        """The training state file in the work folder."""
         return self.work / STATE_FILE
 
     @property
     def last(self) -> Path:
+        """The last checkpoint in the work folder."""
         return self.work / LAST_CHECKPOINT
 
     @property
     def best(self) -> Path:
+        """The best checkpoint in the work folder."""
         return self.work / BEST_CHECKPOINT
 
 
@@ -141,16 +148,19 @@ def _setting_text(value: Any) -> str:
 
 
 def write_run_config(folder: RunFolder, config: dict[str, Any], config_key: dict[str, Any]) -> None:
+    """Writes config.json: the run's config and the key a resume must match."""
     atomic_write_json({"config": config, "resume_key": config_key}, folder.work / CONFIG_FILE)
 
 
 def finish_run_folder(folder: RunFolder) -> None:
+    """Moves the work folder to `out`; raises FmaeError if `out` appeared meanwhile."""
     if folder.out.exists():
         raise FmaeError(f"{folder.out}: appeared while training; the run is left at {folder.work}")
     os.replace(folder.work, folder.out)
 
 
 def discard_run_folder(folder: RunFolder) -> None:
+    """Deletes the work folder."""
     shutil.rmtree(folder.work, ignore_errors=True)
 
 
@@ -168,6 +178,7 @@ def write_errors(path: Path) -> Iterator[None]:
 
 
 def rng_state(device: torch.device) -> dict[str, torch.Tensor]:
+    """The CPU RNG state, and the CUDA one of `device` on a GPU."""
     state = {"cpu": torch.get_rng_state()}
     if device.type == "cuda":
         state["cuda"] = torch.cuda.get_rng_state(device)
@@ -175,6 +186,7 @@ def rng_state(device: torch.device) -> dict[str, torch.Tensor]:
 
 
 def set_rng_state(state: dict[str, torch.Tensor], device: torch.device) -> None:
+    """Restores the RNG states of `rng_state` (CUDA only on a GPU)."""
     torch.set_rng_state(state["cpu"])
     if "cuda" in state and device.type == "cuda":
         torch.cuda.set_rng_state(state["cuda"], device)
@@ -215,6 +227,7 @@ def save_training_state(
 
 
 def load_training_state(path: Path, phase: str, world_size: int) -> dict[str, Any]:
+    """The training state at `path`; raises FmaeError if unreadable, or of another version, phase or world size."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torn or foreign file

@@ -78,6 +78,7 @@ class RunKeptError(FmaeError):
 
 @dataclass(frozen=True)
 class RunResult:
+    """A finished run: name, folder, epochs done, the best epoch, this call's epochs, the transfer, why it stopped."""
     name: str
     out: Path
     epochs_completed: int

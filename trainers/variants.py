@@ -41,6 +41,7 @@ def parse_loss_weights(text: str) -> tuple[float, float, float]:
 
 
 def format_loss_weights(weights: tuple[float, float, float]) -> str:
+    """`weights` as "future=..,history=..,lane=.." (the form parse_loss_weights reads)."""
     return ",".join(f"{t}={w:g}" for t, w in zip(LOSS_TERM_ORDER, weights))
 
 
@@ -67,6 +68,7 @@ def _masking(text: str) -> str:
 
 @dataclass(frozen=True)
 class VariantSetting:
+    """A setting `--vary` can change: how to parse its value and apply it to the pre-training / forecasting model."""
     name: str  # the flag without its dashes, as --vary takes it
     parse: Callable[[str], Any]
     pretrain: Callable[[PretrainConfig, Any], PretrainConfig] | None  # how it changes the pre-training model
@@ -101,6 +103,7 @@ SETTINGS: dict[str, VariantSetting] = {
 
 
 def setting(name: str) -> VariantSetting:
+    """The VariantSetting named `name` (dashes, underscores and case ignored); raises ValueError if unknown."""
     key = name.strip().lower().lstrip("-").replace("_", "-")
     if key not in SETTINGS:
         raise ValueError(f"unknown variant setting {name!r}; choose one of {', '.join(SETTINGS)}")
@@ -108,6 +111,7 @@ def setting(name: str) -> VariantSetting:
 
 
 def parse_value(name: str, text: str) -> Any:
+    """`text` parsed as a value of setting `name`; raises ValueError naming the setting."""
     spec = setting(name)
     try:
         return spec.parse(text.strip())
