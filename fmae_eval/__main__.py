@@ -6,6 +6,7 @@ import sys
 
 
 def main() -> None:
+    """`python -m fmae_eval`: runs the CLI; exits 130 if Ctrl-C lands while it imports."""
     try:
         from fmae_eval.cli import app  # the imports take a moment: Ctrl-C may land here
     except KeyboardInterrupt:

@@ -24,15 +24,18 @@ PROBABILITY_TOLERANCE = 1e-6  # a multi-agent scenario's joint-mode probabilitie
 
 @dataclass(frozen=True)
 class Violation:
+    """One violation found by a check."""
     check: str
     detail: str
 
     def line(self) -> str:
+        """The violation in one line: `<check>: <detail>`."""
         return f"{self.check}: {self.detail}"
 
 
 @dataclass(frozen=True)
 class Check:
+    """One consistency check: its name, what it checks, and the SQL listing its violations (one column)."""
     name: str
     description: str
     query: str  # returns one column of violation descriptions

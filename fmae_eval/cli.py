@@ -40,6 +40,7 @@ class PipelineOrderGroup(TyperGroup):
     """Lists the commands in COMMAND_ORDER (Typer would list single commands before groups)."""
 
     def list_commands(self, ctx: click.Context) -> list[str]:
+        """The command names in COMMAND_ORDER (unlisted ones last)."""
         names = super().list_commands(ctx)
         rank = {name: i for i, name in enumerate(COMMAND_ORDER)}
         return sorted(names, key=lambda name: rank.get(name, len(COMMAND_ORDER)))

@@ -42,6 +42,7 @@ def _shown(arg: str) -> str:
 
 
 def fmae(*args: str) -> None:
+    """Prints and runs `fmae *args` in a subprocess; exits with its code if it fails."""
     console.print(f"\n$ fmae {' '.join(_shown(a) for a in args)}", style="bold cyan", highlight=False, markup=False)
     env = dict(os.environ)
     if not sys.stdout.isatty():
@@ -53,6 +54,7 @@ def fmae(*args: str) -> None:
 
 
 def main() -> None:
+    """`make demo`: the whole pipeline in ./out/demo, from synthetic data to the report."""
     start = time.perf_counter()
     if OUT.exists():
         shutil.rmtree(OUT)

@@ -19,6 +19,7 @@ from fmae_eval.errors import FmaeError
 
 @dataclass(frozen=True)
 class Dist:
+    """This process's place in the run: rank, world size, local rank, device, and whether it opened the group."""
     rank: int
     world_size: int
     local_rank: int
@@ -27,13 +28,16 @@ class Dist:
 
     @property
     def is_main(self) -> bool:
+        """Whether this is rank 0."""
         return self.rank == 0
 
     @property
     def distributed(self) -> bool:
+        """Whether more than one process runs."""
         return self.world_size > 1
 
     def barrier(self) -> None:
+        """Waits for every rank (a no-op alone)."""
         if self.distributed:
             dist.barrier()
 
@@ -46,6 +50,7 @@ class Dist:
         return moved.cpu()
 
     def all_reduce_max(self, tensor: torch.Tensor) -> torch.Tensor:
+        """Elementwise maximum over ranks (a CPU tensor in, a CPU tensor out)."""
         if not self.distributed:
             return tensor
         moved = tensor.to(self.device)
@@ -53,6 +58,7 @@ class Dist:
         return moved.cpu()
 
     def all_gather_object(self, value: Any) -> list[Any]:
+        """`value` of every rank, in rank order."""
         if not self.distributed:
             return [value]
         out: list[Any] = [None] * self.world_size
@@ -68,6 +74,7 @@ class Dist:
         return box[0]
 
     def close(self) -> None:
+        """Destroys the process group if this process created it."""
         if self.initialized_here and dist.is_initialized():
             dist.destroy_process_group()
 

@@ -16,6 +16,7 @@ from fmae_eval.errors import FmaeError
 
 @dataclass(frozen=True)
 class IngestFailure:
+    """One rejected input, a row of ingest_errors: the source, the scenario if known, the stage and the error."""
     source_uri: str
     scenario_id: str | None
     stage: str
@@ -62,6 +63,7 @@ def is_storage_failure(exc: BaseException) -> bool:
 
 
 def storage_failure(exc: BaseException, doing: str, committed: int = 0) -> DatabaseWriteFailed:
+    """A DatabaseWriteFailed for a storage error while `doing`, after `committed` scenarios were committed."""
     return DatabaseWriteFailed(f"{doing} failed: {one_line(exc)}", committed)
 
 

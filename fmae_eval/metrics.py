@@ -33,6 +33,7 @@ DEFAULT_CITY_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
 
 @dataclass(frozen=True)
 class RunCoverage:
+    """A run's coverage: scenarios predicted, scored (with ground truth) and its modes (joint worlds)."""
     run: str
     predicted: int  # scenarios with forecasts
     scored: int  # of those, scenarios with ground truth

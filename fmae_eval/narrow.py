@@ -31,6 +31,7 @@ class OutOfRange(ValueError):
 
 
 def sql_type_name(arrow_type: pa.DataType) -> str:
+    """The DuckDB type name of `arrow_type` (lists as `<type>[]`)."""
     if pa.types.is_list(arrow_type) or pa.types.is_fixed_size_list(arrow_type):
         return f"{sql_type_name(arrow_type.value_type)}[]"
     return _SQL_NAMES.get(arrow_type, str(arrow_type))

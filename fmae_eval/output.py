@@ -22,6 +22,7 @@ TABLE_MAX_ROWS = 50  # rows a table shows; the other formats carry every row
 
 
 class OutputFormat(str, enum.Enum):
+    """How a command writes its result: a table on the terminal, or CSV, JSON or Parquet."""
     table = "table"
     csv = "csv"
     json = "json"

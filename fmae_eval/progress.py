@@ -24,6 +24,7 @@ class RateColumn(ProgressColumn):
         self.unit = unit
 
     def render(self, task: Task) -> Text:
+        """The task's rate so far as `<rate> <unit>/s` (`- <unit>/s` before anything completed)."""
         elapsed = task.finished_time if task.finished else task.elapsed
         if not elapsed or not task.completed:
             return Text(f"- {self.unit}/s", style="progress.data.speed")
@@ -31,6 +32,7 @@ class RateColumn(ProgressColumn):
 
 
 def rate_progress(unit: str, console: Console | None = None) -> Progress:
+    """A progress bar with the count, rate in `unit`/s, elapsed and remaining time."""
     return Progress(
         TextColumn("{task.description}", style="bold", markup=False),  # descriptions hold data (run names)
         BarColumn(),

@@ -19,6 +19,7 @@ _SHARD = re.compile(r"^\s*(\d+)\s*/\s*(\d+)\s*$")
 
 @dataclass(frozen=True)
 class Shard:
+    """Shard `index` of `count`: holds the scenario ids whose sha1 mod `count` is `index`."""
     index: int  # 0 .. count - 1
     count: int
 

@@ -32,15 +32,18 @@ class Stopped(BaseException):
 
     @property
     def exit_code(self) -> int:
+        """The shell's exit code for the signal: 128 + signum."""
         return EXIT_BY_SIGNAL_BASE + self.signum
 
     @property
     def how(self) -> str:
+        """How the work stopped, for messages: "interrupted (Ctrl-C)" or "stopped by SIGTERM"."""
         return "interrupted (Ctrl-C)" if self.signum == signal.SIGINT else f"stopped by {signal.Signals(self.signum).name}"
 
 
 @dataclass
 class StopRequest:
+    """The first stop signal received inside `stop_on_signals`, if any."""
     signum: int | None = None  # the first stop signal received, if any
 
 

@@ -45,6 +45,7 @@ TABLE_METRICS = ("minADE6", "minFDE6", "MR6")
 
 @dataclass(frozen=True)
 class ExperimentConfig:
+    """What `fmae experiment pretrain-vs-scratch` runs: database, folder, selections, model size, the three recipes."""
     db: Database  # a Path is accepted and turned into one
     out: Path
     train: ScenarioSelection
@@ -165,6 +166,7 @@ def pretrain_vs_scratch(
 
 
 def results_table(rows: list[dict[str, Any]], config: ExperimentConfig) -> Table:
+    """The results as a rich Table: a row per method, its validation metrics, epochs and training time."""
     table = Table(title=f"pre-training vs scratch ({config.size} model; validation: {config.val.describe()})")
     table.add_column("method")
     for metric in TABLE_METRICS:

@@ -81,6 +81,7 @@ def parse_vary(texts: list[str]) -> tuple[tuple[str, tuple[Any, ...]], ...]:
 
 @dataclass(frozen=True)
 class SweepConfig:
+    """What `fmae experiment sweep` runs: the grid (`vary`), selections, phase, model size, recipes."""
     db: Database  # a Path is accepted and turned into one
     out: Path
     vary: tuple[tuple[str, tuple[Any, ...]], ...]  # parse_vary's result
@@ -111,9 +112,11 @@ class SweepConfig:
 
     @property
     def sweep_name(self) -> str:
+        """The sweep's name: `name`, else the output folder's name."""
         return self.name or self.out.name
 
     def variants(self) -> list[dict[str, Any]]:
+        """Every combination of the `vary` values, as {setting: value} dicts in grid order."""
         names = [name for name, _ in self.vary]
         return [dict(zip(names, combo)) for combo in itertools.product(*(values for _, values in self.vary))]
 
@@ -288,6 +291,7 @@ def sweep(config: SweepConfig, console: Console | None = None) -> list[dict[str,
 
 
 def results_table(rows: list[dict[str, Any]], config: SweepConfig) -> Table:
+    """The results as a rich Table: a row per variant (the constant-velocity baseline first), metrics, epochs, time."""
     names = [name for name, _ in config.vary]
     table = Table(title=escape(f"sweep {config.sweep_name} ({config.phase}, {config.size} model; validation: "
                                f"{config.val.describe()})"))

@@ -28,6 +28,7 @@ _ROOT = files(__name__)
 
 @dataclass(frozen=True)
 class SqlFile:
+    """One SQL file shipped in the package: name, text, where it came from; migrations carry their version."""
     name: str
     text: str
     origin: str  # where it came from, for error messages
@@ -79,6 +80,7 @@ def views() -> list[SqlFile]:
 
 
 def query_names() -> list[str]:
+    """The names of the shipped queries (`fmae sql --query NAME`), sorted."""
     return [entry.name.removesuffix(".sql") for entry in _sql_files(_folder("queries"))]
 
 
