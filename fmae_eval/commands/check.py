@@ -25,6 +25,7 @@ def _help() -> str:
 def check(
     db: Annotated[Path, typer.Option("--db", help="The fmae DuckDB file to check.", dir_okay=False)],
 ) -> None:
+    """Prints each violation of `db`'s invariants; exit 1 if any. (`--help` shows `_help()`, assigned below.)"""
     with user_errors(interrupted="nothing was changed (fmae check only reads)"):
         with Database(db).require().reader() as con:
             violations, checks = check_database(con)

@@ -21,6 +21,7 @@ EXIT_USAGE = 2  # bad input, a locked or foreign database, nothing to do
 
 
 def fail(message: str, code: int = EXIT_USAGE) -> None:
+    """Prints "error: `message`" on stderr and exits with `code`."""
     err_console.print(f"[bold red]error:[/] {message}", highlight=False, markup=True, soft_wrap=True)
     raise typer.Exit(code)
 

@@ -19,6 +19,7 @@ DEFAULT_ITERATIONS = 10
 
 
 class Method(str, enum.Enum):
+    """`--method`: how the pooled modes are merged (k-means on endpoints, or non-maximum suppression)."""
 
     kmeans = "kmeans"
     nms = "nms"

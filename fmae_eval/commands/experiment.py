@@ -103,6 +103,7 @@ Vary = Annotated[list[str], typer.Option("--vary", help="NAME=V1,V2,...: a setti
 
 
 class SweepPhase(str, enum.Enum):
+    """`--phase` of a sweep: pre-train then fine-tune, or train from scratch."""
     pretrain_finetune = "pretrain+finetune"
     scratch = "scratch"
 

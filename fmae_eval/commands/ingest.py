@@ -25,6 +25,7 @@ SHOWN_FAILURES = 5
 
 
 def print_summary(summary: IngestSummary, db: Path, seconds: float, what: str = "scenarios") -> None:
+    """Prints the ingest's counts and rate, its notes and the first failures, and how to list them all."""
     rate = f" in {seconds:.1f} s ({summary.ingested / seconds:.0f} {what}/s)" if summary.ingested and seconds else ""
     if summary.frames and seconds:
         rate += f", {summary.frames} frames ({summary.frames / seconds:.0f} frames/s)"

@@ -28,6 +28,7 @@ from fmae_eval.output import OutputFormat, emit
 
 
 class Slice(str, enum.Enum):
+    """`--by`: what the metrics are grouped by."""
     overall = "overall"
     city = "city"
     city_group = "city_group"

@@ -83,6 +83,7 @@ class ModelSize(str, enum.Enum):
 
 
 class Device(str, enum.Enum):
+    """`--device`: auto (the GPU when there is one), cpu or cuda."""
     auto = "auto"  # the GPU when there is one, else the CPU
     cpu = "cpu"
     cuda = "cuda"

@@ -35,6 +35,7 @@ def _quiet_errors() -> Iterator[None]:
 
 
 class ModelKind(str, enum.Enum):
+    """`--model`: a checkpoint, or the constant-velocity baseline (cv)."""
     checkpoint = "checkpoint"
     cv = "cv"
 

@@ -14,6 +14,7 @@ from fmae_eval.progress import rate_progress
 
 
 class SynthFormat(str, enum.Enum):
+    """`--format`: AV2 scenario folders, or one drive log as MCAP."""
     av2 = "av2"  # scenario folders (parquet + map JSON)
     mcap = "mcap"  # one drive log in the fmae profile
 
