@@ -59,6 +59,7 @@ def _why_map_is_bad(data: bytes, map_name: str, typed_error: msgspec.MsgspecErro
 
 
 def read_map(source: ScenarioSource) -> ParsedMap:
+    """The scenario's map JSON, parsed; raises BadInput ("read_map") if it is missing, unreadable or malformed."""
     if source.map_path is None:
         raise BadInput(
             "read_map",

@@ -99,10 +99,12 @@ class FmaeProfileDecoder:
     name = f"fmae profile {profile.PROFILE_VERSION}"
 
     def reads(self, kind: str, schema_name: str, schema_encoding: str, message_encoding: str) -> bool:
+        """Whether the channel is the profile's objects or map topic, with the profile's schema and encodings."""
         return (schema_name == (profile.OBJECTS_SCHEMA if kind == OBJECTS else profile.MAP_SCHEMA)
                 and schema_encoding == profile.SCHEMA_ENCODING and message_encoding == profile.MESSAGE_ENCODING)
 
     def frame(self, data: bytes) -> FrameData:
+        """One objects message as columns; BadMessage if malformed, non-finite or a category is outside 0..AV2_CATEGORY_MAX."""
         try:
             frame = profile.FRAME_DECODER.decode(data)
         except msgspec.MsgspecError as exc:
@@ -127,6 +129,7 @@ class FmaeProfileDecoder:
         return FrameData(frame.track_id, frame.object_type, category, values)
 
     def lane_map(self, data: bytes) -> list[LaneFields]:
+        """The lane segments of one map message; raises BadMessage if malformed."""
         try:
             return _MAP_ROWS.decode(data).lane_segments
         except msgspec.MsgspecError as exc:

@@ -60,6 +60,7 @@ AUTO_FOCAL = "auto"
 
 @dataclass(frozen=True)
 class McapOptions:
+    """How `fmae ingest mcap` / `ros2` cuts logs into scenarios: split, stride, focal, city, topics and map."""
     split: str = UNSPLIT
     stride: int = DEFAULT_STRIDE_STEPS
     focal: str = AUTO_FOCAL  # or a track id
@@ -74,9 +75,11 @@ class McapOptions:
 
     @property
     def source(self) -> str:
+        """The scenarios' source: "ros2" for bags, else "mcap"."""
         return "ros2" if self.ros2 else SOURCE
 
     def check(self) -> None:
+        """Raises FmaeError for a stride under 1 or an empty `--focal`."""
         if self.stride < 1:
             raise FmaeError(f"--stride {self.stride}: give a number of 10 Hz steps, 1 or more")
         if not self.focal:

@@ -62,6 +62,7 @@ class LogProblem(Exception):
 
 @dataclass(frozen=True)
 class LogSettings:
+    """The topics a log is read from (objects, map, ego) or a map file instead, the map frame and the ego track id."""
     objects_topic: str = profile.OBJECTS_TOPIC
     map_topic: str = profile.MAP_TOPIC
     ego_topic: str | None = None  # a topic whose messages are the ego's state (ROS 2 Odometry): track ego_track_id
@@ -70,6 +71,7 @@ class LogSettings:
     ego_track_id: str = "AV"
 
     def topics(self) -> dict[str, str]:
+        """The topic of each kind read: OBJECTS; MAP unless the map is static; EGO if given."""
         topics = {OBJECTS: self.objects_topic}
         if self.static_map is None:
             topics[MAP] = self.map_topic
@@ -100,12 +102,14 @@ class MapVersion:
 
 @dataclass
 class LogCounts:
+    """Frames read, and those dropped: off the 10 Hz grid, or a second frame for one step."""
     frames: int = 0  # objects messages read
     off_grid: int = 0  # frames further than ALIGN_TOLERANCE_NS from every step
     duplicates: int = 0  # frames for a step that already had a nearer one
 
 
 def at(time_ns: int, offset: int, unit: str = "byte offset") -> str:
+    """Where a message is, for messages: "log time <t> ns (byte offset <n>)"."""
     return f"log time {time_ns} ns ({unit} {offset})"
 
 
@@ -212,6 +216,7 @@ class LogReader:
         self.metadata = dict(values)
 
     def close(self) -> None:
+        """Closes the file, if open."""
         if self._stream is not None:
             self._stream.close()
 

@@ -75,6 +75,7 @@ class Frame(msgspec.Struct, forbid_unknown_fields=False):
 
 
 class Point(msgspec.Struct, array_like=False):
+    """One waypoint of a lane boundary, metres."""
     x: float
     y: float
     z: float
@@ -113,10 +114,12 @@ def schema_text(name: str) -> bytes:
 
 
 def encode(message: Frame | LaneMap) -> bytes:
+    """`message` as profile JSON bytes."""
     return _ENCODER.encode(message)
 
 
 def metadata(city: str, log_id: str, ego_track_id: str | None = None) -> dict[str, str]:
+    """The log's fmae metadata record: profile version, city, log id (and ego track id if given)."""
     values = {"profile_version": PROFILE_VERSION, "city": city, "log_id": log_id}
     return values if ego_track_id is None else values | {"ego_track_id": ego_track_id}
 
@@ -154,9 +157,11 @@ class ProfileWriter:
         self._sequence += 1
 
     def write_frame(self, frame: Frame) -> None:
+        """Writes `frame` on the objects topic at its timestamp."""
         self._add(self.objects_channel, frame.timestamp_ns, encode(frame))
 
     def write_map(self, lanes: Sequence[LaneSegment], log_time_ns: int) -> None:
+        """Writes the lane map `lanes` on the map topic at `log_time_ns`."""
         self._add(self.map_channel, log_time_ns, encode(LaneMap(list(lanes))))
 
     def add_channel(self, topic: str, schema_name: str, schema_encoding: str, schema: bytes,
@@ -170,9 +175,11 @@ class ProfileWriter:
         return self.writer.register_channel(topic, message_encoding, schema_id)
 
     def write(self, channel: int, log_time_ns: int, data: bytes) -> None:
+        """Writes raw `data` on `channel` (from `add_channel`) at `log_time_ns`."""
         self._add(channel, log_time_ns, data)
 
     def finish(self) -> None:
+        """Writes the summary and closes the MCAP file (not the stream)."""
         self.writer.finish()
 
 

@@ -60,15 +60,18 @@ def window_scenario_id(log_id: str, start_ns: int, num_steps: int) -> str:
 
 @dataclass(frozen=True)
 class Window:
+    """One scenario's worth of steps (WINDOW_STEPS, HISTORY_STEPS for the last) and the map at its current step."""
     steps: tuple[Step, ...]  # WINDOW_STEPS, or HISTORY_STEPS for the last one
     map: MapVersion | None  # the map in effect at the current step
 
     @property
     def start_ns(self) -> int:
+        """Grid time in ns of the window's first step."""
         return self.steps[0].time_ns
 
     @property
     def bad(self) -> str | None:
+        """Why the first unusable step of the window is unusable, or None."""
         return next((s.bad for s in self.steps if s.bad is not None), None)
 
 
@@ -86,6 +89,7 @@ class WindowCutter:
         return before[-1] if before else None
 
     def take(self, event: Step | MapVersion) -> Iterator[Window]:
+        """Takes a step or map version; yields the window ending at this step if it starts on a stride."""
         if isinstance(event, MapVersion):
             self.maps.append(event)
             return
@@ -226,6 +230,7 @@ class PreparedMap:
 
     @classmethod
     def of(cls, lanes: pa.Table) -> PreparedMap:
+        """The map's rows (scenario_id dropped) with each lane's bounding box over both boundaries."""
         def extent(column: str, reduce) -> np.ndarray:
             array = lanes.column(column).combine_chunks()
             flat = array.flatten().to_numpy()

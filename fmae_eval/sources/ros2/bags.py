@@ -113,11 +113,13 @@ class BagReader(LogReader):
         self.parts: list[Path] = []
 
     def open(self) -> None:
+        """Finds the bag's files; a single .mcap file gets its summary checked now."""
         self.parts = bag_parts(self.path)
         if len(self.parts) == 1 and self.parts[0].suffix == ".mcap" and not self.path.is_dir():
             super().open()  # the summary's checks (topics, schemas) before anything is read
 
     def close(self) -> None:
+        """Closes the current file, if open."""
         super().close()
         self._stream = None
 

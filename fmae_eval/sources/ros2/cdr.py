@@ -163,6 +163,7 @@ class RawObjects:
 
 @dataclass(frozen=True)
 class RawOdometry:
+    """The fields of an Odometry message that ingest uses: stamp, frame, pose (x y z, qx qy qz qw), linear velocity."""
     stamp_ns: int
     frame_id: str
     pose: tuple[float, ...]      # position x y z, orientation x y z w

@@ -64,15 +64,18 @@ EGO_OBJECT_TYPE = "vehicle"
 
 @dataclass(frozen=True)
 class EgoState:
+    """The ego at one stamp: (5,) FLOAT_COLUMNS values."""
     stamp_ns: int
     values: np.ndarray  # (5,) FLOAT_COLUMNS
 
 
 def stamp_ns(stamp) -> int:
+    """A ROS 2 stamp (sec, nanosec) in ns."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def track_id_of(object_uuid) -> str:
+    """The track id of a unique_identifier_msgs UUID: its canonical string."""
     return cdr.uuid_string(bytes(object_uuid))
 
 
@@ -250,6 +253,7 @@ class AutowareDecoder:
     types = {OBJECTS: msgs.OBJECTS_TYPES, EGO: msgs.EGO_TYPES, "predicted": msgs.PREDICTED_TYPES}
 
     def reads(self, kind: str, schema_name: str, schema_encoding: str, message_encoding: str) -> bool:
+        """Whether the channel is a known Autoware type of `kind`, in CDR with a ros2msg / ros2idl (or no) schema."""
         return (schema_name in self.types.get(kind, ()) and message_encoding == MESSAGE_ENCODING
                 and schema_encoding in (*SCHEMA_ENCODINGS, ""))
 
@@ -275,6 +279,7 @@ class AutowareDecoder:
         return _Channel(kind, schema_name, store, map_frame)
 
     def known(self, kind: str) -> str:
+        """The types read for `kind`, for messages that name what was expected."""
         return f"{' or '.join(self.types.get(kind, ()))} (ros2msg or ros2idl schema, cdr messages)"
 
 

@@ -47,16 +47,19 @@ COLORS = ("WHITE", "YELLOW", "BLUE")
 
 @dataclass
 class Lanelet2Map:
+    """The lane segments read from a Lanelet2 map, and the lanelets skipped per subtype."""
     lanes: list[LaneFields]
     skipped: Counter = field(default_factory=Counter)  # lanelet subtype -> lanelets skipped
 
     def describe(self) -> str:
+        """E.g. "12 lane segments (3 other lanelets skipped: 3 crosswalk)"."""
         skipped = ", ".join(f"{n} {s}" for s, n in sorted(self.skipped.items()))
         return f"{len(self.lanes)} lane segments" + (f" ({sum(self.skipped.values())} other lanelets skipped: "
                                                      f"{skipped})" if skipped else "")
 
 
 def parse_origin(text: str) -> tuple[float, float]:
+    """`--map-origin LAT,LON` in degrees; raises FmaeError if malformed or out of range."""
     try:
         lat, lon = (float(v) for v in text.split(","))
     except ValueError:
@@ -67,6 +70,7 @@ def parse_origin(text: str) -> tuple[float, float]:
 
 
 def mark_type(tags: dict[str, str]) -> str:
+    """The AV2 mark type of a Lanelet2 line string's tags: NONE if unpainted, e.g. DASHED_WHITE, else UNKNOWN."""
     kind = tags.get("type")
     if kind in UNPAINTED:
         return "NONE"
