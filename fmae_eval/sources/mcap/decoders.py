@@ -104,7 +104,7 @@ class FmaeProfileDecoder:
                 and schema_encoding == profile.SCHEMA_ENCODING and message_encoding == profile.MESSAGE_ENCODING)
 
     def frame(self, data: bytes) -> FrameData:
-        """One objects message as columns; BadMessage if malformed, non-finite or a category is outside 0..AV2_CATEGORY_MAX."""
+        """One objects message as columns; raises BadMessage if malformed, non-finite or of an out-of-range category."""
         try:
             frame = profile.FRAME_DECODER.decode(data)
         except msgspec.MsgspecError as exc:
