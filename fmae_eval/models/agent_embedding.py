@@ -44,6 +44,7 @@ class ConvDownsampler(nn.Module):
         self.norm = nn.LayerNorm(out_dim)
 
     def forward(self, x: Tensor) -> Tensor:
+        """x: (rows, L, dim) -> (rows, ceil(L / 2), out_dim)."""
         return self.norm(self.reduction(x.transpose(1, 2)).transpose(1, 2))
 
 
@@ -59,6 +60,7 @@ class NALayer(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
     def forward(self, x: Tensor) -> Tensor:
+        """x: (rows, L, dim) -> (rows, L, dim): attention then MLP, each residual with drop path."""
         x = x + self.drop_path(self.attn(self.norm1(x)))
         return x + self.drop_path(self.mlp(self.norm2(x)))
 
@@ -122,9 +124,11 @@ class AgentEmbedding(nn.Module):
         self.fpn_conv = nn.Conv1d(out_dim, out_dim, CONV_KERNEL, padding=CONV_PADDING)
 
     def level_norm(self, i: int) -> nn.LayerNorm:
+        """The LayerNorm on level `i`'s output (`norm{i}`, the checkpoints' name)."""
         return getattr(self, f"norm{i}")
 
     def forward(self, x: Tensor) -> Tensor:
+        """x: (rows, L, in_channels) -> (rows, out_dim), the pyramid's output at the last step."""
         x = self.embed(x)
         laterals = []
         for i, level in enumerate(self.levels):

@@ -52,6 +52,7 @@ def window_start(query: int, length: int, kernel: int) -> int:
 
 
 def level_lengths(length: int, num_levels: int) -> list[int]:
+    """The sequence length of each of `num_levels` levels for a `length`-step input (stride-2 convolutions)."""
     out = [length]
     for _ in range(num_levels - 1):
         out.append((out[-1] + 2 * CONV_PADDING - CONV_KERNEL) // DOWNSAMPLE_STRIDE + 1)
@@ -128,6 +129,7 @@ class LevelPlan:
 
 
 def plan(module: AgentEmbedding, length: int, head: list[HeadLevel]) -> list[LevelPlan]:
+    """Per level, the suffix each block must compute for the positions `head` reads (see the module docstring)."""
     lengths = level_lengths(length, len(module.levels))
     levels: list[LevelPlan] = []
     next_needs: int | None = None  # first input position the next level reads

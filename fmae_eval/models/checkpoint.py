@@ -148,6 +148,7 @@ class CheckpointInfo:
 
 @dataclass(frozen=True)
 class LoadedCheckpoint:
+    """A checkpoint's info and its state dict, in the normalised layout (no model built)."""
     info: CheckpointInfo
     state_dict: dict[str, Tensor]
 
@@ -341,6 +342,7 @@ def compare_state_dict(model: nn.Module, state_dict: Mapping[str, Tensor], sourc
 
 
 def load_state_dict_strict(model: nn.Module, state_dict: Mapping[str, Tensor], source: str) -> None:
+    """Loads `state_dict` into `model`; raises CheckpointMismatchError unless names and shapes match exactly."""
     compare_state_dict(model, state_dict, source)
     result = model.load_state_dict(state_dict, strict=True)
     if result.missing_keys or result.unexpected_keys:  # cannot happen after the comparison
@@ -419,6 +421,7 @@ def save_checkpoint(
 
 
 def is_encoder_tensor(name: str) -> bool:
+    """Whether tensor `name` belongs to the encoder (ENCODER_MODULES), the part pre-training passes on."""
     return name.split(".", 1)[0] in ENCODER_MODULES
 
 

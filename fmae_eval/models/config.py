@@ -154,6 +154,7 @@ CONFIG_CLASSES: dict[str, type[ForecastConfig] | type[PretrainConfig] | type[Mul
 
 
 def config_class(kind: str) -> type[ForecastConfig] | type[PretrainConfig] | type[MultiAgentConfig]:
+    """The config class of model kind `kind`; raises ValueError if unknown."""
     if kind not in CONFIG_CLASSES:
         raise ValueError(f"unknown model kind {kind!r}; expected one of {MODEL_KINDS}")
     return CONFIG_CLASSES[kind]

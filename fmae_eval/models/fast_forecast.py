@@ -72,6 +72,7 @@ class FastForecaster:
         self.model = model
 
     def __call__(self, batch: scene.Batch) -> dict[str, Tensor]:
+        """Same as `forward(batch)`."""
         return self.forward(batch)
 
     @torch.no_grad()

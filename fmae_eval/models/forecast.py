@@ -36,6 +36,7 @@ TYPE_EMBED_STD = 0.02  # initial std of the learned type embeddings and mask tok
 
 
 def encoder_blocks(config: EncoderConfig, depth: int) -> nn.ModuleList:
+    """`depth` TransformerBlocks of the encoder's width, drop-path rates rising to `config.drop_path`."""
     rates = drop_path_rates(config.drop_path, depth)
     return nn.ModuleList(
         TransformerBlock(config.embed_dim, config.num_heads, config.mlp_ratio, rates[i]) for i in range(depth)
@@ -106,6 +107,7 @@ class ForecastModel(nn.Module):
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
 
     def forward(self, batch: scene.Batch) -> dict[str, Tensor]:
+        """{"y_hat": (B, 6, 60, 2), "pi": (B, 6), "y_hat_others": (B, N-1, 60, 2)}; see the class docstring."""
         if self.fast_training and self.training:
             if train_fast.applies(self, batch):
                 return train_fast.forecast_forward(self, batch)

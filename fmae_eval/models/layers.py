@@ -22,6 +22,7 @@ class DropPath(nn.Module):
         self.rate = rate
 
     def forward(self, x: Tensor) -> Tensor:
+        """In training, each sample zeroed with probability `rate`, the kept ones scaled by 1 / (1 - rate); else `x`."""
         if not self.training or self.rate == 0.0:
             return x
         keep = 1.0 - self.rate
@@ -30,6 +31,7 @@ class DropPath(nn.Module):
         return x * mask / keep
 
     def extra_repr(self) -> str:
+        """The drop rate, for the module's repr."""
         return f"rate={self.rate:.3f}"
 
 
@@ -43,6 +45,7 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden_dim, dim)
 
     def forward(self, x: Tensor) -> Tensor:
+        """x: (..., dim) -> (..., dim)."""
         return self.fc2(self.act(self.fc1(x)))
 
 
@@ -101,6 +104,7 @@ def position_embedding(dim: int) -> nn.Sequential:
 
 
 def three_layer_mlp(dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:
+    """Linear(dim, hidden) -> ReLU -> Linear(hidden, dim) -> ReLU -> Linear(dim, out_dim)."""
     return nn.Sequential(
         nn.Linear(dim, hidden_dim),
         nn.ReLU(),

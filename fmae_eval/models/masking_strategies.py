@@ -23,6 +23,7 @@ AGENT_MASKINGS = ("complementary", "random", "none")
 
 @dataclass(frozen=True)
 class MaskingStrategy:
+    """One pre-training masking strategy: how agents are masked, and whether futures and lanes are reconstructed."""
     name: str
     agents: str  # one of AGENT_MASKINGS
     future: bool  # the (hidden) futures are reconstructed
@@ -31,6 +32,7 @@ class MaskingStrategy:
 
     @property
     def future_as_input(self) -> bool:
+        """Whether the encoder sees futures ("complementary" agent masking)."""
         return self.agents == "complementary"
 
     def targets(self) -> tuple[bool, bool, bool]:

@@ -55,6 +55,7 @@ class HeadMLP(nn.Module):
                                  nn.Linear(dim, out_dim))
 
     def forward(self, x: Tensor) -> Tensor:
+        """x: (..., in_dim) -> (..., out_dim)."""
         return self.mlp(x)
 
 
@@ -99,5 +100,6 @@ class MultiAgentModel(nn.Module):
         return {"y_hat": y_hat, "pi": self.prob_decoder(worlds).squeeze(-1)}
 
     def forward(self, batch: scene.Batch) -> dict[str, Tensor]:
+        """{"y_hat": (B, K, N, 60, 2), "pi": (B, K) logits}: K joint worlds of all N agents."""
         tokens, key_padding_mask = self.encode(batch)
         return self.decode(tokens, key_padding_mask, scene.agent_valid(batch).shape[1])

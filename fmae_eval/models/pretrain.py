@@ -118,6 +118,7 @@ class PretrainModel(nn.Module):
         self.fast_training = False
 
     def sample_mask(self, batch: scene.Batch, generator: torch.Generator | None = None) -> SceneMask:
+        """A mask of the configured strategy and ratios for `batch`, drawn with `generator` (or the global RNG)."""
         return sample_strategy_mask(
             self.config.masking,
             scene.agent_valid(batch),
@@ -148,6 +149,7 @@ class PretrainModel(nn.Module):
         mask: SceneMask | None = None,
         generator: torch.Generator | None = None,
     ) -> dict[str, Tensor]:
+        """Losses, reconstructions and masks (see the class docstring); `mask` is checked if given, else drawn."""
         agents = scene.agent_valid(batch)
         lanes = scene.lane_valid(batch)
         with_future = scene.has_future(batch)

@@ -16,6 +16,7 @@ Batch = dict[str, object]
 
 
 def tensor(batch: Batch, key: str) -> Tensor:
+    """`batch[key]`; raises TypeError unless it is a tensor."""
     value = batch[key]
     if not isinstance(value, Tensor):
         raise TypeError(f"batch[{key!r}] must be a tensor, got {type(value).__name__}")

@@ -51,15 +51,18 @@ def _known(size: str) -> None:
 
 
 def encoder_config(size: str, drop_path: float = PAPER_DROP_PATH) -> EncoderConfig:
+    """The encoder of model size `size` with drop-path rate `drop_path`; raises ValueError for an unknown size."""
     _known(size)
     return dataclasses.replace(_ENCODERS[size], drop_path=drop_path)
 
 
 def forecast_config(size: str, drop_path: float = PAPER_DROP_PATH) -> ForecastConfig:
+    """The forecasting model config of model size `size`."""
     return ForecastConfig(encoder=encoder_config(size, drop_path), head_hidden_dim=_HEAD_HIDDEN[size])
 
 
 def pretrain_config(size: str, drop_path: float = PAPER_DROP_PATH) -> PretrainConfig:
+    """The pre-training model config of model size `size`."""
     return PretrainConfig(encoder=encoder_config(size, drop_path), decoder_depth=_DECODER_DEPTH[size])
 
 
