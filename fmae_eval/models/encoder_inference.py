@@ -44,7 +44,7 @@ def pack(valid: Tensor) -> PackedLayout:
 
 
 def supports_fast_path(block: TransformerBlock) -> bool:
-    """Whether the fast path computes the block's attention: nn.MultiheadAttention, batch first, packed qkv with bias."""
+    """Whether the fast path computes the block's attention: nn.MultiheadAttention, batch first, packed qkv, bias."""
     attn = block.attn
     return (
         isinstance(attn, nn.MultiheadAttention)
