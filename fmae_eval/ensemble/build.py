@@ -56,7 +56,7 @@ class EnsembleConfig:
     replace: bool = False
 
     def check(self) -> None:
-        """Raises FmaeError on no or repeated runs, an out-run among them, or a bad method, mode count, weight, radius."""
+        """Raises FmaeError on no or repeated runs, an out-run among them, or a bad method, modes, weight, radius."""
         if not self.runs:
             raise FmaeError("give at least one --run to ensemble")
         repeated = sorted({r for r in self.runs if self.runs.count(r) > 1})
