@@ -41,7 +41,7 @@ def decay_split(model: nn.Module) -> tuple[list[str], list[str]]:
 
 
 def build_optimizer(model: nn.Module, recipe: Recipe) -> torch.optim.AdamW:
-    """AdamW with weight decay on the decayed weights only (fused where every parameter's device allows)."""
+    """AdamW with `recipe`'s weight decay on the weights of DECAYED_MODULES only; fused where the devices allow."""
     decayed, undecayed = decay_split(model)
     params = dict(model.named_parameters())
     groups = [

@@ -15,7 +15,7 @@ from fmae_eval.progress import RateColumn
 
 
 def describe_validation(val: dict[str, float], kind: str) -> str:
-    """The validation metrics in one line: displacement metrics for forecasting models, else the loss."""
+    """The validation metrics in one line: displacement metrics (forecast, multiagent), else the loss."""
     if kind == "forecast":
         return (f"val minADE6 {val['minADE6']:.3f} minFDE6 {val['minFDE6']:.3f} MR6 {val['MR6']:.3f} · "
                 f"minADE1 {val['minADE1']:.3f} minFDE1 {val['minFDE1']:.3f} MR1 {val['MR1']:.3f}")

@@ -103,7 +103,7 @@ SETTINGS: dict[str, VariantSetting] = {
 
 
 def setting(name: str) -> VariantSetting:
-    """The VariantSetting named `name` (dashes, underscores and case ignored); raises ValueError if unknown."""
+    """The VariantSetting named `name` (leading dashes, underscores and case ignored); raises ValueError if unknown."""
     key = name.strip().lower().lstrip("-").replace("_", "-")
     if key not in SETTINGS:
         raise ValueError(f"unknown variant setting {name!r}; choose one of {', '.join(SETTINGS)}")

@@ -91,7 +91,7 @@ class ExportConfig:
     map_topic: str = MAP_TOPIC
 
     def check(self) -> None:
-        """Raises FmaeError unless one of ids / split is given, `--city` goes with `--split`, `out` is no folder."""
+        """Raises FmaeError unless exactly one of ids / split is given, a city only with a split, `out` not a folder."""
         if bool(self.scenario_ids) == (self.split is not None):
             raise FmaeError("give the scenarios to export: --scenario ID (repeatable) or --split S, not both")
         if self.city and self.scenario_ids:

@@ -102,7 +102,7 @@ class MapVersion:
 
 @dataclass
 class LogCounts:
-    """Frames read, and those dropped: off the 10 Hz grid, or a second frame for one step."""
+    """Frames read, those off the 10 Hz grid (dropped), and extra frames of a step (the nearest one kept)."""
     frames: int = 0  # objects messages read
     off_grid: int = 0  # frames further than ALIGN_TOLERANCE_NS from every step
     duplicates: int = 0  # frames for a step that already had a nearer one
