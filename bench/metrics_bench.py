@@ -147,7 +147,7 @@ def main() -> None:
         con = connect(db, read_only=True)
         sql_times = {}
         for slice_name in SLICES:
-            sql_times[slice_name], result = best_of(lambda: compute_metrics(con, ["bench"], slice_name))
+            sql_times[slice_name], result = best_of(lambda slice_name=slice_name: compute_metrics(con, ["bench"], slice_name))
         overall = compute_metrics(con, ["bench"]).to_pylist()[0]
         errors_sql = sql.internal("prediction_errors").replace("staged_predictions", "(select * from predictions)")
         error_step, _ = best_of(lambda: con.sql(f"select count(*), sum(ade_m) from ({errors_sql})").fetchall())

@@ -36,7 +36,7 @@ from fmae_eval.models.fast_multiagent import fast_multiagent  # noqa: E402
 from fmae_eval.models.multiagent import scored_agents  # noqa: E402
 from fmae_eval.sources.av2.discover import discover_av2  # noqa: E402
 from fmae_eval.sources.av2.ingest import ingest_av2  # noqa: E402
-from fmae_eval.tasks import MULTI_AGENT
+from fmae_eval.tasks import MULTI_AGENT  # noqa: E402
 
 PATHS = ("reference", "fast")
 

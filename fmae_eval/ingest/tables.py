@@ -85,11 +85,11 @@ class TableBatch:
 
     def split(self) -> list[ScenarioTables]:
         """One ScenarioTables per scenario (zero-copy slices)."""
-        out, o, l = [], 0, 0
+        out, object_at, lane_at = [], 0, 0
         for scenario, n_objects, n_lanes in zip(self.scenarios, self.object_rows, self.lane_rows):
-            out.append(ScenarioTables(scenario["scenario_id"], scenario, self.object_states.slice(o, n_objects),
-                                      self.lane_segments.slice(l, n_lanes)))
-            o, l = o + n_objects, l + n_lanes
+            out.append(ScenarioTables(scenario["scenario_id"], scenario, self.object_states.slice(object_at, n_objects),
+                                      self.lane_segments.slice(lane_at, n_lanes)))
+            object_at, lane_at = object_at + n_objects, lane_at + n_lanes
         return out
 
 

@@ -53,7 +53,7 @@ def test_a_log_goes_through_ingest_predict_and_metrics(drive: Path, synth_datase
                        "from scenarios where source = 'mcap' order by start_timestamp_ns")
     no_focal = 7 - len(windows)
     assert len(windows) >= 5 and (no_focal == 0 or f"{no_focal} windows without an eligible focal" in result.stdout)
-    for scenario_id, start_ns, steps, split, source, source_uri, city in windows:
+    for scenario_id, start_ns, steps, split, _source, source_uri, _city in windows:
         assert scenario_id == window_scenario_id("synth-drive-3", start_ns, steps)
         assert source_uri == f"{drive}#/fmae/objects@{start_ns}" and split == "val"
     assert windows[-1][2] == 50 and "1 without a future (inference only)" in result.stdout

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import duckdb
 import numpy as np
 import pandas as pd
 import pytest
@@ -106,7 +107,7 @@ def test_rerun_replaces_atomically(tmp_path: Path, monkeypatch) -> None:
     store.write_run(con, store.RunInfo("r", "cv"), rows)
     broken = store.predictions_table(["sc1"], ["f1"], gts[1:2, None], np.ones((1, 1)))
     monkeypatch.setattr(store.sql, "internal", lambda name: "select * from no_such_relation")
-    with pytest.raises(Exception):
+    with pytest.raises(duckdb.Error):
         store.write_run(con, store.RunInfo("r", "cv"), broken)
     assert con.execute("select scenario_id from predictions where run = 'r'").fetchall() == [("sc0",)]
     assert con.execute("select count(*) from runs").fetchall() == [(1,)]
