@@ -83,7 +83,7 @@ def decoder_times(bag: Path, messages: int = 2000) -> str:
     """Microseconds per message: the direct reader and rosbags, TrackedObjects and Odometry."""
     from mcap.reader import make_reader
 
-    from fmae_eval.sources.mcap.decoders import EGO, OBJECTS
+    from fmae_eval.ingest.logs.decoding import EGO, OBJECTS
     from fmae_eval.sources.ros2.decoders import AUTOWARE, _raw_objects, _raw_odometry
 
     channels, data = {}, {OBJECTS: [], EGO: []}

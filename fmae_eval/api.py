@@ -149,6 +149,41 @@ def open(path: str | Path, create: bool = False) -> Workspace:  # noqa: A001 - t
     return Workspace(database)
 
 
+def ingest_source(source: str, paths: Sequence[str | Path], db: str | Path | Database, options: Any = None, *,
+                  on_progress: Callable[[int], None] | None = None,
+                  on_start: Callable[[int | None], None] | None = None) -> "IngestSummary":
+    """`fmae ingest SOURCE`: the inputs `paths` of the input format `source` ("av2", "mcap", "ros2"; see
+    fmae_eval/sources/registry.py) into `db`.
+
+    `options`: the format's options (`Av2Options`, or `LogOptions` for mcap and ros2; None: the
+    defaults). `on_start(total)` is called once the inputs are found (scenarios for av2; the logs'
+    frame count for mcap and ros2, None when a log cannot say), `on_progress(n)` as they land.
+    Returns the summary (ingested, already present, failures with reasons; `.seconds`; for logs
+    `.no_focal`: windows without an eligible focal track, and `.inference_only`).
+    """
+    from fmae_eval.allocator import tune_for_batch_work
+    from fmae_eval.ingest.loop import run_ingest
+    from fmae_eval.sources.registry import source_named
+
+    reader = source_named(source)
+    options = reader.options() if options is None else options
+    tune_for_batch_work()
+    config = reader.config(options)
+    config.check()
+    reader.check(options)
+    database = db if isinstance(db, Database) else Database(db)
+    database.check_file()  # before discovery, which can take long
+    found = reader.discover([Path(p) for p in paths], options)
+    if on_start:
+        on_start(reader.count(found))
+    start = time.perf_counter()
+    with database.writer() as con:
+        summary = run_ingest(con, config, lambda: reader.read_chunks(con, found, config), on_progress)
+    summary.notes[:0] = reader.notes(found)
+    summary.seconds = time.perf_counter() - start
+    return summary
+
+
 def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str | None = None, replace: bool = False,
            workers: int = 0, batch_size: int = 256, memory_limit: str | None = None,
            on_progress: Callable[[int], None] | None = None,
@@ -159,29 +194,11 @@ def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str
     `shard` "I/N": only the scenarios of shard I of N (`fmae_eval.shard`), for `fmae merge` later.
     Returns the summary (ingested, already present, failures with reasons; `.seconds`).
     """
-    from fmae_eval.allocator import tune_for_batch_work
-    from fmae_eval.ingest.loop import IngestConfig
-    from fmae_eval.shard import parse_shard
-    from fmae_eval.sources.av2.discover import discover_av2
-    from fmae_eval.sources.av2.ingest import ingest_av2
+    from fmae_eval.sources.av2.source import Av2Options
 
-    tune_for_batch_work()
-    options = {"memory_limit": memory_limit} if memory_limit is not None else {}
-    config = IngestConfig(replace=replace, workers=workers, batch_size=batch_size, **options)
-    config.check()
-    database = db if isinstance(db, Database) else Database(db)
-    database.check_file()  # before discovery, which can take long
-    chosen = parse_shard(shard) if shard is not None else None
-    sources = discover_av2([Path(p) for p in paths], split)
-    if chosen is not None:
-        sources = [s for s in sources if s.scenario_id in chosen]
-    if on_start:
-        on_start(len(sources))
-    start = time.perf_counter()
-    with database.writer() as con:
-        summary = ingest_av2(con, sources, config, on_done=on_progress)
-    summary.seconds = time.perf_counter() - start
-    return summary
+    return ingest_source("av2", paths, db, Av2Options(split=split, replace=replace, workers=workers,
+                                                       batch_size=batch_size, memory_limit=memory_limit, shard=shard),
+                         on_progress=on_progress, on_start=on_start)
 
 
 def ingest_mcap(paths: Sequence[str | Path], db: str | Path | Database, *, split: str | None = None,
@@ -199,12 +216,12 @@ def ingest_mcap(paths: Sequence[str | Path], db: str | Path | Database, *, split
     without local coordinates). Returns the summary (`.no_focal`: windows without an eligible
     focal track; `.inference_only`).
     """
-    from fmae_eval.sources.mcap.ingest import count_frames, discover_logs
+    from fmae_eval.ingest.logs.source import LogOptions
 
-    return _ingest_logs(paths, db, discover_logs, count_frames, split=split, stride=stride, focal=focal, city=city,
-                        objects_topic=objects_topic, map_topic=map_topic, replace=replace, batch_size=batch_size,
-                        memory_limit=memory_limit, on_progress=on_progress, on_start=on_start, map_path=map_path,
-                        map_origin=map_origin)
+    return ingest_source("mcap", paths, db, LogOptions(
+        split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic, map_topic=map_topic,
+        map_path=map_path, map_origin=map_origin, replace=replace, batch_size=batch_size, memory_limit=memory_limit),
+        on_progress=on_progress, on_start=on_start)
 
 
 def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_path: str | Path,
@@ -219,65 +236,12 @@ def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_p
     `paths`: `.mcap` / `.db3` files, rosbag2 folders or folders of them. `city` defaults to the
     map file's stem. Topics default to Autoware's.
     """
-    from fmae_eval.sources.ros2.bags import count_bag_frames, discover_bags
-    from fmae_eval.sources.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
+    from fmae_eval.ingest.logs.source import LogOptions
 
-    return _ingest_logs(paths, db, discover_bags, count_bag_frames, split=split, stride=stride, focal=focal,
-                        city=city or Path(map_path).stem, objects_topic=objects_topic or OBJECTS_TOPIC,
-                        map_topic=None, replace=replace, batch_size=batch_size, memory_limit=memory_limit,
-                        on_progress=on_progress, on_start=on_start, map_path=map_path, map_origin=map_origin,
-                        ego_topic=ego_topic or EGO_TOPIC, map_frame=map_frame, ros2=True)
-
-
-# A log's windows each write their cropped lane segments through the WAL; with AV2's 256MB threshold
-# it grows all through a drive and the checkpoint at the end takes memory with it (measured, ROS 2
-# bench, --memory-limit 32MB: peak RSS 290 / 366 / 412 MiB at 10 / 60 / 120 min, flat ~300 MiB
-# before the end); at 16MB the checkpoints come along the way, at the same CPU time.
-LOG_CHECKPOINT_THRESHOLD = "16MB"
-
-
-def _ingest_logs(paths, db, discover, count, *, split, stride, focal, city, objects_topic, map_topic, replace,
-                 batch_size, memory_limit, on_progress, on_start, map_path=None, map_origin=None, ego_topic=None,
-                 map_frame="map", ros2=False) -> "IngestSummary":
-    from fmae_eval.allocator import tune_for_batch_work
-    from fmae_eval.ingest.loop import IngestConfig
-    from fmae_eval.sources.av2.discover import UNSPLIT
-    from fmae_eval.sources.mcap.ingest import McapOptions
-    from fmae_eval.sources.mcap.ingest import ingest_mcap as run_mcap
-
-    tune_for_batch_work()
-    options = {"memory_limit": memory_limit} if memory_limit is not None else {}
-    config = IngestConfig(replace=replace, workers=1, batch_size=batch_size,
-                          checkpoint_threshold=LOG_CHECKPOINT_THRESHOLD, **options)
-    config.check()
-    defaults = McapOptions()
-    mcap_options = McapOptions(split=split or UNSPLIT, stride=stride or defaults.stride, focal=focal, city=city,
-                               objects_topic=objects_topic or defaults.objects_topic,
-                               map_topic=map_topic or defaults.map_topic, ego_topic=ego_topic, map_frame=map_frame,
-                               ros2=ros2)
-    mcap_options.check()
-    database = db if isinstance(db, Database) else Database(db)
-    database.check_file()
-    logs = discover([Path(p) for p in paths])
-    if map_path is not None:
-        from dataclasses import replace as with_fields
-
-        from fmae_eval.sources.mcap.logstream import MapVersion
-        from fmae_eval.sources.ros2.lanelet2 import read_lanelet2
-
-        if not Path(map_path).is_file():
-            raise FmaeError(f"--map {map_path}: no such file; give a Lanelet2 OSM map")
-        lanelets = read_lanelet2(Path(map_path), map_origin)
-        mcap_options = with_fields(mcap_options, map_file=Path(map_path), static_map=MapVersion(0, 0, lanelets.lanes))
-    if on_start:
-        on_start(count(logs, mcap_options.objects_topic))
-    start = time.perf_counter()
-    with database.writer() as con:
-        summary = run_mcap(con, logs, config, mcap_options, on_done=on_progress)
-    if map_path is not None:
-        summary.notes.insert(0, f"map {Path(map_path).name}: {lanelets.describe()}")
-    summary.seconds = time.perf_counter() - start
-    return summary
+    return ingest_source("ros2", paths, db, LogOptions(
+        split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic, ego_topic=ego_topic,
+        map_path=map_path, map_origin=map_origin, map_frame=map_frame, replace=replace, batch_size=batch_size,
+        memory_limit=memory_limit), on_progress=on_progress, on_start=on_start)
 
 
 def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | None = None, cv: bool = False,

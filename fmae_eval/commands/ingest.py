@@ -93,10 +93,12 @@ def av2(
     written (a full disk); 130 interrupted (Ctrl-C); 143 stopped by SIGTERM.
     """
     from fmae_eval import api
+    from fmae_eval.sources.av2.source import Av2Options
 
-    _run_and_report(db, "scenarios", "ingest av2", "scenarios", lambda found, advance: api.ingest(
-        paths, db, split=split, replace=replace, workers=workers, batch_size=batch_size, memory_limit=memory_limit,
-        on_start=found, on_progress=advance, shard=shard))
+    options = Av2Options(split=split, replace=replace, workers=workers, batch_size=batch_size,
+                         memory_limit=memory_limit, shard=shard)
+    _run_and_report(db, "scenarios", "ingest av2", "scenarios", lambda found, advance: api.ingest_source(
+        "av2", paths, db, options, on_start=found, on_progress=advance))
 
 
 def _run_and_report(db: Path, unit: str, description: str, what: str,
@@ -183,15 +185,17 @@ def mcap(
     failed; 2 nothing to read or the database could not be used; 130 Ctrl-C; 143 SIGTERM.
     """
     from fmae_eval import api
+    from fmae_eval.ingest.logs.source import LogOptions
 
-    _run_and_report(db, "frames", "ingest mcap", "windows", lambda found, advance: api.ingest_mcap(
-        logs, db, split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic,
-        map_topic=map_topic, replace=replace, batch_size=batch_size, memory_limit=memory_limit, on_start=found,
-        on_progress=advance, map_path=map_file, map_origin=_origin(map_origin)))
+    _run_and_report(db, "frames", "ingest mcap", "windows", lambda found, advance: api.ingest_source(
+        "mcap", logs, db, LogOptions(split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic,
+                                     map_topic=map_topic, map_path=map_file, map_origin=_origin(map_origin),
+                                     replace=replace, batch_size=batch_size, memory_limit=memory_limit),
+        on_start=found, on_progress=advance))
 
 
 def _origin(text: Optional[str]) -> tuple[float, float] | None:
-    from fmae_eval.sources.ros2.lanelet2 import parse_origin
+    from fmae_eval.ingest.lanelet2 import parse_origin
 
     return None if text is None else parse_origin(text)
 
@@ -244,8 +248,11 @@ def ros2(
     read, an unusable map, or the database could not be used; 130 Ctrl-C; 143 SIGTERM.
     """
     from fmae_eval import api
+    from fmae_eval.ingest.logs.source import LogOptions
 
-    _run_and_report(db, "frames", "ingest ros2", "windows", lambda found, advance: api.ingest_ros2(
-        bags, db, map_path=map_file, map_origin=_origin(map_origin), split=split, stride=stride, focal=focal,
-        city=city, objects_topic=objects_topic, ego_topic=ego_topic, map_frame=map_frame, replace=replace,
-        batch_size=batch_size, memory_limit=memory_limit, on_start=found, on_progress=advance))
+    _run_and_report(db, "frames", "ingest ros2", "windows", lambda found, advance: api.ingest_source(
+        "ros2", bags, db, LogOptions(split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic,
+                                     ego_topic=ego_topic, map_path=map_file, map_origin=_origin(map_origin),
+                                     map_frame=map_frame, replace=replace, batch_size=batch_size,
+                                     memory_limit=memory_limit),
+        on_start=found, on_progress=advance))

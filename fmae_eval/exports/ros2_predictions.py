@@ -28,8 +28,8 @@ from fmae_eval.constants import AV2_MAX_SCORED_MODES as MAX_MODES
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, one_line
 from fmae_eval.files import display_path
-from fmae_eval.sources.mcap.decoders import BadMessage
-from fmae_eval.sources.mcap.logstream import (
+from fmae_eval.ingest.logs.decoding import BadMessage
+from fmae_eval.ingest.logs.stream import (
     ALIGN_TOLERANCE_NS,
     STEP_NS,
     LogProblem,

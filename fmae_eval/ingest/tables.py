@@ -10,6 +10,8 @@ import pyarrow as pa
 
 from fmae_eval.narrow import narrow
 
+UNSPLIT = "unsplit"  # the split of a scenario whose input names none
+
 FLOAT_COLUMNS: tuple[str, ...] = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 
 # The columns of a `scenarios` row a reader produces (ingested_at is the writer's) and their types

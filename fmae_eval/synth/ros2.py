@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from fmae_eval.ingest.lanelet2 import SUBTYPE_OF_LANE_TYPE, mark_tags
 from fmae_eval.sources.ros2 import msgs
 from fmae_eval.sources.ros2.decoders import LABELS, _types_from_schema
-from fmae_eval.sources.ros2.lanelet2 import SUBTYPE_OF_LANE_TYPE, mark_tags
 
 TRACK_NAMESPACE = uuid.UUID("0b5e2d7c-2a43-5f0e-8d43-6661652d726f")
 

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from fmae_eval.cli import app
 from fmae_eval.database.db import connect
-from fmae_eval.sources.mcap.windows import window_scenario_id
+from fmae_eval.ingest.logs.windows import window_scenario_id
 
 runner = CliRunner()
 DURATION_S = 40  # 400 steps: full windows from steps 0, 50, ..., 250, and the history-only one at 350

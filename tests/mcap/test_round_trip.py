@@ -12,7 +12,7 @@ import pytest
 from fmae_eval import api
 from fmae_eval.database.db import connect
 from fmae_eval.features import extract_batch
-from fmae_eval.sources.mcap.windows import MAP_CROP_MARGIN_M
+from fmae_eval.ingest.logs.windows import MAP_CROP_MARGIN_M
 from tests.mcap.helpers import write_av2_log
 
 FLOATS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")

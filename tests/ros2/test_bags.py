@@ -14,10 +14,10 @@ from fmae_eval import api
 from fmae_eval.cli import app
 from fmae_eval.database.db import connect
 from fmae_eval.errors import FmaeError
-from fmae_eval.sources.mcap.logstream import LogSettings, MapVersion
+from fmae_eval.ingest.lanelet2 import read_lanelet2
+from fmae_eval.ingest.logs.stream import LogSettings, MapVersion
 from fmae_eval.sources.ros2 import msgs
 from fmae_eval.sources.ros2.bags import BagReader
-from fmae_eval.sources.ros2.lanelet2 import read_lanelet2
 from fmae_eval.sources.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
 from fmae_eval.synth.ros2 import track_uuid, write_lanelet2, write_metadata
 from tests.consistency import assert_consistent

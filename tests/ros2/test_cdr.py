@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fmae_eval.sources.mcap.decoders import EGO, OBJECTS, BadMessage
+from fmae_eval.ingest.logs.decoding import EGO, OBJECTS, BadMessage
 from fmae_eval.sources.ros2 import cdr, msgs
 from fmae_eval.sources.ros2.decoders import (
     AUTOWARE,

@@ -10,7 +10,7 @@ import numpy as np
 
 from fmae_eval import api
 from fmae_eval.database.db import connect
-from fmae_eval.sources.mcap.windows import MAP_CROP_MARGIN_M
+from fmae_eval.ingest.logs.windows import MAP_CROP_MARGIN_M
 from fmae_eval.sources.ros2.decoders import LABELS
 from fmae_eval.synth.ros2 import track_uuid
 from tests.ros2.helpers import write_scenario_bag, write_scenario_map

@@ -9,9 +9,9 @@ from pathlib import Path
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure
 from fmae_eval.files import display_path
+from fmae_eval.ingest.tables import UNSPLIT
 
 AV2_SPLIT_NAMES = ("train", "val", "test")
-UNSPLIT = "unsplit"
 SCENARIO_PREFIX = "scenario_"
 MAP_PREFIX = "log_map_archive_"
 EXPECTED_LAYOUT = (

@@ -48,9 +48,16 @@ def ingest_av2(
     Ctrl-C or SIGTERM, and when the database or its disk fails; no false failure is recorded then.
     """
     config.check()
+    return run_ingest(con, config, lambda: av2_chunks(con, sources, config), on_done)
+
+
+def av2_chunks(con: duckdb.DuckDBPyConnection, sources: list[ScenarioSource],
+               config: IngestConfig) -> Iterator[ReadChunk]:
+    """The chunks of `sources` for the writing loop: the discovery failures and the scenarios
+    already present first, then what the reader processes read."""
     remove_stale_spill_folders()
     warm_up = _import_in_background("pandas")
-    return run_ingest(con, config, lambda: _av2_chunks(con, sources, config, warm_up), on_done)
+    return _av2_chunks(con, sources, config, warm_up)
 
 
 def _discover_failures(sources: list[ScenarioSource]) -> tuple[list[ScenarioSource], list[IngestFailure]]:

@@ -1,68 +1,22 @@
-"""Message decoders: what turns one message profile's messages into frames and lane maps.
-
-The log reader (`logstream.py`) knows a profile only through `Decoder`: whether it reads a
-channel's schema as objects or as a map, and how a message of that channel becomes a `FrameData` (the tracked objects of
-one frame, as columns) or lane segments with AV2's fields (`LaneFields`). The fmae profile is
-the first decoder; another profile (ROS 2 Autoware TrackedObjects and Lanelet2 maps) is one
-more class with the same methods (fmae_eval/sources/ros2/decoders.py), with `bind` to build a channel's
-decoder from the definition the log stores, and `ego` for an ego topic (EGO).
+"""The fmae profile's decoder: its JSON messages as frames and lane maps (fmae_eval/ingest/logs/decoding.py
+says what a decoder is to the log reader).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
-from typing import Protocol
 
 import msgspec
 import numpy as np
 
 from fmae_eval.failures import one_line
 from fmae_eval.ingest.lanes import LaneFields
+from fmae_eval.ingest.logs.decoding import EGO, OBJECTS, BadMessage, FrameData
 from fmae_eval.ingest.tables import FLOAT_COLUMNS
 from fmae_eval.sources.mcap import profile
 
-OBJECTS, MAP, EGO = "objects", "map", "ego"  # what a channel holds
 AV2_CATEGORY_MAX = 3  # object_category: 0 fragment, 1 unscored, 2 scored, 3 focal
-
-
-class BadMessage(Exception):
-    """A message that cannot be used: a one-line reason (the reader adds the log time and offset)."""
-
-
-class StopLog(Exception):
-    """A message that means the log cannot be used from here on (objects in a frame other than the
-    map's): a one-line reason; the windows before it are kept."""
-
-
-@dataclass(frozen=True)
-class FrameData:
-    """One frame's tracked objects as columns, one entry per object, in the frame's order."""
-
-    track_id: list[str]
-    object_type: list[str]
-    object_category: np.ndarray | None  # (n,) int64, or None when the frame carries no categories
-    values: np.ndarray  # (n, 5) float64: FLOAT_COLUMNS (map frame; metres, radians, metres per second)
-    stamp_ns: int | None = None  # the frame's own time (a ROS header.stamp); None: the message's log time
-
-    def __len__(self) -> int:
-        return len(self.track_id)
-
-
-class Decoder(Protocol):
-    """One message profile."""
-
-    name: str
-
-    def reads(self, kind: str, schema_name: str, schema_encoding: str, message_encoding: str) -> bool:
-        """Whether this decoder reads a channel with this schema and encoding as `kind` (OBJECTS or MAP)."""
-
-    def frame(self, data: bytes) -> FrameData:
-        """The tracked objects of one objects message; raises BadMessage."""
-
-    def lane_map(self, data: bytes) -> list[LaneFields]:
-        """The lane segments of one map message, in the message's order; raises BadMessage."""
 
 
 class _LaneMapRows(msgspec.Struct):
@@ -128,6 +82,13 @@ class FmaeProfileDecoder:
                                  f"0..{AV2_CATEGORY_MAX}")
         return FrameData(frame.track_id, frame.object_type, category, values)
 
+    def known(self, kind: str) -> str:
+        """The profile's schema for `kind`, for messages that name what was expected ("" for the ego)."""
+        if kind == EGO:
+            return ""
+        name = profile.OBJECTS_SCHEMA if kind == OBJECTS else profile.MAP_SCHEMA
+        return f"{name} ({profile.SCHEMA_ENCODING} schema, {profile.MESSAGE_ENCODING} messages)"
+
     def lane_map(self, data: bytes) -> list[LaneFields]:
         """The lane segments of one map message; raises BadMessage if malformed."""
         try:
@@ -136,28 +97,4 @@ class FmaeProfileDecoder:
             raise BadMessage(f"malformed {profile.MAP_SCHEMA} message ({one_line(exc)})")
 
 
-DECODERS: tuple[Decoder, ...] = (FmaeProfileDecoder(),)
-
-
-def _decoders() -> tuple[Decoder, ...]:
-    from fmae_eval.sources.ros2.decoders import (
-        AUTOWARE,  # imports nothing heavy until a channel is bound
-    )
-
-    return (*DECODERS, AUTOWARE)
-
-
-def decoder_for(kind: str, schema_name: str, schema_encoding: str, message_encoding: str) -> Decoder | None:
-    """The first decoder that reads a channel with this schema as `kind`, or None."""
-    return next((d for d in _decoders() if d.reads(kind, schema_name, schema_encoding, message_encoding)), None)
-
-
-def known_schemas(kind: str) -> str:
-    """The schemas the decoders read as `kind`, for error messages."""
-    from fmae_eval.sources.ros2.decoders import AUTOWARE
-
-    if kind == EGO:
-        return AUTOWARE.known(kind)
-    name = profile.OBJECTS_SCHEMA if kind == OBJECTS else profile.MAP_SCHEMA
-    fmae = f"{name} ({profile.SCHEMA_ENCODING} schema, {profile.MESSAGE_ENCODING} messages)"
-    return f"{fmae} or {AUTOWARE.known(kind)}" if kind == OBJECTS else fmae
+FMAE_PROFILE = FmaeProfileDecoder()

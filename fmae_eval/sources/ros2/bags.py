@@ -1,8 +1,8 @@
 """ROS 2 bags as logs: a `.mcap` file, a `.db3` file, or a rosbag2 folder (metadata.yaml and its
 `.mcap` or `.db3` files, read in the order metadata.yaml lists them).
 
-`BagReader` is the MCAP log reader (logstream.LogReader: sorting, 10 Hz alignment, the same
-errors) with the bag's files as its record source: an MCAP file's records as they are, a
+`BagReader` is the log reader of MCAP files (fmae_eval/ingest/logs: sorting, 10 Hz alignment, the
+same errors) with the bag's files as its record source: an MCAP file's records as they are, a
 `.db3` file's topics as Schema and Channel records (the definition from its
 `message_definitions` table, Iron and later, else none: the decoder then uses the shipped ones)
 and its rows, in timestamp order, as Message records. Offsets in messages are byte offsets in
@@ -13,13 +13,16 @@ from __future__ import annotations
 
 import os
 import sqlite3
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import one_line
 from fmae_eval.files import display_path
-from fmae_eval.sources.mcap.logstream import LogProblem, LogReader, LogSettings
+from fmae_eval.ingest.logs.decoding import Decoder
+from fmae_eval.ingest.logs.mcap_files import McapFileReader, count_mcap_frames
+from fmae_eval.ingest.logs.stream import LogProblem, LogSettings, MetadataRule
+from fmae_eval.sources.ros2.decoders import AUTOWARE
 
 METADATA = "metadata.yaml"
 BAG_FILES = (".mcap", ".db3")
@@ -52,7 +55,7 @@ def bag_parts(bag: Path) -> list[Path]:
     """The files of a bag, in order; raises LogProblem for a folder whose metadata.yaml cannot be used."""
     if not bag.is_dir():
         return [bag]
-    from ruamel.yaml import YAML
+    from ruamel.yaml import YAML  # lazy: ruamel.yaml: only for rosbag2 folders
 
     try:
         info = YAML(typ="safe").load((bag / METADATA).read_text())["rosbag2_bagfile_information"]
@@ -69,7 +72,7 @@ def bag_parts(bag: Path) -> list[Path]:
 
 
 def _metadata_count(bag: Path, topic: str) -> int | None:
-    from ruamel.yaml import YAML
+    from ruamel.yaml import YAML  # lazy: ruamel.yaml: only for rosbag2 folders
 
     try:
         info = YAML(typ="safe").load((bag / METADATA).read_text())["rosbag2_bagfile_information"]
@@ -81,8 +84,6 @@ def _metadata_count(bag: Path, topic: str) -> int | None:
 
 def count_bag_frames(bags: list[Path], objects_topic: str) -> int | None:
     """Objects messages in the bags (for a progress total), or None when one cannot say."""
-    from fmae_eval.sources.mcap.ingest import count_frames
-
     total = 0
     for bag in bags:
         if bag.is_dir():
@@ -98,18 +99,20 @@ def count_bag_frames(bags: list[Path], objects_topic: str) -> int | None:
             except sqlite3.Error:
                 n = None
         else:
-            n = count_frames([bag], objects_topic)
+            n = count_mcap_frames([bag], objects_topic)
         if n is None:
             return None
         total += n
     return total
 
 
-class BagReader(LogReader):
-    """One ROS 2 bag as a log (see the module's docstring)."""
+class BagReader(McapFileReader):
+    """One ROS 2 bag as a log (see the module's docstring); its messages read by `decoders`, its
+    metadata taken from the record `metadata` names, if any."""
 
-    def __init__(self, path: Path, settings: LogSettings) -> None:
-        super().__init__(path, settings)
+    def __init__(self, path: Path, settings: LogSettings, decoders: Sequence[Decoder] = (AUTOWARE,),
+                 metadata: MetadataRule | None = None) -> None:
+        super().__init__(path, settings, decoders, metadata)
         self.parts: list[Path] = []
 
     def open(self) -> None:
@@ -143,7 +146,7 @@ class BagReader(LogReader):
             yield from self._mcap_records(self._stream)
 
     def _db3_records(self, part: Path) -> Iterator[tuple[object, int]]:
-        from mcap.records import Channel, Message, Schema
+        from mcap.records import Channel, Message, Schema  # lazy: the mcap package loads when a bag is read
 
         where = f"{display_path(part)}"
         row = 0

@@ -36,8 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from fmae_eval.failures import one_line
+from fmae_eval.ingest.logs.decoding import EGO, OBJECTS, BadMessage, FrameData, StopLog
 from fmae_eval.ingest.tables import FLOAT_COLUMNS
-from fmae_eval.sources.mcap.decoders import EGO, OBJECTS, BadMessage, FrameData, StopLog
 from fmae_eval.sources.ros2 import cdr, msgs
 
 SCHEMA_ENCODINGS = ("ros2msg", "ros2idl")
@@ -279,8 +279,10 @@ class AutowareDecoder:
         return _Channel(kind, schema_name, store, map_frame)
 
     def known(self, kind: str) -> str:
-        """The types read for `kind`, for messages that name what was expected."""
-        return f"{' or '.join(self.types.get(kind, ()))} (ros2msg or ros2idl schema, cdr messages)"
+        """The types read for `kind`, for messages that name what was expected ("" for a kind it reads none of)."""
+        if kind not in self.types:
+            return ""
+        return f"{' or '.join(self.types[kind])} (ros2msg or ros2idl schema, cdr messages)"
 
 
 AUTOWARE = AutowareDecoder()

@@ -37,9 +37,9 @@ from fmae_eval.constants import (
     AV2_HISTORY_NUM_TIMESTEPS,
     AV2_SCENARIO_NUM_TIMESTEPS,
 )
+from fmae_eval.ingest.logs.stream import MapVersion, Step
 from fmae_eval.ingest.tables import FLOAT_COLUMNS, TrackRows
 from fmae_eval.narrow import narrow
-from fmae_eval.sources.mcap.logstream import MapVersion, Step
 
 WINDOW_STEPS = AV2_SCENARIO_NUM_TIMESTEPS
 HISTORY_STEPS = AV2_HISTORY_NUM_TIMESTEPS

@@ -154,7 +154,7 @@ def _node_coordinates(root, name: str, origin: tuple[float, float] | None) -> di
     if origin is None:
         raise FmaeError(f"{name}: its nodes have no local_x/local_y tags, so fmae projects their lat/lon: give "
                         "the map's origin with --map-origin LAT,LON (UTM around it, as Lanelet2's UtmProjector)")
-    from pyproj import Transformer
+    from pyproj import Transformer  # lazy: pyproj: only for maps in geographic coordinates
 
     zone = int((origin[1] + 180) // 6) % 60 + 1
     epsg = (32600 if origin[0] >= 0 else 32700) + zone

@@ -1,15 +1,15 @@
-"""`fmae ingest mcap`: each log's windows as scenarios, written by ingest's one writing loop.
+"""A log source's logs as the writing loop's chunks: each log's windows as scenarios.
 
-A log is read as steps (logstream.py), cut into windows (windows.py), and every WINDOW_CHUNK
-windows become one TableBatch: the same object_states and lane_segments builders, range checks,
-writer, error table, progress, summary and stopping as `fmae ingest av2`. Whatever stops a log
-(truncated, time going back, a schema fmae does not read) is one ingest_errors row naming the log
-and where; the windows that ended before it are written, and the next log is read.
+A log is read as steps (stream.py, by the source's reader), cut into windows (windows.py), and
+every WINDOW_CHUNK windows become one TableBatch: the same object_states and lane_segments
+builders, range checks, writer, error table, progress, summary and stopping as `fmae ingest av2`.
+Whatever stops a log (truncated, time going back, a schema fmae does not read) is one
+ingest_errors row naming the log and where; the windows that ended before it are written, and the
+next log is read.
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,25 +21,14 @@ from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, one_line
 from fmae_eval.files import display_path
 from fmae_eval.ingest.lanes import ParsedMap, lanes_table
-from fmae_eval.ingest.loop import IngestConfig, IngestSummary, ReadChunk, run_ingest
-from fmae_eval.ingest.tables import (
-    BadInput,
-    TableBatch,
-    object_states_table,
-    scenarios_table,
-)
-from fmae_eval.ingest.writer import existing_scenario_ids
-from fmae_eval.narrow import OutOfRange
-from fmae_eval.sources.av2.discover import UNSPLIT
-from fmae_eval.sources.mcap import profile
-from fmae_eval.sources.mcap.logstream import (
+from fmae_eval.ingest.logs.stream import (
     LogProblem,
     LogReader,
     LogSettings,
     MapVersion,
     at,
 )
-from fmae_eval.sources.mcap.windows import (
+from fmae_eval.ingest.logs.windows import (
     CURRENT_STEP,
     DEFAULT_EGO_TRACK_ID,
     DEFAULT_STRIDE_STEPS,
@@ -52,31 +41,40 @@ from fmae_eval.sources.mcap.windows import (
     window_rows,
     window_scenario_id,
 )
+from fmae_eval.ingest.loop import IngestConfig, ReadChunk
+from fmae_eval.ingest.tables import (
+    UNSPLIT,
+    BadInput,
+    TableBatch,
+    object_states_table,
+    scenarios_table,
+)
+from fmae_eval.ingest.writer import existing_scenario_ids
+from fmae_eval.narrow import OutOfRange
 
 WINDOW_CHUNK = 16  # windows whose tables are built together (as ingest av2 reads 16 scenarios at a time)
-SOURCE = "mcap"
 AUTO_FOCAL = "auto"
+
+OpenReader = Callable[[Path, LogSettings], LogReader]  # a source's reader of one log
 
 
 @dataclass(frozen=True)
-class McapOptions:
-    """How `fmae ingest mcap` / `ros2` cuts logs into scenarios: split, stride, focal, city, topics and map."""
+class LogRun:
+    """What the windows of a run's logs are cut with: a source's options, resolved (defaults taken,
+    the map file read)."""
+
+    source: str  # the scenarios' source column
+    objects_topic: str
+    no_city: str  # the error of a log without a city
+    map_topic: str = ""
     split: str = UNSPLIT
     stride: int = DEFAULT_STRIDE_STEPS
     focal: str = AUTO_FOCAL  # or a track id
     city: str | None = None  # overrides the log's metadata
-    objects_topic: str = profile.OBJECTS_TOPIC
-    map_topic: str = profile.MAP_TOPIC
-    ego_topic: str | None = None  # ROS 2: the ego's odometry, as track ego_track_id
+    ego_topic: str | None = None  # the ego's state (ROS 2 Odometry), as track ego_track_id
     map_file: Path | None = None  # a Lanelet2 map for every window (then no map topic is read)
-    static_map: MapVersion | None = None  # that map, read (api: once per run)
+    static_map: MapVersion | None = None  # that map, read (once per run)
     map_frame: str = "map"
-    ros2: bool = False  # bags (BagReader): .mcap, .db3 or rosbag2 folders; source 'ros2'
-
-    @property
-    def source(self) -> str:
-        """The scenarios' source: "ros2" for bags, else "mcap"."""
-        return "ros2" if self.ros2 else SOURCE
 
     def check(self) -> None:
         """Raises FmaeError for a stride under 1 or an empty `--focal`."""
@@ -85,45 +83,17 @@ class McapOptions:
         if not self.focal:
             raise FmaeError("--focal: give auto or a track id")
 
-
-def discover_logs(paths: list[Path]) -> list[Path]:
-    """The .mcap files given or inside the folders given (sorted), each once; FmaeError when none."""
-    logs: list[Path] = []
-    for path in paths:
-        if not path.exists():
-            raise FmaeError(f"{display_path(path)}: no such file or folder; give MCAP logs (.mcap) or folders of them")
-        found = sorted(path.rglob("*.mcap")) if path.is_dir() else [path]
-        if not found:
-            raise FmaeError(f"{display_path(path)}: no .mcap file in it")
-        logs.extend(Path(os.path.abspath(p)) for p in found)
-    return list(dict.fromkeys(logs))
+    def settings(self) -> LogSettings:
+        """What the reader of one log reads: the topics, the map file's map, the map frame."""
+        return LogSettings(self.objects_topic, self.map_topic, ego_topic=self.ego_topic, static_map=self.static_map,
+                           map_frame=self.map_frame)
 
 
-def count_frames(logs: list[Path], objects_topic: str) -> int | None:
-    """The logs' frames as their summaries count them (for a progress total); None if one has none."""
-    from mcap.reader import SeekingReader
-
-    total = 0
-    for log in logs:
-        try:
-            with open(log, "rb") as stream:
-                summary = SeekingReader(stream).get_summary()
-        except Exception:
-            return None
-        if summary is None or summary.statistics is None:
-            return None
-        ids = [c.id for c in summary.channels.values() if c.topic == objects_topic]
-        total += sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
-    return total
-
-
-def ingest_mcap(con: duckdb.DuckDBPyConnection, logs: list[Path], config: IngestConfig, options: McapOptions,
-                on_done: Callable[[int], None] | None = None) -> IngestSummary:
-    """Ingests the windows of `logs`; progress (`on_done`) counts frames. Raises IngestStopped as ingest_av2."""
-    options.check()
+def log_chunks(con: duckdb.DuckDBPyConnection, logs: list[Path], config: IngestConfig, run: LogRun,
+               open_reader: OpenReader) -> Iterator[ReadChunk]:
+    """The chunks of `logs`, one log after the other, each read by `open_reader`; progress counts frames."""
     seen: dict[str, str] = {}  # scenario id -> log, over this run
-    return run_ingest(con, config, lambda: (c for log in logs for c in _LogIngest(con, log, config, options,
-                                                                                  seen).chunks()), on_done)
+    return (c for log in logs for c in _LogIngest(con, log, config, run, open_reader, seen).chunks())
 
 
 @dataclass
@@ -138,7 +108,8 @@ class _LogIngest:
     con: duckdb.DuckDBPyConnection
     path: Path
     config: IngestConfig
-    options: McapOptions
+    options: LogRun
+    open_reader: OpenReader
     seen: dict[str, str]
     reader: LogReader = field(init=False)
     prepared: list[tuple[MapVersion, PreparedMap | BadInput]] = field(default_factory=list)  # the latest ones
@@ -147,14 +118,7 @@ class _LogIngest:
     city: str | None = None
 
     def __post_init__(self) -> None:
-        settings = LogSettings(self.options.objects_topic, self.options.map_topic, ego_topic=self.options.ego_topic,
-                               static_map=self.options.static_map, map_frame=self.options.map_frame)
-        if self.options.ros2:
-            from fmae_eval.sources.ros2.bags import BagReader
-
-            self.reader = BagReader(self.path, settings)
-        else:
-            self.reader = LogReader(self.path, settings)
+        self.reader = self.open_reader(self.path, self.options.settings())
         self.name = display_path(self.path)
 
     # -- identity, known once the metadata is ----------------------------------------------------
@@ -162,10 +126,7 @@ class _LogIngest:
     def _city(self) -> str:
         city = self.options.city or (self.reader.metadata or {}).get("city")
         if not city:
-            if self.options.ros2:
-                raise LogProblem("validate", "no city: a ROS 2 bag names none; pass --city")
-            raise LogProblem("validate", f"no city: the log has no {profile.METADATA_NAME} metadata record with a "
-                                         "city (before its frames); pass --city")
+            raise LogProblem("validate", self.options.no_city)
         return city
 
     def _log_id(self) -> str:

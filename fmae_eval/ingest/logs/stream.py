@@ -1,10 +1,13 @@
-"""Reading an MCAP log as 10 Hz steps and lane-map versions, in log-time order, streaming.
+"""Reading a drive log as 10 Hz steps and lane-map versions, in log-time order, streaming.
 
-The file is read record by record with the mcap package's StreamReader (one chunk in memory at
-a time, chunk CRCs checked), so memory does not depend on the log's length. Messages are
-decoded by the decoder (decoders.py) of their channel's schema and put in log-time order in a
-bounded buffer (REORDER_BUFFER_MESSAGES); one whose log time is earlier than a message already
-taken out of the buffer stops the log there.
+`LogReader` is what every log source shares (MCAP logs, ROS 2 bags): a subclass gives it the
+log's records (`open()`, `_records()`: the mcap package's Schema, Channel, Message and Metadata
+records, one at a time, which a reader of another container builds too; mcap_files.py reads MCAP
+files), the source gives it the decoders of the message profiles it reads (decoding.py) and the
+metadata record it takes the log's city and id from (`MetadataRule`). Messages are decoded by the
+decoder of their channel's schema and put in log-time order in a bounded buffer
+(REORDER_BUFFER_MESSAGES); one whose log time is earlier than a message already taken out of the
+buffer stops the log there.
 
 Alignment: a grid of steps every 100 ms (AV2's 10 Hz) starts at the first frame, shifted by the
 mean phase of the first frames on that grid (at most half a step); a frame belongs to the nearest step when it is within ALIGN_TOLERANCE_NS of it, and is left out
@@ -19,18 +22,16 @@ from __future__ import annotations
 import heapq
 import io
 import itertools
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from fmae_eval.constants import AV2_SAMPLING_HZ
-from fmae_eval.failures import one_line
 from fmae_eval.files import display_path
 from fmae_eval.ingest.lanes import LaneFields
-from fmae_eval.sources.mcap import profile
-from fmae_eval.sources.mcap.decoders import (
+from fmae_eval.ingest.logs.decoding import (
     EGO,
     MAP,
     OBJECTS,
@@ -47,7 +48,6 @@ ALIGN_TOLERANCE_NS = 30_000_000  # a frame further than 30 ms from every 10 Hz s
 REORDER_BUFFER_MESSAGES = 64  # log times are sorted within this many messages (about 6 s of frames)
 RATE_CHECK_FRAMES = 100  # frames whose median interval must be close to 100 ms
 FRAME_RATE_TOLERANCE = 0.10  # that median within 90..110 ms
-RECORD_SIZE_LIMIT_BYTES = 1 << 30  # a damaged length field never makes the reader allocate more
 
 
 class LogProblem(Exception):
@@ -61,10 +61,27 @@ class LogProblem(Exception):
 
 
 @dataclass(frozen=True)
+class MetadataRule:
+    """The metadata record a log may carry (its `city`, `log_id`, `ego_track_id`): its name, and the
+    profile version it must say (`profile_version`), if it says one."""
+
+    name: str
+    version: str
+    profile: str  # what the version is of, for the message ("fmae profile")
+
+    def check(self, values: dict[str, str]) -> None:
+        """Raises LogProblem ("validate") when the record says a profile version other than this one."""
+        version = values.get("profile_version")
+        if version is not None and version != self.version:
+            raise LogProblem("validate", f"the log is in {self.profile} version {version}; this fmae reads version "
+                                         f"{self.version}: upgrade fmae")
+
+
+@dataclass(frozen=True)
 class LogSettings:
     """The topics a log is read from (objects, map, ego) or a map file instead, the map frame and the ego track id."""
-    objects_topic: str = profile.OBJECTS_TOPIC
-    map_topic: str = profile.MAP_TOPIC
+    objects_topic: str
+    map_topic: str = ""  # read when there is no static map
     ego_topic: str | None = None  # a topic whose messages are the ego's state (ROS 2 Odometry): track ego_track_id
     static_map: MapVersion | None = None  # the map from a file (Lanelet2): then no map topic is read
     map_frame: str = "map"  # the frame ROS 2 positions must be in
@@ -114,12 +131,16 @@ def at(time_ns: int, offset: int, unit: str = "byte offset") -> str:
 
 
 class LogReader:
-    """One log: `open()` reads what the summary says (channels, metadata), `events()` streams."""
+    """One log: `open()` reads what the container says before the messages (channels, metadata),
+    `events()` streams. A subclass reads the container: `open()` and `_records()`."""
 
-    def __init__(self, path: Path, settings: LogSettings) -> None:
+    def __init__(self, path: Path, settings: LogSettings, decoders: Sequence[Decoder],
+                 metadata: MetadataRule | None = None) -> None:
         self.path = path
         self.name = display_path(path)
         self.settings = settings
+        self.decoders = tuple(decoders)
+        self.metadata_rule = metadata
         self.metadata: dict[str, str] | None = None
         self.total_frames: int | None = None  # from the summary's statistics, when it has them
         self.counts = LogCounts()
@@ -135,43 +156,8 @@ class LogReader:
     # -- opening ---------------------------------------------------------------------------------
 
     def open(self) -> None:
-        """Opens the file and checks what its summary says, if it has one; raises LogProblem."""
-        try:
-            self._stream = open(self.path, "rb")
-        except OSError as exc:
-            raise LogProblem("read_log", f"cannot open {self.name} ({one_line(exc)})")
-        from mcap.reader import SeekingReader
-
-        try:
-            reader = SeekingReader(self._stream, record_size_limit=RECORD_SIZE_LIMIT_BYTES)
-        except Exception as exc:
-            raise LogProblem("read_log", f"not an MCAP file ({one_line(exc)})")
-        try:
-            summary = reader.get_summary()
-            metadata = [m for m in reader.iter_metadata() if m.name == profile.METADATA_NAME] if summary else []
-        except Exception:
-            summary, metadata = None, []
-        self._stream.seek(0)
-        if metadata:
-            self._take_metadata(metadata[0].metadata)
-        if summary is not None:
-            self._check_summary(summary)
-
-    def _check_summary(self, summary) -> None:
-        topics = {c.topic: c for c in summary.channels.values()}
-        counts = summary.statistics.channel_message_counts if summary.statistics else {}
-        for kind, topic in self.settings.topics().items():
-            channel = topics.get(topic)
-            if channel is None:
-                if kind == EGO:
-                    continue  # said once the log is read
-                raise self._missing(kind, sorted(topics))
-            self._decoder(kind, channel, summary.schemas.get(channel.schema_id), offset=None)
-        objects = topics[self.settings.objects_topic]
-        if summary.statistics is not None:
-            self.total_frames = counts.get(objects.id, 0)
-            if self.settings.static_map is None and counts.get(topics[self.settings.map_topic].id, 0) == 0:
-                raise self._missing(MAP, None)
+        """Opens the log and checks what it says before its messages; raises LogProblem."""
+        raise NotImplementedError
 
     def _missing(self, kind: str, topics: list[str] | None) -> LogProblem:
         topic = self.settings.objects_topic if kind == OBJECTS else self.settings.map_topic
@@ -185,12 +171,12 @@ class LogReader:
     def _decoder(self, kind: str, channel, schema, offset: int | None) -> Decoder:
         name = getattr(schema, "name", "") or "(none)"
         encoding = getattr(schema, "encoding", "")
-        decoder = decoder_for(kind, name, encoding, channel.message_encoding)
+        decoder = decoder_for(self.decoders, kind, name, encoding, channel.message_encoding)
         where = f" at {self._where()}{self.offset_unit} {offset}" if offset is not None else ""
         if decoder is None:
             raise LogProblem("read_log", f"topic {channel.topic} has schema {name} ({encoding or 'no'} schema "
                                          f"encoding, {channel.message_encoding} messages){where}; fmae reads "
-                                         f"{known_schemas(kind)} there: pass the right topic")
+                                         f"{known_schemas(self.decoders, kind)} there: pass the right topic")
         bind = getattr(decoder, "bind", None)
         if bind is not None:  # a decoder built from the definition the log stores
             try:
@@ -207,12 +193,9 @@ class LogReader:
             time_ns, offset, self.offset_unit)
 
     def _take_metadata(self, values: dict[str, str]) -> None:
-        if self.metadata is not None:
+        if self.metadata is not None or self.metadata_rule is None:
             return
-        version = values.get("profile_version")
-        if version is not None and version != profile.PROFILE_VERSION:
-            raise LogProblem("validate", f"the log is in fmae profile version {version}; this fmae reads version "
-                                         f"{profile.PROFILE_VERSION}: upgrade fmae")
+        self.metadata_rule.check(values)
         self.metadata = dict(values)
 
     def close(self) -> None:
@@ -223,35 +206,14 @@ class LogReader:
     # -- streaming -------------------------------------------------------------------------------
 
     def _records(self) -> Iterator[tuple[object, int]]:
-        """(record, byte offset of the record or of the chunk holding it); raises LogProblem where the
-        file cannot be read on (truncated, a bad CRC, a record that does not parse)."""
-        return self._mcap_records(self._stream)
-
-    def _mcap_records(self, stream) -> Iterator[tuple[object, int]]:
-        from mcap.records import Footer
-        from mcap.stream_reader import StreamReader
-
-        records = StreamReader(stream, validate_crcs=True, record_size_limit=RECORD_SIZE_LIMIT_BYTES).records
-        offset = 0
-        while True:
-            before = stream.tell()
-            try:
-                record = next(records)
-            except StopIteration:
-                return
-            except Exception as exc:
-                raise LogProblem("read_log", f"the log is truncated or corrupt at {self._where()}byte offset "
-                                             f"{before} ({one_line(exc)}); it was read up to there")
-            if stream.tell() != before:
-                offset = before
-            yield record, offset
-            if isinstance(record, Footer):
-                return
+        """(record, offset of the record or of the chunk holding it); raises LogProblem where the
+        log cannot be read on (truncated, a bad CRC, a record that does not parse)."""
+        raise NotImplementedError
 
     def _messages(self) -> Iterator[tuple[int, int, int, str, FrameData | list[LaneFields] | None, str | None]]:
         """(log time, offset, sequence, kind, decoded or None, why not) of the objects and map messages,
         in file order."""
-        from mcap.records import Channel, Message, Metadata, Schema
+        from mcap.records import Channel, Message, Metadata, Schema  # lazy: the mcap package loads when a log is read
 
         sequence = itertools.count()
         topics = self.settings.topics()
@@ -287,7 +249,8 @@ class LogReader:
                     if record.topic == topic:
                         decoder = self._decoder(kind, record, self._schemas.get(record.schema_id), offset)
                         self._decoders[record.id] = (kind, decoder)
-            elif isinstance(record, Metadata) and record.name == profile.METADATA_NAME:
+            elif (isinstance(record, Metadata) and self.metadata_rule is not None
+                  and record.name == self.metadata_rule.name):
                 self._take_metadata(record.metadata)
 
     def _sorted(self) -> Iterator[tuple[int, int, int, str, object, str | None]]:
