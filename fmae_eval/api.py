@@ -16,7 +16,8 @@ Results come back as polars DataFrames through DuckDB's Arrow hand-off (no Pytho
 The pipeline's steps are methods too (`ws.ingest(paths)`, `ws.predict(run, cv=True)`,
 `ws.train(config)`; `fmae.open(path, create=True)` for a new file), and module functions
 here (`ingest`, `predict`, `train`), which the commands of the same names call, with the
-same checks and results.
+same checks and results; `ingest_source(source, paths, db, options)` ingests any input format
+(av2, mcap, ros2), and `ingest`, `ingest_mcap`, `ingest_ros2` are it with keyword options.
 """
 
 from __future__ import annotations

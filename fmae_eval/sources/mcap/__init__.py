@@ -1,1 +1,1 @@
-"""MCAP drive logs: the fmae profile (`profile`), ingest of logs cut into scenario windows, export."""
+"""MCAP drive logs: the fmae profile (`profile`), its decoder (`decoders`), the source of `fmae ingest mcap` (`source`)."""
