@@ -138,7 +138,7 @@ class ProfileWriter:
     def __init__(self, stream: IO[bytes], city: str, log_id: str, objects_topic: str = OBJECTS_TOPIC,
                  map_topic: str = MAP_TOPIC, ego_track_id: str | None = None, **writer_options: Any) -> None:
         """`writer_options` go to mcap's Writer (e.g. chunk_size, compression)."""
-        from mcap.writer import Writer
+        from mcap.writer import Writer  # lazy: the mcap package loads when a log is written
 
         self.writer = Writer(stream, **writer_options)
         self.writer.start(profile=PROFILE_NAME, library=f"fmae (mcap profile {PROFILE_VERSION})")

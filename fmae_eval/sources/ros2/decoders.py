@@ -80,7 +80,7 @@ def track_id_of(object_uuid) -> str:
 
 
 def _types_from_schema(schema_name: str, encoding: str, text: str) -> dict:
-    from rosbags.typesys import get_types_from_idl, get_types_from_msg
+    from rosbags.typesys import get_types_from_idl, get_types_from_msg  # lazy: rosbags loads when a channel is bound
 
     if encoding == "ros2msg":
         return get_types_from_msg(text, schema_name)
@@ -260,7 +260,7 @@ class AutowareDecoder:
     def bind(self, kind: str, schema_name: str, schema_encoding: str, schema_data: bytes,
              map_frame: str = DEFAULT_MAP_FRAME) -> _Channel:
         """The channel's decoder; raises BadMessage when its definition cannot be used."""
-        from rosbags.typesys import Stores, get_typestore
+        from rosbags.typesys import Stores, get_typestore  # lazy: rosbags loads when a channel is bound
 
         if not schema_data:
             store = msgs.typestore()

@@ -189,7 +189,7 @@ IDL_SEPARATOR = "=" * 80 + "\n"
 def auto_idl_schema() -> str:
     """autoware_auto TrackedObjects as one `ros2idl` schema (sections `IDL: pkg/msg/Type`, as rosbag2 writes
     them), the base types included from rosbags' store."""
-    from rosbags.typesys import Stores, get_typestore
+    from rosbags.typesys import Stores, get_typestore  # lazy: rosbags loads only when a schema is needed
 
     base = get_typestore(Stores.ROS2_HUMBLE)
     parts = [f"IDL: {AUTO_PERCEPTION}/{name}\n{text}" for name, text in AUTO_IDL.items()]
@@ -228,7 +228,7 @@ def _idl_of(store, name: str) -> str:
 @cache
 def typestore():
     """rosbags' Humble store with the autoware_perception_msgs definitions above registered."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # lazy: rosbags loads only when a store is needed
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     types = {}
