@@ -228,7 +228,11 @@ def _idl_of(store, name: str) -> str:
 @cache
 def typestore():
     """rosbags' Humble store with the autoware_perception_msgs definitions above registered."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # lazy: rosbags loads only when a store is needed
+    from rosbags.typesys import (  # lazy: rosbags loads only when a store is needed
+        Stores,
+        get_types_from_msg,
+        get_typestore,
+    )
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     types = {}
