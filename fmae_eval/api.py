@@ -152,7 +152,7 @@ def open(path: str | Path, create: bool = False) -> Workspace:  # noqa: A001 - t
 
 def ingest_source(source: str, paths: Sequence[str | Path], db: str | Path | Database, options: Any = None, *,
                   on_progress: Callable[[int], None] | None = None,
-                  on_start: Callable[[int | None], None] | None = None) -> "IngestSummary":
+                  on_start: Callable[[Any], None] | None = None) -> "IngestSummary":
     """`fmae ingest SOURCE`: the inputs `paths` of the input format `source` ("av2", "mcap", "ros2"; see
     fmae_eval/sources/registry.py) into `db`.
 
