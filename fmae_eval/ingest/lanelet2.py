@@ -63,7 +63,7 @@ def parse_origin(text: str) -> tuple[float, float]:
     try:
         lat, lon = (float(v) for v in text.split(","))
     except ValueError:
-        raise FmaeError(f"--map-origin {text}: give LAT,LON in degrees (e.g. 35.6812,139.7671)")
+        raise FmaeError(f"--map-origin {text}: give LAT,LON in degrees (e.g. 35.6812,139.7671)") from None
     if not (-90 <= lat <= 90 and -180 <= lon <= 180):
         raise FmaeError(f"--map-origin {text}: latitude within -90..90 and longitude within -180..180")
     return lat, lon
@@ -102,7 +102,7 @@ def read_lanelet2(path: Path, origin: tuple[float, float] | None = None) -> Lane
     try:
         root = ET.parse(path).getroot()
     except (OSError, ET.ParseError) as exc:
-        raise FmaeError(f"{name}: not a readable Lanelet2 OSM file ({exc})")
+        raise FmaeError(f"{name}: not a readable Lanelet2 OSM file ({exc})") from exc
     xyz = _node_coordinates(root, name, origin)
     ways: dict[int, tuple[list[int], dict[str, str]]] = {}
     for way in root.iterfind("way"):
@@ -166,7 +166,7 @@ def _node_coordinates(root, name: str, origin: tuple[float, float] | None) -> di
             lats.append(float(node.get("lat")))
             lons.append(float(node.get("lon")))
         except TypeError:
-            raise FmaeError(f"{name}: node {node.get('id')} has neither local_x/local_y tags nor lat/lon")
+            raise FmaeError(f"{name}: node {node.get('id')} has neither local_x/local_y tags nor lat/lon") from None
         ids.append(int(node.get("id")))
         eles.append(float(_tags(node).get("ele", 0.0)))
     xs, ys = to_utm.transform(lons, lats)

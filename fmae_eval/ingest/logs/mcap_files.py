@@ -27,13 +27,13 @@ class McapFileReader(LogReader):
         try:
             self._stream = open(self.path, "rb")
         except OSError as exc:
-            raise LogProblem("read_log", f"cannot open {self.name} ({one_line(exc)})")
+            raise LogProblem("read_log", f"cannot open {self.name} ({one_line(exc)})") from exc
         from mcap.reader import SeekingReader  # lazy: the mcap package loads when a log is read
 
         try:
             reader = SeekingReader(self._stream, record_size_limit=RECORD_SIZE_LIMIT_BYTES)
         except Exception as exc:
-            raise LogProblem("read_log", f"not an MCAP file ({one_line(exc)})")
+            raise LogProblem("read_log", f"not an MCAP file ({one_line(exc)})") from exc
         rule = self.metadata_rule
         try:
             summary = reader.get_summary()
@@ -82,7 +82,7 @@ class McapFileReader(LogReader):
                 return
             except Exception as exc:
                 raise LogProblem("read_log", f"the log is truncated or corrupt at {self._where()}byte offset "
-                                             f"{before} ({one_line(exc)}); it was read up to there")
+                                             f"{before} ({one_line(exc)}); it was read up to there") from exc
             if stream.tell() != before:
                 offset = before
             yield record, offset

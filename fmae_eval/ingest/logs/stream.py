@@ -182,7 +182,7 @@ class LogReader:
             try:
                 decoder = bind(kind, name, encoding, bytes(getattr(schema, "data", b"") or b""), self.settings.map_frame)
             except BadMessage as bad:
-                raise LogProblem("read_log", f"topic {channel.topic}{where}: {bad}")
+                raise LogProblem("read_log", f"topic {channel.topic}{where}: {bad}") from bad
         return decoder
 
     def _where(self) -> str:
@@ -240,7 +240,7 @@ class LogReader:
                     decoded, why = None, f"message at {self._at(record.log_time, offset)} on {topics[kind]}: {bad}"
                 except StopLog as stop:
                     raise LogProblem("validate", f"message at {self._at(record.log_time, offset)} on {topics[kind]}: "
-                                                 f"{stop}")
+                                                 f"{stop}") from stop
                 yield time_ns, offset, next(sequence), kind, decoded, why
             elif isinstance(record, Schema):
                 self._schemas[record.id] = record

@@ -69,9 +69,9 @@ def read_map(source: ScenarioSource) -> ParsedMap:
     try:
         data = source.map_path.read_bytes()
     except OSError as exc:
-        raise BadInput("read_map", f"unreadable map {map_name} ({one_line(exc)})")
+        raise BadInput("read_map", f"unreadable map {map_name} ({one_line(exc)})") from exc
     try:
         decoded = _MAP_DECODER.decode(data)
     except msgspec.MsgspecError as exc:
-        raise BadInput("read_map", _why_map_is_bad(data, map_name, exc))
+        raise BadInput("read_map", _why_map_is_bad(data, map_name, exc)) from exc
     return ParsedMap(map_name, list(decoded.lane_segments.values()))

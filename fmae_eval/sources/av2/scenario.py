@@ -109,7 +109,7 @@ def _read_track_table(source: ScenarioSource) -> pa.Table:
     except BadInput:
         raise
     except Exception as exc:  # pyarrow raises several types for truncated or foreign files
-        raise BadInput("read_tracks", f"unreadable parquet ({one_line(exc)}); re-download or regenerate the file")
+        raise BadInput("read_tracks", f"unreadable parquet ({one_line(exc)}); re-download or regenerate the file") from exc
     if table.num_rows == 0:
         raise BadInput("validate", "no object rows")
     with_nulls = [c for c in TRACK_COLUMNS if table.column(c).null_count]
@@ -128,7 +128,7 @@ def _narrowed(table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
         timestep = narrow(table.column("timestep"), pa.int16(), "timestep").to_numpy()
         category = narrow(table.column("object_category"), pa.int8(), "object_category").to_numpy()
     except OutOfRange as exc:
-        raise BadInput("validate", str(exc))
+        raise BadInput("validate", str(exc)) from exc
     return timestep, category
 
 

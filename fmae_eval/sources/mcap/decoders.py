@@ -62,7 +62,7 @@ class FmaeProfileDecoder:
         try:
             frame = profile.FRAME_DECODER.decode(data)
         except msgspec.MsgspecError as exc:
-            raise BadMessage(_non_finite(data) or f"malformed {profile.OBJECTS_SCHEMA} message ({one_line(exc)})")
+            raise BadMessage(_non_finite(data) or f"malformed {profile.OBJECTS_SCHEMA} message ({one_line(exc)})") from exc
         wrong = frame.check()
         if wrong is not None:
             raise BadMessage(wrong)
@@ -94,7 +94,7 @@ class FmaeProfileDecoder:
         try:
             return _MAP_ROWS.decode(data).lane_segments
         except msgspec.MsgspecError as exc:
-            raise BadMessage(f"malformed {profile.MAP_SCHEMA} message ({one_line(exc)})")
+            raise BadMessage(f"malformed {profile.MAP_SCHEMA} message ({one_line(exc)})") from exc
 
 
 FMAE_PROFILE = FmaeProfileDecoder()

@@ -62,7 +62,7 @@ def bag_parts(bag: Path) -> list[Path]:
         files = [bag / f for f in info["relative_file_paths"]]
     except Exception as exc:
         raise LogProblem("read_log", f"{METADATA} of {display_path(bag)} cannot be read ({one_line(exc)}); a "
-                                     "rosbag2 folder's metadata.yaml lists its files")
+                                     "rosbag2 folder's metadata.yaml lists its files") from exc
     missing = [f.name for f in files if not f.is_file()]
     if missing:
         raise LogProblem("read_log", f"the bag lists {', '.join(missing)}, which is not in {display_path(bag)}")
@@ -140,7 +140,7 @@ class BagReader(McapFileReader):
                 try:
                     self._stream = open(part, "rb")
                 except OSError as exc:
-                    raise LogProblem("read_log", f"cannot open {display_path(part)} ({one_line(exc)})")
+                    raise LogProblem("read_log", f"cannot open {display_path(part)} ({one_line(exc)})") from exc
             else:
                 self._stream.seek(0)
             yield from self._mcap_records(self._stream)
@@ -153,7 +153,7 @@ class BagReader(McapFileReader):
         try:
             con = sqlite3.connect(f"file:{part}?mode=ro", uri=True)
         except sqlite3.Error as exc:
-            raise LogProblem("read_log", f"cannot open {where} as a rosbag2 sqlite3 file ({one_line(exc)})")
+            raise LogProblem("read_log", f"cannot open {where} as a rosbag2 sqlite3 file ({one_line(exc)})") from exc
         try:
             tables = {r[0] for r in con.execute("select name from sqlite_master where type = 'table'")}
             if not {"topics", "messages"} <= tables:
@@ -184,6 +184,6 @@ class BagReader(McapFileReader):
                               data=data), row
         except sqlite3.Error as exc:
             raise LogProblem("read_log", f"the bag is truncated or corrupt at {where} after message row {row} "
-                                         f"({one_line(exc)}); it was read up to there")
+                                         f"({one_line(exc)}); it was read up to there") from exc
         finally:
             con.close()

@@ -192,7 +192,7 @@ def _string(data, pos: int) -> tuple[str, int]:
     try:
         return bytes(data[8 + pos:3 + end]).decode(), end
     except UnicodeDecodeError:
-        raise NotFast
+        raise NotFast from None
 
 
 def _header(data) -> tuple[int, str, int]:

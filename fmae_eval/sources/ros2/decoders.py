@@ -179,7 +179,7 @@ class _Channel:
         try:
             return self.store.deserialize_cdr(data, self.typename)
         except Exception as exc:
-            raise BadMessage(f"malformed {self.typename} message ({one_line(exc)})")
+            raise BadMessage(f"malformed {self.typename} message ({one_line(exc)})") from exc
 
     def _check_frame(self, frame_id: str) -> None:
         if frame_id != self.map_frame:
@@ -275,7 +275,7 @@ class AutowareDecoder:
             store.get_msgdef(schema_name)  # compiles the type now: a bad definition fails here, once
         except Exception as exc:
             raise BadMessage(f"the stored {schema_encoding} definition of {schema_name} cannot be used "
-                             f"({one_line(exc)})")
+                             f"({one_line(exc)})") from exc
         return _Channel(kind, schema_name, store, map_frame)
 
     def known(self, kind: str) -> str:
