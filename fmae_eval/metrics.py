@@ -12,13 +12,16 @@ from fmae_eval.constants import AV2_MAX_SCORED_MODES
 from fmae_eval.errors import FmaeError
 from fmae_eval.sql import load_query
 from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASK_TABLES
+from fmae_eval.vocabulary import SLICE_NAMES, metric_names
 
-SLICES: tuple[str, ...] = ("overall", "city", "city_group", "object_type", "trajectory_type", "difficulty", "source")
-DISPLACEMENT_METRIC_COLUMNS: tuple[str, ...] = ("minADE1", "minFDE1", "MR1", "minADE6", "minFDE6", "MR6")
+SLICES: tuple[str, ...] = SLICE_NAMES
+"""The --by names (fmae_eval/vocabulary.py SLICES defines each slice)."""
+DISPLACEMENT_METRIC_COLUMNS: tuple[str, ...] = metric_names(SINGLE_AGENT, training=True)
 """ADE, FDE and miss rate at K=1 and K=6; training validation computes these too (``train_epochs``)."""
-METRIC_COLUMNS: tuple[str, ...] = (*DISPLACEMENT_METRIC_COLUMNS, "brier_minFDE6")
-"""The leaderboard metrics, spelled as the ``scenario_metrics`` view and ``queries/metrics.sql`` name them."""
-MULTI_AGENT_METRIC_COLUMNS: tuple[str, ...] = ("AvgMinADE6", "AvgMinFDE6", "ActorMR6", "AvgBrierMinFDE6")
+METRIC_COLUMNS: tuple[str, ...] = metric_names(SINGLE_AGENT)
+"""The leaderboard metrics, spelled as the ``scenario_metrics`` view and ``queries/metrics.sql`` name them
+(fmae_eval/vocabulary.py METRICS defines each metric)."""
+MULTI_AGENT_METRIC_COLUMNS: tuple[str, ...] = metric_names(MULTI_AGENT)
 """The Argoverse 2 multi-agent leaderboard metrics, as the ``joint_scenario_metrics`` view and
 ``queries/multiagent_metrics.sql`` name them; a multi-agent result also has ``actors`` (scored tracks)."""
 TASK_METRIC_COLUMNS: dict[str, tuple[str, ...]] = {SINGLE_AGENT: METRIC_COLUMNS, MULTI_AGENT: MULTI_AGENT_METRIC_COLUMNS}

@@ -3,6 +3,9 @@
 -- difficulty or source (av2 / mcap); $group_names / $group_cities: the city groups (one name and one city list each;
 -- cities in no group count as 'other'). Difficulty is the tertile (easy, medium, hard) of
 -- the constant-velocity baseline's FDE among the scenarios each run scored.
+-- The `-- @generated` lines stand for SQL generated from fmae_eval/vocabulary.py as the query is
+-- loaded (`fmae sql --query metrics` too): the slice's value and order per SLICES entry, and one
+-- aggregate per single-agent METRICS entry (fmae_eval/sql/generated.py).
 with groups as (
     select unnest($group_names) as city_group, unnest($group_cities) as cities
 ),
@@ -15,10 +18,7 @@ city_groups as (
 scored as (
     select
         m.*,
-        v.city,
-        v.object_type,
-        v.trajectory_type,
-        v.source,
+        v.* exclude (scenario_id),  -- every slice column
         coalesce(g.city_group, 'other') as city_group,
         coalesce(g.group_order, 1000) as group_order,
         ntile(3) over (partition by m.run order by v.cv_fde_m, m.scenario_id) as cv_tertile
@@ -31,8 +31,7 @@ scored as (
 sliced as (
     select
         *,
-        slice_value($slice, city, city_group, object_type, trajectory_type, cv_tertile, source) as slice,
-        slice_order($slice, group_order, cv_tertile) as slice_order
+        -- @generated slice
     from scored
 )
 
@@ -40,13 +39,7 @@ select
     run,
     slice,
     count(*) as count,
-    avg(minADE1) as minADE1,
-    avg(minFDE1) as minFDE1,
-    avg(MR1) as MR1,
-    avg(minADE6) as minADE6,
-    avg(minFDE6) as minFDE6,
-    avg(MR6) as MR6,
-    avg(brier_minFDE6) as brier_minFDE6
+    -- @generated metric_aggregates single-agent
 from sliced
 group by run, slice, slice_order
 order by list_position($runs, run), slice_order, slice

@@ -6,6 +6,8 @@
 -- city group, source, and the focal track's object type and trajectory type), except difficulty:
 -- the tertile (easy, medium, hard), among the scenarios each run scored, of the multi-agent
 -- constant-velocity baseline's average FDE over the scenario's scored tracks.
+-- The `-- @generated` lines stand for SQL generated from fmae_eval/vocabulary.py as the query is
+-- loaded, as in metrics.sql (here: one aggregate per multi-agent METRICS entry).
 with groups as (
     select unnest($group_names) as city_group, unnest($group_cities) as cities
 ),
@@ -31,8 +33,7 @@ scored as (
         m.*,
         s.city,
         s.source,
-        v.object_type,
-        v.trajectory_type,
+        v.* exclude (scenario_id, city, source),  -- the other slice columns: the focal track's
         coalesce(g.city_group, 'other') as city_group,
         coalesce(g.group_order, 1000) as group_order,
         ntile(3) over (partition by m.run order by cv.cv_avg_fde_m, m.scenario_id) as cv_tertile
@@ -47,8 +48,7 @@ scored as (
 sliced as (
     select
         *,
-        slice_value($slice, city, city_group, object_type, trajectory_type, cv_tertile, source) as slice,
-        slice_order($slice, group_order, cv_tertile) as slice_order
+        -- @generated slice
     from scored
 )
 
@@ -57,10 +57,7 @@ select
     slice,
     count(*) as count,
     sum(num_tracks) as actors,
-    avg(AvgMinADE6) as AvgMinADE6,
-    avg(AvgMinFDE6) as AvgMinFDE6,
-    sum(missed_actors) / sum(num_tracks) as ActorMR6,
-    avg(AvgBrierMinFDE6) as AvgBrierMinFDE6
+    -- @generated metric_aggregates multi-agent
 from sliced
 group by run, slice, slice_order
 order by list_position($runs, run), slice_order, slice

@@ -28,10 +28,12 @@ from torch.nn import functional as F
 from fmae_eval.constants import AV2_MISS_THRESHOLD_M
 from fmae_eval.models import scene
 from fmae_eval.models.multiagent import scored_agents
+from fmae_eval.tasks import MULTI_AGENT
+from fmae_eval.vocabulary import metric_names
 from trainers.metrics import mode_errors
 
 MULTIAGENT_LOSS_TERMS = ("reg_loss", "cls_loss")
-MULTIAGENT_METRIC_COLUMNS = ("AvgMinADE6", "AvgMinFDE6", "ActorMR6")
+MULTIAGENT_METRIC_COLUMNS = metric_names(MULTI_AGENT, training=True)  # AvgMinADE6, AvgMinFDE6, ActorMR6
 BEST_METRIC = "AvgMinFDE6"
 
 

@@ -25,27 +25,14 @@ from fmae_eval.metrics import (
     parse_city_group,
 )
 from fmae_eval.output import OutputFormat, emit
+from fmae_eval.vocabulary import METRICS, SLICE_NAMES, TABLE_CAPTIONS
 
 
-class Slice(str, enum.Enum):
-    """`--by`: what the metrics are grouped by."""
-    overall = "overall"
-    city = "city"
-    city_group = "city_group"
-    object_type = "object_type"
-    trajectory_type = "trajectory_type"
-    difficulty = "difficulty"
-    source = "source"
+# `--by`: what the metrics are grouped by, the slices of fmae_eval/vocabulary.py
+Slice = enum.Enum("Slice", {name: name for name in SLICE_NAMES}, type=str)
 
-
-SHORT_NAMES = {"minADE1": "ADE1", "minFDE1": "FDE1", "MR1": "MR1", "minADE6": "ADE6", "minFDE6": "FDE6",
-               "MR6": "MR6", "brier_minFDE6": "bFDE6",
-               "AvgMinADE6": "avgADE6", "AvgMinFDE6": "avgFDE6", "ActorMR6": "actorMR6", "AvgBrierMinFDE6": "bFDE6"}
-CAPTIONS = {
-    Task.single_agent: "ADE/FDE = minADE/minFDE in metres at K=1 or 6; bFDE6 = brier-minFDE6",
-    Task.multi_agent: "best of (up to) 6 joint worlds by average FDE over the scored actors; avgADE6/avgFDE6 = AvgMinADE6/"
-                      "AvgMinFDE6 in metres; actorMR6 = missed actors / actors; bFDE6 = AvgBrierMinFDE6",
-}
+SHORT_NAMES = {m.name: m.short for m in METRICS}
+CAPTIONS = {task: TABLE_CAPTIONS[task.value] for task in Task}
 
 
 def _comparison_table(result: pa.Table, slice_name: str, runs: list[str], task: Task = Task.single_agent) -> Table:

@@ -20,18 +20,12 @@ import pyarrow as pa
 from fmae_eval.metrics import METRIC_COLUMNS, SLICES
 from fmae_eval.report.collect import GalleryEntry, ReportData
 from fmae_eval.version import __version__
+from fmae_eval.vocabulary import SLICES as VOCABULARY_SLICES
 from fmae_eval.viz.output import AGENT_COLOR, HISTORY_COLOR, TRUTH_COLOR, run_color
 
 CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"
-SLICE_TITLES = {"overall": "Overall", "city": "By city", "city_group": "By city group",
-                "object_type": "By object type", "trajectory_type": "By trajectory type",
-                "difficulty": "By difficulty", "source": "By source"}
-SLICE_NOTES = {
-    "city_group": "City groups: {groups}; cities in no group count as 'other'.",
-    "trajectory_type": "The focal track's ground-truth motion (thresholds in schemas/views/scenario_slices.sql).",
-    "difficulty": "Tertiles of the constant-velocity baseline's FDE over the scenarios each run scored.",
-    "source": "Where the scenarios came from: Argoverse 2 files (av2) or windows cut from drive logs (mcap).",
-}
+SLICE_TITLES = {s.name: s.title for s in VOCABULARY_SLICES}
+SLICE_NOTES = {s.name: s.note for s in VOCABULARY_SLICES if s.note}
 METRIC_NOTES = ("minADE/minFDE: average/final displacement error in metres of the best of K modes (K=6: the "
                 "mode with the smallest FDE; K=1: the most probable mode); MR: share of scenarios whose FDE "
                 "exceeds 2 m; brier_minFDE6 adds (1 - p)² of the K=6 mode. Lower is better everywhere.")

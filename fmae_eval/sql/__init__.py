@@ -7,6 +7,9 @@
 - ``internal/``: fragments the code composes (constant-velocity forecasts, per-mode errors,
   the focal ground truth); not meant to be run on their own.
 
+A query's ``-- @generated ...`` lines are replaced, as it is loaded, by SQL generated from the
+vocabularies (one aggregate per metric, one case per slice: ``generated.py``).
+
 ``schemas`` and ``queries`` are the repository's top-level folders (the product's layout),
 linked into the package so that a wheel carries them; all of it is read with importlib.resources.
 """
@@ -19,6 +22,7 @@ from importlib.resources import files
 from importlib.resources.abc import Traversable
 
 from fmae_eval.errors import FmaeError
+from fmae_eval.sql.generated import expand
 
 _MIGRATION = re.compile(r"^(\d+)_([a-z0-9_]+)\.sql$")
 _NAME = re.compile(r"^[a-z0-9_]+$")
@@ -92,11 +96,11 @@ def query_names() -> list[str]:
 
 
 def load_query(name: str) -> str:
-    """The text of the user-facing query ``queries/NAME.sql``."""
+    """The text of the user-facing query ``queries/NAME.sql``, its ``-- @generated`` lines expanded."""
     known = query_names()
     if not _NAME.match(name) or name not in known:
         raise FmaeError(f"no query named {name!r}; known queries: {', '.join(known) or 'none'}")
-    return _folder("queries").joinpath(f"{name}.sql").read_text()
+    return expand(_folder("queries").joinpath(f"{name}.sql").read_text())
 
 
 def internal(name: str) -> str:

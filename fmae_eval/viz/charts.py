@@ -11,16 +11,16 @@ import pyarrow as pa
 
 from fmae_eval.viz.data import TrainingHistory
 from fmae_eval.viz.output import new_figure, run_color, styled
+from fmae_eval.vocabulary import METRIC_BY_NAME
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-CHART_METRICS: tuple[tuple[str, str], ...] = (
-    ("minADE6", "minADE6 (m)"),
-    ("minFDE6", "minFDE6 (m)"),
-    ("MR6", "MR6 (share of FDE > 2 m)"),
+CHART_METRICS: tuple[tuple[str, str], ...] = tuple(
+    (name, METRIC_BY_NAME[name].caption) for name in ("minADE6", "minFDE6", "MR6")
 )
+"""The metrics `fmae viz metrics` draws, with their axis labels (fmae_eval/vocabulary.py captions)."""
 MAX_PANEL_IN = 6.0
 MAX_LABELLED_BARS = 40  # more bars than this: the values are left to the axis
 MIN_LEVEL_LABEL_IN = 0.22  # bars narrower than this (inches) carry their value upright, not level

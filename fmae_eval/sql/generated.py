@@ -1,0 +1,48 @@
+"""The SQL generated from the vocabularies (``fmae_eval/vocabulary.py``), one line per metric or slice.
+
+A query marks where it goes with a line of its own, ``-- @generated KIND [ARG]``; ``expand`` replaces
+that line with the generated items, each ending in a comma (DuckDB takes a trailing comma in a select
+list), at the marker's indentation:
+
+- ``-- @generated metric_aggregates TASK``: ``AGGREGATE as NAME,`` for each metric of TASK.
+- ``-- @generated slice``: ``slice`` (a scenario's value of the slice ``$slice``) and ``slice_order``.
+"""
+
+from __future__ import annotations
+
+import re
+
+from fmae_eval.errors import FmaeError
+from fmae_eval.vocabulary import SLICES, task_metrics
+
+MARKER = re.compile(r"^([ \t]*)-- @generated ([a-z_]+)(?:[ \t]+([a-z-]+))?[ \t]*$", re.MULTILINE)
+
+
+def metric_aggregates(task: str) -> list[str]:
+    metrics = task_metrics(task)
+    if not metrics:
+        raise FmaeError(f"-- @generated metric_aggregates {task}: no metric of task {task!r}")
+    return [f"{m.sql} as {m.name}," for m in metrics]
+
+
+def slice_columns() -> list[str]:
+    values = [f"    when '{s.name}' then {s.sql}" for s in SLICES]
+    orders = [f"    when '{s.name}' then {s.order}" for s in SLICES if s.order != "0"]
+    return ["case $slice", *values, "end as slice,", "case $slice", *orders, "    else 0", "end as slice_order,"]
+
+
+def _lines(kind: str, arg: str | None) -> list[str]:
+    if kind == "metric_aggregates" and arg:
+        return metric_aggregates(arg)
+    if kind == "slice" and not arg:
+        return slice_columns()
+    raise FmaeError(f"-- @generated {kind} {arg or ''}: unknown generated SQL; known: metric_aggregates TASK, slice")
+
+
+def expand(text: str) -> str:
+    """``text`` with each ``-- @generated ...`` line replaced by the SQL it stands for."""
+    def replace(match: re.Match[str]) -> str:
+        indent = match.group(1)
+        return "\n".join(indent + line for line in _lines(match.group(2), match.group(3)))
+
+    return MARKER.sub(replace, text)

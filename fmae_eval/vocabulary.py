@@ -1,0 +1,188 @@
+"""The vocabularies fmae speaks, each defined once: the metrics, the slices metrics are cut by, and
+the training settings of the paper's variants.
+
+Everything else reads these tables: the CLI enums and table headings, the report's section titles,
+the chart labels, the sweep's columns and `--vary` help, and the SQL aggregates and slice
+expressions of ``queries/metrics.sql`` and ``queries/multiagent_metrics.sql`` (generated at load time
+into their ``-- @generated ...`` lines, ``fmae_eval/sql/generated.py``).
+
+A new metric: one ``Metric`` here, and its per-scenario column in the task's view
+(``schemas/views/scenario_metrics.sql`` or ``joint_scenario_metrics.sql``). A new slice: one
+``Slice`` here, and its column in ``schemas/views/scenario_slices.sql``. A new training setting:
+one ``TrainingSetting`` here, what it changes in ``trainers/variants.py``, and its flag in the
+``fmae train`` commands that take it (``fmae_eval/commands/train.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fmae_eval.constants import AV2_MAX_SCORED_MODES
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One leaderboard metric of a task.
+
+    name: its column everywhere (the task's per-scenario view, ``fmae metrics`` output, ``train_epochs``,
+    ``sweep_results``); short: its ``fmae metrics`` table heading; caption: what it is, with its unit
+    (chart axes); task: the task name it belongs to; aggregate: the SQL that takes a slice's scenario rows
+    to its value (default: the mean over the scenarios); training: whether training validation computes it
+    (``train_epochs`` stores the single-agent ones); sweep: its heading in the sweep table (None: not there).
+    """
+
+    name: str
+    short: str
+    caption: str
+    task: str
+    aggregate: str = ""
+    training: bool = False
+    sweep: str | None = None
+
+    @property
+    def sql(self) -> str:
+        return self.aggregate or f"avg({self.name})"
+
+
+METRICS: tuple[Metric, ...] = (
+    Metric("minADE1", "ADE1", "minADE1 (m)", SINGLE_AGENT, training=True),
+    Metric("minFDE1", "FDE1", "minFDE1 (m)", SINGLE_AGENT, training=True),
+    Metric("MR1", "MR1", "MR1 (share of FDE > 2 m)", SINGLE_AGENT, training=True),
+    Metric("minADE6", "ADE6", "minADE6 (m)", SINGLE_AGENT, training=True, sweep="minADE6"),
+    Metric("minFDE6", "FDE6", "minFDE6 (m)", SINGLE_AGENT, training=True, sweep="minFDE6"),
+    Metric("MR6", "MR6", "MR6 (share of FDE > 2 m)", SINGLE_AGENT, training=True, sweep="MR6"),
+    Metric("brier_minFDE6", "bFDE6", "brier-minFDE6 (m)", SINGLE_AGENT, sweep="b-minFDE6"),
+    Metric("AvgMinADE6", "avgADE6", "AvgMinADE6 (m)", MULTI_AGENT, training=True),
+    Metric("AvgMinFDE6", "avgFDE6", "AvgMinFDE6 (m)", MULTI_AGENT, training=True),
+    # missed actors over actors, all the slice's scored tracks counted together (the leaderboard's actorMR)
+    Metric("ActorMR6", "actorMR6", "ActorMR6 (share of actors with FDE > 2 m)", MULTI_AGENT,
+           aggregate="sum(missed_actors) / sum(num_tracks)", training=True),
+    Metric("AvgBrierMinFDE6", "bFDE6", "AvgBrierMinFDE6 (m)", MULTI_AGENT),
+)
+
+METRIC_BY_NAME: dict[str, Metric] = {m.name: m for m in METRICS}
+
+TABLE_CAPTIONS: dict[str, str] = {
+    SINGLE_AGENT: "ADE/FDE = minADE/minFDE in metres at K=1 or 6; bFDE6 = brier-minFDE6",
+    MULTI_AGENT: "best of (up to) 6 joint worlds by average FDE over the scored actors; avgADE6/avgFDE6 = AvgMinADE6/"
+                 "AvgMinFDE6 in metres; actorMR6 = missed actors / actors; bFDE6 = AvgBrierMinFDE6",
+}
+"""The caption of each task's `fmae metrics` table."""
+
+
+def task_metrics(task: str) -> tuple[Metric, ...]:
+    """The metrics of a task, in table order."""
+    return tuple(m for m in METRICS if m.task == task)
+
+
+def metric_names(task: str, *, training: bool = False) -> tuple[str, ...]:
+    """The metric names of a task (training: only those training validation computes)."""
+    return tuple(m.name for m in task_metrics(task) if m.training or not training)
+
+
+@dataclass(frozen=True)
+class Slice:
+    """One way to cut the scored scenarios for ``fmae metrics --by NAME``.
+
+    name: the --by value and the result's column; value: SQL giving a scenario's slice value, over
+    the columns of the metric queries' ``scored`` rows (which hold every ``scenario_slices`` column,
+    plus city_group, group_order and cv_tertile); order: SQL sorting the slice values (ties: by value);
+    title: the report's section heading; note: the report's note under it (empty: none; ``{groups}``
+    stands for the city groups).
+    """
+
+    name: str
+    title: str
+    value: str = ""
+    order: str = "0"
+    note: str = ""
+
+    @property
+    def sql(self) -> str:
+        return self.value or self.name
+
+
+SLICES: tuple[Slice, ...] = (
+    Slice("overall", "Overall", value="'all'"),
+    Slice("city", "By city"),
+    Slice("city_group", "By city group", order="group_order",
+          note="City groups: {groups}; cities in no group count as 'other'."),
+    Slice("object_type", "By object type"),
+    Slice("trajectory_type", "By trajectory type",
+          note="The focal track's ground-truth motion (thresholds in schemas/views/scenario_slices.sql)."),
+    Slice("difficulty", "By difficulty", value="['easy', 'medium', 'hard'][cv_tertile]", order="cv_tertile",
+          note="Tertiles of the constant-velocity baseline's FDE over the scenarios each run scored."),
+    Slice("source", "By source",
+          note="Where the scenarios came from: Argoverse 2 files (av2) or windows cut from drive logs (mcap)."),
+)
+
+SLICE_NAMES: tuple[str, ...] = tuple(s.name for s in SLICES)
+SLICE_BY_NAME: dict[str, Slice] = {s.name: s for s in SLICES}
+
+
+@dataclass(frozen=True)
+class TrainingSetting:
+    """One of the paper's variant settings, a flag of ``fmae train`` and a NAME of ``--vary``.
+
+    name: the flag without its dashes; type: the Python type of its value (str: text the setting
+    parses itself); bounds: (min, max) of its value, None for no bound; help: what it changes, and in
+    which phase (``--vary`` messages); flag_help: the ``fmae train`` flag's help; vary_separator: what
+    separates its ``--vary`` values; vary_note: said about it in the ``--vary`` help.
+    """
+
+    name: str
+    type: type
+    bounds: tuple[float | int | None, float | int | None]
+    help: str
+    flag_help: str
+    vary_separator: str = ","
+    vary_note: str = ""
+
+    @property
+    def min(self) -> float | int | None:
+        return self.bounds[0]
+
+    @property
+    def max(self) -> float | int | None:
+        return self.bounds[1]
+
+
+TRAINING_SETTINGS: tuple[TrainingSetting, ...] = (
+    TrainingSetting(
+        "history-mask-ratio", float, (0.0, 1.0), "alpha: the share of agents whose history is hidden (pre-training)",
+        "alpha: share of the agents whose history is hidden (complementary: of those with a future, which show "
+        "it instead)."),
+    TrainingSetting(
+        "lane-mask-ratio", float, (0.0, 1.0), "beta: the share of lane segments hidden (pre-training)",
+        "beta: share of the lane segments hidden."),
+    TrainingSetting(
+        "masking", str, (None, None), "the masking strategy (pre-training)",
+        "Masking strategy of the paper's ablation: complementary (the paper's) and complementary-agents take the "
+        "future as input, the others do not (README \"Variants and ablations\")."),
+    TrainingSetting(
+        "depth", int, (1, None), "Transformer blocks of the encoder (pre-training or scratch; fine-tuning inherits it)",
+        "Transformer blocks of the encoder (default: the --size's; the paper's is 4)."),
+    TrainingSetting(
+        "decoder-depth", int, (1, None), "Transformer blocks of the MAE decoder (pre-training)",
+        "Transformer blocks of the MAE decoder (default: the --size's; the paper's is 4)."),
+    TrainingSetting(
+        "loss-weights", str, (None, None),
+        "weights of the future, history and lane reconstruction terms (pre-training)",
+        "Weights of the reconstruction terms: future,history,lane (the paper code's order) or named, e.g. "
+        "history=1,future=1,lane=0.35.",
+        vary_separator=";", vary_note="values separated by ';', e.g. 'loss-weights=1,1,0.35;1,1,0'"),
+    TrainingSetting(
+        "num-modes", int, (1, AV2_MAX_SCORED_MODES),
+        f"forecast modes of the focal agent, 1 to {AV2_MAX_SCORED_MODES} (fine-tuning or scratch)",
+        f"Forecast modes of the focal agent, 1 to {AV2_MAX_SCORED_MODES} (the AV2 metrics and challenge score at "
+        f"most {AV2_MAX_SCORED_MODES}; with fewer, K=6 metrics take the best of them)."),
+)
+
+TRAINING_SETTING_BY_NAME: dict[str, TrainingSetting] = {s.name: s for s in TRAINING_SETTINGS}
+
+
+def vary_help() -> str:
+    """The help of ``fmae experiment sweep --vary``, naming every setting."""
+    names = ", ".join(s.name + (f" ({s.vary_note})" if s.vary_note else "") for s in TRAINING_SETTINGS)
+    return f"NAME=V1,V2,...: a setting and its values; several --vary make the cartesian product. Names: {names}."
