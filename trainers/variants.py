@@ -6,6 +6,9 @@ both. A setting belongs to the phases it changes: pre-training settings (masking
 depth, loss weights) shape the masked autoencoder, whose encoder (depth included) fine-tuning then
 inherits from the checkpoint; ``num-modes`` shapes the forecasting head; ``depth`` is the encoder's
 Transformer blocks of the model trained first (pre-training, or the scratch model).
+
+The settings, their order, bounds and help are ``fmae_eval/vocabulary.py`` ``TRAINING_SETTINGS``;
+this module says what each one changes (``_BEHAVIOUR``).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from typing import Any
 from fmae_eval.models.config import ForecastConfig, PretrainConfig
 from fmae_eval.models.constants import NUM_MODES
 from fmae_eval.models.masking_strategies import MASKING_STRATEGIES
+from fmae_eval.vocabulary import TRAINING_SETTING_BY_NAME, TRAINING_SETTINGS
 
 LOSS_TERM_ORDER = ("future", "history", "lane")  # PretrainConfig.loss_weights, the paper code's order
 
@@ -81,24 +85,22 @@ def _encoder_depth(config, depth: int):
     return dataclasses.replace(config, encoder=dataclasses.replace(config.encoder, depth=depth))
 
 
+# what each setting of fmae_eval/vocabulary.py TRAINING_SETTINGS does: (parse, pretrain, forecast, finetune)
+_BEHAVIOUR: dict[str, tuple[Callable[[str], Any], Callable | None, Callable | None, bool]] = {
+    "history-mask-ratio": (float, lambda c, v: dataclasses.replace(c, history_mask_ratio=v), None, False),
+    "lane-mask-ratio": (float, lambda c, v: dataclasses.replace(c, lane_mask_ratio=v), None, False),
+    "masking": (_masking, lambda c, v: dataclasses.replace(c, masking=v), None, False),
+    "depth": (_positive_int, _encoder_depth, _encoder_depth, False),
+    "decoder-depth": (_positive_int, lambda c, v: dataclasses.replace(c, decoder_depth=v), None, False),
+    "loss-weights": (parse_loss_weights, lambda c, v: dataclasses.replace(c, loss_weights=v), None, False),
+    "num-modes": (_num_modes, None, lambda c, v: dataclasses.replace(c, num_modes=v), True),
+}
+if set(_BEHAVIOUR) != set(TRAINING_SETTING_BY_NAME):
+    raise RuntimeError(f"trainers/variants.py: the settings {sorted(set(_BEHAVIOUR) ^ set(TRAINING_SETTING_BY_NAME))} "
+                       "are not both in fmae_eval/vocabulary.py TRAINING_SETTINGS and in _BEHAVIOUR")
+
 SETTINGS: dict[str, VariantSetting] = {
-    s.name: s
-    for s in (
-        VariantSetting("history-mask-ratio", float, lambda c, v: dataclasses.replace(c, history_mask_ratio=v), None,
-                       False, "alpha: the share of agents whose history is hidden (pre-training)"),
-        VariantSetting("lane-mask-ratio", float, lambda c, v: dataclasses.replace(c, lane_mask_ratio=v), None,
-                       False, "beta: the share of lane segments hidden (pre-training)"),
-        VariantSetting("masking", _masking, lambda c, v: dataclasses.replace(c, masking=v), None, False,
-                       "the masking strategy (pre-training)"),
-        VariantSetting("decoder-depth", _positive_int, lambda c, v: dataclasses.replace(c, decoder_depth=v), None,
-                       False, "Transformer blocks of the MAE decoder (pre-training)"),
-        VariantSetting("loss-weights", parse_loss_weights, lambda c, v: dataclasses.replace(c, loss_weights=v),
-                       None, False, "weights of the future, history and lane reconstruction terms (pre-training)"),
-        VariantSetting("depth", _positive_int, _encoder_depth, _encoder_depth, False,
-                       "Transformer blocks of the encoder (pre-training or scratch; fine-tuning inherits it)"),
-        VariantSetting("num-modes", _num_modes, None, lambda c, v: dataclasses.replace(c, num_modes=v), True,
-                       "forecast modes of the focal agent, 1 to 6 (fine-tuning or scratch)"),
-    )
+    s.name: VariantSetting(s.name, *_BEHAVIOUR[s.name], s.help) for s in TRAINING_SETTINGS
 }
 
 

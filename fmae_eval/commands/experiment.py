@@ -32,6 +32,7 @@ from fmae_eval.commands.options import (
 )
 from fmae_eval.database.db import Database
 from fmae_eval.errors import FmaeError
+from fmae_eval.vocabulary import vary_help
 
 app = typer.Typer(help="Experiments made of several training runs.", no_args_is_help=True,
                   rich_markup_mode="markdown")
@@ -96,10 +97,7 @@ def pretrain_vs_scratch(
     console.print(results_table(results["rows"], config))
 
 
-Vary = Annotated[list[str], typer.Option("--vary", help="NAME=V1,V2,...: a setting and its values; several "
-                                         "--vary make the cartesian product. Names: history-mask-ratio, "
-                                         "lane-mask-ratio, masking, depth, decoder-depth, loss-weights (values "
-                                         "separated by ';', e.g. 'loss-weights=1,1,0.35;1,1,0'), num-modes.")]
+Vary = Annotated[list[str], typer.Option("--vary", help=vary_help())]
 
 
 class SweepPhase(str, enum.Enum):

@@ -27,7 +27,6 @@ from fmae_eval.metrics import (
 from fmae_eval.output import OutputFormat, emit
 from fmae_eval.vocabulary import METRICS, SLICE_NAMES, TABLE_CAPTIONS
 
-
 # `--by`: what the metrics are grouped by, the slices of fmae_eval/vocabulary.py
 Slice = enum.Enum("Slice", {name: name for name in SLICE_NAMES}, type=str)
 

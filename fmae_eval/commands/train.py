@@ -11,7 +11,7 @@ import enum
 import os
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 
@@ -42,6 +42,7 @@ from fmae_eval.commands.options import (
     selection,
 )
 from fmae_eval.errors import FmaeError
+from fmae_eval.vocabulary import TRAINING_SETTING_BY_NAME
 
 app = typer.Typer(
     help="Train Forecast-MAE: masked-autoencoder pre-training, fine-tuning from it, or forecasting from scratch. "
@@ -80,23 +81,20 @@ class Masking(str, enum.Enum):
     lane = "lane"
 
 
+def _setting_option(name: str, annotation: Any) -> Any:
+    """The flag of a training setting: its help and bounds from fmae_eval/vocabulary.py TRAINING_SETTINGS."""
+    spec = TRAINING_SETTING_BY_NAME[name]
+    return Annotated[annotation, typer.Option(help=spec.flag_help, min=spec.min, max=spec.max)]
+
+
 # the paper's variants and ablations (trainers/variants.py applies them)
-HistoryMaskRatio = Annotated[float, typer.Option(help="alpha: share of the agents whose history is hidden "
-                                                 "(complementary: of those with a future, which show it instead).",
-                                                 min=0.0, max=1.0)]
-LaneMaskRatio = Annotated[float, typer.Option(help="beta: share of the lane segments hidden.", min=0.0, max=1.0)]
-MaskingOption = Annotated[Masking, typer.Option(help="Masking strategy of the paper's ablation: complementary "
-                                                "(the paper's) and complementary-agents take the future as input, "
-                                                "the others do not (README \"Variants and ablations\").")]
-DepthOption = Annotated[Optional[int], typer.Option(help="Transformer blocks of the encoder (default: the "
-                                                    "--size's; the paper's is 4).", min=1)]
-DecoderDepth = Annotated[Optional[int], typer.Option(help="Transformer blocks of the MAE decoder (default: the "
-                                                     "--size's; the paper's is 4).", min=1)]
-LossWeights = Annotated[str, typer.Option(help="Weights of the reconstruction terms: future,history,lane (the "
-                                          "paper code's order) or named, e.g. history=1,future=1,lane=0.35.")]
-NumModes = Annotated[int, typer.Option(help="Forecast modes of the focal agent, 1 to 6 (the AV2 metrics and "
-                                       "challenge score at most 6; with fewer, K=6 metrics take the best of them).",
-                                       min=1, max=6)]
+HistoryMaskRatio = _setting_option("history-mask-ratio", float)
+LaneMaskRatio = _setting_option("lane-mask-ratio", float)
+MaskingOption = _setting_option("masking", Masking)
+DepthOption = _setting_option("depth", Optional[int])
+DecoderDepth = _setting_option("decoder-depth", Optional[int])
+LossWeights = _setting_option("loss-weights", str)
+NumModes = _setting_option("num-modes", int)
 
 
 @contextlib.contextmanager

@@ -38,6 +38,7 @@ from fmae_eval.database.selection import ScenarioSelection
 from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError
 from fmae_eval.models import sizes
+from fmae_eval.vocabulary import METRICS, TRAINING_SETTING_BY_NAME
 from trainers.config import Recipe, TrainConfig
 from trainers.finetune import read_init
 from trainers.state import atomic_write_json, partial_dir, settings_differences
@@ -52,8 +53,8 @@ from trainers.variants import (
 SWEEP_PHASES = {"pretrain+finetune": ("pretrain", "finetune"), "scratch": ("scratch",)}
 SWEEP_FILE = "sweep.json"
 CV_VARIANT = "constant velocity"
-TABLE_METRICS = (("minADE6", "min_ade_6"), ("minFDE6", "min_fde_6"), ("MR6", "mr_6"),
-                 ("b-minFDE6", "brier_min_fde_6"))
+TABLE_METRICS: tuple[tuple[str, str], ...] = tuple((m.sweep, m.name) for m in METRICS if m.sweep)
+"""(table heading, sweep_results column = the metric's name) of each metric the sweep table shows."""
 
 
 def parse_vary(texts: list[str]) -> tuple[tuple[str, tuple[Any, ...]], ...]:
@@ -70,7 +71,7 @@ def parse_vary(texts: list[str]) -> tuple[tuple[str, tuple[Any, ...]], ...]:
         spec = setting(name)
         if spec.name in (n for n, _ in parsed):
             raise ValueError(f"--vary {spec.name} is given twice; put all its values in one --vary")
-        split_on = ";" if spec.name == "loss-weights" else ","
+        split_on = TRAINING_SETTING_BY_NAME[spec.name].vary_separator
         items = [v for v in values.split(split_on) if v.strip()]
         typed = tuple(parse_value(spec.name, v) for v in items)
         if len(set(typed)) != len(typed):
@@ -181,8 +182,7 @@ def _score(config: SweepConfig, run: str) -> dict[str, Any]:
 
     with config.db.reader() as con:
         [metrics] = compute_metrics(con, [run]).to_pylist()
-    return {"num_scenarios": metrics["count"], "min_ade_6": metrics["minADE6"], "min_fde_6": metrics["minFDE6"],
-            "mr_6": metrics["MR6"], "brier_min_fde_6": metrics["brier_minFDE6"]}
+    return {"num_scenarios": metrics["count"], **{name: metrics[name] for _, name in TABLE_METRICS}}
 
 
 def _predict(config: SweepConfig, run: str, console: Console, checkpoint: Path | None = None) -> None:

@@ -20,8 +20,8 @@ import pyarrow as pa
 from fmae_eval.metrics import METRIC_COLUMNS, SLICES
 from fmae_eval.report.collect import GalleryEntry, ReportData
 from fmae_eval.version import __version__
-from fmae_eval.vocabulary import SLICES as VOCABULARY_SLICES
 from fmae_eval.viz.output import AGENT_COLOR, HISTORY_COLOR, TRUTH_COLOR, run_color
+from fmae_eval.vocabulary import SLICES as VOCABULARY_SLICES
 
 CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"
 SLICE_TITLES = {s.name: s.title for s in VOCABULARY_SLICES}

@@ -25,7 +25,7 @@ from trainers.config import Recipe
 runner = CliRunner()
 BUDGET = ["--size", "tiny", "--pretrain-epochs", "1", "--finetune-epochs", "1", "--scratch-epochs", "1",
           "--warmup-epochs", "0", "--batch-size", "4"]
-METRICS = ("min_ade_6", "min_fde_6", "mr_6", "brier_min_fde_6")
+METRICS = ("minADE6", "minFDE6", "MR6", "brier_minFDE6")
 
 
 def _results(db: Path, sweep_name: str) -> list[dict]:
@@ -95,7 +95,7 @@ def test_a_scratch_sweep_under_selection_flags_with_fewer_modes(feature_db: Path
     assert result.exit_code == 0, result.output
     table = _results(feature_db, "deep")
     assert [r["variant"] for r in table] == ["constant velocity", "depth=1 num-modes=3", "depth=2 num-modes=3"]
-    assert all(r["num_scenarios"] == NUM_VAL - 1 for r in table) and all(r["min_fde_6"] is not None for r in table)
+    assert all(r["num_scenarios"] == NUM_VAL - 1 for r in table) and all(r["minFDE6"] is not None for r in table)
     for index, depth in ((1, 1), (2, 2)):
         [(config, n_train, n_val)] = rows(feature_db, "select config, num_train_scenarios, num_val_scenarios from "
                                                       "train_runs where name = ?", [f"deep-{index:02d}-scratch"])
