@@ -7,10 +7,14 @@ expressions of ``queries/metrics.sql`` and ``queries/multiagent_metrics.sql`` (g
 into their ``-- @generated ...`` lines, ``fmae_eval/sql/generated.py``).
 
 A new metric: one ``Metric`` here, and its per-scenario column in the task's view
-(``schemas/views/scenario_metrics.sql`` or ``joint_scenario_metrics.sql``). A new slice: one
-``Slice`` here, and its column in ``schemas/views/scenario_slices.sql``. A new training setting:
-one ``TrainingSetting`` here, what it changes in ``trainers/variants.py``, and its flag in the
-``fmae train`` commands that take it (``fmae_eval/commands/train.py``).
+(``schemas/views/scenario_metrics.sql`` or ``joint_scenario_metrics.sql``); with ``sweep``, a
+migration adding its ``sweep_results`` column; with ``training``, its torch computation in
+``trainers/`` (and a ``train_epochs`` column, for a single-agent one). A new slice: one ``Slice``
+here, and its column in ``schemas/views/scenario_slices.sql`` (a slice derived from other tables
+than that view's, as city_group and difficulty are, needs its input in both metric queries'
+``scored`` rows). A new training setting: one ``TrainingSetting`` here, what it changes in
+``trainers/variants.py``, and its flag in the ``fmae train`` commands that take it
+(``fmae_eval/commands/train.py``). ``tests/test_vocabulary.py`` checks that the rest follows.
 """
 
 from __future__ import annotations

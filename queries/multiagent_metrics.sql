@@ -33,7 +33,7 @@ scored as (
         m.*,
         s.city,
         s.source,
-        v.* exclude (scenario_id, city, source),  -- the other slice columns: the focal track's
+        v.* exclude (scenario_id, city, source),  -- the other slice columns (of the focal track)
         coalesce(g.city_group, 'other') as city_group,
         coalesce(g.group_order, 1000) as group_order,
         ntile(3) over (partition by m.run order by cv.cv_avg_fde_m, m.scenario_id) as cv_tertile

@@ -111,3 +111,19 @@ def test_an_old_sweep_results_table_takes_the_metric_names_and_keeps_its_rows(tm
         ]
     finally:
         con.close()
+
+
+def test_the_train_flags_of_the_settings_are_the_vocabulary() -> None:
+    import typing
+
+    from fmae_eval.commands import train
+
+    flags = {"history-mask-ratio": train.HistoryMaskRatio, "lane-mask-ratio": train.LaneMaskRatio,
+             "masking": train.MaskingOption, "depth": train.DepthOption, "decoder-depth": train.DecoderDepth,
+             "loss-weights": train.LossWeights, "num-modes": train.NumModes}
+    assert list(flags) == [s.name for s in TRAINING_SETTINGS]
+    for s in TRAINING_SETTINGS:
+        annotation, option = typing.get_args(flags[s.name])
+        base = [a for a in typing.get_args(annotation) if a is not type(None)] or [annotation]
+        assert issubclass(base[0], s.type), s.name
+        assert (option.help, option.min, option.max) == (s.flag_help, s.min, s.max)
