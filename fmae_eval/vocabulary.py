@@ -46,6 +46,7 @@ class Metric:
 
     @property
     def sql(self) -> str:
+        """The SQL aggregate of the metric over a slice's rows."""
         return self.aggregate or f"avg({self.name})"
 
 
@@ -104,6 +105,7 @@ class Slice:
 
     @property
     def sql(self) -> str:
+        """The SQL of a scenario's value of the slice (default: the column named as the slice)."""
         return self.value or self.name
 
 
@@ -145,10 +147,12 @@ class TrainingSetting:
 
     @property
     def min(self) -> float | int | None:
+        """The smallest value allowed (None: no bound)."""
         return self.bounds[0]
 
     @property
     def max(self) -> float | int | None:
+        """The largest value allowed (None: no bound)."""
         return self.bounds[1]
 
 

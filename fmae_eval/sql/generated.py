@@ -19,6 +19,7 @@ MARKER = re.compile(r"^([ \t]*)-- @generated ([a-z_]+)(?:[ \t]+([a-z-]+))?[ \t]*
 
 
 def metric_aggregates(task: str) -> list[str]:
+    """``AGGREGATE as NAME,`` for each metric of ``task``, in table order."""
     metrics = task_metrics(task)
     if not metrics:
         raise FmaeError(f"-- @generated metric_aggregates {task}: no metric of task {task!r}")
@@ -26,6 +27,7 @@ def metric_aggregates(task: str) -> list[str]:
 
 
 def slice_columns() -> list[str]:
+    """The ``slice`` and ``slice_order`` columns: a case over ``$slice`` with a branch per slice."""
     values = [f"    when '{s.name}' then {s.sql}" for s in SLICES]
     orders = [f"    when '{s.name}' then {s.order}" for s in SLICES if s.order != "0"]
     return ["case $slice", *values, "end as slice,", "case $slice", *orders, "    else 0", "end as slice_order,"]
