@@ -127,3 +127,10 @@ def test_the_train_flags_of_the_settings_are_the_vocabulary() -> None:
         base = [a for a in typing.get_args(annotation) if a is not type(None)] or [annotation]
         assert issubclass(base[0], s.type), s.name
         assert (option.help, option.min, option.max) == (s.flag_help, s.min, s.max)
+
+
+def test_the_training_metrics_are_in_the_order_training_computes_them() -> None:
+    # trainers/metrics.py MetricSums.add and trainers/multiagent.py stack their per-scenario values in this
+    # order and name them by the vocabulary's: a reordered or added training metric must change them too
+    assert metric_names(SINGLE_AGENT, training=True) == ("minADE1", "minFDE1", "MR1", "minADE6", "minFDE6", "MR6")
+    assert metric_names(MULTI_AGENT, training=True) == ("AvgMinADE6", "AvgMinFDE6", "ActorMR6")
