@@ -33,15 +33,18 @@ from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
+from fmae_eval import api
 from fmae_eval.database.db import Database
 from fmae_eval.database.selection import ScenarioSelection
 from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError
+from fmae_eval.metrics import compute_metrics
 from fmae_eval.models import sizes
 from fmae_eval.vocabulary import METRICS, TRAINING_SETTING_BY_NAME
 from trainers.config import Recipe, TrainConfig
 from trainers.finetune import read_init
 from trainers.state import atomic_write_json, partial_dir, settings_differences
+from trainers.training import train
 from trainers.variants import (
     apply_variant,
     check_phases,
@@ -178,16 +181,12 @@ def _store_row(config: SweepConfig, row: dict[str, Any]) -> None:
 
 
 def _score(config: SweepConfig, run: str) -> dict[str, Any]:
-    from fmae_eval.metrics import compute_metrics
-
     with config.db.reader() as con:
         [metrics] = compute_metrics(con, [run]).to_pylist()
     return {"num_scenarios": metrics["count"], **{name: metrics[name] for _, name in TABLE_METRICS}}
 
 
 def _predict(config: SweepConfig, run: str, console: Console, checkpoint: Path | None = None) -> None:
-    from fmae_eval import api
-
     val = config.val
     api.predict(config.db, run, checkpoint=checkpoint, cv=checkpoint is None, split=val.split, cities=val.cities,
                 where=val.where, batch_size=config.predict_batch_size, console=console)
@@ -197,8 +196,6 @@ def _train_phase(config: SweepConfig, index: int, phase: str, model, recipe: Rec
                  init: Path | None = None) -> tuple[Path, int, float]:
     """One run of a variant, trained, continued or (finished before) taken as it is: its folder, its
     epochs and the seconds spent on it in this call."""
-    from trainers.training import train
-
     out = config.out / f"{index:02d}" / phase
     run_name = f"{config.sweep_name}-{index:02d}-{phase}"
     if out.exists():
