@@ -36,12 +36,12 @@ from fmae_eval.allocator import tune_for_batch_work  # noqa: E402
 from fmae_eval.database.db import connect  # noqa: E402
 from fmae_eval.features import extract_features  # noqa: E402
 from fmae_eval.ingest.loop import IngestConfig  # noqa: E402
-from fmae_eval.models import scene  # noqa: E402
-from fmae_eval.models.agent_inference import agent_embedding_fast  # noqa: E402
 from fmae_eval.models.batch import collate  # noqa: E402
 from fmae_eval.models.checkpoint import build_model  # noqa: E402
-from fmae_eval.models.fast_forecast import fast_forecaster  # noqa: E402
-from fmae_eval.models.lane_inference import lane_embedding_fast  # noqa: E402
+from fmae_eval.models.fast.agent_inference import agent_embedding_fast  # noqa: E402
+from fmae_eval.models.fast.fast_forecast import fast_forecaster  # noqa: E402
+from fmae_eval.models.fast.lane_inference import lane_embedding_fast  # noqa: E402
+from fmae_eval.models.nets import scene  # noqa: E402
 from fmae_eval.sources.av2.discover import discover_av2  # noqa: E402
 from fmae_eval.sources.av2.ingest import ingest_av2  # noqa: E402
 

@@ -32,8 +32,8 @@ from fmae_eval.features import extract_features  # noqa: E402
 from fmae_eval.ingest.loop import IngestConfig  # noqa: E402
 from fmae_eval.models.batch import collate  # noqa: E402
 from fmae_eval.models.checkpoint import build_model  # noqa: E402
-from fmae_eval.models.fast_multiagent import fast_multiagent  # noqa: E402
-from fmae_eval.models.multiagent import scored_agents  # noqa: E402
+from fmae_eval.models.fast.fast_multiagent import fast_multiagent  # noqa: E402
+from fmae_eval.models.nets.multiagent import scored_agents  # noqa: E402
 from fmae_eval.sources.av2.discover import discover_av2  # noqa: E402
 from fmae_eval.sources.av2.ingest import ingest_av2  # noqa: E402
 from fmae_eval.tasks import MULTI_AGENT

@@ -8,7 +8,8 @@ beforehand.
 
 Two paths of the same model (same initial weights, each with its own optimiser):
 ``reference`` (the models' modules: the paper code's computation) and ``fast``
-(``model.fast_training = True``, ``fmae_eval/models/train_fast.py``, what the trainers run). They are
+(``fmae_eval.models.fast.training_forward(model)``, ``fmae_eval/models/fast/train_fast.py``, what the
+trainers run). They are
 timed interleaved, step by step, so a noisy machine hits them alike; ``mean`` is the mean step time
 and ``best`` the fastest step. Before timing, one step of each from the same state and RNG is
 compared: losses (relative difference), gradients (per tensor, |fast - ref| / |ref|; the few whose
@@ -46,7 +47,8 @@ sys.path.insert(0, str(REPO))
 
 from fmae_eval.models import PretrainModel, collate  # noqa: E402
 from fmae_eval.models.checkpoint import build_model  # noqa: E402
-from fmae_eval.models.train_fast import zero_gradient_parameters  # noqa: E402
+from fmae_eval.models.fast import training_forward  # noqa: E402
+from fmae_eval.models.fast.train_fast import zero_gradient_parameters  # noqa: E402
 from trainers.config import Recipe  # noqa: E402
 from trainers.losses import forecast_loss  # noqa: E402
 from trainers.optim import build_optimizer  # noqa: E402
@@ -87,14 +89,15 @@ def batches_of(real: list[dict], synth: list[dict], batch_size: int, count: int)
     return out
 
 
-def loss_of(model: torch.nn.Module, batch: dict) -> dict[str, torch.Tensor]:
+def loss_of(model: torch.nn.Module, batch: dict, path: str) -> dict[str, torch.Tensor]:
+    forward = training_forward(model) if path == "fast" else model
     if isinstance(model, PretrainModel):
-        return model(batch, generator=torch.Generator().manual_seed(len(batch["scenario_id"])))
-    return forecast_loss(model(batch), batch)
+        return forward(batch, generator=torch.Generator().manual_seed(len(batch["scenario_id"])))
+    return forecast_loss(forward(batch), batch)
 
 
-def step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: dict) -> dict[str, torch.Tensor]:
-    losses = loss_of(model, batch)
+def step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: dict, path: str) -> dict[str, torch.Tensor]:
+    losses = loss_of(model, batch, path)
     optimizer.zero_grad(set_to_none=True)
     losses["loss"].backward()
     optimizer.step()
@@ -107,7 +110,7 @@ def equality(models: dict[str, torch.nn.Module], batch: dict) -> str:
     for path, model in models.items():
         probe = copy.deepcopy(model)
         torch.manual_seed(123)
-        losses = loss_of(probe, batch)
+        losses = loss_of(probe, batch, path)
         losses["loss"].backward()
         results[path] = (
             {k: float(v) for k, v in losses.items() if k.endswith("loss")},
@@ -184,11 +187,11 @@ def memory_probe(probe: Path) -> None:
     saved = torch.load(probe, weights_only=False)
     torch.manual_seed(0)
     model, batch = build_model(saved["kind"]).train(), saved["batch"]
-    model.fast_training = saved["fast"]
+    path = "fast" if saved["fast"] else "reference"
     optimizer = build_optimizer(model, Recipe())
-    step(model, optimizer, batch)
+    step(model, optimizer, batch, path)
     with PeakRss() as peak:
-        step(model, optimizer, batch)
+        step(model, optimizer, batch, path)
     print(peak.rise_mib)
 
 
@@ -221,20 +224,17 @@ def main() -> None:
             padded = (tuple(batches[0]["x_key_padding_mask"].shape), tuple(batches[0]["lane_key_padding_mask"].shape))
             torch.manual_seed(0)
             base = build_model(kind).train()
-            models = {}
-            for path in PATHS:
-                models[path] = copy.deepcopy(base)
-                models[path].fast_training = path == "fast"
+            models = {path: copy.deepcopy(base) for path in PATHS}
             print(f"{kind} batch {batch_size} (mean {agents:.0f} agents, {lanes:.0f} lanes; padded to {padded}): "
                   f"{equality(models, batches[0])}")
             optimizers = {p: build_optimizer(m, Recipe()) for p, m in models.items()}
             for path in PATHS:
-                step(models[path], optimizers[path], batches[0])  # warm-up
+                step(models[path], optimizers[path], batches[0], path)  # warm-up
             times = {p: [] for p in PATHS}
             for batch in batches[1:]:
                 for path in PATHS:
                     start = time.perf_counter()
-                    step(models[path], optimizers[path], batch)
+                    step(models[path], optimizers[path], batch, path)
                     times[path].append(time.perf_counter() - start)
             timings.append((kind, batch_size, models, optimizers, batches[0], times))
     for kind, batch_size, _, _, batch, times in timings:

@@ -81,7 +81,7 @@ class TrainConfig:
     bf16: bool = False  # bfloat16 autocast (GPU or CPU)
     device: str | None = None  # None: the GPU when there is one, else the CPU
     # the models' reference training computation instead of its exact fast rewrite
-    # (fmae_eval/models/train_fast.py); the same losses and gradients up to float rounding
+    # (fmae_eval/models/fast/train_fast.py); the same losses and gradients up to float rounding
     reference_step: bool = False
 
     def __post_init__(self) -> None:

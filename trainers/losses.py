@@ -14,8 +14,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from fmae_eval.models import scene
 from fmae_eval.models.constants import FOCAL_AGENT
+from fmae_eval.models.nets import scene
 
 LOSS_TERMS = ("reg_loss", "cls_loss", "others_loss")
 

@@ -24,8 +24,8 @@ from torch import Tensor
 
 from fmae_eval.constants import AV2_MISS_THRESHOLD_M
 from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS
-from fmae_eval.models import scene
 from fmae_eval.models.constants import FOCAL_AGENT
+from fmae_eval.models.nets import scene
 
 
 def mode_errors(y_hat: Tensor, y: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:

@@ -26,8 +26,8 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from fmae_eval.constants import AV2_MISS_THRESHOLD_M
-from fmae_eval.models import scene
-from fmae_eval.models.multiagent import scored_agents
+from fmae_eval.models.nets import scene
+from fmae_eval.models.nets.multiagent import scored_agents
 from trainers.metrics import mode_errors
 
 MULTIAGENT_LOSS_TERMS = ("reg_loss", "cls_loss")

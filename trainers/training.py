@@ -31,7 +31,7 @@ from torch.nn.parallel import DistributedDataParallel
 from fmae_eval import distributed
 from fmae_eval.distributed import Dist
 from fmae_eval.errors import FmaeError
-from fmae_eval.models import save_checkpoint
+from fmae_eval.models import fast, save_checkpoint
 from trainers import data as data_module
 from trainers.config import TrainConfig, config_json
 from trainers.data import (
@@ -236,7 +236,6 @@ def _build(config: TrainConfig, dist: Dist, console: Console) -> _Model:
     """The model (seeded identically on every rank; fine-tuning: with the pre-trained encoder), optimiser, schedule."""
     torch.manual_seed(config.seed)
     raw_model = build_model(config.model)
-    raw_model.fast_training = not config.reference_step
     report = None
     if config.init is not None:
         transfer, init_format = transfer_encoder(raw_model, config.init, config.allow_partial_init)
@@ -303,10 +302,11 @@ def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, p
                 on_epoch_end: Callable[[int], None] | None) -> _Epochs:
     """Train, validate and commit each epoch until the epochs or the time budget run out."""
     recipe, phase = config.recipe, phase_for(config.model_kind)
-    trained = model.raw
+    # the step: the model's exact fast training path (fmae_eval.models.fast), or its reference modules
+    trained = model.raw if config.reference_step else fast.training_forward(model.raw)
     if dist.distributed:
         device_ids = [dist.device.index] if dist.device.type == "cuda" else None
-        trained = DistributedDataParallel(model.raw, device_ids=device_ids, find_unused_parameters=True)
+        trained = DistributedDataParallel(trained, device_ids=device_ids, find_unused_parameters=True)
     loader = train_loader(data.train, recipe.batch_size, dist, config.seed, config.workers)
     val_loader = eval_loader(data.val, recipe.batch_size, dist, config.workers)
 

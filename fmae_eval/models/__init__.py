@@ -1,7 +1,13 @@
 """Forecast-MAE models: the forecasting and pre-training networks, batching, checkpoints.
 
 Models take batches of tensors (``batch.collate``) and know nothing of DuckDB. Their modules
-compute the reference; inference asks for the fast path explicitly with ``fast_forecaster``.
+compute the reference; inference asks for the fast path explicitly with ``fast_forecaster``, training
+with ``training_forward``.
+
+Three rooms: ``nets/`` holds the paper's computation (the networks, module by module), ``fast/`` the
+exact fast rewrites of it for inference and training (``nets`` never imports ``fast``), and this
+folder what both share: ``batch``, ``config``, ``sizes``, ``checkpoint``, ``constants`` and
+``masking_strategies``.
 """
 
 from fmae_eval.models.batch import SampleError, collate, validate_sample
@@ -27,15 +33,20 @@ from fmae_eval.models.config import (
     config_from_dict,
     config_to_dict,
 )
-from fmae_eval.models.fast_forecast import FastForecaster, fast_forecaster
-from fmae_eval.models.forecast import ForecastModel
-from fmae_eval.models.masking import SceneMask, sample_scene_mask
-from fmae_eval.models.multiagent import MultiAgentModel
-from fmae_eval.models.neighborhood_attention import (
+from fmae_eval.models.fast import (
+    FastForecaster,
+    FastTraining,
+    fast_forecaster,
+    training_forward,
+)
+from fmae_eval.models.nets.forecast import ForecastModel
+from fmae_eval.models.nets.masking import SceneMask, sample_scene_mask
+from fmae_eval.models.nets.multiagent import MultiAgentModel
+from fmae_eval.models.nets.neighborhood_attention import (
     NeighborhoodAttention1D,
     neighborhood_attention_1d,
 )
-from fmae_eval.models.pretrain import PretrainModel
+from fmae_eval.models.nets.pretrain import PretrainModel
 
 __all__ = [
     "AgentEmbeddingConfig",
@@ -45,6 +56,7 @@ __all__ = [
     "EncoderConfig",
     "EncoderTransfer",
     "FastForecaster",
+    "FastTraining",
     "ForecastConfig",
     "ForecastModel",
     "LaneEmbeddingConfig",
@@ -67,5 +79,6 @@ __all__ = [
     "read_checkpoint",
     "sample_scene_mask",
     "save_checkpoint",
+    "training_forward",
     "validate_sample",
 ]

@@ -41,9 +41,9 @@ from fmae_eval.models.config import (
     config_to_dict,
 )
 from fmae_eval.models.constants import MODEL_KINDS, NUM_MODES
-from fmae_eval.models.forecast import ForecastModel
-from fmae_eval.models.multiagent import MultiAgentModel
-from fmae_eval.models.pretrain import PretrainModel
+from fmae_eval.models.nets.forecast import ForecastModel
+from fmae_eval.models.nets.multiagent import MultiAgentModel
+from fmae_eval.models.nets.pretrain import PretrainModel
 
 FORMAT = "fmae"
 FORMAT_VERSION = 1

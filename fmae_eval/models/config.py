@@ -135,7 +135,7 @@ class PretrainConfig:
 
 @dataclass(frozen=True)
 class MultiAgentConfig:
-    """The multi-agent forecasting model (fmae_eval/models/multiagent.py): the same encoder, a joint
+    """The multi-agent forecasting model (fmae_eval/models/nets/multiagent.py): the same encoder, a joint
     head decoding ``num_modes`` joint modes for every agent; ``head_hidden_dim`` is the first width
     of its trajectory MLP (the paper code's 2 x embed_dim)."""
 

@@ -27,9 +27,9 @@ from fmae_eval.features.constants import feature_task
 from fmae_eval.features.fetch import StorageRanges
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model
-from fmae_eval.models.fast_forecast import fast_forecaster
-from fmae_eval.models.fast_multiagent import fast_multiagent
-from fmae_eval.models.multiagent import scored_agents
+from fmae_eval.models.fast.fast_forecast import fast_forecaster
+from fmae_eval.models.fast.fast_multiagent import fast_multiagent
+from fmae_eval.models.nets.multiagent import scored_agents
 from fmae_eval.predict.pipeline import staged_predict
 from fmae_eval.predict.store import (
     RunInfo,

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from fmae_eval.models.pretrain import PretrainModel
+    from fmae_eval.models.nets.pretrain import PretrainModel
 
 HISTORY_COLOR = "#3566b0"
 FUTURE_COLOR = "#d62728"

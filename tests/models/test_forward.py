@@ -9,7 +9,7 @@ import torch
 
 from fmae_eval.models import ForecastModel, PretrainModel, collate
 from fmae_eval.models.batch import AGENT_FIELDS, LANE_FIELDS
-from fmae_eval.models.masking import SceneMask
+from fmae_eval.models.nets.masking import SceneMask
 
 from .helpers import TINY_FORECAST, TINY_PRETRAIN, random_sample
 

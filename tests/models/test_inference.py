@@ -14,17 +14,17 @@ import torch
 from torch import nn
 
 from fmae_eval.models import ForecastModel, collate, fast_forecaster
-from fmae_eval.models.agent_embedding import AgentEmbedding
-from fmae_eval.models.agent_inference import (
+from fmae_eval.models.config import AgentEmbeddingConfig, ForecastConfig
+from fmae_eval.models.fast.agent_inference import (
     agent_embedding_fast,
     compose_head,
     level_lengths,
     plan,
 )
-from fmae_eval.models.config import AgentEmbeddingConfig, ForecastConfig
-from fmae_eval.models.lane_inference import lane_embedding_fast
-from fmae_eval.models.layers import LaneEmbedding
-from fmae_eval.models.neighborhood_attention import NeighborhoodAttention1D
+from fmae_eval.models.fast.lane_inference import lane_embedding_fast
+from fmae_eval.models.nets.agent_embedding import AgentEmbedding
+from fmae_eval.models.nets.layers import LaneEmbedding
+from fmae_eval.models.nets.neighborhood_attention import NeighborhoodAttention1D
 
 from .helpers import (
     TINY_ENCODER,

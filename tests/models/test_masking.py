@@ -7,15 +7,15 @@ import math
 import pytest
 import torch
 
-from fmae_eval.models import PretrainModel, collate
-from fmae_eval.models.masking import (
+from fmae_eval.models import PretrainModel, collate, training_forward
+from fmae_eval.models.masking_strategies import MASKING_STRATEGIES
+from fmae_eval.models.nets.masking import (
     SceneMask,
     pack_visible,
     sample_scene_mask,
     sample_strategy_mask,
     unpack_into,
 )
-from fmae_eval.models.masking_strategies import MASKING_STRATEGIES
 
 from .helpers import TINY_PRETRAIN, random_sample
 
@@ -183,9 +183,9 @@ def test_a_strategy_trains_only_the_terms_it_hides(strategy):
     mask = model.sample_mask(batch, torch.Generator().manual_seed(8))
     losses = {}
     for fast in (False, True):
-        model.fast_training = fast
+        forward = training_forward(model) if fast else model
         torch.manual_seed(5)  # the same drop-path draws
-        out = model(batch, mask=mask)
+        out = forward(batch, mask=mask)
         terms = torch.stack([out["future_loss"], out["history_loss"], out["lane_loss"]])
         weights = torch.tensor([w if t else 0.0 for w, t in zip((1.0, 2.0, 3.0), spec.targets())])
         assert float(out["loss"].detach()) == pytest.approx(float((weights * terms).sum()), rel=1e-5)
@@ -199,7 +199,7 @@ def test_the_fast_path_agrees_when_every_scenario_has_as_many_visible_tokens_and
     plus one padding token per scenario fill the attention layout exactly, but not in slot order."""
     import dataclasses
 
-    from fmae_eval.models import scene
+    from fmae_eval.models.nets import scene
     from tests.models.helpers import random_sample
 
     config = dataclasses.replace(TINY_PRETRAIN, encoder=dataclasses.replace(TINY_PRETRAIN.encoder, drop_path=0.0))
@@ -214,7 +214,6 @@ def test_the_fast_path_agrees_when_every_scenario_has_as_many_visible_tokens_and
     model = PretrainModel(config).train()
     out = {}
     for fast in (False, True):
-        model.fast_training = fast
-        out[fast] = model(batch, mask=mask)
+        out[fast] = (training_forward(model) if fast else model)(batch, mask=mask)
     for term in ("future_loss", "history_loss", "lane_loss"):
         assert float(out[True][term]) == pytest.approx(float(out[False][term]), rel=1e-5), term

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from fmae_eval.models.neighborhood_attention import (
+from fmae_eval.models.nets.neighborhood_attention import (
     NeighborhoodAttention1D,
     neighborhood_attention_1d,
     neighborhood_indices,

@@ -1,6 +1,6 @@
 """Training on mixed-size batches computes what the paper's code computes (README "Where the paper's
 code departs from its text"), and the two options change it; for both training paths, the models'
-reference modules and their fast rewrite (``fast_training``, what the trainers run).
+reference modules and their fast rewrite (``training_forward``, what the trainers run).
 
 The references below are written from the description of the paper's code, with the models'
 modules (whose parameters are the paper's): the lane embedding runs over every lane slot of the
@@ -20,7 +20,8 @@ from torch import Tensor
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.models import ForecastModel, PretrainModel, collate
-from fmae_eval.models.train_fast import zero_gradient_parameters
+from fmae_eval.models.fast import FastTraining, training_forward
+from fmae_eval.models.fast.train_fast import zero_gradient_parameters
 from trainers.losses import forecast_loss
 
 from .helpers import TINY_FORECAST, TINY_PRETRAIN, random_sample
@@ -33,19 +34,20 @@ ZERO_GRAD = 1e-5
 SEED = 7  # drop path (and nothing else) draws from the global RNG
 
 
+_TRAINING = {"path": "reference"}  # the path every model the tests train steps on (``_forward``)
+
+
 @pytest.fixture(params=["reference", "fast"], autouse=True)
 def training_path(request, monkeypatch):
     """Every model the tests build trains on this path."""
-    fast = request.param == "fast"
-    for cls in (ForecastModel, PretrainModel):
-        original = cls.__init__
-
-        def init(self, *args, _original=original, **kwargs):
-            _original(self, *args, **kwargs)
-            self.fast_training = fast
-
-        monkeypatch.setattr(cls, "__init__", init)
+    monkeypatch.setitem(_TRAINING, "path", request.param)
     return request.param
+
+
+def _forward(model):
+    """What a training step calls for ``model`` on the path under test: the model itself (its reference
+    modules) or its fast training path."""
+    return training_forward(model) if _TRAINING["path"] == "fast" else model
 
 
 @pytest.fixture(scope="module")
@@ -227,14 +229,14 @@ def _assert_differ(a, b, grad_prefix: str) -> None:
 
 def _forecast_loss(batch, paper: bool = False, every_lane_slot: bool = True):
     def run(model):
-        out = paper_forecast(model, batch, every_lane_slot) if paper else model(batch)
+        out = paper_forecast(model, batch, every_lane_slot) if paper else _forward(model)(batch)
         return forecast_loss(out, batch)
     return run
 
 
 def _pretrain_loss(batch, mask, paper: bool = False, **options):
     def run(model):
-        return paper_pretrain(model, batch, mask, **options) if paper else model(batch, mask=mask)
+        return paper_pretrain(model, batch, mask, **options) if paper else _forward(model)(batch, mask=mask)
     return run
 
 
@@ -303,9 +305,9 @@ def test_eval_mode_is_the_same_whatever_the_options(batch):
 
 
 def test_the_fast_path_is_the_one_taken(batch, training_path):
-    from fmae_eval.models import train_fast
+    from fmae_eval.models.fast import train_fast
 
     for cls, config in ((ForecastModel, TINY_FORECAST), (PretrainModel, TINY_PRETRAIN)):
         model = cls(config).train()
-        assert model.fast_training == (training_path == "fast")
+        assert isinstance(_forward(model), FastTraining) == (training_path == "fast")
         assert train_fast.applies(model, batch)

@@ -23,7 +23,7 @@ from fmae_eval.models import (
     save_checkpoint,
 )
 from fmae_eval.models.checkpoint import is_encoder_tensor
-from fmae_eval.models.multiagent import scored_agents
+from fmae_eval.models.nets.multiagent import scored_agents
 from tests.models.helpers import TINY_PRETRAIN, lightning_checkpoint
 from trainers.multiagent import MultiAgentMetricSums, best_world, multiagent_loss
 
@@ -189,7 +189,7 @@ def test_pretrained_encoder_transfer_leaves_exactly_the_joint_head_at_init(tmp_p
 
 @pytest.mark.parametrize("size", ["tiny", "paper"])
 def test_fast_path_agrees_with_the_reference(size: str) -> None:
-    from fmae_eval.models.fast_multiagent import fast_multiagent
+    from fmae_eval.models.fast.fast_multiagent import fast_multiagent
     from fmae_eval.models.sizes import multiagent_config
 
     torch.manual_seed(1)

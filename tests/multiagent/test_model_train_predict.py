@@ -20,7 +20,7 @@ from fmae_eval.database.db import connect
 from fmae_eval.features import constants
 from fmae_eval.features.extract import extract_batch
 from fmae_eval.models import PretrainModel, collate, load_model, save_checkpoint
-from fmae_eval.models.multiagent import scored_agents
+from fmae_eval.models.nets.multiagent import scored_agents
 from fmae_eval.predict.model_runner import local_to_world
 from tests.consistency import assert_consistent
 from tests.models.helpers import TINY_PRETRAIN, lightning_checkpoint

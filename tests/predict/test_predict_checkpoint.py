@@ -15,7 +15,7 @@ from fmae_eval.database.db import connect
 from fmae_eval.features import extract_batch
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model
-from fmae_eval.models.fast_forecast import fast_forecaster
+from fmae_eval.models.fast.fast_forecast import fast_forecaster
 from fmae_eval.predict.model_runner import local_to_world
 from tests.models.helpers import lightning_checkpoint, random_state_dict
 

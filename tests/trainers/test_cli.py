@@ -192,10 +192,18 @@ def test_training_takes_the_fast_path_unless_told(db: Path, tmp_path: Path, monk
         built.append(original(config))
         return built[-1]
 
+    stepped = []  # the models whose training steps go through the fast path
+    seam = trainers.training.fast.training_forward
+
+    def fast_path(model):
+        stepped.append(model)
+        return seam(model)
+
     monkeypatch.setattr(trainers.training, "build_model", capture)
+    monkeypatch.setattr(trainers.training.fast, "training_forward", fast_path)
     out = tmp_path / "run"
     result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(out), "--epochs", "1", *TINY, *flag])
     assert result.exit_code == 0, result.output
-    assert [m.fast_training for m in built] == [not flag]
+    assert [any(m is s for s in stepped) for m in built] == [not flag]
     [(stored,)] = rows(db, "select config from train_runs")
     assert json.loads(stored)["reference_step"] is bool(flag)

@@ -189,7 +189,7 @@ def test_variant_settings_are_checked_against_the_phases() -> None:
 
 
 def test_both_training_paths_take_depth_and_num_modes() -> None:
-    from fmae_eval.models import ForecastModel
+    from fmae_eval.models import ForecastModel, training_forward
     from fmae_eval.models.sizes import forecast_config
     from trainers.losses import forecast_loss
 
@@ -200,8 +200,7 @@ def test_both_training_paths_take_depth_and_num_modes() -> None:
     model = ForecastModel(config).train()
     losses = {}
     for fast in (False, True):
-        model.fast_training = fast
-        out = model(batch)
+        out = (training_forward(model) if fast else model)(batch)
         assert out["y_hat"].shape == (3, 2, 60, 2) and out["pi"].shape == (3, 2)
         losses[fast] = {k: float(v.detach()) for k, v in forecast_loss(out, batch).items()}
     for term, value in losses[False].items():

@@ -1,7 +1,7 @@
 """Shared machinery of the fast inference path (eval mode without autograd).
 
 The models' modules hold only their reference computation (the paper's, used for
-training and evaluation). ``fmae_eval.models.fast_forecast.fast_forecaster(model)`` is the
+training and evaluation). ``fmae_eval.models.fast.fast_forecast.fast_forecaster(model)`` is the
 one way to the fast path: it computes the same function of the same parameters,
 rewritten exactly (work whose result is never read is skipped, linear maps are
 composed, eval-mode BatchNorm is folded into the adjacent convolution), with the

@@ -26,8 +26,6 @@ from fmae_eval.constants import (
     CENTERLINE_NUM_POINTS,
     XY,
 )
-from fmae_eval.models import scene, train_fast
-from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import PretrainConfig
 from fmae_eval.models.constants import (
     FUTURE_TOKEN_CHANNELS,
@@ -35,9 +33,11 @@ from fmae_eval.models.constants import (
     LANE_TOKEN_CHANNELS,
     NUM_AGENT_TYPES,
 )
-from fmae_eval.models.forecast import TYPE_EMBED_STD, encoder_blocks
-from fmae_eval.models.layers import LaneEmbedding, init_weights, position_embedding
-from fmae_eval.models.masking import (
+from fmae_eval.models.nets import scene
+from fmae_eval.models.nets.agent_embedding import AgentEmbedding
+from fmae_eval.models.nets.forecast import TYPE_EMBED_STD, encoder_blocks
+from fmae_eval.models.nets.layers import LaneEmbedding, init_weights, position_embedding
+from fmae_eval.models.nets.masking import (
     SceneMask,
     pack_visible,
     pack_visible_by_group,
@@ -114,8 +114,6 @@ class PretrainModel(nn.Module):
         ):
             nn.init.normal_(token, std=TYPE_EMBED_STD)
         self.apply(init_weights)
-        # train mode: the exact fast rewrite (train_fast.py) instead of the modules' reference computation
-        self.fast_training = False
 
     def sample_mask(self, batch: scene.Batch, generator: torch.Generator | None = None) -> SceneMask:
         return sample_strategy_mask(
@@ -127,6 +125,15 @@ class PretrainModel(nn.Module):
             self.config.lane_mask_ratio,
             generator,
         )
+
+    def mask_for(
+        self, batch: scene.Batch, mask: SceneMask | None = None, generator: torch.Generator | None = None
+    ) -> SceneMask:
+        """The mask ``forward`` uses: ``mask``, checked against the batch, or one drawn with ``generator``."""
+        if mask is None:
+            return self.sample_mask(batch, generator)
+        _check_mask(mask, scene.agent_valid(batch), scene.has_future(batch), scene.lane_valid(batch))
+        return mask
 
     def embed_tokens(self, batch: scene.Batch) -> tuple[Tensor, Tensor]:
         """All tokens (B, 2N + M, dim) [histories, futures, lanes] and their position features."""
@@ -152,13 +159,7 @@ class PretrainModel(nn.Module):
         lanes = scene.lane_valid(batch)
         with_future = scene.has_future(batch)
         num_agents, num_lanes = agents.shape[1], lanes.shape[1]
-        if mask is None:
-            mask = self.sample_mask(batch, generator)
-        else:
-            _check_mask(mask, agents, with_future, lanes)
-        if self.fast_training and self.training:
-            if train_fast.applies(self, batch):
-                return train_fast.pretrain_forward(self, batch, mask)
+        mask = self.mask_for(batch, mask, generator)
 
         tokens, positions = self.embed_tokens(batch)
         if self.config.mae_exclude_padding:

@@ -13,8 +13,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from fmae_eval.models.inference import batchnorm_affine, cached, chunk_rows
-from fmae_eval.models.layers import LaneEmbedding
+from fmae_eval.models.fast.inference import batchnorm_affine, cached, chunk_rows
+from fmae_eval.models.nets.layers import LaneEmbedding
 
 
 def folds_batchnorm(module: LaneEmbedding) -> bool:

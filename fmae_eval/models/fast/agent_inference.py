@@ -30,19 +30,19 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from fmae_eval.models.agent_embedding import (
-    CONV_KERNEL,
-    CONV_PADDING,
-    DOWNSAMPLE_STRIDE,
-    AgentEmbedding,
-    NALayer,
-)
-from fmae_eval.models.inference import (
+from fmae_eval.models.fast.inference import (
     cached,
     chunk_rows,
     conv1d_channels_last,
     conv_weight_as_linear,
     softmax_,
+)
+from fmae_eval.models.nets.agent_embedding import (
+    CONV_KERNEL,
+    CONV_PADDING,
+    DOWNSAMPLE_STRIDE,
+    AgentEmbedding,
+    NALayer,
 )
 
 

@@ -26,20 +26,20 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from fmae_eval.models.agent_embedding import (
-    CONV_PADDING,
-    DOWNSAMPLE_STRIDE,
-    AgentEmbedding,
-    NALayer,
-)
-from fmae_eval.models.agent_inference import (
+from fmae_eval.models.fast.agent_inference import (
     band_mask,
     compose_head,
     level_lengths,
     plan,
 )
-from fmae_eval.models.inference import conv1d_channels_last, conv_weight_as_linear
-from fmae_eval.models.layers import LaneEmbedding
+from fmae_eval.models.fast.inference import conv1d_channels_last, conv_weight_as_linear
+from fmae_eval.models.nets.agent_embedding import (
+    CONV_PADDING,
+    DOWNSAMPLE_STRIDE,
+    AgentEmbedding,
+    NALayer,
+)
+from fmae_eval.models.nets.layers import LaneEmbedding
 
 
 def _bn_train(bn: nn.BatchNorm1d, x: Tensor, constant: Tensor, constant_count: int) -> tuple[Tensor, Tensor]:

@@ -13,8 +13,8 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from fmae_eval.models.config import AgentEmbeddingConfig
-from fmae_eval.models.layers import DropPath, Mlp, drop_path_rates
-from fmae_eval.models.neighborhood_attention import NeighborhoodAttention1D
+from fmae_eval.models.nets.layers import DropPath, Mlp, drop_path_rates
+from fmae_eval.models.nets.neighborhood_attention import NeighborhoodAttention1D
 
 CONV_KERNEL = 3  # temporal kernel of the tokenizer, downsampler and pyramid convolutions
 CONV_PADDING = CONV_KERNEL // 2

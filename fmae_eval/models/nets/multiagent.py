@@ -25,16 +25,16 @@ import torch
 from torch import Tensor, nn
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_SCORED_CATEGORY_MIN, XY
-from fmae_eval.models import scene
-from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import MultiAgentConfig
 from fmae_eval.models.constants import (
     HISTORY_TOKEN_CHANNELS,
     LANE_TOKEN_CHANNELS,
     NUM_AGENT_TYPES,
 )
-from fmae_eval.models.forecast import TYPE_EMBED_STD, ForecastModel, encoder_blocks
-from fmae_eval.models.layers import LaneEmbedding, init_weights, position_embedding
+from fmae_eval.models.nets import scene
+from fmae_eval.models.nets.agent_embedding import AgentEmbedding
+from fmae_eval.models.nets.forecast import TYPE_EMBED_STD, ForecastModel, encoder_blocks
+from fmae_eval.models.nets.layers import LaneEmbedding, init_weights, position_embedding
 
 AGENT_ATTR_CATEGORY = 1  # column of x_attr holding the object category
 
@@ -79,7 +79,6 @@ class MultiAgentModel(nn.Module):
         nn.init.normal_(self.actor_type_embed, std=TYPE_EMBED_STD)
         nn.init.normal_(self.lane_type_embed, std=TYPE_EMBED_STD)
         self.apply(init_weights)
-        self.fast_training = False  # no fast training rewrite: the reference computation always
 
     # the encoder is ForecastModel's, module for module
     lane_bn_over_all_slots = ForecastModel.lane_bn_over_all_slots

@@ -13,9 +13,10 @@ import torch
 from torch import Tensor
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
-from fmae_eval.models import encoder_inference, scene
-from fmae_eval.models.fast_forecast import embed_packed
-from fmae_eval.models.multiagent import MultiAgentModel
+from fmae_eval.models.fast import encoder_inference
+from fmae_eval.models.fast.fast_forecast import embed_packed
+from fmae_eval.models.nets import scene
+from fmae_eval.models.nets.multiagent import MultiAgentModel
 
 
 class FastMultiAgent:

@@ -21,11 +21,12 @@ import torch
 from torch import Tensor, nn
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
-from fmae_eval.models import encoder_inference, scene
-from fmae_eval.models.agent_inference import agent_embedding_fast
 from fmae_eval.models.constants import FOCAL_AGENT
-from fmae_eval.models.forecast import ForecastModel
-from fmae_eval.models.lane_inference import lane_embedding_fast
+from fmae_eval.models.fast import encoder_inference
+from fmae_eval.models.fast.agent_inference import agent_embedding_fast
+from fmae_eval.models.fast.lane_inference import lane_embedding_fast
+from fmae_eval.models.nets import scene
+from fmae_eval.models.nets.forecast import ForecastModel
 
 
 @dataclass(frozen=True)

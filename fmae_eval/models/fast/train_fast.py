@@ -1,11 +1,14 @@
 """The fast training path of both models: the reference's train-mode function, rewritten exactly.
 
 ``ForecastModel`` and ``PretrainModel`` compute the reference (the paper code's computation,
-README "Where the paper's code departs from its text") in their modules. With
-``model.fast_training = True`` (what the trainers set unless ``--reference-step``) their train-mode
-forward comes from here instead: the same losses from the same parameters, with autograd, and the
-same draws from the RNG (drop path, masking), so both paths agree sample by sample up to float
-rounding (tests/models/test_train_fast.py; ``bench/train_bench.py`` prints the differences).
+README "Where the paper's code departs from its text") in their modules. Training asks for the
+fast path explicitly, as inference does with ``fast_forecaster``: ``training_forward(model)``
+(what the trainers step unless ``--reference-step``) is a callable taking what ``model.forward``
+takes and returning what it returns in train mode: the same losses from the same parameters, with
+autograd, and the same draws from the RNG (drop path, masking), so both paths agree sample by
+sample up to float rounding (tests/models/test_paper_semantics.py; ``bench/train_bench.py`` prints
+the differences). It is an ``nn.Module`` holding the model, so a ``DistributedDataParallel`` can
+wrap it; its parameters are the model's.
 
 What is not computed, and why that is exact:
 
@@ -39,15 +42,17 @@ from fmae_eval.constants import (
     CENTERLINE_NUM_POINTS,
     XY,
 )
-from fmae_eval.models import scene
 from fmae_eval.models.constants import FOCAL_AGENT
-from fmae_eval.models.encoder_inference import supports_fast_path
-from fmae_eval.models.layers import DropPath, TransformerBlock
-from fmae_eval.models.masking import SceneMask
-from fmae_eval.models.train_embeddings import (
+from fmae_eval.models.fast.encoder_inference import supports_fast_path
+from fmae_eval.models.fast.train_embeddings import (
     agent_embedding_train,
     lane_embedding_train,
 )
+from fmae_eval.models.nets import scene
+from fmae_eval.models.nets.forecast import ForecastModel
+from fmae_eval.models.nets.layers import DropPath, TransformerBlock
+from fmae_eval.models.nets.masking import SceneMask
+from fmae_eval.models.nets.pretrain import PretrainModel
 
 
 def applies(model: nn.Module, batch: scene.Batch) -> bool:
@@ -265,6 +270,44 @@ def pretrain_forward(model: nn.Module, batch: scene.Batch, mask: SceneMask) -> d
         lane_hat.view(batch_size, num_lanes, CENTERLINE_NUM_POINTS, XY),
     )
 
+
+class FastTraining(nn.Module):
+    """``forward`` of a ``ForecastModel`` or ``PretrainModel`` through the fast path (see the module
+    docstring), ``training_forward(model)``.
+
+    Where the rewrite does not apply (eval mode, autocast, another attention layer, a padded focal
+    agent, a non-finite input value: ``applies``) the model's own ``forward`` runs instead, so a call
+    always returns what ``model(...)`` would.
+    """
+
+    def __init__(self, model: ForecastModel | PretrainModel) -> None:
+        if not isinstance(model, (ForecastModel, PretrainModel)):
+            raise TypeError(f"no fast training path for a {type(model).__name__}")
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: scene.Batch, *args, **kwargs) -> dict[str, Tensor]:
+        model = self.model
+        if not applies(model, batch):
+            return model(batch, *args, **kwargs)
+        if isinstance(model, PretrainModel):
+            return self._pretrain(batch, *args, **kwargs)
+        return forecast_forward(model, batch)
+
+    def _pretrain(self, batch: scene.Batch, mask: SceneMask | None = None,
+                  generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        model = self.model
+        return pretrain_forward(model, batch, model.mask_for(batch, mask, generator))
+
+
+def training_forward(model: nn.Module) -> nn.Module:
+    """What training steps for ``model``: its fast train-mode path (``FastTraining``) where there is
+    one (``ForecastModel``, ``PretrainModel``), else ``model`` itself (the reference, e.g. the
+    ``MultiAgentModel``, which has no fast training rewrite). Either way, calling the result computes
+    what ``model.forward`` computes, from ``model``'s parameters."""
+    if isinstance(model, (ForecastModel, PretrainModel)):
+        return FastTraining(model)
+    return model
 
 
 def zero_gradient_parameters(model: nn.Module) -> set[str]:

@@ -18,8 +18,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from fmae_eval.models.inference import chunk_rows
-from fmae_eval.models.layers import TransformerBlock
+from fmae_eval.models.fast.inference import chunk_rows
+from fmae_eval.models.nets.layers import TransformerBlock
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,6 @@ import torch
 from torch import Tensor, nn
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
-from fmae_eval.models import scene, train_fast
-from fmae_eval.models.agent_embedding import AgentEmbedding
 from fmae_eval.models.config import EncoderConfig, ForecastConfig
 from fmae_eval.models.constants import (
     FOCAL_AGENT,
@@ -22,7 +20,9 @@ from fmae_eval.models.constants import (
     LANE_TOKEN_CHANNELS,
     NUM_AGENT_TYPES,
 )
-from fmae_eval.models.layers import (
+from fmae_eval.models.nets import scene
+from fmae_eval.models.nets.agent_embedding import AgentEmbedding
+from fmae_eval.models.nets.layers import (
     LaneEmbedding,
     MultimodalDecoder,
     TransformerBlock,
@@ -51,8 +51,8 @@ class ForecastModel(nn.Module):
 
     This is the reference computation, for training and evaluation; inference
     asks for the faster, equivalent one explicitly:
-    ``fmae_eval.models.fast_forecast.fast_forecaster(model)``, and training with
-    ``fast_training = True`` (``fmae_eval.models.train_fast``; padded agents' rows of
+    ``fmae_eval.models.fast.fast_forecaster(model)``, and training with
+    ``fmae_eval.models.fast.training_forward(model)`` (padded agents' rows of
     ``y_hat_others`` are 0 there).
     """
 
@@ -73,8 +73,6 @@ class ForecastModel(nn.Module):
         nn.init.normal_(self.actor_type_embed, std=TYPE_EMBED_STD)
         nn.init.normal_(self.lane_type_embed, std=TYPE_EMBED_STD)
         self.apply(init_weights)
-        # train mode: the exact fast rewrite (train_fast.py) instead of the modules' reference computation
-        self.fast_training = False
 
     def lane_bn_over_all_slots(self) -> bool:
         """In training, the lane BatchNorm's statistics include the padded lane slots (the paper's code)
@@ -106,9 +104,6 @@ class ForecastModel(nn.Module):
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
 
     def forward(self, batch: scene.Batch) -> dict[str, Tensor]:
-        if self.fast_training and self.training:
-            if train_fast.applies(self, batch):
-                return train_fast.forecast_forward(self, batch)
         tokens, _ = self.encode(batch)
         num_agents = scene.agent_valid(batch).shape[1]
         return self.decode(tokens, num_agents)
