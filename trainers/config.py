@@ -23,8 +23,10 @@ from fmae_eval.models.config import (
 )
 from fmae_eval.models.constants import NUM_MODES
 from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
+from trainers.finetune import InitCheckpoint
 
 PHASES = ("pretrain", "finetune", "scratch")
+_READ = ("init_checkpoint",)  # fields holding what was read from a file, not settings: never in to_dict
 MODEL_KIND = {"pretrain": "pretrain", "finetune": "forecast", "scratch": "forecast"}
 
 
@@ -83,6 +85,9 @@ class TrainConfig:
     # the models' reference training computation instead of its exact fast rewrite
     # (fmae_eval/models/fast/train_fast.py); the same losses and gradients up to float rounding
     reference_step: bool = False
+    # finetune: the --init checkpoint as ``read_init`` read it (for the command, which needed its sizes),
+    # so that the run does not read the file again; None: the run reads ``init`` itself. Not a setting.
+    init_checkpoint: InitCheckpoint | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.db, Database):
@@ -92,6 +97,9 @@ class TrainConfig:
         _check(isinstance(self.model, wanted), f"a {self.phase} run needs a {' or a '.join(w.__name__ for w in wanted)}")
         _check((self.init is not None) == (self.phase == "finetune"), "an --init checkpoint is needed for "
                "finetune and only there")
+        _check(self.init_checkpoint is None
+               or (self.init is not None and Path(self.init_checkpoint.path) == Path(self.init)),
+               "the init checkpoint read must be the one of --init")
         _check(self.workers >= 0, "workers must not be negative")
         if isinstance(self.model, (ForecastConfig, MultiAgentConfig)):
             _check(1 <= self.model.num_modes <= NUM_MODES, f"num_modes must be between 1 and {NUM_MODES} (the AV2 "
@@ -114,6 +122,8 @@ class TrainConfig:
         """Plain JSON-able dict of every setting."""
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
+            if f.name in _READ:
+                continue
             value = getattr(self, f.name)
             if f.name == "model":
                 value = config_to_dict(value)

@@ -6,11 +6,15 @@ paper's default sizes). Every encoder tensor must match by name and shape
 (unless ``allow_partial``), and at least one always must; the heads stay at
 their initial values. What was taken and what was not is returned, never
 thrown away.
+
+The checkpoint is read from disk once per run: ``read_init`` reads it (the command needs its
+encoder's sizes before the run's config exists) and keeps what it read in the ``InitCheckpoint``,
+which the run's ``TrainConfig.init_checkpoint`` carries to ``transfer_encoder``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from fmae_eval.models import (
@@ -39,6 +43,8 @@ class InitCheckpoint:
     path: Path
     source_format: str  # fmae, lightning or state_dict
     model_config: ForecastConfig | MultiAgentConfig  # the forecasting model (of the task) that fits its encoder
+    # what was read from ``path`` (its tensors), so that the transfer does not read the file again
+    checkpoint: LoadedCheckpoint | None = field(default=None, repr=False, compare=False)
 
     @property
     def description(self) -> str:
@@ -61,16 +67,21 @@ def read_init(path: Path, drop_path: float = PAPER_DROP_PATH, task: str = SINGLE
     loaded = _read_pretrain(path)
     for_encoder = multiagent_config_for_encoder if task == MULTI_AGENT else forecast_config_for_encoder
     config = for_encoder(loaded.info.model_config.encoder, drop_path)
-    return InitCheckpoint(path, loaded.info.source_format, config)
+    return InitCheckpoint(path, loaded.info.source_format, config, loaded)
 
 
-def transfer_encoder(model: ForecastModel | MultiAgentModel, path: Path, allow_partial: bool = False) -> tuple[EncoderTransfer, str]:
-    """Load the encoder of ``path`` into ``model``; raises if nothing (or, strict, not everything) matched.
+def transfer_encoder(model: ForecastModel | MultiAgentModel, init: Path | InitCheckpoint,
+                     allow_partial: bool = False) -> tuple[EncoderTransfer, str]:
+    """Load the encoder of ``init`` (a checkpoint file, read once here, or one ``read_init`` read:
+    not read again) into ``model``; raises if nothing (or, strict, not everything) matched.
 
     Returns what was transferred and the checkpoint's format (fmae, lightning or state_dict).
     """
-    loaded = _read_pretrain(path)  # our message for a checkpoint of the wrong kind
-    return load_pretrained_encoder(model, path, allow_partial=allow_partial), loaded.info.source_format
+    if isinstance(init, InitCheckpoint) and init.checkpoint is not None:
+        loaded = init.checkpoint
+    else:
+        loaded = _read_pretrain(init.path if isinstance(init, InitCheckpoint) else init)  # our wrong-kind message
+    return load_pretrained_encoder(model, loaded, allow_partial=allow_partial), loaded.info.source_format
 
 
 def transfer_report(transfer: EncoderTransfer, path: Path, source_format: str) -> dict[str, object]:

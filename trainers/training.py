@@ -238,7 +238,9 @@ def _build(config: TrainConfig, dist: Dist, console: Console) -> _Model:
     raw_model = build_model(config.model)
     report = None
     if config.init is not None:
-        transfer, init_format = transfer_encoder(raw_model, config.init, config.allow_partial_init)
+        # the checkpoint the command read (read_init) is not read again; a config made without it reads it here
+        init = config.init if config.init_checkpoint is None else config.init_checkpoint
+        transfer, init_format = transfer_encoder(raw_model, init, config.allow_partial_init)
         report = transfer_report(transfer, config.init, init_format)
         if dist.is_main:
             console.print(f"init {config.init}: {transfer_summary(transfer)}")

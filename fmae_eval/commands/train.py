@@ -258,7 +258,8 @@ def finetune(
     from trainers.finetune import read_init
 
     with _errors():
-        model = _with_training_options(read_init(init, drop_path, task.value).model_config, bn_real_lanes_only)
+        init_checkpoint = read_init(init, drop_path, task.value)  # the one read of the file in this run
+        model = _with_training_options(init_checkpoint.model_config, bn_real_lanes_only)
         with _option_errors():
             model = _variant(model, "finetune", {"num-modes": num_modes})
             config = TrainConfig(
@@ -267,7 +268,7 @@ def finetune(
                 recipe=_recipe(epochs, batch_size, lr, min_lr, weight_decay, warmup_epochs, grad_clip,
                                time_budget_s),
                 init=init, allow_partial_init=allow_partial_init, seed=seed, workers=workers, bf16=bf16,
-                device=device.torch_device(), reference_step=reference_step,
+                device=device.torch_device(), reference_step=reference_step, init_checkpoint=init_checkpoint,
             )
         _train(config, resume)
 

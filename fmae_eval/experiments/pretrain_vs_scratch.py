@@ -34,7 +34,7 @@ from fmae_eval.predict.store import cv_predictions
 from trainers import data as data_module
 from trainers.config import Recipe, TrainConfig
 from trainers.data import FeatureReader, Samples, load_run_data
-from trainers.finetune import read_init
+from trainers.finetune import InitCheckpoint, read_init
 from trainers.metrics import MetricSums
 from trainers.state import atomic_write_json
 from trainers.training import RunResult, train
@@ -105,11 +105,11 @@ def constant_velocity_metrics(db: Database, samples: Samples) -> dict[str, float
 
 
 def _run(config: ExperimentConfig, phase: str, model, recipe: Recipe, reader: FeatureReader, console: Console,
-         init: Path | None = None) -> tuple[RunResult, float]:
+         init: InitCheckpoint | None = None) -> tuple[RunResult, float]:
     run_config = TrainConfig(
         phase=phase, db=config.db, out=config.out / phase, model=model, train=config.train, val=config.val,
-        recipe=recipe, init=init, name=f"{config.out.name}-{phase}", seed=config.seed, workers=config.workers,
-        bf16=config.bf16, device=config.device,
+        recipe=recipe, init=init.path if init else None, name=f"{config.out.name}-{phase}", seed=config.seed,
+        workers=config.workers, bf16=config.bf16, device=config.device, init_checkpoint=init,
     )
     console.rule(f"{phase}")
     start = time.perf_counter()
@@ -136,9 +136,8 @@ def pretrain_vs_scratch(
     try:
         pre, pre_s = _run(config, "pretrain", sizes.pretrain_config(config.size, config.drop_path),
                           config.pretrain, reader, console)
-        init = pre.out / "last.ckpt"
-        fine, fine_s = _run(config, "finetune", read_init(init, config.drop_path).model_config, config.finetune,
-                            reader, console, init=init)
+        init = read_init(pre.out / "last.ckpt", config.drop_path)  # read once, for the config and the transfer
+        fine, fine_s = _run(config, "finetune", init.model_config, config.finetune, reader, console, init=init)
         scratch, scratch_s = _run(config, "scratch", sizes.forecast_config(config.size, config.drop_path),
                                   config.scratch, reader, console)
     except BaseException:

@@ -39,7 +39,7 @@ from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError
 from fmae_eval.models import sizes
 from trainers.config import Recipe, TrainConfig
-from trainers.finetune import read_init
+from trainers.finetune import InitCheckpoint, read_init
 from trainers.state import atomic_write_json, partial_dir, settings_differences
 from trainers.variants import (
     apply_variant,
@@ -191,9 +191,9 @@ def _predict(config: SweepConfig, run: str, console: Console, checkpoint: Path |
 
 
 def _train_phase(config: SweepConfig, index: int, phase: str, model, recipe: Recipe, console: Console,
-                 init: Path | None = None) -> tuple[Path, int, float]:
+                 init: InitCheckpoint | None = None) -> tuple[Path, int, float]:
     """One run of a variant, trained, continued or (finished before) taken as it is: its folder, its
-    epochs and the seconds spent on it in this call."""
+    epochs and the seconds spent on it in this call. ``init``: fine-tuning's checkpoint, read once."""
     from trainers.training import train
 
     out = config.out / f"{index:02d}" / phase
@@ -207,8 +207,8 @@ def _train_phase(config: SweepConfig, index: int, phase: str, model, recipe: Rec
     try:
         run_config = TrainConfig(
             phase=phase, db=config.db, out=out, model=model, train=config.train, val=config.val, recipe=recipe,
-            init=init, name=run_name, seed=config.seed, workers=config.workers, bf16=config.bf16,
-            device=config.device,
+            init=init.path if init else None, name=run_name, seed=config.seed, workers=config.workers,
+            bf16=config.bf16, device=config.device, init_checkpoint=init,
         )
     except ValueError as exc:
         raise FmaeError(f"variant {index:02d} ({phase}): {exc}") from None
@@ -239,8 +239,8 @@ def _run_variant(config: SweepConfig, index: int, values: dict[str, Any], consol
         row.update(pretrain_run=None, forecast_run=f"{config.sweep_name}-{index:02d}-scratch", epochs=str(epochs))
     else:
         pre_out, pre_epochs, pre_s = _train_phase(config, index, "pretrain", model, config.pretrain, console)
-        init = pre_out / "last.ckpt"
-        forecast = apply_variant(read_init(init, config.drop_path).model_config, values, "finetune")
+        init = read_init(pre_out / "last.ckpt", config.drop_path)
+        forecast = apply_variant(init.model_config, values, "finetune")
         out, epochs, fine_s = _train_phase(config, index, "finetune", forecast, config.finetune, console, init=init)
         seconds = pre_s + fine_s
         row.update(pretrain_run=f"{config.sweep_name}-{index:02d}-pretrain",

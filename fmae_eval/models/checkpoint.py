@@ -433,14 +433,14 @@ class EncoderTransfer:
 
 def load_pretrained_encoder(
     model: ForecastModel | MultiAgentModel,
-    source: str | os.PathLike[str] | Mapping[str, Tensor],
+    source: str | os.PathLike[str] | Mapping[str, Tensor] | LoadedCheckpoint,
     allow_partial: bool = False,
 ) -> EncoderTransfer:
     """Copy the shared encoder tensors of a pre-training checkpoint into a forecasting model.
 
-    ``source`` is a pretrain checkpoint file (any layout) or a state dict. Every
-    encoder tensor must be present with the model's shape unless
-    ``allow_partial``; with none matched it always raises. The heads stay at init.
+    ``source`` is a pretrain checkpoint file (any layout), one already read (``read_checkpoint``:
+    the file is not read again) or a state dict. Every encoder tensor must be present with the
+    model's shape unless ``allow_partial``; with none matched it always raises. The heads stay at init.
     """
     if not isinstance(model, (ForecastModel, MultiAgentModel)):
         raise TypeError(f"expected a ForecastModel or a MultiAgentModel, got {type(model).__name__}")
@@ -450,8 +450,12 @@ def load_pretrained_encoder(
         if state and all(k.startswith(LIGHTNING_PREFIX) for k in state):
             state = {k[len(LIGHTNING_PREFIX) :]: v for k, v in state.items()}
     else:
-        name = str(source)
-        loaded = read_checkpoint(source)
+        if isinstance(source, LoadedCheckpoint):
+            loaded = source
+            name = str(loaded.info.path) if loaded.info.path is not None else "<checkpoint>"
+        else:
+            name = str(source)
+            loaded = read_checkpoint(source)
         if loaded.info.model_kind != "pretrain":
             raise CheckpointError(f"{name}: is a {loaded.info.model_kind} checkpoint; fine-tuning starts from a pretrain one")
         state = loaded.state_dict

@@ -48,15 +48,17 @@ def random_reader(db: Path, scenario_ids: Sequence[str]) -> list[dict[str, Any]]
 
 def tiny_config(db: Path, out: Path, phase: str = "scratch", epochs: int = 2, init: Path | None = None,
                 **overrides: Any) -> TrainConfig:
+    init_checkpoint = None
     if phase == "pretrain":
         model = pretrain_config("tiny", 0.2)
     elif init is not None:
         from trainers.finetune import read_init
 
-        model = read_init(init, 0.2).model_config
+        init_checkpoint = read_init(init, 0.2)  # as the command does: the run does not read it again
+        model = init_checkpoint.model_config
     else:
         model = forecast_config("tiny", 0.2)
-    values = dict(phase=phase, db=db, out=out, model=model, init=init,
+    values = dict(phase=phase, db=db, out=out, model=model, init=init, init_checkpoint=init_checkpoint,
                   train=ScenarioSelection(split="train"), val=ScenarioSelection(split="val"),
                   recipe=Recipe(epochs=epochs, batch_size=8, warmup_epochs=1))
     values.update(overrides)

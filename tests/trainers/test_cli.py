@@ -180,6 +180,32 @@ def test_training_semantics_options_are_recorded(db: Path, tmp_path: Path) -> No
     assert read_checkpoint(tuned / "last.ckpt").info.model_config.encoder.bn_real_lanes_only is False
 
 
+def test_finetune_reads_the_init_checkpoint_once(db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    from fmae_eval.models import PretrainModel
+    from fmae_eval.models.sizes import pretrain_config
+
+    model = PretrainModel(pretrain_config("tiny"))
+    init = save_checkpoint(tmp_path / "mae.ckpt", model, "pretrain", model.config, None)
+    reads = []
+    load = torch.load
+
+    def counting_load(f, *args, **kwargs):
+        if isinstance(f, (str, Path)) and Path(f).resolve() == init.resolve():
+            reads.append(f)
+        return load(f, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "load", counting_load)
+    out = tmp_path / "ft"
+    result = runner.invoke(app, ["train", "finetune", "--db", str(db), "--out", str(out), "--epochs", "1",
+                                 "--batch-size", "8", "--warmup-epochs", "0", "--init", str(init)])
+    assert result.exit_code == 0, result.output
+    assert len(reads) == 1
+    report = json.loads((out / "transfer.json").read_text())
+    assert report["checkpoint"] == str(init) and report["format"] == "fmae" and report["loaded_count"] > 0
+
+
 @pytest.mark.parametrize("flag", [[], ["--reference-step"]])
 def test_training_takes_the_fast_path_unless_told(db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                   flag: list[str]) -> None:

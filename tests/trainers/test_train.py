@@ -19,6 +19,7 @@ from fmae_eval.models.checkpoint import (
 from fmae_eval.models.sizes import forecast_config
 from tests.models.helpers import lightning_checkpoint, random_state_dict
 from tests.trainers.helpers import make_db, random_reader, rows, sample_for, tiny_config
+from trainers.config import TrainConfig
 from trainers.finetune import read_init, transfer_encoder
 from trainers.state import partial_dir
 from trainers.training import train
@@ -86,6 +87,24 @@ def test_finetune_takes_the_papers_lightning_checkpoint(tmp_path: Path) -> None:
     transfer, source_format = transfer_encoder(model, path)
     assert source_format == "lightning" and len(transfer.loaded) > 0
     assert torch.equal(model.state_dict()["blocks.0.attn.in_proj_weight"], state["blocks.0.attn.in_proj_weight"])
+
+
+def test_the_transfer_takes_the_checkpoint_read_init_read(db: Path, tmp_path: Path) -> None:
+    path = tmp_path / "mae.ckpt"
+    state = random_state_dict("pretrain")
+    torch.save(lightning_checkpoint(state), path)
+    init = read_init(path)
+    path.unlink()  # not read again
+    model = ForecastModel(init.model_config)
+    transfer, source_format = transfer_encoder(model, init)
+    assert source_format == "lightning" and len(transfer.loaded) > 0
+    assert torch.equal(model.state_dict()["blocks.0.attn.in_proj_weight"], state["blocks.0.attn.in_proj_weight"])
+    config = TrainConfig(phase="finetune", db=db, out=tmp_path / "fine", model=init.model_config, init=path,
+                         init_checkpoint=init)
+    assert "init_checkpoint" not in config.to_dict() and config.to_dict()["init"] == str(path)
+    with pytest.raises(ValueError, match="the init checkpoint read must be the one of --init"):
+        TrainConfig(phase="finetune", db=db, out=tmp_path / "fine", model=init.model_config,
+                    init=tmp_path / "other.ckpt", init_checkpoint=init)
 
 
 def test_a_forecasting_checkpoint_is_refused_for_finetuning(tmp_path: Path) -> None:
