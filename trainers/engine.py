@@ -106,7 +106,12 @@ def train_one_epoch(
     bf16: bool = False,
     on_step: Callable[[int, dict[str, float]], None] | None = None,
 ) -> EpochStats:
-    """One pass over this rank's shard; ``on_step(scenarios over all ranks, running losses)``."""
+    """One pass over this rank's shard; ``on_step(scenarios over all ranks, running losses)``.
+
+    ``model`` is what each step calls: the model (its reference modules), its fast training path
+    (``fmae_eval.models.fast.training_forward(model)``, what ``training.train`` passes unless
+    ``--reference-step``), or a ``DistributedDataParallel`` of either.
+    """
     model.train()
     terms = ("loss", *phase.terms)
     sums = torch.zeros(len(terms), dtype=torch.float64)

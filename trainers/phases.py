@@ -27,7 +27,11 @@ Batches = Iterable[dict[str, object]]
 
 @dataclass(frozen=True)
 class Phase:
-    """``step(model, batch)`` -> {"loss", *terms}; ``validate`` -> metrics; ``best_metric`` is minimised."""
+    """``step(model, batch)`` -> {"loss", *terms}; ``validate`` -> metrics; ``best_metric`` is minimised.
+
+    ``step`` calls whatever it is given as the model's forward (``engine.train_one_epoch``: the model or
+    its fast training path, ``fmae_eval.models.fast.training_forward``); ``validate`` the eval-mode model.
+    """
 
     kind: str  # model kind: "forecast" or "pretrain"
     terms: tuple[str, ...]
