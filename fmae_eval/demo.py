@@ -20,6 +20,8 @@ from pathlib import Path
 
 from rich.console import Console
 
+from fmae_eval.database.db import Database
+
 console = Console(soft_wrap=True)
 
 OUT = Path("out") / "demo"
@@ -42,6 +44,7 @@ def _shown(arg: str) -> str:
 
 
 def fmae(*args: str) -> None:
+    """Prints and runs `fmae *args` in a subprocess; exits with its code if it fails."""
     console.print(f"\n$ fmae {' '.join(_shown(a) for a in args)}", style="bold cyan", highlight=False, markup=False)
     env = dict(os.environ)
     if not sys.stdout.isatty():
@@ -53,6 +56,7 @@ def fmae(*args: str) -> None:
 
 
 def main() -> None:
+    """`make demo`: the whole pipeline in ./out/demo, from synthetic data to the report."""
     start = time.perf_counter()
     if OUT.exists():
         shutil.rmtree(OUT)
@@ -128,8 +132,6 @@ def main() -> None:
 
 
 def _first_val_scenario(db: Path) -> str:
-    from fmae_eval.database.db import Database
-
     with Database(db).reader() as con:
         return con.execute("select min(scenario_id) from scenarios where split = 'val'").fetchall()[0][0]
 

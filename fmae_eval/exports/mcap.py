@@ -91,6 +91,7 @@ class ExportConfig:
     map_topic: str = MAP_TOPIC
 
     def check(self) -> None:
+        """Raises FmaeError unless exactly one of ids / split is given, a city only with a split, `out` not a folder."""
         if bool(self.scenario_ids) == (self.split is not None):
             raise FmaeError("give the scenarios to export: --scenario ID (repeatable) or --split S, not both")
         if self.city and self.scenario_ids:
@@ -114,11 +115,13 @@ class Placement:
     start_ns: int
 
     def time_ns(self, step: int) -> int:
+        """Log time in ns of the scenario's step `step`."""
         return self.start_ns + step * STEP_NS
 
 
 @dataclass
 class ExportSummary:
+    """What an export wrote: scenarios, frames, ground truths, forecasts per run, and the seconds it took."""
     out: Path
     city: str
     log_id: str
@@ -145,6 +148,7 @@ def plan_timeline(rows: list[tuple]) -> list[Placement]:
 
 
 def default_log_id(scenario_ids: list[str]) -> str:
+    """The scenario id for one scenario, else "fmae-export-" and 16 hex digits of a hash of the ids."""
     if len(scenario_ids) == 1:
         return scenario_ids[0]
     return "fmae-export-" + hashlib.sha256("\n".join(scenario_ids).encode()).hexdigest()[:16]
@@ -191,8 +195,12 @@ class _Scene:
     """The Foxglove channels of one log and the messages written on them."""
 
     def __init__(self, log: ProfileWriter, runs: list[str], scene: bool) -> None:
-        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import (
+            FrameTransform,  # lazy: the protobuf classes load only when a log is written
+        )
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import (
+            SceneUpdate,  # lazy: the protobuf classes load only when a log is written
+        )
 
         def channel(topic: str, message: type) -> int:
             return log.add_channel(topic, foxglove.schema_name(message), foxglove.SCHEMA_ENCODING,

@@ -21,14 +21,15 @@ from pathlib import Path
 import duckdb
 import numpy as np
 import pyarrow as pa
+from mcap.records import Channel, Message, Schema
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_FUTURE_NUM_TIMESTEPS
 from fmae_eval.constants import AV2_MAX_SCORED_MODES as MAX_MODES
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, one_line
 from fmae_eval.files import display_path
-from fmae_eval.sources.mcap.decoders import BadMessage
-from fmae_eval.sources.mcap.logstream import (
+from fmae_eval.ingest.logs.decoding import BadMessage
+from fmae_eval.ingest.logs.stream import (
     ALIGN_TOLERANCE_NS,
     STEP_NS,
     LogProblem,
@@ -52,6 +53,7 @@ class _Window:
 
 @dataclass
 class Imported:
+    """Predictions read from bags: the rows (PREDICTION_COLUMNS), rejected windows, and the windows seen."""
     rows: pa.Table  # PREDICTION_COLUMNS
     rejected: list[IngestFailure]
     windows: int  # windows of the bags in the database
@@ -66,6 +68,7 @@ def _windows(con: duckdb.DuckDBPyConnection, bag: Path) -> list[_Window]:
 
 
 def read_predictions(con: duckdb.DuckDBPyConnection, bags: list[Path], topic: str) -> Imported:
+    """The focal object's forecasts on `topic` in `bags`, one per ingested window; raises if a bag was not ingested."""
     rows = {"scenario_id": [], "track_id": [], "mode": [], "probability": [], "x": [], "y": []}
     rejected: list[IngestFailure] = []
     total = 0
@@ -101,8 +104,6 @@ def _scan(bag: Path, topic: str, windows: list[_Window]) -> str | None:
     reader = BagReader(bag, LogSettings(objects_topic=topic, static_map=MapVersion(0, 0, [])))
     channels: dict[int, object] = {}
     schemas: dict[int, object] = {}
-    from mcap.records import Channel, Message, Schema
-
     try:
         reader.parts = bag_parts(bag)
         for record, _ in reader._records():

@@ -10,6 +10,8 @@ import pyarrow as pa
 
 from fmae_eval.narrow import narrow
 
+UNSPLIT = "unsplit"  # the split of a scenario whose input names none
+
 FLOAT_COLUMNS: tuple[str, ...] = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 
 # The columns of a `scenarios` row a reader produces (ingested_at is the writer's) and their types
@@ -53,6 +55,7 @@ class TableBatch:
 
     @classmethod
     def of(cls, tables: Sequence[ScenarioTables | TableBatch]) -> TableBatch:
+        """One batch of `tables`, in order (scenarios and batches alike)."""
         parts = [t if isinstance(t, TableBatch) else cls._single(t) for t in tables]
         return cls(
             tuple(s for p in parts for s in p.scenarios),
@@ -84,11 +87,11 @@ class TableBatch:
 
     def split(self) -> list[ScenarioTables]:
         """One ScenarioTables per scenario (zero-copy slices)."""
-        out, o, l = [], 0, 0
+        out, object_at, lane_at = [], 0, 0
         for scenario, n_objects, n_lanes in zip(self.scenarios, self.object_rows, self.lane_rows):
-            out.append(ScenarioTables(scenario["scenario_id"], scenario, self.object_states.slice(o, n_objects),
-                                      self.lane_segments.slice(l, n_lanes)))
-            o, l = o + n_objects, l + n_lanes
+            out.append(ScenarioTables(scenario["scenario_id"], scenario, self.object_states.slice(object_at, n_objects),
+                                      self.lane_segments.slice(lane_at, n_lanes)))
+            object_at, lane_at = object_at + n_objects, lane_at + n_lanes
         return out
 
 

@@ -29,6 +29,7 @@ __all__ = ["ReportConfig", "ReportResult", "build_report"]
 
 @dataclass(frozen=True)
 class ReportResult:
+    """The report written: path, size in bytes, scenarios scored, scenarios drawn, training runs charted."""
     out: Path
     bytes: int
     scored: int  # scenarios scored by at least one run
@@ -44,10 +45,15 @@ def build_report(db: Database, config: ReportConfig, out: Path,
     Progress: `on_start(total)` with the number of steps (gallery scenes read, figures drawn),
     called again with the exact number once the gallery is chosen; `on_step()` after each.
     """
-    from fmae_eval.report.render import render
-    from fmae_eval.viz.charts import metrics_chart, training_figure
-    from fmae_eval.viz.output import figure_bytes
-    from fmae_eval.viz.scenes import scene_panel
+    from fmae_eval.report.render import render  # lazy: matplotlib, through the figures: only when a report is written
+    from fmae_eval.viz.charts import (  # lazy: matplotlib, through the figures: only when a report is written
+        metrics_chart,
+        training_figure,
+    )
+    from fmae_eval.viz.output import (
+        figure_bytes,  # lazy: matplotlib, through the figures: only when a report is written
+    )
+    from fmae_eval.viz.scenes import scene_panel  # lazy: matplotlib, through the figures: only when a report is written
 
     db.refuse_as_output(out)
     total = config.gallery_worst + config.gallery_sample

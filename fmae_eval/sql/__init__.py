@@ -28,10 +28,18 @@ _ROOT = files(__name__)
 
 @dataclass(frozen=True)
 class SqlFile:
+    """One SQL file shipped in the package: name, text, where it came from; migrations carry their version."""
     name: str
     text: str
     origin: str  # where it came from, for error messages
     version: int | None = None  # migrations only
+
+
+@dataclass(frozen=True)
+class Migration(SqlFile):
+    """A table migration of ``schemas/``: always numbered."""
+
+    version: int = 0
 
 
 def _folder(*parts: str) -> Traversable:
@@ -45,7 +53,7 @@ def _sql_files(folder: Traversable) -> list[Traversable]:
     return sorted((f for f in folder.iterdir() if f.is_file() and f.name.endswith(".sql")), key=lambda f: f.name)
 
 
-def migrations() -> list[SqlFile]:
+def migrations() -> list[Migration]:
     """The table migrations of ``schemas/``, in the order they are applied."""
     folder = _folder("schemas")
     found = []
@@ -53,7 +61,7 @@ def migrations() -> list[SqlFile]:
         match = _MIGRATION.match(entry.name)
         if match is None:
             raise FmaeError(f"{entry}: schema files must be named NNN_name.sql; rename it")
-        found.append(SqlFile(match.group(2), entry.read_text(), str(entry), int(match.group(1))))
+        found.append(Migration(match.group(2), entry.read_text(), str(entry), int(match.group(1))))
     if not found:
         raise FmaeError(f"{folder}: no schema files; the installation is incomplete, reinstall fmae")
     found.sort(key=lambda f: f.version)
@@ -79,6 +87,7 @@ def views() -> list[SqlFile]:
 
 
 def query_names() -> list[str]:
+    """The names of the shipped queries (`fmae sql --query NAME`), sorted."""
     return [entry.name.removesuffix(".sql") for entry in _sql_files(_folder("queries"))]
 
 

@@ -15,10 +15,11 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
+from mcap.writer import CompressionType, Writer
 
+from fmae_eval.ingest.lanelet2 import SUBTYPE_OF_LANE_TYPE, mark_tags
 from fmae_eval.sources.ros2 import msgs
-from fmae_eval.sources.ros2.decoders import LABELS
-from fmae_eval.sources.ros2.lanelet2 import SUBTYPE_OF_LANE_TYPE, mark_tags
+from fmae_eval.sources.ros2.decoders import LABELS, _types_from_schema
 
 TRACK_NAMESPACE = uuid.UUID("0b5e2d7c-2a43-5f0e-8d43-6661652d726f")
 
@@ -53,14 +54,13 @@ class BagWriter:
                                  "type_description_hash text not null)")
             self.definitions = definitions
         else:
-            from mcap.writer import CompressionType, Writer
-
             self.stream = open(self.path, "wb")
             self.writer = Writer(self.stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
             self.writer.start(profile="ros2", library="fmae")
             self.channels: dict[str, int] = {}
 
     def add(self, topic: str, typename: str, schema_encoding: str = "ros2msg", schema: str | None = None) -> None:
+        """Registers `topic` of message type `typename` (its schema from msgs unless given)."""
         text = schema if schema is not None else msgs.msg_schema(typename)
         if self.db3:
             topic_id = len(self.topics) + 1
@@ -74,6 +74,7 @@ class BagWriter:
             self.topics[topic] = self.writer.register_channel(topic, "cdr", schema_id)
 
     def write(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        """Writes one serialised message on `topic` at `log_time_ns`."""
         if self.db3:
             self.con.execute("insert into messages (topic_id, timestamp, data) values (?, ?, ?)",
                              [self.topics[topic], log_time_ns, bytes(data)])
@@ -82,6 +83,7 @@ class BagWriter:
                                     publish_time=log_time_ns)
 
     def close(self) -> None:
+        """Commits and closes the .db3, or finishes the MCAP file."""
         if self.db3:
             self.con.commit()
             self.con.close()
@@ -155,6 +157,7 @@ def tracked_objects(store, stamp_ns: int, objects: list[tuple], frame_id: str = 
 
 
 def odometry(store, stamp_ns: int, x: float, y: float, yaw: float, vx: float, vy: float, frame_id: str = "map"):
+    """A CDR-serialised nav_msgs Odometry at pose (x, y, yaw) with velocity (vx, vy), in `frame_id`."""
     t = store.types
     pose, twist, _ = _kinematic_parts(t, x, y, yaw, vx, vy)
     message = t[msgs.ODOMETRY](header=_header(t, stamp_ns, frame_id), child_frame_id="base_link", pose=pose,
@@ -187,9 +190,7 @@ def predicted_objects(store, stamp_ns: int, objects: list[tuple], frame_id: str 
 
 def auto_typestore():
     """A typestore with the autoware_auto IDL definitions (for writing old-style bags)."""
-    from rosbags.typesys import Stores, get_typestore
-
-    from fmae_eval.sources.ros2.decoders import _types_from_schema
+    from rosbags.typesys import Stores, get_typestore  # lazy: rosbags' type system: only when a bag is written
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     types = _types_from_schema(msgs.AUTO_TRACKED_OBJECTS, "ros2idl", msgs.auto_idl_schema())
@@ -210,7 +211,7 @@ def write_lanelet2(lanes: list[dict], path: Path, origin: tuple[float, float] | 
     node_elements, way_elements, relations = [], [], []
     project = None
     if origin is not None:
-        from pyproj import Transformer
+        from pyproj import Transformer  # lazy: pyproj: only for Lanelet2 maps in geographic coordinates
 
         zone = int((origin[1] + 180) // 6) % 60 + 1
         epsg = (32600 if origin[0] >= 0 else 32700) + zone

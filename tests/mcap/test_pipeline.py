@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from fmae_eval.cli import app
 from fmae_eval.database.db import connect
-from fmae_eval.sources.mcap.windows import window_scenario_id
+from fmae_eval.ingest.logs.windows import window_scenario_id
 
 runner = CliRunner()
 DURATION_S = 40  # 400 steps: full windows from steps 0, 50, ..., 250, and the history-only one at 350
@@ -53,7 +53,7 @@ def test_a_log_goes_through_ingest_predict_and_metrics(drive: Path, synth_datase
                        "from scenarios where source = 'mcap' order by start_timestamp_ns")
     no_focal = 7 - len(windows)
     assert len(windows) >= 5 and (no_focal == 0 or f"{no_focal} windows without an eligible focal" in result.stdout)
-    for scenario_id, start_ns, steps, split, source, source_uri, city in windows:
+    for scenario_id, start_ns, steps, split, _source, source_uri, _city in windows:
         assert scenario_id == window_scenario_id("synth-drive-3", start_ns, steps)
         assert source_uri == f"{drive}#/fmae/objects@{start_ns}" and split == "val"
     assert windows[-1][2] == 50 and "1 without a future (inference only)" in result.stdout

@@ -19,8 +19,7 @@ from fmae_eval.experiments.sweep import SweepConfig, parse_vary, sweep
 from fmae_eval.metrics import compute_metrics
 from tests.consistency import assert_consistent
 from tests.helpers import start_fmae
-from tests.trainers.conftest import NUM_TRAIN, NUM_VAL
-from tests.trainers.helpers import rows
+from tests.trainers.helpers import NUM_TRAIN, NUM_VAL, rows
 from trainers.config import Recipe
 
 runner = CliRunner()
@@ -62,7 +61,8 @@ def test_a_small_sweep_runs_end_to_end_and_stores_the_papers_table(feature_db: P
         con.close()
     for row in table:
         metrics = scored[row["prediction_run"]]
-        assert [row[m] for m in METRICS] == [metrics[k] for k in ("minADE6", "minFDE6", "MR6", "brier_minFDE6")]
+        assert [row[m] for m in METRICS] == pytest.approx(
+            [metrics[k] for k in ("minADE6", "minFDE6", "MR6", "brier_minFDE6")], rel=1e-12)  # averages: to the last bits
         assert num_scenarios[row["prediction_run"]] == NUM_VAL
     # the variant reached the pre-training model; fine-tuning started from its checkpoint
     for index, alpha in ((1, 0.2), (2, 0.8)):

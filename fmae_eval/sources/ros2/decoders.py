@@ -36,8 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from fmae_eval.failures import one_line
+from fmae_eval.ingest.logs.decoding import EGO, OBJECTS, BadMessage, FrameData, StopLog
 from fmae_eval.ingest.tables import FLOAT_COLUMNS
-from fmae_eval.sources.mcap.decoders import EGO, OBJECTS, BadMessage, FrameData, StopLog
 from fmae_eval.sources.ros2 import cdr, msgs
 
 SCHEMA_ENCODINGS = ("ros2msg", "ros2idl")
@@ -64,20 +64,23 @@ EGO_OBJECT_TYPE = "vehicle"
 
 @dataclass(frozen=True)
 class EgoState:
+    """The ego at one stamp: (5,) FLOAT_COLUMNS values."""
     stamp_ns: int
     values: np.ndarray  # (5,) FLOAT_COLUMNS
 
 
 def stamp_ns(stamp) -> int:
+    """A ROS 2 stamp (sec, nanosec) in ns."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def track_id_of(object_uuid) -> str:
+    """The track id of a unique_identifier_msgs UUID: its canonical string."""
     return cdr.uuid_string(bytes(object_uuid))
 
 
 def _types_from_schema(schema_name: str, encoding: str, text: str) -> dict:
-    from rosbags.typesys import get_types_from_idl, get_types_from_msg
+    from rosbags.typesys import get_types_from_idl, get_types_from_msg  # lazy: rosbags loads when a channel is bound
 
     if encoding == "ros2msg":
         return get_types_from_msg(text, schema_name)
@@ -250,13 +253,14 @@ class AutowareDecoder:
     types = {OBJECTS: msgs.OBJECTS_TYPES, EGO: msgs.EGO_TYPES, "predicted": msgs.PREDICTED_TYPES}
 
     def reads(self, kind: str, schema_name: str, schema_encoding: str, message_encoding: str) -> bool:
+        """Whether the channel is a known Autoware type of `kind`, in CDR with a ros2msg / ros2idl (or no) schema."""
         return (schema_name in self.types.get(kind, ()) and message_encoding == MESSAGE_ENCODING
                 and schema_encoding in (*SCHEMA_ENCODINGS, ""))
 
     def bind(self, kind: str, schema_name: str, schema_encoding: str, schema_data: bytes,
              map_frame: str = DEFAULT_MAP_FRAME) -> _Channel:
         """The channel's decoder; raises BadMessage when its definition cannot be used."""
-        from rosbags.typesys import Stores, get_typestore
+        from rosbags.typesys import Stores, get_typestore  # lazy: rosbags loads when a channel is bound
 
         if not schema_data:
             store = msgs.typestore()
@@ -275,7 +279,10 @@ class AutowareDecoder:
         return _Channel(kind, schema_name, store, map_frame)
 
     def known(self, kind: str) -> str:
-        return f"{' or '.join(self.types.get(kind, ()))} (ros2msg or ros2idl schema, cdr messages)"
+        """The types read for `kind`, for messages that name what was expected ("" for a kind it reads none of)."""
+        if kind not in self.types:
+            return ""
+        return f"{' or '.join(self.types[kind])} (ros2msg or ros2idl schema, cdr messages)"
 
 
 AUTOWARE = AutowareDecoder()
