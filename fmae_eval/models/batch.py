@@ -98,9 +98,9 @@ class SampleError(ValueError):
 def validate_sample(sample: Mapping[str, Any]) -> tuple[int, int]:
     """Check keys, shapes and dtypes; return (num_agents, num_lanes)."""
     name = sample.get("scenario_id", "<unnamed scenario>")
-    counts = []
+    counts: list[int] = []
     for fields, what in ((AGENT_FIELDS, "agents"), (LANE_FIELDS, "lanes")):
-        count = None
+        count: int | None = None
         for key, (shape, dtype) in fields.items():
             value = sample.get(key)
             if not isinstance(value, Tensor):
@@ -113,6 +113,7 @@ def validate_sample(sample: Mapping[str, Any]) -> tuple[int, int]:
                 )
             if value.dtype != dtype:
                 raise SampleError(f"scenario {name}: {key} has dtype {value.dtype}, expected {dtype}")
+        assert count is not None  # every field group has at least one key
         counts.append(count)
     for key, (shape, dtype) in SCENE_FIELDS.items():
         value = sample.get(key)

@@ -62,6 +62,8 @@ class HeadMLP(nn.Module):
 class MultiAgentModel(nn.Module):
     """forward(batch) -> {"y_hat": (B, K, N, 60, 2), "pi": (B, K) logits}; see the module docstring."""
 
+    one_hot_mask: Tensor  # (K, K) identity, a buffer
+
     def __init__(self, config: MultiAgentConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or MultiAgentConfig()
@@ -74,8 +76,8 @@ class MultiAgentModel(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.actor_type_embed = nn.Parameter(torch.empty(NUM_AGENT_TYPES, dim))
         self.lane_type_embed = nn.Parameter(torch.empty(1, 1, dim))
-        self.traj_decoder = HeadMLP(dim + modes, config.head_hidden_dim, dim, AV2_FUTURE_NUM_TIMESTEPS * XY)
-        self.prob_decoder = HeadMLP(dim + modes, config.head_hidden_dim, dim, 1)
+        self.traj_decoder: HeadMLP = HeadMLP(dim + modes, config.head_hidden_dim, dim, AV2_FUTURE_NUM_TIMESTEPS * XY)
+        self.prob_decoder: HeadMLP = HeadMLP(dim + modes, config.head_hidden_dim, dim, 1)
         self.register_buffer("one_hot_mask", torch.eye(modes))  # in the state dict, as in the paper's
         nn.init.normal_(self.actor_type_embed, std=TYPE_EMBED_STD)
         nn.init.normal_(self.lane_type_embed, std=TYPE_EMBED_STD)
@@ -100,5 +102,6 @@ class MultiAgentModel(nn.Module):
 
     def forward(self, batch: scene.Batch) -> dict[str, Tensor]:
         """{"y_hat": (B, K, N, 60, 2), "pi": (B, K) logits}: K joint worlds of all N agents."""
-        tokens, key_padding_mask = self.encode(batch)
+        # ForecastModel.encode reads only the modules both models have
+        tokens, key_padding_mask = self.encode(batch)  # type: ignore[misc]
         return self.decode(tokens, key_padding_mask, scene.agent_valid(batch).shape[1])
