@@ -34,6 +34,7 @@ from fmae_eval.database.db import Database
 from fmae_eval.database.selection import ScenarioSelection, select_scenario_ids
 from fmae_eval.errors import FmaeError
 from fmae_eval.metrics import DEFAULT_CITY_GROUPS, SLICES, check_runs, compute_metrics
+from fmae_eval.tasks import SINGLE_AGENT, TASKS
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -93,7 +94,7 @@ class Workspace:
         return self.sql("select * from scenarios where list_contains($ids, scenario_id) order by scenario_id", ids=ids)
 
     def metrics(self, runs: str | Sequence[str], by: str = "overall",
-                city_groups: dict[str, Sequence[str]] | None = None, task: str = "single-agent") -> pl.DataFrame:
+                city_groups: dict[str, Sequence[str]] | None = None, task: str = SINGLE_AGENT) -> pl.DataFrame:
         """The leaderboard metrics of `runs` (what `fmae metrics` prints), overall or by a slice.
 
         `by`: one of overall, city, city_group, object_type, trajectory_type, difficulty, source (av2 / mcap).
@@ -110,14 +111,14 @@ class Workspace:
             check_runs(con, names, task)
             return _polars(compute_metrics(con, names, by, groups, task))
 
-    def scenario_metrics(self, run: str, task: str = "single-agent") -> pl.DataFrame:
+    def scenario_metrics(self, run: str, task: str = SINGLE_AGENT) -> pl.DataFrame:
         """One row per scored scenario of `run`: minADE1 ... brier_minFDE6 with city, object and trajectory type.
 
         `task="multi-agent"`: the joint_scenario_metrics view's rows (num_tracks, best_mode,
         AvgMinADE6, AvgMinFDE6, missed_actors, AvgBrierMinFDE6) with the same slice columns."""
-        view = "joint_scenario_metrics" if task == "multi-agent" else "scenario_metrics"
         with self.db.reader() as con:
             check_runs(con, [run], task)
+            view = TASKS[task].scenario_metrics
             table = con.sql(
                 f"select m.*, s.city, v.object_type, v.trajectory_type from {view} m "
                 "join scenarios s using (scenario_id) left join scenario_slices v using (scenario_id) "
@@ -270,11 +271,10 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
     from fmae_eval.allocator import tune_for_batch_work
     from fmae_eval.database.lockwait import LOCK_WAIT_S
     from fmae_eval.predict.pipeline import SQL_CHUNK, staged_predict
-    from fmae_eval.predict.store import RunInfo, cv_predictions, joint_cv_predictions
-    from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASK_TABLES
+    from fmae_eval.predict.store import RunInfo, cv_forecasts
 
-    if task is not None and task not in TASK_TABLES:
-        raise FmaeError(f"task={task!r}: choose one of {', '.join(TASK_TABLES)}")
+    if task is not None and task not in TASKS:
+        raise FmaeError(f"task={task!r}: choose one of {', '.join(TASKS)}")
     if cv == (checkpoint is not None):
         raise FmaeError("give a checkpoint, or cv=True (--model cv) for the constant-velocity baseline, not both")
     tune_for_batch_work()
@@ -283,10 +283,9 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
     ids = select_scenario_ids(database, ScenarioSelection(split=split, cities=tuple(cities), where=where))
     console = console or Console(stderr=True)
     if cv:
-        task = task or SINGLE_AGENT
-        forecast = joint_cv_predictions if task == MULTI_AGENT else cv_predictions
-        return staged_predict(database, RunInfo(run=run, kind="cv", task=task), ids,
-                              lambda con, chunk, _: forecast(con, chunk), lambda rows: rows, console, wait_s,
+        spec = TASKS[task or SINGLE_AGENT]
+        return staged_predict(database, RunInfo(run=run, kind="cv", task=spec.name), ids,
+                              lambda con, chunk, _: cv_forecasts(con, chunk, spec), lambda rows: rows, console, wait_s,
                               chunk_size=SQL_CHUNK)
     from fmae_eval.predict.model_runner import predict_checkpoint
 

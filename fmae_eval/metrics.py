@@ -11,7 +11,7 @@ import pyarrow as pa
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
 from fmae_eval.errors import FmaeError
 from fmae_eval.sql import load_query
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASK_TABLES
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASK_TABLES, TASKS
 from fmae_eval.vocabulary import SLICE_NAMES, metric_names
 
 SLICES: tuple[str, ...] = SLICE_NAMES
@@ -25,7 +25,7 @@ MULTI_AGENT_METRIC_COLUMNS: tuple[str, ...] = metric_names(MULTI_AGENT)
 """The Argoverse 2 multi-agent leaderboard metrics, as the ``joint_scenario_metrics`` view and
 ``queries/multiagent_metrics.sql`` name them; a multi-agent result also has ``actors`` (scored tracks)."""
 TASK_METRIC_COLUMNS: dict[str, tuple[str, ...]] = {SINGLE_AGENT: METRIC_COLUMNS, MULTI_AGENT: MULTI_AGENT_METRIC_COLUMNS}
-TASK_QUERIES: dict[str, str] = {SINGLE_AGENT: "metrics", MULTI_AGENT: "multiagent_metrics"}
+TASK_QUERIES: dict[str, str] = {name: t.metrics_query for name, t in TASKS.items()}
 UNGROUPED = "other"  # the city_group of cities in no group (queries/metrics.sql)
 # The paper's generalisation split: train on the first group, evaluate on the second.
 DEFAULT_CITY_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -92,18 +92,11 @@ def check_runs(con: duckdb.DuckDBPyConnection, runs: list[str], task: str = SING
         if known[run] != task:
             raise FmaeError(f"run {run} is a {known[run]} run, not {task}; score it with `fmae metrics --task "
                             f"{known[run]}` (Python: task={known[run]!r}), apart from runs of the other task")
-    if task == MULTI_AGENT:
-        rows = con.execute(
-            "select p.run, count(distinct p.scenario_id), "
-            "(select count(*) from joint_scenario_metrics m where m.run = p.run) "
-            "from joint_predictions p where list_contains(?, p.run) group by p.run",
-            [runs],
-        ).fetchall()
-        counts = {r[0]: (r[1], r[2]) for r in rows}
-        return [RunCoverage(run, *counts.get(run, (0, 0)), modes[run]) for run in runs]
-    rows = con.execute(
-        "select p.run, count(distinct p.scenario_id), count(distinct p.scenario_id) filter (where p.fde_m is not null) "
-        "from predictions p where list_contains(?, p.run) group by p.run",
+    spec = TASKS[task]
+    rows = con.execute(  # scored: the scenarios of the task's per-scenario metrics view (one row each)
+        f"select p.run, count(distinct p.scenario_id), "
+        f"(select count(*) from {spec.scenario_metrics} m where m.run = p.run) "
+        f"from {spec.predictions_table} p where list_contains(?, p.run) group by p.run",
         [runs],
     ).fetchall()
     counts = {r[0]: (r[1], r[2]) for r in rows}

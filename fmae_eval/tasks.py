@@ -1,4 +1,4 @@
-"""The forecasting tasks, as data: what a run of each task stores and where.
+"""The forecasting tasks, as data: what a run of each task stores, where, and how it is named.
 
 A task is one frozen `Task`; code reads its fields and never compares task names (the names are
 what `runs.task` and `--task` hold). A third task is one more entry in `TASKS`, plus its model head.
@@ -18,26 +18,89 @@ MULTI_AGENT = "multi-agent"  # joint forecasts of every scored track, in joint_p
 class Task:
     """One forecasting task.
 
-    name: runs.task and the --task value; predictions_table: where a run's forecast rows live;
-    error_fragment: the sql/internal/ fragment that computes those rows' ade_m / fde_m from
-    `staged_predictions` against the task's ground truth.
+    Where its rows live:
+      name: runs.task and the --task value (a NULL runs.task is SINGLE_AGENT, the task of runs made
+        before tasks existed); predictions_table: where a run's forecast rows live;
+      error_fragment: the sql/internal/ fragment that computes those rows' ade_m / fde_m from
+        `staged_predictions` against the task's ground truth (the table `ground_truth`);
+      scenario_metrics: the view of a run's per-scenario metrics (one row per scored scenario);
+      metrics_query: the queries/ file of the leaderboard metrics; cv_fragment: the sql/internal/
+        fragment of the constant-velocity baseline (reads `selected_scenarios`).
+    What it forecasts:
+      joint: every scored track (category 2 or 3) jointly, one probability per joint world, the
+        scene centred on the AV; False: the focal track alone, the scene centred on it;
+      submission_layout: the av2 ChallengeSubmission layout its files have
+        (fmae_eval/exports/submission.py LAYOUTS);
+      model_kind: the checkpoint model_kind of the model that forecasts it (trainers' phase kind);
+      ensembles: whether `fmae ensemble` merges its runs (the focal track's modes only).
+    Its features:
+      feature_table: where its cached features live; feature_version_name: the constant of
+        fmae_eval/features/constants.py holding its extractor version (read there when asked, so a
+        bump reaches every reader); packed_features: whether feature packs (trainers/data.py) hold it.
+    The words of its messages:
+      qualifier: put before "metrics", "features", "feature version" ("" for the single-agent task,
+        whose messages predate tasks); task_flag: what a suggested command line adds to choose it;
+      forecast_word: one forecast of a scenario ("mode", "joint world"); tracks: which tracks a
+        forecast covers; count_columns: the count columns of its metrics (multi-agent also counts
+        the actors); unscored_note: why a forecast scenario can go unscored, beyond missing
+        ground truth.
     """
 
     name: str
     predictions_table: str
     error_fragment: str
+    ground_truth: str
+    scenario_metrics: str
+    metrics_query: str
+    cv_fragment: str
+    joint: bool
+    submission_layout: str
+    model_kind: str
+    ensembles: bool
+    feature_table: str
+    feature_version_name: str
+    packed_features: bool
+    qualifier: str
+    task_flag: str
+    forecast_word: str
+    tracks: str
+    count_columns: tuple[str, ...]
+    unscored_note: str
+
+    def qualified(self, noun: str) -> str:
+        """`noun` with the task's qualifier ("metrics" -> "multi-agent metrics")."""
+        return f"{self.qualifier} {noun}" if self.qualifier else noun
 
 
 TASKS: dict[str, Task] = {
     t.name: t
     for t in (
-        Task(SINGLE_AGENT, predictions_table="predictions", error_fragment="prediction_errors"),
-        Task(MULTI_AGENT, predictions_table="joint_predictions", error_fragment="joint_prediction_errors"),
+        Task(
+            SINGLE_AGENT, predictions_table="predictions", error_fragment="prediction_errors",
+            ground_truth="focal_ground_truth", scenario_metrics="scenario_metrics", metrics_query="metrics",
+            cv_fragment="cv_forecasts", joint=False, submission_layout="focal", model_kind="forecast",
+            ensembles=True, feature_table="scenario_features", feature_version_name="FEATURE_VERSION",
+            packed_features=True, qualifier="", task_flag="", forecast_word="mode", tracks="focal track",
+            count_columns=("count",), unscored_note="",
+        ),
+        Task(
+            MULTI_AGENT, predictions_table="joint_predictions", error_fragment="joint_prediction_errors",
+            ground_truth="scored_ground_truth", scenario_metrics="joint_scenario_metrics",
+            metrics_query="multiagent_metrics", cv_fragment="joint_cv_forecasts", joint=True,
+            submission_layout="joint", model_kind="multiagent", ensembles=False,
+            feature_table="scenario_features_multiagent", feature_version_name="MULTIAGENT_FEATURE_VERSION",
+            packed_features=False, qualifier="multi-agent", task_flag=f" --task {MULTI_AGENT}",
+            forecast_word="joint world", tracks="every scored track", count_columns=("count", "actors"),
+            unscored_note=" for every scored track (or lack a scored track's forecast)",
+        ),
     )
 }
 
 TASK_TABLES: dict[str, str] = {name: t.predictions_table for name, t in TASKS.items()}
 """Task name -> its predictions table."""
+
+MODEL_KIND_TASKS: dict[str, Task] = {t.model_kind: t for t in TASKS.values()}
+"""Checkpoint model_kind -> the task its model forecasts (a pretrain checkpoint forecasts none)."""
 
 
 def get_task(name: str) -> Task:

@@ -22,7 +22,7 @@ from fmae_eval.models.config import (
     config_to_dict,
 )
 from fmae_eval.models.constants import NUM_MODES
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
+from fmae_eval.tasks import MODEL_KIND_TASKS, SINGLE_AGENT
 from trainers.finetune import InitCheckpoint
 
 PHASES = ("pretrain", "finetune", "scratch")
@@ -117,8 +117,10 @@ class TrainConfig:
 
     @property
     def task(self) -> str:
-        """The forecasting task trained: multi-agent for a MultiAgentConfig, else single-agent."""
-        return MULTI_AGENT if isinstance(self.model, MultiAgentConfig) else SINGLE_AGENT
+        """The forecasting task trained: the task of the model kind (multi-agent for a MultiAgentConfig);
+        single-agent, the default, for pre-training (which reads the single-agent features)."""
+        task = MODEL_KIND_TASKS.get(self.model_kind)
+        return SINGLE_AGENT if task is None else task.name
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict of every setting."""
@@ -134,7 +136,7 @@ class TrainConfig:
             elif dataclasses.is_dataclass(value):
                 value = dataclasses.asdict(value)
             out[f.name] = value
-        if self.task == MULTI_AGENT:  # single-agent runs keep the keys of runs made before the task existed
+        if self.task != SINGLE_AGENT:  # runs of the default task keep the keys of runs made before tasks existed
             out["task"] = self.task
         return out
 

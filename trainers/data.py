@@ -18,6 +18,7 @@ same order, so the same seed gives the same batches.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import shutil
 import time
@@ -36,7 +37,7 @@ from fmae_eval.distributed import Dist
 from fmae_eval.errors import FmaeError
 from fmae_eval.models.batch import collate
 from fmae_eval.progress import rate_progress
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, get_task
 
 Sample = dict[str, Any]
 LOCK_WAIT_S = 30.0  # how long reading waits for a writer of the database to finish
@@ -140,9 +141,11 @@ def pack_features(db: Database, train: ScenarioSelection, val: ScenarioSelection
 def choose_reader(db: Database, train: ScenarioSelection, val: ScenarioSelection, console: Console,
                   stream_min: int | None = None, task: str = SINGLE_AGENT) -> FeatureReader:
     """In memory for a selection under ``stream_min`` scenarios (default STREAM_MIN_SCENARIOS), else a feature pack.
-    The multi-agent task always reads into memory (feature packs hold single-agent features)."""
-    if task == MULTI_AGENT:
-        return read_multiagent_features
+    A task whose features feature packs do not hold (Task.packed_features: the multi-agent task) always
+    reads into memory."""
+    spec = get_task(task)
+    if not spec.packed_features:
+        return functools.partial(read_cached_features, task=spec.name)
     train_ids, val_ids = select_run_ids(db, train, val)
     if len(train_ids) + len(val_ids) < (STREAM_MIN_SCENARIOS if stream_min is None else stream_min):
         return read_cached_features
@@ -253,7 +256,7 @@ def build_missing_features(db: Database, train: ScenarioSelection, val: Scenario
     if not todo:
         return 0
     with db.writer() as con, rate_progress("scenarios", console) as progress:
-        bar = progress.add_task("features" if task == SINGLE_AGENT else f"{task} features", total=len(todo))
+        bar = progress.add_task(get_task(task).qualified("features"), total=len(todo))
         summary = build_features(con, todo, lambda n: progress.advance(bar, n), FeatureBuildConfig(task=task))
     console.print(f"features: built {summary.built} of the selection's {len(train_ids) + len(val_ids)} scenarios "
                   "(missing or stale)", highlight=False)

@@ -35,7 +35,10 @@ from fmae_eval.models.sizes import (
     forecast_config_for_encoder,
     multiagent_config_for_encoder,
 )
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
+from fmae_eval.tasks import SINGLE_AGENT, get_task
+
+CONFIG_FOR_ENCODER = {"forecast": forecast_config_for_encoder, "multiagent": multiagent_config_for_encoder}
+"""Model kind (Task.model_kind) -> the sized forecasting config that fits a pre-trained encoder."""
 
 
 @dataclass(frozen=True)
@@ -67,8 +70,7 @@ def read_init(path: Path, drop_path: float = PAPER_DROP_PATH, task: str = SINGLE
     """Check that ``path`` is a pre-training checkpoint; the forecasting config (multi-agent: the
     multi-agent model's) that fits its encoder."""
     loaded = _read_pretrain(path)
-    for_encoder = multiagent_config_for_encoder if task == MULTI_AGENT else forecast_config_for_encoder
-    config = for_encoder(loaded.info.model_config.encoder, drop_path)
+    config = CONFIG_FOR_ENCODER[get_task(task).model_kind](loaded.info.model_config.encoder, drop_path)
     return InitCheckpoint(path, loaded.info.source_format, config, loaded)
 
 

@@ -33,16 +33,17 @@ class Phase:
     its fast training path, ``fmae_eval.models.fast.training_forward``); ``validate`` the eval-mode model.
     """
 
-    kind: str  # model kind: "forecast" or "pretrain"
+    kind: str  # model kind: "pretrain", or the Task.model_kind of a task ("forecast", "multiagent")
     terms: tuple[str, ...]
     best_metric: str
     step: Callable[[nn.Module, dict], dict[str, Tensor]]
     validate: Callable[[nn.Module, Batches, torch.device], tuple[Tensor, Tensor]]
+    metrics: tuple[str, ...] = ()  # the validation metrics after the losses (none for pre-training)
+    finish: Callable[[Tensor, Tensor], list[float]] | None = None  # summed metrics and their counts -> means
 
     def metric_names(self) -> list[str]:
         """The validation metrics the phase reports: val_loss, val_<term> per loss term, then the kind's metrics."""
-        metrics = {"forecast": DISPLACEMENT_METRIC_COLUMNS, "multiagent": multiagent.MULTIAGENT_METRIC_COLUMNS}
-        return ["val_loss", *(f"val_{t}" for t in self.terms), *metrics.get(self.kind, ())]
+        return ["val_loss", *(f"val_{t}" for t in self.terms), *self.metrics]
 
 
 def _forecast_step(model: nn.Module, batch: dict) -> dict[str, Tensor]:
@@ -90,18 +91,22 @@ def finish_validation(phase: Phase, sums: Tensor, counts: Tensor) -> dict[str, f
     num_losses = 1 + len(phase.terms)
     n = max(float(counts[0]), 1.0)
     values = [float(v) / n for v in sums[:num_losses]]
-    if phase.kind == "forecast":
-        m = max(float(counts[1]), 1.0)
-        values += [float(v) / m for v in sums[num_losses:]]
-    elif phase.kind == "multiagent":
-        values += multiagent.finish(sums[num_losses:], counts[1:])
+    if phase.finish is not None:
+        values += phase.finish(sums[num_losses:], counts[1:])
     return dict(zip(phase.metric_names(), values))
 
 
-FORECAST = Phase("forecast", LOSS_TERMS, "minFDE6", _forecast_step, _validate_forecast)
+def _finish_forecast(sums: Tensor, counts: Tensor) -> list[float]:
+    """The displacement metrics' means over the scored scenarios (counts[0])."""
+    m = max(float(counts[0]), 1.0)
+    return [float(v) / m for v in sums]
+
+
+FORECAST = Phase("forecast", LOSS_TERMS, "minFDE6", _forecast_step, _validate_forecast,
+                 DISPLACEMENT_METRIC_COLUMNS, _finish_forecast)
 PRETRAIN = Phase("pretrain", PRETRAIN_TERMS, "val_loss", _pretrain_step, _validate_pretrain)
 MULTIAGENT = Phase("multiagent", multiagent.MULTIAGENT_LOSS_TERMS, multiagent.BEST_METRIC, multiagent.multiagent_step,
-                   multiagent.validate_multiagent)
+                   multiagent.validate_multiagent, multiagent.MULTIAGENT_METRIC_COLUMNS, multiagent.finish)
 
 
 def phase_for(kind: str) -> Phase:

@@ -10,7 +10,7 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, fail, user_errors
-from fmae_eval.commands.options import DbOption, SplitOption, Task, TaskOption
+from fmae_eval.commands.options import DEFAULT_TASK, DbOption, SplitOption, TaskOption
 from fmae_eval.database.db import Database
 from fmae_eval.progress import rate_progress
 from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE
@@ -37,7 +37,7 @@ def build(
     rebuild: Annotated[bool, typer.Option("--rebuild", help="Recompute scenarios whose cached features are "
                                           "already current too.")] = False,
     batch_size: Annotated[int, typer.Option(help="Scenarios per SQL fetch and per write transaction.", min=1)] = 256,
-    task: TaskOption = Task.single_agent,
+    task: TaskOption = DEFAULT_TASK,
 ) -> None:
     """Compute and cache the model inputs of every ingested scenario (or of one split).
 
@@ -109,7 +109,7 @@ def _print_build_summary(db: Path, summary) -> None:
 
 
 @app.command("status")
-def status(db: DbOption, split: SplitOption = None, task: TaskOption = Task.single_agent) -> None:
+def status(db: DbOption, split: SplitOption = None, task: TaskOption = DEFAULT_TASK) -> None:
     """Show how many scenarios have current, stale, missing or failed features (read-only)."""
     from fmae_eval.features.cache import feature_status
     from fmae_eval.features.constants import feature_task
@@ -121,12 +121,12 @@ def status(db: DbOption, split: SplitOption = None, task: TaskOption = Task.sing
             state = feature_status(con, split, spec)
         finally:
             con.close()
-    label = "feature version" if task is Task.single_agent else "multi-agent feature version"
+    label = spec.task.qualified("feature version")
     console.print(
         f"{label} {spec.version}: {state.scenarios} scenarios · [green]{state.current} current[/] · "
         f"{state.stale} stale · {state.missing} missing · [red]{state.failed} failed[/]"
     )
     if state.stale or state.missing:
         split_arg = f" --split {escape(split)}" if split else ""
-        task_arg = "" if task is Task.single_agent else f" --task {task.value}"
-        err_console.print(f"run `fmae features build --db {escape(str(db))}{split_arg}{task_arg}` to build the rest")
+        err_console.print(f"run `fmae features build --db {escape(str(db))}{split_arg}{spec.task.task_flag}` "
+                          "to build the rest")

@@ -14,7 +14,7 @@ from rich.measure import Measurement
 from rich.table import Table
 
 from fmae_eval.commands.common import console, err_console, user_errors
-from fmae_eval.commands.options import ReadDbOption, Task, TaskOption
+from fmae_eval.commands.options import DEFAULT_TASK, ReadDbOption, Task, TaskOption
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
 from fmae_eval.database.db import Database
 from fmae_eval.metrics import (
@@ -25,6 +25,7 @@ from fmae_eval.metrics import (
     parse_city_group,
 )
 from fmae_eval.output import OutputFormat, emit
+from fmae_eval.tasks import TASKS
 from fmae_eval.vocabulary import METRICS, SLICE_NAMES, TABLE_CAPTIONS
 
 # `--by`: what the metrics are grouped by, the slices of fmae_eval/vocabulary.py
@@ -34,15 +35,14 @@ SHORT_NAMES = {m.name: m.short for m in METRICS}
 CAPTIONS = {task: TABLE_CAPTIONS[task.value] for task in Task}
 
 
-def _comparison_table(result: pa.Table, slice_name: str, runs: list[str], task: Task = Task.single_agent) -> Table:
+def _comparison_table(result: pa.Table, slice_name: str, runs: list[str], task: Task = DEFAULT_TASK) -> Table:
     """Each run per slice value; later runs show their difference to the first below each value."""
-    title = "metrics" if slice_name == "overall" else f"metrics by {slice_name}"
-    if task is Task.multi_agent:
-        title = f"multi-agent {title}"
+    spec = TASKS[task.value]
+    title = spec.qualified("metrics" if slice_name == "overall" else f"metrics by {slice_name}")
     table = Table(title=title, header_style="bold", box=box.SIMPLE_HEAD, padding=(0, 0, 0, 2),
                   caption=CAPTIONS[task], caption_justify="left")
     metric_columns = TASK_METRIC_COLUMNS[task.value]
-    counts = ["count", "actors"] if task is Task.multi_agent else ["count"]
+    counts = list(spec.count_columns)
     key_columns = [] if slice_name == "overall" else [slice_name]
     shown_run = len(runs) > 1
     for name in key_columns:
@@ -83,7 +83,7 @@ def metrics(
     ] = [],
     fmt: Annotated[OutputFormat, typer.Option("--format", help="Output format.")] = OutputFormat.table,
     out: Annotated[Optional[Path], typer.Option(help="Write the result to this file.", dir_okay=False)] = None,
-    task: TaskOption = Task.single_agent,
+    task: TaskOption = DEFAULT_TASK,
 ) -> None:
     """Score runs with the Argoverse 2 leaderboard metrics, computed in SQL (queries/metrics.sql).
 
@@ -116,13 +116,12 @@ def metrics(
             emit(result, fmt, out, console)
         for c in coverage:
             if c.modes < AV2_MAX_SCORED_MODES:
-                forecast = "joint world" if task is Task.multi_agent else "mode"
-                has = f"{c.modes} {forecast}" + ("s" if c.modes > 1 else "")
+                has = f"{c.modes} {TASKS[task.value].forecast_word}" + ("s" if c.modes > 1 else "")
                 err_console.print(f"note: run {c.run} has {has}: its K=6 metrics are over {has}", highlight=False,
                                   markup=False)
             if c.predicted > c.scored:
                 err_console.print(
                     f"note: run {c.run}: {c.predicted - c.scored} of {c.predicted} scenarios have no ground truth"
-                    + (" for every scored track (or lack a scored track's forecast)" if task is Task.multi_agent else "")
+                    + TASKS[task.value].unscored_note
                     + " and are not scored", highlight=False, markup=False
                 )

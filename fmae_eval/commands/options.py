@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 import typer
 
 from fmae_eval.database.selection import ScenarioSelection, parse_cities
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
+from fmae_eval.tasks import SINGLE_AGENT, TASKS
 
 WHERE_HELP = (
     "SQL predicate over the scenarios table only (its columns, operators, functions; no subqueries, no ';'), "
@@ -35,11 +35,12 @@ ReadDbOption = Annotated[
 
 
 
-class Task(str, enum.Enum):
-    """The forecasting task of a run (runs.task; fmae_eval/predict/store.py TASK_TABLES)."""
-
-    single_agent = SINGLE_AGENT  # the focal track, 6 modes (table predictions)
-    multi_agent = MULTI_AGENT  # every scored track jointly, 6 joint modes (table joint_predictions)
+# The forecasting task of a run (runs.task): one member per entry of fmae_eval/tasks.py TASKS, named
+# after it with '_' for '-' (Task.single_agent = "single-agent", Task.multi_agent = "multi-agent");
+# TASKS[member.value] is its fmae_eval.tasks.Task.
+Task = enum.Enum("Task", {name.replace("-", "_"): name for name in TASKS}, type=str)
+Task.__doc__ = "The forecasting task of a run (runs.task; fmae_eval/tasks.py TASKS)."
+DEFAULT_TASK = Task(SINGLE_AGENT)  # --task left out
 
 
 # one --task for predict, metrics, export/import submission

@@ -12,7 +12,7 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.export_mcap import export_mcap
-from fmae_eval.commands.options import DbOption, Task, TaskOption
+from fmae_eval.commands.options import DEFAULT_TASK, DbOption, TaskOption
 from fmae_eval.database.db import Database
 from fmae_eval.exports.submission import (
     SubmissionProblem,
@@ -35,7 +35,7 @@ def import_submission(
     file: Annotated[Path, typer.Argument(help="An av2 ChallengeSubmission parquet file.", exists=True, dir_okay=False)],
     db: DbOption,
     run: Annotated[str, typer.Option("--run", help="Name of the run; an existing run of that name is replaced.")],
-    task: TaskOption = Task.single_agent,
+    task: TaskOption = DEFAULT_TASK,
 ) -> None:
     """Import an Argoverse 2 challenge submission as a run, so any model's forecasts can be scored.
 
@@ -81,7 +81,7 @@ def export_submission(
     db: DbOption,
     run: Annotated[str, typer.Option("--run", help="The run to export.")],
     out: Annotated[Path, typer.Option("--out", help="The parquet file to write.", dir_okay=False)],
-    task: TaskOption = Task.single_agent,
+    task: TaskOption = DEFAULT_TASK,
 ) -> None:
     """Write a run as an Argoverse 2 challenge submission parquet (av2's ChallengeSubmission.from_parquet reads it).
 

@@ -17,6 +17,7 @@ import typer
 
 from fmae_eval.commands.common import EXIT_USAGE, console, err_console, user_errors
 from fmae_eval.commands.options import (
+    DEFAULT_TASK,
     BatchSizeOption,
     Bf16Option,
     BnRealLanesOption,
@@ -132,15 +133,15 @@ def _recipe(epochs: int, batch_size: int, lr: float, min_lr: float, weight_decay
                   warmup_epochs=min(warmup_epochs, epochs), grad_clip_norm=grad_clip, time_budget_s=time_budget_s)
 
 
-def _sized_model(size: ModelSize, drop_path: float, pretrain: bool, task: Task = Task.single_agent):
+def _sized_model(size: ModelSize, drop_path: float, pretrain: bool, task: Task = DEFAULT_TASK):
     from fmae_eval.models import sizes
+    from fmae_eval.tasks import TASKS
 
+    # the named size's config of each model kind (Task.model_kind; "pretrain": the MAE)
+    sized = {"pretrain": sizes.pretrain_config, "forecast": sizes.forecast_config,
+             "multiagent": sizes.multiagent_config}
     try:
-        if pretrain:
-            return sizes.pretrain_config(size.value, drop_path)
-        if task is Task.multi_agent:
-            return sizes.multiagent_config(size.value, drop_path)
-        return sizes.forecast_config(size.value, drop_path)
+        return sized["pretrain" if pretrain else TASKS[task.value].model_kind](size.value, drop_path)
     except ValueError as exc:
         raise FmaeError(f"--size {size.value}: {exc}") from None
 
@@ -239,7 +240,7 @@ def finetune(
     drop_path: DropPathOption = 0.2, time_budget_s: TimeBudget = None, seed: SeedOption = 0,
     workers: WorkersOption = 0, bf16: Bf16Option = False, device: DeviceOption = Device.auto, resume: Resume = False,
     bn_real_lanes_only: BnRealLanesOption = False, reference_step: ReferenceStepOption = False,
-    num_modes: NumModes = 6, task: TaskOption = Task.single_agent,
+    num_modes: NumModes = 6, task: TaskOption = DEFAULT_TASK,
 ) -> None:
     """Fine-tune the forecasting model from a pre-trained encoder.
 
@@ -281,7 +282,7 @@ def scratch(
     drop_path: DropPathOption = 0.2, time_budget_s: TimeBudget = None, seed: SeedOption = 0,
     workers: WorkersOption = 0, bf16: Bf16Option = False, device: DeviceOption = Device.auto, resume: Resume = False,
     bn_real_lanes_only: BnRealLanesOption = False, reference_step: ReferenceStepOption = False,
-    depth: DepthOption = None, num_modes: NumModes = 6, task: TaskOption = Task.single_agent,
+    depth: DepthOption = None, num_modes: NumModes = 6, task: TaskOption = DEFAULT_TASK,
 ) -> None:
     """Train the forecasting model from random initialisation (the paper's baseline).
 

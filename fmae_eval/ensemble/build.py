@@ -34,7 +34,10 @@ from fmae_eval.ensemble.combine import (
 )
 from fmae_eval.errors import FmaeError
 from fmae_eval.predict.store import RunInfo, RunWrite, store_run
-from fmae_eval.tasks import SINGLE_AGENT
+from fmae_eval.tasks import SINGLE_AGENT, TASKS, Task
+
+ENSEMBLED: Final[Task] = next(t for t in TASKS.values() if t.ensembles)
+"""The task whose runs an ensemble merges and writes (Task.ensembles: one track's modes, in its predictions table)."""
 
 ENSEMBLE_KIND: Final[str] = "ensemble"
 MERGE_BLOCK: Final[int] = 2048  # scenarios merged per block: bounds the (S, N, N) distance arrays (and is faster)
@@ -130,8 +133,9 @@ def _members(con: duckdb.DuckDBPyConnection, config: EnsembleConfig) -> list[dic
     members = []
     for run, weight in zip(config.runs, config.run_weights()):
         kind, task, num_modes, num_scenarios, path = known[run]
-        if task != SINGLE_AGENT:
-            raise FmaeError(f"run {run} is a {task} run; ensembles merge {SINGLE_AGENT} (focal track) runs only")
+        if task not in TASKS or not TASKS[task].ensembles:
+            raise FmaeError(f"run {run} is a {task} run; ensembles merge {ENSEMBLED.name} ({ENSEMBLED.tracks}) "
+                            "runs only")
         if num_modes < config.modes:
             raise FmaeError(f"run {run} has {num_modes} mode{'s' if num_modes != 1 else ''} per scenario, fewer "
                             f"than --modes {config.modes}; leave it out or pass --modes {num_modes}")
@@ -142,7 +146,7 @@ def _members(con: duckdb.DuckDBPyConnection, config: EnsembleConfig) -> list[dic
 
 # `run in ($run0, $run1, ...)` rather than list_contains($runs, run): DuckDB pushes an IN list into the
 # scan, which makes reading the members' rows about three times cheaper
-_MEMBER_ROWS = "predictions where run in ({runs})"
+_MEMBER_ROWS = ENSEMBLED.predictions_table + " where run in ({runs})"
 
 _COVERAGE_SQL = """
 select scenario_id, list(distinct run order by run) as runs
@@ -280,7 +284,7 @@ def ensemble(db: Database, config: EnsembleConfig) -> EnsembleResult:
     seconds["merge"] = time.perf_counter() - start
     start = time.perf_counter()
     info = RunInfo(run=config.out_run, kind=ENSEMBLE_KIND, model_config=config.model_config(members, left_out),
-                   task=SINGLE_AGENT)
+                   task=ENSEMBLED.name)
     with db.writer() as con:
         _members(con, config)  # a member may have gone, or the name been taken, since the read
         query, params = _sql(_ROWS_SQL, config)

@@ -12,6 +12,7 @@ lists its worlds in the same order, as fmae writes them and the import requires.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from fmae_eval.database.transaction import registered
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.files import atomic_write
 from fmae_eval.predict.store import predictions_table
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
+from fmae_eval.tasks import SINGLE_AGENT, get_task
 
 SUBMISSION_COLUMNS: tuple[str, ...] = (
     "scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y",
@@ -165,12 +166,9 @@ def _problem(row: dict, task: str = SINGLE_AGENT) -> str | None:
         return "NULL points inside a trajectory"
     if not row["known"]:
         return "unknown scenario id (not in the scenarios table); ingest it first"
-    if task == MULTI_AGENT:
-        reason = _joint_problem(row)
-        if reason is not None:
-            return reason
-    elif row["tracks"] != 1 or row["track_id"] != row["focal_track_id"]:
-        return f"forecasts must be for the focal track {row['focal_track_id']} only"
+    reason = LAYOUTS[get_task(task).submission_layout].problem(row)
+    if reason is not None:
+        return reason
     if row["modes"] > MAX_MODES:
         return f"{row['modes']} forecasts; at most {MAX_MODES} per scenario"
     if not row["shapes_valid"]:
@@ -181,6 +179,13 @@ def _problem(row: dict, task: str = SINGLE_AGENT) -> str | None:
         return "probabilities must be finite and within [0, 1]"
     if not np.isclose(1.0, row["probability_sum"]):  # av2's ChallengeSubmission rule
         return f"probabilities sum to {row['probability_sum']:.6f}, not 1"
+    return None
+
+
+def _focal_problem(row: dict) -> str | None:
+    """The single-agent rule: the focal track's forecasts only."""
+    if row["tracks"] != 1 or row["track_id"] != row["focal_track_id"]:
+        return f"forecasts must be for the focal track {row['focal_track_id']} only"
     return None
 
 
@@ -204,6 +209,26 @@ def _joint_problem(row: dict) -> str | None:
     return None
 
 
+@dataclass(frozen=True)
+class SubmissionLayout:
+    """How a task's submission files are laid out (`Task.submission_layout` names one of LAYOUTS)."""
+
+    check_sql: str  # one row per submitted scenario with every check of the import (reads staged_submission)
+    problem: Callable[[dict], str | None]  # the layout's own rules over a check row (tracks, worlds)
+    modes: Callable[[dict], Sequence[int]]  # a valid scenario's kept rows -> the mode of each
+    order: str  # the export's row order (of the task's predictions table)
+
+
+LAYOUTS: dict[str, SubmissionLayout] = {
+    # modes numbered in file order within each scenario
+    "focal": SubmissionLayout(_CHECK_SQL, _focal_problem, lambda row: range(len(row["row_numbers"])),
+                              "scenario_id, mode"),
+    # a track's k-th row in file order is joint world k
+    "joint": SubmissionLayout(_JOINT_CHECK_SQL, _joint_problem, lambda row: row["worlds"],
+                              "scenario_id, track_id, mode"),
+}
+
+
 def read_submission(
     con: duckdb.DuckDBPyConnection, path: Path, task: str = SINGLE_AGENT
 ) -> tuple[pa.Table, list[SubmissionProblem]]:
@@ -213,6 +238,7 @@ def read_submission(
     joint_predictions): a track's k-th row in file order is joint mode k. Nothing is written:
     every check, NULLs included, happens here, so the rows returned can be written as they are.
     """
+    layout = LAYOUTS[get_task(task).submission_layout]
     try:
         table = pq.read_table(path)
     except Exception as exc:
@@ -226,7 +252,7 @@ def read_submission(
     numbered = table.append_column("row_number", pa.array(np.arange(table.num_rows, dtype=np.int64)))
     try:
         with registered(con, staged_submission=numbered):
-            checks = con.sql(_JOINT_CHECK_SQL if task == MULTI_AGENT else _CHECK_SQL).to_arrow_table().to_pylist()
+            checks = con.sql(layout.check_sql).to_arrow_table().to_pylist()
     except duckdb.Error as exc:
         raise FmaeError(f"{path}: unexpected column types ({first_line(exc)})") from exc
     problems, keep, modes = [], [], []
@@ -234,7 +260,7 @@ def read_submission(
         reason = _problem(row, task)
         if reason is None:
             keep.extend(row["row_numbers"])
-            modes.extend(row["worlds"] if task == MULTI_AGENT else range(len(row["row_numbers"])))
+            modes.extend(layout.modes(row))
         else:
             problems.append(SubmissionProblem(row["scenario_id"], reason))
     taken = table.take(pa.array(keep, pa.int64()))
@@ -261,14 +287,14 @@ def write_submission(con: duckdb.DuckDBPyConnection, run: str, out: Path, task: 
 
     A multi-agent run: each scored track's rows in joint-mode order (the layout av2's
     ChallengeSubmission.to_parquet writes). FmaeError when the run is of the other task."""
+    spec = get_task(task)
     found = con.execute("select coalesce(task, ?) from runs where run = ?", [SINGLE_AGENT, run]).fetchall()
     if found and found[0][0] != task:
         raise FmaeError(f"run {run} is a {found[0][0]} run, not {task}; export it with --task {found[0][0]}")
     table = con.sql(
         "select scenario_id, track_id, probability, x::double[] as predicted_trajectory_x, "
         "y::double[] as predicted_trajectory_y from "
-        + ("joint_predictions where run = $run order by scenario_id, track_id, mode" if task == MULTI_AGENT else
-           "predictions where run = $run order by scenario_id, mode"),
+        + f"{spec.predictions_table} where run = $run order by {LAYOUTS[spec.submission_layout].order}",
         params={"run": run},
     ).to_arrow_table()
     if table.num_rows == 0:

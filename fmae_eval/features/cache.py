@@ -27,6 +27,7 @@ from fmae_eval.features.extract import ScenarioFeatures, extract_batch
 from fmae_eval.features.fetch import storage_ranges
 from fmae_eval.features.sample import FeatureFailure, encode_tensors
 from fmae_eval.stopping import signals_deferred, stop_on_signals, stopped_by
+from fmae_eval.tasks import SINGLE_AGENT
 
 _IDS = "_fmae_feature_build_ids"
 _ROWS = "_fmae_feature_rows"
@@ -40,7 +41,7 @@ class FeatureBuildConfig:
     split: str | None = None  # only scenarios of this split; None: every split
     rebuild: bool = False  # recompute scenarios whose cached features are current too
     batch_size: int = DEFAULT_BATCH_SIZE  # scenarios per SQL fetch and per write transaction
-    task: str = constants.SINGLE_AGENT  # or MULTI_AGENT: the multi-agent task's features (own table and version)
+    task: str = SINGLE_AGENT  # a task name (fmae_eval/tasks.py): whose features, in its own table and version
 
 
 class FeatureBuildStopped(Exception):
@@ -84,7 +85,7 @@ def split_scenario_ids(con: duckdb.DuckDBPyConnection, split: str | None) -> lis
 
 
 def current_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],
-                task: str | constants.FeatureTask = constants.SINGLE_AGENT) -> set[str]:
+                task: str | constants.FeatureTask = SINGLE_AGENT) -> set[str]:
     """The scenarios among `scenario_ids` whose cached features (of `task`) are current."""
     spec = constants.feature_task(task)
     with registered(con, **{_IDS: _ids_table(scenario_ids)}):
@@ -129,7 +130,7 @@ def _write_batch(con: duckdb.DuckDBPyConnection, batch_ids: list[str], features:
         with registered(con, **{_IDS: _ids_table(batch_ids), _ROWS: rows, _ERRORS: errors}), transaction(con):
             con.execute(f"delete from {spec.table} where scenario_id in (select scenario_id from {_IDS})")
             con.execute(f"delete from feature_errors where scenario_id in (select scenario_id from {_IDS}) "
-                        "and coalesce(task, ?) = ?", [constants.SINGLE_AGENT, spec.name])
+                        "and coalesce(task, ?) = ?", [SINGLE_AGENT, spec.name])
             con.execute(f"insert into {spec.table} ({columns}) select {columns} from {_ROWS}")
             con.execute(
                 f"""insert into feature_errors (scenario_id, feature_version, error, source_ingested_at, "at", task)
@@ -210,7 +211,7 @@ class FeatureStatus:
 
 
 def feature_status(con: duckdb.DuckDBPyConnection, split: str | None = None,
-                   task: str | constants.FeatureTask = constants.SINGLE_AGENT) -> FeatureStatus:
+                   task: str | constants.FeatureTask = SINGLE_AGENT) -> FeatureStatus:
     """Counts of the cache's state (of `task`'s features) over the scenarios of `split` (all when None)."""
     spec = constants.feature_task(task)
     row = con.execute(
@@ -228,6 +229,6 @@ def feature_status(con: duckdb.DuckDBPyConnection, split: str | None = None,
                    where feature_version = ? and coalesce(task, ?) = ?) e
             on e.scenario_id = s.scenario_id and e.source_ingested_at = s.ingested_at
         """,
-        [split, split, spec.version, spec.version, spec.version, constants.SINGLE_AGENT, spec.name],
+        [split, split, spec.version, spec.version, spec.version, SINGLE_AGENT, spec.name],
     ).fetchall()[0]
     return FeatureStatus(*(int(v) for v in row))

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Final
 
 from fmae_eval.constants import AV2_SCORED_CATEGORY_MIN, CENTERLINE_NUM_POINTS
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
+from fmae_eval.tasks import TASKS, Task
 
 FEATURE_VERSION: Final[int] = 1
 """Version of the extractor and of the cached tensor layout; bump on any change of either."""
@@ -68,37 +68,45 @@ AV_TRACK_ID: Final[str] = "AV"
 
 @dataclass(frozen=True)
 class FeatureTask:
-    """Where one task's features are cached and which extractor version they must have.
+    """Where one task's features are cached and which extractor version they must have: the
+    feature fields of its `Task` (fmae_eval/tasks.py).
 
     ``version`` is read from this module when asked (tests bump the constants), so the two
     tasks' caches never mix: separate tables, separate versions, ``feature_errors.task``.
     """
 
-    name: str  # SINGLE_AGENT or MULTI_AGENT
-    table: str
-    version_name: str
+    task: Task
+
+    @property
+    def name(self) -> str:
+        """The task's name (runs.task, feature_errors.task)."""
+        return self.task.name
+
+    @property
+    def table(self) -> str:
+        """The table of the task's cached features."""
+        return self.task.feature_table
+
+    @property
+    def version_name(self) -> str:
+        """The constant of this module holding the task's extractor version."""
+        return self.task.feature_version_name
 
     @property
     def version(self) -> int:
         """The task's current extractor version (read from this module now)."""
-        return int(globals()[self.version_name])
-
-    @property
-    def multi_agent(self) -> bool:
-        """Whether this is the multi-agent task."""
-        return self.name == MULTI_AGENT
+        return int(globals()[self.task.feature_version_name])
 
 
-FEATURE_TASKS: Final[dict[str, FeatureTask]] = {
-    SINGLE_AGENT: FeatureTask(SINGLE_AGENT, "scenario_features", "FEATURE_VERSION"),
-    MULTI_AGENT: FeatureTask(MULTI_AGENT, "scenario_features_multiagent", "MULTIAGENT_FEATURE_VERSION"),
-}
+FEATURE_TASKS: Final[dict[str, FeatureTask]] = {name: FeatureTask(task) for name, task in TASKS.items()}
 
 
-def feature_task(task: "str | FeatureTask") -> FeatureTask:
-    """The FeatureTask of a task name (or the FeatureTask itself)."""
+def feature_task(task: "str | Task | FeatureTask") -> FeatureTask:
+    """The FeatureTask of a task name or Task (or the FeatureTask itself)."""
     if isinstance(task, FeatureTask):
         return task
+    if isinstance(task, Task):
+        return FEATURE_TASKS[task.name]
     if task not in FEATURE_TASKS:
         raise ValueError(f"unknown task {task!r}; expected one of {', '.join(FEATURE_TASKS)}")
     return FEATURE_TASKS[task]

@@ -26,6 +26,7 @@ from fmae_eval.database.transaction import registered
 from fmae_eval.features import constants
 from fmae_eval.features.cache import split_scenario_ids
 from fmae_eval.features.sample import FeatureError, decode_tensors, make_sample
+from fmae_eval.tasks import SINGLE_AGENT
 
 _IDS = "_fmae_feature_read_ids"
 _SHOWN = 3
@@ -51,7 +52,7 @@ from {_IDS} i
 left join scenarios s on s.scenario_id = i.scenario_id
 left join {spec.table} f on f.scenario_id = i.scenario_id
 left join (select scenario_id, source_ingested_at, first(error) as error from feature_errors
-           where feature_version = $version and coalesce(task, '{constants.SINGLE_AGENT}') = '{spec.name}'
+           where feature_version = $version and coalesce(task, '{SINGLE_AGENT}') = '{spec.name}'
            group by all) e
     on e.scenario_id = i.scenario_id and e.source_ingested_at is not distinct from s.ingested_at
 order by i.pos
@@ -69,7 +70,7 @@ def _problem(row: dict, spec: constants.FeatureTask) -> tuple[str, str] | None:
     if row["error"] is not None:
         return "failed", f"cannot be featurised: {row['error']}"
     if not row["built"]:
-        return "missing", "no cached features" + (" of the multi-agent task" if spec.multi_agent else "")
+        return "missing", "no cached features" + (f" of the {spec.task.qualifier} task" if spec.task.qualifier else "")
     if row["feature_version"] != version:
         return "stale", f"features of extractor version {row['feature_version']}, this one is {version}"
     if not row["same_ingest"]:
@@ -78,7 +79,7 @@ def _problem(row: dict, spec: constants.FeatureTask) -> tuple[str, str] | None:
 
 
 def _check(rows: list[dict], skip_failed: bool, db_hint: str,
-           spec: constants.FeatureTask = constants.FEATURE_TASKS[constants.SINGLE_AGENT]) -> list[int]:
+           spec: constants.FeatureTask = constants.FEATURE_TASKS[SINGLE_AGENT]) -> list[int]:
     """Indices of rows with current features; FeatureError naming the others and the fix."""
     problems = [(i, _problem(r, spec)) for i, r in enumerate(rows)]
     bad = [(i, p) for i, p in problems if p is not None and not (skip_failed and p[0] == "failed")]
@@ -87,7 +88,7 @@ def _check(rows: list[dict], skip_failed: bool, db_hint: str,
         more = f" (and {len(bad) - _SHOWN} more)" if len(bad) > _SHOWN else ""
         raise FeatureError(
             f"{len(bad)} of {len(rows)} scenarios have no current features: {shown}{more}; "
-            f"run `fmae features build --db {db_hint}`{' --task multi-agent' if spec.multi_agent else ''} "
+            f"run `fmae features build --db {db_hint}`{spec.task.task_flag} "
             "(and `fmae ingest` for scenarios not in the database)"
         )
     return [i for i, p in problems if p is None]
@@ -100,7 +101,7 @@ def _target_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str] | No
 
 
 def _query(con: duckdb.DuckDBPyConnection, ids: Sequence[str], columns: str,
-           spec: constants.FeatureTask = constants.FEATURE_TASKS[constants.SINGLE_AGENT]) -> pa.Table:
+           spec: constants.FeatureTask = constants.FEATURE_TASKS[SINGLE_AGENT]) -> pa.Table:
     wanted = pa.table({"scenario_id": pa.array(list(ids), pa.string()),
                        "pos": pa.array(np.arange(len(ids), dtype=np.int64))})
     with registered(con, **{_IDS: wanted}):
@@ -166,7 +167,7 @@ def _cached_from_table(table: pa.Table, keep: list[int], skipped: list[str]) -> 
 
 
 def read_cached(source: Source, scenario_ids: Sequence[str] | None = None, split: str | None = None,
-                task: str | constants.FeatureTask = constants.SINGLE_AGENT) -> CachedFeatures:
+                task: str | constants.FeatureTask = SINGLE_AGENT) -> CachedFeatures:
     """Cached features of `scenario_ids` (in that order), or of every scenario of `split` (sorted by id);
     `task` "multi-agent" reads the multi-agent task's cache.
 
@@ -185,7 +186,7 @@ def read_cached(source: Source, scenario_ids: Sequence[str] | None = None, split
 
 
 def load_features(source: Source, scenario_ids: Sequence[str] | None = None,
-                  split: str | None = None, task: str | constants.FeatureTask = constants.SINGLE_AGENT,
+                  split: str | None = None, task: str | constants.FeatureTask = SINGLE_AGENT,
                   ) -> list[dict[str, Any]]:
     """Cached samples of `scenario_ids` (or of a split) as dicts of tensors; see read_cached."""
     cached = read_cached(source, scenario_ids, split, task)
@@ -207,7 +208,7 @@ class FeatureDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, db: Database, scenario_ids: Sequence[str] | None = None, split: str | None = None,
-                 preload: bool = True, task: str | constants.FeatureTask = constants.SINGLE_AGENT) -> None:
+                 preload: bool = True, task: str | constants.FeatureTask = SINGLE_AGENT) -> None:
         self.db = db
         self.spec = constants.feature_task(task)
         self._cached: CachedFeatures | None = None

@@ -18,7 +18,6 @@ from fmae_eval.features.agents import agent_features, near_lane_mask
 from fmae_eval.features.constants import (
     LANE_TYPE_INDEX,
     OBJECT_TYPE_INDEX,
-    SINGLE_AGENT,
     FeatureTask,
     feature_task,
 )
@@ -33,6 +32,7 @@ from fmae_eval.features.sample import (
     FeatureFailure,
     make_sample,
 )
+from fmae_eval.tasks import SINGLE_AGENT
 
 
 @dataclass(frozen=True)
@@ -86,18 +86,18 @@ def extract_batch(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],
     the row groups that hold none of the batch's scenarios. `task` "multi-agent" gives the
     multi-agent task's features (fmae_eval/features/multiagent.py says what differs).
     """
-    multi_agent = feature_task(task).multi_agent
+    joint = feature_task(task).task.joint  # every scored track, the scene around the AV
     ids = list(scenario_ids)
     if not ids:
         return [], []
-    scenes, failures = fetch_scenes(con, ids, ranges, multi_agent)
+    scenes, failures = fetch_scenes(con, ids, ranges, joint)
     num_scenes = len(scenes.scenario_ids)
     if num_scenes == 0:
         return [], failures
-    agent_rows, lane_rows = fetch_rows(con, scenes, ranges, multi_agent)
+    agent_rows, lane_rows = fetch_rows(con, scenes, ranges, joint)
     lanes = lane_features(lane_rows, scenes.origin, scenes.theta, num_scenes)
     agents = agent_features(agent_rows, scenes.origin, scenes.theta)
-    always = scored_mask(agents.attr) if multi_agent else None
+    always = scored_mask(agents.attr) if joint else None
     keep = near_lane_mask(agents.centers, agent_rows.agent_scene, agent_rows.agent_starts, lanes, always)
 
     bad: dict[int, str] = {}
@@ -109,7 +109,7 @@ def extract_batch(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],
     for s in lanes.bad_type_scenes:
         bad[int(s)] = _failure_texts(con, scenes.scenario_ids[s], "lane_type", "lane_segments",
                                      LANE_TYPE_INDEX, "lane_type")
-    if multi_agent:
+    if joint:
         for s in unscored_scenes(always, agent_rows.agent_scene, num_scenes):
             bad.setdefault(int(s), NO_SCORED_TRACK)
 

@@ -22,7 +22,7 @@ from fmae_eval.database.db import Database
 from fmae_eval.database.lockwait import LOCK_WAIT_S
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure
-from fmae_eval.features import FEATURE_VERSION, extract_batch
+from fmae_eval.features import extract_batch
 from fmae_eval.features.constants import feature_task
 from fmae_eval.features.fetch import StorageRanges
 from fmae_eval.models.batch import collate
@@ -38,9 +38,9 @@ from fmae_eval.predict.store import (
     file_sha256,
     predictions_table,
 )
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
+from fmae_eval.tasks import MODEL_KIND_TASKS
 
-MODEL_TASKS = {"forecast": SINGLE_AGENT, "multiagent": MULTI_AGENT}  # checkpoint model_kind -> the task it forecasts
+MODEL_TASKS = {kind: t.name for kind, t in MODEL_KIND_TASKS.items()}  # checkpoint model_kind -> the task it forecasts
 
 
 def local_to_world(local_xy: np.ndarray, origin_xy: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -88,11 +88,19 @@ def predict_checkpoint(db: Database, checkpoint: Path, run: str, scenario_ids: l
     result lists them. With none left, the old run stays (`EmptyRunError`).
     """
     model, info = load_model(checkpoint)
-    if checkpoint_task(checkpoint, info.model_kind, task) == MULTI_AGENT:
-        return predict_multiagent(db, checkpoint, model, info, run, scenario_ids, batch_size, console, lock_wait_s)
-    if info.feature_version is not None and str(info.feature_version) != str(FEATURE_VERSION):
-        console.print(f"[yellow]note:[/] {escape(str(checkpoint))} was trained on features {info.feature_version}; "
-                      f"this fmae extracts {FEATURE_VERSION}")
+    spec = feature_task(checkpoint_task(checkpoint, info.model_kind, task))
+    if info.feature_version is not None and str(info.feature_version) != str(spec.version):
+        console.print(f"[yellow]note:[/] {escape(str(checkpoint))} was trained on {spec.task.qualified('features')} "
+                      f"{info.feature_version}; this fmae extracts {spec.version}")
+    predict = PREDICTORS[info.model_kind]
+    return predict(db, checkpoint, model, info, run, scenario_ids, batch_size, console, lock_wait_s)
+
+
+def predict_focal(db: Database, checkpoint: Path, model: torch.nn.Module, info, run: str,
+                  scenario_ids: list[str], batch_size: int, console: Console,
+                  lock_wait_s: float = LOCK_WAIT_S) -> RunWrite:
+    """The single-agent task: the focal track's modes, one row per scenario and mode (world frame), in
+    predictions. A scenario that cannot be featurised fails the run."""
     forecaster = fast_forecaster(model.eval())
     info_row = RunInfo(run=run, kind="checkpoint", checkpoint_path=str(Path(checkpoint).resolve()),
                        checkpoint_sha256=file_sha256(checkpoint),
@@ -148,16 +156,13 @@ def predict_multiagent(db: Database, checkpoint: Path, model: torch.nn.Module, i
     """The multi-agent task: every scored track's joint modes, one row per scenario, scored track and
     joint mode (world frame), in joint_predictions. A scenario that cannot be featurised for the task
     (e.g. without a scored track) is left out and recorded in ingest_errors (stage predict)."""
-    spec = feature_task(MULTI_AGENT)
-    if info.feature_version is not None and str(info.feature_version) != str(spec.version):
-        console.print(f"[yellow]note:[/] {escape(str(checkpoint))} was trained on multi-agent features "
-                      f"{info.feature_version}; this fmae extracts {spec.version}")
+    spec = feature_task(MODEL_KIND_TASKS[info.model_kind])
     source = str(Path(checkpoint).resolve())
     forecaster = fast_multiagent(model.eval())
     info_row = RunInfo(run=run, kind="checkpoint", checkpoint_path=source, checkpoint_sha256=file_sha256(checkpoint),
                        model_config={"kind": info.model_kind, "format": info.source_format,
                                      "config": _plain(info.model_config), "feature_version": info.feature_version},
-                       task=MULTI_AGENT)
+                       task=spec.name)
 
     def read(con: duckdb.DuckDBPyConnection, chunk: list[str], ranges: StorageRanges) -> tuple[list, list]:
         return extract_batch(con, chunk, ranges, spec)
@@ -179,3 +184,7 @@ def predict_multiagent(db: Database, checkpoint: Path, model: torch.nn.Module, i
         return predictions_table(ids, tracks, np.stack(xy), np.stack(probs)), rejected
 
     return staged_predict(db, info_row, scenario_ids, read, forecast, console, lock_wait_s)
+
+
+PREDICTORS = {"forecast": predict_focal, "multiagent": predict_multiagent}
+"""Checkpoint model_kind (Task.model_kind) -> what forecasts with it and writes the run."""

@@ -27,7 +27,7 @@ from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
 from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, record_failures
-from fmae_eval.tasks import SINGLE_AGENT, TASK_TABLES, TASKS
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASK_TABLES, TASKS, Task
 from fmae_eval.version import __version__
 
 PREDICTION_COLUMNS: tuple[str, ...] = ("scenario_id", "track_id", "mode", "probability", "x", "y")
@@ -279,15 +279,22 @@ def write_run(
     return store_run(con, info, rows, rejected).scenarios
 
 
+def cv_forecasts(con: duckdb.DuckDBPyConnection, scenario_ids: list[str], task: Task) -> pa.Table:
+    """The constant-velocity baseline of `task` for `scenario_ids` (its sql/internal/ fragment,
+    `task.cv_fragment`): columns PREDICTION_COLUMNS, rows for the task's predictions table, one
+    mode per scenario, probability 1."""
+    selected = pa.table({"scenario_id": pa.array(scenario_ids, pa.string())})
+    with registered(con, selected_scenarios=selected):
+        return con.sql(sql.internal(task.cv_fragment)).to_arrow_table()
+
+
 def cv_predictions(con: duckdb.DuckDBPyConnection, scenario_ids: list[str]) -> pa.Table:
     """The constant-velocity baseline's forecasts for `scenario_ids` (sql/internal/cv_forecasts.sql).
 
     Columns PREDICTION_COLUMNS; one mode per scenario: the focal track's current position moved
     on at its current velocity, probability 1.
     """
-    selected = pa.table({"scenario_id": pa.array(scenario_ids, pa.string())})
-    with registered(con, selected_scenarios=selected):
-        return con.sql(sql.internal("cv_forecasts")).to_arrow_table()
+    return cv_forecasts(con, scenario_ids, TASKS[SINGLE_AGENT])
 
 
 def joint_cv_predictions(con: duckdb.DuckDBPyConnection, scenario_ids: list[str]) -> pa.Table:
@@ -296,6 +303,4 @@ def joint_cv_predictions(con: duckdb.DuckDBPyConnection, scenario_ids: list[str]
     Columns PREDICTION_COLUMNS, rows for joint_predictions: one joint mode per scenario, every
     scored track (category 2 or 3) at its current step moved on at its current velocity, probability 1.
     """
-    selected = pa.table({"scenario_id": pa.array(scenario_ids, pa.string())})
-    with registered(con, selected_scenarios=selected):
-        return con.sql(sql.internal("joint_cv_forecasts")).to_arrow_table()
+    return cv_forecasts(con, scenario_ids, TASKS[MULTI_AGENT])
