@@ -12,6 +12,7 @@ import duckdb
 from fmae_eval import constants, sql
 from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError, first_line
+from fmae_eval.tasks import MULTI_AGENT, TASKS, Task
 
 # Constants the SQL reads as macros (`select av2_miss_threshold_m()`), from their one Python definition.
 SQL_CONSTANTS: dict[str, int | float] = {
@@ -70,18 +71,34 @@ def _backfill_scored_ground_truth(con: duckdb.DuckDBPyConnection) -> None:
         con.execute("drop view if exists _fmae_object_states")
 
 
-def _backfill_joint_prediction_errors(con: duckdb.DuckDBPyConnection) -> None:
-    """Migration 027: the per-row errors of the multi-agent runs already stored."""
-    con.execute("create or replace temporary table staged_predictions as "
-                "select run, scenario_id, track_id, mode, probability, x, y from joint_predictions")
+def rescore_rows(con: duckdb.DuckDBPyConnection, task: Task, scenarios_relation: str | None = None) -> None:
+    """Recomputes ade_m / fde_m of the stored forecast rows of `task` (its predictions table) against
+    its current ground truth, by its error fragment: the rows of the scenarios in `scenarios_relation`
+    (a relation with a scenario_id column), or every row when None.
+
+    The one computation behind `fmae_eval.scoring.rescore_predictions` (ingest) and migration 027.
+    """
+    table = task.predictions_table
+    where = "" if scenarios_relation is None else \
+        f" where scenario_id in (select scenario_id from {scenarios_relation})"
+    con.execute(f"""
+        create or replace temporary table staged_predictions as
+        select run, scenario_id, track_id, mode, probability, x, y from {table}{where}
+    """)
     try:
         con.execute(f"""
-            update joint_predictions p set ade_m = e.ade_m, fde_m = e.fde_m
-            from ({sql.internal("joint_prediction_errors")}) e
-            where p.run = e.run and p.scenario_id = e.scenario_id and p.track_id = e.track_id and p.mode = e.mode
+            update {table} p set ade_m = e.ade_m, fde_m = e.fde_m
+            from ({sql.internal(task.error_fragment)}) e
+            where p.run = e.run and p.scenario_id = e.scenario_id and p.track_id = e.track_id
+              and p.mode = e.mode
         """)
     finally:
         con.execute("drop table if exists staged_predictions")
+
+
+def _backfill_joint_prediction_errors(con: duckdb.DuckDBPyConnection) -> None:
+    """Migration 027: the per-row errors of the multi-agent runs already stored."""
+    rescore_rows(con, TASKS[MULTI_AGENT])
 
 
 # Migrations whose new table or columns derive from rows the file already holds: filled in the

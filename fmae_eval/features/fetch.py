@@ -89,13 +89,13 @@ order by i.pos
 """
 
 
-def _agents_sql(multi_agent: bool) -> str:
+def _agents_sql(joint: bool) -> str:
     """Candidates: a row at the current step within the radius; single-agent: the focal track first,
     then step-49 row order. Multi-agent (the paper code's multi-agent extractor): scored tracks
     (category 2, 3) whatever their distance, all in step-49 row order."""
     near = (f"sqrt((o.position_x - g.origin_x) * (o.position_x - g.origin_x) "
             f"+ (o.position_y - g.origin_y) * (o.position_y - g.origin_y)) <= {SCENE_RADIUS_M}")
-    if multi_agent:
+    if joint:
         return f"""
 select g.scene, o.track_id
 from object_states o
@@ -268,9 +268,9 @@ def _centre_on_av(row: dict) -> str | None:
 
 
 def fetch_scenes(con: duckdb.DuckDBPyConnection, scenario_ids: list[str],
-                 ranges: StorageRanges | None = None, multi_agent: bool = False) -> tuple[Scenes, list[FeatureFailure]]:
+                 ranges: StorageRanges | None = None, joint: bool = False) -> tuple[Scenes, list[FeatureFailure]]:
     """The scenes of a batch and the scenarios that have none (a FeatureFailure each). The origin is
-    the focal track's current state; ``multi_agent``: the AV's, where the scenario has an AV track."""
+    the focal track's current state; ``joint`` (Task.joint): the AV's, where the scenario has an AV track."""
     ids = pa.table({"scenario_id": pa.array(scenario_ids, pa.string()),
                     "pos": pa.array(np.arange(len(scenario_ids), dtype=np.int32))})
     params = _params(ranges, scenario_ids)
@@ -289,7 +289,7 @@ def fetch_scenes(con: duckdb.DuckDBPyConnection, scenario_ids: list[str],
                       f"{row['now_timestep']}; re-ingest the scenario")
         else:
             reason = _scene_failure(row)
-            if reason is None and multi_agent:
+            if reason is None and joint:
                 reason = _centre_on_av(row)
         if reason is None:
             keep[i] = True
@@ -326,15 +326,15 @@ def _scenes_table(scenes: Scenes) -> pa.Table:
 
 
 def fetch_rows(con: duckdb.DuckDBPyConnection, scenes: Scenes,
-               ranges: StorageRanges | None = None, multi_agent: bool = False) -> tuple[AgentRows, LaneRows]:
+               ranges: StorageRanges | None = None, joint: bool = False) -> tuple[AgentRows, LaneRows]:
     """The agent and lane rows of `scenes` (which must all have an origin); candidates and their
-    order as ``_agents_sql(multi_agent)``."""
+    order as ``_agents_sql(joint)``."""
     num_scenes = len(scenes.scenario_ids)
     params = _params(ranges, scenes.scenario_ids)
     object_span = {k: params[k] for k in ("object_lo", "object_hi")}
     lane_span = {k: params[k] for k in ("lane_lo", "lane_hi")}
     with registered(con, **{_SCENES: _scenes_table(scenes)}):
-        agents = con.sql(_agents_sql(multi_agent), params=object_span).to_arrow_table()
+        agents = con.sql(_agents_sql(joint), params=object_span).to_arrow_table()
         agent_scene = _column(agents, "scene", np.int64)
         agent_table = pa.table({
             "scenario_id": pa.array(np.array(scenes.scenario_ids, dtype=object)[agent_scene], pa.string()),
