@@ -15,6 +15,7 @@ import duckdb
 from fmae_eval import sql
 from fmae_eval.database.holders import holder_gone
 from fmae_eval.features.constants import FEATURE_VERSION, MULTIAGENT_FEATURE_VERSION
+from fmae_eval.tasks import SINGLE_AGENT, TASKS
 
 SHOWN_PER_CHECK = 20  # violations listed per check; the rest are counted
 
@@ -61,6 +62,14 @@ def _orphans(table: str, column: str, parent: str, parent_column: str) -> Check:
         f"where t.{column} not in (select {parent_column} from {parent}) group by t.{column} order by t.{column}",
     )
 
+
+# The run_counts check, from TASKS: each task's rows counted in its predictions table (the table
+# named with them), and the predictions table of a task name (NULL for a name no task has).
+_COUNTED = "\n            union all\n            ".join(
+    f"select run, '{t.name}' as task, '{t.predictions_table}' as predictions_table, "
+    f"count(distinct scenario_id) as scenarios, max(mode) + 1 as modes from {t.predictions_table} group by run"
+    for t in TASKS.values())
+_TABLE_OF = "case {task} " + " ".join(f"when '{t.name}' then '{t.predictions_table}'" for t in TASKS.values()) + " end"
 
 CHECKS: tuple[Check, ...] = (
     Check(
@@ -163,25 +172,20 @@ CHECKS: tuple[Check, ...] = (
         "run_counts",
         "each run's num_scenarios and num_modes match its rows (predictions for single-agent runs, "
         "joint_predictions for multi-agent ones), and no run has rows in the other task's table",
-        """
+        f"""
         with counted as (
-            select run, 'single-agent' as task, count(distinct scenario_id) as scenarios, max(mode) + 1 as modes
-            from predictions group by run
-            union all
-            select run, 'multi-agent', count(distinct scenario_id), max(mode) + 1
-            from joint_predictions group by run
+            {_COUNTED}
         )
         select 'run ' || r.run || ': ' || coalesce(c.scenarios, 0)::varchar || ' scenarios and '
                || coalesce(c.modes, 0)::varchar || ' modes in '
-               || case when r.task = 'multi-agent' then 'joint_predictions' else 'predictions' end
+               || coalesce({_TABLE_OF.format(task="r.task")}, '{TASKS[SINGLE_AGENT].predictions_table}')
                || ', the run says ' || r.num_scenarios::varchar || ' and ' || r.num_modes::varchar
-        from runs r left join counted c on c.run = r.run and c.task = coalesce(r.task, 'single-agent')
+        from runs r left join counted c on c.run = r.run and c.task = coalesce(r.task, '{SINGLE_AGENT}')
         where coalesce(c.scenarios, 0) != r.num_scenarios or coalesce(c.modes, 0) != r.num_modes
         union all
-        select 'run ' || r.run || ': a ' || coalesce(r.task, 'single-agent') || ' run with '
-               || c.scenarios::varchar || ' scenarios of rows in '
-               || case when c.task = 'multi-agent' then 'joint_predictions' else 'predictions' end
-        from runs r join counted c on c.run = r.run and c.task != coalesce(r.task, 'single-agent')
+        select 'run ' || r.run || ': a ' || coalesce(r.task, '{SINGLE_AGENT}') || ' run with '
+               || c.scenarios::varchar || ' scenarios of rows in ' || c.predictions_table
+        from runs r join counted c on c.run = r.run and c.task != coalesce(r.task, '{SINGLE_AGENT}')
         order by 1
         """,
     ),

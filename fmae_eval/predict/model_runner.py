@@ -169,7 +169,8 @@ def predict_multiagent(db: Database, checkpoint: Path, model: torch.nn.Module, i
 
     def forecast(payload: tuple[list, list]) -> tuple[pa.Table, list[IngestFailure]]:
         features, failures = payload
-        rejected = [IngestFailure(source, f.scenario_id, failure_stage("checkpoint"), f"multi-agent features: {f.error}")
+        rejected = [IngestFailure(source, f.scenario_id, failure_stage("checkpoint"),
+                                  f"{spec.task.qualified('features')}: {f.error}")
                     for f in failures]
         ids, tracks, xy, probs = [], [], [], []
         with torch.inference_mode():
