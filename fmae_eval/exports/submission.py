@@ -287,10 +287,10 @@ def write_submission(con: duckdb.DuckDBPyConnection, run: str, out: Path, task: 
 
     A multi-agent run: each scored track's rows in joint-mode order (the layout av2's
     ChallengeSubmission.to_parquet writes). FmaeError when the run is of the other task."""
-    spec = get_task(task)
     found = con.execute("select coalesce(task, ?) from runs where run = ?", [SINGLE_AGENT, run]).fetchall()
     if found and found[0][0] != task:
         raise FmaeError(f"run {run} is a {found[0][0]} run, not {task}; export it with --task {found[0][0]}")
+    spec = get_task(task)
     table = con.sql(
         "select scenario_id, track_id, probability, x::double[] as predicted_trajectory_x, "
         "y::double[] as predicted_trajectory_y from "
