@@ -1,0 +1,71 @@
+"""fmae_eval/tasks.py is the one description of each task: every field of a Task names something
+that exists, the command line's --task choices are TASKS, and no code branches on a task's name."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from fmae_eval import sql
+from fmae_eval.commands import options
+from fmae_eval.database.db import Database
+from fmae_eval.ensemble.build import ENSEMBLED
+from fmae_eval.exports.submission import LAYOUTS
+from fmae_eval.features import constants
+from fmae_eval.models.constants import MODEL_KINDS
+from fmae_eval.predict.model_runner import MODEL_TASKS, PREDICTORS
+from fmae_eval.tasks import MODEL_KIND_TASKS, SINGLE_AGENT, TASK_TABLES, TASKS, get_task
+from trainers.finetune import CONFIG_FOR_ENCODER
+from trainers.phases import phase_for
+from trainers.report import VALIDATION_LINES
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# A comparison with a task name: a task's behaviour belongs in a field of its Task instead.
+NAME_COMPARISON = re.compile(
+    r"""(==|!=|\bis\b)\s*(MULTI_AGENT|SINGLE_AGENT|"multi-agent"|"single-agent"|Task\.\w+_agent)"""
+    r"""|(MULTI_AGENT|SINGLE_AGENT|"multi-agent"|"single-agent")\s*(==|!=)"""
+    r"""|kind\s*(==|!=)\s*"(forecast|multiagent)\"""")
+# the comparisons that stay: a default omitted from what is written
+KEPT = {"trainers/config.py": "if self.task != SINGLE_AGENT:"}  # the default task's config.json has no task key
+
+
+def test_every_field_of_a_task_names_what_exists(tmp_path: Path) -> None:
+    with Database(tmp_path / "tasks.duckdb").writer() as con:
+        tables = {r[0] for r in con.execute("select table_name from information_schema.tables").fetchall()}
+    for task in TASKS.values():
+        assert get_task(task.name) is task and TASK_TABLES[task.name] == task.predictions_table
+        assert {task.predictions_table, task.ground_truth, task.feature_table, task.scenario_metrics} <= tables
+        for fragment in (task.error_fragment, task.cv_fragment):
+            assert sql.internal(fragment)
+        assert sql.load_query(task.metrics_query)
+        assert constants.feature_task(task).version == getattr(constants, task.feature_version_name)
+        assert constants.feature_task(task).table == task.feature_table
+        assert task.submission_layout in LAYOUTS
+        assert task.model_kind in MODEL_KINDS and MODEL_KIND_TASKS[task.model_kind] is task
+        assert MODEL_TASKS[task.model_kind] == task.name and task.model_kind in PREDICTORS
+        assert phase_for(task.model_kind).kind == task.model_kind
+        assert task.model_kind in CONFIG_FOR_ENCODER and task.model_kind in VALIDATION_LINES
+        assert task.count_columns[0] == "count" and (task.task_flag == "") == (task.qualifier == "")
+    assert TASKS[SINGLE_AGENT].task_flag == ""  # the default task needs no --task
+    assert [t for t in TASKS.values() if t.ensembles] == [ENSEMBLED]
+
+
+def test_the_task_option_is_made_from_tasks() -> None:
+    assert [member.value for member in options.Task] == list(TASKS)
+    assert options.Task.single_agent.value == "single-agent" and options.Task.multi_agent.value == "multi-agent"
+    assert options.DEFAULT_TASK is options.Task(SINGLE_AGENT)
+
+
+def test_no_code_compares_task_names() -> None:
+    found = []
+    for package in ("fmae_eval", "trainers"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            relative = path.relative_to(ROOT).as_posix()
+            if relative == "fmae_eval/tasks.py":
+                continue
+            for number, line in enumerate(path.read_text().splitlines(), 1):
+                code = line.split("#", 1)[0]
+                if NAME_COMPARISON.search(code) and KEPT.get(relative, "\0") not in line:
+                    found.append(f"{relative}:{number}: {line.strip()}")
+    assert found == [], "read a field of the task's Task (fmae_eval/tasks.py) instead of comparing its name"
