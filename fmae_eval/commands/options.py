@@ -38,7 +38,7 @@ ReadDbOption = Annotated[
 # The forecasting task of a run (runs.task): one member per entry of fmae_eval/tasks.py TASKS, named
 # after it with '_' for '-' (Task.single_agent = "single-agent", Task.multi_agent = "multi-agent");
 # TASKS[member.value] is its fmae_eval.tasks.Task.
-Task = enum.Enum("Task", {name.replace("-", "_"): name for name in TASKS}, type=str)
+Task = enum.Enum("Task", {name.replace("-", "_"): name for name in TASKS}, type=str, module=__name__)
 Task.__doc__ = "The forecasting task of a run (runs.task; fmae_eval/tasks.py TASKS)."
 DEFAULT_TASK = Task(SINGLE_AGENT)  # --task left out
 
