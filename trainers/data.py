@@ -27,14 +27,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+import duckdb
 import torch
 from rich.console import Console
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from fmae_eval.database.db import Database, DatabaseLockedError
+from fmae_eval.database.scratch import make_folder, remove_orphans
 from fmae_eval.database.selection import ScenarioSelection, select_scenario_ids
 from fmae_eval.distributed import Dist
 from fmae_eval.errors import FmaeError
+from fmae_eval.features.cache import FeatureBuildConfig, build_features, current_ids
+from fmae_eval.features.constants import feature_task
+from fmae_eval.features.dataset import FeatureDataset
+from fmae_eval.features.packed import PackedFeatures, write_pack_in_child
 from fmae_eval.models.batch import collate
 from fmae_eval.progress import rate_progress
 from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, get_task
@@ -58,11 +64,7 @@ read into memory with the database closed again."""
 
 
 def feature_version(task: str = SINGLE_AGENT) -> str | None:
-    """The feature extractor's version (of `task`'s features), recorded with every checkpoint (None if unavailable)."""
-    try:
-        from fmae_eval.features.constants import feature_task
-    except ImportError:
-        return None
+    """The feature extractor's version (of `task`'s features), recorded with every checkpoint."""
     return str(feature_task(task).version)
 
 
@@ -74,7 +76,6 @@ def read_cached_features(db: Database, scenario_ids: Sequence[str], task: str = 
 
     Raises ``FeatureError`` (an FmaeError) naming the scenarios without current features.
     """
-    from fmae_eval.features.dataset import FeatureDataset
 
     return FeatureDataset(db, list(scenario_ids), preload=True, task=task)
 
@@ -97,8 +98,6 @@ class PackedReader:
 
     def __call__(self, db: Database, scenario_ids: Sequence[str]) -> Samples:
         """The pack of `scenario_ids`; raises FmaeError if it is missing or holds other scenarios."""
-        from fmae_eval.features.packed import PackedFeatures
-
         pack = self.folder / _ids_key(scenario_ids)
         if not pack.is_dir():
             raise FmaeError(f"{pack}: no feature pack for these {len(scenario_ids)} scenarios (the selection "
@@ -121,8 +120,6 @@ def _pack_prefix(db: Database) -> str:
 def pack_features(db: Database, train: ScenarioSelection, val: ScenarioSelection, console: Console) -> PackedReader:
     """Packs the selections' cached features into a folder beside the database (read-only, one
     batch in memory at a time, in a spawned process whose memory goes with it); the caller removes it (``PackedReader.remove``) when training ends."""
-    from fmae_eval.database.scratch import make_folder, remove_orphans
-    from fmae_eval.features.packed import write_pack_in_child
 
     train_ids, val_ids = select_run_ids(db, train, val)
     remove_orphans(db.path.parent, _pack_prefix(db))
@@ -229,10 +226,6 @@ def select_run_ids(db: Database, train: ScenarioSelection, val: ScenarioSelectio
 
 def _without_current_features(db: Database, scenario_ids: Sequence[str], task: str = SINGLE_AGENT) -> list[str]:
     """The scenarios among ``scenario_ids`` whose cached features are missing or stale (looked up read-only)."""
-    import duckdb
-
-    from fmae_eval.features.cache import current_ids
-
     with db.reader() as con:
         try:
             current = current_ids(con, scenario_ids, task)
@@ -249,7 +242,6 @@ def build_missing_features(db: Database, train: ScenarioSelection, val: Scenario
     again before anyone reads it. Batches that were built stay built; a scenario that cannot
     be featurised stops the run with an FmaeError naming it and where the others are listed.
     """
-    from fmae_eval.features.cache import FeatureBuildConfig, build_features
 
     train_ids, val_ids = select_run_ids(db, train, val)
     todo = _without_current_features(db, train_ids + val_ids, task)
