@@ -8,9 +8,8 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
-from fmae_eval.check import check_database, descriptions
+from fmae_eval.check import descriptions
 from fmae_eval.commands.common import console, err_console, user_errors
-from fmae_eval.database.db import Database
 
 EXIT_VIOLATIONS = 1
 
@@ -26,9 +25,10 @@ def check(
     db: Annotated[Path, typer.Option("--db", help="The fmae DuckDB file to check.", dir_okay=False)],
 ) -> None:
     """Prints each violation of `db`'s invariants; exit 1 if any. (`--help` shows `_help()`, assigned below.)"""
+    from fmae_eval import api
+
     with user_errors(interrupted="nothing was changed (fmae check only reads)"):
-        with Database(db).require().reader() as con:
-            violations, checks = check_database(con)
+        violations, checks = api.check(db)
     for violation in violations:
         console.print(escape(violation.line()), highlight=False, soft_wrap=True)
     if violations:

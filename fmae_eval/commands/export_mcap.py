@@ -10,7 +10,6 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import DbOption
-from fmae_eval.database.db import Database
 from fmae_eval.progress import rate_progress
 from fmae_eval.sources.mcap.profile import MAP_TOPIC, OBJECTS_TOPIC
 
@@ -44,24 +43,26 @@ def export_mcap(
     future, beside the ground truth. Open the file in Foxglove (File > Open local file) and add a
     3D panel; choose the frame `focal` to follow the focal track.
     """
-    from fmae_eval.exports.mcap import (
-        ExportConfig,
-        missing_forecasts_note,
-        plan_export,
-        write_export,
-    )
+    from fmae_eval import api
+
+    progress = rate_progress("scenarios", err_console)  # shown once the scenarios are chosen
+    task = progress.add_task("export mcap", total=None, visible=False)
+
+    def start(total: int) -> None:
+        progress.update(task, total=total, visible=True)
+        progress.start()
 
     with user_errors():
-        config = ExportConfig(db=Database(db), out=out, scenario_ids=tuple(scenario or ()), split=split, city=city,
-                              runs=tuple(run or ()), log_id=log_id, scene=scene, objects_topic=objects_topic,
-                              map_topic=map_topic)
-        plan = plan_export(config)
-        with rate_progress("scenarios", err_console) as progress:
-            task = progress.add_task("export mcap", total=len(plan.placements))
-            summary = write_export(plan, on_progress=lambda n: progress.advance(task, n))
+        try:
+            summary = api.export_mcap(
+                db, out, scenario_ids=scenario or (), split=split, city=city, runs=run or (), log_id=log_id,
+                scene=scene, objects_topic=objects_topic, map_topic=map_topic, on_start=start,
+                on_progress=lambda n: progress.advance(task, n))
+        finally:
+            progress.stop()
     runs = "".join(f", {escape(r)} forecasts for {n}" for r, n in summary.forecasts.items())
     console.print(f"wrote {summary.scenarios} scenarios ({summary.frames} frames, city {escape(summary.city)}, "
                   f"log id {escape(summary.log_id)}{runs}) to {escape(str(out))}", highlight=False)
-    note = missing_forecasts_note(summary)
+    note = summary.missing_forecasts_note()
     if note:
         err_console.print(note, markup=False, highlight=False)

@@ -27,15 +27,10 @@ def export_parquet(
     object storage), and `fmae metrics --db OUT` / `fmae sql --db OUT` run on it read-only. The
     export is one snapshot of the database, written beside OUT and renamed into place when complete.
     """
-    from fmae_eval.database.db import Database
-    from fmae_eval.exports.parquet import write_export
+    from fmae_eval import api
 
     with user_errors():
-        database = Database(db).require()
-        database.refuse_as_output(out)
-        with database.reader() as con:
-            versions = sorted(r[0] for r in con.execute("select version from schema_version").fetchall())
-            manifest = write_export(con, out, versions, replace)
+        manifest = api.export_parquet(db, out, replace=replace)
     rows = sum(t["rows"] for t in manifest["tables"].values())
     console.print(f"exported {len(manifest['tables'])} tables ({rows} rows) of {escape(str(db))} to "
                   f"{escape(str(out))}", highlight=False)

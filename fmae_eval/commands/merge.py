@@ -29,12 +29,10 @@ def merge(
     command can be run again. Prediction runs and training histories are not copied: predict and
     train on the merged database.
     """
-    from fmae_eval.database.db import Database
-    from fmae_eval.database.merge import merge as merge_parts
+    from fmae_eval import api
 
     with user_errors():
-        target = Database(db)
-        results = merge_parts(parts, target)
+        results = api.merge(parts, db)
     for result in results:
         line = escape(result.message)
         if result.status == "refused":

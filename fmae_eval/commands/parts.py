@@ -10,9 +10,6 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import DbOption
-from fmae_eval.database.db import Database
-from fmae_eval.predict.staging import KEPT_FILE, dataset_of, read_complete
-from fmae_eval.predict.store import rejection_note, store_staged
 
 
 def import_parts(
@@ -29,15 +26,11 @@ def import_parts(
     with non-finite forecasts are left out and recorded in ingest_errors, exit code 1) and then
     removes the folder fmae kept. A folder without run.json is incomplete and refused.
     """
-    with user_errors():
-        info, rejected, parts = read_complete(folder)
-        with Database(db).require().writer() as con:
-            written = store_staged(con, info, dataset_of(parts), rejected)
-        if (folder / KEPT_FILE).exists():
-            import shutil
+    from fmae_eval import api
 
-            shutil.rmtree(folder, ignore_errors=True)
+    with user_errors():
+        info, written = api.import_parts(folder, db)
     console.print(f"run [bold]{escape(info.run)}[/]: {written.scenarios} scenarios imported from {escape(str(folder))}")
     if written.rejected:
-        err_console.print(rejection_note(info.run, written.rejected), markup=False, highlight=False, soft_wrap=True)
+        err_console.print(written.rejection_note(info.run), markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(1)

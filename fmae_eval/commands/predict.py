@@ -22,7 +22,6 @@ from fmae_eval.commands.options import (
     selection,
 )
 from fmae_eval.errors import FmaeError
-from fmae_eval.predict.store import rejection_note
 
 
 @contextmanager
@@ -96,5 +95,5 @@ def predict(
     console.print(f"run [bold]{escape(run)}[/]: {written.scenarios} scenarios forecast ({escape(chosen.describe())}) "
                   f"-> {escape(str(db))}")
     if written.rejected:
-        err_console.print(rejection_note(run, written.rejected), markup=False, highlight=False, soft_wrap=True)
+        err_console.print(written.rejection_note(run), markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(1)

@@ -6,16 +6,14 @@ import json
 from pathlib import Path
 from typing import Annotated, Optional
 
-import duckdb
 import typer
 from rich.markup import escape
 
-from fmae_eval.commands.common import console, err_console, fail, user_errors
+from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import ReadDbOption
 from fmae_eval.database.db import Database
-from fmae_eval.errors import FmaeError, first_line
+from fmae_eval.errors import FmaeError
 from fmae_eval.output import OutputFormat, emit
-from fmae_eval.sql import load_query, query_parameters
 
 
 def _parse_params(items: list[str]) -> dict[str, object]:
@@ -53,30 +51,16 @@ def sql(
     The database is a plain DuckDB file: `duckdb fmae.duckdb` or `duckdb.connect("fmae.duckdb")`
     in Python open it too. Tables: scenarios, object_states, lane_segments, ingest_errors.
     """
+    from fmae_eval import api
+
     with user_errors(interrupted="the query was stopped; a single statement is undone whole"):
-        if (query is None) == (name is None):
-            raise FmaeError("give either a QUERY or --query NAME (see queries/)")
-        text = load_query(name) if name is not None else query
-        params = _parse_params(param)
-        wanted = query_parameters(text) if name is not None else [k for k in params]
-        missing = [p for p in wanted if p not in params]
-        if missing:
-            raise FmaeError(f"query {name} needs --param {' --param '.join(m + '=...' for m in missing)}")
-        unknown = [p for p in params if p not in wanted]
-        if unknown:
-            raise FmaeError(f"query {name or 'QUERY'} has no parameter {', '.join('$' + u for u in unknown)}")
         database = Database(db)
         if out is not None:
             database.refuse_as_output(out)
-        with database.connect(read_only=not write) as con:
-            try:
-                relation = con.sql(text, params=params or None)
-                if relation is None:  # a statement with no result, e.g. DDL with --write
-                    console.print("ok")
-                    return
-                result = relation.to_arrow_table()
-            except duckdb.Error as exc:
-                fail(f"query failed: {first_line(exc)}")
+        result = api.sql(database, query, name=name, params=_parse_params(param), write=write)
+        if result is None:  # a statement with no result, e.g. DDL with --write
+            console.print("ok")
+            return
         emit(result, fmt, out, console, title=name)
         if out is not None:
             err_console.print(f"wrote {result.num_rows} rows to {escape(str(out))}")

@@ -55,14 +55,14 @@ def synth(
         return
     if num is None or duration is not None:
         fail("--format av2 takes --num N (--duration is for --format mcap)")
-    from fmae_eval.synth import write_synthetic_dataset
+    from fmae_eval import api
 
     with user_errors(interrupted="the scenarios written so far are kept, the last may be incomplete; the same "
                      "command writes the same files again"):
         try:
             with rate_progress("scenarios", err_console) as progress:
                 task = progress.add_task("synth", total=num)
-                ids = write_synthetic_dataset(out, num, seed=seed, map_path=map_path,
+                ids = api.synth_scenarios(out, num, seed=seed, map_path=map_path,
                                               on_scenario=lambda _id: progress.advance(task))
         except ValueError as exc:
             fail(escape(str(exc)))
@@ -70,12 +70,12 @@ def synth(
 
 
 def _drive(out: Path, duration: float, seed: int, city: str | None) -> None:
-    from fmae_eval.synth.drive import write_synthetic_log
+    from fmae_eval import api
 
     try:
         with rate_progress("frames", err_console) as progress:
             task = progress.add_task("synth mcap", total=round(duration * 10))
-            log = write_synthetic_log(out, duration, seed=seed, city=city,
+            log = api.synth_drive(out, duration, seed=seed, city=city,
                                       on_frame=lambda _k: progress.advance(task))
     except ValueError as exc:
         fail(escape(str(exc)))

@@ -131,6 +131,10 @@ class ExportSummary:
     forecasts: dict[str, int] = field(default_factory=dict)  # run -> scenarios with a forecast
     seconds: float = 0.0
 
+    def missing_forecasts_note(self) -> str | None:
+        """A one-line note naming the runs that lack a forecast for some exported scenarios, or None."""
+        return missing_forecasts_note(self)
+
 
 def slot_num_timesteps(num_timesteps: int) -> int:
     """Steps a scenario takes on the timeline: its own plus the gap, up to a multiple of the stride."""

@@ -56,6 +56,10 @@ class RunWrite:
     scenarios: int
     rejected: tuple[IngestFailure, ...]
 
+    def rejection_note(self, run: str) -> str:
+        """One line naming the scenarios left out of `run`, with the first reason (`rejection_note`)."""
+        return rejection_note(run, self.rejected)
+
 
 class EmptyRunError(FmaeError):
     """Nothing valid to write: the run of that name (if any) is left as it was. The rejections

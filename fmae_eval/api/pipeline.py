@@ -1,39 +1,16 @@
-"""The Python API: what notebooks use, and what the CLI commands call.
-
-    import fmae_eval as fmae
-
-    ws = fmae.open("out/demo/fmae.duckdb")
-    ws.metrics(["cv", "model"], by="city")      # polars DataFrame, one row per run and city
-    ws.scenario_metrics("model").sort("minFDE6", descending=True).head()
-    ws.predictions("model", scenario_id)        # the modes of one forecast
-    ws.scenarios(split="val", cities=["austin"])
-    ws.sql("select city, count(*) from scenarios group by city")
-
-Every read opens the file read-only for that call and closes it again, so a notebook never
-holds DuckDB's lock between cells: `fmae ingest` or `fmae predict` can write meanwhile.
-Results come back as polars DataFrames through DuckDB's Arrow hand-off (no Python rows).
-
-The pipeline's steps are methods too (`ws.ingest(paths)`, `ws.predict(run, cv=True)`,
-`ws.train(config)`; `fmae.open(path, create=True)` for a new file), and module functions
-here (`ingest`, `predict`, `train`), which the commands of the same names call, with the
-same checks and results; `ingest_source(source, paths, db, options)` ingests any input format
-(av2, mcap, ros2), and `ingest`, `ingest_mcap`, `ingest_ros2` are it with keyword options.
-"""
+"""The pipeline's steps: ingest (every source), predict, ensemble and train, with the checks and
+results of the commands of the same names (which call them)."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-
-import polars as pl
 
 from fmae_eval.database.db import Database
 from fmae_eval.database.selection import ScenarioSelection, select_scenario_ids
 from fmae_eval.errors import FmaeError
-from fmae_eval.metrics import DEFAULT_CITY_GROUPS, SLICES, check_runs, compute_metrics
 from fmae_eval.tasks import SINGLE_AGENT, TASKS
 
 if TYPE_CHECKING:
@@ -46,109 +23,6 @@ if TYPE_CHECKING:
     from trainers.training import RunResult
 
 Progress = Callable[[int], None]
-
-
-def _polars(table: Any) -> pl.DataFrame:
-    frame = pl.from_arrow(table)
-    assert isinstance(frame, pl.DataFrame)
-    return frame
-
-
-@dataclass(frozen=True)
-class Workspace:
-    """One fmae database: reads as polars DataFrames, and the pipeline's steps; see the module docstring."""
-
-    db: Database
-
-    def ingest(self, paths: Sequence[str | Path], **options: Any) -> "IngestSummary":
-        """`fmae ingest av2` into this database; options as `ingest`."""
-        return ingest(paths, self.db, **options)
-
-    def predict(self, run: str, **options: Any) -> "RunWrite":
-        """`fmae predict` over this database; options as `predict`."""
-        return predict(self.db, run, **options)
-
-    def ensemble(self, runs: Sequence[str], out_run: str, **options: Any) -> "EnsembleResult":
-        """`fmae ensemble` of `runs` into run `out_run`; options as `ensemble`."""
-        return ensemble(self.db, runs, out_run, **options)
-
-    def train(self, config: "TrainConfig", **options: Any) -> "RunResult":
-        """`fmae train` with `config` (its database must be this one)."""
-        if Path(config.db.path).resolve() != self.db.path.resolve():
-            raise FmaeError(f"the training config reads {config.db}, this workspace is {self.db}")
-        return train(config, **options)
-
-    def sql(self, query: str, **params: Any) -> pl.DataFrame:
-        """Any read-only SQL over the database's tables and views, `$name` bound from `params`."""
-        with self.db.reader() as con:
-            return _polars(con.sql(query, params=params or None).to_arrow_table())
-
-    def runs(self) -> pl.DataFrame:
-        """One row per prediction run (kind, checkpoint, size, when it was made)."""
-        return self.sql("select * from runs order by created_at, run")
-
-    def scenarios(self, split: str | None = None, cities: Sequence[str] = (), where: str | None = None) -> pl.DataFrame:
-        """The scenarios table, narrowed like the commands' --split, --cities and --where."""
-        selection = ScenarioSelection(split=split, cities=tuple(cities), where=where)
-        ids = select_scenario_ids(self.db, selection)
-        return self.sql("select * from scenarios where list_contains($ids, scenario_id) order by scenario_id", ids=ids)
-
-    def metrics(self, runs: str | Sequence[str], by: str = "overall",
-                city_groups: dict[str, Sequence[str]] | None = None, task: str = SINGLE_AGENT) -> pl.DataFrame:
-        """The leaderboard metrics of `runs` (what `fmae metrics` prints), overall or by a slice.
-
-        `by`: one of overall, city, city_group, object_type, trajectory_type, difficulty, source (av2 / mcap).
-        `city_groups`: name -> cities for by="city_group" (default: the paper's two groups).
-        `task`: "single-agent" (minADE6 ...) or "multi-agent" (AvgMinADE6, AvgMinFDE6, ActorMR6,
-        AvgBrierMinFDE6 and the actors counted); every run must be of that task.
-        """
-        names = [runs] if isinstance(runs, str) else list(runs)
-        groups = DEFAULT_CITY_GROUPS if city_groups is None else tuple(
-            (name, tuple(cities)) for name, cities in city_groups.items())
-        if by not in SLICES:
-            raise FmaeError(f"by={by!r}: choose one of {', '.join(SLICES)}")
-        with self.db.reader() as con:
-            check_runs(con, names, task)
-            return _polars(compute_metrics(con, names, by, groups, task))
-
-    def scenario_metrics(self, run: str, task: str = SINGLE_AGENT) -> pl.DataFrame:
-        """One row per scored scenario of `run`: minADE1 ... brier_minFDE6 with city, object and trajectory type.
-
-        `task="multi-agent"`: the joint_scenario_metrics view's rows (num_tracks, best_mode,
-        AvgMinADE6, AvgMinFDE6, missed_actors, AvgBrierMinFDE6) with the same slice columns."""
-        with self.db.reader() as con:
-            check_runs(con, [run], task)
-            view = TASKS[task].scenario_metrics
-            table = con.sql(
-                f"select m.*, s.city, v.object_type, v.trajectory_type from {view} m "
-                "join scenarios s using (scenario_id) left join scenario_slices v using (scenario_id) "
-                "where m.run = $run order by m.scenario_id",
-                params={"run": run},
-            ).to_arrow_table()
-        return _polars(table)
-
-    def predictions(self, run: str, scenario_id: str) -> pl.DataFrame:
-        """The forecast modes of `run` for one scenario: mode, probability, x and y (world frame), errors."""
-        with self.db.reader() as con:
-            check_runs(con, [run])
-            table = con.sql(
-                "select scenario_id, track_id, mode, probability, x, y, ade_m, fde_m from predictions "
-                "where run = $run and scenario_id = $scenario order by mode",
-                params={"run": run, "scenario": scenario_id},
-            ).to_arrow_table()
-        if table.num_rows == 0:
-            raise FmaeError(f"run {run} has no forecast for scenario {scenario_id}")
-        return _polars(table)
-
-
-def open(path: str | Path, create: bool = False) -> Workspace:  # noqa: A001 - the notebook's verb: fmae.open(...)
-    """The workspace of an existing fmae database (or of a new file with ``create=True``)."""
-    database = Database(path)
-    if create:
-        database.check_file()
-    else:
-        database.require()
-    return Workspace(database)
 
 
 def ingest_source(source: str, paths: Sequence[str | Path], db: str | Path | Database, options: Any = None, *,
@@ -289,6 +163,7 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
                               chunk_size=SQL_CHUNK)
     from fmae_eval.predict.model_runner import predict_checkpoint
 
+    assert checkpoint is not None  # checked above: a checkpoint or cv
     return predict_checkpoint(database, Path(checkpoint), run, ids, batch_size, console, wait_s, task=task)
 
 

@@ -1,0 +1,34 @@
+"""The Python API: what notebooks use, and what the CLI commands call.
+
+    import fmae_eval as fmae
+
+    ws = fmae.open("out/demo/fmae.duckdb")
+    ws.metrics(["cv", "model"], by="city")      # polars DataFrame, one row per run and city
+    ws.scenario_metrics("model").sort("minFDE6", descending=True).head()
+    ws.predictions("model", scenario_id)        # the modes of one forecast
+    ws.scenarios(split="val", cities=["austin"])
+    ws.sql("select city, count(*) from scenarios group by city")
+
+Every read opens the file read-only for that call and closes it again, so a notebook never
+holds DuckDB's lock between cells: `fmae ingest` or `fmae predict` can write meanwhile.
+Results come back as polars DataFrames through DuckDB's Arrow hand-off (no Python rows).
+
+The pipeline's steps are methods too (`ws.ingest(paths)`, `ws.predict(run, cv=True)`,
+`ws.train(config)`; `fmae.open(path, create=True)` for a new file), and module functions
+here (`ingest`, `predict`, `train`), which the commands of the same names call, with the
+same checks and results; `ingest_source(source, paths, db, options)` ingests any input format
+(av2, mcap, ros2), and `ingest`, `ingest_mcap`, `ingest_ros2` are it with keyword options.
+"""
+
+from fmae_eval.api.database import check, export_parquet, merge
+from fmae_eval.api.exchange import export_mcap, import_parts
+from fmae_eval.api.pipeline import ensemble, ingest, ingest_mcap, ingest_ros2, ingest_source, predict, train
+from fmae_eval.api.queries import sql
+from fmae_eval.api.synthetic import synth_drive, synth_scenarios
+from fmae_eval.api.workspace import Workspace, open
+
+__all__ = [
+    "Workspace", "open",
+    "ingest_source", "ingest", "ingest_mcap", "ingest_ros2", "predict", "ensemble", "train",
+    "check", "merge", "export_parquet", "sql", "import_parts", "export_mcap", "synth_scenarios", "synth_drive",
+]

@@ -1,0 +1,51 @@
+"""A database as a whole: `check` its invariants, `merge` part databases into it, `export_parquet`
+every table of it; what `fmae check`, `fmae merge` and `fmae export parquet` run."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from fmae_eval.database.db import Database
+
+if TYPE_CHECKING:
+    from fmae_eval.check import Violation
+    from fmae_eval.database.merge import PartResult
+
+
+def _database(db: str | Path | Database) -> Database:
+    return db if isinstance(db, Database) else Database(db)
+
+
+def check(db: str | Path | Database) -> tuple[list["Violation"], int]:
+    """`fmae check`: the violations of `db`'s invariants (empty when consistent) and how many checks ran.
+
+    Read-only; raises FmaeError when the database cannot be opened."""
+    from fmae_eval.check import check_database
+
+    with _database(db).require().reader() as con:
+        return check_database(con)
+
+
+def merge(parts: Sequence[str | Path], db: str | Path | Database) -> list["PartResult"]:
+    """`fmae merge`: the part databases `parts` into `db` (created if new), one transaction per part;
+    one result per part (merged, skipped as merged before, or refused with the reason)."""
+    from fmae_eval.database.merge import merge as merge_parts
+
+    return merge_parts([Path(p) for p in parts], _database(db))
+
+
+def export_parquet(db: str | Path | Database, out: str | Path, *, replace: bool = False) -> dict[str, Any]:
+    """`fmae export parquet`: every table of `db` as hive-partitioned Parquet in the folder `out`,
+    written beside it and renamed into place when complete; returns the export's manifest.
+
+    An existing `out` is replaced only with `replace` and only when it is an earlier export."""
+    from fmae_eval.exports.parquet import write_export
+
+    database = _database(db).require()
+    out = Path(out)
+    database.refuse_as_output(out)
+    with database.reader() as con:
+        versions = sorted(r[0] for r in con.execute("select version from schema_version").fetchall())
+        return write_export(con, out, versions, replace)
