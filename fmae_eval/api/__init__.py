@@ -22,8 +22,8 @@ same checks and results; `ingest_source(source, paths, db, options)` ingests any
 
 from fmae_eval.api.database import check, export_parquet, merge
 from fmae_eval.api.exchange import export_mcap, import_parts
-from fmae_eval.api.pipeline import ensemble, ingest, ingest_mcap, ingest_ros2, ingest_source, predict, train
 from fmae_eval.api.queries import sql
+from fmae_eval.api.steps import ensemble, ingest, ingest_mcap, ingest_ros2, ingest_source, predict, train
 from fmae_eval.api.synthetic import synth_drive, synth_scenarios
 from fmae_eval.api.workspace import Workspace, open
 

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import polars as pl
 
-from fmae_eval.api.pipeline import ensemble, ingest, predict, train
+from fmae_eval.api.steps import ensemble, ingest, predict, train
 from fmae_eval.database.db import Database
 from fmae_eval.database.selection import ScenarioSelection, select_scenario_ids
 from fmae_eval.errors import FmaeError
