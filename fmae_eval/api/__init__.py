@@ -23,6 +23,7 @@ same checks and results; `ingest_source(source, paths, db, options)` ingests any
 from fmae_eval.api.database import check, export_parquet, merge
 from fmae_eval.api.exchange import export_mcap, import_parts
 from fmae_eval.api.queries import sql
+from fmae_eval.api.scores import Scores, metrics
 from fmae_eval.api.steps import ensemble, ingest, ingest_mcap, ingest_ros2, ingest_source, predict, train
 from fmae_eval.api.synthetic import synth_drive, synth_scenarios
 from fmae_eval.api.workspace import Workspace, open
@@ -30,5 +31,5 @@ from fmae_eval.api.workspace import Workspace, open
 __all__ = [
     "Workspace", "open",
     "ingest_source", "ingest", "ingest_mcap", "ingest_ros2", "predict", "ensemble", "train",
-    "check", "merge", "export_parquet", "sql", "import_parts", "export_mcap", "synth_scenarios", "synth_drive",
+    "check", "merge", "export_parquet", "sql", "metrics", "Scores", "import_parts", "export_mcap", "synth_scenarios", "synth_drive",
 ]

@@ -17,16 +17,9 @@ from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import DEFAULT_TASK, ReadDbOption, Task, TaskOption
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
 from fmae_eval.database.db import Database
-from fmae_eval.metrics import (
-    DEFAULT_CITY_GROUPS,
-    TASK_METRIC_COLUMNS,
-    check_runs,
-    compute_metrics,
-    parse_city_group,
-)
 from fmae_eval.output import OutputFormat, emit
 from fmae_eval.tasks import TASKS
-from fmae_eval.vocabulary import METRICS, SLICE_NAMES, TABLE_CAPTIONS
+from fmae_eval.vocabulary import METRICS, SLICE_NAMES, TABLE_CAPTIONS, metric_names
 
 # `--by`: what the metrics are grouped by, the slices of fmae_eval/vocabulary.py
 Slice = enum.Enum("Slice", {name: name for name in SLICE_NAMES}, type=str)
@@ -41,7 +34,7 @@ def _comparison_table(result: pa.Table, slice_name: str, runs: list[str], task: 
     title = spec.qualified("metrics" if slice_name == "overall" else f"metrics by {slice_name}")
     table = Table(title=title, header_style="bold", box=box.SIMPLE_HEAD, padding=(0, 0, 0, 2),
                   caption=CAPTIONS[task], caption_justify="left")
-    metric_columns = TASK_METRIC_COLUMNS[task.value]
+    metric_columns = metric_names(task.value)
     counts = list(spec.count_columns)
     key_columns = [] if slice_name == "overall" else [slice_name]
     shown_run = len(runs) > 1
@@ -96,14 +89,14 @@ def metrics(
     world with the smallest average final error; a scenario is scored when all its scored tracks
     have a full future. Every run must be of the task asked for.
     """
+    from fmae_eval import api
+
     with user_errors(interrupted="nothing was written"):
-        groups = tuple(parse_city_group(g) for g in city_group) or DEFAULT_CITY_GROUPS
         database = Database(db)
         if out is not None:
             database.refuse_as_output(out)
-        with database.reader() as con:
-            coverage = check_runs(con, run, task.value)
-            result = compute_metrics(con, run, split.value, groups, task.value)
+        scores = api.metrics(database, run, by=split.value, city_groups=city_group, task=task.value)
+        result, coverage = scores.table, scores.coverage
         if fmt is OutputFormat.table and out is None:
             table = _comparison_table(result, split.value, run, task)
             # never squeeze numbers into ellipses: a table wider than the terminal wraps instead
