@@ -28,6 +28,7 @@ def chromium() -> str:
     return path
 
 
+@pytest.mark.slow  # a headless Chromium subprocess per case
 @pytest.mark.parametrize("kind", ["real", "synth"])
 def test_report_renders_in_chromium(chromium: str, kind: str, request: pytest.FixtureRequest,
                                     tmp_path: Path) -> None:
