@@ -11,7 +11,7 @@ import pyarrow as pa
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
 from fmae_eval.errors import FmaeError
 from fmae_eval.sql import load_query
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASK_TABLES, TASKS
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS
 from fmae_eval.vocabulary import SLICE_NAMES, metric_names
 
 SLICES: tuple[str, ...] = SLICE_NAMES
@@ -74,8 +74,8 @@ def check_city_groups(city_groups: tuple[tuple[str, tuple[str, ...]], ...]) -> N
 
 
 def _check_task(task: str) -> None:
-    if task not in TASK_TABLES:
-        raise FmaeError(f"--task {task!r}: choose one of {', '.join(TASK_TABLES)}")
+    if task not in TASKS:
+        raise FmaeError(f"--task {task!r}: choose one of {', '.join(TASKS)}")
 
 
 def check_runs(con: duckdb.DuckDBPyConnection, runs: list[str], task: str = SINGLE_AGENT) -> list[RunCoverage]:

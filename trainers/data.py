@@ -63,7 +63,7 @@ FeatureReader = Callable[[Database, Sequence[str]], Samples]
 read into memory with the database closed again."""
 
 
-def feature_version(task: str = SINGLE_AGENT) -> str | None:
+def feature_version(task: str = SINGLE_AGENT) -> str:
     """The feature extractor's version (of `task`'s features), recorded with every checkpoint."""
     return str(feature_task(task).version)
 

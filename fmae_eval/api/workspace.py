@@ -10,11 +10,12 @@ from typing import TYPE_CHECKING, Any
 
 import polars as pl
 
+from fmae_eval.api.scores import metrics
 from fmae_eval.api.steps import ensemble, ingest, predict, train
 from fmae_eval.database.db import Database
 from fmae_eval.database.selection import ScenarioSelection, select_scenario_ids
 from fmae_eval.errors import FmaeError
-from fmae_eval.metrics import DEFAULT_CITY_GROUPS, SLICES, check_runs, compute_metrics
+from fmae_eval.metrics import check_runs
 from fmae_eval.tasks import SINGLE_AGENT, TASKS
 
 if TYPE_CHECKING:
@@ -80,13 +81,8 @@ class Workspace:
         AvgBrierMinFDE6 and the actors counted); every run must be of that task.
         """
         names = [runs] if isinstance(runs, str) else list(runs)
-        groups = DEFAULT_CITY_GROUPS if city_groups is None else tuple(
-            (name, tuple(cities)) for name, cities in city_groups.items())
-        if by not in SLICES:
-            raise FmaeError(f"by={by!r}: choose one of {', '.join(SLICES)}")
-        with self.db.reader() as con:
-            check_runs(con, names, task)
-            return _polars(compute_metrics(con, names, by, groups, task))
+        groups = None if city_groups is None else list(city_groups.items())
+        return _polars(metrics(self.db, names, by=by, city_groups=groups, task=task).table)
 
     def scenario_metrics(self, run: str, task: str = SINGLE_AGENT) -> pl.DataFrame:
         """One row per scored scenario of `run`: minADE1 ... brier_minFDE6 with city, object and trajectory type.

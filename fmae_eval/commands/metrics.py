@@ -95,7 +95,7 @@ def metrics(
         database = Database(db)
         if out is not None:
             database.refuse_as_output(out)
-        scores = api.metrics(database, run, by=split.value, city_groups=city_group, task=task.value)
+        scores = api.metrics(database, run, by=split.value, city_groups=city_group or None, task=task.value)
         result, coverage = scores.table, scores.coverage
         if fmt is OutputFormat.table and out is None:
             table = _comparison_table(result, split.value, run, task)

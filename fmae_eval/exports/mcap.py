@@ -133,7 +133,12 @@ class ExportSummary:
 
     def missing_forecasts_note(self) -> str | None:
         """A one-line note naming the runs that lack a forecast for some exported scenarios, or None."""
-        return missing_forecasts_note(self)
+        short = [f"{run} ({n} of {self.scenarios})" for run, n in self.forecasts.items() if n < self.scenarios]
+        if not short:
+            return None
+        return "note: scenarios without a forecast are drawn without one: " + ", ".join(short[:SHOWN_MISSING]) + (
+            f" and {len(short) - SHOWN_MISSING} more runs" if len(short) > SHOWN_MISSING else "")
+
 
 
 def slot_num_timesteps(num_timesteps: int) -> int:
@@ -341,11 +346,3 @@ def _write_gap(log: ProfileWriter, from_ns: int, to_ns: int) -> None:
         log.write_frame(Frame(timestamp_ns=t, track_id=[], object_type=[], position_x=[], position_y=[],
                               heading=[], velocity_x=[], velocity_y=[], object_category=[]))
 
-
-def missing_forecasts_note(summary: ExportSummary) -> str | None:
-    """A one-line note naming the runs that lack a forecast for some exported scenarios, or None."""
-    short = [f"{run} ({n} of {summary.scenarios})" for run, n in summary.forecasts.items() if n < summary.scenarios]
-    if not short:
-        return None
-    return "note: scenarios without a forecast are drawn without one: " + ", ".join(short[:SHOWN_MISSING]) + (
-        f" and {len(short) - SHOWN_MISSING} more runs" if len(short) > SHOWN_MISSING else "")

@@ -27,7 +27,7 @@ from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
 from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, record_failures
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASK_TABLES, TASKS, Task
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS, Task
 from fmae_eval.version import __version__
 
 PREDICTION_COLUMNS: tuple[str, ...] = ("scenario_id", "track_id", "mode", "probability", "x", "y")
@@ -42,11 +42,11 @@ class RunInfo:
     checkpoint_path: str | None = None
     checkpoint_sha256: str | None = None
     model_config: dict | None = None
-    task: str = SINGLE_AGENT  # a key of TASK_TABLES: where the run's rows live
+    task: str = SINGLE_AGENT  # a key of TASKS: its predictions_table holds the run's rows
 
     def __post_init__(self) -> None:
-        if self.task not in TASK_TABLES:
-            raise ValueError(f"unknown task {self.task!r}; expected one of {sorted(TASK_TABLES)}")
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; expected one of {sorted(TASKS)}")
 
 
 @dataclass(frozen=True)
@@ -57,8 +57,9 @@ class RunWrite:
     rejected: tuple[IngestFailure, ...]
 
     def rejection_note(self, run: str) -> str:
-        """One line naming the scenarios left out of `run`, with the first reason (`rejection_note`)."""
-        return rejection_note(run, self.rejected)
+        """One line naming the scenarios left out of `run`, with the first reason."""
+        return (f"note: {len(self.rejected)} scenario(s) left out of run {run}: {_naming(self.rejected)}; "
+                f"recorded in ingest_errors (stage {self.rejected[0].stage})")
 
 
 class EmptyRunError(FmaeError):
@@ -81,12 +82,6 @@ def _naming(rejected: Sequence[IngestFailure]) -> str:
     ids = [str(f.scenario_id) for f in rejected]
     more = f" and {len(ids) - NAMED_REJECTIONS} more" if len(ids) > NAMED_REJECTIONS else ""
     return f"{', '.join(ids[:NAMED_REJECTIONS])}{more} (first reason: {rejected[0].error})"
-
-
-def rejection_note(run: str, rejected: Sequence[IngestFailure]) -> str:
-    """One line naming the scenarios left out of `run`, with the first reason."""
-    return (f"note: {len(rejected)} scenario(s) left out of run {run}: {_naming(rejected)}; "
-            f"recorded in ingest_errors (stage {rejected[0].stage})")
 
 
 def _finite_steps(column: pa.ChunkedArray) -> np.ndarray:
@@ -202,7 +197,7 @@ def _replace_run(con: duckdb.DuckDBPyConnection, info: RunInfo, num_scenarios: i
     staged_predictions, in the table of the run's task (a run of the same name of the other task
     is replaced too: one run name, one run)."""
 
-    for table in TASK_TABLES.values():
+    for table in (t.predictions_table for t in TASKS.values()):
         con.execute(f"delete from {table} where run = ?", [info.run])
     con.execute("delete from runs where run = ?", [info.run])
     con.execute(
