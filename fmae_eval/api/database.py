@@ -40,7 +40,8 @@ def export_parquet(db: str | Path | Database, out: str | Path, *, replace: bool 
     """`fmae export parquet`: every table of `db` as hive-partitioned Parquet in the folder `out`,
     written beside it and renamed into place when complete; returns the export's manifest.
 
-    An existing `out` is replaced only with `replace` and only when it is an earlier export."""
+    An existing `out` is replaced only with `replace`, and only when it holds nothing but an earlier
+    export (what its manifest lists) and not the database: only those entries are removed."""
     from fmae_eval.exports.parquet import write_export
 
     database = _database(db).require()
@@ -48,4 +49,4 @@ def export_parquet(db: str | Path | Database, out: str | Path, *, replace: bool 
     database.refuse_as_output(out)
     with database.reader() as con:
         versions = sorted(r[0] for r in con.execute("select version from schema_version").fetchall())
-        return write_export(con, out, versions, replace)
+        return write_export(con, out, versions, replace, protected=(database.path, database.wal_path))

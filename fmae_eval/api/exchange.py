@@ -39,20 +39,21 @@ def export_mcap(db: str | Path | Database, out: str | Path, *, scenario_ids: Seq
                 split: str | None = None, city: str | None = None, runs: Sequence[str] = (),
                 log_id: str | None = None, scene: bool = True, objects_topic: str | None = None,
                 map_topic: str | None = None, on_start: Callable[[int], None] | None = None,
-                on_progress: Callable[[int], None] | None = None) -> "ExportSummary":
+                on_progress: Callable[[int], None] | None = None, force: bool = False) -> "ExportSummary":
     """The scenarios `scenario_ids` (or every scenario of `split`, of one `city`) of `db` as one MCAP
     log in the fmae profile at `out`, with the forecasts of `runs` drawn for Foxglove.
 
     `on_start(n)` is told how many scenarios will be written once they are chosen, `on_progress(k)`
     as each k are. The file is written beside `out` and renamed into place when complete.
-    Raises FmaeError for scenarios of several cities, unknown runs or an `out` that is the database."""
+    Raises FmaeError for scenarios of several cities, unknown runs, an `out` that is the database,
+    or one that is another DuckDB database unless `force`."""
     from fmae_eval.exports.mcap import ExportConfig, plan_export, write_export
     from fmae_eval.sources.mcap.profile import MAP_TOPIC, OBJECTS_TOPIC
 
     database = db if isinstance(db, Database) else Database(db)
     config = ExportConfig(db=database, out=Path(out), scenario_ids=tuple(scenario_ids), split=split, city=city,
                           runs=tuple(runs), log_id=log_id, scene=scene, objects_topic=objects_topic or OBJECTS_TOPIC,
-                          map_topic=map_topic or MAP_TOPIC)
+                          map_topic=map_topic or MAP_TOPIC, force=force)
     plan = plan_export(config)
     if on_start is not None:
         on_start(len(plan.placements))

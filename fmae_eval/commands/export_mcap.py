@@ -9,7 +9,7 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
-from fmae_eval.commands.options import DbOption
+from fmae_eval.commands.options import DbOption, ForceOption
 from fmae_eval.progress import rate_progress
 from fmae_eval.sources.mcap.profile import MAP_TOPIC, OBJECTS_TOPIC
 
@@ -33,6 +33,7 @@ def export_mcap(
         "--scene/--no-scene", help="Also write the Foxglove scene (lanes, agent cubes, the focal frame).")] = True,
     objects_topic: Annotated[str, typer.Option(help="Topic of the tracked objects.")] = OBJECTS_TOPIC,
     map_topic: Annotated[str, typer.Option(help="Topic of the latched lane map.")] = MAP_TOPIC,
+    force: ForceOption = False,
 ) -> None:
     """Write ingested scenarios as one MCAP log in the fmae profile, with forecasts drawn for Foxglove.
 
@@ -57,7 +58,7 @@ def export_mcap(
             summary = api.export_mcap(
                 db, out, scenario_ids=scenario or (), split=split, city=city, runs=run or (), log_id=log_id,
                 scene=scene, objects_topic=objects_topic, map_topic=map_topic, on_start=start,
-                on_progress=lambda n: progress.advance(task, n))
+                on_progress=lambda n: progress.advance(task, n), force=force)
         finally:
             progress.stop()
     runs = "".join(f", {escape(r)} forecasts for {n}" for r, n in summary.forecasts.items())

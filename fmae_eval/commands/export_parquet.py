@@ -16,7 +16,9 @@ def export_parquet(
     db: DbOption,
     out: Annotated[Path, typer.Option("--out", help="The folder to write (must not exist, or be an earlier export "
                                       "with --replace).", file_okay=False)],
-    replace: Annotated[bool, typer.Option("--replace", help="Replace an earlier export in --out.")] = False,
+    replace: Annotated[bool, typer.Option("--replace", help="Replace an earlier export in --out: only the entries "
+                                          "its manifest lists are removed, and a folder holding anything else (or "
+                                          "the database) is refused.")] = False,
 ) -> None:
     """Write every table of the database as Parquet files in OUT, hive-partitioned.
 

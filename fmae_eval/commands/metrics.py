@@ -14,7 +14,7 @@ from rich.measure import Measurement
 from rich.table import Table
 
 from fmae_eval.commands.common import console, err_console, user_errors
-from fmae_eval.commands.options import DEFAULT_TASK, ReadDbOption, Task, TaskOption
+from fmae_eval.commands.options import DEFAULT_TASK, ForceOption, ReadDbOption, Task, TaskOption
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
 from fmae_eval.database.db import Database
 from fmae_eval.output import OutputFormat, emit
@@ -77,6 +77,7 @@ def metrics(
     fmt: Annotated[OutputFormat, typer.Option("--format", help="Output format.")] = OutputFormat.table,
     out: Annotated[Optional[Path], typer.Option(help="Write the result to this file.", dir_okay=False)] = None,
     task: TaskOption = DEFAULT_TASK,
+    force: ForceOption = False,
 ) -> None:
     """Score runs with the Argoverse 2 leaderboard metrics, computed in SQL (queries/metrics.sql).
 
@@ -94,7 +95,7 @@ def metrics(
     with user_errors(interrupted="nothing was written"):
         database = Database(db)
         if out is not None:
-            database.refuse_as_output(out)
+            database.refuse_as_output(out, force=force)
         scores = api.metrics(database, run, by=split.value, city_groups=city_group or None, task=task.value)
         result, coverage = scores.table, scores.coverage
         if fmt is OutputFormat.table and out is None:

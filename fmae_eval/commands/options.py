@@ -33,6 +33,9 @@ ReadDbOption = Annotated[
                  "DuckDB views over its Parquet files)."),
 ]
 
+# --out naming an existing DuckDB database (told by its header) is refused without it
+ForceOption = Annotated[bool, typer.Option(
+    "--force", help="Overwrite --out even when it is an existing DuckDB database (refused without --force).")]
 
 
 # The forecasting task of a run (runs.task): one member per entry of fmae_eval/tasks.py TASKS, named

@@ -10,7 +10,7 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
-from fmae_eval.commands.options import ReadDbOption
+from fmae_eval.commands.options import ForceOption, ReadDbOption
 from fmae_eval.database.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.output import OutputFormat, emit
@@ -45,6 +45,7 @@ def sql(
                                                 dir_okay=False)] = None,
     write: Annotated[bool, typer.Option("--write", help="Open the database for writing (default: read-only, "
                                         "so it runs beside other readers).")] = False,
+    force: ForceOption = False,
 ) -> None:
     """Run SQL against an fmae database and print or save the result.
 
@@ -56,7 +57,7 @@ def sql(
     with user_errors(interrupted="the query was stopped; a single statement is undone whole"):
         database = Database(db)
         if out is not None:
-            database.refuse_as_output(out)
+            database.refuse_as_output(out, force=force)
         result = api.sql(database, query, name=name, params=_parse_params(param), write=write)
         if result is None:  # a statement with no result, e.g. DDL with --write
             console.print("ok")

@@ -12,7 +12,7 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.export_mcap import export_mcap
-from fmae_eval.commands.options import DEFAULT_TASK, DbOption, TaskOption
+from fmae_eval.commands.options import DEFAULT_TASK, DbOption, ForceOption, TaskOption
 from fmae_eval.database.db import Database
 from fmae_eval.exports.submission import (
     SubmissionProblem,
@@ -82,6 +82,7 @@ def export_submission(
     run: Annotated[str, typer.Option("--run", help="The run to export.")],
     out: Annotated[Path, typer.Option("--out", help="The parquet file to write.", dir_okay=False)],
     task: TaskOption = DEFAULT_TASK,
+    force: ForceOption = False,
 ) -> None:
     """Write a run as an Argoverse 2 challenge submission parquet (av2's ChallengeSubmission.from_parquet reads it).
 
@@ -89,9 +90,9 @@ def export_submission(
     track's rows in joint-world order, each world's probability on every track's row)."""
     with user_errors(interrupted="no file was written"):
         database = Database(db)
-        database.refuse_as_output(out)
+        database.refuse_as_output(out, force=force)
         with database.reader() as con:
-            written = write_submission(con, run, out, task.value)
+            written = write_submission(con, run, out, task.value, force=force)
     console.print(f"wrote {written} scenarios of run {escape(run)} to {escape(str(out))}")
 
 

@@ -39,11 +39,10 @@ from fmae_eval.database.schema import (
     pending_migrations,
 )
 from fmae_eval.errors import FmaeError, first_line
+from fmae_eval.files import DUCKDB_MAGIC, DUCKDB_MAGIC_OFFSET, is_duckdb_file
 
 _LOCK_HOLDER = re.compile(r"Conflicting lock is held in (.+?) \(PID (\d+)\)")
 _URL_SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]+:")
-_DUCKDB_MAGIC = b"DUCK"  # bytes 8..11 of every DuckDB database file
-_MAGIC_OFFSET = 8
 
 class DatabaseLockedError(FmaeError):
     """Another process holds the file (DuckDB allows one writer or many readers)."""
@@ -122,12 +121,14 @@ class Database:
             if not path.parent.is_dir():
                 raise FmaeError(f"{path}: folder {path.parent} does not exist; create it first")
             return
+        if not path.is_file():  # a FIFO or a device: never opened, a read could block or never end
+            raise FmaeError(f"{path}: not a regular file, so not a database file; pass a new path or an fmae .duckdb file")
         try:
             with open(path, "rb") as handle:
-                head = handle.read(_MAGIC_OFFSET + len(_DUCKDB_MAGIC))
+                head = handle.read(DUCKDB_MAGIC_OFFSET + len(DUCKDB_MAGIC))
         except OSError as exc:
             raise FmaeError(f"{path}: cannot read the file ({exc.strerror}); check its permissions") from None
-        if head and head[_MAGIC_OFFSET:] != _DUCKDB_MAGIC:
+        if head and head[DUCKDB_MAGIC_OFFSET:] != DUCKDB_MAGIC:
             raise FmaeError(f"{path}: not a DuckDB database file; pass a new path or an fmae .duckdb file")
 
     def connect(self, *, read_only: bool, external_access: bool = True) -> duckdb.DuckDBPyConnection:
@@ -195,14 +196,27 @@ class Database:
         finally:
             con.close()
 
-    def refuse_as_output(self, out: Path, option: str = "--out", inputs: tuple[Path, ...] = ()) -> None:
-        """Raises when writing `out` would overwrite this database, its WAL or one of `inputs`."""
+    def refuse_as_output(self, out: Path, option: str = "--out", inputs: tuple[Path, ...] = (),
+                         force: bool | None = None) -> None:
+        """Raises when writing `out` would overwrite this database, its WAL or one of `inputs`, or
+        another DuckDB database unless `force` (`refuse_database_overwrite`)."""
         protected = [(self.path, "the database"), (self.wal_path, "the database's write-ahead log")]
         protected += [(Path(p), "an input of this command") for p in inputs]
         target = Path(out)
         for path, what in protected:
             if _same_file(target, path):
                 raise FmaeError(f"{option} {out}: is {what} ({path}); choose another output file")
+        refuse_database_overwrite(target, option, force)
+
+
+def refuse_database_overwrite(out: Path, option: str = "--out", force: bool | None = None) -> None:
+    """Raises FmaeError when `out` is an existing DuckDB database (its header's magic bytes), which
+    no output of fmae may replace unless `force`. `force` None: the command has no --force (the
+    error then only says to choose another file)."""
+    if force or not is_duckdb_file(out):
+        return
+    how = "choose another file" + (", or pass --force to overwrite it" if force is not None else "")
+    raise FmaeError(f"{option} {out}: is an existing DuckDB database, which this would overwrite; {how}")
 
 
 def _same_file(a: Path, b: Path) -> bool:

@@ -89,6 +89,7 @@ class ExportConfig:
     scene: bool = True
     objects_topic: str = OBJECTS_TOPIC
     map_topic: str = MAP_TOPIC
+    force: bool = False  # replace an `out` that is an existing DuckDB database
 
     def check(self) -> None:
         """Raises FmaeError unless exactly one of ids / split is given, a city only with a split, `out` not a folder."""
@@ -291,7 +292,7 @@ def plan_export(config: ExportConfig) -> ExportPlan:
     """Checks everything (options, output path, scenarios, cities, runs) before anything is written."""
     config.check()
     config.db.require()
-    config.db.refuse_as_output(config.out)
+    config.db.refuse_as_output(config.out, force=config.force)
     runs = tuple(dict.fromkeys(config.runs))
     chosen = None if config.scenario_ids else select_scenario_ids(config.db, ScenarioSelection(
         split=config.split, cities=(config.city,) if config.city else ()))

@@ -26,9 +26,11 @@ Parquet files, with the columns and types of the database, and the SQL constants
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,9 +41,11 @@ from fmae_eval.database.parquet_folder import (
     MANIFEST,
     is_export,
     quote_name,
+    read_manifest,
     sql_literal,
 )
 from fmae_eval.errors import FmaeError, first_line
+from fmae_eval.files import display_path, owned_prefix, remove_orphans
 from fmae_eval.version import __version__
 
 SCENARIO_KEYED = ("scenarios", "object_states", "lane_segments", "focal_ground_truth", "scored_ground_truth",
@@ -49,6 +53,7 @@ SCENARIO_KEYED = ("scenarios", "object_states", "lane_segments", "focal_ground_t
 BY_RUN_TABLES = ("predictions", "joint_predictions")  # forecasts, partitioned by run
 BY_SCENARIO = ("split", "city")
 BY_RUN = ("run",)
+PARTIAL, OLD = "partial", "old"  # beside OUT: .OUT.partial-<owner> is being written, .OUT.old-<owner> replaced
 
 
 def _columns(con: duckdb.DuckDBPyConnection, table: str) -> list[tuple[str, str]]:
@@ -110,28 +115,89 @@ def export_parquet(con: duckdb.DuckDBPyConnection, out: Path, schema_versions: l
     return manifest
 
 
-def write_export(con: duckdb.DuckDBPyConnection, out: Path, schema_versions: list[int], replace: bool) -> dict:
-    """`export_parquet` into a folder beside `out`, renamed to `out` when complete (an existing
-    export there is replaced only with `replace`); nothing is left half-written."""
+def _export_entries(out: Path, protected: Sequence[Path]) -> list[Path]:
+    """The entries of the earlier export `out` that --replace removes: its manifest and the table
+    folders the manifest lists, each holding only folders and .parquet files. FmaeError (nothing
+    removed) when `out` holds anything else, or one of `protected` (the database, its WAL)."""
+    root = out.resolve()
+    for path in protected:
+        if Path(path).exists() and Path(path).resolve().is_relative_to(root):
+            raise FmaeError(f"--out {out}: holds {path}, the database; --replace would delete it: export to "
+                            "another folder")
+    tables = read_manifest(out).get("tables")
+    listed = {MANIFEST} | (set(tables) if isinstance(tables, dict) else set())
+    entries = sorted(out.iterdir())
+    foreign = [e.name for e in entries if e.name not in listed or not _written_by_export(e)]
+    if foreign:
+        shown = ", ".join(display_path(name) for name in foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise FmaeError(f"--out {out}: holds {shown} besides the export its manifest lists; --replace removes "
+                        "only an earlier export: move them out of the folder, or export to another folder")
+    return entries
+
+
+def _written_by_export(entry: Path) -> bool:
+    """Whether `entry` is what an export writes there: the manifest file, or a table folder of folders
+    and .parquet files (no links)."""
+    if entry.is_symlink():
+        return False
+    if entry.name == MANIFEST:
+        return entry.is_file()
+    if not entry.is_dir():
+        return False
+    for folder, dirs, files in os.walk(entry):
+        base = Path(folder)
+        if any((base / d).is_symlink() for d in dirs):
+            return False
+        if any(not f.endswith(".parquet") or (base / f).is_symlink() or not (base / f).is_file() for f in files):
+            return False
+    return True
+
+
+def _remove_export(folder: Path, entries: Sequence[str]) -> None:
+    """Removes the export entries `entries` of `folder`, then the folder when that leaves it empty."""
+    for name in entries:
+        entry = folder / name
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        folder.rmdir()
+
+
+def write_export(con: duckdb.DuckDBPyConnection, out: Path, schema_versions: list[int], replace: bool,
+                 protected: Sequence[Path] = ()) -> dict:
+    """`export_parquet` into a folder beside `out`, renamed to `out` when complete; nothing is left
+    half-written. An existing `out` is replaced only with `replace`, and only when it holds nothing
+    but an earlier export (the entries its manifest lists) and none of `protected` (the database):
+    those entries are all --replace removes. What killed exports left beside `out` (their
+    ``.OUT.partial-PID...`` and ``.OUT.old-PID...`` folders) is removed first."""
     out = Path(out)
+    remove_orphans(out.parent, f".{out.name}.{PARTIAL}-")
+    remove_orphans(out.parent, f".{out.name}.{OLD}-")
+    old_entries: list[Path] = []
     if out.exists() and not (replace and is_export(out)):
-        if out.is_dir() and not any(out.iterdir()):
+        if out.is_dir() and not out.is_symlink() and not any(out.iterdir()):
             out.rmdir()
         elif replace:
             raise FmaeError(f"--out {out}: exists and is not an fmae Parquet export; choose a new folder")
         else:
             raise FmaeError(f"--out {out}: exists; choose a new folder, or pass --replace to replace an earlier export")
+    elif out.exists():
+        if out.is_symlink():
+            raise FmaeError(f"--out {out}: is a link; --replace replaces only an export folder itself")
+        old_entries = _export_entries(out, protected)
     if not out.parent.is_dir():
         raise FmaeError(f"--out {out}: folder {out.parent} does not exist; create it first")
-    partial = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    partial = out.with_name(owned_prefix(f".{out.name}.{PARTIAL}-"))
     shutil.rmtree(partial, ignore_errors=True)
     try:
         manifest = export_parquet(con, partial, schema_versions)
         if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            old = out.with_name(owned_prefix(f".{out.name}.{OLD}-"))
             os.replace(out, old)
             os.replace(partial, out)
-            shutil.rmtree(old, ignore_errors=True)
+            _remove_export(old, [e.name for e in old_entries])
         else:
             os.replace(partial, out)
     except duckdb.Error as exc:

@@ -23,9 +23,10 @@ import pyarrow.parquet as pq
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
 from fmae_eval.constants import AV2_MAX_SCORED_MODES as MAX_MODES
+from fmae_eval.database.db import refuse_database_overwrite
 from fmae_eval.database.transaction import registered
 from fmae_eval.errors import FmaeError, first_line
-from fmae_eval.files import atomic_write
+from fmae_eval.files import atomic_write, check_regular
 from fmae_eval.predict.store import predictions_table
 from fmae_eval.tasks import SINGLE_AGENT, get_task
 
@@ -240,6 +241,7 @@ def read_submission(
     """
     layout = LAYOUTS[get_task(task).submission_layout]
     try:
+        check_regular(path)  # a FIFO or a device would block the read, or never end
         table = pq.read_table(path)
     except Exception as exc:
         raise FmaeError(f"{path}: not a readable parquet file ({first_line(exc)})") from exc
@@ -282,11 +284,14 @@ def read_submission(
     return rows, problems
 
 
-def write_submission(con: duckdb.DuckDBPyConnection, run: str, out: Path, task: str = SINGLE_AGENT) -> int:
+def write_submission(con: duckdb.DuckDBPyConnection, run: str, out: Path, task: str = SINGLE_AGENT,
+                     force: bool = False) -> int:
     """Writes run `run` as an av2 challenge submission parquet (atomically); returns scenarios written.
+    An `out` that is an existing DuckDB database is refused unless `force`.
 
     A multi-agent run: each scored track's rows in joint-mode order (the layout av2's
     ChallengeSubmission.to_parquet writes). FmaeError when the run is of the other task."""
+    refuse_database_overwrite(Path(out), force=force)
     found = con.execute("select coalesce(task, ?) from runs where run = ?", [SINGLE_AGENT, run]).fetchall()
     if found and found[0][0] != task:
         raise FmaeError(f"run {run} is a {found[0][0]} run, not {task}; export it with --task {found[0][0]}")

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fmae_eval.errors import FmaeError
-from fmae_eval.files import display_path
+from fmae_eval.files import MAP_SIZE_LIMIT_BYTES, display_path, read_regular
 from fmae_eval.ingest.lanes import LaneFields
 
 LANE_TYPES = {"road": "VEHICLE", "highway": "VEHICLE", "bicycle_lane": "BIKE", "bus_lane": "BUS"}
@@ -97,10 +97,11 @@ def _tags(element) -> dict[str, str]:
 
 
 def read_lanelet2(path: Path, origin: tuple[float, float] | None = None) -> Lanelet2Map:
-    """The lanelets of `path` as lane segments; FmaeError when the file cannot be used."""
+    """The lanelets of `path` as lane segments; FmaeError when the file cannot be used (not a regular
+    file, over MAP_SIZE_LIMIT_BYTES, not Lanelet2 OSM)."""
     name = display_path(path)
     try:
-        root = ET.parse(path).getroot()
+        root = ET.fromstring(read_regular(path, MAP_SIZE_LIMIT_BYTES, "a Lanelet2 map"))
     except (OSError, ET.ParseError) as exc:
         raise FmaeError(f"{name}: not a readable Lanelet2 OSM file ({exc})") from exc
     xyz = _node_coordinates(root, name, origin)

@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from fmae_eval.failures import one_line
+from fmae_eval.files import open_regular
 from fmae_eval.ingest.logs.decoding import EGO, MAP
 from fmae_eval.ingest.logs.stream import LogProblem, LogReader
 
@@ -25,7 +26,7 @@ class McapFileReader(LogReader):
     def open(self) -> None:
         """Opens the file and checks what its summary says, if it has one; raises LogProblem."""
         try:
-            self._stream = open(self.path, "rb")
+            self._stream = open_regular(self.path)
         except OSError as exc:
             raise LogProblem("read_log", f"cannot open {self.name} ({one_line(exc)})") from exc
         from mcap.reader import SeekingReader  # lazy: the mcap package loads when a log is read
@@ -97,7 +98,7 @@ def count_mcap_frames(logs: list[Path], objects_topic: str) -> int | None:
     total = 0
     for log in logs:
         try:
-            with open(log, "rb") as stream:
+            with open_regular(log) as stream:
                 summary = SeekingReader(stream).get_summary()
         except Exception:
             return None

@@ -109,7 +109,7 @@ class LogSource:
         if options.map_path is None:
             return FoundLogs(logs, run)
         map_path = Path(options.map_path)
-        if not map_path.is_file():
+        if not map_path.exists():
             raise FmaeError(f"--map {options.map_path}: no such file; give a Lanelet2 OSM map")
         lanelets = read_lanelet2(map_path, options.map_origin)
         run = with_fields(run, map_file=map_path, static_map=MapVersion(0, 0, lanelets.lanes))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import msgspec
 
 from fmae_eval.failures import one_line
+from fmae_eval.files import MAP_SIZE_LIMIT_BYTES, read_regular
 from fmae_eval.ingest.lanes import LaneFields, ParsedMap
 from fmae_eval.ingest.tables import BadInput
 from fmae_eval.sources.av2.discover import ScenarioSource
@@ -59,7 +60,8 @@ def _why_map_is_bad(data: bytes, map_name: str, typed_error: msgspec.MsgspecErro
 
 
 def read_map(source: ScenarioSource) -> ParsedMap:
-    """The scenario's map JSON, parsed; raises BadInput ("read_map") if it is missing, unreadable or malformed."""
+    """The scenario's map JSON, parsed; raises BadInput ("read_map") if it is missing, unreadable (not a
+    regular file, or over MAP_SIZE_LIMIT_BYTES) or malformed."""
     if source.map_path is None:
         raise BadInput(
             "read_map",
@@ -67,7 +69,7 @@ def read_map(source: ScenarioSource) -> ParsedMap:
         )
     map_name = source.map_path.name
     try:
-        data = source.map_path.read_bytes()
+        data = read_regular(source.map_path, MAP_SIZE_LIMIT_BYTES, "an AV2 map")
     except OSError as exc:
         raise BadInput("read_map", f"unreadable map {map_name} ({one_line(exc)})") from exc
     try:

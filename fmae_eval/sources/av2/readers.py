@@ -14,8 +14,6 @@ import ctypes
 import gc
 import multiprocessing as mp
 import os
-import re
-import shutil
 import signal
 import sys
 import tempfile
@@ -29,9 +27,9 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from fmae_eval.database.holders import process_alive
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, one_line
+from fmae_eval.files import remove_orphans
 from fmae_eval.ingest.tables import TableBatch
 from fmae_eval.sources.av2.discover import ScenarioSource
 from fmae_eval.sources.av2.scenario import read_av2_chunk
@@ -108,7 +106,6 @@ def _read_chunk_to_files(
 
 SHM_MIN_FREE_BYTES = 512 * 2**20  # the in-flight window needs ~70 MB; containers often give /dev/shm 64 MB
 SPILL_PREFIX = "fmae-ingest-"
-_SPILL_OWNER = re.compile(rf"{re.escape(SPILL_PREFIX)}(\d+)-")
 SHM = Path("/dev/shm")
 
 
@@ -128,16 +125,7 @@ def remove_stale_spill_folders(bases: list[Path] | None = None) -> list[Path]:
     say) and returns them; folders of live processes, and folders named otherwise, stay."""
     removed = []
     for base in bases if bases is not None else [SHM, Path(tempfile.gettempdir())]:
-        try:
-            folders = list(base.glob(f"{SPILL_PREFIX}*"))
-        except OSError:
-            continue
-        for folder in folders:
-            owner = _SPILL_OWNER.match(folder.name)
-            if owner is None or not folder.is_dir() or process_alive(int(owner.group(1))):
-                continue
-            shutil.rmtree(folder, ignore_errors=True)
-            removed.append(folder)
+        removed.extend(remove_orphans(base, SPILL_PREFIX, keep=lambda entry: not entry.is_dir()))
     return removed
 
 

@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX
 from fmae_eval.failures import IngestFailure, one_line
+from fmae_eval.files import check_regular
 from fmae_eval.ingest.lanes import ParsedMap, lanes_table
 from fmae_eval.ingest.tables import (
     FLOAT_COLUMNS,
@@ -97,6 +98,7 @@ class _Part:
 def _read_track_table(source: ScenarioSource) -> pa.Table:
     """The scenario file's track columns, every required one present and without nulls."""
     try:
+        check_regular(source.parquet_path)  # a FIFO or a device would block the read, or never end
         # string columns come back dictionary-encoded straight from the parquet pages; one thread,
         # no pre-buffering: these files are small and each reader process has a core of its own
         parquet = pq.ParquetFile(source.parquet_path, pre_buffer=False, read_dictionary=DICTIONARY_COLUMNS)

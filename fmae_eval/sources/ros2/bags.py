@@ -18,7 +18,7 @@ from pathlib import Path
 
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import one_line
-from fmae_eval.files import display_path
+from fmae_eval.files import METADATA_SIZE_LIMIT_BYTES, check_regular, display_path, open_regular, read_regular
 from fmae_eval.ingest.logs.decoding import Decoder
 from fmae_eval.ingest.logs.mcap_files import McapFileReader, count_mcap_frames
 from fmae_eval.ingest.logs.stream import LogProblem, LogSettings, MetadataRule
@@ -51,31 +51,65 @@ def discover_bags(paths: list[Path]) -> list[Path]:
     return list(dict.fromkeys(bags))
 
 
-def bag_parts(bag: Path) -> list[Path]:
-    """The files of a bag, in order; raises LogProblem for a folder whose metadata.yaml cannot be used."""
-    if not bag.is_dir():
-        return [bag]
+def _bag_information(bag: Path) -> dict:
+    """metadata.yaml's rosbag2_bagfile_information (read only as a regular file of at most
+    METADATA_SIZE_LIMIT_BYTES); raises LogProblem naming the bag when it cannot be used."""
     from ruamel.yaml import YAML  # lazy: ruamel.yaml: only for rosbag2 folders
 
     try:
-        info = YAML(typ="safe").load((bag / METADATA).read_text())["rosbag2_bagfile_information"]
-        files = [bag / f for f in info["relative_file_paths"]]
+        text = read_regular(bag / METADATA, METADATA_SIZE_LIMIT_BYTES, f"a rosbag2 {METADATA}").decode("utf-8")
+        info = YAML(typ="safe").load(text)["rosbag2_bagfile_information"]
+        if not isinstance(info, dict):
+            raise ValueError("rosbag2_bagfile_information is not a mapping")
+        return info
     except Exception as exc:
         raise LogProblem("read_log", f"{METADATA} of {display_path(bag)} cannot be read ({one_line(exc)}); a "
                                      "rosbag2 folder's metadata.yaml lists its files") from exc
-    missing = [f.name for f in files if not f.is_file()]
-    if missing:
-        raise LogProblem("read_log", f"the bag lists {', '.join(missing)}, which is not in {display_path(bag)}")
-    if not files:
+
+
+def _listed_file(bag: Path, folder: Path, entry: object) -> Path:
+    """The file a relative_file_paths entry names: a regular file inside the bag's folder once every
+    link is resolved; raises LogProblem naming the bag and the entry otherwise."""
+    where = f"{METADATA} of {display_path(bag)} lists"
+    if not isinstance(entry, str) or not entry:
+        raise LogProblem("read_log", f"{where} {entry!r} in relative_file_paths, which is not a file name; "
+                                     "each entry names a file of the bag's folder")
+    try:
+        path = (bag / entry).resolve()
+    except (OSError, ValueError, RuntimeError) as exc:  # a NUL in the name, a loop of links
+        raise LogProblem("read_log", f"{where} {display_path(entry)}, which cannot be resolved ({one_line(exc)})"
+                         ) from exc
+    if not path.is_relative_to(folder):
+        raise LogProblem("read_log", f"{where} {display_path(entry)}, which is {display_path(path)}, outside the "
+                                     "bag's folder; a bag's files must lie in its folder")
+    if not path.exists():
+        raise LogProblem("read_log", f"the bag lists {display_path(entry)}, which is not in {display_path(bag)}")
+    try:
+        check_regular(path)
+    except OSError as exc:
+        raise LogProblem("read_log", f"{where} {display_path(entry)}: {exc}") from exc
+    return bag / entry
+
+
+def bag_parts(bag: Path) -> list[Path]:
+    """The files of a bag, in order; raises LogProblem for a folder whose metadata.yaml cannot be
+    used: unreadable, listing no file, or a file that is missing, outside the folder (links
+    resolved) or not a regular file."""
+    if not bag.is_dir():
+        return [bag]
+    entries = _bag_information(bag).get("relative_file_paths")
+    if not isinstance(entries, list):
+        raise LogProblem("read_log", f"{METADATA} of {display_path(bag)} has no relative_file_paths list; a "
+                                     "rosbag2 folder's metadata.yaml lists its files")
+    if not entries:
         raise LogProblem("read_log", f"{METADATA} of {display_path(bag)} lists no files")
-    return files
+    folder = bag.resolve()
+    return [_listed_file(bag, folder, entry) for entry in entries]
 
 
 def _metadata_count(bag: Path, topic: str) -> int | None:
-    from ruamel.yaml import YAML  # lazy: ruamel.yaml: only for rosbag2 folders
-
     try:
-        info = YAML(typ="safe").load((bag / METADATA).read_text())["rosbag2_bagfile_information"]
+        info = _bag_information(bag)
         return sum(int(t["message_count"]) for t in info["topics_with_message_count"]
                    if t["topic_metadata"]["name"] == topic)
     except Exception:
@@ -90,13 +124,14 @@ def count_bag_frames(bags: list[Path], objects_topic: str) -> int | None:
             n = _metadata_count(bag, objects_topic)
         elif bag.suffix == ".db3":
             try:
+                check_regular(bag)
                 con = sqlite3.connect(f"file:{bag}?mode=ro", uri=True)
                 try:
                     n = con.execute("select count(*) from messages m join topics t on m.topic_id = t.id "
                                     "where t.name = ?", [objects_topic]).fetchone()[0]
                 finally:
                     con.close()
-            except sqlite3.Error:
+            except (OSError, sqlite3.Error):
                 n = None
         else:
             n = count_mcap_frames([bag], objects_topic)
@@ -138,7 +173,7 @@ class BagReader(McapFileReader):
             if self._stream is None or self.path.is_dir():
                 self.close()
                 try:
-                    self._stream = open(part, "rb")
+                    self._stream = open_regular(part)
                 except OSError as exc:
                     raise LogProblem("read_log", f"cannot open {display_path(part)} ({one_line(exc)})") from exc
             else:
@@ -151,8 +186,9 @@ class BagReader(McapFileReader):
         where = f"{display_path(part)}"
         row = 0
         try:
+            check_regular(part)
             con = sqlite3.connect(f"file:{part}?mode=ro", uri=True)
-        except sqlite3.Error as exc:
+        except (OSError, sqlite3.Error) as exc:
             raise LogProblem("read_log", f"cannot open {where} as a rosbag2 sqlite3 file ({one_line(exc)})") from exc
         try:
             tables = {r[0] for r in con.execute("select name from sqlite_master where type = 'table'")}
