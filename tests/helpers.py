@@ -35,6 +35,21 @@ def start_fmae(*args: str) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True, env=env, cwd=REPO_ROOT)
 
 
+def run_fmae(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess:
+    """`fmae ARGS...` run to its end in a subprocess; a run past `timeout_s` (a hang, say on a FIFO) is
+    killed and fails the test instead of blocking the suite."""
+    import pytest
+
+    process = start_fmae(*args)
+    try:
+        stdout, stderr = process.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.communicate()
+        pytest.fail(f"fmae {' '.join(args)} still ran after {timeout_s} s (hung); killed")
+    return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
+
+
 def message_lines(stderr: str) -> list[str]:
     """stderr without the progress bar's lines."""
     return [line for line in stderr.splitlines() if line.strip() and "scenarios/s" not in line]

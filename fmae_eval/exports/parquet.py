@@ -30,6 +30,7 @@ import contextlib
 import json
 import os
 import shutil
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -82,7 +83,7 @@ def _select(table: str, columns: list[str], partition_by: tuple[str, ...]) -> st
 
 
 def export_parquet(con: duckdb.DuckDBPyConnection, out: Path, schema_versions: list[int]) -> dict[str, Any]:
-    """Writes every table of the database `con` reads into the new folder `out`; returns the manifest.
+    """Writes every table of the database `con` reads into the new (or empty) folder `out`; returns the manifest.
 
     `con` should be read-only: everything is read in one transaction, so the export is one
     snapshot of the database.
@@ -92,7 +93,9 @@ def export_parquet(con: duckdb.DuckDBPyConnection, out: Path, schema_versions: l
         "and table_catalog = current_database() order by table_name").fetchall()]
     manifest: dict[str, Any] = {"format": FORMAT, "fmae_version": __version__, "schema_versions": schema_versions,
                                 "tables": {}}
-    out.mkdir(parents=True)
+    out.mkdir(parents=True, exist_ok=True)
+    if any(out.iterdir()):
+        raise FmaeError(f"{out}: not empty; an export is written into a new folder")
     con.execute("begin transaction")
     try:
         for table in tables:
@@ -127,7 +130,7 @@ def _export_entries(out: Path, protected: Sequence[Path]) -> list[Path]:
     tables = read_manifest(out).get("tables")
     listed = {MANIFEST} | (set(tables) if isinstance(tables, dict) else set())
     entries = sorted(out.iterdir())
-    foreign = [e.name for e in entries if e.name not in listed or not _written_by_export(e)]
+    foreign = [f for f in (_foreign(e, listed) for e in entries) if f is not None]
     if foreign:
         shown = ", ".join(display_path(name) for name in foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         raise FmaeError(f"--out {out}: holds {shown} besides the export its manifest lists; --replace removes "
@@ -135,22 +138,26 @@ def _export_entries(out: Path, protected: Sequence[Path]) -> list[Path]:
     return entries
 
 
-def _written_by_export(entry: Path) -> bool:
-    """Whether `entry` is what an export writes there: the manifest file, or a table folder of folders
-    and .parquet files (no links)."""
-    if entry.is_symlink():
-        return False
+def _foreign(entry: Path, listed: set[str]) -> str | None:
+    """None when `entry` is what an export writes there (the manifest file, or a table folder the
+    manifest lists, of folders and .parquet files, no links); else the first thing in it that is not,
+    relative to the export folder."""
+    if entry.name not in listed or entry.is_symlink():
+        return entry.name
     if entry.name == MANIFEST:
-        return entry.is_file()
+        return None if entry.is_file() else entry.name
     if not entry.is_dir():
-        return False
+        return entry.name
     for folder, dirs, files in os.walk(entry):
         base = Path(folder)
-        if any((base / d).is_symlink() for d in dirs):
-            return False
-        if any(not f.endswith(".parquet") or (base / f).is_symlink() or not (base / f).is_file() for f in files):
-            return False
-    return True
+        for name in sorted(dirs):
+            if (base / name).is_symlink():
+                return str((base / name).relative_to(entry.parent))
+        for name in sorted(files):
+            path = base / name
+            if not name.endswith(".parquet") or path.is_symlink() or not path.is_file():
+                return str(path.relative_to(entry.parent))
+    return None
 
 
 def _remove_export(folder: Path, entries: Sequence[str]) -> None:
@@ -189,14 +196,17 @@ def write_export(con: duckdb.DuckDBPyConnection, out: Path, schema_versions: lis
         old_entries = _export_entries(out, protected)
     if not out.parent.is_dir():
         raise FmaeError(f"--out {out}: folder {out.parent} does not exist; create it first")
-    partial = out.with_name(owned_prefix(f".{out.name}.{PARTIAL}-"))
-    shutil.rmtree(partial, ignore_errors=True)
+    partial = Path(tempfile.mkdtemp(prefix=owned_prefix(f".{out.name}.{PARTIAL}-"), dir=out.parent))
     try:
         manifest = export_parquet(con, partial, schema_versions)
         if out.exists():
-            old = out.with_name(owned_prefix(f".{out.name}.{OLD}-"))
+            old = Path(tempfile.mkdtemp(prefix=owned_prefix(f".{out.name}.{OLD}-"), dir=out.parent))
             os.replace(out, old)
-            os.replace(partial, out)
+            try:
+                os.replace(partial, out)
+            except BaseException:
+                os.replace(old, out)  # the earlier export back in place
+                raise
             _remove_export(old, [e.name for e in old_entries])
         else:
             os.replace(partial, out)

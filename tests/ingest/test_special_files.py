@@ -1,0 +1,70 @@
+"""Inputs that are not regular files, or too large, in an AV2 tree (issue 22, item 12): a map that
+is a link to a FIFO or to /dev/zero, a scenario parquet that is a FIFO, a map over the size limit.
+Each is one scenario's ingest_errors row under the stage of the file at fault (read_map for a map,
+read_tracks for the parquet), the others land, and nothing blocks: every command runs with a
+timeout. The same for the files the import commands read."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+from fmae_eval.database.db import connect
+from fmae_eval.files import MAP_SIZE_LIMIT_BYTES
+from tests.consistency import assert_consistent
+from tests.helpers import ingest_into, run_fmae
+
+
+def _rows(db: Path, sql: str) -> list[tuple]:
+    con = connect(db, read_only=True)
+    try:
+        return con.execute(sql).fetchall()
+    finally:
+        con.close()
+
+
+def test_fifos_devices_and_huge_maps_are_one_scenarios_failure_each(synthetic_datasets, tmp_path: Path) -> None:
+    data = tmp_path / "scenarios"
+    shutil.copytree(synthetic_datasets(flat=(5, 31)), data)
+    folders = sorted(p for p in data.iterdir() if p.is_dir())
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    os.mkfifo(elsewhere / "map.json")
+
+    def map_of(folder: Path) -> Path:
+        return next(folder.glob("log_map_archive_*.json"))
+
+    fifo_map, zero_map, huge_map = (map_of(f) for f in folders[:3])
+    fifo_map.unlink()
+    fifo_map.symlink_to(elsewhere / "map.json")  # a symlinked map, as a user's tree has them
+    zero_map.unlink()
+    zero_map.symlink_to("/dev/zero")
+    with open(huge_map, "r+b") as stream:
+        stream.truncate(MAP_SIZE_LIMIT_BYTES + 1)  # sparse: only the size is large
+    fifo_parquet = next(folders[3].glob("scenario_*.parquet"))
+    fifo_parquet.unlink()
+    os.mkfifo(fifo_parquet)
+    db = tmp_path / "av2.duckdb"
+    done = run_fmae("ingest", "av2", str(data), "--db", str(db), "--workers", "1")
+    assert done.returncode == 1, done.stderr
+    errors = {uri: (stage, error) for uri, stage, error in _rows(db, "select source_uri, stage, error from ingest_errors")}
+    assert errors.keys() == {str(fifo_map), str(zero_map), str(huge_map), str(fifo_parquet)}, errors
+    assert errors[str(fifo_map)][0] == "read_map" and "a FIFO" in errors[str(fifo_map)][1]
+    assert errors[str(zero_map)][0] == "read_map" and "a character device" in errors[str(zero_map)][1]
+    assert errors[str(huge_map)][0] == "read_map" and "larger than 256 MiB" in errors[str(huge_map)][1]
+    assert errors[str(fifo_parquet)][0] == "read_tracks" and "a FIFO" in errors[str(fifo_parquet)][1]
+    assert all("not a regular file" in errors[str(p)][1] for p in (fifo_map, zero_map, fifo_parquet))
+    assert _rows(db, "select count(*) from scenarios")[0][0] == 1
+    assert_consistent(db)
+
+
+def test_import_submission_of_a_fifo_is_one_line(synth_dataset: Path, tmp_path: Path) -> None:
+    db = ingest_into(tmp_path / "db.duckdb", synth_dataset)
+    fifo = tmp_path / "submission.parquet"
+    os.mkfifo(fifo)
+    done = run_fmae("import", "submission", str(fifo), "--db", str(db), "--run", "x", timeout_s=60)
+    assert done.returncode == 2, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and str(fifo) in lines[0] and "a FIFO" in lines[0], lines
+    assert_consistent(db)
