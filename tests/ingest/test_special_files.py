@@ -2,7 +2,7 @@
 is a link to a FIFO or to /dev/zero, a scenario parquet that is a FIFO, a map over the size limit.
 Each is one scenario's ingest_errors row under the stage of the file at fault (read_map for a map,
 read_tracks for the parquet), the others land, and nothing blocks: every command runs with a
-timeout. The same for the files the import commands read."""
+timeout. The same for an MCAP log, the database file and the files the import commands read."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from fmae_eval.database.db import connect
 from fmae_eval.files import MAP_SIZE_LIMIT_BYTES
 from tests.consistency import assert_consistent
 from tests.helpers import ingest_into, run_fmae
+from tests.mcap.helpers import road_frames, write_road_log
 
 
 def _rows(db: Path, sql: str) -> list[tuple]:
@@ -68,3 +69,27 @@ def test_import_submission_of_a_fifo_is_one_line(synth_dataset: Path, tmp_path: 
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and str(fifo) in lines[0] and "a FIFO" in lines[0], lines
     assert_consistent(db)
+
+
+def test_an_mcap_log_that_is_a_fifo_is_one_logs_failure(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    good = write_road_log(logs / "good.mcap", road_frames(300))
+    fifo = logs / "piped.mcap"
+    os.mkfifo(fifo)
+    db = tmp_path / "mcap.duckdb"
+    done = run_fmae("ingest", "mcap", str(logs), "--db", str(db))
+    assert done.returncode == 1, done.stderr
+    (uri, stage, error), = _rows(db, "select source_uri, stage, error from ingest_errors")
+    assert (uri, stage) == (str(fifo), "read_log") and "a FIFO" in error, error
+    assert {s.split("#")[0] for (s,) in _rows(db, "select source_uri from scenarios")} == {str(good)}
+    assert_consistent(db)
+
+
+def test_a_db_that_is_a_fifo_is_one_line(synth_dataset: Path, tmp_path: Path) -> None:
+    fifo = tmp_path / "fmae.duckdb"
+    os.mkfifo(fifo)
+    done = run_fmae("ingest", "av2", str(synth_dataset), "--db", str(fifo), timeout_s=60)
+    assert done.returncode == 2, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and str(fifo) in lines[0] and "not a regular file" in lines[0], lines

@@ -72,7 +72,8 @@ def _listed_file(bag: Path, folder: Path, entry: object) -> Path:
     link is resolved; raises LogProblem naming the bag and the entry otherwise."""
     where = f"{METADATA} of {display_path(bag)} lists"
     if not isinstance(entry, str) or not entry:
-        raise LogProblem("read_log", f"{where} {entry!r} in relative_file_paths, which is not a file name; "
+        shown = repr(entry) if len(repr(entry)) <= 60 else repr(entry)[:57] + "..."
+        raise LogProblem("read_log", f"{where} {shown} in relative_file_paths, which is not a file name; "
                                      "each entry names a file of the bag's folder")
     try:
         path = (bag / entry).resolve()
