@@ -105,10 +105,18 @@ def read_regular(path: Path | str, limit: int, what: str = "this file") -> bytes
     """The bytes of the regular file `path`, at most `limit` of them (UnreadableFile beyond: a file
     that grows while read, or one whose size the system does not report, is cut off there)."""
     with open_regular(path, limit, what) as stream:
-        data = stream.read(limit + 1)
-    if len(data) > limit:
+        # read what the file's size says (never a buffer of `limit` bytes), then on to the limit
+        want, chunks, total = min(os.fstat(stream.fileno()).st_size, limit) + 1, [], 0
+        while total <= limit:
+            chunk = stream.read(min(want, limit + 1 - total))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+            want = MiB
+    if total > limit:
         raise _refuse_size(path, limit, what)
-    return data
+    return b"".join(chunks)
 
 
 def is_duckdb_file(path: Path | str) -> bool:
