@@ -46,6 +46,7 @@ def export_parquet(db: str | Path | Database, out: str | Path, *, replace: bool 
     database = _database(db).require()
     out = Path(out)
     database.refuse_as_output(out)
-    with database.reader() as con:
+    # the export's COPY writes beside `out` (then renamed into place): the one folder it may write
+    with database.reader(folders=[out.resolve().parent]) as con:
         versions = sorted(r[0] for r in con.execute("select version from schema_version").fetchall())
         return write_export(con, out, versions, replace)

@@ -44,12 +44,19 @@ def sql(
     out: Annotated[Optional[Path], typer.Option(help="Write the result to this file instead of the terminal.",
                                                 dir_okay=False)] = None,
     write: Annotated[bool, typer.Option("--write", help="Open the database for writing (default: read-only, "
-                                        "so it runs beside other readers).")] = False,
+                                        "so it runs beside other readers); other files stay out of reach.")] = False,
+    allow_dir: Annotated[list[Path], typer.Option(
+        "--allow-dir", help="Let the query read the files under this folder (read_parquet, read_csv, ...; "
+        "repeatable). Nothing is written there: COPY, EXPORT and ATTACH are refused.", file_okay=False)] = [],
 ) -> None:
     """Run SQL against an fmae database and print or save the result.
 
     The database is a plain DuckDB file: `duckdb fmae.duckdb` or `duckdb.connect("fmae.duckdb")`
     in Python open it too. Tables: scenarios, object_states, lane_segments, ingest_errors.
+
+    The query reaches the database only: it reads and writes no other file (no COPY ... TO,
+    read_csv, read_text, ATTACH), installs or loads no extension, changes no setting; --allow-dir
+    DIR lets it read the files under DIR. --out is written by fmae, not by the query.
     """
     from fmae_eval import api
 
@@ -57,7 +64,7 @@ def sql(
         database = Database(db)
         if out is not None:
             database.refuse_as_output(out)
-        result = api.sql(database, query, name=name, params=_parse_params(param), write=write)
+        result = api.sql(database, query, name=name, params=_parse_params(param), write=write, allow_dirs=allow_dir)
         if result is None:  # a statement with no result, e.g. DDL with --write
             console.print("ok")
             return

@@ -23,7 +23,7 @@ and `transaction` / `registered`, the two context managers every writer uses, in
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +31,7 @@ from pathlib import Path
 import duckdb
 
 from fmae_eval.database import parquet_folder
+from fmae_eval.database.sandbox import open_duckdb
 from fmae_eval.database.schema import (
     apply_schema,
     check_version,
@@ -130,20 +131,24 @@ class Database:
         if head and head[_MAGIC_OFFSET:] != _DUCKDB_MAGIC:
             raise FmaeError(f"{path}: not a DuckDB database file; pass a new path or an fmae .duckdb file")
 
-    def connect(self, *, read_only: bool, external_access: bool = True) -> duckdb.DuckDBPyConnection:
+    def connect(self, *, read_only: bool, closed: bool | None = None, folders: Sequence[Path] = (),
+                files: Sequence[Path] = ()) -> duckdb.DuckDBPyConnection:
         """Opens the file; the caller closes the connection (or use `reader()` / `writer()`).
 
-        A write open creates the file if needed and brings its schema up to date. With
-        ``external_access=False`` SQL can read nothing but this database (files, URLs and
-        extensions are off): the connection that runs a user's `--where` predicate.
+        A write open creates the file if needed and brings its schema up to date. A read-only
+        open is *closed* (sandbox.py): SQL on it reads and writes nothing but this database and
+        the `folders` and `files` named (no other file, URL or extension; no ATTACH, COPY or
+        INSTALL), and cannot change a setting. ``closed=True`` closes a write open the same way
+        (`fmae sql --write`, `fmae merge`); ``closed=False`` opens a read-only one without it.
         """
+        if closed is None:
+            closed = read_only
         if read_only:
             self.require()
         self.check_file()
         if self.is_export():
-            return self._open_export(read_only, external_access)
-        config = {} if external_access else {"enable_external_access": False}
-        con = self._open(read_only, config)
+            return self._open_export(read_only, folders, files)
+        con = self._open(read_only, closed, folders, files)
         try:
             check_version(con, self.path)
             if read_only and pending_migrations(con):
@@ -151,7 +156,7 @@ class Database:
                 # schema is brought up to date once (a short write open), then the file is read
                 con.close()
                 self.connect(read_only=False).close()
-                con = self._open(read_only, config)
+                con = self._open(read_only, closed, folders, files)
             if read_only:
                 define_sql_objects(con, temporary=True)
             else:
@@ -161,13 +166,14 @@ class Database:
             raise
         return con
 
-    def _open(self, read_only: bool, config: dict) -> duckdb.DuckDBPyConnection:
+    def _open(self, read_only: bool, closed: bool, folders: Sequence[Path],
+              files: Sequence[Path]) -> duckdb.DuckDBPyConnection:
         try:
-            return duckdb.connect(str(self.path), read_only=read_only, config=config)
+            return open_duckdb(str(self.path), read_only=read_only, closed=closed, folders=folders, files=files)
         except duckdb.Error as exc:
             raise explain_open_error(self.path, exc) from exc
 
-    def _open_export(self, read_only: bool, external_access: bool) -> duckdb.DuckDBPyConnection:
+    def _open_export(self, read_only: bool, folders: Sequence[Path], files: Sequence[Path]) -> duckdb.DuckDBPyConnection:
         if not read_only:
             raise FmaeError(f"{self.path}: is a Parquet export (`fmae export parquet`), which is read-only; write to "
                             "the database it was exported from")
@@ -175,12 +181,12 @@ class Database:
         if newer and max(newer) > max(known_versions()):
             raise FmaeError(f"{self.path}: exported by a newer fmae (schema version {max(newer)}, this one knows up "
                             f"to {max(known_versions())}); upgrade fmae to read it")
-        return parquet_folder.open_export(self.path, external_access=external_access)
+        return parquet_folder.open_export(self.path, folders=folders, files=files)
 
     @contextmanager
-    def reader(self, *, external_access: bool = True) -> Iterator[duckdb.DuckDBPyConnection]:
-        """A read-only connection, closed on exit."""
-        con = self.connect(read_only=True, external_access=external_access)
+    def reader(self, *, folders: Sequence[Path] = ()) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A read-only connection (closed to everything but the database and `folders`), closed on exit."""
+        con = self.connect(read_only=True, folders=folders)
         try:
             yield con
         finally:

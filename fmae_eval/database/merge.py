@@ -18,6 +18,7 @@ from pathlib import Path
 import duckdb
 
 from fmae_eval.database.db import Database
+from fmae_eval.database.parquet_folder import quote_name
 from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError, first_line
 
@@ -42,18 +43,19 @@ def _tables(con: duckdb.DuckDBPyConnection, catalog: str) -> list[str]:
 
 
 def _versions(con: duckdb.DuckDBPyConnection, catalog: str) -> set[int]:
-    return {r[0] for r in con.execute(f'select version from "{catalog}".main.schema_version').fetchall()}
+    return {r[0] for r in con.execute(f"select version from {quote_name(catalog)}.main.schema_version").fetchall()}
 
 
 def _merge_part(con: duckdb.DuckDBPyConnection, target: Database, part: Path) -> PartResult:
     Database(part).require().check_file()
     try:
-        con.execute(f"attach ? as {ALIAS} (read_only)", [str(part)])
+        con.execute(f"attach ? as {ALIAS} (read_only)", [str(Path(part).resolve())])
     except duckdb.Error as exc:
         raise FmaeError(f"{part}: cannot open it read-only: {first_line(exc)}") from None
-    cat = _main_catalog(con)
+    main = _main_catalog(con)
+    cat = quote_name(main)
     try:
-        mine, theirs = _versions(con, cat), _versions(con, ALIAS)
+        mine, theirs = _versions(con, main), _versions(con, ALIAS)
         if mine != theirs:
             newer = "a newer" if max(theirs, default=0) > max(mine, default=0) else "an older"
             raise FmaeError(f"{part}: made by {newer} fmae (schema versions differ from {target}); open it for "
@@ -61,29 +63,29 @@ def _merge_part(con: duckdb.DuckDBPyConnection, target: Database, part: Path) ->
         total, present, same = con.execute(f"""
             select count(*), count(s.scenario_id),
                    count(*) filter (s.ingested_at = p.ingested_at and s.source_uri = p.source_uri)
-            from {ALIAS}.main.scenarios p left join "{cat}".main.scenarios s using (scenario_id)""").fetchall()[0]
+            from {ALIAS}.main.scenarios p left join {cat}.main.scenarios s using (scenario_id)""").fetchall()[0]
         if total and same == total:
             return PartResult(part, 0, "already merged", f"{part}: already merged (its {total} scenarios are in "
                               f"{target} with the same ingest); skipped")
         if present:
             example = con.execute(f"select min(scenario_id) from {ALIAS}.main.scenarios "
-                                  f'where scenario_id in (select scenario_id from "{cat}".main.scenarios)').fetchall()[0][0]
+                                  f"where scenario_id in (select scenario_id from {cat}.main.scenarios)").fetchall()[0][0]
             return PartResult(part, 0, "refused", f"{part}: refused, {present} of its {total} scenarios are already "
                               f"in {target} (e.g. {example}); nothing of it was merged; shards must not overlap "
                               "(ingest each with its own --shard I/N)")
         tables = [t for t in _tables(con, ALIAS) if t not in NOT_MERGED]
-        missing = sorted(set(tables) - set(_tables(con, cat)))
+        missing = sorted(set(tables) - set(_tables(con, main)))
         if missing:
             raise FmaeError(f"{part}: has tables {target} lacks ({', '.join(missing)}); merge with the fmae that made it")
         try:
             with transaction(con):
                 for table in tables:
-                    con.execute(f'insert into "{cat}".main."{table}" by name select * from {ALIAS}.main."{table}"')
+                    con.execute(f"insert into {cat}.main.{quote_name(table)} by name select * from {ALIAS}.main.{quote_name(table)}")
         except duckdb.Error as exc:
             return PartResult(part, 0, "refused", f"{part}: refused, copying it failed ({first_line(exc)}); nothing "
                               "of it was merged")
         skipped = [t for t in _tables(con, ALIAS) if t in NOT_MERGED and t != "schema_version"
-                   and con.execute(f'select count(*) from {ALIAS}.main."{t}"').fetchall()[0][0]]
+                   and con.execute(f"select count(*) from {ALIAS}.main.{quote_name(t)}").fetchall()[0][0]]
         note = f" (not merged: {', '.join(skipped)}; predict and train on the merged database)" if skipped else ""
         return PartResult(part, int(total), "merged", f"{part}: merged {total} scenarios{note}")
     finally:
@@ -114,7 +116,10 @@ def merge(parts: Sequence[Path], target: Database) -> list[PartResult]:
             raise FmaeError(f"{part}: is the target database --db {target}; list only the parts")
         seen.add(key)
     results = []
-    with target.writer() as con:
+    # closed (sandbox.py): the parts (and their write-ahead logs) are the only files it may read, so a
+    # part's views or macros read nothing else
+    allowed = [p for part in parts for p in (Path(part), Database(part).wal_path)]
+    with target.connect(read_only=False, closed=True, files=allowed) as con:
         for part in parts:
             try:
                 results.append(_merge_part(con, target, Path(part)))

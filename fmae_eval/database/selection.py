@@ -80,7 +80,7 @@ def validate_where(con: duckdb.DuckDBPyConnection, where: str) -> None:
 
 
 def select_scenario_ids(db: Database, selection: ScenarioSelection) -> list[str]:
-    """The selected scenario ids, sorted. Reads `db` with external access disabled."""
+    """The selected scenario ids, sorted. Reads `db` on a closed connection (no file, URL or extension)."""
     clauses: list[str] = ["true"]
     params: dict[str, str | list[str]] = {}
     if selection.split:
@@ -92,7 +92,7 @@ def select_scenario_ids(db: Database, selection: ScenarioSelection) -> list[str]
     # the user's predicate filters the already-filtered rows, so it can only narrow them
     # (even text like "1=0) or (1=1" cannot undo the split and city filters)
     query = f"select scenario_id from (select * from scenarios where {' and '.join(clauses)}) as chosen"
-    with db.reader(external_access=False) as con:
+    with db.reader() as con:
         if selection.where:
             validate_where(con, selection.where)
             query += f" where ({selection.where})"
