@@ -4,9 +4,11 @@ giving the database's metrics."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import duckdb
+import pyarrow as pa
 import pytest
 from typer.testing import CliRunner
 
@@ -108,3 +110,102 @@ def test_the_export_is_read_only_and_keeps_the_tables_columns(exported, tmp_path
     assert again.exit_code == 2 and "--replace" in again.output
     assert runner.invoke(app, ["export", "parquet", "--db", str(db), "--out", str(out), "--replace"]).exit_code == 0
     assert not list(out.parent.glob(f".{out.name}.*"))  # nothing partial or old left beside it
+
+
+def _tampered(exported, tmp_path: Path, change) -> Path:
+    """A copy of the export whose manifest `change(manifest)` edits in place."""
+    _, out = exported
+    copy = tmp_path / "shared-export"
+    shutil.copytree(out, copy)
+    manifest = json.loads((copy / MANIFEST).read_text())
+    change(manifest)
+    (copy / MANIFEST).write_text(json.dumps(manifest))
+    return copy
+
+
+def _column(manifest: dict, table: str, index: int, value: list) -> None:
+    manifest["tables"][table]["columns"][index] = value
+
+
+def _attacks(target: Path) -> dict:
+    """Manifest edits that, pasted into SQL, would write `target` (the file the attack tries to create)."""
+    injected = f"VARCHAR where false; copy (select 'owned') to '{target}'; select null::VARCHAR"
+    in_partition = f"VARCHAR as run from (select 1 as run); copy (select 'owned') to '{target}'; select null::VARCHAR"
+    return {
+        "type of an empty table's column": lambda m: _column(m, "train_runs", 0, ["run", injected]),
+        "type of a partition column": lambda m: _column(
+            m, "predictions", [c[0] for c in m["tables"]["predictions"]["columns"]].index("run"), ["run", in_partition]),
+        "column name": lambda m: _column(m, "train_runs", 0, [f"run\" from (select 1); copy (select 1) to '{target}'; --",
+                                                             "VARCHAR"]),
+        "table name": lambda m: m["tables"].update({f"x as select 1; copy (select 1) to '{target}'; --":
+                                                    m["tables"]["runs"]}),
+        "partition name": lambda m: m["tables"]["predictions"].update(
+            {"partition_by": [f"run': varchar}}); copy (select 1) to '{target}'; --"]}),
+    }
+
+
+@pytest.mark.parametrize("attack", list(_attacks(Path("x"))))
+def test_a_manifest_cannot_run_sql(exported, tmp_path: Path, attack: str) -> None:
+    """Issue 22 #1: names and types from the manifest are checked against fmae's schema and the
+    allowed DuckDB types, never pasted into SQL: the attack writes nothing and is one line."""
+    target = tmp_path / "PWNED.txt"
+    copy = _tampered(exported, tmp_path, _attacks(target)[attack])
+    result = runner.invoke(app, ["metrics", "--db", str(copy), "--run", "cv"])
+    assert not target.exists()
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit)  # a message, no traceback
+    assert result.output.startswith(f"error: {copy / MANIFEST}: ") and "export it again" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_an_export_connection_reads_nothing_outside_its_folder(exported, tmp_path: Path) -> None:
+    """The export's connection is closed before any of its SQL runs: no file outside the folder, no setting."""
+    _, out = exported
+    secret = tmp_path / "secret.txt"
+    secret.write_text("not yours")
+    with Database(out).reader() as con:
+        for statement in (f"select * from read_text('{secret}')", f"copy (select 1) to '{tmp_path / 'x.csv'}'",
+                          "set enable_external_access = true", "install httpfs"):
+            with pytest.raises(duckdb.Error):
+                con.execute(statement)
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_a_truncated_parquet_file_is_one_line(exported, tmp_path: Path) -> None:
+    """Issue 22 #18: a damaged file of an export is named, with what to do, before any query runs."""
+    copy = _tampered(exported, tmp_path, lambda m: None)
+    victim = sorted((copy / "object_states").rglob("*.parquet"))[-1]
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    result = runner.invoke(app, ["metrics", "--db", str(copy), "--run", "cv"])
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
+    assert result.output.startswith(f"error: {copy / 'object_states'}: ") and "export it again" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    gone = _tampered(exported, tmp_path / "gone", lambda m: None)
+    sorted((gone / "predictions").rglob("*.parquet"))[0].unlink()
+    result = runner.invoke(app, ["metrics", "--db", str(gone), "--run", "cv"])
+    assert result.exit_code == 2 and "the manifest says" in result.output, result.output
+
+
+def test_a_table_missing_from_the_manifest_is_one_line(exported, tmp_path: Path) -> None:
+    """Issue 22 #18: a manifest without `runs` is refused by name; the table never resolves to a
+    Python variable of fmae's called `runs` (replacement scans are off)."""
+    copy = _tampered(exported, tmp_path, lambda m: m["tables"].pop("runs"))
+    result = runner.invoke(app, ["metrics", "--db", str(copy), "--run", "cv"])
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
+    assert result.output.startswith(f"error: {copy / MANIFEST}: lists no table runs")
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_no_fmae_connection_reads_python_variables(exported) -> None:
+    """DuckDB's replacement scan would read a caller's local DataFrame or Arrow table for an unknown
+    table name; on fmae's connections (database, export, writer) it is off."""
+    db, out = exported
+    some_local = pa.table({"a": [1]})
+    assert some_local.num_rows == 1
+    for path, read_only in ((db, True), (out, True), (db, False)):
+        con = Database(path).connect(read_only=read_only)
+        try:
+            with pytest.raises(duckdb.CatalogException, match="some_local"):
+                con.sql("select * from some_local").fetchall()
+        finally:
+            con.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -65,3 +66,84 @@ def test_read_only_by_default(db: Path) -> None:
     assert bad.exit_code == 2 and "query failed" in bad.output
     absent = runner.invoke(app, ["sql", "select 1", "--db", str(db.parent / "absent.duckdb")])
     assert absent.exit_code == 2 and "no such database" in absent.output
+
+
+def _refused(args: list[str]) -> str:
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, (args, result.output)
+    assert isinstance(result.exception, SystemExit), (args, result.exception)
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: query "), (args, result.output)
+    return lines[0]
+
+
+@pytest.mark.parametrize("write", [False, True])
+def test_a_query_reaches_nothing_but_the_database(db: Path, tmp_path: Path, write: bool) -> None:
+    """Issue 22 #2: read-only (and --write) means for the machine too: no file written or read
+    beside the database, no other database attached, no extension installed, no setting changed."""
+    other = tmp_path / "other.duckdb"
+    shutil.copy(db, other)  # another fmae database, which COPY ... TO would destroy
+    before = other.read_bytes()
+    secret = tmp_path / "secret.csv"
+    secret.write_text("a,b\n1,2\n")
+    mode = ["--write"] if write else []
+    for statement in (
+        f"copy (select 'owned') to '{tmp_path / 'PWNED.txt'}'",
+        f"copy (select * from scenarios) to '{other}' (format csv)",
+        f"export database '{tmp_path / 'dump'}'",
+        f"select * from read_text('{secret}')",
+        f"select * from read_csv('{secret}')",
+        f"select * from '{secret}'",
+        f"select * from read_parquet('{tmp_path}/*.parquet')",
+        f"attach '{other}' as other",
+        f"attach '{tmp_path / 'new.duckdb'}' as new",
+        "install httpfs",
+        "load httpfs",
+        "select * from read_parquet('https://example.com/x.parquet')",
+        "set enable_external_access = true",
+        "set lock_configuration = false",
+    ):
+        _refused(["sql", statement, "--db", str(db), *mode])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other.duckdb", "secret.csv"]
+    assert other.read_bytes() == before
+
+
+def test_allow_dir_lets_a_query_read_a_folder_and_write_nothing(db: Path, tmp_path: Path) -> None:
+    """--allow-dir DIR: the query reads the files under DIR; it still writes nothing, there or elsewhere."""
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    (shared / "cities.csv").write_text("city,label\nPIT,pittsburgh\n")
+    outside = tmp_path / "outside.csv"
+    outside.write_text("a\n1\n")
+    allow = ["--allow-dir", str(shared)]
+    read = runner.invoke(app, ["sql", f"select label from read_csv('{shared / 'cities.csv'}')", "--db", str(db),
+                               *allow, "--format", "csv"])
+    assert read.exit_code == 0 and read.stdout.splitlines() == ['"label"', '"pittsburgh"'], read.output
+    _refused(["sql", f"select * from read_csv('{outside}')", "--db", str(db), *allow])
+    _refused(["sql", f"select * from read_csv('{shared}/../outside.csv')", "--db", str(db), *allow])
+    line = _refused(["sql", f"copy (select 1) to '{shared / 'x.csv'}'", "--db", str(db), *allow])
+    assert "COPY" in line and "--allow-dir" in line
+    _refused(["sql", f"attach '{shared / 'new.duckdb'}' as n", "--db", str(db), *allow, "--write"])
+    _refused(["sql", f"select 1; export database '{shared}'", "--db", str(db), *allow])
+    assert sorted(p.name for p in shared.iterdir()) == ["cities.csv"]
+    out = tmp_path / "result.csv"  # --out is written by fmae, not by the query
+    saved = runner.invoke(app, ["sql", "select count(*) as n from scenarios", "--db", str(db), "--format", "csv",
+                                "--out", str(out)])
+    assert saved.exit_code == 0 and out.read_text().splitlines() == ['"n"', "8"]
+
+
+def test_the_workspace_sql_is_closed_too(db: Path, tmp_path: Path) -> None:
+    """The notebook's `fmae.open(db).sql` runs on the same closed connection as `fmae sql`."""
+    import duckdb
+
+    import fmae_eval
+
+    secret = tmp_path / "secret.txt"
+    secret.write_text("not yours")
+    workspace = fmae_eval.open(db)
+    assert workspace.sql("select count(*) as n from scenarios")["n"].to_list() == [8]
+    with pytest.raises(duckdb.PermissionException):
+        workspace.sql(f"select * from read_text('{secret}')")
+    with pytest.raises(duckdb.PermissionException):
+        workspace.sql(f"copy (select 1) to '{tmp_path / 'x.csv'}'")
+    assert not (tmp_path / "x.csv").exists()

@@ -12,6 +12,7 @@ from rich import box
 from rich.console import Console
 from rich.measure import Measurement
 from rich.table import Table
+from rich.text import Text
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import DEFAULT_TASK, ReadDbOption, Task, TaskOption
@@ -51,13 +52,15 @@ def _comparison_table(result: pa.Table, slice_name: str, runs: list[str], task: 
     for row in rows:
         key = tuple(row[k] for k in key_columns)
         base = first.get(key)
-        cells = [str(v) for v in key] + ([row["run"]] if shown_run else []) + [str(row[c]) for c in counts]
+        # run names and slice values are data: plain Text, never read as markup ("[/u]" is a city)
+        cells = [Text(str(v)) for v in key] + ([Text(str(row["run"]))] if shown_run else [])
+        cells += [Text(str(row[c])) for c in counts]
         for metric in metric_columns:
-            text = f"{row[metric]:.3f}"
+            text = Text(f"{row[metric]:.3f}")
             if base is not None and row["run"] != runs[0]:
                 delta = row[metric] - base[metric]
                 colour = "green" if delta < 0 else "red" if delta > 0 else "white"
-                text += f"\n[{colour}]{delta:+.3f}[/]"
+                text.append(f"\n{delta:+.3f}", style=colour)
             cells.append(text)
         table.add_row(*cells)
     return table

@@ -66,6 +66,9 @@ def explain_open_error(path: Path, exc: duckdb.Error) -> FmaeError:
         return DatabaseLockedError(path, lock.group(1), int(lock.group(2)))
     if "lock" in text.lower():
         return DatabaseLockedError(path, None, None)
+    if "different configuration" in text:
+        return FmaeError(f"{path}: already open in this process for another use (DuckDB shares one open per file); "
+                         "close that connection first")
     if "not a valid DuckDB database" in text or "Unable to open database" in text or "database file" in text:
         return FmaeError(f"{path}: not a DuckDB database file; pass a new path or an fmae .duckdb file")
     return FmaeError(f"{path}: cannot open the database: {first_line(exc)}")

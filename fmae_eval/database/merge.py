@@ -88,6 +88,9 @@ def _merge_part(con: duckdb.DuckDBPyConnection, target: Database, part: Path) ->
                    and con.execute(f"select count(*) from {ALIAS}.main.{quote_name(t)}").fetchall()[0][0]]
         note = f" (not merged: {', '.join(skipped)}; predict and train on the merged database)" if skipped else ""
         return PartResult(part, int(total), "merged", f"{part}: merged {total} scenarios{note}")
+    except duckdb.Error as exc:  # e.g. a part whose view reads a file: the closed connection refuses it
+        return PartResult(part, 0, "refused", f"{part}: refused, reading it failed ({first_line(exc)}); nothing "
+                          "of it was merged")
     finally:
         con.execute(f"detach {ALIAS}")
 
