@@ -3,13 +3,15 @@ queries/multiagent_metrics.sql for multi-agent ones), binds the slice and runs i
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import duckdb
 import pyarrow as pa
 
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
-from fmae_eval.errors import FmaeError
+from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.sql import load_query
 from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS
 from fmae_eval.vocabulary import SLICE_NAMES, metric_names
@@ -73,6 +75,19 @@ def check_city_groups(city_groups: tuple[tuple[str, tuple[str, ...]], ...]) -> N
             owner[city] = name
 
 
+@contextmanager
+def _reading() -> Iterator[None]:
+    """A DuckDB error while the metrics read the tables (a damaged file of a Parquet export, say) as
+    one line; Ctrl-C stays Ctrl-C."""
+    try:
+        yield
+    except duckdb.InterruptException:
+        raise
+    except duckdb.Error as exc:
+        raise FmaeError(f"reading the runs' forecasts failed: {first_line(exc)}; if --db is a Parquet export, "
+                        "export it again") from exc
+
+
 def _check_task(task: str) -> None:
     if task not in TASKS:
         raise FmaeError(f"--task {task!r}: choose one of {', '.join(TASKS)}")
@@ -82,8 +97,9 @@ def check_runs(con: duckdb.DuckDBPyConnection, runs: list[str], task: str = SING
     """Coverage of each run; FmaeError naming the known runs when one does not exist, and naming
     the run and its task when a run is of another task than `task`."""
     _check_task(task)
-    known = dict(con.execute("select run, coalesce(task, ?) from runs", [SINGLE_AGENT]).fetchall())
-    modes = dict(con.execute("select run, num_modes from runs").fetchall())
+    with _reading():
+        known = dict(con.execute("select run, coalesce(task, ?) from runs", [SINGLE_AGENT]).fetchall())
+        modes = dict(con.execute("select run, num_modes from runs").fetchall())
     missing = [r for r in runs if r not in known]
     if missing:
         listed = ", ".join(sorted(known)) or "none yet (create one with `fmae predict` or `fmae import submission`)"
@@ -93,12 +109,13 @@ def check_runs(con: duckdb.DuckDBPyConnection, runs: list[str], task: str = SING
             raise FmaeError(f"run {run} is a {known[run]} run, not {task}; score it with `fmae metrics --task "
                             f"{known[run]}` (Python: task={known[run]!r}), apart from runs of the other task")
     spec = TASKS[task]
-    rows = con.execute(  # scored: the scenarios of the task's per-scenario metrics view (one row each)
-        f"select p.run, count(distinct p.scenario_id), "
-        f"(select count(*) from {spec.scenario_metrics} m where m.run = p.run) "
-        f"from {spec.predictions_table} p where list_contains(?, p.run) group by p.run",
-        [runs],
-    ).fetchall()
+    with _reading():
+        rows = con.execute(  # scored: the scenarios of the task's per-scenario metrics view (one row each)
+            f"select p.run, count(distinct p.scenario_id), "
+            f"(select count(*) from {spec.scenario_metrics} m where m.run = p.run) "
+            f"from {spec.predictions_table} p where list_contains(?, p.run) group by p.run",
+            [runs],
+        ).fetchall()
     counts = {r[0]: (r[1], r[2]) for r in rows}
     return [RunCoverage(run, *counts.get(run, (0, 0)), modes[run]) for run in runs]
 
@@ -125,7 +142,8 @@ def compute_metrics(
         "group_names": [name for name, _ in city_groups],
         "group_cities": [list(cities) for _, cities in city_groups],
     }
-    table = con.sql(load_query(TASK_QUERIES[task]), params=params).to_arrow_table()
+    with _reading():
+        table = con.sql(load_query(TASK_QUERIES[task]), params=params).to_arrow_table()
     if slice_name == "overall":
         return table.drop_columns(["slice"])
     return table.rename_columns([slice_name if c == "slice" else c for c in table.column_names])

@@ -209,3 +209,17 @@ def test_no_fmae_connection_reads_python_variables(exported) -> None:
                 con.sql("select * from some_local").fetchall()
         finally:
             con.close()
+
+
+def test_a_damaged_page_is_one_line(exported, tmp_path: Path) -> None:
+    """A file whose data pages are damaged (its length intact) is one line, no traceback, found when the
+    export is opened or when a query reads it (the metrics then say to export it again)."""
+    copy = _tampered(exported, tmp_path, lambda m: None)
+    victim = max((copy / "predictions").rglob("*.parquet"), key=lambda p: p.stat().st_size)
+    data = bytearray(victim.read_bytes())
+    for at in range(8, len(data) // 2):  # the column chunks (zstd pages); the footer is at the end
+        data[at] ^= 0x5A
+    victim.write_bytes(bytes(data))
+    result = runner.invoke(app, ["metrics", "--db", str(copy), "--run", "cv", "--run", "tiny"])
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit), (result.output, result.exception)
+    assert "export it again" in result.output and len(result.output.strip().splitlines()) == 1
