@@ -8,6 +8,8 @@ live in one place:
   ``md:name`` (DuckDB would fetch an extension for it), a folder, or a file of another kind
   (checked by its magic bytes before DuckDB sees it);
 - a lock held by another process raises `DatabaseLockedError` naming the holder;
+- every open goes through sandbox.py's `open_duckdb`: no replacement scans or extension autoload,
+  and a read-only open (or a write open asked `closed=True`) reaches no file but the database;
 - a write open applies the schema: the SQL constants (macros such as ``av2_miss_threshold_m()``),
   the table migrations of ``schemas/`` not yet recorded in ``schema_version`` (each once, in its
   own transaction, with the backfill of what it adds from the rows already there, `BACKFILLS`),
