@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import shutil
 from pathlib import Path
 
@@ -265,3 +266,17 @@ def test_an_empty_file_left_by_a_killed_first_writer_opens_for_reading(tmp_path:
         assert {r[0] for r in reader.execute("select version from schema_version").fetchall()} == {
             m.version for m in sql.migrations()}
         assert reader.execute("select count(*) from scenarios").fetchall() == [(0,)]
+
+
+def test_every_connection_is_opened_by_the_sandbox() -> None:
+    """One way to open DuckDB (fmae_eval/database/sandbox.py, which turns replacement scans and
+    extension autoloading off and closes what reads others' files): no other module calls
+    duckdb.connect."""
+    root = Path(__file__).resolve().parents[1]
+    callers = []
+    for path in sorted([*(root / "fmae_eval").rglob("*.py"), *(root / "trainers").rglob("*.py")]):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "connect"
+                    and isinstance(node.func.value, ast.Name) and node.func.value.id == "duckdb"):
+                callers.append(str(path.relative_to(root)))
+    assert set(callers) == {"fmae_eval/database/sandbox.py"}

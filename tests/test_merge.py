@@ -144,3 +144,28 @@ def test_runs_of_either_task_stay_with_their_part(sharded, tmp_path: Path) -> No
         assert _query(merged, f"select count(*) from {table}") == [(0,)], table
     assert _query(merged, TABLES["scored_ground_truth"]) == _query(whole, TABLES["scored_ground_truth"])
     assert_consistent(merged)
+
+
+def test_a_parts_views_read_no_file_of_the_merging_machine(sharded, tmp_path: Path) -> None:
+    """A part is someone else's file: the merge's connection reads nothing but the target and the
+    parts, so a part whose schema_version is a view over a local file is refused, with one line."""
+    import duckdb
+
+    _, _, parts = sharded
+    secret = tmp_path / "secret.csv"
+    with Database(parts[0]).reader() as con:
+        versions = [r[0] for r in con.execute("select version from schema_version order by 1").fetchall()]
+    secret.write_text("version\n" + "".join(f"{v}\n" for v in versions))
+    hostile = tmp_path / "part.duckdb"
+    hostile.write_bytes(parts[0].read_bytes())
+    con = duckdb.connect(str(hostile))
+    con.execute("drop table schema_version")
+    con.execute(f"create view schema_version as select version from read_csv('{secret}')")
+    con.close()
+    merged = tmp_path / "all.duckdb"
+    result = runner.invoke(app, ["merge", str(hostile), "--db", str(merged)])
+    assert result.exit_code == 1, result.output
+    assert message_lines(result.output)[0] == (f"refused {hostile}: refused, reading it failed (Permission Error: "
+                                            f"Cannot access file \"{secret}\" - file system operations are disabled "
+                                            "by configuration); nothing of it was merged")
+    assert _query(merged, "select count(*) from scenarios") == [(0,)]
