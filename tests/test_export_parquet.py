@@ -4,6 +4,7 @@ giving the database's metrics."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -223,3 +224,21 @@ def test_a_damaged_page_is_one_line(exported, tmp_path: Path) -> None:
     result = runner.invoke(app, ["metrics", "--db", str(copy), "--run", "cv", "--run", "tiny"])
     assert result.exit_code == 2 and isinstance(result.exception, SystemExit), (result.output, result.exception)
     assert "export it again" in result.output and len(result.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("entry", ["link", "fifo"])
+def test_an_export_holds_only_folders_and_regular_files(exported, tmp_path: Path, entry: str) -> None:
+    """A link in a shared export could point its views at a Parquet file outside it (and a FIFO
+    would hang the read): refused by name before anything is read."""
+    copy = _tampered(exported, tmp_path, lambda m: None)
+    elsewhere = tmp_path / "elsewhere.parquet"
+    victim = copy / "runs" / "data_0.parquet"
+    shutil.copy(victim, elsewhere)
+    victim.unlink()
+    if entry == "link":
+        victim.symlink_to(elsewhere)
+    else:
+        os.mkfifo(victim)
+    result = runner.invoke(app, ["metrics", "--db", str(copy), "--run", "cv"])
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
+    assert result.output.startswith(f"error: {victim}: is ") and "export it again" in result.output

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from fmae_eval.errors import FmaeError, first_line
 
 MANIFEST = "_fmae_export.json"
 FORMAT = 1
+MANIFEST_MAX_BYTES = 16 * 1024 * 1024  # a manifest is a few kB per table
 
 
 def is_export(path: Path) -> bool:
@@ -42,8 +44,12 @@ def sql_literal(text: str) -> str:
 
 def read_manifest(folder: Path) -> dict[str, Any]:
     """The export's manifest; raises FmaeError if unreadable or of another format."""
+    path = Path(folder) / MANIFEST
     try:
-        manifest = json.loads((Path(folder) / MANIFEST).read_text())
+        if path.is_symlink() or not path.is_file() or path.stat().st_size > MANIFEST_MAX_BYTES:
+            raise FmaeError(f"{path}: not a regular file of at most {MANIFEST_MAX_BYTES // 2**20} MB; "
+                            "export it again with `fmae export parquet`")
+        manifest = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise FmaeError(f"{folder}: not a readable fmae Parquet export ({exc}); export it again") from None
     if not isinstance(manifest, dict):
@@ -212,12 +218,25 @@ def _check_files(con: duckdb.DuckDBPyConnection, folder: Path, table: ExportTabl
                         "export is damaged or incomplete: export it again with `fmae export parquet`")
 
 
+def _check_regular(folder: Path) -> None:
+    """Every entry of the export is a folder or a regular file, none a link: a link could point the
+    views at a file outside the folder, and a FIFO or device would hang or flood the reads."""
+    for root, dirs, names in os.walk(folder):
+        for name in [*dirs, *names]:
+            path = Path(root) / name
+            if path.is_symlink() or not (path.is_dir() or path.is_file()):
+                what = "a link" if path.is_symlink() else "not a regular file"
+                raise FmaeError(f"{path}: is {what}; an export holds only folders and regular files: export it "
+                                "again with `fmae export parquet`")
+
+
 def open_export(folder: Path, folders: Sequence[Path] = (), files: Sequence[Path] = ()) -> duckdb.DuckDBPyConnection:
     """A read-only connection on the export in `folder`: its tables as views, the SQL constants and
     views defined. The connection is closed (sandbox.py) before anything runs on it: its SQL reads
     nothing but the export's folder, `folders` and `files`."""
     folder = Path(folder).resolve()
     tables = export_tables(folder, read_manifest(folder))
+    _check_regular(folder)
     con = open_duckdb(":memory:", read_only=False, closed=True, folders=[folder, *folders], files=files)
     try:
         for table in tables:
