@@ -177,10 +177,10 @@ def _ingest_settings(con: duckdb.DuckDBPyConnection, config: IngestConfig) -> It
 
     def restore() -> None:
         for name, value in previous.items():
-            con.execute(f"set {name} = '{value}'")
+            con.execute(f"set {name} = {_literal(value)}")
 
     for name, value in settings.items():
-        con.execute(f"set {name} = '{value}'")
+        con.execute(f"set {name} = {_literal(value)}")
     try:
         yield
     except BaseException:
@@ -190,6 +190,11 @@ def _ingest_settings(con: duckdb.DuckDBPyConnection, config: IngestConfig) -> It
             restore()
         raise
     restore()
+
+
+def _literal(value: object) -> str:
+    """A SQL string literal of `value` (the names are fmae's; values such as --memory-limit are the user's)."""
+    return "'" + str(value).replace("'", "''") + "'"
 
 
 def _write_all(

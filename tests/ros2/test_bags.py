@@ -57,6 +57,14 @@ def test_db3_bag_without_definitions(real_scenario_dir: Path, tmp_path: Path) ->
     assert_same_states(av2_db, ros_db, av2_id, window)
 
 
+
+def test_db3_bag_whose_path_has_uri_characters(real_scenario_dir: Path, tmp_path: Path) -> None:
+    """`?`, `#` and `%` in a bag's folder are part of its path, not of SQLite's URI (issue 22)."""
+    folder = tmp_path / "drive?mode=rwc#1%20"
+    folder.mkdir()
+    av2_db, ros_db, av2_id, window, _ = ingest_pair(real_scenario_dir, tmp_path, folder / "humble.db3", definitions=False)
+    assert_same_states(av2_db, ros_db, av2_id, window)
+
 def _sqlite_tables(path: Path) -> list[tuple]:
     import sqlite3
 

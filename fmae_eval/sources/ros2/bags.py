@@ -28,6 +28,11 @@ METADATA = "metadata.yaml"
 BAG_FILES = (".mcap", ".db3")
 
 
+def _read_only_uri(path: Path) -> str:
+    """A read-only SQLite URI for `path`: percent-encoded, so `?`, `#` or `%` in a name stay part of it."""
+    return Path(path).absolute().as_uri() + "?mode=ro"
+
+
 def discover_bags(paths: list[Path]) -> list[Path]:
     """The bags given: `.mcap` / `.db3` files and rosbag2 folders, or those inside the folders given."""
     bags: list[Path] = []
@@ -90,7 +95,7 @@ def count_bag_frames(bags: list[Path], objects_topic: str) -> int | None:
             n = _metadata_count(bag, objects_topic)
         elif bag.suffix == ".db3":
             try:
-                con = sqlite3.connect(f"file:{bag}?mode=ro", uri=True)
+                con = sqlite3.connect(_read_only_uri(bag), uri=True)
                 try:
                     n = con.execute("select count(*) from messages m join topics t on m.topic_id = t.id "
                                     "where t.name = ?", [objects_topic]).fetchone()[0]
@@ -151,7 +156,7 @@ class BagReader(McapFileReader):
         where = f"{display_path(part)}"
         row = 0
         try:
-            con = sqlite3.connect(f"file:{part}?mode=ro", uri=True)
+            con = sqlite3.connect(_read_only_uri(part), uri=True)
         except sqlite3.Error as exc:
             raise LogProblem("read_log", f"cannot open {where} as a rosbag2 sqlite3 file ({one_line(exc)})") from exc
         try:
