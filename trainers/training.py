@@ -228,7 +228,7 @@ def _read_data(config: TrainConfig, dist: Dist, reader: FeatureReader, console: 
     dist.barrier()  # nobody holds the database from here on; rank 0 may open it for writing
     if dist.is_main:
         console.print(f"{config.phase}: {len(data.train_ids)} training and {len(data.val_ids)} validation scenarios "
-                      f"({config.train.describe()} / {config.val.describe()}); {dist.world_size} process(es) on "
+                      f"({escape(config.train.describe())} / {escape(config.val.describe())}); {dist.world_size} process(es) on "
                       f"{dist.device.type}{' with bf16 autocast' if config.bf16 else ''}")
     return data
 

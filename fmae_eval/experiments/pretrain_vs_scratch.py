@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_FUTURE_NUM_TIMESTEPS, XY
@@ -166,7 +167,7 @@ def pretrain_vs_scratch(
 
 def results_table(rows: list[dict[str, Any]], config: ExperimentConfig) -> Table:
     """The results as a rich Table: a row per method, its validation metrics, epochs and training time."""
-    table = Table(title=f"pre-training vs scratch ({config.size} model; validation: {config.val.describe()})")
+    table = Table(title=escape(f"pre-training vs scratch ({config.size} model; validation: {config.val.describe()})"))
     table.add_column("method")
     for metric in TABLE_METRICS:
         table.add_column(metric, justify="right")

@@ -274,7 +274,7 @@ def sweep(config: SweepConfig, console: Console | None = None) -> list[dict[str,
     for index, values in enumerate(variants, start=1):
         if index in finished:
             continue
-        console.rule(f"variant {index}/{len(variants)}: {describe(values)}")
+        console.rule(escape(f"variant {index}/{len(variants)}: {describe(values)}"))
         try:
             row = _run_variant(config, index, values, console)
         except BaseException:

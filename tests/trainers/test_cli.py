@@ -233,3 +233,13 @@ def test_training_takes_the_fast_path_unless_told(db: Path, tmp_path: Path, monk
     assert [any(m is s for s in stepped) for m in built] == [not flag]
     [(stored,)] = rows(db, "select config from train_runs")
     assert json.loads(stored)["reference_step"] is bool(flag)
+
+
+def test_markup_in_a_where_clause_is_printed_verbatim(db: Path, tmp_path: Path) -> None:
+    """The scenario selections' descriptions (the user's --where text) reach rich as data, not markup."""
+    out = tmp_path / "markup"
+    where = "city <> '[/u]'"
+    result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(out), "--epochs", "1", *TINY,
+                                 "--where", where])
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert where in result.output
