@@ -233,3 +233,17 @@ def test_jittered_frames_align_to_the_nearest_step(tmp_path: Path, jitter_ms: in
     assert result.exit_code == 0, result.output
     assert _rows(db, "select num_timesteps from scenarios order by start_timestamp_ns") == [(110,), (110,), (50,)]
     assert _rows(db, "select min(start_timestamp_ns) from scenarios") == [(frames[0].timestamp_ns,)]
+
+
+@pytest.mark.parametrize("late_step", [150, 0])
+def test_log_times_beyond_bigint_stop_the_log_in_one_line(tmp_path: Path, late_step: int) -> None:
+    """Issue 22 #17: log times at or past 2^63 ns (an unsigned 64-bit clock) were an OverflowError
+    in the rate check; the log now stops at the first such message, its earlier windows kept."""
+    log = write_road_log(tmp_path / "late.mcap", road_frames(300, t0_ns=2**63 - late_step * STEP_NS))
+    result, db = _ingest(tmp_path, log)
+    assert result.exit_code == 1, result.output
+    assert "Traceback" not in result.output and not isinstance(result.exception, OverflowError)
+    error = _log_failure(db, log)
+    assert f"its time {2**63} ns is outside 0..2^63-1 ns" in error
+    assert _rows(db, "select count(*) from scenarios") == [(1 if late_step == 150 else 0,)]  # steps 0..109 fit
+    _assert_whole(db)

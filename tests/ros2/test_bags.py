@@ -19,7 +19,7 @@ from fmae_eval.ingest.logs.stream import LogSettings, MapVersion
 from fmae_eval.sources.ros2 import msgs
 from fmae_eval.sources.ros2.bags import BagReader
 from fmae_eval.sources.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
-from fmae_eval.synth.ros2 import track_uuid, write_lanelet2, write_metadata
+from fmae_eval.synth.ros2 import BagWriter, track_uuid, write_lanelet2, write_metadata
 from tests.consistency import assert_consistent
 from tests.mcap.helpers import road_frames, road_lanes
 from tests.ros2.helpers import (
@@ -119,6 +119,29 @@ def test_truncated_bag_keeps_the_windows_before_the_damage(tmp_path: Path) -> No
     windows = _rows(db, "select num_timesteps, source from scenarios")
     assert len(windows) >= 2 and all(w == (110, "ros2") for w in windows)  # no history-only window of a cut bag
     assert "truncated" in result.output
+    assert_consistent(db)
+
+
+def test_objects_topic_without_a_message_is_one_line(tmp_path: Path) -> None:
+    """Issue 22 #15: the objects topic is declared but carries no message (the ego topic does): a
+    TypeError in the aligner before; now the bag's one ingest_errors row names it and the topic."""
+    messages = bag_messages(write_frames_bag(road_frames(200), tmp_path / "full.mcap"))
+    bag = BagWriter(tmp_path / "silent.mcap")
+    for topic, typename, encoding, text, _, _ in messages:
+        if topic not in bag.topics:
+            bag.add(topic, typename, encoding, text)
+    for topic, _, _, _, log_time, data in messages:
+        if topic != OBJECTS_TOPIC:
+            bag.write(topic, log_time, data)
+    bag.close()
+    db = tmp_path / "silent.duckdb"
+    result = runner.invoke(app, ["ingest", "ros2", str(tmp_path / "silent.mcap"), "--map", str(_road_map(tmp_path)),
+                                 "--db", str(db), "--city", "austin"])
+    assert result.exit_code == 1 and not isinstance(result.exception, TypeError), result.output
+    errors = _rows(db, "select source_uri, scenario_id, stage, error from ingest_errors")
+    assert errors == [(str(tmp_path / "silent.mcap"), None, "read_log",
+                       f"no tracked objects on topic {OBJECTS_TOPIC} (no message on it); pass --objects-topic")]
+    assert _rows(db, "select count(*) from scenarios") == [(0,)]
     assert_consistent(db)
 
 

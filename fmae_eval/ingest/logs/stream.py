@@ -47,6 +47,7 @@ STEP_NS = round(1e9 / AV2_SAMPLING_HZ)  # 100 ms
 ALIGN_TOLERANCE_NS = 30_000_000  # a frame further than 30 ms from every 10 Hz step is left out
 REORDER_BUFFER_MESSAGES = 64  # log times are sorted within this many messages (about 6 s of frames)
 RATE_CHECK_FRAMES = 100  # frames whose median interval must be close to 100 ms
+MAX_TIME_NS = 2**63 - 1  # the timestamp columns are bigint (ns since the epoch: up to the year 2262)
 FRAME_RATE_TOLERANCE = 0.10  # that median within 90..110 ms
 
 
@@ -241,6 +242,11 @@ class LogReader:
                 except StopLog as stop:
                     raise LogProblem("validate", f"message at {self._at(record.log_time, offset)} on {topics[kind]}: "
                                                  f"{stop}") from stop
+                if not 0 <= time_ns <= MAX_TIME_NS:
+                    raise LogProblem("read_log", f"message at {self._at(record.log_time, offset)} on {topics[kind]}: "
+                                                 f"its time {time_ns} ns is outside 0..2^63-1 ns (the Unix epoch to the "
+                                                 "year 2262), which fmae's timestamps cannot hold; write times in ns "
+                                                 "since the Unix epoch")
                 yield time_ns, offset, next(sequence), kind, decoded, why
             elif isinstance(record, Schema):
                 self._schemas[record.id] = record
@@ -375,6 +381,8 @@ class _Aligner:
     def take(self, time_ns: int, offset: int, kind: str, decoded, why: str | None) -> Iterator[Step | MapVersion]:
         if kind == MAP:
             yield MapVersion(time_ns, offset, decoded, why)
+            return
+        if self.t0 is None:  # no frame at all (an objects topic without messages): nothing to align the ego to
             return
         index, off = divmod(time_ns - self.t0 + STEP_NS // 2, STEP_NS)
         distance = abs(off - STEP_NS // 2)
