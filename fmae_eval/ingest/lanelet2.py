@@ -96,6 +96,29 @@ def _tags(element) -> dict[str, str]:
     return {t.get("k"): t.get("v") for t in element.iterfind("tag")}
 
 
+def _integer(element, attribute: str, what: str, name: str) -> int:
+    """`element`'s integer `attribute` (an id, a ref); FmaeError naming the file and `what` when it is
+    missing or not an integer."""
+    value = element.get(attribute)
+    if value is None:
+        raise FmaeError(f"{name}: {what} has no {attribute}; every element needs one: fix the map")
+    try:
+        return int(value)
+    except ValueError:
+        raise FmaeError(f"{name}: {what} has {attribute}={value!r}, not an integer: fix the map") from None
+
+
+def _number(value: str | None, key: str, what: str, name: str) -> float:
+    """A coordinate tag's or attribute's value as a finite float; FmaeError naming the file and `what` otherwise."""
+    try:
+        number = float(value if value is not None else "")
+    except ValueError:
+        raise FmaeError(f"{name}: {what} has {key}={value!r}, not a number: fix the map") from None
+    if not math.isfinite(number):
+        raise FmaeError(f"{name}: {what} has {key}={value!r}, not a finite number: fix the map")
+    return number
+
+
 def read_lanelet2(path: Path, origin: tuple[float, float] | None = None) -> Lanelet2Map:
     """The lanelets of `path` as lane segments; FmaeError when the file cannot be used."""
     name = display_path(path)
@@ -105,20 +128,23 @@ def read_lanelet2(path: Path, origin: tuple[float, float] | None = None) -> Lane
         raise FmaeError(f"{name}: not a readable Lanelet2 OSM file ({exc})") from exc
     xyz = _node_coordinates(root, name, origin)
     ways: dict[int, tuple[list[int], dict[str, str]]] = {}
-    for way in root.iterfind("way"):
-        ways[int(way.get("id"))] = ([int(nd.get("ref")) for nd in way.iterfind("nd")], _tags(way))
+    for k, way in enumerate(root.iterfind("way"), 1):
+        way_id = _integer(way, "id", f"way #{k} (in file order)", name)
+        ways[way_id] = ([_integer(nd, "ref", f"way {way_id}'s node reference #{j}", name)
+                         for j, nd in enumerate(way.iterfind("nd"), 1)], _tags(way))
     raw = []
     skipped: Counter = Counter()
-    for relation in root.iterfind("relation"):
+    for k, relation in enumerate(root.iterfind("relation"), 1):
         tags = _tags(relation)
         if tags.get("type") != "lanelet":
             continue
+        lane_id = _integer(relation, "id", f"lanelet #{k} (relation in file order)", name)
         lane_type = LANE_TYPES.get(tags.get("subtype", "road"))
         if lane_type is None:
             skipped[tags.get("subtype", "")] += 1
             continue
-        members = {m.get("role"): int(m.get("ref")) for m in relation.iterfind("member") if m.get("type") == "way"}
-        lane_id = int(relation.get("id"))
+        members = {m.get("role"): _integer(m, "ref", f"lanelet {lane_id}'s {m.get('role') or 'unnamed'} member", name)
+                   for m in relation.iterfind("member") if m.get("type") == "way"}
         if "left" not in members or "right" not in members:
             raise FmaeError(f"{name}: lanelet {lane_id} has no {'left' if 'left' not in members else 'right'} bound")
         bounds = []
@@ -141,34 +167,44 @@ def read_lanelet2(path: Path, origin: tuple[float, float] | None = None) -> Lane
 
 def _node_coordinates(root, name: str, origin: tuple[float, float] | None) -> dict[int, tuple[float, float, float]]:
     nodes = list(root.iterfind("node"))
+    ids = [_integer(node, "id", f"node #{k} (in file order)", name) for k, node in enumerate(nodes, 1)]
     xyz: dict[int, tuple[float, float, float]] = {}
-    local = True
-    for node in nodes:
+    without_local = []  # the nodes without local_x/local_y
+    for node_id, node in zip(ids, nodes):
         tags = _tags(node)
         if "local_x" not in tags or "local_y" not in tags:
-            local = False
-            break
-        xyz[int(node.get("id"))] = (float(tags["local_x"]), float(tags["local_y"]), float(tags.get("ele", 0.0)))
-    if local:
+            without_local.append(node_id)
+            continue
+        what = f"node {node_id}"
+        xyz[node_id] = (_number(tags["local_x"], "local_x", what, name), _number(tags["local_y"], "local_y", what, name),
+                        _number(tags.get("ele", "0"), "ele", what, name))
+    if not without_local:
         return xyz
     if origin is None:
-        raise FmaeError(f"{name}: its nodes have no local_x/local_y tags, so fmae projects their lat/lon: give "
-                        "the map's origin with --map-origin LAT,LON (UTM around it, as Lanelet2's UtmProjector)")
+        how = ("so fmae projects their lat/lon: give the map's origin with --map-origin LAT,LON (UTM around it, as "
+               "Lanelet2's UtmProjector)")
+        if len(without_local) == len(nodes):
+            raise FmaeError(f"{name}: its nodes have no local_x/local_y tags, {how}")
+        raise FmaeError(f"{name}: {len(without_local)} of its {len(nodes)} nodes (node {without_local[0]} first) have "
+                        f"no local_x/local_y tags while the others have them, {how}, or add the tags to those nodes")
     from pyproj import Transformer  # lazy: pyproj: only for maps in geographic coordinates
 
     zone = int((origin[1] + 180) // 6) % 60 + 1
     epsg = (32600 if origin[0] >= 0 else 32700) + zone
     to_utm = Transformer.from_crs("EPSG:4326", f"EPSG:{epsg}", always_xy=True)
     x0, y0 = to_utm.transform(origin[1], origin[0])
-    ids, lats, lons, eles = [], [], [], []
-    for node in nodes:
-        try:
-            lats.append(float(node.get("lat")))
-            lons.append(float(node.get("lon")))
-        except TypeError:
-            raise FmaeError(f"{name}: node {node.get('id')} has neither local_x/local_y tags nor lat/lon") from None
-        ids.append(int(node.get("id")))
-        eles.append(float(_tags(node).get("ele", 0.0)))
+    lats, lons, eles = [], [], []
+    for node_id, node in zip(ids, nodes):
+        if node.get("lat") is None or node.get("lon") is None:
+            raise FmaeError(f"{name}: node {node_id} has neither local_x/local_y tags nor lat/lon")
+        what = f"node {node_id}"
+        lat, lon = _number(node.get("lat"), "lat", what, name), _number(node.get("lon"), "lon", what, name)
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            raise FmaeError(f"{name}: node {node_id} has lat={lat:g}, lon={lon:g}: latitude within -90..90 and "
+                            "longitude within -180..180")
+        lats.append(lat)
+        lons.append(lon)
+        eles.append(_number(_tags(node).get("ele", "0"), "ele", what, name))
     xs, ys = to_utm.transform(lons, lats)
     return {i: (float(x) - x0, float(y) - y0, e) for i, x, y, e in zip(ids, xs, ys, eles)}
 
