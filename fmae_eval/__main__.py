@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import sys
 
+from fmae_eval.processes import die_with_parent_if_asked
+
 
 def main() -> None:
-    """`python -m fmae_eval`: runs the CLI; exits 130 if Ctrl-C lands while it imports."""
+    """`python -m fmae_eval`: runs the CLI; exits 130 if Ctrl-C lands while it imports. A torchrun
+    rank, or a child fmae started, dies with its parent (fmae_eval.processes)."""
+    die_with_parent_if_asked()
     try:
         from fmae_eval.cli import app  # the imports take a moment: Ctrl-C may land here
     except KeyboardInterrupt:

@@ -10,7 +10,6 @@ The sizes below keep it to about ten minutes on two CPU cores.
 
 from __future__ import annotations
 
-import os
 import shlex
 import shutil
 import subprocess
@@ -21,6 +20,7 @@ from pathlib import Path
 from rich.console import Console
 
 from fmae_eval.database.db import Database
+from fmae_eval.processes import child_environment
 
 console = Console(soft_wrap=True)
 
@@ -46,7 +46,7 @@ def _shown(arg: str) -> str:
 def fmae(*args: str) -> None:
     """Prints and runs `fmae *args` in a subprocess; exits with its code if it fails."""
     console.print(f"\n$ fmae {' '.join(_shown(a) for a in args)}", style="bold cyan", highlight=False, markup=False)
-    env = dict(os.environ)
+    env = child_environment()  # a step dies with the demo, however the demo ends
     if not sys.stdout.isatty():
         env.setdefault("COLUMNS", WIDE)  # rich lays the bars out for 80 columns otherwise
     completed = subprocess.run([sys.executable, "-m", "fmae_eval", *args], env=env)

@@ -15,6 +15,7 @@ import torch
 import torch.distributed as dist
 
 from fmae_eval.errors import FmaeError
+from fmae_eval.processes import die_with_parent
 
 
 @dataclass(frozen=True)
@@ -108,8 +109,12 @@ def _pick_device(requested: str | None, local_rank: int) -> torch.device:
 
 
 def setup(requested_device: str | None = None) -> Dist:
-    """Join the torchrun process group if launched by it; pick the device (GPU if any, else CPU)."""
+    """Join the torchrun process group if launched by it; pick the device (GPU if any, else CPU).
+    A rank of several dies with its parent, the torchrun agent (an orphan would wait in TCPStore
+    retries for ever)."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size > 1:
+        die_with_parent()  # armed already when `python -m fmae_eval` started the rank
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = _pick_device(requested_device, local_rank)

@@ -34,6 +34,7 @@ from fmae_eval.database.lockwait import waiting_connection
 from fmae_eval.database.transaction import registered
 from fmae_eval.errors import FmaeError
 from fmae_eval.features.sample import decode_tensors, make_sample
+from fmae_eval.processes import child_environment, die_with_parent_if_asked
 
 INDEX_FILE = "index.npy"
 TENSORS_FILE = "tensors.bin"
@@ -107,8 +108,8 @@ def write_pack_in_child(db: Database, scenario_ids: Sequence[str], folder: Path,
     folder = Path(folder)
     ids_file = folder.with_name(folder.name + ".ids")
     ids_file.write_text("\n".join(scenario_ids))
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[2]),
-                                                       os.environ.get("PYTHONPATH", "")]))
+    env = child_environment(dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[2]),
+                                                                         os.environ.get("PYTHONPATH", "")])))
     child = subprocess.Popen([sys.executable, "-m", "fmae_eval.features.packed", str(db.path), str(folder),
                               str(ids_file)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
@@ -133,7 +134,9 @@ def write_pack_in_child(db: Database, scenario_ids: Sequence[str], folder: Path,
 
 
 def _main(argv: list[str]) -> int:
-    """``python -m fmae_eval.features.packed DB FOLDER IDS_FILE``: what write_pack_in_child runs."""
+    """``python -m fmae_eval.features.packed DB FOLDER IDS_FILE``: what write_pack_in_child runs
+    (it dies with the training process that started it)."""
+    die_with_parent_if_asked()
     db, folder, ids_file = argv
     ids = Path(ids_file).read_text().split("\n") if Path(ids_file).stat().st_size else []
     try:

@@ -4,8 +4,10 @@ parts, rank 0 writes the run once; the run equals a single-process run."""
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -65,4 +67,72 @@ def test_torchrun_predict_equals_a_single_process_run(synthetic_datasets, tmp_pa
         counts = con.execute("select run, num_scenarios, num_modes from runs order by run").fetchall()
     assert counts == [("cv_1", 11, 1), ("cv_2", 11, 1), ("model_1", 11, 6), ("model_2", 11, 6)]
     assert sorted(db.parent.glob(f".{db.name}.predict-*")) == []
+    assert_consistent(db)
+
+
+# holds the database as soon as the predict's staging folder appears: rank 0 then waits for it
+# (--lock-wait) while rank 1 waits for rank 0 in a collective, both inside torchrun's group
+LOCK_WHEN_STAGED = """
+import duckdb, os, sys, time
+db = sys.argv[1]
+staged = "." + os.path.basename(db) + ".predict-"
+while not any(name.startswith(staged) for name in os.listdir(os.path.dirname(db))):
+    time.sleep(0.002)
+while True:
+    try:
+        con = duckdb.connect(db)
+        break
+    except duckdb.Error:  # a rank's read-only connection holds it a moment
+        time.sleep(0.002)
+print("held", flush=True)
+time.sleep(600)
+"""
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc to find the ranks")
+def test_killing_the_torchrun_agent_ends_its_ranks(synthetic_datasets, tmp_path: Path) -> None:
+    """Issue 22 #11: the ranks of a killed agent slept in TCPStore retries for minutes; each rank now
+    dies with its parent (fmae_eval.processes) within a few seconds."""
+    from tests.test_processes import GONE_WITHIN_S, alive, wait_gone
+
+    db = ingest_into(tmp_path / "orphans.duckdb", synthetic_datasets(flat=(11, 21)))
+    holder = subprocess.Popen([sys.executable, "-c", LOCK_WHEN_STAGED, str(db)], stdout=subprocess.PIPE, text=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])}
+    agent = subprocess.Popen(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "fmae_eval",
+         "--", "predict", "--db", str(db), "--run", "cv", "--model", "cv", "--lock-wait", "300"],
+        cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ranks: list[int] = []
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        ranks = _children(agent.pid)
+        assert len(ranks) == 2 and all(alive(r) for r in ranks), ranks
+        time.sleep(1.0)  # the ranks are waiting: rank 0 for the lock, rank 1 for rank 0
+        assert agent.poll() is None and all(alive(r) for r in ranks)
+        agent.send_signal(signal.SIGKILL)
+        agent.wait()
+        assert wait_gone(ranks, GONE_WITHIN_S) == [], f"ranks outlived the agent by {GONE_WITHIN_S} s"
+    finally:
+        for process in (agent, holder):
+            process.kill()
+            process.wait()
+        for rank in ranks:
+            if alive(rank):
+                os.kill(rank, signal.SIGKILL)
+    with Database(db).reader() as con:  # nothing was written: the run is written whole or not at all
+        assert con.execute("select count(*) from runs").fetchall() == [(0,)]
     assert_consistent(db)

@@ -10,14 +10,12 @@ named after its owner's PID, so a later run removes the folder of a run that was
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import gc
 import multiprocessing as mp
 import os
 import re
 import shutil
 import signal
-import sys
 import tempfile
 import threading
 from collections import deque
@@ -33,6 +31,7 @@ from fmae_eval.database.holders import process_alive
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, one_line
 from fmae_eval.ingest.tables import TableBatch
+from fmae_eval.processes import die_with_parent
 from fmae_eval.sources.av2.discover import ScenarioSource
 from fmae_eval.sources.av2.scenario import read_av2_chunk
 
@@ -166,25 +165,13 @@ def read_all(
         gc.unfreeze()
 
 
-PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Asks Linux to kill this process when its parent dies, however it dies (SIGKILL included)."""
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError, AttributeError):
-            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
-    if os.getppid() != parent_pid:  # the parent died before the request took effect
-        os._exit(1)
-
-
 def _reader_init(parent_pid: int) -> None:
     gc.disable()  # a reader's objects are freed by reference counting (see av2._no_cyclic_gc)
     # Ctrl-C reaches the whole process group; the parent decides what it means and stops the
     # readers itself. SIGTERM keeps its default: a reader told to end simply ends.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    _die_with_parent(parent_pid)
+    die_with_parent(parent_pid)
 
 
 def _read_in_processes(
