@@ -32,6 +32,7 @@ import torch
 
 from fmae_eval.errors import FmaeError
 from fmae_eval.files import atomic_write
+from fmae_eval.models.checkpoint import save_torch_file
 
 STATE_FORMAT = "fmae-train-state"
 STATE_VERSION = 1
@@ -43,8 +44,9 @@ TRANSFER_FILE = "transfer.json"
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    """torch.save of `obj` to `path`, atomically and durably."""
-    atomic_write(path, lambda tmp: torch.save(obj, tmp), durable=True)
+    """torch.save of `obj` to `path`, atomically and durably; a full disk is the OSError behind
+    torch's RuntimeError (fmae_eval.models.checkpoint.save_torch_file)."""
+    save_torch_file(obj, path)
 
 
 def atomic_write_json(obj: Any, path: Path) -> None:

@@ -18,12 +18,10 @@ A file that needs arbitrary unpickling is refused (``UnsafeCheckpointError``).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import pickle
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -34,6 +32,7 @@ from torch.overrides import TorchFunctionMode
 
 from fmae_eval.constants import AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.errors import FmaeError
+from fmae_eval.files import atomic_write
 from fmae_eval.models.config import (
     ModelConfig,
     config_class,
@@ -404,20 +403,44 @@ def save_checkpoint(
         "train_run": train_run,
         "state_dict": {name: t.detach().cpu() for name, t in model.state_dict().items()},
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        torch.load(tmp_name, map_location="cpu", weights_only=True)  # never publish an unreadable file
-        os.replace(tmp_name, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp_name)
-        raise
+    save_torch_file(payload, path, verify=True)
     return path
+
+
+def _os_error_behind(exc: BaseException) -> OSError | None:
+    """The OSError that torch's writer met (a full disk), which torch.save reports as a RuntimeError
+    (`unexpected pos ...`) with the OSError as its context."""
+    seen: set[int] = set()
+    cause: BaseException | None = exc
+    while cause is not None and id(cause) not in seen:
+        if isinstance(cause, OSError):
+            return cause
+        seen.add(id(cause))
+        cause = cause.__cause__ or cause.__context__
+    return None
+
+
+def save_torch_file(obj: Any, path: Path, *, verify: bool = False) -> None:
+    """torch.save of `obj` to `path` atomically and durably (fmae_eval.files.atomic_write: a temp
+    file beside it, fsynced, renamed; created with the umask's permissions like any other file);
+    `verify`: read back before it is published. A write that fails (a full disk) raises the OSError
+    behind torch's RuntimeError, so that callers report it as the file they could not write; the
+    file at `path`, if any, stays as it was."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as handle:  # through Python's file: the OSError of a failed write is kept
+            try:
+                torch.save(obj, handle)
+                handle.flush()
+            except RuntimeError as exc:
+                found = _os_error_behind(exc)
+                if found is None:
+                    raise
+                raise OSError(found.errno, found.strerror, str(path)) from exc
+        if verify:
+            torch.load(tmp, map_location="cpu", weights_only=True)  # never publish an unreadable file
+
+    atomic_write(Path(path), write, durable=True)
 
 
 def is_encoder_tensor(name: str) -> bool:

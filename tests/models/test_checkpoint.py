@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import pathlib
+import stat
 
 import pytest
 import torch
@@ -157,6 +159,17 @@ def test_save_is_atomic_on_failure(tmp_path, monkeypatch):
         save_checkpoint(path, model, "forecast", TINY_FORECAST, "v1", "second")
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.pt"]
+
+
+def test_a_checkpoint_follows_the_umask_like_other_files(tmp_path):
+    """Issue 22 #20: checkpoints were created 0600 (mkstemp's mode), unlike every other output file."""
+    model = ForecastModel(TINY_FORECAST)
+    path = save_checkpoint(tmp_path / "model.ckpt", model, "forecast", TINY_FORECAST, "v1")
+    reference = tmp_path / "plain.txt"
+    reference.write_text("x")  # open()'s mode: 0o666 less the umask
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == stat.S_IMODE(reference.stat().st_mode) == 0o666 & ~umask
 
 
 def test_save_rejects_inconsistent_arguments(tmp_path):

@@ -134,6 +134,71 @@ def test_a_full_disk_at_a_checkpoint_keeps_the_committed_epochs(db: Path, tmp_pa
     assert_consistent(db)
 
 
+class _FillsUp:
+    """A file whose writes fail with ENOSPC once `room` bytes are in it, as a full disk's do: the real
+    file object's `write` is the only thing replaced, so torch.save meets the OSError in its own
+    writer and raises its RuntimeError ("unexpected pos ..."), exactly as it does on a full tmpfs."""
+
+    def __init__(self, handle, room: int) -> None:
+        self._handle, self._room = handle, room
+
+    def write(self, data) -> int:
+        if len(data) > self._room:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self._room -= len(data)
+        return self._handle.write(data)
+
+    def __getattr__(self, name: str):
+        return getattr(self._handle, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._handle.close()
+
+
+def test_a_full_disk_at_the_state_write_is_one_line_and_keeps_the_run(db: Path, tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 22 #19: torch raises RuntimeError, not OSError, when the disk fills during state.pt's
+    write (an 80-line traceback). Simulated at the lowest Python call: the file object's write
+    (see _FillsUp), on the second epoch's state.pt; the checkpoints before it are written for real."""
+    import fmae_eval.models.checkpoint as checkpoint
+
+    opened = {"state": 0}
+
+    def open_filling_up(path, mode="r", *args, **kwargs):
+        handle = open(path, mode, *args, **kwargs)
+        if Path(path).name.startswith(".state.pt.") and "w" in mode:
+            opened["state"] += 1
+            if opened["state"] == 2:
+                return _FillsUp(handle, room=4096)
+        return handle
+
+    monkeypatch.setattr(checkpoint, "open", open_filling_up, raising=False)
+    out = tmp_path / "runs" / "full_state"
+    args = ["train", "scratch", "--db", str(db), "--out", str(out), "--size", "tiny", "--batch-size", "4",
+            "--warmup-epochs", "0", "--epochs", "2"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert opened["state"] == 2 and "Traceback" not in result.output and "RuntimeError" not in result.output
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and result.stdout == ""
+    kept = partial_dir(out)
+    assert errors == [f"error: {kept / 'state.pt'}: cannot be written (the disk is full; free some space); the run "
+                      f"is kept at {kept} after epoch 1 of 2 (state.pt); continue it with the same command and "
+                      "--resume"], result.stderr
+    assert sorted(p.name for p in kept.iterdir()) == ["best.ckpt", "config.json", "last.ckpt", "state.pt"]
+    assert trainers.training.load_training_state(kept / "state.pt", "scratch", 1)["epoch"] == 0
+    assert_consistent(db)
+
+    monkeypatch.undo()
+    resumed = runner.invoke(app, [*args, "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    assert rows(db, "select status, epochs_completed from train_runs") == [("finished", 2)]
+    assert_consistent(db)
+
+
 def test_a_failure_before_the_first_commit_leaves_nothing(db: Path, tmp_path: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     def no_space(path, *args, **kwargs):
