@@ -190,6 +190,20 @@ def test_weights_set_each_runs_share_of_the_probability(db: Path) -> None:
     assert all(share == pytest.approx(0.75) for share, _ in shares) and len(shares) == 8
 
 
+def test_huge_weights_whose_sum_overflows_keep_their_ratio(db: Path) -> None:
+    """Issue 22 #20: weights of 1e308 summed to inf, every mode's weight became 0 and the ensemble
+    blamed "all scenarios rejected"; only the ratio matters, so 3e307 : 1e307 is 3 : 1."""
+    assert _invoke(db, "--run", "r0", "--run", "r1", "--weight", "3", "--weight", "1", "--out-run", "small").exit_code == 0
+    result = _invoke(db, "--run", "r0", "--run", "r1", "--weight", "1.5e308", "--weight", "5e307", "--out-run", "huge")
+    assert result.exit_code == 0, result.output
+    differ = _rows(db, "select count(*) from (select scenario_id, mode, probability, x, y from predictions where run = "
+                       "'small' except select scenario_id, mode, probability, x, y from predictions where run = 'huge')")
+    assert differ == [(0,)] and _rows(db, "select num_scenarios from runs where run = 'huge'") == [(8,)]
+    tiny = _invoke(db, "--run", "r0", "--run", "r1", "--weight", "1e308", "--weight", "1e-300", "--out-run", "tiny")
+    assert tiny.exit_code == 2 and "beyond what a double holds" in tiny.stderr, tiny.output
+    assert_consistent(db)
+
+
 def test_the_python_api_writes_the_same_run(db: Path) -> None:
     ws = api.open(db)
     result = ws.ensemble(["r0", "r1"], "by_api", method="nms", modes=4, weights=[2.0, 1.0])

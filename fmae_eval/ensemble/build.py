@@ -80,6 +80,9 @@ class EnsembleConfig:
             bad = [w for w in self.weights if not (math.isfinite(w) and w > 0)]
             if bad:
                 raise FmaeError(f"--weight {bad[0]:g}: weights must be positive and finite")
+            if not np.all(self.run_weights() > 0):  # only the ratios count; one too small beside the largest is 0
+                raise FmaeError(f"--weight {min(self.weights):g} beside --weight {max(self.weights):g}: their ratio is "
+                                "beyond what a double holds (only the ratios count): give weights of closer size")
         if not (math.isfinite(self.radius_m) and self.radius_m > 0):
             raise FmaeError(f"--radius {self.radius_m:g}: give a positive distance in metres")
         if self.iterations < 0:
@@ -88,6 +91,7 @@ class EnsembleConfig:
     def run_weights(self) -> np.ndarray:
         """(M,) the members' weights, normalised to sum to 1."""
         weights = np.ones(len(self.runs)) if self.weights is None else np.asarray(self.weights, np.float64)
+        weights = weights / weights.max()  # first to at most 1: the sum of huge weights would overflow to inf
         return weights / weights.sum()
 
     def model_config(self, members: list[dict], left_out: int) -> dict:
