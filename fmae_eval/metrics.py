@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import duckdb
 import pyarrow as pa
 
-from fmae_eval.constants import AV2_MAX_SCORED_MODES
+from fmae_eval.constants import AV2_CITY_NAMES, AV2_MAX_SCORED_MODES
 from fmae_eval.errors import FmaeError
 from fmae_eval.sql import load_query
 from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS
@@ -73,6 +73,18 @@ def check_city_groups(city_groups: tuple[tuple[str, tuple[str, ...]], ...]) -> N
             owner[city] = name
 
 
+def check_group_cities(con: duckdb.DuckDBPyConnection, city_groups: tuple[tuple[str, tuple[str, ...]], ...]) -> None:
+    """FmaeError naming the known cities when a group names a city that is neither one of AV2's nor
+    the city of a scenario in the database (a typo, `MIAMI`, would make an empty group in silence)."""
+    present = {city for (city,) in con.execute("select distinct city from scenarios where city is not null").fetchall()}
+    known = set(AV2_CITY_NAMES) | present
+    for name, cities in city_groups:
+        unknown = [city for city in cities if city not in known]
+        if unknown:
+            raise FmaeError(f"--city-group {name}={','.join(cities)}: {unknown[0]!r} is not a city of AV2 or of the "
+                            f"database's scenarios; cities: {', '.join(sorted(known))}")
+
+
 def _check_task(task: str) -> None:
     if task not in TASKS:
         raise FmaeError(f"--task {task!r}: choose one of {', '.join(TASKS)}")
@@ -119,6 +131,7 @@ def compute_metrics(
     if slice_name not in SLICES:
         raise FmaeError(f"--split {slice_name!r}: choose one of {', '.join(SLICES)}")
     check_city_groups(city_groups)
+    check_group_cities(con, city_groups)
     params = {
         "runs": list(runs),
         "slice": slice_name,

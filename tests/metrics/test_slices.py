@@ -113,6 +113,9 @@ def test_overlapping_or_duplicate_city_groups_are_refused(metrics_db) -> None:
         ("a=miami,miami",): "city 'miami' is twice in group 'a'",
         ("a=miami", "a=austin"): "two groups are named 'a'",
         ("other=miami",): "'other' is kept for the cities in no group",
+        # issue 22 #20: a city no scenario has and AV2 does not know made an empty group in silence
+        ("a=MIAMI", "b=dearborn"): "--city-group a=MIAMI: 'MIAMI' is not a city of AV2 or of the database's "
+                                   "scenarios; cities: austin, dearborn, miami, palo-alto, pittsburgh, washington-dc",
     }
     for groups, message in cases.items():
         result = runner.invoke(app, base + [arg for g in groups for arg in ("--city-group", g)])
