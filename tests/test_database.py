@@ -83,6 +83,37 @@ def test_lock_error_is_typed_and_names_the_holder(scored_db: Path, tmp_path: Pat
         holder.wait()
 
 
+HOLD = "import duckdb, sys, time; c = duckdb.connect(sys.argv[-1]); print('ok', flush=True); time.sleep(60)"
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads a holder's command line from /proc")
+def test_a_lock_holder_is_named_by_its_fmae_command(scored_db: Path, tmp_path: Path) -> None:
+    """Issue 22 #20: DuckDB names the holder by its executable, the Python interpreter for every fmae
+    command; the error now names the command (`fmae ARGS` for fmae's console script or `-m fmae_eval`)."""
+    import subprocess
+    import sys
+
+    db = _copy(scored_db, tmp_path)
+    script = tmp_path / "bin" / "fmae"  # what the console script is: a Python file named fmae
+    script.parent.mkdir()
+    script.write_text(HOLD)
+    cases = [([sys.executable, str(script), "ingest", "av2", "data dir", "--db", str(db)],
+              f"fmae ingest av2 'data dir' --db {db}"),
+             ([sys.executable, "-c", HOLD, str(db)], f"{sys.executable} -c ")]
+    for argv, named in cases:
+        holder = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
+        try:
+            assert holder.stdout.readline().strip() == "ok"
+            with pytest.raises(DatabaseLockedError) as caught:
+                Database(db).connect(read_only=False)
+            message = str(caught.value)
+            assert f"locked by another process ({named}" in message and f"PID {holder.pid})" in message, message
+            assert "\n" not in message
+        finally:
+            holder.kill()
+            holder.wait()
+
+
 def test_sql_constants_are_the_python_ones(scored_db: Path) -> None:
     assert SQL_CONSTANTS["av2_miss_threshold_m"] == constants.AV2_MISS_THRESHOLD_M
     assert SQL_CONSTANTS["av2_current_timestep"] == constants.AV2_CURRENT_TIMESTEP_INDEX

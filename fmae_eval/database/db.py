@@ -31,6 +31,7 @@ from pathlib import Path
 import duckdb
 
 from fmae_eval.database import parquet_folder
+from fmae_eval.database.holders import process_command
 from fmae_eval.database.schema import (
     apply_schema,
     check_version,
@@ -62,7 +63,8 @@ def explain_open_error(path: Path, exc: duckdb.Error) -> FmaeError:
     text = str(exc)
     lock = _LOCK_HOLDER.search(text)
     if lock is not None:
-        return DatabaseLockedError(path, lock.group(1), int(lock.group(2)))
+        pid = int(lock.group(2))  # DuckDB names the holder by its executable: the interpreter, for Python
+        return DatabaseLockedError(path, process_command(pid) or lock.group(1), pid)
     if "lock" in text.lower():
         return DatabaseLockedError(path, None, None)
     if "not a valid DuckDB database" in text or "Unable to open database" in text or "database file" in text:

@@ -7,8 +7,11 @@ for ``fmae check`` (a run marked running whose holder is gone was killed).
 from __future__ import annotations
 
 import os
+import shlex
 import socket
 from pathlib import Path
+
+COMMAND_SHOWN_CHARS = 200  # a holder's command line is cut after this many characters
 
 
 def this_holder() -> tuple[int, str]:
@@ -40,3 +43,29 @@ def holder_gone(pid: int | None, host: str | None) -> bool:
     if pid is None:
         return True
     return host == socket.gethostname() and not process_alive(pid)
+
+
+def process_command(pid: int) -> str | None:
+    """How a user would recognise process `pid` of this host: `fmae ARGS` for an fmae command
+    (`python -m fmae_eval ...`, the `fmae` console script, a torchrun rank of either), else its
+    command line (cut at COMMAND_SHOWN_CHARS); None when it cannot be read (another host, no /proc)."""
+    try:
+        raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return None
+    args = [os.fsdecode(a) for a in raw.split(b"\0") if a]
+    if not args:
+        return None
+    rest: list[str] | None = None
+    for i, arg in enumerate(args):
+        if arg == "-m" and i + 1 < len(args) and args[i + 1] == "fmae_eval":
+            rest = args[i + 2 :]
+            break
+        if Path(arg).name == "fmae" and (i == 0 or Path(args[0]).name.startswith("python")):
+            rest = args[i + 1 :]
+            break
+    if rest is not None:
+        shown = shlex.join(["fmae", *(rest[1:] if rest[:1] == ["--"] else rest)])
+    else:
+        shown = shlex.join(args)
+    return shown if len(shown) <= COMMAND_SHOWN_CHARS else shown[: COMMAND_SHOWN_CHARS - 3] + "..."
