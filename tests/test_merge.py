@@ -144,3 +144,25 @@ def test_runs_of_either_task_stay_with_their_part(sharded, tmp_path: Path) -> No
         assert _query(merged, f"select count(*) from {table}") == [(0,)], table
     assert _query(merged, TABLES["scored_ground_truth"]) == _query(whole, TABLES["scored_ground_truth"])
     assert_consistent(merged)
+
+
+def test_a_part_of_a_newer_fmae_suggests_what_works(sharded, tmp_path: Path) -> None:
+    """Issue 22 #20: the refusal of a newer part suggested `fmae sql --write ... --db PART`, which this
+    fmae then refuses too (a newer file); it now says to upgrade fmae."""
+    import shutil
+
+    _, _, parts = sharded
+    newer = tmp_path / "newer.duckdb"
+    shutil.copyfile(parts[0], newer)
+    with Database(newer).writer() as con:
+        con.execute("insert into schema_version values (9999, 'from the future', now())")
+    merged = tmp_path / "all.duckdb"
+    result = runner.invoke(app, ["merge", str(newer), "--db", str(merged)])
+    assert result.exit_code != 0
+    line = [m for m in message_lines(result.output) if str(newer) in m]
+    assert len(line) == 1 and "made by a newer fmae (schema version 9999" in line[0], result.output
+    assert "upgrade fmae, then run the same merge" in line[0] and "fmae sql --write" not in line[0]
+    suggested = runner.invoke(app, ["sql", "--write", "select 1", "--db", str(newer)])
+    assert suggested.exit_code == 2 and "made by a newer fmae" in suggested.output  # why it is not suggested
+
+    assert_consistent(merged)

@@ -55,9 +55,12 @@ def _merge_part(con: duckdb.DuckDBPyConnection, target: Database, part: Path) ->
     try:
         mine, theirs = _versions(con, cat), _versions(con, ALIAS)
         if mine != theirs:
-            newer = "a newer" if max(theirs, default=0) > max(mine, default=0) else "an older"
-            raise FmaeError(f"{part}: made by {newer} fmae (schema versions differ from {target}); open it for "
-                            f"writing once with this fmae (`fmae sql --write \"select 1\" --db {part}`) or upgrade fmae")
+            if max(theirs, default=0) > max(mine, default=0):  # this fmae cannot open it for writing: no command here helps
+                raise FmaeError(f"{part}: made by a newer fmae (schema version {max(theirs)}; this fmae and {target} "
+                                f"know up to {max(mine, default=0)}); upgrade fmae, then run the same merge")
+            raise FmaeError(f"{part}: made by an older fmae (schema versions differ from {target}); open it for "
+                            f"writing once with this fmae (`fmae sql --write \"select 1\" --db {part}`), which "
+                            "upgrades it, then run the same merge")
         total, present, same = con.execute(f"""
             select count(*), count(s.scenario_id),
                    count(*) filter (s.ingested_at = p.ingested_at and s.source_uri = p.source_uri)
