@@ -167,6 +167,26 @@ def test_cli_road_bag_with_folder_and_ego(tmp_path: Path) -> None:
     assert_consistent(db)
 
 
+@pytest.mark.parametrize(("listing", "kind"), [("\n    - [road_bag_0.mcap]\n", "a list"),
+                                             ("\n    - {name: road_bag_0.mcap}\n", "a mapping"),
+                                             (" 3\n", "int '3'"), ("\n    - 7\n", "int '7'")])
+def test_a_nested_relative_file_paths_is_one_plain_line(tmp_path: Path, listing: str, kind: str) -> None:
+    """Issue 22 #20: a list inside relative_file_paths leaked Python's TypeError text
+    ("unsupported operand type(s) for /"); the error now says what the entry holds."""
+    folder = tmp_path / "road_bag"
+    folder.mkdir()
+    write_frames_bag(road_frames(120), folder / "road_bag_0.mcap")
+    (folder / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n"
+                                          f"  relative_file_paths:{listing}")
+    db = tmp_path / "nested.duckdb"
+    result = runner.invoke(app, ["ingest", "ros2", str(folder), "--map", str(_road_map(tmp_path)), "--db", str(db),
+                                 "--city", "austin"])
+    assert result.exit_code == 1, result.output
+    errors = _rows(db, "select error from ingest_errors")
+    assert errors == [(f"metadata.yaml of {folder}: relative_file_paths holds {kind} where a list of file names is "
+                       "expected; list the bag's files there, one name each",)], errors
+
+
 def _split_into_folder(bag: Path, parts: int = 2) -> Path:
     """The bag as a rosbag2 folder of `parts` .mcap files, the messages in log-time order across them."""
     messages = bag_messages(bag)

@@ -59,16 +59,33 @@ def bag_parts(bag: Path) -> list[Path]:
 
     try:
         info = YAML(typ="safe").load((bag / METADATA).read_text())["rosbag2_bagfile_information"]
-        files = [bag / f for f in info["relative_file_paths"]]
+        names = info["relative_file_paths"]
     except Exception as exc:
         raise LogProblem("read_log", f"{METADATA} of {display_path(bag)} cannot be read ({one_line(exc)}); a "
                                      "rosbag2 folder's metadata.yaml lists its files") from exc
+    odd = [names] if not isinstance(names, list) else [n for n in names if not isinstance(n, str)]
+    if odd:
+        raise LogProblem("read_log", f"{METADATA} of {display_path(bag)}: relative_file_paths holds "
+                                     f"{_yaml_kind(odd[0])} where a list of file names is expected; list the bag's files "
+                                     "there, one name each")
+    files = [bag / f for f in names]
     missing = [f.name for f in files if not f.is_file()]
     if missing:
         raise LogProblem("read_log", f"the bag lists {', '.join(missing)}, which is not in {display_path(bag)}")
     if not files:
         raise LogProblem("read_log", f"{METADATA} of {display_path(bag)} lists no files")
     return files
+
+
+def _yaml_kind(value: object) -> str:
+    """What a YAML value is, for messages: "a list", "a mapping", "the number 3", ..."""
+    if isinstance(value, list):
+        return "a list"
+    if isinstance(value, dict):
+        return "a mapping"
+    if value is None:
+        return "an empty entry"
+    return f"{type(value).__name__} {str(value)[:40]!r}"
 
 
 def _metadata_count(bag: Path, topic: str) -> int | None:
