@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import datetime as dt
+import hashlib
 import math
 import re
 from collections.abc import Callable, Iterable, Sequence
@@ -23,7 +24,14 @@ from fmae_eval.version import __version__
 from fmae_eval.viz.output import AGENT_COLOR, HISTORY_COLOR, TRUTH_COLOR, run_color
 from fmae_eval.vocabulary import SLICES as VOCABULARY_SLICES
 
-CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"
+CSP_BASE = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"
+
+
+def content_security_policy(script: str) -> str:
+    """The page's policy: nothing loaded from elsewhere, and only `script`, the page's one script, may
+    run (its sha256 in script-src, not 'unsafe-inline': a script injected into the page would not)."""
+    digest = base64.b64encode(hashlib.sha256(script.encode("utf-8")).digest()).decode("ascii")
+    return f"{CSP_BASE}; script-src 'sha256-{digest}'"
 SLICE_TITLES = {s.name: s.title for s in VOCABULARY_SLICES}
 SLICE_NOTES = {s.name: s.note for s in VOCABULARY_SLICES if s.note}
 METRIC_NOTES = ("minADE/minFDE: average/final displacement error in metres of the best of K modes (K=6: the "
@@ -230,9 +238,10 @@ def render(data: ReportData, charts: dict[str, bytes], training_chart: bytes | N
     slices = "".join(_slice_section(data, s, _svg(charts[s], f"chart-{s}")) for s in SLICES)
     training = _training_section(data, _svg(training_chart, "chart-training") if training_chart else None)
     title = f"fmae report: {' vs '.join(runs)}"
+    script = _asset("report.js")
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
-<meta http-equiv="Content-Security-Policy" content="{CSP}">
+<meta http-equiv="Content-Security-Policy" content="{content_security_policy(script)}">
 <meta name="viewport" content="width=device-width, initial-scale=1">
 <link rel="icon" href="data:,">
 <title>{escape(title)}</title>
@@ -253,6 +262,6 @@ the lowest value of each row group is bold. Click a column heading to sort.</p><
 {_gallery_section(data, images)}
 </main>
 <div id="lightbox" hidden></div>
-<script>{_asset("report.js")}</script>
+<script>{script}</script>
 </body></html>
 """

@@ -4,6 +4,7 @@ for the real scenario and synthetic data, and which stays small and quick with 2
 from __future__ import annotations
 
 import base64
+import hashlib
 import re
 import time
 from pathlib import Path
@@ -57,6 +58,13 @@ def test_report_is_self_contained(real_db: Path, tmp_path: Path) -> None:
     assert report(real_db, out, "--run", "tiny", "--run", "cv").exit_code == 0
     html = out.read_text(encoding="utf-8")
     assert "Content-Security-Policy" in html and "default-src 'none'" in html
+    # issue 22 #20: only the page's one script may run, by its hash, not any inline script ('unsafe-inline')
+    policy = re.search(r'http-equiv="Content-Security-Policy" content="([^"]*)"', html).group(1)
+    scripts = re.findall(r"<script>(.*?)</script>", html, flags=re.S)
+    assert len(scripts) == 1 and "<script" not in html.replace("<script>", "", 1)
+    digest = base64.b64encode(hashlib.sha256(scripts[0].encode("utf-8")).digest()).decode()
+    script_src = next(d.strip() for d in policy.split(";") if d.strip().startswith("script-src"))
+    assert script_src == f"script-src 'sha256-{digest}'", policy
     references = re.findall(r'\b(?:src|href)="([^"]*)"', html)
     assert references and all(r.startswith(("data:", "#")) for r in references), set(references)
     assert not re.search(r"https?://", html.replace("http://www.w3.org/", ""))  # SVG namespaces only
