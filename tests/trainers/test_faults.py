@@ -199,6 +199,62 @@ def test_a_full_disk_at_the_state_write_is_one_line_and_keeps_the_run(db: Path, 
     assert_consistent(db)
 
 
+# Inside a user and mount namespace (no root needed where unprivileged namespaces are allowed): a
+# tmpfs of TMPFS_SIZE for the run folder, the training on it, the kept folder listed, then the
+# tmpfs enlarged and the run resumed. The tiny model's files after epoch 1 take about 436 KiB
+# (config.json 4, two checkpoints of 84, state.pt of 264, in 4 KiB pages), so 612 KiB leaves
+# room for epoch 2's checkpoints (each written beside the old one, then renamed over it) and not
+# for its state.pt: the disk fills up exactly there, as in issue 22 #19.
+TMPFS_SIZE = "612k"
+ON_A_SMALL_TMPFS = """
+runs=$1; shift
+mount -t tmpfs -o size=$TMPFS_SIZE tmpfs "$runs" || exit 97
+"$@" > "$OUT/first.out" 2> "$OUT/first.err"; echo $? > "$OUT/first.rc"
+ls -A "$runs/.small.partial" > "$OUT/kept.txt" 2>&1
+mount -o remount,size=64m "$runs"
+"$@" --resume > "$OUT/resumed.out" 2> "$OUT/resumed.err"; echo $? > "$OUT/resumed.rc"
+"""
+
+
+def _unshare_mounts(tmp_path: Path) -> bool:
+    probe = tmp_path / "probe"
+    probe.mkdir()
+    try:
+        return subprocess.run(["unshare", "-rm", "sh", "-c", 'mount -t tmpfs -o size=64k tmpfs "$1"', "sh",
+                               str(probe)], capture_output=True, timeout=60).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
+def test_a_full_tmpfs_at_the_state_write_is_one_line_and_the_run_resumes(db: Path, tmp_path: Path) -> None:
+    """Issue 22 #19 on a real full filesystem: torch.save's RuntimeError at state.pt is one line naming
+    the file, the run folder is kept with epoch 1's state, and --resume finishes the run."""
+    if not _unshare_mounts(tmp_path):
+        pytest.skip("cannot mount a tmpfs here (`unshare -rm` with unprivileged user namespaces, or root)")
+    runs, out = tmp_path / "runs", tmp_path / "out"
+    runs.mkdir()
+    out.mkdir()
+    env = dict(os.environ, OUT=str(out), TMPFS_SIZE=TMPFS_SIZE, OMP_NUM_THREADS="1", COLUMNS="200",
+               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    command = [sys.executable, "-m", "fmae_eval", "train", "scratch", "--db", str(db), "--out", str(runs / "small"),
+               "--size", "tiny", "--batch-size", "4", "--warmup-epochs", "0", "--epochs", "2"]
+    done = subprocess.run(["unshare", "-rm", "sh", "-c", ON_A_SMALL_TMPFS, "sh", str(runs), *command], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    first_err = (out / "first.err").read_text()
+    assert (out / "first.rc").read_text().strip() == "2", first_err
+    errors = [line for line in first_err.splitlines() if line.startswith("error:")]
+    kept = runs / ".small.partial"
+    assert errors == [f"error: {kept / 'state.pt'}: cannot be written (the disk is full; free some space); the run "
+                      f"is kept at {kept} after epoch 1 of 2 (state.pt); continue it with the same command and "
+                      "--resume"], first_err
+    assert "Traceback" not in first_err and "RuntimeError" not in first_err
+    assert (out / "kept.txt").read_text().split() == ["best.ckpt", "config.json", "last.ckpt", "state.pt"]
+    assert (out / "resumed.rc").read_text().strip() == "0", (out / "resumed.err").read_text()
+    assert rows(db, "select status, epochs_completed from train_runs") == [("finished", 2)]
+    assert_consistent(db)
+
+
 def test_a_failure_before_the_first_commit_leaves_nothing(db: Path, tmp_path: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     def no_space(path, *args, **kwargs):
