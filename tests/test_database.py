@@ -99,7 +99,7 @@ def test_a_lock_holder_is_named_by_its_fmae_command(scored_db: Path, tmp_path: P
     script.write_text(HOLD)
     cases = [([sys.executable, str(script), "ingest", "av2", "data dir", "--db", str(db)],
               f"fmae ingest av2 'data dir' --db {db}"),
-             ([sys.executable, "-c", HOLD, str(db)], f"{sys.executable} -c ")]
+             ([sys.executable, "-c", HOLD.replace("; ", "\n"), str(db)], f"{sys.executable} -c 'import duckdb, sys, time\\n")]
     for argv, named in cases:
         holder = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
         try:

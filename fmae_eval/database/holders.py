@@ -7,11 +7,13 @@ for ``fmae check`` (a run marked running whose holder is gone was killed).
 from __future__ import annotations
 
 import os
+import re
 import shlex
 import socket
 from pathlib import Path
 
 COMMAND_SHOWN_CHARS = 200  # a holder's command line is cut after this many characters
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 
 
 def this_holder() -> tuple[int, str]:
@@ -68,4 +70,5 @@ def process_command(pid: int) -> str | None:
         shown = shlex.join(["fmae", *(rest[1:] if rest[:1] == ["--"] else rest)])
     else:
         shown = shlex.join(args)
+    shown = _CONTROL.sub(lambda m: repr(m.group())[1:-1], shown)  # one line: `python -c` code may hold newlines
     return shown if len(shown) <= COMMAND_SHOWN_CHARS else shown[: COMMAND_SHOWN_CHARS - 3] + "..."
