@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import duckdb
 
 from fmae_eval import sql
+from fmae_eval.constants import COORDINATE_BOUND_TEXT, MAX_ABS_COORDINATE_M, PROBABILITY_SUM_TOLERANCE
 from fmae_eval.database.holders import holder_gone
 from fmae_eval.features.constants import FEATURE_VERSION, MULTIAGENT_FEATURE_VERSION
 from fmae_eval.tasks import SINGLE_AGENT, TASKS
@@ -69,6 +70,66 @@ _COUNTED = "\n            union all\n            ".join(
     f"select run, '{t.name}' as task, '{t.predictions_table}' as predictions_table, "
     f"count(distinct scenario_id) as scenarios, max(mode) + 1 as modes from {t.predictions_table} group by run"
     for t in TASKS.values())
+_BOUND = f"{MAX_ABS_COORDINATE_M:.0e}"
+_BOUND_TEXT = COORDINATE_BOUND_TEXT
+
+
+def _within(column: str) -> str:
+    """SQL: every value of the list `column` is finite and within MAX_ABS_COORDINATE_M (NaN is
+    DuckDB's largest double, so it fails the comparison)."""
+    return f"list_max(list_transform({column}, lambda v: abs(v))) < {_BOUND}"
+
+
+def _beyond(column: str) -> str:
+    """SQL: a value of the list `column` is infinite or beyond MAX_ABS_COORDINATE_M (a NaN is not:
+    a degenerate lane's centerline may hold NaN, fmae_eval/ingest/lanes.py)."""
+    return f"list_bool_or(list_transform({column}, lambda v: not isnan(v) and abs(v) >= {_BOUND}))"
+
+
+def _differs(a: str, b: str) -> str:
+    """SQL: two stored errors differ by more than the tolerance (the same infinity or NaN twice
+    does not: it is reported by finite_errors, not as a changed ground truth)."""
+    return f"({a} != {b} and not (abs({a} - {b}) <= {{tolerance}}))"
+
+
+_LANE_XY = ("left_boundary_x", "left_boundary_y", "right_boundary_x", "right_boundary_y", "centerline_x",
+            "centerline_y")
+_COORDINATES = "\n        union all\n        ".join([
+    "select scenario_id as k1, '' as k2, 'scenario ' || scenario_id || ': ' || count(*)::varchar "
+    f"|| ' object_states rows with a position that is not finite or not within {_BOUND_TEXT}' "
+    f"from object_states where not (abs(position_x) < {_BOUND} and abs(position_y) < {_BOUND}) group by scenario_id",
+    "select scenario_id, '', 'scenario ' || scenario_id || ': ' || count(*)::varchar "
+    f"|| ' lane_segments rows with a boundary or centerline point beyond {_BOUND_TEXT}' "
+    f"from lane_segments where {' or '.join(_beyond(c) for c in _LANE_XY)} group by scenario_id",
+    *(f"select scenario_id, '', 'scenario ' || scenario_id || ': ' || count(*)::varchar "
+      f"|| ' {table} rows with a position that is not finite or not within {_BOUND_TEXT}' from {table} "
+      f"where not (abs(current_x) < {_BOUND} and abs(current_y) < {_BOUND} and {_within('x')} and {_within('y')}) "
+      "group by scenario_id"
+      for table in ("focal_ground_truth", "scored_ground_truth")),
+    *(f"select run, scenario_id, 'run ' || run || ', scenario ' || scenario_id || ': ' || count(*)::varchar "
+      f"|| ' rows of {t.predictions_table} with a forecast position that is not finite or not within {_BOUND_TEXT}' "
+      f"from {t.predictions_table} where not ({_within('x')} and {_within('y')}) group by run, scenario_id"
+      for t in TASKS.values()),
+])
+# per task: each (run, scenario)'s modes, a joint mode's probability counted once (it is on each track's row)
+_PROBABILITIES = "\n        union all\n        ".join(
+    f"""select run, scenario_id, 'run ' || run || ', scenario ' || scenario_id || ': ' || case
+            when not bool_and(isfinite(p_min) and isfinite(p_max) and p_min >= 0 and p_max <= 1)
+            then 'a probability in {t.predictions_table} is not finite or outside [0, 1]'
+            else 'its modes'' probabilities in {t.predictions_table} sum to ' || round(sum(p_min), 6)::varchar
+                 || ', not 1' end
+        from (select run, scenario_id, mode, min(probability) as p_min, max(probability) as p_max
+              from {t.predictions_table} group by run, scenario_id, mode)
+        group by run, scenario_id
+        having not bool_and(isfinite(p_min) and isfinite(p_max) and p_min >= 0 and p_max <= 1)
+            or not (abs(sum(p_min) - 1) <= {PROBABILITY_SUM_TOLERANCE})"""
+    for t in TASKS.values())
+_ERRORS = "\n        union all\n        ".join(
+    f"select run, scenario_id, 'run ' || run || ', scenario ' || scenario_id || ': ' || count(*)::varchar "
+    f"|| ' rows of {t.predictions_table} with an ade_m or fde_m that is not finite' "
+    f"from {t.predictions_table} where not isfinite(ade_m) or not isfinite(fde_m) group by run, scenario_id"
+    for t in TASKS.values())
+
 _TABLE_OF = "case {task} " + " ".join(f"when '{t.name}' then '{t.predictions_table}'" for t in TASKS.values()) + " end"
 
 CHECKS: tuple[Check, ...] = (
@@ -228,7 +289,7 @@ CHECKS: tuple[Check, ...] = (
                || '(or fmae ingest --replace the scenario again)'
         from predictions p join fresh f using (run, scenario_id, mode)
         where (p.fde_m is null) != (f.fde_m is null)
-           or abs(p.fde_m - f.fde_m) > {tolerance} or abs(p.ade_m - f.ade_m) > {tolerance}
+           or {differs_fde} or {differs_ade}
         group by p.run, p.scenario_id
         order by p.run, p.scenario_id
         """,
@@ -247,9 +308,42 @@ CHECKS: tuple[Check, ...] = (
                || 'errors were stored); re-run fmae predict or the import (or fmae ingest --replace the scenario)'
         from joint_predictions p join fresh f using (run, scenario_id, track_id, mode)
         where (p.fde_m is null) != (f.fde_m is null)
-           or abs(p.fde_m - f.fde_m) > {tolerance} or abs(p.ade_m - f.ade_m) > {tolerance}
+           or {differs_fde} or {differs_ade}
         group by p.run, p.scenario_id
         order by p.run, p.scenario_id
+        """,
+    ),
+    Check(
+        "coordinates_in_bound",
+        f"every position stored (object_states, lane_segments' boundaries and centerlines, the ground truth, each "
+        f"task's forecasts) "
+        f"is finite and within {_BOUND_TEXT} (fmae_eval/constants.py MAX_ABS_COORDINATE_M)",
+        f"""
+        select description from (
+        {_COORDINATES}
+        ) t (k1, k2, description)
+        order by k1, k2
+        """,
+    ),
+    Check(
+        "forecast_probabilities",
+        "every stored forecast probability is finite and within [0, 1], and each run's modes (joint worlds) of a "
+        f"scenario have probabilities summing to 1 within {PROBABILITY_SUM_TOLERANCE:g}",
+        f"""
+        select description from (
+        {_PROBABILITIES}
+        ) t (k1, k2, description)
+        order by k1, k2
+        """,
+    ),
+    Check(
+        "finite_errors",
+        "every stored per-mode error (ade_m / fde_m of each task's forecasts) is finite where it is not null",
+        f"""
+        select description from (
+        {_ERRORS}
+        ) t (k1, k2, description)
+        order by k1, k2
         """,
     ),
     Check(
@@ -298,7 +392,9 @@ CHECKS: tuple[Check, ...] = (
 
 
 def _format(check: Check) -> str:
-    return check.query.format(prediction_errors=sql.internal("prediction_errors"),
+    differs = {"differs_fde": _differs("p.fde_m", "f.fde_m"), "differs_ade": _differs("p.ade_m", "f.ade_m")}
+    return check.query.format(**{k: v.format(tolerance=ERROR_TOLERANCE_M) for k, v in differs.items()},
+                              prediction_errors=sql.internal("prediction_errors"),
                               joint_prediction_errors=sql.internal("joint_prediction_errors"), tolerance=ERROR_TOLERANCE_M,
                               feature_version=int(FEATURE_VERSION), tolerance_probability=PROBABILITY_TOLERANCE,
                               multiagent_feature_version=int(MULTIAGENT_FEATURE_VERSION))

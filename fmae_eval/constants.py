@@ -25,5 +25,15 @@ AV2_CITY_NAMES: Final[tuple[str, ...]] = (
 )
 CENTERLINE_NUM_POINTS: Final[int] = 20  # points per lane centerline (av2's compute_midpoint_line)
 XY: Final[int] = 2  # planar coordinates (x, y) of a position or displacement
+MAX_ABS_COORDINATE_M: Final[float] = 1e7
+"""Every stored x and y (tracks, lane segments, ground truth, forecasts; metres, the city or map
+frame) lies strictly within this of the frame's origin: |x|, |y| < 1e7 m. Any metric frame on Earth
+fits (AV2's city frames span a few km; UTM northings stay under 1e7 m), and displacements between
+such points stay finite in every metric; a larger value is a unit or frame error, refused by the
+ingest writer and the run store and listed by `fmae check`."""
+COORDINATE_BOUND_TEXT: Final[str] = f"|x|, |y| < {MAX_ABS_COORDINATE_M:.0e} m".replace("e+0", "e")
+"""The bound as messages say it."""
+PROBABILITY_SUM_TOLERANCE: Final[float] = 1e-5
+"""A forecast's mode (or joint world) probabilities sum to 1 within this (av2's np.isclose(1, sum))."""
 AV2_SCORED_CATEGORY_MIN: Final[int] = 2
 """object_category from this on (2 scored, 3 focal) is what the multi-agent task forecasts and scores."""

@@ -68,6 +68,24 @@ def _dead_pid() -> int:
                     "from joint_predictions limit 1"),
     ("joint_prediction_errors_current", "update scored_ground_truth set x = list_transform(x, lambda v: v + 3.0)"
                                         "::double[60] where rowid = (select min(rowid) from scored_ground_truth)"),
+    ("coordinates_in_bound", "update object_states set position_x = 1e300 where rowid = (select min(rowid) "
+                             "from object_states)"),
+    ("coordinates_in_bound", "update lane_segments set left_boundary_y = list_transform(left_boundary_y, "
+                             "lambda v: v + 2e7) where rowid = (select min(rowid) from lane_segments)"),
+    ("coordinates_in_bound", "update predictions set x = list_transform(x, lambda v: v * 1e300)::double[60] "
+                             "where rowid = (select min(rowid) from predictions)"),
+    ("coordinates_in_bound", "update joint_predictions set y = list_transform(y, lambda v: 'nan'::double)"
+                             "::double[60] where rowid = (select min(rowid) from joint_predictions)"),
+    ("forecast_probabilities", "update predictions set probability = 2.0 where rowid = (select min(rowid) "
+                               "from predictions)"),
+    ("forecast_probabilities", "update predictions set probability = 'nan'::double where rowid = (select min(rowid) "
+                               "from predictions)"),
+    ("forecast_probabilities", "update joint_predictions set probability = -1.0 where scenario_id = (select "
+                               "min(scenario_id) from joint_predictions)"),
+    ("finite_errors", "update predictions set fde_m = 'inf'::double where rowid = (select min(rowid) "
+                      "from predictions)"),
+    ("finite_errors", "update joint_predictions set ade_m = 'nan'::double where rowid = (select min(rowid) "
+                      "from joint_predictions)"),
     ("feature_rows", "update scenario_features set source_ingested_at = source_ingested_at + interval 1 day "
                      "where rowid = (select min(rowid) from scenario_features)"),
     ("orphan_scenario_features", "insert into scenario_features select 'ghost' as scenario_id, * exclude (scenario_id) "
@@ -93,6 +111,30 @@ def test_each_broken_invariant_is_named(check: str, corruption: str, good_db: Pa
     lines = result.stdout.splitlines()
     assert lines and any(line.startswith(f"{check}: ") for line in lines), result.stdout
     assert "violation(s)" in result.stderr
+
+
+def test_huge_values_are_named_as_such_not_as_a_changed_ground_truth(good_db: Path, tmp_path: Path) -> None:
+    """A ground truth and forecast of 1e300 m (stored before the bound existed) give infinite errors: the check
+    names the coordinates and the errors, and no longer a ground truth that changed (inf - inf is NaN)."""
+    from fmae_eval.scoring import rescore_predictions
+
+    db = tmp_path / "huge.duckdb"
+    shutil.copy(good_db, db)
+    con = duckdb.connect(str(db))
+    con.execute("create temporary table huge as select min(scenario_id) as scenario_id from predictions")
+    con.execute("update focal_ground_truth set x = list_transform(x, lambda v: 1e300 + v)::double[60] "
+                "where scenario_id in (select scenario_id from huge)")
+    con.execute("update predictions set x = list_transform(x, lambda v: -1e300 + v)::double[60] "
+                "where scenario_id in (select scenario_id from huge)")
+    rescore_predictions(con, "huge")  # the errors stored as a writer would compute them: infinite
+    assert con.execute("select bool_and(isinf(fde_m)) from predictions where scenario_id in "
+                       "(select scenario_id from huge)").fetchall() == [(True,)]
+    con.close()
+    result = runner.invoke(app, ["check", "--db", str(db)])
+    assert result.exit_code == 1, result.output
+    names = {line.split(":")[0] for line in result.stdout.splitlines()}
+    assert {"coordinates_in_bound", "finite_errors"} <= names, result.stdout
+    assert "prediction_errors_current" not in names, result.stdout
 
 
 def test_missing_database_is_a_one_line_error(tmp_path: Path) -> None:

@@ -1,6 +1,8 @@
 """Writing ingested scenarios into DuckDB in batches, each scenario whole or not at all.
 
-A write that fails because of one scenario's rows (a constraint, a value the table refuses)
+A scenario is written only when it is plausible (fmae_eval/ingest/validation.py: finite values,
+coordinates within MAX_ABS_COORDINATE_M, timesteps 0..n-1), whichever source read it; the others
+are failures of stage "validate". A write that fails because of one scenario's rows (a constraint, a value the table refuses)
 fails that scenario alone. A write that fails because of the database or its disk (an I/O
 error, a full disk, a database DuckDB has invalidated) raises `DatabaseWriteFailed`: no
 scenario is to blame, and every later write would fail the same way.
@@ -18,6 +20,7 @@ from fmae_eval import sql
 from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.failures import IngestFailure, is_storage_failure, storage_failure
 from fmae_eval.ingest.tables import TableBatch, scenarios_table
+from fmae_eval.ingest.validation import implausible_scenarios
 from fmae_eval.narrow import OutOfRange
 from fmae_eval.scoring import rescore_predictions
 
@@ -69,13 +72,23 @@ def write_batch(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool
     """
     if not len(batch):
         return []
+    refused = implausible_scenarios(batch)
+    failures: list[IngestFailure] = []
+    if refused:
+        scenarios = batch.split()
+        failures = [IngestFailure(scenarios[i].scenario["source_uri"], scenarios[i].scenario_id, "validate", why)
+                    for i, why in sorted(refused.items())]
+        kept = [s for i, s in enumerate(scenarios) if i not in refused]
+        if not kept:
+            return failures
+        batch = TableBatch.of(kept)
     try:
         _insert(con, batch, replace)
-        return []
+        return failures
     except (duckdb.Error, OutOfRange) as exc:
         if is_storage_failure(exc):
             raise storage_failure(exc, f"writing a batch of {len(batch)} scenarios") from exc
-    failures: list[IngestFailure] = []
+    refused_count = len(failures)
     for n, scenario in enumerate(batch.split()):
         try:
             _insert(con, TableBatch.of([scenario]), replace)
@@ -83,7 +96,8 @@ def write_batch(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool
             failures.append(IngestFailure(scenario.scenario["source_uri"], scenario.scenario_id, "validate", str(exc)))
         except duckdb.Error as exc:
             if is_storage_failure(exc):
-                raise storage_failure(exc, f"writing scenario {scenario.scenario_id}", n - len(failures)) from exc
+                raise storage_failure(exc, f"writing scenario {scenario.scenario_id}",
+                                      n - (len(failures) - refused_count)) from exc
             reason = str(exc).strip().splitlines()[0]
             failures.append(IngestFailure(scenario.scenario["source_uri"], scenario.scenario_id, "write", reason))
     return failures

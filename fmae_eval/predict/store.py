@@ -4,7 +4,10 @@ An interrupted run leaves nothing visible under its name: the old rows (if any) 
 and the new ones inserted in the same transaction, so readers see the old run or the new one.
 A run is only ever replaced by one with at least one scenario: with nothing to write, the old
 run stays and `EmptyRunError` says so. A scenario with a non-finite (or missing) probability or
-position is never written, whoever the writer: it would make every aggregate of its run NaN.
+position is never written, whoever the writer (predict, imports, ensembles, merged parts): it
+would make every aggregate of its run NaN; nor is one with a probability outside [0, 1], modes
+whose probabilities do not sum to 1, or a position beyond MAX_ABS_COORDINATE_M
+(fmae_eval/constants.py: a unit or frame error that would make its distance metrics inf).
 """
 
 from __future__ import annotations
@@ -23,7 +26,12 @@ import pyarrow.compute as pc
 import pyarrow.dataset as ds
 
 from fmae_eval import sql
-from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS
+from fmae_eval.constants import (
+    AV2_FUTURE_NUM_TIMESTEPS,
+    COORDINATE_BOUND_TEXT,
+    MAX_ABS_COORDINATE_M,
+    PROBABILITY_SUM_TOLERANCE,
+)
 from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, record_failures
@@ -84,37 +92,77 @@ def _naming(rejected: Sequence[IngestFailure]) -> str:
     return f"{', '.join(ids[:NAMED_REJECTIONS])}{more} (first reason: {rejected[0].error})"
 
 
-def _finite_steps(column: pa.ChunkedArray) -> np.ndarray:
-    """(R,) True where a row's trajectory is AV2_FUTURE_NUM_TIMESTEPS finite values (NULLs are not)."""
+def _plausible_steps(column: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
+    """(R,) per row: whether its trajectory is AV2_FUTURE_NUM_TIMESTEPS finite values (NULLs are
+    not), and whether those also lie within MAX_ABS_COORDINATE_M."""
     array = column.combine_chunks()
     lengths = pc.fill_null(pc.list_value_length(array), 0).to_numpy()
-    finite = np.isfinite(pc.list_flatten(array).to_numpy(zero_copy_only=False))
+    values = pc.list_flatten(array).to_numpy(zero_copy_only=False)
+    finite = np.isfinite(values)
+    bounded = np.abs(values) < MAX_ABS_COORDINATE_M
     if (lengths == AV2_FUTURE_NUM_TIMESTEPS).all():
-        return finite.reshape(-1, AV2_FUTURE_NUM_TIMESTEPS).all(axis=1)
+        return (finite.reshape(-1, AV2_FUTURE_NUM_TIMESTEPS).all(axis=1),
+                bounded.reshape(-1, AV2_FUTURE_NUM_TIMESTEPS).all(axis=1))
     row_of_value = np.repeat(np.arange(len(lengths)), lengths)
-    bad_values = np.bincount(row_of_value[~finite], minlength=len(lengths))
-    return (lengths == AV2_FUTURE_NUM_TIMESTEPS) & (bad_values == 0)
+    whole = lengths == AV2_FUTURE_NUM_TIMESTEPS
+    non_finite = np.bincount(row_of_value[~finite], minlength=len(lengths))
+    unbounded = np.bincount(row_of_value[~bounded], minlength=len(lengths))
+    return whole & (non_finite == 0), whole & (unbounded == 0)
 
 
-def _non_finite(rows: pa.Table, info: RunInfo) -> tuple[pa.Table, list[IngestFailure]]:
-    """`rows` without the scenarios that have a non-finite or missing probability or position, and a
-    failure for each of those."""
+def _probability_sums(rows: pa.Table) -> dict[str, float]:
+    """Per scenario of `rows` (scenario_id, mode, probability), the sum of its modes' probabilities
+    (a joint mode's is on each of its tracks' rows: counted once), where it is not 1 within
+    PROBABILITY_SUM_TOLERANCE."""
+    if rows.num_rows == 0:
+        return {}
+    per_mode = rows.group_by(["scenario_id", "mode"]).aggregate([("probability", "min")])
+    sums = per_mode.group_by("scenario_id").aggregate([("probability_min", "sum")])
+    total = sums.column("probability_min_sum").to_numpy()
+    off = ~(np.abs(total - 1.0) <= PROBABILITY_SUM_TOLERANCE)
+    ids = sums.column("scenario_id").to_pylist()
+    return {ids[i]: float(total[i]) for i in np.flatnonzero(off)}
+
+
+def _implausible(rows: pa.Table, info: RunInfo, whole: bool = True) -> tuple[pa.Table, list[IngestFailure]]:
+    """`rows` without the scenarios the store refuses, and a failure for each of those: a NaN,
+    infinite or missing probability or position, a probability outside [0, 1], a position beyond
+    MAX_ABS_COORDINATE_M, or (`whole`: the rows hold every row of their scenarios) modes whose
+    probabilities do not sum to 1."""
     if rows.num_rows == 0:
         return rows, []
-    probability_ok = np.isfinite(rows.column("probability").to_numpy())  # NULL -> NaN
-    positions_ok = _finite_steps(rows.column("x")) & _finite_steps(rows.column("y"))
-    if probability_ok.all() and positions_ok.all():
+    probability = rows.column("probability").to_numpy()  # NULL -> NaN
+    probability_finite = np.isfinite(probability)
+    probability_ok = probability_finite & (probability >= 0.0) & (probability <= 1.0)
+    x_finite, x_bounded = _plausible_steps(rows.column("x"))
+    y_finite, y_bounded = _plausible_steps(rows.column("y"))
+    finite = x_finite & y_finite
+    bounded = x_bounded & y_bounded
+    what: dict[str, str] = {}
+    bad_rows = ~(probability_ok & bounded)
+    if bad_rows.any():
+        ids = rows.column("scenario_id").filter(pa.array(bad_rows)).to_pylist()
+        non_finite: dict[str, set[str]] = {}
+        for scenario_id, p_finite, xy_finite in zip(ids, probability_finite[bad_rows], finite[bad_rows]):
+            parts = non_finite.setdefault(scenario_id, set())
+            parts.update(([] if p_finite else ["probabilities"]) + ([] if xy_finite else ["positions"]))
+        for scenario_id, p, p_ok, xy_ok in zip(ids, probability[bad_rows], probability_ok[bad_rows],
+                                              bounded[bad_rows]):
+            if non_finite[scenario_id]:
+                what.setdefault(scenario_id, "non-finite forecast: NaN, infinite or missing "
+                                             f"{' and '.join(sorted(non_finite[scenario_id]))}")
+            elif not p_ok:
+                what.setdefault(scenario_id, f"probability {float(p)!r} is outside [0, 1]")
+            elif not xy_ok:
+                what.setdefault(scenario_id, f"forecast positions beyond the plausible bound {COORDINATE_BOUND_TEXT} "
+                                             "(metres in the city frame)")
+    if whole:
+        for scenario_id, total in _probability_sums(rows.select(["scenario_id", "mode", "probability"])).items():
+            what.setdefault(scenario_id, f"the modes' probabilities sum to {total:.6g}, not 1")
+    if not what:
         return rows, []
-    bad_rows = ~(probability_ok & positions_ok)
-    ids = rows.column("scenario_id").filter(pa.array(bad_rows)).to_pylist()
-    what: dict[str, set[str]] = {}
-    for scenario_id, p_ok, xy_ok in zip(ids, probability_ok[bad_rows], positions_ok[bad_rows]):
-        parts = what.setdefault(scenario_id, set())
-        parts.update(([] if p_ok else ["probabilities"]) + ([] if xy_ok else ["positions"]))
     source = info.checkpoint_path or info.kind
-    failures = [IngestFailure(source, scenario_id, failure_stage(info.kind),
-                              f"non-finite forecast: NaN, infinite or missing {' and '.join(sorted(parts))}")
-                for scenario_id, parts in what.items()]
+    failures = [IngestFailure(source, scenario_id, failure_stage(info.kind), why) for scenario_id, why in what.items()]
     keep = pc.invert(pc.is_in(rows.column("scenario_id"), value_set=pa.array(list(what), pa.string())))
     return rows.filter(keep), failures
 
@@ -164,8 +212,10 @@ def store_run(
     """Replaces run `info.run` with `rows` (columns PREDICTION_COLUMNS) in one transaction.
 
     `rejected` are scenarios the caller already left out; they are recorded in ingest_errors in
-    the same transaction, with the scenarios this write leaves out: those with a non-finite (or
-    NULL) probability or position (source_uri = the checkpoint or file, else the run's kind).
+    the same transaction, with the scenarios this write leaves out (source_uri = the checkpoint
+    or file, else the run's kind): those with a non-finite (or NULL) probability or position, a
+    probability outside [0, 1], a position beyond MAX_ABS_COORDINATE_M (|x|, |y| < 1e7 m), or
+    modes whose probabilities do not sum to 1 (within PROBABILITY_SUM_TOLERANCE).
     With no scenario to write the old run stays, the rejections are recorded, and
     `EmptyRunError` is raised.
 
@@ -174,8 +224,8 @@ def store_run(
     scenario (`rescore_predictions`), so they never describe an old ground truth.
     """
 
-    rows, non_finite = _non_finite(rows.select(list(PREDICTION_COLUMNS)), info)
-    rejected = (*rejected, *non_finite)
+    rows, refused = _implausible(rows.select(list(PREDICTION_COLUMNS)), info)
+    rejected = (*rejected, *refused)
     num_scenarios = pc.count_distinct(rows.column("scenario_id")).as_py()
     if num_scenarios == 0:
         with transaction(con):
@@ -235,15 +285,23 @@ def store_staged(
     """`store_run` for rows staged on disk (Parquet parts, `fmae_eval.predict.staging`), streamed
     into DuckDB rather than held in memory: the same checks, the same one transaction.
 
-    The parts are read twice: once in record batches for the non-finite check, then by the
-    insert itself. A scenario's rows may span several parts.
+    The parts are read twice: once in record batches for the checks, then by the insert itself.
+    A scenario's rows may span several parts: its probabilities are summed over all of them.
     """
 
     columns = list(PREDICTION_COLUMNS)
     found: dict[str, IngestFailure] = {}
+    probabilities = []
     for batch in parts.to_batches(columns=columns):
-        for failure in _non_finite(pa.Table.from_batches([batch]), info)[1]:
+        table = pa.Table.from_batches([batch])
+        for failure in _implausible(table, info, whole=False)[1]:
             found.setdefault(str(failure.scenario_id), failure)
+        probabilities.append(table.select(["scenario_id", "mode", "probability"]))
+    if probabilities:
+        for scenario_id, total in _probability_sums(pa.concat_tables(probabilities)).items():
+            found.setdefault(scenario_id, IngestFailure(info.checkpoint_path or info.kind, scenario_id,
+                                                        failure_stage(info.kind),
+                                                        f"the modes' probabilities sum to {total:.6g}, not 1"))
     rejected = (*rejected, *found.values())
     dropped = pa.table({"scenario_id": pa.array(list(found), pa.string())})
     run_name = pa.table({"run": pa.array([info.run], pa.string())})

@@ -1,0 +1,134 @@
+"""What the ingest writer refuses, whichever source read the rows (AV2 files, MCAP logs, ROS 2 bags):
+a scenario is written only when it is plausible, checked here on the batch's Arrow tables.
+
+- every float of object_states is finite, and every x and y (track positions, lane boundaries,
+  centerlines) lies within MAX_ABS_COORDINATE_M (|x|, |y| < 1e7 m; fmae_eval/constants.py; a
+  NaN centerline point of a degenerate lane is kept, as fmae_eval/ingest/lanes.py explains);
+- its distinct timesteps are exactly 0..n-1, n <= 110: timestep t is then the t-th step of the
+  scenario, so "the current step" means the same (timestep 49, index 49 of the sorted timesteps)
+  in the features, the ground truth, the baseline and every metric. A scenario numbered 1..110
+  (or with a step where no track has a row) is refused rather than renumbered: the file's
+  timestep column is what a user queries, and fmae never stores it other than it is.
+
+The checks cost a few vectorised passes per batch; only a batch with a bad scenario is looked at
+row by row, to name the first bad value.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from fmae_eval.constants import AV2_SCENARIO_NUM_TIMESTEPS, COORDINATE_BOUND_TEXT, MAX_ABS_COORDINATE_M
+from fmae_eval.ingest.tables import FLOAT_COLUMNS, TableBatch
+
+POSITION_COLUMNS: tuple[str, ...] = ("position_x", "position_y")
+LANE_XY_COLUMNS: tuple[str, ...] = (
+    "left_boundary_x", "left_boundary_y", "right_boundary_x", "right_boundary_y", "centerline_x", "centerline_y",
+)
+
+
+def _flat(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    """A float column's values (a list column's elements) as one float64 array."""
+    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    while pa.types.is_list(array.type) or pa.types.is_fixed_size_list(array.type):
+        array = pc.list_flatten(array)
+    return array.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
+
+
+def _row_of_element(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    """The row of each element of a list column (in `_flat`'s order)."""
+    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    return pc.list_parent_indices(array).to_numpy()
+
+
+def _fine(values: np.ndarray, bounded: bool) -> np.ndarray:
+    """True where a value is finite (and, `bounded`, within MAX_ABS_COORDINATE_M)."""
+    return np.abs(values) < MAX_ABS_COORDINATE_M if bounded else np.isfinite(values)
+
+
+def _owners(rows_per_scenario: tuple[int, ...]) -> np.ndarray:
+    """The scenario (index in the batch) of each row."""
+    return np.repeat(np.arange(len(rows_per_scenario)), np.asarray(rows_per_scenario, dtype=np.int64))
+
+
+def _states(batch: TableBatch, found: dict[int, str]) -> None:
+    states = batch.object_states
+    owner: np.ndarray | None = None
+    for name in FLOAT_COLUMNS:
+        bounded = name in POSITION_COLUMNS
+        values = _flat(states.column(name))
+        fine = _fine(values, bounded)
+        if fine.all():
+            continue
+        owner = _owners(batch.object_rows) if owner is None else owner
+        tracks = states.column("track_id").combine_chunks()
+        steps = states.column("timestep").combine_chunks()
+        for row in np.flatnonzero(~fine):
+            scenario = int(owner[row])
+            if scenario in found:
+                continue
+            value = float(values[row])
+            what = f"beyond the plausible bound {COORDINATE_BOUND_TEXT}" if np.isfinite(value) else "non-finite"
+            found[scenario] = (f"{name} {value!r} (track {tracks[int(row)].as_py()}, timestep "
+                               f"{steps[int(row)].as_py()}) is {what}; positions are metres in the city or map "
+                               "frame: check the file's units and frame")
+
+
+def _timesteps(batch: TableBatch, found: dict[int, str]) -> None:
+    steps = batch.object_states.column("timestep").to_numpy().astype(np.int64)
+    if not len(steps):
+        return
+    owner = _owners(batch.object_rows)
+    span = AV2_SCENARIO_NUM_TIMESTEPS
+    inside = (steps >= 0) & (steps < span)
+    present = np.bincount(owner[inside] * span + steps[inside], minlength=len(batch) * span).reshape(-1, span) > 0
+    count = present.sum(axis=1)
+    outside = np.bincount(owner[~inside], minlength=len(batch)) > 0
+    contiguous = (present == (np.arange(span)[None, :] < count[:, None])).all(axis=1)
+    for scenario in np.flatnonzero(outside | ~contiguous):
+        scenario = int(scenario)
+        if scenario in found:
+            continue
+        mine = steps[owner == scenario]
+        distinct = np.unique(mine)
+        found[scenario] = (f"timesteps {int(distinct[0])}..{int(distinct[-1])} ({len(distinct)} distinct): fmae needs "
+                           f"every timestep from 0 up to the last, at most 0..{span - 1} (timestep t is the t-th "
+                           "step, the current step is timestep 49); renumber the scenario's timesteps from 0")
+
+
+def _lanes(batch: TableBatch, found: dict[int, str]) -> None:
+    """Lane x and y within the bound. A NaN centerline point is let through: a degenerate lane the
+    lane query never selects is kept as the paper keeps it (fmae_eval/ingest/lanes.py); the map
+    readers refuse non-finite boundary waypoints themselves."""
+    lanes = batch.lane_segments
+    if not lanes.num_rows:
+        return
+    owner: np.ndarray | None = None
+    for name in LANE_XY_COLUMNS:
+        values = _flat(lanes.column(name))
+        beyond = np.abs(values) >= MAX_ABS_COORDINATE_M  # NaN compares False
+        if not beyond.any():
+            continue
+        owner = _owners(batch.lane_rows) if owner is None else owner
+        lane_of = _row_of_element(lanes.column(name))
+        ids = lanes.column("lane_id").combine_chunks()
+        for element in np.flatnonzero(beyond):
+            lane = int(lane_of[element])
+            scenario = int(owner[lane])
+            if scenario not in found:
+                found[scenario] = (f"lane segment {ids[lane].as_py()}: {name} {float(values[element])!r} is beyond "
+                                   f"the plausible bound {COORDINATE_BOUND_TEXT}; map coordinates are metres in the "
+                                   "city or map frame: check the map's units and origin")
+
+
+def implausible_scenarios(batch: TableBatch) -> dict[int, str]:
+    """The scenarios of `batch` (by index) that the writer refuses, each with a one-line reason."""
+    found: dict[int, str] = {}
+    if not len(batch):
+        return found
+    _states(batch, found)
+    _timesteps(batch, found)
+    _lanes(batch, found)
+    return found
