@@ -106,6 +106,8 @@ def import_ros2_predictions(
     run: Annotated[str, typer.Option("--run", help="Name of the run; an existing run of that name is replaced.")],
     topic: Annotated[str, typer.Option(help="Topic of autoware_perception_msgs/PredictedObjects.")
                      ] = "/perception/object_recognition/objects",
+    map_frame: Annotated[str, typer.Option(help="The frame positions must be in (header.frame_id), as given to "
+                                           "`fmae ingest ros2 --map-frame`.")] = "map",
 ) -> None:
     """Import the forecasts an Autoware stack recorded (PredictedObjects) as a run, scored like any model's.
 
@@ -113,7 +115,9 @@ def import_ros2_predictions(
     track's object by UUID, its 6 most confident paths that last 6 s, resampled to the 60 future
     steps at 10 Hz from each path's time_step; probabilities are the confidences normalised.
     Windows without them are rejected, listed, recorded in ingest_errors (stage
-    import_ros2_predictions), and the exit code is 1. Then `fmae metrics --run NAME --run OTHER`.
+    import_ros2_predictions), and the exit code is 1; so are windows whose paths have a negative
+    or non-finite confidence, or all confidence 0. Messages must be in the map frame (a message in
+    another frame stops the bag there). Then `fmae metrics --run NAME --run OTHER`.
     """
     from fmae_eval.exports.ros2_predictions import read_predictions
     from fmae_eval.sources.ros2.bags import discover_bags
@@ -121,7 +125,7 @@ def import_ros2_predictions(
     with user_errors(interrupted="nothing was imported; an existing run of that name is unchanged"):
         found = discover_bags(bags)
         with Database(db).require().writer() as con:
-            imported = read_predictions(con, found, topic)
+            imported = read_predictions(con, found, topic, map_frame)
             problems = [SubmissionProblem(f.scenario_id, f.error) for f in imported.rejected]
             try:
                 written = write_run(con, RunInfo(run=run, kind="ros2", checkpoint_path=", ".join(map(str, found))),

@@ -7,14 +7,21 @@ its UUID). Its predicted paths are ordered by confidence; a path's pose k is at 
 after header.stamp, and positions at the 60 future steps (100 ms apart, from the current step's
 time) are interpolated linearly between poses. A path that ends before the last future step
 (shorter than 6 s from the current step) is left out, never padded; the 6 most confident of the
-others are the modes, their probabilities the confidences normalised to sum to 1 (equal when all
-are 0). A window without such a message, without the focal object or without a path of 6 s is
-rejected, and recorded in ingest_errors (stage import_ros2_predictions) with the reason.
+others are the modes, their probabilities the confidences normalised to sum to 1. A window is
+rejected, and recorded in ingest_errors (stage import_ros2_predictions) with a one-line reason
+naming the message, when it has no such message, no focal object, no path of 6 s, a confidence of
+the focal object's paths that is negative or not finite, or kept paths whose confidences are all 0
+(their probabilities are unknown: fmae does not make them up as equal ones).
+
+Frames: positions are taken in the map frame only, checked as ingest checks TrackedObjects
+(`check_frame` of the same decoder): a message in another frame (`base_link`) stops the bag there,
+naming the frame; the windows whose message came before it are imported, the others rejected.
 """
 
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +35,7 @@ from fmae_eval.constants import AV2_MAX_SCORED_MODES as MAX_MODES
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, one_line
 from fmae_eval.files import display_path
-from fmae_eval.ingest.logs.decoding import BadMessage
+from fmae_eval.ingest.logs.decoding import BadMessage, StopLog
 from fmae_eval.ingest.logs.stream import (
     ALIGN_TOLERANCE_NS,
     STEP_NS,
@@ -37,7 +44,7 @@ from fmae_eval.ingest.logs.stream import (
     MapVersion,
 )
 from fmae_eval.sources.ros2.bags import BagReader, bag_parts
-from fmae_eval.sources.ros2.decoders import AUTOWARE, stamp_ns, track_id_of
+from fmae_eval.sources.ros2.decoders import AUTOWARE, DEFAULT_MAP_FRAME, stamp_ns, track_id_of
 
 STAGE = "import_ros2_predictions"
 FUTURE_S = np.arange(1, AV2_FUTURE_NUM_TIMESTEPS + 1) * STEP_NS / 1e9  # seconds after the current step
@@ -67,8 +74,10 @@ def _windows(con: duckdb.DuckDBPyConnection, bag: Path) -> list[_Window]:
     return [_Window(s, f, start + AV2_CURRENT_TIMESTEP_INDEX * STEP_NS) for s, f, start in rows]
 
 
-def read_predictions(con: duckdb.DuckDBPyConnection, bags: list[Path], topic: str) -> Imported:
-    """The focal object's forecasts on `topic` in `bags`, one per ingested window; raises if a bag was not ingested."""
+def read_predictions(con: duckdb.DuckDBPyConnection, bags: list[Path], topic: str,
+                     map_frame: str = DEFAULT_MAP_FRAME) -> Imported:
+    """The focal object's forecasts on `topic` in `bags`, one per ingested window (positions in
+    `map_frame`, as `fmae ingest ros2 --map-frame` takes them); raises if a bag was not ingested."""
     rows = {"scenario_id": [], "track_id": [], "mode": [], "probability": [], "x": [], "y": []}
     rejected: list[IngestFailure] = []
     total = 0
@@ -78,13 +87,15 @@ def read_predictions(con: duckdb.DuckDBPyConnection, bags: list[Path], topic: st
             raise FmaeError(f"{display_path(bag)}: no window of this bag in the database; ingest it first with "
                             "`fmae ingest ros2` (from the same folder: windows name the bag as given then)")
         total += len(windows)
-        problem = _scan(bag, topic, windows)
+        problem = _scan(bag, topic, windows, map_frame)
         name = display_path(bag)
         for w in windows:
-            why = _rows(w, rows, topic)
+            if problem is not None and w.best is None:
+                why: str | None = (f"the bag could not be read on: {problem}; no PredictedObjects within "
+                                   f"{ALIGN_TOLERANCE_NS // 1_000_000} ms of the window's current step came before")
+            else:
+                why = _rows(w, rows, topic)
             if why is not None:
-                if problem is not None and w.best is None:
-                    why += f" (the bag could not be read on: {problem})"
                 rejected.append(IngestFailure(f"{name}#{topic}", w.scenario_id, STAGE, why))
     table = pa.table({
         "scenario_id": pa.array(rows["scenario_id"], pa.string()),
@@ -97,9 +108,9 @@ def read_predictions(con: duckdb.DuckDBPyConnection, bags: list[Path], topic: st
     return Imported(table, rejected, total)
 
 
-def _scan(bag: Path, topic: str, windows: list[_Window]) -> str | None:
+def _scan(bag: Path, topic: str, windows: list[_Window], map_frame: str) -> str | None:
     """Keeps, per window, the message nearest its current step (the focal object only); the problem
-    that stopped the bag, if any."""
+    that stopped the bag, if any (a message not in `map_frame` is one)."""
     times = [w.current_ns for w in windows]
     reader = BagReader(bag, LogSettings(objects_topic=topic, static_map=MapVersion(0, 0, [])))
     channels: dict[int, object] = {}
@@ -115,13 +126,18 @@ def _scan(bag: Path, topic: str, windows: list[_Window]) -> str | None:
                 if not AUTOWARE.reads("predicted", name, getattr(schema, "encoding", ""), record.message_encoding):
                     raise LogProblem("read_log", f"topic {topic} has schema {name or '(none)'}; fmae reads "
                                                  f"{AUTOWARE.known('predicted')} there: pass --topic")
-                channels[record.id] = AUTOWARE.bind("predicted", name, schema.encoding, bytes(schema.data or b""))
+                channels[record.id] = AUTOWARE.bind("predicted", name, schema.encoding, bytes(schema.data or b""),
+                                                    map_frame)
             elif isinstance(record, Message) and record.channel_id in channels:
                 try:
                     message = channels[record.channel_id].message(record.data)
                 except BadMessage:
                     continue  # a window whose message does not decode has none: said per window
                 stamp = stamp_ns(message.header.stamp)
+                try:
+                    channels[record.channel_id].check_frame(message.header.frame_id)
+                except StopLog as stop:
+                    raise LogProblem("validate", f"message at {stamp} ns on {topic}: {stop}") from stop
                 i = bisect.bisect_left(times, stamp - ALIGN_TOLERANCE_NS)
                 while i < len(times) and times[i] <= stamp + ALIGN_TOLERANCE_NS:
                     w = windows[i]
@@ -146,6 +162,12 @@ def _rows(w: _Window, rows: dict, topic: str) -> str | None:
     if isinstance(focal, int):
         return f"the focal track {w.focal} is not among the {focal} predicted objects at {stamp} ns"
     targets = FUTURE_S + (w.current_ns - stamp) / 1e9  # seconds after header.stamp
+    where = f"message at {stamp} ns on {topic}"
+    confidences = [float(p.confidence) for p in focal.kinematics.predicted_paths]
+    bad = next((c for c in confidences if not (math.isfinite(c) and c >= 0.0)), None)
+    if bad is not None:
+        return (f"{where}: the focal track {w.focal} has a path of confidence {bad!r}; confidences must be finite "
+                "and at least 0 (they become the modes' probabilities)")
     paths = sorted(focal.kinematics.predicted_paths, key=lambda p: -float(p.confidence))
     kept, longest = [], 0.0
     for path in paths:
@@ -165,7 +187,10 @@ def _rows(w: _Window, rows: dict, topic: str) -> str | None:
         return (f"the focal track's {len(paths)} predicted paths at {stamp} ns end at most {longest:.2f} s after it; "
                 f"{targets[-1]:.2f} s (the 60 future steps) are needed, and short paths are not padded")
     confidence = np.array([c for c, _, _ in kept])
-    probability = confidence / confidence.sum() if confidence.sum() > 0 else np.full(len(kept), 1 / len(kept))
+    if not confidence.sum() > 0:
+        return (f"{where}: the {len(kept)} paths of the focal track {w.focal} that last 6 s all have confidence 0, so "
+                "their probabilities are unknown; publish confidences (fmae does not make equal ones up)")
+    probability = confidence / confidence.sum()
     for mode, ((_, x, y), p) in enumerate(zip(kept, probability)):
         rows["scenario_id"].append(w.scenario_id)
         rows["track_id"].append(w.focal)

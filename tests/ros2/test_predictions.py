@@ -95,3 +95,101 @@ def test_bag_not_ingested(real_scenario_dir: Path, tmp_path: Path) -> None:
     api.ingest([real_scenario_dir], db, workers=1)
     result = runner.invoke(app, ["import", "ros2-predictions", str(bag), "--db", str(db), "--run", "autoware"])
     assert result.exit_code == 2 and "ingest it first" in result.output, result.output
+
+
+# -- issue 22, items 7 and 8: confidences that are not probabilities, positions in another frame --------
+
+
+def _stack_bag(scenario_dir: Path, bag: Path, confidences: list[float], frame_id: str = "map") -> dict:
+    """The scenario as an Autoware bag whose PredictedObjects at step 49 give the focal track one 6 s path
+    per confidence (the constant-velocity path, each shifted sideways by its index)."""
+    rows = scenario_rows(scenario_dir)
+    start, focal = int(rows[0]["start_timestamp"]), rows[0]["focal_track_id"]
+    x, y, vx, vy = _focal_state(rows, 49)
+    paths = [(c, 0.5, [(x + vx * k * 0.5, y + vy * k * 0.5 + i) for k in range(21)]) for i, c in enumerate(confidences)]
+    message = predicted_objects(msgs.typestore(), start + 49 * STEP_NS, [(track_uuid(focal), paths)], frame_id=frame_id)
+    return write_scenario_bag(scenario_dir, bag, predictions={49: message})
+
+
+def _ingested(scenario_dir: Path, tmp_path: Path, bags: dict[str, list[float]], frame_id: str = "map") -> tuple[Path, list[Path]]:
+    osm = write_scenario_map(scenario_dir, tmp_path / "lanelet2_map.osm")
+    db = tmp_path / "stack.duckdb"
+    written = []
+    for name, confidences in bags.items():
+        bag = tmp_path / f"{name}.mcap"
+        facts = _stack_bag(scenario_dir, bag, confidences, frame_id)
+        assert api.ingest_ros2([bag], db, map_path=osm, focal=facts["focal_uuid"]).ingested == 2
+        written.append(bag)
+    return db, written
+
+
+def _full_window(db: Path, bag: Path) -> str:
+    return _rows(db, "select scenario_id from scenarios where num_timesteps = 110 and starts_with(source_uri, ?)",
+                 [f"{bag}#"])[0][0]
+
+
+def _import(db: Path, bags: list[Path], run: str = "autoware", *options: str):
+    return runner.invoke(app, ["import", "ros2-predictions", *map(str, bags), "--db", str(db), "--run", run, *options])
+
+
+def test_negative_and_non_finite_confidences_are_refused(scenario_copy, tmp_path: Path) -> None:
+    scenario_dir, _ = scenario_copy()
+    db, (negative, nan) = _ingested(scenario_dir, tmp_path, {"negative": [1.0, -0.5], "nan": [0.5, float("nan")]})
+    result = _import(db, [negative, nan])
+    assert result.exit_code == 1 and "nothing to write" in result.output, result.output  # every window rejected
+    errors = dict(_rows(db, "select scenario_id, error from ingest_errors where stage = 'import_ros2_predictions'"))
+    for bag, shown in ((negative, "confidence -0.5"), (nan, "confidence nan")):
+        error = errors[_full_window(db, bag)]
+        assert shown in error and "must be finite and at least 0" in error, error
+        assert f"message at {int(scenario_rows(scenario_dir)[0]['start_timestamp']) + 49 * STEP_NS} ns" in error
+    assert _rows(db, "select count(*) from predictions") == [(0,)]
+    assert_consistent(db)
+
+
+def test_all_zero_confidences_are_refused(scenario_copy, tmp_path: Path) -> None:
+    scenario_dir, _ = scenario_copy()
+    db, (bag,) = _ingested(scenario_dir, tmp_path, {"zero": [0.0, 0.0, 0.0]})
+    result = _import(db, [bag])
+    assert result.exit_code == 1 and "nothing to write" in result.output, result.output
+    error = _rows(db, "select error from ingest_errors where scenario_id = ?", [_full_window(db, bag)])[0][0]
+    assert "3 paths" in error and "all have confidence 0" in error and "probabilities are unknown" in error
+    assert_consistent(db)
+
+
+def test_the_imported_run_exports_a_submission_fmae_imports_again(scenario_copy, tmp_path: Path) -> None:
+    scenario_dir, _ = scenario_copy()
+    db, (good, bad) = _ingested(scenario_dir, tmp_path, {"good": [0.6, 0.2], "bad": [1.0, -0.5]})
+    result = _import(db, [good, bad])
+    assert result.exit_code == 1 and "1 of 4 windows imported" in result.output, result.output
+    out = tmp_path / "autoware.parquet"
+    exported = runner.invoke(app, ["export", "submission", "--db", str(db), "--run", "autoware", "--out", str(out)])
+    assert exported.exit_code == 0, exported.output
+    again = runner.invoke(app, ["import", "submission", str(out), "--db", str(db), "--run", "again"])
+    assert again.exit_code == 0, again.output
+    query = "select scenario_id, mode, probability from predictions where run = ? order by scenario_id, mode"
+    assert _rows(db, query, ["again"]) == _rows(db, query, ["autoware"])
+    high, low = float(np.float32(0.6)), float(np.float32(0.2))
+    np.testing.assert_allclose([r[2] for r in _rows(db, query, ["again"])], [high / (high + low), low / (high + low)])
+    assert_consistent(db)
+
+
+def test_predictions_in_another_frame_are_refused_like_tracked_objects(scenario_copy, tmp_path: Path) -> None:
+    """Ingest refuses TrackedObjects in base_link; the import refuses PredictedObjects in it the same way."""
+    scenario_dir, _ = scenario_copy()
+    rows = scenario_rows(scenario_dir)
+    db, (bag,) = _ingested(scenario_dir, tmp_path, {"base": [0.6, 0.4]}, frame_id="map")
+    # the same bag again, its predictions in base_link (its tracked objects stay in the map frame)
+    start, focal = int(rows[0]["start_timestamp"]), rows[0]["focal_track_id"]
+    x, y, vx, vy = _focal_state(rows, 49)
+    message = predicted_objects(msgs.typestore(), start + 49 * STEP_NS, [
+        (track_uuid(focal), [(1.0, 0.5, [(vx * k * 0.5, vy * k * 0.5) for k in range(21)])])], frame_id="base_link")
+    write_scenario_bag(scenario_dir, bag, predictions={49: message})
+    result = _import(db, [bag])
+    assert result.exit_code == 1 and "nothing to write" in result.output, result.output
+    error = _rows(db, "select error from ingest_errors where scenario_id = ?", [_full_window(db, bag)])[0][0]
+    assert "in frame 'base_link', not the map frame 'map'" in error and f"message at {start + 49 * STEP_NS} ns" in error
+    assert _rows(db, "select count(*) from predictions") == [(0,)]
+    assert_consistent(db)
+    # the frame named as the map's is taken (as `fmae ingest ros2 --map-frame` takes it)
+    taken = _import(db, [bag], "autoware", "--map-frame", "base_link")
+    assert taken.exit_code == 1 and "1 of 2 windows imported" in taken.output, taken.output

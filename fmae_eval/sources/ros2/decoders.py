@@ -181,7 +181,8 @@ class _Channel:
         except Exception as exc:
             raise BadMessage(f"malformed {self.typename} message ({one_line(exc)})") from exc
 
-    def _check_frame(self, frame_id: str) -> None:
+    def check_frame(self, frame_id: str) -> None:
+        """Raises StopLog unless `frame_id` is the map frame (ingest's rule, and that of imported predictions)."""
         if frame_id != self.map_frame:
             raise StopLog(f"{self.typename} in frame '{frame_id}', not the map frame '{self.map_frame}': fmae takes "
                           f"positions in the map frame (transform them, or pass --map-frame {frame_id} if that is the "
@@ -209,7 +210,7 @@ class _Channel:
 
     def frame_of(self, raw: cdr.RawObjects) -> FrameData:
         """The frame of a message's columns (whichever reader gave them)."""
-        self._check_frame(raw.frame_id)
+        self.check_frame(raw.frame_id)
         n = len(raw.uuids)
         track_ids = [cdr.uuid_string(u) for u in raw.uuids]
         types = [_TYPE_OF_LABEL[label] for label in best_labels(raw.class_counts, raw.class_labels,
@@ -227,7 +228,7 @@ class _Channel:
         return self.ego_of(self.raw_odometry(data))
 
     def ego_of(self, raw: cdr.RawOdometry) -> EgoState:
-        self._check_frame(raw.frame_id)
+        self.check_frame(raw.frame_id)
         x, y, _, qx, qy, qz, qw = raw.pose
         lx, ly = raw.linear
         yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
