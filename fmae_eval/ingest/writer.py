@@ -37,6 +37,15 @@ def existing_scenario_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Iterable
     return {r[0] for r in rows}
 
 
+def existing_sources(con: duckdb.DuckDBPyConnection, scenario_ids: Iterable[str]) -> dict[str, str]:
+    """Those of `scenario_ids` already in `scenarios`, each with the source_uri it was read from."""
+    rows = con.execute(
+        "select scenario_id, source_uri from scenarios where scenario_id in (select unnest($ids))",
+        {"ids": list(scenario_ids)},
+    ).fetchall()
+    return dict(rows)
+
+
 def _insert(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool) -> None:
     now = dt.datetime.now()
     scenarios = scenarios_table(batch.scenarios).append_column(

@@ -10,6 +10,7 @@ next log is read.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,10 +50,11 @@ from fmae_eval.ingest.tables import (
     object_states_table,
     scenarios_table,
 )
-from fmae_eval.ingest.writer import existing_scenario_ids
+from fmae_eval.ingest.writer import existing_sources
 from fmae_eval.narrow import OutOfRange
 
 WINDOW_CHUNK = 16  # windows whose tables are built together (as ingest av2 reads 16 scenarios at a time)
+LOG_HASH_HEX = 16  # hex digits of a log's content hash in the log id of a log without one
 AUTO_FOCAL = "auto"
 
 OpenReader = Callable[[Path, LogSettings], LogReader]  # a source's reader of one log
@@ -96,6 +98,23 @@ def log_chunks(con: duckdb.DuckDBPyConnection, logs: list[Path], config: IngestC
     return (c for log in logs for c in _LogIngest(con, log, config, run, open_reader, seen).chunks())
 
 
+def content_log_id(path: Path, files: list[Path]) -> str:
+    """The log id of a log without one: `<file stem>-<first LOG_HASH_HEX hex digits of the SHA-256 of
+    its files' bytes>`. The bytes, not the path: two logs of one name in different folders (a
+    simulator's drive.mcap) are two logs, and one file copied or moved is still the same log (its
+    windows then exist from another source_uri: a collision, said, not a second copy ingested).
+    Raises LogProblem when a file cannot be read."""
+    digest = hashlib.sha256()
+    for file in files:
+        try:
+            with open(file, "rb") as handle:
+                for block in iter(lambda: handle.read(1 << 20), b""):
+                    digest.update(block)
+        except OSError as exc:
+            raise LogProblem("read_log", f"cannot read {display_path(file)} ({one_line(exc)})") from exc
+    return f"{path.stem}-{digest.hexdigest()[:LOG_HASH_HEX]}"
+
+
 @dataclass
 class _Cut:
     window: Window
@@ -116,6 +135,7 @@ class _LogIngest:
     frames_reported: int = 0
     windows_cut: int = 0
     city: str | None = None
+    log_id: str | None = None
 
     def __post_init__(self) -> None:
         self.reader = self.open_reader(self.path, self.options.settings())
@@ -130,7 +150,12 @@ class _LogIngest:
         return city
 
     def _log_id(self) -> str:
-        return (self.reader.metadata or {}).get("log_id") or self.path.stem
+        """The metadata's log_id; a log without one: its file name's stem and a hash of its bytes (see
+        `content_log_id`), computed once."""
+        if self.log_id is None:
+            self.log_id = (self.reader.metadata or {}).get("log_id") or content_log_id(
+                self.path, self.reader.content_files())
+        return self.log_id
 
     def _ego(self) -> str:
         return (self.reader.metadata or {}).get("ego_track_id") or DEFAULT_EGO_TRACK_ID
@@ -182,15 +207,21 @@ class _LogIngest:
     def _chunk(self, cuts: list[_Cut]) -> ReadChunk:
         failures: list[IngestFailure] = []
         skipped = no_focal = 0
-        present = set()
+        present: dict[str, str] = {}
         if cuts and not self.config.replace:
-            present = existing_scenario_ids(self.con, (c.scenario_id for c in cuts))
+            present = existing_sources(self.con, (c.scenario_id for c in cuts))
         todo = []
         for cut in cuts:
             other = self.seen.setdefault(cut.scenario_id, self.name)
             if other != self.name:
                 failures.append(self._failure(cut, "discover", f"the same window (log id {self._log_id()}, start "
                                               f"{cut.window.start_ns} ns) was cut from {other}; give each log once"))
+            elif cut.scenario_id in present and present[cut.scenario_id] != cut.source_uri:
+                failures.append(self._failure(cut, "discover", f"the window (log id {self._log_id()}, start "
+                                              f"{cut.window.start_ns} ns) is already in the database from "
+                                              f"{present[cut.scenario_id]}: another log with the same log id and "
+                                              "times; give the logs distinct log_id metadata, or --replace to "
+                                              "take this one's"))
             elif cut.scenario_id in present:
                 skipped += 1
             else:

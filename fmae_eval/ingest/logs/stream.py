@@ -159,6 +159,11 @@ class LogReader:
         """Opens the log and checks what it says before its messages; raises LogProblem."""
         raise NotImplementedError
 
+    def content_files(self) -> list[Path]:
+        """The files whose bytes are the log, in order (after `open()`): what a log without a log_id
+        is identified by."""
+        return [self.path]
+
     def _missing(self, kind: str, topics: list[str] | None) -> LogProblem:
         topic = self.settings.objects_topic if kind == OBJECTS else self.settings.map_topic
         option = "--objects-topic" if kind == OBJECTS else "--map-topic"

@@ -121,6 +121,10 @@ class BagReader(McapFileReader):
         if len(self.parts) == 1 and self.parts[0].suffix == ".mcap" and not self.path.is_dir():
             super().open()  # the summary's checks (topics, schemas) before anything is read
 
+    def content_files(self) -> list[Path]:
+        """The bag's files (its parts, found by `open()`)."""
+        return list(self.parts) or [self.path]
+
     def close(self) -> None:
         """Closes the current file, if open."""
         super().close()
