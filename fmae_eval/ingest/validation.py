@@ -37,6 +37,31 @@ def _flat(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
     return array.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
 
 
+def _elements(column: pa.ChunkedArray) -> pa.ChunkedArray:
+    """A column's values, a list column's elements, without copying."""
+    while pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type):
+        column = pc.list_flatten(column)
+    return column
+
+
+def _all_fine(column: pa.ChunkedArray, bounded: bool) -> bool:
+    """Whether every value is finite (`bounded`: and within MAX_ABS_COORDINATE_M), in Arrow's
+    kernels, without copying: the usual case, decided in one pass or two."""
+    values = _elements(column)
+    if not pc.all(pc.is_finite(values)).as_py() in (True, None):
+        return False
+    if not bounded:
+        return True
+    extremes = pc.min_max(values).as_py()
+    return extremes["min"] is None or max(abs(extremes["min"]), abs(extremes["max"])) < MAX_ABS_COORDINATE_M
+
+
+def _beyond_only(column: pa.ChunkedArray) -> bool:
+    """Whether a value is infinite or beyond MAX_ABS_COORDINATE_M (NaN let through)."""
+    extremes = pc.min_max(_elements(column)).as_py()  # NaN is skipped, an infinity is not
+    return extremes["min"] is not None and max(abs(extremes["min"]), abs(extremes["max"])) >= MAX_ABS_COORDINATE_M
+
+
 def _row_of_element(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
     """The row of each element of a list column (in `_flat`'s order)."""
     array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
@@ -58,10 +83,10 @@ def _states(batch: TableBatch, found: dict[int, str]) -> None:
     owner: np.ndarray | None = None
     for name in FLOAT_COLUMNS:
         bounded = name in POSITION_COLUMNS
+        if _all_fine(states.column(name), bounded):
+            continue
         values = _flat(states.column(name))
         fine = _fine(values, bounded)
-        if fine.all():
-            continue
         owner = _owners(batch.object_rows) if owner is None else owner
         tracks = states.column("track_id").combine_chunks()
         steps = states.column("timestep").combine_chunks()
@@ -77,25 +102,37 @@ def _states(batch: TableBatch, found: dict[int, str]) -> None:
 
 
 def _timesteps(batch: TableBatch, found: dict[int, str]) -> None:
-    steps = batch.object_states.column("timestep").to_numpy().astype(np.int64)
+    """Per scenario (its rows are consecutive): the smallest timestep 0, the largest under 110 and
+    one less than the number of distinct ones."""
+    steps = batch.object_states.column("timestep").to_numpy()
     if not len(steps):
         return
-    owner = _owners(batch.object_rows)
+    counts = np.asarray(batch.object_rows, dtype=np.int64)
+    starts = np.cumsum(counts) - counts
     span = AV2_SCENARIO_NUM_TIMESTEPS
-    inside = (steps >= 0) & (steps < span)
-    present = np.bincount(owner[inside] * span + steps[inside], minlength=len(batch) * span).reshape(-1, span) > 0
-    count = present.sum(axis=1)
-    outside = np.bincount(owner[~inside], minlength=len(batch)) > 0
-    contiguous = (present == (np.arange(span)[None, :] < count[:, None])).all(axis=1)
-    for scenario in np.flatnonzero(outside | ~contiguous):
+    has = counts > 0
+    low = np.zeros(len(batch), dtype=np.int64)
+    high = np.zeros(len(batch), dtype=np.int64)
+    low[has] = np.minimum.reduceat(steps, starts[has])
+    high[has] = np.maximum.reduceat(steps, starts[has])
+    suspect = has & ((low != 0) | (high >= span))
+    inside = has & ~suspect
+    if inside.any():  # distinct steps of the others: one bit per (scenario, step)
+        owner = _owners(batch.object_rows)
+        keep = inside[owner]
+        present = np.zeros(len(batch) * span, dtype=bool)
+        present[owner[keep] * span + steps[keep]] = True
+        distinct = present.reshape(-1, span).sum(axis=1)
+        suspect |= inside & (distinct != high + 1)
+    for scenario in np.flatnonzero(suspect):
         scenario = int(scenario)
         if scenario in found:
             continue
-        mine = steps[owner == scenario]
-        distinct = np.unique(mine)
-        found[scenario] = (f"timesteps {int(distinct[0])}..{int(distinct[-1])} ({len(distinct)} distinct): fmae needs "
-                           f"every timestep from 0 up to the last, at most 0..{span - 1} (timestep t is the t-th "
-                           "step, the current step is timestep 49); renumber the scenario's timesteps from 0")
+        distinct_steps = np.unique(steps[starts[scenario]:starts[scenario] + counts[scenario]])
+        found[scenario] = (f"timesteps {int(distinct_steps[0])}..{int(distinct_steps[-1])} ({len(distinct_steps)} "
+                           f"distinct): fmae needs every timestep from 0 up to the last, at most 0..{span - 1} "
+                           "(timestep t is the t-th step, the current step is timestep 49); renumber the scenario's "
+                           "timesteps from 0")
 
 
 def _lanes(batch: TableBatch, found: dict[int, str]) -> None:
@@ -107,10 +144,10 @@ def _lanes(batch: TableBatch, found: dict[int, str]) -> None:
         return
     owner: np.ndarray | None = None
     for name in LANE_XY_COLUMNS:
+        if not _beyond_only(lanes.column(name)):
+            continue
         values = _flat(lanes.column(name))
         beyond = np.abs(values) >= MAX_ABS_COORDINATE_M  # NaN compares False
-        if not beyond.any():
-            continue
         owner = _owners(batch.lane_rows) if owner is None else owner
         lane_of = _row_of_element(lanes.column(name))
         ids = lanes.column("lane_id").combine_chunks()
