@@ -48,7 +48,7 @@ def _all_fine(column: pa.ChunkedArray, bounded: bool) -> bool:
     """Whether every value is finite (`bounded`: and within MAX_ABS_COORDINATE_M), in Arrow's
     kernels, without copying: the usual case, decided in one pass or two."""
     values = _elements(column)
-    if not pc.all(pc.is_finite(values)).as_py() in (True, None):
+    if pc.all(pc.is_finite(values)).as_py() is False:
         return False
     if not bounded:
         return True
