@@ -20,7 +20,7 @@ from fmae_eval.exports.submission import (
     write_submission,
 )
 from fmae_eval.failures import IngestFailure
-from fmae_eval.predict.store import EmptyRunError, RunInfo, file_sha256, write_run
+from fmae_eval.predict.store import EmptyRunError, RunInfo, file_sha256, store_run
 
 import_app = typer.Typer(help="Bring forecasts made elsewhere into the database.", no_args_is_help=True)
 export_app = typer.Typer(help="Write runs and scenarios out in other tools' formats: Argoverse 2 submissions, "
@@ -54,16 +54,25 @@ def import_submission(
             rejected = [IngestFailure(str(file.resolve()), p.scenario_id, "import_submission", p.reason)
                         for p in problems]
             try:
-                written = write_run(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
-                                                 checkpoint_sha256=file_sha256(file), task=task.value),
-                                    rows, rejected)
-            except EmptyRunError:
-                _list_rejected(problems)
+                stored = store_run(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
+                                                checkpoint_sha256=file_sha256(file), task=task.value),
+                                   rows, rejected)
+            except EmptyRunError as exc:
+                _list_rejected(_with_store_rejections(problems, exc.rejected, len(rejected)))
                 raise
+            written = stored.scenarios
+            problems = _with_store_rejections(problems, stored.rejected, len(rejected))
     console.print(f"run [bold]{escape(run)}[/]: {written} scenarios imported from {escape(str(file))}")
     if problems:
         _list_rejected(problems)
         raise typer.Exit(EXIT_SOME_REJECTED)
+
+
+def _with_store_rejections(problems: list[SubmissionProblem], rejected: tuple[IngestFailure, ...],
+                           given: int) -> list[SubmissionProblem]:
+    """`problems` and the scenarios the run store left out itself (after the `given` rejections passed
+    to it): implausible forecasts, said like the others."""
+    return [*problems, *(SubmissionProblem(f.scenario_id, f.error) for f in rejected[given:])]
 
 
 def _list_rejected(problems: list[SubmissionProblem]) -> None:
@@ -128,11 +137,13 @@ def import_ros2_predictions(
             imported = read_predictions(con, found, topic, map_frame)
             problems = [SubmissionProblem(f.scenario_id, f.error) for f in imported.rejected]
             try:
-                written = write_run(con, RunInfo(run=run, kind="ros2", checkpoint_path=", ".join(map(str, found))),
-                                    imported.rows, imported.rejected)
-            except EmptyRunError:
-                _list_rejected(problems)
+                stored = store_run(con, RunInfo(run=run, kind="ros2", checkpoint_path=", ".join(map(str, found))),
+                                   imported.rows, imported.rejected)
+            except EmptyRunError as exc:
+                _list_rejected(_with_store_rejections(problems, exc.rejected, len(imported.rejected)))
                 raise
+            written = stored.scenarios
+            problems = _with_store_rejections(problems, stored.rejected, len(imported.rejected))
     console.print(f"run [bold]{escape(run)}[/]: {written} of {imported.windows} windows imported from "
                   f"{len(found)} bag{'s' if len(found) != 1 else ''}")
     if problems:

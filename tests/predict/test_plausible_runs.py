@@ -94,3 +94,26 @@ def test_an_ensemble_of_plausible_runs_is_stored(truth) -> None:
     result = runner.invoke(app, ["ensemble", "--db", str(db), "--run", "m0", "--run", "m1", "--out-run", "both"])
     assert result.exit_code == 0, result.output
     assert_consistent(db)
+
+
+def test_an_imported_submission_with_huge_positions_is_refused_per_scenario(truth, tmp_path: Path) -> None:
+    """`fmae import submission` checks shapes and finiteness; 1e300 m (finite) is the store's to refuse."""
+    import pyarrow as pa
+
+    db, ids, tracks, gt = truth
+    xy = gt[:2].copy()
+    xy[1] += 1e300
+    file = tmp_path / "sub.parquet"
+    pq.write_table(pa.table({
+        "scenario_id": ids[:2], "track_id": tracks[:2], "probability": [1.0, 1.0],
+        "predicted_trajectory_x": [list(t[:, 0]) for t in xy], "predicted_trajectory_y": [list(t[:, 1]) for t in xy],
+    }), file)
+    result = runner.invoke(app, ["import", "submission", str(file), "--db", str(db), "--run", "sub"])
+    assert result.exit_code == 1, result.output  # left out by the store, listed like the import's own rejections
+    assert f"{ids[1]}: forecast positions beyond the plausible bound" in result.output
+    with Database(db).reader() as con:
+        assert con.execute("select distinct scenario_id from predictions").fetchall() == [(ids[0],)]
+        assert con.execute("select scenario_id, stage from ingest_errors").fetchall() == [(ids[1], "import_submission")]
+        overall = compute_metrics(con, ["sub"]).to_pylist()[0]
+        assert overall["count"] == 1 and np.isfinite(overall["minFDE6"])
+    assert_consistent(db)
