@@ -104,6 +104,26 @@ def test_a_huge_position_in_a_drive_log_refuses_its_windows(tmp_path: Path) -> N
     assert_consistent(db)
 
 
+def test_a_huge_position_in_a_ros2_bag_refuses_its_windows(tmp_path: Path) -> None:
+    from fmae_eval.synth.ros2 import write_lanelet2
+    from tests.mcap.helpers import road_lanes
+    from tests.ros2.helpers import lane_dicts, write_frames_bag
+
+    frames = road_frames(200)
+    frames[120].position_x[2] = -5e8  # track 12 at step 120: in the window from step 50 only
+    bag = write_frames_bag(frames, tmp_path / "huge_bag.mcap")
+    osm = tmp_path / "road.osm"
+    write_lanelet2(lane_dicts(road_lanes()), osm)
+    db = tmp_path / "bag.duckdb"
+    result = runner.invoke(app, ["ingest", "ros2", str(bag), "--map", str(osm), "--db", str(db), "--city", "austin"])
+    assert result.exit_code == 1, result.output
+    errors = _rows(db, "select source_uri, stage, error from ingest_errors")
+    assert len(errors) == 1 and errors[0][0].startswith(f"{bag}#") and errors[0][1] == "validate"
+    assert "position_x -500000000.0" in errors[0][2] and "timestep 70" in errors[0][2]
+    assert _rows(db, "select max(abs(position_x)) < 1e7 from object_states") == [(True,)]
+    assert_consistent(db)
+
+
 # -- item 10 of issue 22: one meaning of "the current step" ---------------------------------------
 
 
