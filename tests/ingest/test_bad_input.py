@@ -18,6 +18,7 @@ from typer.testing import CliRunner
 from fmae_eval.cli import app
 from fmae_eval.database.db import connect
 from fmae_eval.errors import FmaeError
+from tests.consistency import assert_consistent
 
 runner = CliRunner()
 
@@ -372,3 +373,5 @@ def test_degenerate_lane_that_the_lane_query_never_selects_is_kept(scenario_copy
     sample = extract_features(con, [scenario_id])[0]
     floats = [v for v in sample.values() if isinstance(v, torch.Tensor) and v.is_floating_point()]
     assert floats and all(torch.isfinite(v).all() for v in floats)
+    con.close()
+    assert_consistent(db)  # a NaN centerline point is within the bound check's meaning (fmae check agrees)
