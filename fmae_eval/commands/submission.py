@@ -20,7 +20,7 @@ from fmae_eval.exports.submission import (
     write_submission,
 )
 from fmae_eval.failures import IngestFailure
-from fmae_eval.predict.store import EmptyRunError, RunInfo, file_sha256, write_run
+from fmae_eval.predict.store import EmptyRunError, RunInfo, file_sha256, store_run
 
 import_app = typer.Typer(help="Bring forecasts made elsewhere into the database.", no_args_is_help=True)
 export_app = typer.Typer(help="Write runs and scenarios out in other tools' formats: Argoverse 2 submissions, "
@@ -54,16 +54,25 @@ def import_submission(
             rejected = [IngestFailure(str(file.resolve()), p.scenario_id, "import_submission", p.reason)
                         for p in problems]
             try:
-                written = write_run(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
-                                                 checkpoint_sha256=file_sha256(file), task=task.value),
-                                    rows, rejected)
-            except EmptyRunError:
-                _list_rejected(problems)
+                stored = store_run(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
+                                                checkpoint_sha256=file_sha256(file), task=task.value),
+                                   rows, rejected)
+            except EmptyRunError as exc:
+                _list_rejected(_with_store_rejections(problems, exc.rejected, len(rejected)))
                 raise
+            written = stored.scenarios
+            problems = _with_store_rejections(problems, stored.rejected, len(rejected))
     console.print(f"run [bold]{escape(run)}[/]: {written} scenarios imported from {escape(str(file))}")
     if problems:
         _list_rejected(problems)
         raise typer.Exit(EXIT_SOME_REJECTED)
+
+
+def _with_store_rejections(problems: list[SubmissionProblem], rejected: tuple[IngestFailure, ...],
+                           given: int) -> list[SubmissionProblem]:
+    """`problems` and the scenarios the run store left out itself (after the `given` rejections passed
+    to it): implausible forecasts, said like the others."""
+    return [*problems, *(SubmissionProblem(f.scenario_id, f.error) for f in rejected[given:])]
 
 
 def _list_rejected(problems: list[SubmissionProblem]) -> None:
@@ -107,6 +116,8 @@ def import_ros2_predictions(
     run: Annotated[str, typer.Option("--run", help="Name of the run; an existing run of that name is replaced.")],
     topic: Annotated[str, typer.Option(help="Topic of autoware_perception_msgs/PredictedObjects.")
                      ] = "/perception/object_recognition/objects",
+    map_frame: Annotated[str, typer.Option(help="The frame positions must be in (header.frame_id), as given to "
+                                           "`fmae ingest ros2 --map-frame`.")] = "map",
 ) -> None:
     """Import the forecasts an Autoware stack recorded (PredictedObjects) as a run, scored like any model's.
 
@@ -114,7 +125,9 @@ def import_ros2_predictions(
     track's object by UUID, its 6 most confident paths that last 6 s, resampled to the 60 future
     steps at 10 Hz from each path's time_step; probabilities are the confidences normalised.
     Windows without them are rejected, listed, recorded in ingest_errors (stage
-    import_ros2_predictions), and the exit code is 1. Then `fmae metrics --run NAME --run OTHER`.
+    import_ros2_predictions), and the exit code is 1; so are windows whose paths have a negative
+    or non-finite confidence, or all confidence 0. Messages must be in the map frame (a message in
+    another frame stops the bag there). Then `fmae metrics --run NAME --run OTHER`.
     """
     from fmae_eval.exports.ros2_predictions import read_predictions
     from fmae_eval.sources.ros2.bags import discover_bags
@@ -122,14 +135,16 @@ def import_ros2_predictions(
     with user_errors(interrupted="nothing was imported; an existing run of that name is unchanged"):
         found = discover_bags(bags)
         with Database(db).require().writer() as con:
-            imported = read_predictions(con, found, topic)
+            imported = read_predictions(con, found, topic, map_frame)
             problems = [SubmissionProblem(f.scenario_id, f.error) for f in imported.rejected]
             try:
-                written = write_run(con, RunInfo(run=run, kind="ros2", checkpoint_path=", ".join(map(str, found))),
-                                    imported.rows, imported.rejected)
-            except EmptyRunError:
-                _list_rejected(problems)
+                stored = store_run(con, RunInfo(run=run, kind="ros2", checkpoint_path=", ".join(map(str, found))),
+                                   imported.rows, imported.rejected)
+            except EmptyRunError as exc:
+                _list_rejected(_with_store_rejections(problems, exc.rejected, len(imported.rejected)))
                 raise
+            written = stored.scenarios
+            problems = _with_store_rejections(problems, stored.rejected, len(imported.rejected))
     console.print(f"run [bold]{escape(run)}[/]: {written} of {imported.windows} windows imported from "
                   f"{len(found)} bag{'s' if len(found) != 1 else ''}")
     if problems:

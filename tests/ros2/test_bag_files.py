@@ -67,7 +67,7 @@ def test_a_bag_names_only_regular_files_in_its_folder(tmp_path: Path, road_map: 
         assert f"metadata.yaml of {bag} lists {named}" in errors[str(bag)] and "outside the bag's folder" in errors[
             str(bag)], errors[str(bag)]
     assert str(piped / "fifo.mcap") in errors[str(piped)] and "a FIFO" in errors[str(piped)], errors[str(piped)]
-    assert "not a file name" in errors[str(nested)] and "TypeError" not in errors[str(nested)], errors[str(nested)]
+    assert "where a list of file names is expected" in errors[str(nested)], errors[str(nested)]
     assert all("\n" not in e for e in errors.values())
     uris = [s for (s,) in _rows(db, "select source_uri from scenarios")]
     assert uris and all(s.startswith(f"{good}#") for s in uris), uris  # the good bag still landed, alone

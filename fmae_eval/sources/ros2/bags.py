@@ -72,14 +72,13 @@ def _bag_information(bag: Path) -> dict:
                                      "rosbag2 folder's metadata.yaml lists its files") from exc
 
 
-def _listed_file(bag: Path, folder: Path, entry: object) -> Path:
+def _listed_file(bag: Path, folder: Path, entry: str) -> Path:
     """The file a relative_file_paths entry names: a regular file inside the bag's folder once every
     link is resolved; raises LogProblem naming the bag and the entry otherwise."""
     where = f"{METADATA} of {display_path(bag)} lists"
-    if not isinstance(entry, str) or not entry:
-        shown = repr(entry) if len(repr(entry)) <= 60 else repr(entry)[:57] + "..."
-        raise LogProblem("read_log", f"{where} {shown} in relative_file_paths, which is not a file name; "
-                                     "each entry names a file of the bag's folder")
+    if not entry:
+        raise LogProblem("read_log", f"{where} an empty name in relative_file_paths; each entry names a file of "
+                                     "the bag's folder")
     try:
         path = (bag / entry).resolve()
     except (OSError, ValueError, RuntimeError) as exc:  # a NUL in the name, a loop of links
@@ -104,13 +103,26 @@ def bag_parts(bag: Path) -> list[Path]:
     if not bag.is_dir():
         return [bag]
     entries = _bag_information(bag).get("relative_file_paths")
-    if not isinstance(entries, list):
-        raise LogProblem("read_log", f"{METADATA} of {display_path(bag)} has no relative_file_paths list; a "
-                                     "rosbag2 folder's metadata.yaml lists its files")
+    odd = [entries] if not isinstance(entries, list) else [n for n in entries if not isinstance(n, str)]
+    if odd:
+        raise LogProblem("read_log", f"{METADATA} of {display_path(bag)}: relative_file_paths holds "
+                                     f"{_yaml_kind(odd[0])} where a list of file names is expected; list the bag's files "
+                                     "there, one name each")
     if not entries:
         raise LogProblem("read_log", f"{METADATA} of {display_path(bag)} lists no files")
     folder = bag.resolve()
     return [_listed_file(bag, folder, entry) for entry in entries]
+
+
+def _yaml_kind(value: object) -> str:
+    """What a YAML value is, for messages: "a list", "a mapping", "the number 3", ..."""
+    if isinstance(value, list):
+        return "a list"
+    if isinstance(value, dict):
+        return "a mapping"
+    if value is None:
+        return "an empty entry"
+    return f"{type(value).__name__} {str(value)[:40]!r}"
 
 
 def _metadata_count(bag: Path, topic: str) -> int | None:
@@ -161,6 +173,10 @@ class BagReader(McapFileReader):
         self.parts = bag_parts(self.path)
         if len(self.parts) == 1 and self.parts[0].suffix == ".mcap" and not self.path.is_dir():
             super().open()  # the summary's checks (topics, schemas) before anything is read
+
+    def content_files(self) -> list[Path]:
+        """The bag's files (its parts, found by `open()`)."""
+        return list(self.parts) or [self.path]
 
     def close(self) -> None:
         """Closes the current file, if open."""
