@@ -10,7 +10,7 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
-from fmae_eval.commands.options import ReadDbOption
+from fmae_eval.commands.options import ForceOption, ReadDbOption
 from fmae_eval.database.db import Database
 from fmae_eval.errors import FmaeError
 from fmae_eval.output import OutputFormat, emit
@@ -48,6 +48,7 @@ def sql(
     allow_dir: Annotated[list[Path], typer.Option(
         "--allow-dir", help="Let the query read the files under this folder (read_parquet, read_csv, ...; "
         "repeatable). Nothing is written there: COPY, EXPORT and ATTACH are refused.", file_okay=False)] = [],
+    force: ForceOption = False,
 ) -> None:
     """Run SQL against an fmae database and print or save the result.
 
@@ -63,7 +64,7 @@ def sql(
     with user_errors(interrupted="the query was stopped; a single statement is undone whole"):
         database = Database(db)
         if out is not None:
-            database.refuse_as_output(out)
+            database.refuse_as_output(out, force=force)
         result = api.sql(database, query, name=name, params=_parse_params(param), write=write, allow_dirs=allow_dir)
         if result is None:  # a statement with no result, e.g. DDL with --write
             console.print("ok")
