@@ -32,7 +32,7 @@ from torch.overrides import TorchFunctionMode
 
 from fmae_eval.constants import AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.errors import FmaeError
-from fmae_eval.files import atomic_write
+from fmae_eval.files import UnreadableFile, atomic_write, open_regular
 from fmae_eval.models.config import (
     ModelConfig,
     config_class,
@@ -163,7 +163,10 @@ def build_model(kind: str, config: ModelConfig | None = None) -> nn.Module:
 
 def _torch_load(path: Path) -> Any:
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with open_regular(path) as stream:  # a FIFO or a device would hang torch.load or fill memory
+            return torch.load(stream, map_location="cpu", weights_only=True)
+    except UnreadableFile as err:
+        raise CheckpointError(f"{err}") from None
     except pickle.UnpicklingError as err:
         found = re.search(r"Unsupported (global: GLOBAL \S+|operand \d+)", str(err))
         why = f" ({found.group(0)})" if found else ""

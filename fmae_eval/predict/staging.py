@@ -34,9 +34,11 @@ from fmae_eval.database.db import Database
 from fmae_eval.database.scratch import make_folder, remove_orphans
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure
+from fmae_eval.files import UnreadableFile, check_regular, read_regular
 from fmae_eval.predict.store import PREDICTION_COLUMNS, RunInfo
 
 RUN_FILE = "run.json"
+RUN_FILE_LIMIT = 256 * 1024 * 1024  # the rejections of millions of scenarios fit
 KEPT_FILE = "KEPT"
 PART_GLOB = "part-*.parquet"
 PART_SCHEMA = pa.schema([
@@ -112,13 +114,21 @@ def read_complete(folder: Path) -> tuple[RunInfo, list[IngestFailure], list[Path
     record_path = folder / RUN_FILE
     if not folder.is_dir():
         raise FmaeError(f"{folder}: no such folder; pass a folder that fmae predict staged its forecasts in")
-    if not record_path.is_file():
+    if not record_path.exists():  # a FIFO or a folder of that name is refused as such below
         raise FmaeError(f"{folder}: no {RUN_FILE}, so its forecasts are incomplete (the predict that wrote them "
                         "did not finish); run the predict again")
     try:
-        record = json.loads(record_path.read_text())
+        record = json.loads(read_regular(record_path, RUN_FILE_LIMIT, f"a {RUN_FILE}"))
         info = RunInfo(**record["info"])
         rejected = [IngestFailure(**f) for f in record["rejected"]]
+    except UnreadableFile as exc:
+        raise FmaeError(f"{exc}") from None
     except (ValueError, TypeError, KeyError) as exc:
         raise FmaeError(f"{record_path}: not a run record fmae wrote ({exc}); run the predict again") from None
-    return info, rejected, sorted(folder.glob(PART_GLOB))
+    parts = sorted(folder.glob(PART_GLOB))
+    for part in parts:
+        try:
+            check_regular(part)
+        except UnreadableFile as exc:
+            raise FmaeError(f"{exc}") from None
+    return info, rejected, parts

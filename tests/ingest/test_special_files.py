@@ -93,3 +93,28 @@ def test_a_db_that_is_a_fifo_is_one_line(synth_dataset: Path, tmp_path: Path) ->
     assert done.returncode == 2, done.stderr
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and str(fifo) in lines[0] and "not a regular file" in lines[0], lines
+
+
+def test_a_checkpoint_that_is_a_fifo_is_one_line(synth_dataset: Path, tmp_path: Path) -> None:
+    """torch.load on a FIFO blocks forever: the checkpoint is checked like every other input."""
+    db = ingest_into(tmp_path / "db.duckdb", synth_dataset)
+    fifo = tmp_path / "model.ckpt"
+    os.mkfifo(fifo)
+    done = run_fmae("predict", "--db", str(db), "--run", "m", "--checkpoint", str(fifo), timeout_s=120)
+    assert done.returncode == 2, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and str(fifo) in lines[0] and "a FIFO" in lines[0], lines
+    assert _rows(db, "select count(*) from runs") == [(0,)]
+    assert_consistent(db)
+
+
+def test_import_parts_whose_run_record_is_a_fifo_is_one_line(synth_dataset: Path, tmp_path: Path) -> None:
+    db = ingest_into(tmp_path / "db.duckdb", synth_dataset)
+    staged = tmp_path / "staged"
+    staged.mkdir()
+    os.mkfifo(staged / "run.json")
+    done = run_fmae("import", "parts", str(staged), "--db", str(db), timeout_s=60)
+    assert done.returncode == 2, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "run.json" in lines[0] and "a FIFO" in lines[0], lines
+    assert_consistent(db)
