@@ -71,7 +71,7 @@ submission.export_app.command("parquet")(export_parquet.export_parquet)
 app.add_typer(submission.export_app, name="export")
 app.command("synth")(synth.synth)
 app.add_typer(experiment.app, name="experiment")
-app.command("check")(check.check)
+app.command("check", cls=check.CheckCommand)(check.check)
 
 
 def _version(value: bool) -> None:

@@ -18,9 +18,13 @@ The pipeline's steps are methods too (`ws.ingest(paths)`, `ws.predict(run, cv=Tr
 here (`ingest`, `predict`, `train`), which the commands of the same names call, with the
 same checks and results; `ingest_source(source, paths, db, options)` ingests any input format
 (av2, mcap, ros2), and `ingest`, `ingest_mcap`, `ingest_ros2` are it with keyword options.
+
+Every other command is a function here as well, which the command calls with the options it parsed
+(the command only prints): `check` (`check_descriptions`: what it verifies, as `fmae check --help`
+lists it).
 """
 
-from fmae_eval.api.database import check, export_parquet, merge
+from fmae_eval.api.database import check, check_descriptions, export_parquet, merge
 from fmae_eval.api.exchange import export_mcap, import_parts
 from fmae_eval.api.queries import sql
 from fmae_eval.api.scores import Scores, metrics
@@ -31,5 +35,5 @@ from fmae_eval.api.workspace import Workspace, open
 __all__ = [
     "Workspace", "open",
     "ingest_source", "ingest", "ingest_mcap", "ingest_ros2", "predict", "ensemble", "train",
-    "check", "merge", "export_parquet", "sql", "metrics", "Scores", "import_parts", "export_mcap", "synth_scenarios", "synth_drive",
+    "check", "check_descriptions", "merge", "export_parquet", "sql", "metrics", "Scores", "import_parts", "export_mcap", "synth_scenarios", "synth_drive",
 ]

@@ -28,6 +28,13 @@ def check(db: str | Path | Database) -> tuple[list["Violation"], int]:
         return check_database(con)
 
 
+def check_descriptions() -> list[tuple[str, str]]:
+    """(name, what it checks) of every invariant `check` verifies, in the order it runs them."""
+    from fmae_eval.check import descriptions
+
+    return descriptions()
+
+
 def merge(parts: Sequence[str | Path], db: str | Path | Database) -> list["PartResult"]:
     """`fmae merge`: the part databases `parts` into `db` (created if new), one transaction per part;
     one result per part (merged, skipped as merged before, or refused with the reason)."""
