@@ -21,7 +21,7 @@ same checks and results; `ingest_source(source, paths, db, options)` ingests any
 
 Every other command is a function here as well, which the command calls with the options it parsed
 (the command only prints): `check` (`check_descriptions`: what it verifies, as `fmae check --help`
-lists it).
+lists it), `export_mcap`.
 """
 
 from fmae_eval.api.database import check, check_descriptions, export_parquet, merge

@@ -10,8 +10,8 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import DbOption
+from fmae_eval.defaults import MCAP_MAP_TOPIC, MCAP_OBJECTS_TOPIC
 from fmae_eval.progress import rate_progress
-from fmae_eval.sources.mcap.profile import MAP_TOPIC, OBJECTS_TOPIC
 
 
 def export_mcap(
@@ -31,8 +31,8 @@ def export_mcap(
         "the ids.")] = None,
     scene: Annotated[bool, typer.Option(
         "--scene/--no-scene", help="Also write the Foxglove scene (lanes, agent cubes, the focal frame).")] = True,
-    objects_topic: Annotated[str, typer.Option(help="Topic of the tracked objects.")] = OBJECTS_TOPIC,
-    map_topic: Annotated[str, typer.Option(help="Topic of the latched lane map.")] = MAP_TOPIC,
+    objects_topic: Annotated[str, typer.Option(help="Topic of the tracked objects.")] = MCAP_OBJECTS_TOPIC,
+    map_topic: Annotated[str, typer.Option(help="Topic of the latched lane map.")] = MCAP_MAP_TOPIC,
 ) -> None:
     """Write ingested scenarios as one MCAP log in the fmae profile, with forecasts drawn for Foxglove.
 

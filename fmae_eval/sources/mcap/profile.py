@@ -30,11 +30,13 @@ from typing import IO, Any
 
 import msgspec
 
+from fmae_eval.defaults import MCAP_MAP_TOPIC, MCAP_OBJECTS_TOPIC
+
 PROFILE_NAME = "fmae"
 PROFILE_VERSION = "1"
 METADATA_NAME = "fmae"
-OBJECTS_TOPIC = "/fmae/objects"
-MAP_TOPIC = "/fmae/map"
+OBJECTS_TOPIC = MCAP_OBJECTS_TOPIC
+MAP_TOPIC = MCAP_MAP_TOPIC
 OBJECTS_SCHEMA = "fmae.TrackedObjects"
 MAP_SCHEMA = "fmae.LaneMap"
 SCHEMA_ENCODING = "jsonschema"
