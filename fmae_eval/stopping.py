@@ -41,6 +41,17 @@ class Stopped(BaseException):
         return "interrupted (Ctrl-C)" if self.signum == signal.SIGINT else f"stopped by {signal.Signals(self.signum).name}"
 
 
+class WorkStopped(Exception):
+    """Long work (an ingest, a feature build) stopped before its end and kept what it had committed;
+    the message says what, `exit_code` is the command's (130 after Ctrl-C, 143 after SIGTERM, 2 for a
+    failing database). Not an FmaeError: a command reports it with that exit code. Each kind of work
+    raises its subclass (`IngestStopped`, `FeatureBuildStopped`)."""
+
+    def __init__(self, message: str, exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
 @dataclass
 class StopRequest:
     """The first stop signal received inside `stop_on_signals`, if any."""

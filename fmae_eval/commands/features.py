@@ -11,9 +11,9 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, fail, user_errors
 from fmae_eval.commands.options import DEFAULT_TASK, DbOption, SplitOption, TaskOption
-from fmae_eval.database.db import Database
 from fmae_eval.progress import rate_progress
-from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE
+from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE, WorkStopped
+from fmae_eval.tasks import TASKS
 
 app = typer.Typer(
     help="Model inputs (Forecast-MAE features) computed from the ingested tables and cached in the database.",
@@ -23,11 +23,6 @@ app = typer.Typer(
 
 EXIT_SOME_FAILED = 1
 SHOWN_FAILURES = 5
-
-
-
-def _open_existing(db: Path, read_only: bool):
-    return Database(db).require().connect(read_only=read_only)
 
 
 @app.command("build")
@@ -60,11 +55,9 @@ def build(
     Exit codes: 0 all built or current; 1 some scenarios failed; 2 bad input; 130 interrupted
     (Ctrl-C); 143 stopped by SIGTERM.
     """
-    from fmae_eval.features.cache import FeatureBuildStopped
-
     try:
         summary = _build(db, split, rebuild, batch_size, task.value)
-    except FeatureBuildStopped as stopped:
+    except WorkStopped as stopped:  # the build's FeatureBuildStopped
         fail(escape(str(stopped)), stopped.exit_code)
     except KeyboardInterrupt:  # before the build itself began
         fail("interrupted (Ctrl-C) before any features were written", EXIT_BY_SIGNAL_BASE + signal.SIGINT)
@@ -72,23 +65,21 @@ def build(
 
 
 def _build(db: Path, split: Optional[str], rebuild: bool, batch_size: int, task: str):
-    from fmae_eval.features.cache import (
-        FeatureBuildConfig,
-        build_features,
-        split_scenario_ids,
-    )
+    from fmae_eval import api
+
+    progress = rate_progress("scenarios", err_console)  # shown once the scenarios are counted
+    bars = []
+
+    def start(total: int) -> None:
+        progress.start()
+        bars.append(progress.add_task("features", total=total))
 
     with user_errors():
-        con = _open_existing(db, read_only=False)
         try:
-            config = FeatureBuildConfig(split=split, rebuild=rebuild, batch_size=batch_size, task=task)
-            total = len(split_scenario_ids(con, split))
-            with rate_progress("scenarios", err_console) as progress:
-                bar = progress.add_task("features", total=total)
-                summary = build_features(con, None, lambda n: progress.advance(bar, n), config)
+            return api.build_features(db, split=split, rebuild=rebuild, batch_size=batch_size, task=task,
+                                      on_start=start, on_progress=lambda n: progress.advance(bars[0], n))
         finally:
-            con.close()
-    return summary
+            progress.stop()
 
 
 def _print_build_summary(db: Path, summary) -> None:
@@ -111,22 +102,17 @@ def _print_build_summary(db: Path, summary) -> None:
 @app.command("status")
 def status(db: DbOption, split: SplitOption = None, task: TaskOption = DEFAULT_TASK) -> None:
     """Show how many scenarios have current, stale, missing or failed features (read-only)."""
-    from fmae_eval.features.cache import feature_status
-    from fmae_eval.features.constants import feature_task
+    from fmae_eval import api
 
-    spec = feature_task(task.value)
     with user_errors():
-        con = _open_existing(db, read_only=True)
-        try:
-            state = feature_status(con, split, spec)
-        finally:
-            con.close()
-    label = spec.task.qualified("feature version")
+        state = api.feature_status(db, split=split, task=task.value)
+    spec = TASKS[task.value]
+    label = spec.qualified("feature version")
     console.print(
-        f"{label} {spec.version}: {state.scenarios} scenarios · [green]{state.current} current[/] · "
+        f"{label} {api.feature_version(task.value)}: {state.scenarios} scenarios · [green]{state.current} current[/] · "
         f"{state.stale} stale · {state.missing} missing · [red]{state.failed} failed[/]"
     )
     if state.stale or state.missing:
         split_arg = f" --split {escape(split)}" if split else ""
-        err_console.print(f"run `fmae features build --db {escape(str(db))}{split_arg}{spec.task.task_flag}` "
+        err_console.print(f"run `fmae features build --db {escape(str(db))}{split_arg}{spec.task_flag}` "
                           "to build the rest")

@@ -26,7 +26,7 @@ from fmae_eval.features import constants
 from fmae_eval.features.extract import ScenarioFeatures, extract_batch
 from fmae_eval.features.fetch import storage_ranges
 from fmae_eval.features.sample import FeatureFailure, encode_tensors
-from fmae_eval.stopping import signals_deferred, stop_on_signals, stopped_by
+from fmae_eval.stopping import WorkStopped, signals_deferred, stop_on_signals, stopped_by
 from fmae_eval.tasks import SINGLE_AGENT
 
 _IDS = "_fmae_feature_build_ids"
@@ -44,12 +44,8 @@ class FeatureBuildConfig:
     task: str = SINGLE_AGENT  # a task name (fmae_eval/tasks.py): whose features, in its own table and version
 
 
-class FeatureBuildStopped(Exception):
+class FeatureBuildStopped(WorkStopped):
     """Ctrl-C or SIGTERM stopped the build between two batches; the message says what was kept."""
-
-    def __init__(self, message: str, exit_code: int) -> None:
-        super().__init__(message)
-        self.exit_code = exit_code
 
 
 @dataclass

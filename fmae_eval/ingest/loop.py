@@ -22,19 +22,15 @@ from fmae_eval.errors import FmaeError
 from fmae_eval.failures import DatabaseWriteFailed, IngestFailure, record_failures
 from fmae_eval.ingest.tables import TableBatch
 from fmae_eval.ingest.writer import write_batch
-from fmae_eval.stopping import signals_deferred, stop_on_signals, stopped_by
+from fmae_eval.stopping import WorkStopped, signals_deferred, stop_on_signals, stopped_by
 
 EXIT_DATABASE_FAILED = 2
 
 
-class IngestStopped(Exception):
+class IngestStopped(WorkStopped):
     """The run stopped before the end (Ctrl-C, SIGTERM, a failing database or disk); the message
     says what was kept. `exit_code`: 130 after Ctrl-C, 143 after SIGTERM, 2 for the database.
     Not an FmaeError: the command reports it with its own exit code."""
-
-    def __init__(self, message: str, exit_code: int) -> None:
-        super().__init__(message)
-        self.exit_code = exit_code
 
 
 MIN_MEMORY_LIMIT_BYTES = 16e6  # below this DuckDB cannot insert a batch of lane segments
