@@ -2,7 +2,7 @@
 once here, at the bottom, so that the commands read them without importing the code that uses them.
 
 The module that owns each meaning re-exports it under its own name (`sources/mcap/profile.py`'s
-topics).
+topics, `report/collect.py`'s gallery sizes).
 """
 
 from typing import Final
@@ -11,3 +11,10 @@ MCAP_OBJECTS_TOPIC: Final[str] = "/fmae/objects"
 """The fmae MCAP profile's tracked-objects topic (`fmae export mcap` writes it, `fmae ingest mcap` reads it)."""
 MCAP_MAP_TOPIC: Final[str] = "/fmae/map"
 """The fmae MCAP profile's latched lane-map topic."""
+
+REPORT_GALLERY_WORST: Final[int] = 12
+"""`fmae report`: the first run's worst scenarios drawn in the gallery."""
+REPORT_GALLERY_SAMPLE: Final[int] = 12
+"""`fmae report`: scenarios drawn at random (from the other scored ones) in the gallery."""
+REPORT_WORST_TABLE_ROWS: Final[int] = 100
+"""`fmae report`: rows of the worst-scenarios table."""

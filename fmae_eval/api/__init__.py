@@ -22,13 +22,14 @@ same checks and results; `ingest_source(source, paths, db, options)` ingests any
 Every other command is a function here as well, which the command calls with the options it parsed
 (the command only prints): `check` (`check_descriptions`: what it verifies, as `fmae check --help`
 lists it), `export_mcap`, `build_features` and `feature_status` (`feature_version`: the extractor
-version it counts as current). A step that Ctrl-C or SIGTERM stops after committing part of its work
+version it counts as current), `report`. A step that Ctrl-C or SIGTERM stops after committing part of its work
 (`ingest`, `build_features`) raises a `fmae_eval.stopping.WorkStopped` saying what it kept.
 """
 
 from fmae_eval.api.database import check, check_descriptions, export_parquet, merge
 from fmae_eval.api.exchange import export_mcap, import_parts
 from fmae_eval.api.features import build_features, feature_status, feature_version
+from fmae_eval.api.figures import report
 from fmae_eval.api.queries import sql
 from fmae_eval.api.scores import Scores, metrics
 from fmae_eval.api.steps import ensemble, ingest, ingest_mcap, ingest_ros2, ingest_source, predict, train
@@ -39,5 +40,5 @@ __all__ = [
     "Workspace", "open",
     "ingest_source", "ingest", "ingest_mcap", "ingest_ros2", "predict", "ensemble", "train",
     "check", "check_descriptions", "merge", "export_parquet", "sql", "metrics", "Scores", "import_parts", "export_mcap", "synth_scenarios", "synth_drive",
-    "build_features", "feature_status", "feature_version",
+    "build_features", "feature_status", "feature_version", "report",
 ]

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import duckdb
 import pyarrow as pa
 
+from fmae_eval.defaults import REPORT_GALLERY_SAMPLE, REPORT_GALLERY_WORST, REPORT_WORST_TABLE_ROWS
 from fmae_eval.errors import FmaeError
 from fmae_eval.metrics import (
     DEFAULT_CITY_GROUPS,
@@ -26,9 +27,9 @@ from fmae_eval.viz.data import (
     training_runs_of,
 )
 
-GALLERY_WORST = 12  # scenarios drawn in each half of the gallery by default
-GALLERY_SAMPLE = 12
-WORST_TABLE_ROWS = 100
+GALLERY_WORST = REPORT_GALLERY_WORST  # scenarios drawn in each half of the gallery by default
+GALLERY_SAMPLE = REPORT_GALLERY_SAMPLE
+WORST_TABLE_ROWS = REPORT_WORST_TABLE_ROWS
 
 
 @dataclass(frozen=True)
