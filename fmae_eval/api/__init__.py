@@ -22,7 +22,8 @@ same checks and results; `ingest_source(source, paths, db, options)` ingests any
 Every other command is a function here as well, which the command calls with the options it parsed
 (the command only prints): `check` (`check_descriptions`: what it verifies, as `fmae check --help`
 lists it), `export_mcap`, `build_features` and `feature_status` (`feature_version`: the extractor
-version it counts as current), `report`. A step that Ctrl-C or SIGTERM stops after committing part of its work
+version it counts as current), `report`; `training_config` builds the config `train` takes from the
+options of `fmae train pretrain|finetune|scratch`. A step that Ctrl-C or SIGTERM stops after committing part of its work
 (`ingest`, `build_features`) raises a `fmae_eval.stopping.WorkStopped` saying what it kept.
 """
 
@@ -34,11 +35,12 @@ from fmae_eval.api.queries import sql
 from fmae_eval.api.scores import Scores, metrics
 from fmae_eval.api.steps import ensemble, ingest, ingest_mcap, ingest_ros2, ingest_source, predict, train
 from fmae_eval.api.synthetic import synth_drive, synth_scenarios
+from fmae_eval.api.training import training_config
 from fmae_eval.api.workspace import Workspace, open
 
 __all__ = [
     "Workspace", "open",
     "ingest_source", "ingest", "ingest_mcap", "ingest_ros2", "predict", "ensemble", "train",
     "check", "check_descriptions", "merge", "export_parquet", "sql", "metrics", "Scores", "import_parts", "export_mcap", "synth_scenarios", "synth_drive",
-    "build_features", "feature_status", "feature_version", "report",
+    "build_features", "feature_status", "feature_version", "report", "training_config",
 ]

@@ -31,7 +31,6 @@ from fmae_eval.commands.options import (
     ReferenceStepOption,
     SeedOption,
     SizeOption,
-    Task,
     TaskOption,
     TrainCities,
     TrainSplit,
@@ -115,59 +114,6 @@ def _is_main_process() -> bool:
     return int(os.environ.get("RANK", "0")) == 0
 
 
-@contextlib.contextmanager
-def _option_errors() -> Iterator[None]:
-    """A value the configs refuse (ValueError) is a usage error naming it."""
-    try:
-        yield
-    except ValueError as exc:
-        raise FmaeError(str(exc)) from None
-
-
-def _recipe(epochs: int, batch_size: int, lr: float, min_lr: float, weight_decay: float, warmup_epochs: int,
-            grad_clip: float, time_budget_s: float | None):
-    """The optimisation recipe of the options; warm-up is capped at the epochs, so `--epochs 1` just works."""
-    from trainers.config import Recipe
-
-    return Recipe(epochs=epochs, batch_size=batch_size, lr=lr, min_lr=min_lr, weight_decay=weight_decay,
-                  warmup_epochs=min(warmup_epochs, epochs), grad_clip_norm=grad_clip, time_budget_s=time_budget_s)
-
-
-def _sized_model(size: ModelSize, drop_path: float, pretrain: bool, task: Task = DEFAULT_TASK):
-    from fmae_eval.models import sizes
-    from fmae_eval.tasks import TASKS
-
-    # the named size's config of each model kind (Task.model_kind; "pretrain": the MAE)
-    sized = {"pretrain": sizes.pretrain_config, "forecast": sizes.forecast_config,
-             "multiagent": sizes.multiagent_config}
-    try:
-        return sized["pretrain" if pretrain else TASKS[task.value].model_kind](size.value, drop_path)
-    except ValueError as exc:
-        raise FmaeError(f"--size {size.value}: {exc}") from None
-
-
-def _with_training_options(model, bn_real_lanes_only: bool, mae_exclude_padding: bool = False):
-    """The model config with the options that choose between the paper code's training computation and
-    the corrected one (``EncoderConfig.bn_real_lanes_only``, ``PretrainConfig.mae_exclude_padding``)."""
-    import dataclasses
-
-    model = dataclasses.replace(model, encoder=dataclasses.replace(model.encoder,
-                                                                   bn_real_lanes_only=bn_real_lanes_only))
-    if hasattr(model, "mae_exclude_padding"):
-        model = dataclasses.replace(model, mae_exclude_padding=mae_exclude_padding)
-    return model
-
-
-def _variant(model, phase: str, values: dict):
-    """The model config with the variant flags given (None: the size's value), as `fmae experiment sweep`
-    applies them (trainers/variants.py); a value the configs refuse is a usage error (ValueError)."""
-    from trainers.variants import apply_variant, parse_value
-
-    parsed = {name: parse_value(name, value) if isinstance(value, str) else value
-              for name, value in values.items() if value is not None}
-    return apply_variant(model, parsed, phase)
-
-
 def _train(config, resume: bool) -> None:
     """Train as `config` says (every torchrun rank runs this); rank 0 prints the result on stdout."""
     from fmae_eval import api
@@ -205,23 +151,19 @@ def pretrain(
     The paper's ablations are flags: `--history-mask-ratio`, `--lane-mask-ratio`, `--masking`,
     `--depth`, `--decoder-depth`, `--loss-weights` (all recorded in the checkpoint and `train_runs`).
     """
-    from trainers.config import TrainConfig
+    from fmae_eval import api
 
     with _errors():
-        with _option_errors():
-            config = TrainConfig(
-                phase="pretrain", db=db, out=out, name=name,
-                model=_variant(_with_training_options(_sized_model(size, drop_path, pretrain=True),
-                                                      bn_real_lanes_only, mae_exclude_padding), "pretrain",
-                               {"history-mask-ratio": history_mask_ratio, "lane-mask-ratio": lane_mask_ratio,
-                                "masking": masking.value, "depth": depth, "decoder-depth": decoder_depth,
-                                "loss-weights": loss_weights}),
-                train=selection(split, cities, where), val=selection(val_split, val_cities, val_where),
-                recipe=_recipe(epochs, batch_size, lr, min_lr, weight_decay, warmup_epochs, grad_clip,
-                               time_budget_s),
-                seed=seed, workers=workers, bf16=bf16, device=device.torch_device(),
-                reference_step=reference_step,
-            )
+        config = api.training_config(
+            "pretrain", db, out, name=name, train=selection(split, cities, where),
+            val=selection(val_split, val_cities, val_where), size=size.value, epochs=epochs, batch_size=batch_size,
+            lr=lr, min_lr=min_lr, weight_decay=weight_decay, warmup_epochs=warmup_epochs, grad_clip=grad_clip,
+            time_budget_s=time_budget_s, drop_path=drop_path, seed=seed, workers=workers, bf16=bf16,
+            device=device.torch_device(), reference_step=reference_step, bn_real_lanes_only=bn_real_lanes_only,
+            mae_exclude_padding=mae_exclude_padding,
+            settings={"history-mask-ratio": history_mask_ratio, "lane-mask-ratio": lane_mask_ratio,
+                      "masking": masking.value, "depth": depth, "decoder-depth": decoder_depth,
+                      "loss-weights": loss_weights})
         _train(config, resume)
 
 
@@ -253,22 +195,16 @@ def finetune(
     winner-take-all smooth-L1 over 6 modes + cross-entropy of the mode logits + smooth-L1 of the
     other agents' forecasts. `best.ckpt` has the lowest validation minFDE (K=6).
     """
-    from trainers.config import TrainConfig
-    from trainers.finetune import read_init
+    from fmae_eval import api
 
     with _errors():
-        init_checkpoint = read_init(init, drop_path, task.value)  # the one read of the file in this run
-        model = _with_training_options(init_checkpoint.model_config, bn_real_lanes_only)
-        with _option_errors():
-            model = _variant(model, "finetune", {"num-modes": num_modes})
-            config = TrainConfig(
-                phase="finetune", db=db, out=out, model=model, name=name,
-                train=selection(split, cities, where), val=selection(val_split, val_cities, val_where),
-                recipe=_recipe(epochs, batch_size, lr, min_lr, weight_decay, warmup_epochs, grad_clip,
-                               time_budget_s),
-                init=init, allow_partial_init=allow_partial_init, seed=seed, workers=workers, bf16=bf16,
-                device=device.torch_device(), reference_step=reference_step, init_checkpoint=init_checkpoint,
-            )
+        config = api.training_config(
+            "finetune", db, out, name=name, train=selection(split, cities, where),
+            val=selection(val_split, val_cities, val_where), init=init, allow_partial_init=allow_partial_init,
+            task=task.value, epochs=epochs, batch_size=batch_size, lr=lr, min_lr=min_lr, weight_decay=weight_decay,
+            warmup_epochs=warmup_epochs, grad_clip=grad_clip, time_budget_s=time_budget_s, drop_path=drop_path,
+            seed=seed, workers=workers, bf16=bf16, device=device.torch_device(), reference_step=reference_step,
+            bn_real_lanes_only=bn_real_lanes_only, settings={"num-modes": num_modes})
         _train(config, resume)
 
 
@@ -291,19 +227,14 @@ def scratch(
     Same loss, recipe and outputs as `fmae train finetune`. Generalisation across cities, as in
     the paper: `--cities miami,pittsburgh,austin --val-cities dearborn,palo-alto,washington-dc`.
     """
-    from trainers.config import TrainConfig
+    from fmae_eval import api
 
     with _errors():
-        with _option_errors():
-            config = TrainConfig(
-                phase="scratch", db=db, out=out, name=name,
-                model=_variant(_with_training_options(_sized_model(size, drop_path, pretrain=False, task=task),
-                                                      bn_real_lanes_only), "scratch",
-                               {"depth": depth, "num-modes": num_modes}),
-                train=selection(split, cities, where), val=selection(val_split, val_cities, val_where),
-                recipe=_recipe(epochs, batch_size, lr, min_lr, weight_decay, warmup_epochs, grad_clip,
-                               time_budget_s),
-                seed=seed, workers=workers, bf16=bf16, device=device.torch_device(),
-                reference_step=reference_step,
-            )
+        config = api.training_config(
+            "scratch", db, out, name=name, train=selection(split, cities, where),
+            val=selection(val_split, val_cities, val_where), size=size.value, task=task.value, epochs=epochs,
+            batch_size=batch_size, lr=lr, min_lr=min_lr, weight_decay=weight_decay, warmup_epochs=warmup_epochs,
+            grad_clip=grad_clip, time_budget_s=time_budget_s, drop_path=drop_path, seed=seed, workers=workers,
+            bf16=bf16, device=device.torch_device(), reference_step=reference_step,
+            bn_real_lanes_only=bn_real_lanes_only, settings={"depth": depth, "num-modes": num_modes})
         _train(config, resume)
