@@ -9,9 +9,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from fmae_eval.database.db import Database
-from fmae_eval.database.selection import ScenarioSelection, select_scenario_ids
-from fmae_eval.errors import FmaeError
-from fmae_eval.tasks import SINGLE_AGENT, TASKS
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -140,31 +137,10 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
     another process is waited for up to `lock_wait_s` seconds (default 60) each time.
     Under torchrun every rank calls this; the selection is split over the ranks.
     """
-    from rich.console import Console
+    from fmae_eval.predict.runs import predict_run
 
-    from fmae_eval.allocator import tune_for_batch_work
-    from fmae_eval.database.lockwait import LOCK_WAIT_S
-    from fmae_eval.predict.pipeline import SQL_CHUNK, staged_predict
-    from fmae_eval.predict.store import RunInfo, cv_forecasts
-
-    if task is not None and task not in TASKS:
-        raise FmaeError(f"task={task!r}: choose one of {', '.join(TASKS)}")
-    if cv == (checkpoint is not None):
-        raise FmaeError("give a checkpoint, or cv=True (--model cv) for the constant-velocity baseline, not both")
-    tune_for_batch_work()
-    database = db if isinstance(db, Database) else Database(db)
-    wait_s = LOCK_WAIT_S if lock_wait_s is None else lock_wait_s
-    ids = select_scenario_ids(database, ScenarioSelection(split=split, cities=tuple(cities), where=where))
-    console = console or Console(stderr=True)
-    if cv:
-        spec = TASKS[task or SINGLE_AGENT]
-        return staged_predict(database, RunInfo(run=run, kind="cv", task=spec.name), ids,
-                              lambda con, chunk, _: cv_forecasts(con, chunk, spec), lambda rows: rows, console, wait_s,
-                              chunk_size=SQL_CHUNK)
-    from fmae_eval.predict.model_runner import predict_checkpoint
-
-    assert checkpoint is not None  # checked above: a checkpoint or cv
-    return predict_checkpoint(database, Path(checkpoint), run, ids, batch_size, console, wait_s, task=task)
+    return predict_run(db, run, checkpoint=checkpoint, cv=cv, split=split, cities=cities, where=where,
+                       batch_size=batch_size, lock_wait_s=lock_wait_s, console=console, task=task)
 
 
 def ensemble(db: str | Path | Database, runs: Sequence[str], out_run: str, *, method: str = "kmeans",

@@ -30,8 +30,6 @@ from fmae_eval.commands.options import (
     WorkersOption,
     selection,
 )
-from fmae_eval.database.db import Database
-from fmae_eval.errors import FmaeError
 from fmae_eval.vocabulary import vary_help
 
 app = typer.Typer(help="Experiments made of several training runs.", no_args_is_help=True,
@@ -66,35 +64,16 @@ def pretrain_vs_scratch(
     epoch), like Table 3 of the paper, and writes them to OUT/results.json. A quick CPU run on
     synthetic data: `--size small --pretrain-epochs 4 --finetune-epochs 4 --warmup-epochs 1`.
     """
-    from fmae_eval.experiments.pretrain_vs_scratch import (
-        ExperimentConfig,
-        results_table,
-    )
-    from fmae_eval.experiments.pretrain_vs_scratch import (
-        pretrain_vs_scratch as run_experiment,
-    )
-    from trainers import data as training_data
-    from trainers.config import Recipe
+    from fmae_eval import api
 
     with user_errors():
-        try:
-            def recipe(epochs: int) -> Recipe:
-                return Recipe(epochs=epochs, batch_size=batch_size, lr=lr, warmup_epochs=min(warmup_epochs, epochs),
-                              time_budget_s=time_budget_s)
-
-            config = ExperimentConfig(
-                db=db, out=out,
-                train=selection(split, cities, where), val=selection(val_split, val_cities, val_where),
-                size=size.value, pretrain=recipe(pretrain_epochs), finetune=recipe(finetune_epochs),
-                scratch=recipe(scratch_epochs or finetune_epochs), drop_path=drop_path, seed=seed,
-                workers=workers, bf16=bf16, device=device.torch_device(),
-            )
-        except ValueError as exc:
-            raise FmaeError(str(exc)) from None
-        Database(db).require()
-        training_data.build_missing_features(config.db, config.train, config.val, err_console)
-        results = run_experiment(config, console=err_console)
-    console.print(results_table(results["rows"], config))
+        result = api.pretrain_vs_scratch(
+            db, out, train=selection(split, cities, where), val=selection(val_split, val_cities, val_where),
+            size=size.value, pretrain_epochs=pretrain_epochs, finetune_epochs=finetune_epochs,
+            scratch_epochs=scratch_epochs, warmup_epochs=warmup_epochs, time_budget_s=time_budget_s,
+            batch_size=batch_size, lr=lr, drop_path=drop_path, seed=seed, workers=workers, bf16=bf16,
+            device=device.torch_device(), console=err_console)
+    console.print(result.table)
 
 
 Vary = Annotated[list[str], typer.Option("--vary", help=vary_help())]
@@ -139,32 +118,16 @@ def sweep_command(
     and stored in the sweep_results table. Stopped (Ctrl-C, kill), the same command continues it.
     Example: `--vary history-mask-ratio=0.2,0.5,0.8 --size tiny --pretrain-epochs 2 --finetune-epochs 2`.
     """
-    from fmae_eval.experiments.sweep import (
-        SweepConfig,
-        parse_vary,
-        results_table,
-        sweep,
-    )
-    from trainers.config import Recipe
+    from fmae_eval import api
 
     with user_errors():
         try:
-            def recipe(epochs: int) -> Recipe:
-                return Recipe(epochs=epochs, batch_size=batch_size, lr=lr, warmup_epochs=min(warmup_epochs, epochs),
-                              time_budget_s=time_budget_s)
-
-            config = SweepConfig(
-                db=db, out=out, vary=parse_vary(vary), phase=phase.value, name=name,
-                train=selection(split, cities, where), val=selection(val_split, val_cities, val_where),
-                size=size.value, pretrain=recipe(pretrain_epochs), finetune=recipe(finetune_epochs),
-                scratch=recipe(scratch_epochs), drop_path=drop_path, seed=seed, workers=workers, bf16=bf16,
-                device=device.torch_device(),
-            )
-        except ValueError as exc:
-            raise FmaeError(str(exc)) from None
-        Database(db).require()
-        try:
-            rows = sweep(config, console=err_console)
+            result = api.sweep(
+                db, out, vary, phase=phase.value, name=name, train=selection(split, cities, where),
+                val=selection(val_split, val_cities, val_where), size=size.value, pretrain_epochs=pretrain_epochs,
+                finetune_epochs=finetune_epochs, scratch_epochs=scratch_epochs, warmup_epochs=warmup_epochs,
+                time_budget_s=time_budget_s, batch_size=batch_size, lr=lr, drop_path=drop_path, seed=seed,
+                workers=workers, bf16=bf16, device=device.torch_device(), console=err_console)
         except KeyboardInterrupt:
             raise typer.Exit(130) from None
-    console.print(results_table(rows, config))
+    console.print(result.table)

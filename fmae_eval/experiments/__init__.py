@@ -1,1 +1,2 @@
-"""Experiments over the API: pre-training vs scratch, sweeps of one training setting."""
+"""Experiments made of several training runs, which the API runs: pre-training vs scratch, sweeps of
+the training settings."""

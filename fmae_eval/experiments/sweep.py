@@ -4,7 +4,7 @@ The variants are the cartesian product of the ``--vary NAME=V1,V2`` values (``tr
 says what each setting changes). Each variant is pre-trained then fine-tuned from its last
 checkpoint, or trained from scratch; its final forecaster (the last epoch: no selection on the
 validation scenarios) predicts the validation selection into an ordinary prediction run (the
-one run store, ``fmae_eval.api.predict``), and ``fmae_eval.metrics.compute_metrics`` scores it,
+one run store, ``fmae_eval.predict.runs.predict_run``, as `fmae predict`), and ``fmae_eval.metrics.compute_metrics`` scores it,
 so the table is what `fmae metrics` prints for those runs. The constant-velocity baseline
 (``fmae predict --model cv``) is row 0, for reference.
 
@@ -33,13 +33,13 @@ from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
-from fmae_eval import api
 from fmae_eval.database.db import Database
 from fmae_eval.database.selection import ScenarioSelection
 from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError
 from fmae_eval.metrics import compute_metrics
 from fmae_eval.models import sizes
+from fmae_eval.predict.runs import predict_run
 from fmae_eval.vocabulary import METRICS, TRAINING_SETTING_BY_NAME
 from trainers.config import Recipe, TrainConfig
 from trainers.finetune import InitCheckpoint, read_init
@@ -188,7 +188,7 @@ def _score(config: SweepConfig, run: str) -> dict[str, Any]:
 
 def _predict(config: SweepConfig, run: str, console: Console, checkpoint: Path | None = None) -> None:
     val = config.val
-    api.predict(config.db, run, checkpoint=checkpoint, cv=checkpoint is None, split=val.split, cities=val.cities,
+    predict_run(config.db, run, checkpoint=checkpoint, cv=checkpoint is None, split=val.split, cities=val.cities,
                 where=val.where, batch_size=config.predict_batch_size, console=console)
 
 

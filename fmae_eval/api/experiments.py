@@ -1,0 +1,112 @@
+"""Experiments made of several training runs: `pretrain_vs_scratch` (the paper's Table 3) and `sweep` (a
+grid of the training settings), with the checks of `fmae experiment pretrain-vs-scratch|sweep`."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from fmae_eval.database.db import Database
+from fmae_eval.database.selection import ScenarioSelection
+from fmae_eval.errors import FmaeError
+
+if TYPE_CHECKING:
+    from rich.console import Console
+    from rich.table import Table
+
+    from trainers.config import Recipe
+
+
+@dataclass(frozen=True)
+class ExperimentResult:
+    """An experiment's rows (one per method or variant, the constant-velocity baseline first) and the
+    table that shows them (a rich Table, what the command prints)."""
+
+    rows: list[dict[str, Any]]
+    table: "Table"
+
+
+def _recipe(epochs: int, batch_size: int, lr: float, warmup_epochs: int, time_budget_s: float | None) -> "Recipe":
+    """An experiment run's recipe: the paper's but for these; warm-up capped at the epochs."""
+    from trainers.config import Recipe
+
+    return Recipe(epochs=epochs, batch_size=batch_size, lr=lr, warmup_epochs=min(warmup_epochs, epochs),
+                  time_budget_s=time_budget_s)
+
+
+def _console(console: "Console | None") -> "Console":
+    from rich.console import Console
+
+    return console or Console(stderr=True)
+
+
+def pretrain_vs_scratch(db: str | Path | Database, out: str | Path, *, train: ScenarioSelection | None = None,
+                        val: ScenarioSelection | None = None, size: str = "small", pretrain_epochs: int = 60,
+                        finetune_epochs: int = 60, scratch_epochs: int | None = None, warmup_epochs: int = 10,
+                        time_budget_s: float | None = None, batch_size: int = 128, lr: float = 1e-3,
+                        drop_path: float = 0.2, seed: int = 0, workers: int = 0, bf16: bool = False,
+                        device: str | None = None, console: "Console | None" = None) -> ExperimentResult:
+    """`fmae experiment pretrain-vs-scratch`: pre-train + fine-tune against training from scratch on the
+    same data and recipe, in the new folder `out` (runs pretrain/, finetune/, scratch/ and results.json).
+
+    `train` / `val`: the scenarios (default: splits train and val), whose missing features are built
+    first. `scratch_epochs` defaults to `finetune_epochs`, as in the paper; every run's warm-up is capped
+    at its epochs. Progress goes to `console` (default stderr). Returns the rows of the constant-velocity
+    baseline, the scratch model and the fine-tuned one (each forecaster's final epoch). Raises FmaeError
+    for a value the configs refuse, a database that cannot be opened or an `out` that exists."""
+    from fmae_eval.experiments.pretrain_vs_scratch import ExperimentConfig, results_table
+    from fmae_eval.experiments.pretrain_vs_scratch import pretrain_vs_scratch as run_experiment
+    from trainers.data import build_missing_features
+
+    console = _console(console)
+    try:
+        config = ExperimentConfig(
+            db=db if isinstance(db, Database) else Database(db), out=Path(out),
+            train=train if train is not None else ScenarioSelection(split="train"),
+            val=val if val is not None else ScenarioSelection(split="val"), size=size,
+            pretrain=_recipe(pretrain_epochs, batch_size, lr, warmup_epochs, time_budget_s),
+            finetune=_recipe(finetune_epochs, batch_size, lr, warmup_epochs, time_budget_s),
+            scratch=_recipe(scratch_epochs or finetune_epochs, batch_size, lr, warmup_epochs, time_budget_s),
+            drop_path=drop_path, seed=seed, workers=workers, bf16=bf16, device=device)
+    except ValueError as exc:
+        raise FmaeError(str(exc)) from None
+    config.db.require()
+    build_missing_features(config.db, config.train, config.val, console)
+    rows = run_experiment(config, console=console)["rows"]
+    return ExperimentResult(rows, results_table(rows, config))
+
+
+def sweep(db: str | Path | Database, out: str | Path, vary: Sequence[str], *, phase: str = "pretrain+finetune",
+          name: str | None = None, train: ScenarioSelection | None = None, val: ScenarioSelection | None = None,
+          size: str = "small", pretrain_epochs: int = 60, finetune_epochs: int = 60, scratch_epochs: int = 60,
+          warmup_epochs: int = 10, time_budget_s: float | None = None, batch_size: int = 128, lr: float = 1e-3,
+          drop_path: float = 0.2, seed: int = 0, workers: int = 0, bf16: bool = False, device: str | None = None,
+          console: "Console | None" = None) -> ExperimentResult:
+    """`fmae experiment sweep`: every variant of the grid `vary` ("NAME=V1,V2", one per setting of
+    fmae_eval/vocabulary.py TRAINING_SETTINGS) pre-trained then fine-tuned (`phase` "pretrain+finetune")
+    or trained from scratch ("scratch"), its last forecaster predicting the validation scenarios.
+
+    `out` is created, or, holding the same sweep, continued (finished variants are not trained again);
+    `name` (default: the folder's name) names its sweep_results rows, train_runs and prediction runs.
+    Progress goes to `console` (default stderr). Returns the rows of sweep_results (the constant-velocity
+    baseline first). Raises FmaeError for a grid or value the configs refuse or a database that cannot
+    be opened."""
+    from fmae_eval.experiments.sweep import SweepConfig, parse_vary, results_table
+    from fmae_eval.experiments.sweep import sweep as run_sweep
+
+    try:
+        config = SweepConfig(
+            db=db if isinstance(db, Database) else Database(db), out=Path(out), vary=parse_vary(list(vary)),
+            phase=phase, name=name, train=train if train is not None else ScenarioSelection(split="train"),
+            val=val if val is not None else ScenarioSelection(split="val"), size=size,
+            pretrain=_recipe(pretrain_epochs, batch_size, lr, warmup_epochs, time_budget_s),
+            finetune=_recipe(finetune_epochs, batch_size, lr, warmup_epochs, time_budget_s),
+            scratch=_recipe(scratch_epochs, batch_size, lr, warmup_epochs, time_budget_s),
+            drop_path=drop_path, seed=seed, workers=workers, bf16=bf16, device=device)
+    except ValueError as exc:
+        raise FmaeError(str(exc)) from None
+    config.db.require()
+    rows = run_sweep(config, console=_console(console))
+    return ExperimentResult(rows, results_table(rows, config))
