@@ -22,7 +22,8 @@ same checks and results; `ingest_source(source, paths, db, options)` ingests any
 Every other command is a function here as well, which the command calls with the options it parsed
 (the command only prints): `check` (`check_descriptions`: what it verifies, as `fmae check --help`
 lists it), `export_mcap`, `build_features` and `feature_status` (`feature_version`: the extractor
-version it counts as current), `report`; `training_config` builds the config `train` takes from the
+version it counts as current), `report` and the figures of `fmae viz` (`viz_scenario`,
+`viz_reconstruct`, `viz_metrics`, `viz_worst`, `viz_training`); `training_config` builds the config `train` takes from the
 options of `fmae train pretrain|finetune|scratch`, and `pretrain_vs_scratch` and `sweep` run the
 experiments of `fmae experiment`. A step that Ctrl-C or SIGTERM stops after committing part of its work
 (`ingest`, `build_features`) raises a `fmae_eval.stopping.WorkStopped` saying what it kept.
@@ -32,7 +33,15 @@ from fmae_eval.api.database import check, check_descriptions, export_parquet, me
 from fmae_eval.api.exchange import export_mcap, import_parts
 from fmae_eval.api.experiments import ExperimentResult, pretrain_vs_scratch, sweep
 from fmae_eval.api.features import build_features, feature_status, feature_version
-from fmae_eval.api.figures import report
+from fmae_eval.api.figures import (
+    ScenarioFigure,
+    report,
+    viz_metrics,
+    viz_reconstruct,
+    viz_scenario,
+    viz_training,
+    viz_worst,
+)
 from fmae_eval.api.queries import sql
 from fmae_eval.api.scores import Scores, metrics
 from fmae_eval.api.steps import ensemble, ingest, ingest_mcap, ingest_ros2, ingest_source, predict, train
@@ -46,4 +55,5 @@ __all__ = [
     "check", "check_descriptions", "merge", "export_parquet", "sql", "metrics", "Scores", "import_parts", "export_mcap", "synth_scenarios", "synth_drive",
     "build_features", "feature_status", "feature_version", "report", "training_config",
     "pretrain_vs_scratch", "sweep", "ExperimentResult",
+    "viz_scenario", "ScenarioFigure", "viz_reconstruct", "viz_metrics", "viz_worst", "viz_training",
 ]

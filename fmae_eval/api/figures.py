@@ -1,16 +1,21 @@
-"""What fmae draws: `report`, the self-contained HTML page comparing runs; what `fmae report` runs."""
+"""What fmae draws: `report`, the self-contained HTML page comparing runs, and the figures `viz_scenario`,
+`viz_reconstruct`, `viz_metrics`, `viz_worst` and `viz_training` (PNG or SVG by the suffix of `out`, each
+read through one read-only connection, drawn after closing it and written atomically); what `fmae report`
+and `fmae viz scenario|reconstruct|metrics|worst|training` run."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 from fmae_eval.database.db import Database
 from fmae_eval.defaults import REPORT_GALLERY_SAMPLE, REPORT_GALLERY_WORST, REPORT_WORST_TABLE_ROWS
 from fmae_eval.errors import FmaeError
 
 if TYPE_CHECKING:
+    from fmae_eval.models import PretrainModel
     from fmae_eval.report import ReportResult
 
 CityGroups = Sequence[str | tuple[str, Sequence[str]]]
@@ -50,3 +55,159 @@ def report(db: str | Path | Database, runs: Sequence[str], out: str | Path, *, c
     if on_start is not None:
         on_start(None)
     return build_report(database, config, out, on_start=on_start, on_step=on_step)
+
+
+@dataclass(frozen=True)
+class ScenarioFigure:
+    """`viz_scenario`'s figure: the file written, the runs drawn, and those of them without a forecast
+    for the scenario (drawn without it)."""
+
+    out: Path
+    runs: tuple[str, ...]
+    without: tuple[str, ...]
+
+
+def _figure_database(db: str | Path | Database, out: Path) -> Database:
+    """The database (which must exist) and a check that `out` is a figure file that is not the database."""
+    from fmae_eval.viz.output import figure_format
+
+    database = (db if isinstance(db, Database) else Database(db)).require()
+    database.refuse_as_output(out)
+    figure_format(out)
+    return database
+
+
+def viz_scenario(db: str | Path | Database, scenario_id: str, out: str | Path, *,
+                 runs: Sequence[str] = ()) -> ScenarioFigure:
+    """`fmae viz scenario`: one scenario of `db` drawn to `out`: lanes, every agent's history, the focal
+    track with its ground-truth future and the modes of each of `runs` (default: every run with a
+    forecast for it, oldest first), its legend giving each run's minFDE6 and minADE6 there.
+
+    Raises FmaeError for an unknown scenario or run, an `out` that is not .png / .svg or is the database."""
+    from fmae_eval.viz.data import check_scenario_runs, load_scene
+    from fmae_eval.viz.output import save_figure
+    from fmae_eval.viz.scenes import scenario_figure
+
+    out = Path(out)
+    database = _figure_database(db, out)
+    drawn = list(runs)
+    with database.reader() as con:
+        if not drawn:
+            drawn = [r[0] for r in con.execute(
+                "select p.run from predictions p join runs r using (run) where p.scenario_id = ? "
+                "group by p.run, r.created_at order by r.created_at, p.run", [scenario_id]).fetchall()]
+        without = check_scenario_runs(con, scenario_id, drawn)
+        scene = load_scene(con, scenario_id, drawn)
+    return ScenarioFigure(save_figure(scenario_figure(scene, drawn), out), tuple(drawn), tuple(without))
+
+
+def viz_reconstruct(db: str | Path | Database, checkpoint: str | Path, scenario_id: str, out: str | Path, *,
+                    seed: int = 0) -> Path:
+    """`fmae viz reconstruct`: the paper's Figure 1 for one scenario of `db` at `out`: the original scene,
+    the masked input the encoder of the pre-training `checkpoint` sees and its reconstruction (the random
+    mask from `seed`), in the scenario's local frame. Returns `out`.
+
+    Raises FmaeError for a checkpoint that is not a pre-training one, an unknown scenario, or an `out`
+    that is not .png / .svg or is the database or the checkpoint."""
+    from fmae_eval.features import extract_features
+    from fmae_eval.models.checkpoint import load_model
+    from fmae_eval.viz.output import save_figure
+    from fmae_eval.viz.reconstruct import reconstruct as run_model
+    from fmae_eval.viz.reconstruct import reconstruction_figure
+
+    out, checkpoint = Path(out), Path(checkpoint)
+    database = _figure_database(db, out)
+    database.refuse_as_output(out, inputs=(checkpoint,))
+    model, info = load_model(checkpoint)
+    if info.model_kind != "pretrain":
+        raise FmaeError(f"{checkpoint}: a {info.model_kind} checkpoint has no decoder to reconstruct with; give "
+                        "a pre-training checkpoint (`fmae train pretrain` writes runs/NAME/best.ckpt)")
+    with database.reader() as con:
+        if not con.execute("select count(*) from scenarios where scenario_id = ?", [scenario_id]).fetchall()[0][0]:
+            raise FmaeError(f"no scenario {scenario_id} in the database")
+        sample = extract_features(con, [scenario_id])[0]
+    result = run_model(cast("PretrainModel", model), sample, seed)  # checked: a pretrain checkpoint
+    return save_figure(reconstruction_figure(result, checkpoint.name), out)
+
+
+def viz_metrics(db: str | Path | Database, runs: Sequence[str], out: str | Path, *, by: str = "city",
+                city_groups: CityGroups | None = None) -> Path:
+    """`fmae viz metrics`: grouped bars of minADE6, minFDE6 and MR6 of `runs` per value of the slice `by`
+    (one colour per run, each value's scenario count under it) at `out`: the numbers of `metrics`.
+    `city_groups` as `metrics` takes them. Returns `out`.
+
+    Raises FmaeError for unknown runs, runs without a scored scenario, or an `out` that is not .png /
+    .svg or is the database."""
+    from fmae_eval.metrics import check_runs, compute_metrics
+    from fmae_eval.viz.charts import metrics_chart
+    from fmae_eval.viz.output import save_figure
+
+    out = Path(out)
+    groups = _city_groups(city_groups)
+    database = _figure_database(db, out)
+    with database.reader() as con:
+        check_runs(con, list(runs))
+        result = compute_metrics(con, list(runs), by, groups)
+    if result.num_rows == 0:
+        raise FmaeError(f"no scored scenario in run(s) {', '.join(runs)} (none has ground truth)")
+    return save_figure(metrics_chart(result, by, list(runs)), out)
+
+
+def viz_worst(db: str | Path | Database, run: str, out: str | Path, *, n: int = 12, by: str = "minFDE6",
+              on_start: Callable[[int], None] | None = None,
+              on_progress: Callable[[int], None] | None = None) -> list[Path]:
+    """`fmae viz worst`: a contact sheet of the `n` worst scenarios of `run` by the per-scenario metric `by`
+    (highest first), each panel captioned with its rank, scenario id, city and the metric.
+
+    `out` FILE.png or FILE.svg: the sheet alone; any other path: a folder with the sheet (worst.png) and one
+    figure per scenario. `on_start(total)` is told how many scenes will be read, `on_progress(k)` as each k
+    are. Returns the files written. Raises FmaeError for an unknown run, one without a scored scenario, or
+    an `out` that is the database or a file that is no figure."""
+    from fmae_eval.features.fetch import storage_ranges
+    from fmae_eval.viz.data import load_scene, worst_scenarios
+    from fmae_eval.viz.output import FIGURE_FORMATS, save_figure
+    from fmae_eval.viz.scenes import contact_sheet, scenario_figure
+
+    out = Path(out)
+    sheet = out.suffix.lower() in FIGURE_FORMATS
+    database = (db if isinstance(db, Database) else Database(db)).require()
+    database.refuse_as_output(out)
+    if not sheet and out.exists() and not out.is_dir():
+        raise FmaeError(f"--out {out}: exists and is not a folder; give FILE.png, FILE.svg or a folder")
+    with database.reader() as con:
+        chosen = worst_scenarios(con, run, by, n).to_pylist()
+        if not chosen:
+            raise FmaeError(f"run {run} has no scored scenario (none has ground truth)")
+        ranges = storage_ranges(con)
+        if on_start is not None:
+            on_start(len(chosen))
+        scenes = []
+        for row in chosen:
+            scenes.append(load_scene(con, row["scenario_id"], [run], ranges))
+            if on_progress is not None:
+                on_progress(1)
+    captions = [f"#{i + 1} {r['scenario_id']}\n{r['city']} · {by} {r['value']:.2f}" for i, r in enumerate(chosen)]
+    figure = contact_sheet(scenes, captions, f"the {len(scenes)} worst scenarios of run {run} by {by}", [run])
+    if sheet:
+        return [save_figure(figure, out)]
+    out.mkdir(parents=True, exist_ok=True)
+    written = [save_figure(figure, out / "worst.png")]
+    for i, scene in enumerate(scenes):
+        written.append(save_figure(scenario_figure(scene, [run]), out / f"{i + 1:02d}-{scene.scenario_id}.png"))
+    return written
+
+
+def viz_training(db: str | Path | Database, train_runs: Sequence[str], out: str | Path) -> Path:
+    """`fmae viz training`: loss and validation curves per epoch of the training runs `train_runs`
+    (train_runs.name) at `out`: training and validation loss, validation minFDE6/minADE6 and MR6 for
+    forecasting runs, and the learning rate. Returns `out`; raises FmaeError for an unknown training run
+    or an `out` that is not .png / .svg or is the database."""
+    from fmae_eval.viz.charts import training_figure
+    from fmae_eval.viz.data import training_history
+    from fmae_eval.viz.output import save_figure
+
+    out = Path(out)
+    database = _figure_database(db, out)
+    with database.reader() as con:
+        histories = training_history(con, list(train_runs))
+    return save_figure(training_figure(histories), out)
