@@ -2,7 +2,7 @@
 once here, at the bottom, so that the commands read them without importing the code that uses them.
 
 The module that owns each meaning re-exports it under its own name (`sources/mcap/profile.py`'s
-topics, `report/collect.py`'s gallery sizes).
+topics, `ingest/loop.py`'s `IngestConfig.memory_limit`, `report/collect.py`'s gallery sizes).
 """
 
 from typing import Final
@@ -11,6 +11,9 @@ MCAP_OBJECTS_TOPIC: Final[str] = "/fmae/objects"
 """The fmae MCAP profile's tracked-objects topic (`fmae export mcap` writes it, `fmae ingest mcap` reads it)."""
 MCAP_MAP_TOPIC: Final[str] = "/fmae/map"
 """The fmae MCAP profile's latched lane-map topic."""
+
+INGEST_MEMORY_LIMIT: Final[str] = "128MB"
+"""DuckDB's buffer pool during ingest (measured: 64MB slows the inserts, 256MB does not speed them)."""
 
 REPORT_GALLERY_WORST: Final[int] = 12
 """`fmae report`: the first run's worst scenarios drawn in the gallery."""

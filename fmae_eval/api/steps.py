@@ -74,31 +74,40 @@ def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str
                          on_progress=on_progress, on_start=on_start)
 
 
+def _map_origin(origin: tuple[float, float] | str | None) -> tuple[float, float] | None:
+    """A Lanelet2 map's origin (LAT, LON), or its text "LAT,LON" as `--map-origin` takes it (FmaeError if
+    malformed or out of range)."""
+    from fmae_eval.ingest.lanelet2 import parse_origin
+
+    return parse_origin(origin) if isinstance(origin, str) else origin
+
+
 def ingest_mcap(paths: Sequence[str | Path], db: str | Path | Database, *, split: str | None = None,
                 stride: int | None = None, focal: str = "auto", city: str | None = None,
                 objects_topic: str | None = None, map_topic: str | None = None, replace: bool = False,
                 batch_size: int = 64, memory_limit: str | None = None,
                 on_progress: Callable[[int], None] | None = None,
                 on_start: Callable[[int | None], None] | None = None,
-                map_path: str | Path | None = None, map_origin: tuple[float, float] | None = None) -> "IngestSummary":
+                map_path: str | Path | None = None,
+                map_origin: tuple[float, float] | str | None = None) -> "IngestSummary":
     """`fmae ingest mcap`: the windows of MCAP logs (files or folders of them) into `db`.
 
     `focal`: "auto" or a track id; `city` overrides the logs' metadata. `on_start(total)` gets the
     logs' frame count (None when a log has no summary), `on_progress(n)` frames as they are done.
     `map_path`: a Lanelet2 OSM map for logs that carry none (`map_origin`: LAT, LON for a map
-    without local coordinates). Returns the summary (`.no_focal`: windows without an eligible
+    without local coordinates; or its text "LAT,LON"). Returns the summary (`.no_focal`: windows without an eligible
     focal track; `.inference_only`).
     """
     from fmae_eval.ingest.logs.source import LogOptions
 
     return ingest_source("mcap", paths, db, LogOptions(
         split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic, map_topic=map_topic,
-        map_path=map_path, map_origin=map_origin, replace=replace, batch_size=batch_size, memory_limit=memory_limit),
+        map_path=map_path, map_origin=_map_origin(map_origin), replace=replace, batch_size=batch_size, memory_limit=memory_limit),
         on_progress=on_progress, on_start=on_start)
 
 
 def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_path: str | Path,
-                map_origin: tuple[float, float] | None = None, split: str | None = None, stride: int | None = None,
+                map_origin: tuple[float, float] | str | None = None, split: str | None = None, stride: int | None = None,
                 focal: str = "auto", city: str | None = None, objects_topic: str | None = None,
                 ego_topic: str | None = None, map_frame: str = "map", replace: bool = False, batch_size: int = 64,
                 memory_limit: str | None = None, on_progress: Callable[[int], None] | None = None,
@@ -107,13 +116,13 @@ def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_p
     with a Lanelet2 map, into `db`, exactly as `ingest_mcap` cuts logs (source 'ros2').
 
     `paths`: `.mcap` / `.db3` files, rosbag2 folders or folders of them. `city` defaults to the
-    map file's stem. Topics default to Autoware's.
+    map file's stem. Topics default to Autoware's. `map_origin` as `ingest_mcap` takes it.
     """
     from fmae_eval.ingest.logs.source import LogOptions
 
     return ingest_source("ros2", paths, db, LogOptions(
         split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic, ego_topic=ego_topic,
-        map_path=map_path, map_origin=map_origin, map_frame=map_frame, replace=replace, batch_size=batch_size,
+        map_path=map_path, map_origin=_map_origin(map_origin), map_frame=map_frame, replace=replace, batch_size=batch_size,
         memory_limit=memory_limit), on_progress=on_progress, on_start=on_start)
 
 

@@ -6,16 +6,19 @@ import contextlib
 import signal
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, fail, user_errors
 from fmae_eval.commands.options import DbOption
-from fmae_eval.ingest.loop import IngestConfig, IngestStopped, IngestSummary
+from fmae_eval.defaults import INGEST_MEMORY_LIMIT, MCAP_MAP_TOPIC, MCAP_OBJECTS_TOPIC
 from fmae_eval.progress import rate_progress
-from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE
+from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE, WorkStopped
+
+if TYPE_CHECKING:
+    from fmae_eval.api.steps import IngestSummary
 
 app = typer.Typer(help="Read driving data into the raw DuckDB tables.", no_args_is_help=True,
                   rich_markup_mode="markdown")
@@ -24,7 +27,7 @@ EXIT_SOME_FAILED = 1
 SHOWN_FAILURES = 5
 
 
-def print_summary(summary: IngestSummary, db: Path, seconds: float, what: str = "scenarios") -> None:
+def print_summary(summary: "IngestSummary", db: Path, seconds: float, what: str = "scenarios") -> None:
     """Prints the ingest's counts and rate, its notes and the first failures, and how to list them all."""
     rate = f" in {seconds:.1f} s ({summary.ingested / seconds:.0f} {what}/s)" if summary.ingested and seconds else ""
     if summary.frames and seconds:
@@ -74,7 +77,7 @@ def av2(
     batch_size: Annotated[int, typer.Option(help="Scenarios per write transaction.", min=1)] = 256,
     memory_limit: Annotated[
         str, typer.Option(help="DuckDB's buffer pool during ingest (e.g. 128MB, 1GB); memory stays flat at about this plus the readers.")
-    ] = IngestConfig.memory_limit,
+    ] = INGEST_MEMORY_LIMIT,
     shard: Annotated[Optional[str], typer.Option(help="I/N: only shard I (0..N-1) of the inputs, split by scenario id; "
                                                  "ingest each shard into its own --db, then `fmae merge`.")] = None,
 ) -> None:
@@ -93,22 +96,20 @@ def av2(
     written (a full disk); 130 interrupted (Ctrl-C); 143 stopped by SIGTERM.
     """
     from fmae_eval import api
-    from fmae_eval.sources.av2.source import Av2Options
 
-    options = Av2Options(split=split, replace=replace, workers=workers, batch_size=batch_size,
-                         memory_limit=memory_limit, shard=shard)
-    _run_and_report(db, "scenarios", "ingest av2", "scenarios", lambda found, advance: api.ingest_source(
-        "av2", paths, db, options, on_start=found, on_progress=advance))
+    _run_and_report(db, "scenarios", "ingest av2", "scenarios", lambda found, advance: api.ingest(
+        paths, db, split=split, replace=replace, workers=workers, batch_size=batch_size, memory_limit=memory_limit,
+        shard=shard, on_start=found, on_progress=advance))
 
 
 def _run_and_report(db: Path, unit: str, description: str, what: str,
-                    ingest: Callable[[Callable, Callable], IngestSummary]) -> None:
+                    ingest: Callable[[Callable, Callable], "IngestSummary"]) -> None:
     """Every ingest command's run: `ingest(found, advance)` under the progress bar, Ctrl-C and
     SIGTERM as one line, then the summary and the exit code."""
     try:
         with user_errors(), _progress_once_found(unit, description) as (found, advance):
             summary = ingest(found, advance)
-    except IngestStopped as stopped:
+    except WorkStopped as stopped:  # the ingest's IngestStopped
         fail(escape(str(stopped)), stopped.exit_code)
     except KeyboardInterrupt:  # before the ingest itself began
         fail(f"interrupted (Ctrl-C) before any {what.removesuffix('s')} was written",
@@ -152,8 +153,8 @@ def mcap(
                      "closest to the ego at step 49; see the README) or a track id."),
     ] = "auto",
     city: Annotated[Optional[str], typer.Option(help="City of every window (default: the log's fmae metadata).")] = None,
-    objects_topic: Annotated[str, typer.Option(help="Topic of the tracked-object frames.")] = "/fmae/objects",
-    map_topic: Annotated[str, typer.Option(help="Topic of the lane map.")] = "/fmae/map",
+    objects_topic: Annotated[str, typer.Option(help="Topic of the tracked-object frames.")] = MCAP_OBJECTS_TOPIC,
+    map_topic: Annotated[str, typer.Option(help="Topic of the lane map.")] = MCAP_MAP_TOPIC,
     map_file: Annotated[
         Optional[Path],
         typer.Option("--map", help="A Lanelet2 OSM map for every window, for logs that carry no map (the map topic "
@@ -167,7 +168,7 @@ def mcap(
     batch_size: Annotated[int, typer.Option(help="Windows per write transaction.", min=1)] = 64,
     memory_limit: Annotated[
         str, typer.Option(help="DuckDB's buffer pool during ingest (e.g. 128MB, 1GB).")
-    ] = IngestConfig.memory_limit,
+    ] = INGEST_MEMORY_LIMIT,
 ) -> None:
     """Ingest MCAP drive logs: each log is cut into scenario windows that land beside AV2 scenarios.
 
@@ -185,19 +186,11 @@ def mcap(
     failed; 2 nothing to read or the database could not be used; 130 Ctrl-C; 143 SIGTERM.
     """
     from fmae_eval import api
-    from fmae_eval.ingest.logs.source import LogOptions
 
-    _run_and_report(db, "frames", "ingest mcap", "windows", lambda found, advance: api.ingest_source(
-        "mcap", logs, db, LogOptions(split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic,
-                                     map_topic=map_topic, map_path=map_file, map_origin=_origin(map_origin),
-                                     replace=replace, batch_size=batch_size, memory_limit=memory_limit),
-        on_start=found, on_progress=advance))
-
-
-def _origin(text: Optional[str]) -> tuple[float, float] | None:
-    from fmae_eval.ingest.lanelet2 import parse_origin
-
-    return None if text is None else parse_origin(text)
+    _run_and_report(db, "frames", "ingest mcap", "windows", lambda found, advance: api.ingest_mcap(
+        logs, db, split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic,
+        map_topic=map_topic, map_path=map_file, map_origin=map_origin, replace=replace, batch_size=batch_size,
+        memory_limit=memory_limit, on_start=found, on_progress=advance))
 
 
 @app.command("ros2")
@@ -235,7 +228,7 @@ def ros2(
     batch_size: Annotated[int, typer.Option(help="Windows per write transaction.", min=1)] = 64,
     memory_limit: Annotated[
         str, typer.Option(help="DuckDB's buffer pool during ingest (e.g. 128MB, 1GB).")
-    ] = IngestConfig.memory_limit,
+    ] = INGEST_MEMORY_LIMIT,
 ) -> None:
     """Ingest ROS 2 drive logs (Autoware perception bags) with their Lanelet2 map, as `fmae ingest mcap` does.
 
@@ -248,11 +241,8 @@ def ros2(
     read, an unusable map, or the database could not be used; 130 Ctrl-C; 143 SIGTERM.
     """
     from fmae_eval import api
-    from fmae_eval.ingest.logs.source import LogOptions
 
-    _run_and_report(db, "frames", "ingest ros2", "windows", lambda found, advance: api.ingest_source(
-        "ros2", bags, db, LogOptions(split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic,
-                                     ego_topic=ego_topic, map_path=map_file, map_origin=_origin(map_origin),
-                                     map_frame=map_frame, replace=replace, batch_size=batch_size,
-                                     memory_limit=memory_limit),
-        on_start=found, on_progress=advance))
+    _run_and_report(db, "frames", "ingest ros2", "windows", lambda found, advance: api.ingest_ros2(
+        bags, db, map_path=map_file, map_origin=map_origin, split=split, stride=stride, focal=focal, city=city,
+        objects_topic=objects_topic, ego_topic=ego_topic, map_frame=map_frame, replace=replace,
+        batch_size=batch_size, memory_limit=memory_limit, on_start=found, on_progress=advance))

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import duckdb
 
 from fmae_eval.constants import AV2_SCENARIO_NUM_TIMESTEPS
+from fmae_eval.defaults import INGEST_MEMORY_LIMIT
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import DatabaseWriteFailed, IngestFailure, record_failures
 from fmae_eval.ingest.tables import TableBatch
@@ -43,7 +44,7 @@ class IngestConfig:
     replace: bool = False
     workers: int = 0  # reader processes; 0 means one per CPU core
     batch_size: int = 256
-    memory_limit: str = "128MB"  # DuckDB's buffer pool during ingest (measured: 64MB slows the inserts, 256MB does not speed them)
+    memory_limit: str = INGEST_MEMORY_LIMIT  # DuckDB's buffer pool during ingest (fmae_eval/defaults.py)
     duckdb_threads: int = 1
     checkpoint_threshold: str = "256MB"  # WAL size that triggers a checkpoint during ingest
 
