@@ -12,6 +12,9 @@ MCAP_OBJECTS_TOPIC: Final[str] = "/fmae/objects"
 MCAP_MAP_TOPIC: Final[str] = "/fmae/map"
 """The fmae MCAP profile's latched lane-map topic."""
 
+ROS2_PREDICTIONS_TOPIC: Final[str] = "/perception/object_recognition/objects"
+"""`fmae import ros2-predictions`: the topic of Autoware's autoware_perception_msgs/PredictedObjects."""
+
 INGEST_MEMORY_LIMIT: Final[str] = "128MB"
 """DuckDB's buffer pool during ingest (measured: 64MB slows the inserts, 256MB does not speed them)."""
 

@@ -20,17 +20,32 @@ same checks and results; `ingest_source(source, paths, db, options)` ingests any
 (av2, mcap, ros2), and `ingest`, `ingest_mcap`, `ingest_ros2` are it with keyword options.
 
 Every other command is a function here as well, which the command calls with the options it parsed
-(the command only prints): `check` (`check_descriptions`: what it verifies, as `fmae check --help`
-lists it), `export_mcap`, `build_features` and `feature_status` (`feature_version`: the extractor
-version it counts as current), `report` and the figures of `fmae viz` (`viz_scenario`,
-`viz_reconstruct`, `viz_metrics`, `viz_worst`, `viz_training`); `training_config` builds the config `train` takes from the
-options of `fmae train pretrain|finetune|scratch`, and `pretrain_vs_scratch` and `sweep` run the
-experiments of `fmae experiment`. A step that Ctrl-C or SIGTERM stops after committing part of its work
-(`ingest`, `build_features`) raises a `fmae_eval.stopping.WorkStopped` saying what it kept.
+(the command only prints), with the same checks and results:
+
+- `check` (`fmae check`; `check_descriptions`: what it verifies), `merge`, `export_parquet`, `sql`,
+  `metrics` (a `Scores`);
+- `build_features`, `feature_status` (`fmae features build|status`; `feature_version`: the
+  extractor version counted as current);
+- `training_config` (the `TrainConfig` of `fmae train pretrain|finetune|scratch`, for `train`),
+  `pretrain_vs_scratch` and `sweep` (`fmae experiment`, an `ExperimentResult`);
+- `report`, and the figures `viz_scenario` (a `ScenarioFigure`), `viz_reconstruct`, `viz_metrics`,
+  `viz_worst`, `viz_training` (`fmae viz`);
+- `export_mcap`, `export_submission`, `import_submission`, `import_ros2_predictions` (an
+  `ImportedRun`), `import_parts` (`fmae export|import`); `synth_scenarios`, `synth_drive`.
+
+A step that Ctrl-C or SIGTERM stops after committing part of its work (`ingest`, `build_features`)
+raises a `fmae_eval.stopping.WorkStopped` saying what it kept; other problems are FmaeError.
 """
 
 from fmae_eval.api.database import check, check_descriptions, export_parquet, merge
-from fmae_eval.api.exchange import export_mcap, import_parts
+from fmae_eval.api.exchange import (
+    ImportedRun,
+    export_mcap,
+    export_submission,
+    import_parts,
+    import_ros2_predictions,
+    import_submission,
+)
 from fmae_eval.api.experiments import ExperimentResult, pretrain_vs_scratch, sweep
 from fmae_eval.api.features import build_features, feature_status, feature_version
 from fmae_eval.api.figures import (
@@ -56,4 +71,5 @@ __all__ = [
     "build_features", "feature_status", "feature_version", "report", "training_config",
     "pretrain_vs_scratch", "sweep", "ExperimentResult",
     "viz_scenario", "ScenarioFigure", "viz_reconstruct", "viz_metrics", "viz_worst", "viz_training",
+    "import_submission", "import_ros2_predictions", "ImportedRun", "export_submission",
 ]

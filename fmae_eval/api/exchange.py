@@ -1,19 +1,43 @@
 """What leaves fmae and what comes back in: `export_mcap` (scenarios and forecasts as one MCAP log
-for Foxglove) and `import_parts` (a run staged by `fmae predict` and kept when the database stayed
-locked); what `fmae export mcap` and `fmae import parts` run."""
+for Foxglove), `export_submission` (a run as an Argoverse 2 challenge file), `import_submission` (such
+a file as a run), `import_ros2_predictions` (the forecasts an Autoware stack recorded) and
+`import_parts` (a run staged by `fmae predict` and kept when the database stayed locked); what
+`fmae export mcap|submission` and `fmae import submission|ros2-predictions|parts` run."""
 
 from __future__ import annotations
 
 import shutil
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from fmae_eval.database.db import Database
+from fmae_eval.defaults import ROS2_PREDICTIONS_TOPIC
+from fmae_eval.tasks import SINGLE_AGENT
 
 if TYPE_CHECKING:
+    import duckdb
+    import pyarrow as pa
+
     from fmae_eval.exports.mcap import ExportSummary
+    from fmae_eval.failures import IngestFailure
     from fmae_eval.predict.store import RunInfo, RunWrite
+
+Refused = Callable[[Sequence["IngestFailure"]], None]
+
+
+@dataclass(frozen=True)
+class ImportedRun:
+    """A run imported from files made elsewhere: its name, the scenarios written, the input's scenarios
+    left out and why (also in ingest_errors), the windows the inputs have in the database (ROS 2 bags;
+    0 for a submission) and the input files read."""
+
+    run: str
+    written: int
+    rejected: tuple["IngestFailure", ...]
+    windows: int
+    inputs: tuple[Path, ...]
 
 
 def import_parts(folder: str | Path, db: str | Path | Database) -> tuple["RunInfo", "RunWrite"]:
@@ -57,3 +81,79 @@ def export_mcap(db: str | Path | Database, out: str | Path, *, scenario_ids: Seq
     if on_start is not None:
         on_start(len(plan.placements))
     return write_export(plan, on_progress=on_progress)
+
+
+def _write_imported(con: "duckdb.DuckDBPyConnection", info: "RunInfo", rows: "pa.Table", rejected: Sequence["IngestFailure"],
+                    on_refused: Refused | None) -> int:
+    """`write_run` of the imported rows; with nothing valid to write, `on_refused(rejected)` and then
+    EmptyRunError."""
+    from fmae_eval.predict.store import EmptyRunError, write_run
+
+    try:
+        return write_run(con, info, rows, rejected)
+    except EmptyRunError:
+        if on_refused is not None:
+            on_refused(rejected)
+        raise
+
+
+def import_submission(file: str | Path, db: str | Path | Database, run: str, *, task: str = SINGLE_AGENT,
+                      on_refused: Refused | None = None) -> ImportedRun:
+    """`fmae import submission`: an Argoverse 2 challenge submission parquet `file` (of `task`'s challenge)
+    written into `db` as run `run` (kind 'submission'), replacing a run of that name, in one transaction.
+
+    Scenarios with unknown ids, a wrong track, wrong shapes or probabilities that do not sum to 1 are left
+    out, recorded in ingest_errors (stage import_submission) and returned in `rejected`. With no valid
+    scenario at all the existing run is kept: `on_refused(rejected)` is called, then EmptyRunError (an
+    FmaeError, exit code 1) is raised."""
+    from fmae_eval.exports.submission import read_submission
+    from fmae_eval.failures import IngestFailure
+    from fmae_eval.predict.store import RunInfo, file_sha256
+
+    file = Path(file)
+    database = db if isinstance(db, Database) else Database(db)
+    with database.require().writer() as con:
+        rows, problems = read_submission(con, file, task)
+        rejected = [IngestFailure(str(file.resolve()), p.scenario_id, "import_submission", p.reason)
+                    for p in problems]
+        written = _write_imported(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
+                                               checkpoint_sha256=file_sha256(file), task=task),
+                                  rows, rejected, on_refused)
+    return ImportedRun(run, written, tuple(rejected), 0, (file,))
+
+
+def import_ros2_predictions(bags: Sequence[str | Path], db: str | Path | Database, run: str, *,
+                            topic: str = ROS2_PREDICTIONS_TOPIC, on_refused: Refused | None = None) -> ImportedRun:
+    """`fmae import ros2-predictions`: the forecasts an Autoware stack recorded (PredictedObjects on `topic`)
+    in the ROS 2 `bags` the windows of `db` were ingested from, written as run `run` (kind 'ros2').
+
+    Each window takes the message nearest its current step (within 30 ms) and the focal track's 6 most
+    confident paths, resampled to the 60 future steps. Windows without them are left out, recorded in
+    ingest_errors (stage import_ros2_predictions) and returned in `rejected`; with none left,
+    `on_refused(rejected)` is called, then EmptyRunError (exit code 1) is raised and the existing run is
+    kept. Raises FmaeError for a bag that is missing or has no window in the database."""
+    from fmae_eval.exports.ros2_predictions import read_predictions
+    from fmae_eval.predict.store import RunInfo
+    from fmae_eval.sources.ros2.bags import discover_bags
+
+    found = discover_bags([Path(b) for b in bags])
+    database = db if isinstance(db, Database) else Database(db)
+    with database.require().writer() as con:
+        imported = read_predictions(con, found, topic)
+        written = _write_imported(con, RunInfo(run=run, kind="ros2", checkpoint_path=", ".join(map(str, found))),
+                                  imported.rows, imported.rejected, on_refused)
+    return ImportedRun(run, written, tuple(imported.rejected), imported.windows, tuple(found))
+
+
+def export_submission(db: str | Path | Database, run: str, out: str | Path, *, task: str = SINGLE_AGENT) -> int:
+    """`fmae export submission`: run `run` of `db` written to the parquet file `out` as an Argoverse 2
+    challenge submission of `task` (av2's ChallengeSubmission.from_parquet reads it), atomically; returns
+    the scenarios written. Raises FmaeError for an unknown run, a run of another task, or an `out` that
+    is the database."""
+    from fmae_eval.exports.submission import write_submission
+
+    out = Path(out)
+    database = db if isinstance(db, Database) else Database(db)
+    database.refuse_as_output(out)
+    with database.reader() as con:
+        return write_submission(con, run, out, task)

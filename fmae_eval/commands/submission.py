@@ -13,14 +13,7 @@ from rich.markup import escape
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.export_mcap import export_mcap
 from fmae_eval.commands.options import DEFAULT_TASK, DbOption, TaskOption
-from fmae_eval.database.db import Database
-from fmae_eval.exports.submission import (
-    SubmissionProblem,
-    read_submission,
-    write_submission,
-)
-from fmae_eval.failures import IngestFailure
-from fmae_eval.predict.store import EmptyRunError, RunInfo, file_sha256, write_run
+from fmae_eval.defaults import ROS2_PREDICTIONS_TOPIC
 
 import_app = typer.Typer(help="Bring forecasts made elsewhere into the database.", no_args_is_help=True)
 export_app = typer.Typer(help="Write runs and scenarios out in other tools' formats: Argoverse 2 submissions, "
@@ -48,32 +41,25 @@ def import_submission(
     (category 2 or 3 at the current step) and no other, each with the same K <= 6 rows; a track's
     k-th row is joint world k, whose probability is repeated on every track's k-th row.
     """
+    from fmae_eval import api
+
     with user_errors(interrupted="nothing was imported; an existing run of that name is unchanged"):
-        with Database(db).require().writer() as con:
-            rows, problems = read_submission(con, file, task.value)
-            rejected = [IngestFailure(str(file.resolve()), p.scenario_id, "import_submission", p.reason)
-                        for p in problems]
-            try:
-                written = write_run(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
-                                                 checkpoint_sha256=file_sha256(file), task=task.value),
-                                    rows, rejected)
-            except EmptyRunError:
-                _list_rejected(problems)
-                raise
-    console.print(f"run [bold]{escape(run)}[/]: {written} scenarios imported from {escape(str(file))}")
-    if problems:
-        _list_rejected(problems)
+        imported = api.import_submission(file, db, run, task=task.value, on_refused=_list_rejected)
+    console.print(f"run [bold]{escape(run)}[/]: {imported.written} scenarios imported from {escape(str(file))}")
+    if imported.rejected:
+        _list_rejected(imported.rejected)
         raise typer.Exit(EXIT_SOME_REJECTED)
 
 
-def _list_rejected(problems: list[SubmissionProblem]) -> None:
-    if not problems:
+def _list_rejected(rejected) -> None:
+    """The scenarios an import left out (`ImportedRun.rejected`: their scenario id and reason) on stderr."""
+    if not rejected:
         return
-    err_console.print(f"[red]{len(problems)} scenarios rejected:[/]")
-    for p in problems[:SHOWN_PROBLEMS]:
-        err_console.print(f"  [red]✗[/] {escape(p.scenario_id or '(no scenario id)')}: {escape(p.reason)}", highlight=False)
-    if len(problems) > SHOWN_PROBLEMS:
-        err_console.print(f"  ... {len(problems) - SHOWN_PROBLEMS} more in ingest_errors", highlight=False)
+    err_console.print(f"[red]{len(rejected)} scenarios rejected:[/]")
+    for r in rejected[:SHOWN_PROBLEMS]:
+        err_console.print(f"  [red]✗[/] {escape(r.scenario_id or '(no scenario id)')}: {escape(r.error)}", highlight=False)
+    if len(rejected) > SHOWN_PROBLEMS:
+        err_console.print(f"  ... {len(rejected) - SHOWN_PROBLEMS} more in ingest_errors", highlight=False)
 
 
 @export_app.command("submission")
@@ -87,11 +73,10 @@ def export_submission(
 
     --task multi-agent: a multi-agent run, in the multi-agent challenge's layout (every scored
     track's rows in joint-world order, each world's probability on every track's row)."""
+    from fmae_eval import api
+
     with user_errors(interrupted="no file was written"):
-        database = Database(db)
-        database.refuse_as_output(out)
-        with database.reader() as con:
-            written = write_submission(con, run, out, task.value)
+        written = api.export_submission(db, run, out, task=task.value)
     console.print(f"wrote {written} scenarios of run {escape(run)} to {escape(str(out))}")
 
 
@@ -105,7 +90,7 @@ def import_ros2_predictions(
     db: DbOption,
     run: Annotated[str, typer.Option("--run", help="Name of the run; an existing run of that name is replaced.")],
     topic: Annotated[str, typer.Option(help="Topic of autoware_perception_msgs/PredictedObjects.")
-                     ] = "/perception/object_recognition/objects",
+                     ] = ROS2_PREDICTIONS_TOPIC,
 ) -> None:
     """Import the forecasts an Autoware stack recorded (PredictedObjects) as a run, scored like any model's.
 
@@ -115,22 +100,13 @@ def import_ros2_predictions(
     Windows without them are rejected, listed, recorded in ingest_errors (stage
     import_ros2_predictions), and the exit code is 1. Then `fmae metrics --run NAME --run OTHER`.
     """
-    from fmae_eval.exports.ros2_predictions import read_predictions
-    from fmae_eval.sources.ros2.bags import discover_bags
+    from fmae_eval import api
 
     with user_errors(interrupted="nothing was imported; an existing run of that name is unchanged"):
-        found = discover_bags(bags)
-        with Database(db).require().writer() as con:
-            imported = read_predictions(con, found, topic)
-            problems = [SubmissionProblem(f.scenario_id, f.error) for f in imported.rejected]
-            try:
-                written = write_run(con, RunInfo(run=run, kind="ros2", checkpoint_path=", ".join(map(str, found))),
-                                    imported.rows, imported.rejected)
-            except EmptyRunError:
-                _list_rejected(problems)
-                raise
-    console.print(f"run [bold]{escape(run)}[/]: {written} of {imported.windows} windows imported from "
-                  f"{len(found)} bag{'s' if len(found) != 1 else ''}")
-    if problems:
-        _list_rejected(problems)
+        imported = api.import_ros2_predictions(bags, db, run, topic=topic, on_refused=_list_rejected)
+    bags_read = len(imported.inputs)
+    console.print(f"run [bold]{escape(run)}[/]: {imported.written} of {imported.windows} windows imported from "
+                  f"{bags_read} bag{'s' if bags_read != 1 else ''}")
+    if imported.rejected:
+        _list_rejected(imported.rejected)
         raise typer.Exit(EXIT_SOME_REJECTED)
