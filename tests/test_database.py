@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import shutil
 from pathlib import Path
 
@@ -81,6 +82,37 @@ def test_lock_error_is_typed_and_names_the_holder(scored_db: Path, tmp_path: Pat
     finally:
         holder.kill()
         holder.wait()
+
+
+HOLD = "import duckdb, sys, time; c = duckdb.connect(sys.argv[-1]); print('ok', flush=True); time.sleep(60)"
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads a holder's command line from /proc")
+def test_a_lock_holder_is_named_by_its_fmae_command(scored_db: Path, tmp_path: Path) -> None:
+    """Issue 22 #20: DuckDB names the holder by its executable, the Python interpreter for every fmae
+    command; the error now names the command (`fmae ARGS` for fmae's console script or `-m fmae_eval`)."""
+    import subprocess
+    import sys
+
+    db = _copy(scored_db, tmp_path)
+    script = tmp_path / "bin" / "fmae"  # what the console script is: a Python file named fmae
+    script.parent.mkdir()
+    script.write_text(HOLD)
+    cases = [([sys.executable, str(script), "ingest", "av2", "data dir", "--db", str(db)],
+              f"fmae ingest av2 'data dir' --db {db}"),
+             ([sys.executable, "-c", HOLD.replace("; ", "\n"), str(db)], f"{sys.executable} -c 'import duckdb, sys, time\\n")]
+    for argv, named in cases:
+        holder = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
+        try:
+            assert holder.stdout.readline().strip() == "ok"
+            with pytest.raises(DatabaseLockedError) as caught:
+                Database(db).connect(read_only=False)
+            message = str(caught.value)
+            assert f"locked by another process ({named}" in message and f"PID {holder.pid})" in message, message
+            assert "\n" not in message
+        finally:
+            holder.kill()
+            holder.wait()
 
 
 def test_sql_constants_are_the_python_ones(scored_db: Path) -> None:
@@ -265,3 +297,17 @@ def test_an_empty_file_left_by_a_killed_first_writer_opens_for_reading(tmp_path:
         assert {r[0] for r in reader.execute("select version from schema_version").fetchall()} == {
             m.version for m in sql.migrations()}
         assert reader.execute("select count(*) from scenarios").fetchall() == [(0,)]
+
+
+def test_every_connection_is_opened_by_the_sandbox() -> None:
+    """One way to open DuckDB (fmae_eval/database/sandbox.py, which turns replacement scans and
+    extension autoloading off and closes what reads others' files): no other module calls
+    duckdb.connect."""
+    root = Path(__file__).resolve().parents[1]
+    callers = []
+    for path in sorted([*(root / "fmae_eval").rglob("*.py"), *(root / "trainers").rglob("*.py")]):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "connect"
+                    and isinstance(node.func.value, ast.Name) and node.func.value.id == "duckdb"):
+                callers.append(str(path.relative_to(root)))
+    assert set(callers) == {"fmae_eval/database/sandbox.py"}

@@ -29,8 +29,8 @@ Refused = Callable[[Sequence["IngestFailure"]], None]
 
 @dataclass(frozen=True)
 class ImportedRun:
-    """A run imported from files made elsewhere: its name, the scenarios written, the input's scenarios
-    left out and why (also in ingest_errors), the windows the inputs have in the database (ROS 2 bags;
+    """A run imported from files made elsewhere: its name, the scenarios written, those left out and why
+    (the input's, then those the run store refused; also in ingest_errors), the windows the inputs have in the database (ROS 2 bags;
     0 for a submission) and the input files read."""
 
     run: str
@@ -83,17 +83,18 @@ def export_mcap(db: str | Path | Database, out: str | Path, *, scenario_ids: Seq
     return write_export(plan, on_progress=on_progress)
 
 
-def _write_imported(con: "duckdb.DuckDBPyConnection", info: "RunInfo", rows: "pa.Table", rejected: Sequence["IngestFailure"],
-                    on_refused: Refused | None) -> int:
-    """`write_run` of the imported rows; with nothing valid to write, `on_refused(rejected)` and then
-    EmptyRunError."""
-    from fmae_eval.predict.store import EmptyRunError, write_run
+def _store_imported(con: "duckdb.DuckDBPyConnection", info: "RunInfo", rows: "pa.Table", rejected: Sequence["IngestFailure"],
+                    on_refused: Refused | None) -> "RunWrite":
+    """`store_run` of the imported rows, whose `.rejected` are the input's `rejected` and then the scenarios
+    the run store left out itself (implausible forecasts); with nothing valid to write, `on_refused` of
+    all of them and then EmptyRunError."""
+    from fmae_eval.predict.store import EmptyRunError, store_run
 
     try:
-        return write_run(con, info, rows, rejected)
-    except EmptyRunError:
+        return store_run(con, info, rows, rejected)
+    except EmptyRunError as exc:
         if on_refused is not None:
-            on_refused(rejected)
+            on_refused(exc.rejected)
         raise
 
 
@@ -103,7 +104,8 @@ def import_submission(file: str | Path, db: str | Path | Database, run: str, *, 
     written into `db` as run `run` (kind 'submission'), replacing a run of that name, in one transaction.
 
     Scenarios with unknown ids, a wrong track, wrong shapes or probabilities that do not sum to 1 are left
-    out, recorded in ingest_errors (stage import_submission) and returned in `rejected`. With no valid
+    out, recorded in ingest_errors (stage import_submission) and returned in `rejected`, with the
+    scenarios the run store refuses itself (implausible forecasts). With no valid
     scenario at all the existing run is kept: `on_refused(rejected)` is called, then EmptyRunError (an
     FmaeError, exit code 1) is raised."""
     from fmae_eval.exports.submission import read_submission
@@ -116,20 +118,23 @@ def import_submission(file: str | Path, db: str | Path | Database, run: str, *, 
         rows, problems = read_submission(con, file, task)
         rejected = [IngestFailure(str(file.resolve()), p.scenario_id, "import_submission", p.reason)
                     for p in problems]
-        written = _write_imported(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
-                                               checkpoint_sha256=file_sha256(file), task=task),
-                                  rows, rejected, on_refused)
-    return ImportedRun(run, written, tuple(rejected), 0, (file,))
+        stored = _store_imported(con, RunInfo(run=run, kind="submission", checkpoint_path=str(file.resolve()),
+                                              checkpoint_sha256=file_sha256(file), task=task),
+                                 rows, rejected, on_refused)
+    return ImportedRun(run, stored.scenarios, tuple(stored.rejected), 0, (file,))
 
 
 def import_ros2_predictions(bags: Sequence[str | Path], db: str | Path | Database, run: str, *,
-                            topic: str = ROS2_PREDICTIONS_TOPIC, on_refused: Refused | None = None) -> ImportedRun:
+                            topic: str = ROS2_PREDICTIONS_TOPIC, map_frame: str = "map",
+                            on_refused: Refused | None = None) -> ImportedRun:
     """`fmae import ros2-predictions`: the forecasts an Autoware stack recorded (PredictedObjects on `topic`)
     in the ROS 2 `bags` the windows of `db` were ingested from, written as run `run` (kind 'ros2').
 
     Each window takes the message nearest its current step (within 30 ms) and the focal track's 6 most
-    confident paths, resampled to the 60 future steps. Windows without them are left out, recorded in
-    ingest_errors (stage import_ros2_predictions) and returned in `rejected`; with none left,
+    confident paths, resampled to the 60 future steps; messages must be in the frame `map_frame` (one in
+    another stops the bag there). Windows without them, or whose paths have a negative or non-finite
+    confidence or all confidence 0, are left out, recorded in ingest_errors (stage
+    import_ros2_predictions) and returned in `rejected` (with those the run store refuses); with none left,
     `on_refused(rejected)` is called, then EmptyRunError (exit code 1) is raised and the existing run is
     kept. Raises FmaeError for a bag that is missing or has no window in the database."""
     from fmae_eval.exports.ros2_predictions import read_predictions
@@ -139,10 +144,10 @@ def import_ros2_predictions(bags: Sequence[str | Path], db: str | Path | Databas
     found = discover_bags([Path(b) for b in bags])
     database = db if isinstance(db, Database) else Database(db)
     with database.require().writer() as con:
-        imported = read_predictions(con, found, topic)
-        written = _write_imported(con, RunInfo(run=run, kind="ros2", checkpoint_path=", ".join(map(str, found))),
-                                  imported.rows, imported.rejected, on_refused)
-    return ImportedRun(run, written, tuple(imported.rejected), imported.windows, tuple(found))
+        imported = read_predictions(con, found, topic, map_frame)
+        stored = _store_imported(con, RunInfo(run=run, kind="ros2", checkpoint_path=", ".join(map(str, found))),
+                                 imported.rows, imported.rejected, on_refused)
+    return ImportedRun(run, stored.scenarios, tuple(stored.rejected), imported.windows, tuple(found))
 
 
 def export_submission(db: str | Path | Database, run: str, out: str | Path, *, task: str = SINGLE_AGENT) -> int:

@@ -91,6 +91,8 @@ def import_ros2_predictions(
     run: Annotated[str, typer.Option("--run", help="Name of the run; an existing run of that name is replaced.")],
     topic: Annotated[str, typer.Option(help="Topic of autoware_perception_msgs/PredictedObjects.")
                      ] = ROS2_PREDICTIONS_TOPIC,
+    map_frame: Annotated[str, typer.Option(help="The frame positions must be in (header.frame_id), as given to "
+                                           "`fmae ingest ros2 --map-frame`.")] = "map",
 ) -> None:
     """Import the forecasts an Autoware stack recorded (PredictedObjects) as a run, scored like any model's.
 
@@ -98,12 +100,15 @@ def import_ros2_predictions(
     track's object by UUID, its 6 most confident paths that last 6 s, resampled to the 60 future
     steps at 10 Hz from each path's time_step; probabilities are the confidences normalised.
     Windows without them are rejected, listed, recorded in ingest_errors (stage
-    import_ros2_predictions), and the exit code is 1. Then `fmae metrics --run NAME --run OTHER`.
+    import_ros2_predictions), and the exit code is 1; so are windows whose paths have a negative
+    or non-finite confidence, or all confidence 0. Messages must be in the map frame (a message in
+    another frame stops the bag there). Then `fmae metrics --run NAME --run OTHER`.
     """
     from fmae_eval import api
 
     with user_errors(interrupted="nothing was imported; an existing run of that name is unchanged"):
-        imported = api.import_ros2_predictions(bags, db, run, topic=topic, on_refused=_list_rejected)
+        imported = api.import_ros2_predictions(bags, db, run, topic=topic, map_frame=map_frame,
+                                               on_refused=_list_rejected)
     bags_read = len(imported.inputs)
     console.print(f"run [bold]{escape(run)}[/]: {imported.written} of {imported.windows} windows imported from "
                   f"{bags_read} bag{'s' if bags_read != 1 else ''}")

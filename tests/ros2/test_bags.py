@@ -19,7 +19,7 @@ from fmae_eval.ingest.logs.stream import LogSettings, MapVersion
 from fmae_eval.sources.ros2 import msgs
 from fmae_eval.sources.ros2.bags import BagReader
 from fmae_eval.sources.ros2.topics import EGO_TOPIC, OBJECTS_TOPIC
-from fmae_eval.synth.ros2 import track_uuid, write_lanelet2, write_metadata
+from fmae_eval.synth.ros2 import BagWriter, track_uuid, write_lanelet2, write_metadata
 from tests.consistency import assert_consistent
 from tests.mcap.helpers import road_frames, road_lanes
 from tests.ros2.helpers import (
@@ -56,6 +56,14 @@ def test_db3_bag_without_definitions(real_scenario_dir: Path, tmp_path: Path) ->
     assert "message_definitions" not in {r[0] for r in _sqlite_tables(bag)}
     assert_same_states(av2_db, ros_db, av2_id, window)
 
+
+
+def test_db3_bag_whose_path_has_uri_characters(real_scenario_dir: Path, tmp_path: Path) -> None:
+    """`?`, `#` and `%` in a bag's folder are part of its path, not of SQLite's URI (issue 22)."""
+    folder = tmp_path / "drive?mode=rwc#1%20"
+    folder.mkdir()
+    av2_db, ros_db, av2_id, window, _ = ingest_pair(real_scenario_dir, tmp_path, folder / "humble.db3", definitions=False)
+    assert_same_states(av2_db, ros_db, av2_id, window)
 
 def _sqlite_tables(path: Path) -> list[tuple]:
     import sqlite3
@@ -122,6 +130,29 @@ def test_truncated_bag_keeps_the_windows_before_the_damage(tmp_path: Path) -> No
     assert_consistent(db)
 
 
+def test_objects_topic_without_a_message_is_one_line(tmp_path: Path) -> None:
+    """Issue 22 #15: the objects topic is declared but carries no message (the ego topic does): a
+    TypeError in the aligner before; now the bag's one ingest_errors row names it and the topic."""
+    messages = bag_messages(write_frames_bag(road_frames(200), tmp_path / "full.mcap"))
+    bag = BagWriter(tmp_path / "silent.mcap")
+    for topic, typename, encoding, text, _, _ in messages:
+        if topic not in bag.topics:
+            bag.add(topic, typename, encoding, text)
+    for topic, _, _, _, log_time, data in messages:
+        if topic != OBJECTS_TOPIC:
+            bag.write(topic, log_time, data)
+    bag.close()
+    db = tmp_path / "silent.duckdb"
+    result = runner.invoke(app, ["ingest", "ros2", str(tmp_path / "silent.mcap"), "--map", str(_road_map(tmp_path)),
+                                 "--db", str(db), "--city", "austin"])
+    assert result.exit_code == 1 and not isinstance(result.exception, TypeError), result.output
+    errors = _rows(db, "select source_uri, scenario_id, stage, error from ingest_errors")
+    assert errors == [(str(tmp_path / "silent.mcap"), None, "read_log",
+                       f"no tracked objects on topic {OBJECTS_TOPIC} (no message on it); pass --objects-topic")]
+    assert _rows(db, "select count(*) from scenarios") == [(0,)]
+    assert_consistent(db)
+
+
 def test_cli_road_bag_with_folder_and_ego(tmp_path: Path) -> None:
     folder = tmp_path / "road_bag"
     folder.mkdir()
@@ -142,6 +173,26 @@ def test_cli_road_bag_with_folder_and_ego(tmp_path: Path) -> None:
                                 "--ego-topic", "/nothing"])
     assert other.exit_code == 0 and "no ego on /nothing" in other.output, other.output
     assert_consistent(db)
+
+
+@pytest.mark.parametrize(("listing", "kind"), [("\n    - [road_bag_0.mcap]\n", "a list"),
+                                             ("\n    - {name: road_bag_0.mcap}\n", "a mapping"),
+                                             (" 3\n", "int '3'"), ("\n    - 7\n", "int '7'")])
+def test_a_nested_relative_file_paths_is_one_plain_line(tmp_path: Path, listing: str, kind: str) -> None:
+    """Issue 22 #20: a list inside relative_file_paths leaked Python's TypeError text
+    ("unsupported operand type(s) for /"); the error now says what the entry holds."""
+    folder = tmp_path / "road_bag"
+    folder.mkdir()
+    write_frames_bag(road_frames(120), folder / "road_bag_0.mcap")
+    (folder / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n"
+                                          f"  relative_file_paths:{listing}")
+    db = tmp_path / "nested.duckdb"
+    result = runner.invoke(app, ["ingest", "ros2", str(folder), "--map", str(_road_map(tmp_path)), "--db", str(db),
+                                 "--city", "austin"])
+    assert result.exit_code == 1, result.output
+    errors = _rows(db, "select error from ingest_errors")
+    assert errors == [(f"metadata.yaml of {folder}: relative_file_paths holds {kind} where a list of file names is "
+                       "expected; list the bag's files there, one name each",)], errors
 
 
 def _split_into_folder(bag: Path, parts: int = 2) -> Path:

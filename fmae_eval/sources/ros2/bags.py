@@ -28,6 +28,11 @@ METADATA = "metadata.yaml"
 BAG_FILES = (".mcap", ".db3")
 
 
+def _read_only_uri(path: Path) -> str:
+    """A read-only SQLite URI for `path`: percent-encoded, so `?`, `#` or `%` in a name stay part of it."""
+    return Path(path).absolute().as_uri() + "?mode=ro"
+
+
 def discover_bags(paths: list[Path]) -> list[Path]:
     """The bags given: `.mcap` / `.db3` files and rosbag2 folders, or those inside the folders given."""
     bags: list[Path] = []
@@ -59,16 +64,33 @@ def bag_parts(bag: Path) -> list[Path]:
 
     try:
         info = YAML(typ="safe").load((bag / METADATA).read_text())["rosbag2_bagfile_information"]
-        files = [bag / f for f in info["relative_file_paths"]]
+        names = info["relative_file_paths"]
     except Exception as exc:
         raise LogProblem("read_log", f"{METADATA} of {display_path(bag)} cannot be read ({one_line(exc)}); a "
                                      "rosbag2 folder's metadata.yaml lists its files") from exc
+    odd = [names] if not isinstance(names, list) else [n for n in names if not isinstance(n, str)]
+    if odd:
+        raise LogProblem("read_log", f"{METADATA} of {display_path(bag)}: relative_file_paths holds "
+                                     f"{_yaml_kind(odd[0])} where a list of file names is expected; list the bag's files "
+                                     "there, one name each")
+    files = [bag / f for f in names]
     missing = [f.name for f in files if not f.is_file()]
     if missing:
         raise LogProblem("read_log", f"the bag lists {', '.join(missing)}, which is not in {display_path(bag)}")
     if not files:
         raise LogProblem("read_log", f"{METADATA} of {display_path(bag)} lists no files")
     return files
+
+
+def _yaml_kind(value: object) -> str:
+    """What a YAML value is, for messages: "a list", "a mapping", "the number 3", ..."""
+    if isinstance(value, list):
+        return "a list"
+    if isinstance(value, dict):
+        return "a mapping"
+    if value is None:
+        return "an empty entry"
+    return f"{type(value).__name__} {str(value)[:40]!r}"
 
 
 def _metadata_count(bag: Path, topic: str) -> int | None:
@@ -90,7 +112,7 @@ def count_bag_frames(bags: list[Path], objects_topic: str) -> int | None:
             n = _metadata_count(bag, objects_topic)
         elif bag.suffix == ".db3":
             try:
-                con = sqlite3.connect(f"file:{bag}?mode=ro", uri=True)
+                con = sqlite3.connect(_read_only_uri(bag), uri=True)
                 try:
                     n = con.execute("select count(*) from messages m join topics t on m.topic_id = t.id "
                                     "where t.name = ?", [objects_topic]).fetchone()[0]
@@ -120,6 +142,10 @@ class BagReader(McapFileReader):
         self.parts = bag_parts(self.path)
         if len(self.parts) == 1 and self.parts[0].suffix == ".mcap" and not self.path.is_dir():
             super().open()  # the summary's checks (topics, schemas) before anything is read
+
+    def content_files(self) -> list[Path]:
+        """The bag's files (its parts, found by `open()`)."""
+        return list(self.parts) or [self.path]
 
     def close(self) -> None:
         """Closes the current file, if open."""
@@ -151,7 +177,7 @@ class BagReader(McapFileReader):
         where = f"{display_path(part)}"
         row = 0
         try:
-            con = sqlite3.connect(f"file:{part}?mode=ro", uri=True)
+            con = sqlite3.connect(_read_only_uri(part), uri=True)
         except sqlite3.Error as exc:
             raise LogProblem("read_log", f"cannot open {where} as a rosbag2 sqlite3 file ({one_line(exc)})") from exc
         try:
