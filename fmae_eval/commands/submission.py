@@ -12,7 +12,7 @@ from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.export_mcap import export_mcap
-from fmae_eval.commands.options import DEFAULT_TASK, DbOption, TaskOption
+from fmae_eval.commands.options import DEFAULT_TASK, DbOption, ForceOption, TaskOption
 from fmae_eval.defaults import ROS2_PREDICTIONS_TOPIC
 
 import_app = typer.Typer(help="Bring forecasts made elsewhere into the database.", no_args_is_help=True)
@@ -68,6 +68,7 @@ def export_submission(
     run: Annotated[str, typer.Option("--run", help="The run to export.")],
     out: Annotated[Path, typer.Option("--out", help="The parquet file to write.", dir_okay=False)],
     task: TaskOption = DEFAULT_TASK,
+    force: ForceOption = False,
 ) -> None:
     """Write a run as an Argoverse 2 challenge submission parquet (av2's ChallengeSubmission.from_parquet reads it).
 
@@ -76,7 +77,7 @@ def export_submission(
     from fmae_eval import api
 
     with user_errors(interrupted="no file was written"):
-        written = api.export_submission(db, run, out, task=task.value)
+        written = api.export_submission(db, run, out, task=task.value, force=force)
     console.print(f"wrote {written} scenarios of run {escape(run)} to {escape(str(out))}")
 
 

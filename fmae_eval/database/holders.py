@@ -12,6 +12,8 @@ import shlex
 import socket
 from pathlib import Path
 
+from fmae_eval.files import process_alive
+
 COMMAND_SHOWN_CHARS = 200  # a holder's command line is cut after this many characters
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 
@@ -19,22 +21,6 @@ _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 def this_holder() -> tuple[int, str]:
     """(PID, host name) of this process, as recorded when it starts a training."""
     return os.getpid(), socket.gethostname()
-
-
-def process_alive(pid: int) -> bool:
-    """Whether a process with this PID runs on this host (one of another user counts; a zombie,
-    which has exited and only waits for its parent to read its status, does not)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-        return stat[stat.rindex(")") + 2 :].split(" ", 1)[0] != "Z"
-    except (OSError, ValueError):
-        return True
 
 
 def holder_gone(pid: int | None, host: str | None) -> bool:
