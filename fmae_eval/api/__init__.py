@@ -18,18 +18,58 @@ The pipeline's steps are methods too (`ws.ingest(paths)`, `ws.predict(run, cv=Tr
 here (`ingest`, `predict`, `train`), which the commands of the same names call, with the
 same checks and results; `ingest_source(source, paths, db, options)` ingests any input format
 (av2, mcap, ros2), and `ingest`, `ingest_mcap`, `ingest_ros2` are it with keyword options.
+
+Every other command is a function here as well, which the command calls with the options it parsed
+(the command only prints), with the same checks and results:
+
+- `check` (`fmae check`; `check_descriptions`: what it verifies), `merge`, `export_parquet`, `sql`,
+  `metrics` (a `Scores`);
+- `build_features`, `feature_status` (`fmae features build|status`; `feature_version`: the
+  extractor version counted as current);
+- `training_config` (the `TrainConfig` of `fmae train pretrain|finetune|scratch`, for `train`),
+  `pretrain_vs_scratch` and `sweep` (`fmae experiment`, an `ExperimentResult`);
+- `report`, and the figures `viz_scenario` (a `ScenarioFigure`), `viz_reconstruct`, `viz_metrics`,
+  `viz_worst`, `viz_training` (`fmae viz`);
+- `export_mcap`, `export_submission`, `import_submission`, `import_ros2_predictions` (an
+  `ImportedRun`), `import_parts` (`fmae export|import`); `synth_scenarios`, `synth_drive`.
+
+A step that Ctrl-C or SIGTERM stops after committing part of its work (`ingest`, `build_features`)
+raises a `fmae_eval.stopping.WorkStopped` saying what it kept; other problems are FmaeError.
 """
 
-from fmae_eval.api.database import check, export_parquet, merge
-from fmae_eval.api.exchange import export_mcap, import_parts
+from fmae_eval.api.database import check, check_descriptions, export_parquet, merge
+from fmae_eval.api.exchange import (
+    ImportedRun,
+    export_mcap,
+    export_submission,
+    import_parts,
+    import_ros2_predictions,
+    import_submission,
+)
+from fmae_eval.api.experiments import ExperimentResult, pretrain_vs_scratch, sweep
+from fmae_eval.api.features import build_features, feature_status, feature_version
+from fmae_eval.api.figures import (
+    ScenarioFigure,
+    report,
+    viz_metrics,
+    viz_reconstruct,
+    viz_scenario,
+    viz_training,
+    viz_worst,
+)
 from fmae_eval.api.queries import sql
 from fmae_eval.api.scores import Scores, metrics
 from fmae_eval.api.steps import ensemble, ingest, ingest_mcap, ingest_ros2, ingest_source, predict, train
 from fmae_eval.api.synthetic import synth_drive, synth_scenarios
+from fmae_eval.api.training import training_config
 from fmae_eval.api.workspace import Workspace, open
 
 __all__ = [
     "Workspace", "open",
     "ingest_source", "ingest", "ingest_mcap", "ingest_ros2", "predict", "ensemble", "train",
-    "check", "merge", "export_parquet", "sql", "metrics", "Scores", "import_parts", "export_mcap", "synth_scenarios", "synth_drive",
+    "check", "check_descriptions", "merge", "export_parquet", "sql", "metrics", "Scores", "import_parts", "export_mcap", "synth_scenarios", "synth_drive",
+    "build_features", "feature_status", "feature_version", "report", "training_config",
+    "pretrain_vs_scratch", "sweep", "ExperimentResult",
+    "viz_scenario", "ScenarioFigure", "viz_reconstruct", "viz_metrics", "viz_worst", "viz_training",
+    "import_submission", "import_ros2_predictions", "ImportedRun", "export_submission",
 ]

@@ -9,9 +9,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from fmae_eval.database.db import Database
-from fmae_eval.database.selection import ScenarioSelection, select_scenario_ids
-from fmae_eval.errors import FmaeError
-from fmae_eval.tasks import SINGLE_AGENT, TASKS
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -77,31 +74,40 @@ def ingest(paths: Sequence[str | Path], db: str | Path | Database, *, split: str
                          on_progress=on_progress, on_start=on_start)
 
 
+def _map_origin(origin: tuple[float, float] | str | None) -> tuple[float, float] | None:
+    """A Lanelet2 map's origin (LAT, LON), or its text "LAT,LON" as `--map-origin` takes it (FmaeError if
+    malformed or out of range)."""
+    from fmae_eval.ingest.lanelet2 import parse_origin
+
+    return parse_origin(origin) if isinstance(origin, str) else origin
+
+
 def ingest_mcap(paths: Sequence[str | Path], db: str | Path | Database, *, split: str | None = None,
                 stride: int | None = None, focal: str = "auto", city: str | None = None,
                 objects_topic: str | None = None, map_topic: str | None = None, replace: bool = False,
                 batch_size: int = 64, memory_limit: str | None = None,
                 on_progress: Callable[[int], None] | None = None,
                 on_start: Callable[[int | None], None] | None = None,
-                map_path: str | Path | None = None, map_origin: tuple[float, float] | None = None) -> "IngestSummary":
+                map_path: str | Path | None = None,
+                map_origin: tuple[float, float] | str | None = None) -> "IngestSummary":
     """`fmae ingest mcap`: the windows of MCAP logs (files or folders of them) into `db`.
 
     `focal`: "auto" or a track id; `city` overrides the logs' metadata. `on_start(total)` gets the
     logs' frame count (None when a log has no summary), `on_progress(n)` frames as they are done.
     `map_path`: a Lanelet2 OSM map for logs that carry none (`map_origin`: LAT, LON for a map
-    without local coordinates). Returns the summary (`.no_focal`: windows without an eligible
+    without local coordinates; or its text "LAT,LON"). Returns the summary (`.no_focal`: windows without an eligible
     focal track; `.inference_only`).
     """
     from fmae_eval.ingest.logs.source import LogOptions
 
     return ingest_source("mcap", paths, db, LogOptions(
         split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic, map_topic=map_topic,
-        map_path=map_path, map_origin=map_origin, replace=replace, batch_size=batch_size, memory_limit=memory_limit),
+        map_path=map_path, map_origin=_map_origin(map_origin), replace=replace, batch_size=batch_size, memory_limit=memory_limit),
         on_progress=on_progress, on_start=on_start)
 
 
 def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_path: str | Path,
-                map_origin: tuple[float, float] | None = None, split: str | None = None, stride: int | None = None,
+                map_origin: tuple[float, float] | str | None = None, split: str | None = None, stride: int | None = None,
                 focal: str = "auto", city: str | None = None, objects_topic: str | None = None,
                 ego_topic: str | None = None, map_frame: str = "map", replace: bool = False, batch_size: int = 64,
                 memory_limit: str | None = None, on_progress: Callable[[int], None] | None = None,
@@ -110,13 +116,13 @@ def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_p
     with a Lanelet2 map, into `db`, exactly as `ingest_mcap` cuts logs (source 'ros2').
 
     `paths`: `.mcap` / `.db3` files, rosbag2 folders or folders of them. `city` defaults to the
-    map file's stem. Topics default to Autoware's.
+    map file's stem. Topics default to Autoware's. `map_origin` as `ingest_mcap` takes it.
     """
     from fmae_eval.ingest.logs.source import LogOptions
 
     return ingest_source("ros2", paths, db, LogOptions(
         split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic, ego_topic=ego_topic,
-        map_path=map_path, map_origin=map_origin, map_frame=map_frame, replace=replace, batch_size=batch_size,
+        map_path=map_path, map_origin=_map_origin(map_origin), map_frame=map_frame, replace=replace, batch_size=batch_size,
         memory_limit=memory_limit), on_progress=on_progress, on_start=on_start)
 
 
@@ -140,31 +146,10 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
     another process is waited for up to `lock_wait_s` seconds (default 60) each time.
     Under torchrun every rank calls this; the selection is split over the ranks.
     """
-    from rich.console import Console
+    from fmae_eval.predict.runs import predict_run
 
-    from fmae_eval.allocator import tune_for_batch_work
-    from fmae_eval.database.lockwait import LOCK_WAIT_S
-    from fmae_eval.predict.pipeline import SQL_CHUNK, staged_predict
-    from fmae_eval.predict.store import RunInfo, cv_forecasts
-
-    if task is not None and task not in TASKS:
-        raise FmaeError(f"task={task!r}: choose one of {', '.join(TASKS)}")
-    if cv == (checkpoint is not None):
-        raise FmaeError("give a checkpoint, or cv=True (--model cv) for the constant-velocity baseline, not both")
-    tune_for_batch_work()
-    database = db if isinstance(db, Database) else Database(db)
-    wait_s = LOCK_WAIT_S if lock_wait_s is None else lock_wait_s
-    ids = select_scenario_ids(database, ScenarioSelection(split=split, cities=tuple(cities), where=where))
-    console = console or Console(stderr=True)
-    if cv:
-        spec = TASKS[task or SINGLE_AGENT]
-        return staged_predict(database, RunInfo(run=run, kind="cv", task=spec.name), ids,
-                              lambda con, chunk, _: cv_forecasts(con, chunk, spec), lambda rows: rows, console, wait_s,
-                              chunk_size=SQL_CHUNK)
-    from fmae_eval.predict.model_runner import predict_checkpoint
-
-    assert checkpoint is not None  # checked above: a checkpoint or cv
-    return predict_checkpoint(database, Path(checkpoint), run, ids, batch_size, console, wait_s, task=task)
+    return predict_run(db, run, checkpoint=checkpoint, cv=cv, split=split, cities=cities, where=where,
+                       batch_size=batch_size, lock_wait_s=lock_wait_s, console=console, task=task)
 
 
 def ensemble(db: str | Path | Database, runs: Sequence[str], out_run: str, *, method: str = "kmeans",
