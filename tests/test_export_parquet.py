@@ -14,6 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
+from fmae_eval.database import parquet_folder
 from fmae_eval.database.db import Database
 from fmae_eval.database.parquet_folder import MANIFEST
 from fmae_eval.errors import FmaeError
@@ -242,3 +243,19 @@ def test_an_export_holds_only_folders_and_regular_files(exported, tmp_path: Path
     result = runner.invoke(app, ["metrics", "--db", str(copy), "--run", "cv"])
     assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
     assert result.output.startswith(f"error: {victim}: is ") and "export it again" in result.output
+
+
+@pytest.mark.parametrize("entry", ["fifo", "huge"])
+def test_a_manifest_that_is_a_fifo_or_too_large_is_one_line(exported, tmp_path: Path, entry: str) -> None:
+    """The manifest is read like every other input: only a regular file, at most its size limit."""
+    copy = _tampered(exported, tmp_path, lambda m: None)
+    manifest = copy / parquet_folder.MANIFEST
+    manifest.unlink()
+    if entry == "fifo":
+        os.mkfifo(manifest)
+    else:
+        with manifest.open("wb") as out:
+            out.truncate(parquet_folder.MANIFEST_MAX_BYTES + 1)
+    result = runner.invoke(app, ["metrics", "--db", str(copy), "--run", "cv"])
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
+    assert "export it again" in result.output and len(result.output.strip().splitlines()) == 1, result.output

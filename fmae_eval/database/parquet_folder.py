@@ -21,6 +21,7 @@ import duckdb
 from fmae_eval.database.sandbox import execute_one, open_duckdb
 from fmae_eval.database.schema import apply_schema, define_sql_objects
 from fmae_eval.errors import FmaeError, first_line
+from fmae_eval.files import read_regular
 
 MANIFEST = "_fmae_export.json"
 FORMAT = 1
@@ -29,7 +30,7 @@ MANIFEST_MAX_BYTES = 16 * 1024 * 1024  # a manifest is a few kB per table
 
 def is_export(path: Path) -> bool:
     """Whether `path` is a folder holding an fmae export manifest."""
-    return Path(path).is_dir() and (Path(path) / MANIFEST).is_file()
+    return Path(path).is_dir() and os.path.lexists(Path(path) / MANIFEST)  # read_manifest judges what it is
 
 
 def quote_name(name: str) -> str:
@@ -46,10 +47,10 @@ def read_manifest(folder: Path) -> dict[str, Any]:
     """The export's manifest; raises FmaeError if unreadable or of another format."""
     path = Path(folder) / MANIFEST
     try:
-        if path.is_symlink() or not path.is_file() or path.stat().st_size > MANIFEST_MAX_BYTES:
-            raise FmaeError(f"{path}: not a regular file of at most {MANIFEST_MAX_BYTES // 2**20} MB; "
-                            "export it again with `fmae export parquet`")
-        manifest = json.loads(path.read_text())
+        if path.is_symlink():  # an export holds no links (see _check_regular)
+            raise FmaeError(f"{path}: is a link; an export holds only folders and regular files: export it again "
+                            "with `fmae export parquet`")
+        manifest = json.loads(read_regular(path, MANIFEST_MAX_BYTES, "an export manifest"))
     except (OSError, ValueError) as exc:
         raise FmaeError(f"{folder}: not a readable fmae Parquet export ({exc}); export it again") from None
     if not isinstance(manifest, dict):
