@@ -421,6 +421,19 @@ PYTHON_CHECKS: tuple[tuple[str, str, Callable[[duckdb.DuckDBPyConnection], list[
 )
 
 
+# what no writer may store, whoever wrote it: a part database fmae merge copies is vetted with these
+PLAUSIBILITY_CHECKS = ("coordinates_in_bound", "forecast_probabilities", "finite_errors")
+
+
+def implausible(con: duckdb.DuckDBPyConnection) -> list[Violation]:
+    """The violations of PLAUSIBILITY_CHECKS alone (values the run store and the ingest writer refuse)."""
+    violations: list[Violation] = []
+    for check in CHECKS:
+        if check.name in PLAUSIBILITY_CHECKS:
+            violations += _capped(check.name, [row[0] for row in con.execute(_format(check)).fetchall()])
+    return violations
+
+
 def check_database(con: duckdb.DuckDBPyConnection) -> tuple[list[Violation], int]:
     """All violations (at most SHOWN_PER_CHECK listed per check, then a count) and the number of checks run."""
     violations: list[Violation] = []

@@ -191,3 +191,23 @@ def test_a_part_of_a_newer_fmae_suggests_what_works(sharded, tmp_path: Path) -> 
     assert suggested.exit_code == 2 and "made by a newer fmae" in suggested.output  # why it is not suggested
 
     assert_consistent(merged)
+
+
+def test_a_part_holding_implausible_values_is_refused(sharded, tmp_path: Path) -> None:
+    """A merge copies tables without the ingest writer, so what the writer refuses (a position
+    1e300 m away) is vetted with fmae check's plausibility checks: the part is refused by name."""
+    import shutil
+
+    _, _, parts = sharded
+    hostile = tmp_path / "far.duckdb"
+    shutil.copyfile(parts[0], hostile)
+    with Database(hostile).writer() as con:
+        con.execute("update object_states set position_x = 1e300 "
+                    "where scenario_id = (select min(scenario_id) from object_states)")
+    merged = tmp_path / "all.duckdb"
+    result = runner.invoke(app, ["merge", str(hostile), "--db", str(merged)])
+    assert result.exit_code == 1, result.output
+    (line,) = [m for m in message_lines(result.output) if str(hostile) in m]
+    assert line.startswith(f"refused {hostile}: refused, it holds values fmae does not store (coordinates_in_bound:")
+    assert _query(merged, "select count(*) from scenarios") == [(0,)]
+    assert_consistent(merged)

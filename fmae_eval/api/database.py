@@ -7,7 +7,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import duckdb
+
 from fmae_eval.database.db import Database
+from fmae_eval.errors import FmaeError
 
 if TYPE_CHECKING:
     from fmae_eval.check import Violation
@@ -38,9 +41,23 @@ def check_descriptions() -> list[tuple[str, str]]:
 def merge(parts: Sequence[str | Path], db: str | Path | Database) -> list["PartResult"]:
     """`fmae merge`: the part databases `parts` into `db` (created if new), one transaction per part;
     one result per part (merged, skipped as merged before, or refused with the reason)."""
+    from fmae_eval.check import implausible
     from fmae_eval.database.merge import merge as merge_parts
 
-    return merge_parts([Path(p) for p in parts], _database(db))
+    def vet(part: Path) -> str | None:
+        # what the run store and the ingest writer refuse must not arrive by a merge either; a part
+        # this cannot read (another schema version, a view over a file) the merge refuses itself
+        try:
+            with Database(part).reader() as con:
+                found = implausible(con)
+        except (FmaeError, duckdb.Error):
+            return None
+        if not found:
+            return None
+        return (f"it holds values fmae does not store ({found[0].check}: {found[0].detail}; `fmae check --db "
+                f"{part}` lists them all)")
+
+    return merge_parts([Path(p) for p in parts], _database(db), vet)
 
 
 def export_parquet(db: str | Path | Database, out: str | Path, *, replace: bool = False) -> dict[str, Any]:

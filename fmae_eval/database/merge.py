@@ -11,7 +11,7 @@ skipped, so the same merge command can be run again after a failure.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,8 +46,12 @@ def _versions(con: duckdb.DuckDBPyConnection, catalog: str) -> set[int]:
     return {r[0] for r in con.execute(f"select version from {quote_name(catalog)}.main.schema_version").fetchall()}
 
 
-def _merge_part(con: duckdb.DuckDBPyConnection, target: Database, part: Path) -> PartResult:
+def _merge_part(con: duckdb.DuckDBPyConnection, target: Database, part: Path,
+                vet: Callable[[Path], str | None] | None) -> PartResult:
     Database(part).require().check_file()
+    problem = vet(part) if vet is not None else None
+    if problem is not None:
+        return PartResult(part, 0, "refused", f"{part}: refused, {problem}; nothing of it was merged")
     try:
         con.execute(f"attach ? as {ALIAS} (read_only)", [str(Path(part).resolve())])
     except duckdb.Error as exc:
@@ -109,8 +113,12 @@ def _same(a: Path, b: Path) -> bool:
         return False
 
 
-def merge(parts: Sequence[Path], target: Database) -> list[PartResult]:
-    """Merges `parts` into `target` (created if new), one transaction per part, in the order given."""
+def merge(parts: Sequence[Path], target: Database,
+          vet: Callable[[Path], str | None] | None = None) -> list[PartResult]:
+    """Merges `parts` into `target` (created if new), one transaction per part, in the order given.
+
+    `vet(part)` (before a part is attached) says why a part must not be merged, or None: the copy
+    bypasses the run store and the ingest writer, so the caller checks what they would refuse."""
     if not parts:
         raise FmaeError("give the part databases to merge: fmae merge PART.duckdb... --db ALL.duckdb")
     seen: set[Path] = set()
@@ -128,7 +136,7 @@ def merge(parts: Sequence[Path], target: Database) -> list[PartResult]:
     with target.connect(read_only=False, closed=True, files=allowed) as con:
         for part in parts:
             try:
-                results.append(_merge_part(con, target, Path(part)))
+                results.append(_merge_part(con, target, Path(part), vet))
             except FmaeError as exc:
                 results.append(PartResult(Path(part), 0, "refused", str(exc)))
     return results
