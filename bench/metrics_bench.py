@@ -5,7 +5,8 @@ scored scenarios (random ground truth and forecasts, written through the real ta
 `write_run`), then times, in the same run:
 
 - the SQL path: `compute_metrics` (queries/metrics.sql) overall and for every slice;
-- the per-mode error step that `write_run` runs once per run (fmae_eval/sql/internal/prediction_errors.sql);
+- the per-mode error step that `write_run` runs once per run (fmae_eval/sql/internal/prediction_errors.sql,
+  `fmae_eval.sql.prediction_errors`);
 - the reference path: fetching the arrays from the same file and looping over av2's
   compute_ade / compute_fde / compute_is_missed_prediction / compute_brier_fde.
 
@@ -43,12 +44,13 @@ from fmae_eval.constants import (
 from fmae_eval.database.db import connect
 from fmae_eval.metrics import SLICES, compute_metrics
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
+from fmae_eval.tasks import SINGLE_AGENT, TASKS
 
 
 def synthetic_ground_truth(con, rng: np.random.Generator, num: int,
                            origin_spread_m: float = 0.0) -> tuple[list[str], np.ndarray]:
     """`num` val scenarios of one focal vehicle on a gentle curve written into `scenarios` and
-    `focal_ground_truth`; returns their ids and the (num, 60, 2) futures. With `origin_spread_m`
+    `ground_truth` (rows of `focal_ground_truth`); returns their ids and the (num, 60, 2) futures. With `origin_spread_m`
     the current positions are drawn in +-that range (city coordinates are large), else at 0."""
     ids = [f"{i:08d}-bench" for i in range(num)]
     t = np.arange(1, AV2_FUTURE_NUM_TIMESTEPS + 1) / AV2_SAMPLING_HZ
@@ -68,8 +70,9 @@ def synthetic_ground_truth(con, rng: np.random.Generator, num: int,
         "ingested_at": pa.array([now] * num, pa.timestamp("us")),
     })
     fixed = lambda a: pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), AV2_FUTURE_NUM_TIMESTEPS)  # noqa: E731
-    truth = pa.table({
-        "scenario_id": ids, "track_id": ["focal"] * num, "object_type": ["vehicle"] * num,
+    truth = pa.table({  # ground_truth rows of the focal track alone (no other scored track)
+        "scenario_id": ids, "track_id": ["focal"] * num, "focal": [True] * num, "scored": [False] * num,
+        "object_type": ["vehicle"] * num, "object_category": pa.array([3] * num, pa.int8()),
         "current_x": origin[:, 0, 0], "current_y": origin[:, 0, 1], "current_heading": heading,
         "current_velocity_x": speed * np.cos(heading), "current_velocity_y": speed * np.sin(heading),
         "final_heading": angle[:, -1], "x": fixed(gt[..., 0]), "y": fixed(gt[..., 1]),
@@ -77,7 +80,7 @@ def synthetic_ground_truth(con, rng: np.random.Generator, num: int,
     con.register("s", scenarios)
     con.execute(f"insert into scenarios ({', '.join(scenarios.column_names)}) select * from s")
     con.register("g", truth)
-    con.execute("insert into focal_ground_truth select * from g")
+    con.execute(f"insert into ground_truth ({', '.join(truth.column_names)}) select * from g")
     return ids, gt
 
 
@@ -149,7 +152,8 @@ def main() -> None:
         for slice_name in SLICES:
             sql_times[slice_name], result = best_of(lambda slice_name=slice_name: compute_metrics(con, ["bench"], slice_name))
         overall = compute_metrics(con, ["bench"]).to_pylist()[0]
-        errors_sql = sql.internal("prediction_errors").replace("staged_predictions", "(select * from predictions)")
+        errors_sql = sql.prediction_errors(TASKS[SINGLE_AGENT]).replace("staged_predictions",
+                                                                        "(select * from predictions)")
         error_step, _ = best_of(lambda: con.sql(f"select count(*), sum(ade_m) from ({errors_sql})").fetchall())
         con.close()
         fetch, loop, reference = min((reference_loop(db) for _ in range(3)), key=lambda r: r[0] + r[1])

@@ -2,9 +2,8 @@
 
 `python bench/multiagent_metrics_bench.py [--scenarios 25000] [--modes 6] [--runs 1]` builds a
 database with that many scenarios of 2 to 4 scored tracks each (3 on average; random ground
-truth and joint forecasts written through the real tables: scenarios, focal_ground_truth and
-scored_ground_truth rows as ingest writes them, the runs through `write_run` into
-joint_predictions), then times, in the same run:
+truth and joint forecasts written through the real tables: scenarios and ground_truth rows as
+ingest writes them, the runs through `write_run` into joint_predictions), then times, in the same run:
 
 - the SQL path: `compute_metrics(..., task="multi-agent")` (queries/multiagent_metrics.sql over
   the joint_scenario_metrics view) overall and for every slice, best of 3, all runs at once;
@@ -81,21 +80,15 @@ def build(db: Path, num: int, modes: int, runs: int) -> tuple[int, float]:
     })
     object_types = np.array(["vehicle", "pedestrian", "cyclist"])[rng.integers(0, 3, total)]
     focal = track_index == 0
-    focal_truth = pa.table({
-        "scenario_id": ids, "track_id": ["focal"] * num, "object_type": object_types[focal],
-        "current_x": start_xy[focal, 0], "current_y": start_xy[focal, 1], "current_heading": heading[focal],
-        "current_velocity_x": (speed * np.cos(heading))[focal], "current_velocity_y": (speed * np.sin(heading))[focal],
-        "final_heading": angle[focal, -1], "x": _fixed(gt[focal, :, 0]), "y": _fixed(gt[focal, :, 1]),
-    })
-    scored_truth = pa.table({
-        "scenario_id": np.array(ids, dtype=object)[scenario_of], "track_id": track_ids, "object_type": object_types,
+    truth = pa.table({  # ground_truth: every track scored, the focal one also focal
+        "scenario_id": np.array(ids, dtype=object)[scenario_of], "track_id": track_ids, "focal": focal,
+        "scored": np.ones(total, dtype=bool), "object_type": object_types,
         "object_category": pa.array(np.where(focal, 3, 2).astype(np.int8)),
-        "current_x": start_xy[:, 0], "current_y": start_xy[:, 1],
+        "current_x": start_xy[:, 0], "current_y": start_xy[:, 1], "current_heading": heading,
         "current_velocity_x": speed * np.cos(heading), "current_velocity_y": speed * np.sin(heading),
-        "x": _fixed(gt[..., 0]), "y": _fixed(gt[..., 1]),
+        "final_heading": angle[:, -1], "x": _fixed(gt[..., 0]), "y": _fixed(gt[..., 1]),
     })
-    for name, table in (("scenarios", scenarios), ("focal_ground_truth", focal_truth),
-                        ("scored_ground_truth", scored_truth)):
+    for name, table in (("scenarios", scenarios), ("ground_truth", truth)):
         con.register("staged", table)
         con.execute(f"insert into {name} ({', '.join(table.column_names)}) select * from staged")
         con.unregister("staged")

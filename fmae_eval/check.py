@@ -16,7 +16,7 @@ from fmae_eval import sql
 from fmae_eval.constants import COORDINATE_BOUND_TEXT, MAX_ABS_COORDINATE_M, PROBABILITY_SUM_TOLERANCE
 from fmae_eval.database.holders import holder_gone
 from fmae_eval.features.constants import FEATURE_VERSION, MULTIAGENT_FEATURE_VERSION
-from fmae_eval.tasks import SINGLE_AGENT, TASKS
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS
 
 SHOWN_PER_CHECK = 20  # violations listed per check; the rest are counted
 
@@ -394,8 +394,9 @@ CHECKS: tuple[Check, ...] = (
 def _format(check: Check) -> str:
     differs = {"differs_fde": _differs("p.fde_m", "f.fde_m"), "differs_ade": _differs("p.ade_m", "f.ade_m")}
     return check.query.format(**{k: v.format(tolerance=ERROR_TOLERANCE_M) for k, v in differs.items()},
-                              prediction_errors=sql.internal("prediction_errors"),
-                              joint_prediction_errors=sql.internal("joint_prediction_errors"), tolerance=ERROR_TOLERANCE_M,
+                              prediction_errors=sql.prediction_errors(TASKS[SINGLE_AGENT]),
+                              joint_prediction_errors=sql.prediction_errors(TASKS[MULTI_AGENT]),
+                              tolerance=ERROR_TOLERANCE_M,
                               feature_version=int(FEATURE_VERSION), tolerance_probability=PROBABILITY_TOLERANCE,
                               multiagent_feature_version=int(MULTIAGENT_FEATURE_VERSION))
 

@@ -11,7 +11,7 @@ from fmae_eval.tasks import TASKS
 def rescore_predictions(con: duckdb.DuckDBPyConnection, scenarios_relation: str) -> None:
     """Recomputes ade_m / fde_m of every stored forecast of the scenarios in `scenarios_relation`
     (a relation with a scenario_id column) against the current ground truth: each task's
-    predictions table against its ground truth (predictions against focal_ground_truth,
+    predictions table against its view of the ground truth (predictions against focal_ground_truth,
     joint_predictions against scored_ground_truth), by `rescore_rows`.
 
     Ingest calls it inside the transaction that replaces those scenarios' ground truth.

@@ -20,9 +20,11 @@ class Task:
 
     Where its rows live:
       name: runs.task and the --task value (a NULL runs.task is SINGLE_AGENT, the task of runs made
-        before tasks existed); predictions_table: where a run's forecast rows live;
-      error_fragment: the sql/internal/ fragment that computes those rows' ade_m / fde_m from
-        `staged_predictions` against the task's ground truth (the table `ground_truth`);
+        before tasks existed); predictions_table: where a run's forecast rows live (the columns of
+        every task's: run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m);
+      ground_truth: the view of the rows of the one ground-truth table (`ground_truth`) the task
+        scores; the one error fragment (`fmae_eval.sql.prediction_errors`) computes the forecast
+        rows' ade_m / fde_m against it, and its metrics query takes its difficulty from it;
       scenario_metrics: the view of a run's per-scenario metrics (one row per scored scenario);
       metrics_query: the queries/ file of the leaderboard metrics; cv_fragment: the sql/internal/
         fragment of the constant-velocity baseline (reads `selected_scenarios`).
@@ -48,7 +50,6 @@ class Task:
 
     name: str
     predictions_table: str
-    error_fragment: str
     ground_truth: str
     scenario_metrics: str
     metrics_query: str
@@ -76,16 +77,16 @@ TASKS: dict[str, Task] = {
     t.name: t
     for t in (
         Task(
-            SINGLE_AGENT, predictions_table="predictions", error_fragment="prediction_errors",
-            ground_truth="focal_ground_truth", scenario_metrics="scenario_metrics", metrics_query="metrics",
+            SINGLE_AGENT, predictions_table="predictions", ground_truth="focal_ground_truth",
+            scenario_metrics="scenario_metrics", metrics_query="metrics",
             cv_fragment="cv_forecasts", joint=False, submission_layout="focal", model_kind="forecast",
             ensembles=True, feature_table="scenario_features", feature_version_name="FEATURE_VERSION",
             packed_features=True, qualifier="", task_flag="", forecast_word="mode", tracks="focal track",
             count_columns=("count",), unscored_note="",
         ),
         Task(
-            MULTI_AGENT, predictions_table="joint_predictions", error_fragment="joint_prediction_errors",
-            ground_truth="scored_ground_truth", scenario_metrics="joint_scenario_metrics",
+            MULTI_AGENT, predictions_table="joint_predictions", ground_truth="scored_ground_truth",
+            scenario_metrics="joint_scenario_metrics",
             metrics_query="multiagent_metrics", cv_fragment="joint_cv_forecasts", joint=True,
             submission_layout="joint", model_kind="multiagent", ensembles=False,
             feature_table="scenario_features_multiagent", feature_version_name="MULTIAGENT_FEATURE_VERSION",

@@ -45,15 +45,15 @@ def _dead_pid() -> int:
                                "(select min(scenario_id || '/' || track_id) from object_states)"),
     ("scenario_lane_segments", "delete from lane_segments where rowid = (select min(rowid) from lane_segments)"),
     ("duplicate_lane_segments", "insert into lane_segments select * from lane_segments limit 1"),
-    ("scenario_ground_truth", "delete from focal_ground_truth where rowid = (select min(rowid) from focal_ground_truth)"),
+    ("scenario_ground_truth", "delete from ground_truth where rowid = (select min(rowid) from ground_truth where focal)"),
     ("orphan_predictions", "insert into predictions select 'ghost' as run, * exclude (run) from predictions limit 1"),
     ("run_counts", "update runs set num_scenarios = num_scenarios + 1"),
-    ("prediction_errors_current", "update focal_ground_truth set x = list_transform(x, lambda v: v + 3.0)::double[60] "
-                                  "where rowid = (select min(rowid) from focal_ground_truth)"),
-    ("scored_ground_truth", "delete from scored_ground_truth where rowid = (select min(rowid) from scored_ground_truth)"),
-    ("duplicate_scored_ground_truth", "insert into scored_ground_truth select * from scored_ground_truth limit 1"),
-    ("orphan_scored_ground_truth", "insert into scored_ground_truth select 'ghost' as scenario_id, "
-                                   "* exclude (scenario_id) from scored_ground_truth limit 1"),
+    ("prediction_errors_current", "update ground_truth set x = list_transform(x, lambda v: v + 3.0)::double[60] "
+                                  "where rowid = (select min(rowid) from ground_truth where focal)"),
+    ("scored_ground_truth", "delete from ground_truth where rowid = (select min(rowid) from ground_truth where scored)"),
+    ("duplicate_scored_ground_truth", "insert into ground_truth select * from ground_truth where scored limit 1"),
+    ("orphan_scored_ground_truth", "insert into ground_truth select 'ghost' as scenario_id, "
+                                   "* exclude (scenario_id) from ground_truth where scored limit 1"),
     ("duplicate_joint_predictions", "insert into joint_predictions select * from joint_predictions limit 1"),
     ("orphan_joint_predictions", "insert into joint_predictions select 'ghost' as run, * exclude (run) "
                                  "from joint_predictions limit 1"),
@@ -66,8 +66,8 @@ def _dead_pid() -> int:
                     "from joint_predictions)"),
     ("joint_modes", "insert into joint_predictions select run, scenario_id, track_id, 1, 0.0, x, y, ade_m, fde_m "
                     "from joint_predictions limit 1"),
-    ("joint_prediction_errors_current", "update scored_ground_truth set x = list_transform(x, lambda v: v + 3.0)"
-                                        "::double[60] where rowid = (select min(rowid) from scored_ground_truth)"),
+    ("joint_prediction_errors_current", "update ground_truth set x = list_transform(x, lambda v: v + 3.0)"
+                                        "::double[60] where rowid = (select min(rowid) from ground_truth where scored)"),
     ("coordinates_in_bound", "update object_states set position_x = 1e300 where rowid = (select min(rowid) "
                              "from object_states)"),
     ("coordinates_in_bound", "update lane_segments set left_boundary_y = list_transform(left_boundary_y, "
@@ -122,8 +122,8 @@ def test_huge_values_are_named_as_such_not_as_a_changed_ground_truth(good_db: Pa
     shutil.copy(good_db, db)
     con = duckdb.connect(str(db))
     con.execute("create temporary table huge as select min(scenario_id) as scenario_id from predictions")
-    con.execute("update focal_ground_truth set x = list_transform(x, lambda v: 1e300 + v)::double[60] "
-                "where scenario_id in (select scenario_id from huge)")
+    con.execute("update ground_truth set x = list_transform(x, lambda v: 1e300 + v)::double[60] "
+                "where focal and scenario_id in (select scenario_id from huge)")
     con.execute("update predictions set x = list_transform(x, lambda v: -1e300 + v)::double[60] "
                 "where scenario_id in (select scenario_id from huge)")
     rescore_predictions(con, "huge")  # the errors stored as a writer would compute them: infinite

@@ -109,7 +109,7 @@ def test_metrics_notes_go_to_stderr(db: Path, tmp_path: Path) -> None:
     copy.write_bytes(db.read_bytes())
     con = connect(copy)
     try:
-        con.execute("delete from focal_ground_truth where scenario_id in "
+        con.execute("delete from ground_truth where focal and scenario_id in "
                     "(select scenario_id from scenarios where split = 'val')")
     finally:
         con.close()

@@ -17,6 +17,7 @@ from fmae_eval.cli import app
 from fmae_eval.database.db import Database, DatabaseLockedError
 from fmae_eval.database.schema import SQL_CONSTANTS
 from fmae_eval.errors import FmaeError
+from tests.older_files import before_one_ground_truth_table
 
 runner = CliRunner()
 
@@ -265,6 +266,7 @@ def test_a_database_of_an_older_fmae_is_brought_up_to_date_by_a_reader(scored_db
     """A file made before the multi-agent migrations (025 on) opens read-only: the current views
     need their tables and columns, so the first reader applies the missing migrations, then reads."""
     db = _copy(scored_db, tmp_path)
+    before_one_ground_truth_table(db)  # the ground-truth tables of that time (migration 040 is later)
     con = duckdb.connect(str(db))  # what such a file holds: no table or column of migration 025 on, nor views on them
     later = [r[0] for r in con.execute("select version from schema_version where version >= 25").fetchall()]
     assert later
@@ -311,3 +313,60 @@ def test_every_connection_is_opened_by_the_sandbox() -> None:
                     and isinstance(node.func.value, ast.Name) and node.func.value.id == "duckdb"):
                 callers.append(str(path.relative_to(root)))
     assert set(callers) == {"fmae_eval/database/sandbox.py"}
+
+
+def test_a_database_from_before_the_one_ground_truth_table_keeps_its_ground_truth_and_metrics(
+        synthetic_datasets, tmp_path: Path) -> None:
+    """Migration 040 moves the rows of the tables focal_ground_truth and scored_ground_truth into
+    ground_truth: a file of that time (here with a scenario whose focal track has its future but
+    a scored track lacks its last step: a focal row only) opens read-only with the same rows in
+    both relations, the very table a fresh ingest writes, and the same metrics of both tasks by
+    every slice."""
+    from fmae_eval import api
+    from fmae_eval.metrics import SLICES, compute_metrics
+    from fmae_eval.tasks import TASKS
+    from tests.consistency import assert_consistent
+    from tests.helpers import approx_rows, ingest_into
+
+    root = tmp_path / "scenarios"
+    shutil.copytree(synthetic_datasets(flat=(12, 21)), root)
+    parquet = next(sorted(root.iterdir())[0].glob("scenario_*.parquet"))
+    frame = pq.read_table(parquet).to_pandas()
+    scored_track = frame[frame.object_category == 2].track_id.iloc[0]
+    pq.write_table(pa.Table.from_pandas(frame[~((frame.track_id == scored_track) & (frame.timestep == 109))],
+                                        preserve_index=False), parquet)
+    db = ingest_into(tmp_path / "fresh.duckdb", root)
+    for task in TASKS.values():
+        api.predict(db, f"cv-{task.name}", cv=True, task=task.name)
+        api.predict(db, f"cv-{task.name}-val", cv=True, task=task.name)  # a second run: tertiles per run
+    table = "select * from ground_truth order by scenario_id, track_id"
+    relations = {t.ground_truth: f"select * from {t.ground_truth} order by scenario_id, track_id" for t in TASKS.values()}
+
+    def state(con: duckdb.DuckDBPyConnection) -> tuple[dict, dict]:
+        rows = {name: con.sql(query).to_arrow_table() for name, query in relations.items()}
+        metrics = {(task.name, by): compute_metrics(con, [f"cv-{task.name}", f"cv-{task.name}-val"], by,
+                                                    task=task.name).to_pylist()
+                   for task in TASKS.values() for by in SLICES}
+        return rows, metrics
+
+    with Database(db).reader() as con:
+        fresh = con.sql(table).to_arrow_table()
+        rows, metrics = state(con)
+        flags = con.execute("select count(*) filter (focal and not scored), count(*) filter (scored and not focal), "
+                            "count(*) filter (focal and scored) from ground_truth").fetchall()[0]
+    assert all(flags), flags  # a focal row only, scored rows only, rows of both
+    assert all(metrics.values())
+
+    old = _copy(db, tmp_path)
+    before_one_ground_truth_table(old)
+    with duckdb.connect(str(old), read_only=True) as raw:
+        tables = {r[0] for r in raw.execute("select table_name from information_schema.tables").fetchall()}
+    assert {"focal_ground_truth", "scored_ground_truth"} <= tables and "ground_truth" not in tables
+    with Database(old).reader() as con:  # a reader brings it up to date first
+        assert con.execute("select count(*) from schema_version where version = 40").fetchall() == [(1,)]
+        assert con.sql(table).to_arrow_table() == fresh
+        again_rows, again_metrics = state(con)
+    assert again_rows == rows
+    for key, expected in metrics.items():
+        assert again_metrics[key] == approx_rows(expected), key
+    assert_consistent(old)

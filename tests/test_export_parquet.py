@@ -86,7 +86,7 @@ def test_metrics_on_the_export_equal_the_databases(exported, by: str) -> None:
 def test_multi_agent_runs_are_exported_by_run_and_score_the_same(exported, by: str) -> None:
     db, out = exported
     assert sorted((out / "joint_predictions").iterdir()) == [out / "joint_predictions" / "run=macv"]
-    assert (out / "scored_ground_truth").is_dir()
+    assert (out / "ground_truth").is_dir()  # the one ground-truth table (its scored rows: scored_ground_truth)
     args = ["metrics", "--run", "macv", "--task", "multi-agent", "--by", by, "--format", "json"]
     from_export, from_db = json.loads(_ok(*args, "--db", str(out))), json.loads(_ok(*args, "--db", str(db)))
     assert len(from_export) == len(from_db) > 0
@@ -242,3 +242,25 @@ def test_an_export_holds_only_folders_and_regular_files(exported, tmp_path: Path
     result = runner.invoke(app, ["metrics", "--db", str(copy), "--run", "cv"])
     assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
     assert result.output.startswith(f"error: {victim}: is ") and "export it again" in result.output
+
+
+def test_an_export_made_before_the_one_ground_truth_table_is_one_line_to_export_again(exported, tmp_path: Path) -> None:
+    """An export of a file from before migration 040 holds the tables focal_ground_truth and
+    scored_ground_truth, no ground_truth: exports are not migrated, so it is refused in one line."""
+    import shutil
+
+    from fmae_eval.exports.parquet import export_parquet
+    from tests.older_files import before_one_ground_truth_table
+
+    db, _ = exported
+    old_db = tmp_path / "old.duckdb"
+    shutil.copy(db, old_db)
+    before_one_ground_truth_table(old_db)
+    old_out = tmp_path / "old-export"
+    with duckdb.connect(str(old_db), read_only=True) as con:  # the export writer as it was: every table there is
+        versions = sorted(r[0] for r in con.execute("select version from schema_version").fetchall())
+        export_parquet(con, old_out, versions)
+    assert (old_out / "focal_ground_truth").is_dir() and not (old_out / "ground_truth").exists()
+    result = runner.invoke(app, ["metrics", "--db", str(old_out), "--run", "cv"])
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
+    assert len(result.output.strip().splitlines()) == 1 and "export it again" in result.output

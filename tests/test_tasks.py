@@ -36,8 +36,7 @@ def test_every_field_of_a_task_names_what_exists(tmp_path: Path) -> None:
     for task in TASKS.values():
         assert get_task(task.name) is task and TASK_TABLES[task.name] == task.predictions_table
         assert {task.predictions_table, task.ground_truth, task.feature_table, task.scenario_metrics} <= tables
-        for fragment in (task.error_fragment, task.cv_fragment):
-            assert sql.internal(fragment)
+        assert sql.internal(task.cv_fragment) and sql.prediction_errors(task)
         assert sql.load_query(task.metrics_query)
         assert constants.feature_task(task).version == getattr(constants, task.feature_version_name)
         assert constants.feature_task(task).table == task.feature_table

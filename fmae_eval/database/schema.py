@@ -62,13 +62,32 @@ def _define_constants(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
 
 
 def _backfill_scored_ground_truth(con: duckdb.DuckDBPyConnection) -> None:
-    """Migration 026: the scored tracks' ground truth of the scenarios already ingested, by the
-    fragment ingest runs on each batch (here over the whole object_states)."""
+    """Migration 026: the scored tracks' ground truth of the scenarios already ingested, the scored
+    rows of the ground-truth fragment ingest runs on each batch (here over the whole object_states)."""
+    con.execute("create or replace temporary view _fmae_scenarios as select * from scenarios")
     con.execute("create or replace temporary view _fmae_object_states as select * from object_states")
     try:
-        con.execute(sql.internal("scored_ground_truth"))
+        con.execute("insert into scored_ground_truth (scenario_id, track_id, object_type, object_category, "
+                    "current_x, current_y, current_velocity_x, current_velocity_y, x, y) "
+                    "select scenario_id, track_id, object_type, object_category, current_x, current_y, "
+                    f"current_velocity_x, current_velocity_y, x, y from ({sql.internal('ground_truth')}) where scored")
     finally:
         con.execute("drop view if exists _fmae_object_states")
+        con.execute("drop view if exists _fmae_scenarios")
+
+
+def _move_ground_truth(con: duckdb.DuckDBPyConnection) -> None:
+    """Migration 040: the rows of the tables focal_ground_truth and scored_ground_truth moved into
+    ground_truth, then the two tables dropped (views of the same names replace them)."""
+    for table in ("focal_ground_truth", "scored_ground_truth"):
+        con.execute(f"create or replace temporary view _fmae_{table} as select * from main.{table}")
+    try:
+        con.execute(f"insert into ground_truth {sql.internal('ground_truth_moved')}")
+    finally:
+        for table in ("focal_ground_truth", "scored_ground_truth"):
+            con.execute(f"drop view if exists _fmae_{table}")
+    for table in ("focal_ground_truth", "scored_ground_truth"):
+        con.execute(f"drop table main.{table}")
 
 
 def rescore_rows(con: duckdb.DuckDBPyConnection, task: Task, scenarios_relation: str | None = None) -> None:
@@ -88,7 +107,7 @@ def rescore_rows(con: duckdb.DuckDBPyConnection, task: Task, scenarios_relation:
     try:
         con.execute(f"""
             update {table} p set ade_m = e.ade_m, fde_m = e.fde_m
-            from ({sql.internal(task.error_fragment)}) e
+            from ({sql.prediction_errors(task)}) e
             where p.run = e.run and p.scenario_id = e.scenario_id and p.track_id = e.track_id
               and p.mode = e.mode
         """)
@@ -103,8 +122,8 @@ def _backfill_joint_prediction_errors(con: duckdb.DuckDBPyConnection) -> None:
 
 # Migrations whose new table or columns derive from rows the file already holds: filled in the
 # migration's own transaction, right after its DDL (the SQL constants are defined before any
-# migration runs, so the fragments can use them).
-BACKFILLS = {26: _backfill_scored_ground_truth, 27: _backfill_joint_prediction_errors}
+# migration runs, so the fragments can use them); 040 also drops the two tables it replaces.
+BACKFILLS = {26: _backfill_scored_ground_truth, 27: _backfill_joint_prediction_errors, 40: _move_ground_truth}
 
 
 def pending_migrations(con: duckdb.DuckDBPyConnection) -> list[int]:

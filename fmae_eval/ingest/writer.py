@@ -24,7 +24,7 @@ from fmae_eval.ingest.validation import implausible_scenarios
 from fmae_eval.narrow import OutOfRange
 from fmae_eval.scoring import rescore_predictions
 
-CHILD_TABLES: tuple[str, ...] = ("object_states", "lane_segments", "focal_ground_truth", "scored_ground_truth")
+CHILD_TABLES: tuple[str, ...] = ("object_states", "lane_segments", "ground_truth")
 
 def existing_scenario_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Iterable[str]) -> set[str]:
     """Those of `scenario_ids` already in `scenarios`."""
@@ -64,8 +64,7 @@ def _insert(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool) ->
         for table, rows in children.items():
             columns = ", ".join(rows.column_names)
             con.execute(f"insert into {table} ({columns}) select {columns} from _fmae_{table}")
-        con.execute(sql.internal("focal_ground_truth"))
-        con.execute(sql.internal("scored_ground_truth"))
+        con.execute(f"insert into ground_truth by name {sql.internal('ground_truth')}")
         if replace:
             rescore_predictions(con, "_fmae_scenarios")
 

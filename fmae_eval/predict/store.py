@@ -269,7 +269,7 @@ def _replace_run(con: duckdb.DuckDBPyConnection, info: RunInfo, num_scenarios: i
     task = TASKS[info.task]
     con.execute(
         f"insert into {task.predictions_table} (run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m) "
-        + sql.internal(task.error_fragment)
+        + sql.prediction_errors(task)
     )
     record_failures(con, list(rejected))
 

@@ -4,8 +4,8 @@
   ``schemas/views/``: the views, re-created from their files whenever a database is opened, so
   a fixed definition reaches every existing database.
 - ``queries/``: the user-facing named queries (``fmae sql --query NAME``).
-- ``internal/``: fragments the code composes (constant-velocity forecasts, per-mode errors,
-  the focal ground truth); not meant to be run on their own.
+- ``internal/``: fragments the code composes (constant-velocity forecasts, per-row errors,
+  the ground truth of a batch); not meant to be run on their own.
 
 A query's ``-- @generated ...`` lines are replaced, as it is loaded, by SQL generated from the
 vocabularies (one aggregate per metric, one case per slice: ``generated.py``).
@@ -23,6 +23,7 @@ from importlib.resources.abc import Traversable
 
 from fmae_eval.errors import FmaeError
 from fmae_eval.sql.generated import expand
+from fmae_eval.tasks import Task
 
 _MIGRATION = re.compile(r"^(\d+)_([a-z0-9_]+)\.sql$")
 _NAME = re.compile(r"^[a-z0-9_]+$")
@@ -109,6 +110,13 @@ def internal(name: str) -> str:
     if not entry.is_file():
         raise FmaeError(f"{entry}: internal SQL fragment missing; reinstall fmae")
     return entry.read_text()
+
+
+def prediction_errors(task: Task) -> str:
+    """The per-row errors (ade_m / fde_m) of the forecast rows in the relation staged_predictions
+    against `task`'s ground truth: the one fragment ``internal/prediction_errors.sql``, its relation
+    task_ground_truth being the task's (``Task.ground_truth``). A select, to insert or join."""
+    return f"with task_ground_truth as (select * from {task.ground_truth})\n{internal('prediction_errors')}"
 
 
 def query_parameters(text: str) -> list[str]:

@@ -6,6 +6,8 @@ list), at the marker's indentation:
 
 - ``-- @generated metric_aggregates TASK``: ``AGGREGATE as NAME,`` for each metric of TASK.
 - ``-- @generated slice``: ``slice`` (a scenario's value of the slice ``$slice``) and ``slice_order``.
+- ``-- @generated metric_rows TASK``: ``from metric_rows(...)``, the rows a metrics query aggregates
+  (``schemas/macros/metric_rows.sql``) of TASK's per-scenario metrics view and ground truth.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import re
 
 from fmae_eval.errors import FmaeError
+from fmae_eval.tasks import get_task
 from fmae_eval.vocabulary import SLICES, task_metrics
 
 MARKER = re.compile(r"^([ \t]*)-- @generated ([a-z_]+)(?:[ \t]+([a-z-]+))?[ \t]*$", re.MULTILINE)
@@ -33,12 +36,22 @@ def slice_columns() -> list[str]:
     return ["case $slice", *values, "end as slice,", "case $slice", *orders, "    else 0", "end as slice_order,"]
 
 
+def metric_rows(task: str) -> list[str]:
+    """``from metric_rows(...)`` over ``task``'s per-scenario metrics view and ground truth (its Task's
+    fields), with the query's ``$runs``, ``$group_names`` and ``$group_cities``."""
+    spec = get_task(task)
+    return [f"from metric_rows('{spec.scenario_metrics}', '{spec.ground_truth}', $runs, $group_names, $group_cities)"]
+
+
 def _lines(kind: str, arg: str | None) -> list[str]:
     if kind == "metric_aggregates" and arg:
         return metric_aggregates(arg)
+    if kind == "metric_rows" and arg:
+        return metric_rows(arg)
     if kind == "slice" and not arg:
         return slice_columns()
-    raise FmaeError(f"-- @generated {kind} {arg or ''}: unknown generated SQL; known: metric_aggregates TASK, slice")
+    raise FmaeError(f"-- @generated {kind} {arg or ''}: unknown generated SQL; known: metric_aggregates TASK, "
+                    "metric_rows TASK, slice")
 
 
 def expand(text: str) -> str:

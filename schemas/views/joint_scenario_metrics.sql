@@ -12,7 +12,8 @@
 create or replace view joint_scenario_metrics as
 with tracks as (
     select scenario_id, count(*) as num_tracks
-    from scored_ground_truth
+    from ground_truth
+    where scored  -- the rows of scored_ground_truth (a view created after this one)
     group by scenario_id
 ),
 

@@ -12,7 +12,8 @@ CITIES = ("austin", "dearborn", "miami", "palo-alto", "pittsburgh", "washington-
 
 def add_scenario(con, scenario_id: str, gt: np.ndarray | None, city: str = "austin", focal: str = "focal",
                  object_type: str = "vehicle", current=(0.0, 0.0, 0.0, 1.0, 0.0), final_heading: float = 0.0) -> None:
-    """A scenarios row and, when gt (60, 2) is given, its focal_ground_truth row."""
+    """A scenarios row and, when gt (60, 2) is given, its focal_ground_truth row (a focal row of
+    ground_truth; the scenario has no multi-agent ground truth)."""
     con.execute(
         "insert into scenarios (scenario_id, split, city, focal_track_id, source, source_uri, num_timesteps, "
         "num_tracks, num_lane_segments, ingested_at) values (?, 'val', ?, ?, 'av2', 'test', 110, 1, 0, ?)",
@@ -21,9 +22,9 @@ def add_scenario(con, scenario_id: str, gt: np.ndarray | None, city: str = "aust
     if gt is not None:
         cx, cy, heading, vx, vy = current
         con.execute(
-            "insert into focal_ground_truth (scenario_id, track_id, object_type, current_x, current_y, "
-            "current_heading, current_velocity_x, current_velocity_y, final_heading, x, y) "
-            "values (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "insert into ground_truth (scenario_id, track_id, focal, scored, object_type, object_category, current_x, "
+            "current_y, current_heading, current_velocity_x, current_velocity_y, final_heading, x, y) "
+            "values (?, ?, true, false, ?, 3, ?, ?, ?, ?, ?, ?, ?, ?)",
             [scenario_id, focal, object_type, cx, cy, heading, vx, vy, final_heading,
              [float(v) for v in gt[:, 0]], [float(v) for v in gt[:, 1]]],
         )

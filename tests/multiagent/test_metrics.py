@@ -26,6 +26,7 @@ from tests.multiagent.helpers import (
     scored_scenes,
     write_joint_run,
 )
+from tests.older_files import before_one_ground_truth_table
 
 TOL = 1e-6
 METRICS = ("AvgMinADE6", "AvgMinFDE6", "ActorMR6", "AvgBrierMinFDE6")
@@ -272,16 +273,16 @@ def test_a_database_from_before_the_multi_agent_migrations_is_backfilled(ma_db: 
     with Database(db).reader() as con:
         truth = con.sql("select * from scored_ground_truth order by scenario_id, track_id").to_arrow_table()
         metrics = con.sql(query).to_arrow_table()
+    before_one_ground_truth_table(db)  # the tables of that time (migration 040 is later)
     raw = duckdb.connect(str(db))
-    raw.execute("drop view joint_scenario_metrics")
     raw.execute("drop table scored_ground_truth")
     raw.execute("alter table joint_predictions drop column ade_m")
     raw.execute("alter table joint_predictions drop column fde_m")
     raw.execute("delete from schema_version where version in (26, 27)")
     raw.close()
     with Database(db).writer() as con:
-        assert con.execute("select version from schema_version where version in (26, 27) order by 1").fetchall() == [
-            (26,), (27,)]
+        assert con.execute("select version from schema_version where version in (26, 27, 40) order by 1").fetchall() == [
+            (26,), (27,), (40,)]
         assert con.sql("select * from scored_ground_truth order by scenario_id, track_id").to_arrow_table() == truth
         again = con.sql(query).to_arrow_table()  # averages over the tracks: equal to the last bits
         assert again.schema == metrics.schema and again.to_pylist() == approx_rows(metrics.to_pylist())

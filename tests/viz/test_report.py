@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 from fmae_eval import sql
 from fmae_eval.cli import app
 from fmae_eval.database.db import connect
+from fmae_eval.tasks import SINGLE_AGENT, TASKS
 from tests.viz.report_tables import (
     assert_tables_match_metrics,
     metric_tables,
@@ -106,8 +107,8 @@ def build_large(db: Path, num: int) -> None:
             "'av2', 'synthetic', 110, 1, 0, current_timestamp from range($n) t(i)", {"n": num})
         # a car at 2..21 m/s turning gently left or right, from the origin
         con.execute(
-            "insert into focal_ground_truth "
-            "select printf('large-%06d', i), 'focal', 'vehicle', 0, 0, h, v * cos(h), v * sin(h), h + w * 6, "
+            "insert into ground_truth "
+            "select printf('large-%06d', i), 'focal', true, false, 'vehicle', 3, 0, 0, h, v * cos(h), v * sin(h), h + w * 6, "
             "list_transform(range(1, 61), lambda s: v / w * (sin(h + w * s / 10) - sin(h)))::double[60], "
             "list_transform(range(1, 61), lambda s: v / w * (cos(h) - cos(h + w * s / 10)))::double[60] "
             "from (select i, 2 + i % 20 as v, radians(i % 360) as h, ((i % 7) - 3 + 0.5) * 0.03 as w "
@@ -124,7 +125,7 @@ def build_large(db: Path, num: int) -> None:
                 f"list_transform(g.x, lambda p, s: p + {spread} * (m - 2.5) * s / 20)::double[60] as x, "
                 f"list_transform(g.y, lambda p, s: p + {spread} * (hash(g.scenario_id) % 5) * s / 30)::double[60] as y "
                 "from focal_ground_truth g, range(6) t(m)")
-            con.execute(f"insert into predictions select * from ({sql.internal('prediction_errors')})")
+            con.execute(f"insert into predictions select * from ({sql.prediction_errors(TASKS[SINGLE_AGENT])})")
     finally:
         con.close()
 

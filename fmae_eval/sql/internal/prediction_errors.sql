@@ -1,7 +1,9 @@
--- Per forecast mode: average and final displacement error (metres) against the focal track's
--- ground truth, as av2's compute_ade / compute_fde. Reads the relation staged_predictions
--- (run, scenario_id, track_id, mode, probability, x, y); modes of scenarios without ground
--- truth get nulls.
+-- Per forecast row of either task (run, scenario, track, mode): the track's average and final
+-- displacement error (metres) against its row of the task's ground truth, as av2's compute_ade /
+-- compute_fde (which its compute_world_* average over a scene's tracks). Reads the relations
+-- staged_predictions (run, scenario_id, track_id, mode, probability, x, y) and task_ground_truth
+-- (the task's ground-truth view, Task.ground_truth: `fmae_eval.sql.prediction_errors` names it);
+-- rows of tracks without ground truth get nulls.
 select
     p.run,
     p.scenario_id,
@@ -13,4 +15,4 @@ select
     mean_displacement_m(p.x, p.y, g.x, g.y) as ade_m,
     final_displacement_m(p.x, p.y, g.x, g.y) as fde_m
 from staged_predictions p
-left join focal_ground_truth g on g.scenario_id = p.scenario_id and g.track_id = p.track_id
+left join task_ground_truth g on g.scenario_id = p.scenario_id and g.track_id = p.track_id

@@ -1,0 +1,45 @@
+-- The rows both metrics queries aggregate (queries/metrics.sql, queries/multiagent_metrics.sql):
+-- one per run of `runs` and scenario it scored, that is the rows of the task's per-scenario
+-- metrics view (`metrics_view`: Task.scenario_metrics) with every slice's input: the scenario's
+-- city and source, the other columns of scenario_slices (the focal track's object type and
+-- trajectory type), its city group (`group_names` / `group_cities`, one city list per name;
+-- 'other' for cities in no group) and its difficulty tertile (cv_tertile: 1 easy .. 3 hard)
+-- among the scenarios each run scored, by the constant-velocity baseline's final displacement
+-- error averaged over the tracks of the task's ground truth (`truth_view`: Task.ground_truth; one
+-- track, the focal one, for single-agent; every scored track for multi-agent). A slice of
+-- fmae_eval/vocabulary.py SLICES reads these columns.
+create or replace macro metric_rows(metrics_view, truth_view, runs, group_names, group_cities) as table
+with groups as (
+    select unnest(group_names) as city_group, unnest(group_cities) as cities
+),
+
+city_groups as (
+    select city_group, list_position(group_names, city_group) as group_order, unnest(cities) as city
+    from groups
+),
+
+cv as (
+    select
+        scenario_id,
+        avg(sqrt(
+            (current_x + future_s * current_velocity_x - x[av2_future_num_timesteps()]) ^ 2
+            + (current_y + future_s * current_velocity_y - y[av2_future_num_timesteps()]) ^ 2
+        )) as cv_avg_fde_m
+    from query_table(truth_view), (select av2_future_num_timesteps() / av2_sampling_hz() as future_s)
+    group by scenario_id
+)
+
+select
+    m.*,
+    s.city,
+    s.source,
+    v.* exclude (scenario_id, city, source),
+    coalesce(g.city_group, 'other') as city_group,
+    coalesce(g.group_order, 1000) as group_order,
+    ntile(3) over (partition by m.run order by cv.cv_avg_fde_m, m.scenario_id) as cv_tertile
+from query_table(metrics_view) m
+join scenarios s using (scenario_id)
+join cv using (scenario_id)
+left join scenario_slices v using (scenario_id)
+left join city_groups g on g.city = s.city
+where list_contains(runs, m.run);
