@@ -134,3 +134,19 @@ def test_the_training_metrics_are_in_the_order_training_computes_them() -> None:
     # order and name them by the vocabulary's: a reordered or added training metric must change them too
     assert metric_names(SINGLE_AGENT, training=True) == ("minADE1", "minFDE1", "MR1", "minADE6", "minFDE6", "MR6")
     assert metric_names(MULTI_AGENT, training=True) == ("AvgMinADE6", "AvgMinFDE6", "ActorMR6")
+
+
+def test_a_new_metric_gets_its_sweep_and_training_columns_without_a_migration(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A metric added to METRICS with `training` and `sweep` gets its train_epochs and sweep_results
+    columns as the schema is applied: on a file made before it, by its first reader too."""
+    from fmae_eval import vocabulary
+    from fmae_eval.database.db import Database
+
+    db = tmp_path / "before.duckdb"
+    Database(db).connect(read_only=False).close()
+    new = vocabulary.Metric("minXDE6", "XDE6", "minXDE6 (m)", SINGLE_AGENT, training=True, sweep="XDE6")
+    monkeypatch.setattr(vocabulary, "METRICS", (*vocabulary.METRICS, new))
+    with Database(db).reader() as con:
+        columns = set(con.execute("select table_name, column_name from information_schema.columns").fetchall())
+    assert {("train_epochs", "minXDE6"), ("sweep_results", "minXDE6")} <= columns

@@ -40,6 +40,7 @@ from fmae_eval.database.schema import (
     check_version,
     define_sql_objects,
     known_versions,
+    missing_metric_columns,
     pending_migrations,
 )
 from fmae_eval.errors import FmaeError, first_line
@@ -159,7 +160,7 @@ class Database:
         con = self._open(read_only, closed, folders, files)
         try:
             check_version(con, self.path)
-            if read_only and pending_migrations(con):
+            if read_only and (pending_migrations(con) or missing_metric_columns(con)):
                 # made by an older fmae: the current views need its newer tables and columns, so the
                 # schema is brought up to date once (a short write open), then the file is read
                 con.close()

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import duckdb
 
-from fmae_eval import constants, sql
+from fmae_eval import constants, sql, vocabulary
 from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError, first_line
-from fmae_eval.tasks import MULTI_AGENT, TASKS, Task
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS, Task
 
 # Constants the SQL reads as macros (`select av2_miss_threshold_m()`), from their one Python definition.
 SQL_CONSTANTS: dict[str, int | float] = {
@@ -126,6 +126,25 @@ def _backfill_joint_prediction_errors(con: duckdb.DuckDBPyConnection) -> None:
 BACKFILLS = {26: _backfill_scored_ground_truth, 27: _backfill_joint_prediction_errors, 40: _move_ground_truth}
 
 
+def metric_columns() -> dict[str, tuple[str, ...]]:
+    """The tables holding one column per metric, named as the metric, and those columns, from the
+    vocabulary (fmae_eval/vocabulary.py METRICS): train_epochs has the single-agent metrics training
+    validation computes (`training`), sweep_results those of the sweep table (`sweep`)."""
+    return {"train_epochs": vocabulary.metric_names(SINGLE_AGENT, training=True),
+            "sweep_results": tuple(m.name for m in vocabulary.METRICS if m.sweep)}
+
+
+def missing_metric_columns(con: duckdb.DuckDBPyConnection) -> list[tuple[str, str]]:
+    """(table, column) of each metric column (`metric_columns`) an existing table lacks: a metric
+    added to the vocabulary since the file was made."""
+    have = {(t.lower(), c.lower()) for t, c in con.execute(
+        "select table_name, column_name from information_schema.columns where table_schema = 'main' "
+        "and table_catalog = current_database()").fetchall()}
+    tables = {t for t, _ in have}
+    return [(table, column) for table, columns in metric_columns().items() if table in tables
+            for column in columns if (table, column.lower()) not in have]
+
+
 def pending_migrations(con: duckdb.DuckDBPyConnection) -> list[int]:
     """The migrations an fmae database has not had yet: all of them for an empty file (what a
     writer killed before it created anything leaves), none for a file with other tables."""
@@ -165,8 +184,9 @@ def define_sql_objects(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
 
 
 def apply_schema(con: duckdb.DuckDBPyConnection, path: Path | str = "") -> list[int]:
-    """Applies the migrations not yet recorded in ``schema_version``, then the constants and
-    views; returns the versions applied."""
+    """Applies the migrations not yet recorded in ``schema_version``, then adds the metric columns
+    a table lacks (`missing_metric_columns`: a new metric needs no migration of its own), then the
+    constants and views; returns the versions applied."""
     con.execute(
         "create table if not exists schema_version ("
         " version integer primary key, name varchar not null, applied_at timestamp not null)"
@@ -190,5 +210,7 @@ def apply_schema(con: duckdb.DuckDBPyConnection, path: Path | str = "") -> list[
             raise FmaeError(f"{migration.origin}: failed to apply to {path}: {first_line(exc)}") from exc
         applied.append(migration.version)
     with transaction(con):
+        for table, column in missing_metric_columns(con):
+            con.execute(f'alter table {table} add column "{column}" double')
         define_sql_objects(con, temporary=False)
     return applied
