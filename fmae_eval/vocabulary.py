@@ -7,14 +7,16 @@ expressions of ``queries/metrics.sql`` and ``queries/multiagent_metrics.sql`` (g
 into their ``-- @generated ...`` lines, ``fmae_eval/sql/generated.py``).
 
 A new metric: one ``Metric`` here, and its per-scenario column in the task's view
-(``schemas/views/scenario_metrics.sql`` or ``joint_scenario_metrics.sql``); with ``sweep``, a
-migration adding its ``sweep_results`` column; with ``training``, its torch computation in
-``trainers/`` (and a ``train_epochs`` column, for a single-agent one). A new slice: one ``Slice``
-here, and its column in ``schemas/views/scenario_slices.sql`` (a slice derived from other tables
-than that view's, as city_group and difficulty are, needs its input in both metric queries'
-``scored`` rows). A new training setting: one ``TrainingSetting`` here, what it changes in
-``trainers/variants.py``, and its flag in the ``fmae train`` commands that take it
-(``fmae_eval/commands/train.py``). ``tests/test_vocabulary.py`` checks that the rest follows.
+(``schemas/views/scenario_metrics.sql`` or ``joint_scenario_metrics.sql``); with ``training``, its
+torch computation in ``trainers/`` too. Its ``train_epochs`` (``training``, single-agent) and
+``sweep_results`` (``sweep``) columns are added from this table as the schema is applied
+(``fmae_eval/database/schema.py`` ``metric_columns``). A new slice: one ``Slice`` here, and its
+column in ``schemas/views/scenario_slices.sql`` (a slice derived from other relations than that
+view, as city_group and difficulty are, gets its input in the rows both metric queries read
+instead: the ``metric_rows`` macro, ``schemas/macros/metric_rows.sql``). A new training setting: one
+``TrainingSetting`` here, what it changes in ``trainers/variants.py``, and its flag in the
+``fmae train`` commands that take it (``fmae_eval/commands/train.py``). ``tests/test_vocabulary.py``
+checks that the rest follows.
 """
 
 from __future__ import annotations
@@ -91,8 +93,8 @@ class Slice:
     """One way to cut the scored scenarios for ``fmae metrics --by NAME``.
 
     name: the --by value and the result's column; value: SQL giving a scenario's slice value, over
-    the columns of the metric queries' ``scored`` rows (which hold every ``scenario_slices`` column,
-    plus city_group, group_order and cv_tertile); order: SQL sorting the slice values (ties: by value);
+    the columns of the rows the metric queries read (the ``metric_rows`` macro: every
+    ``scenario_slices`` column, plus city_group, group_order and cv_tertile); order: SQL sorting the slice values (ties: by value);
     title: the report's section heading; note: the report's note under it (empty: none; ``{groups}``
     stands for the city groups).
     """

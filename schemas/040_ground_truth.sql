@@ -10,8 +10,10 @@
 --            scored_ground_truth (a scenario with a scored track lacking its future gets no scored
 --            row, schemas/026_scored_ground_truth.sql says why).
 -- The focal track of an Argoverse 2 scenario is also scored (category 3), so it is one row with
--- both flags. This replaces the tables focal_ground_truth (022) and scored_ground_truth (026): as
--- this migration is applied, their rows are moved here and the two tables dropped
+-- both flags; ingest writes no row without a flag. A third task that scores other tracks adds
+-- its flag (a migration adding the column), its rows to the ingest fragment and its view.
+-- This replaces the tables focal_ground_truth (022) and scored_ground_truth (026): as this
+-- migration is applied, their rows are moved here and the two tables dropped
 -- (fmae_eval/database/schema.py BACKFILLS, fmae_eval/sql/internal/ground_truth_moved.sql), so an
 -- older file keeps its ground truth, and its metrics, without a re-ingest.
 create table ground_truth (
@@ -28,6 +30,5 @@ create table ground_truth (
     current_velocity_y   double not null,
     final_heading        double not null,   -- step 109
     x                    double[60] not null,  -- steps 50..109
-    y                    double[60] not null,
-    check (focal or scored)
+    y                    double[60] not null
 );
