@@ -40,7 +40,8 @@ def metric_rows(task: str) -> list[str]:
     """``from metric_rows(...)`` over ``task``'s per-scenario metrics view and ground truth (its Task's
     fields), with the query's ``$runs``, ``$group_names`` and ``$group_cities``."""
     spec = get_task(task)
-    return [f"from metric_rows('{spec.scenario_metrics}', '{spec.ground_truth}', $runs, $group_names, $group_cities)"]
+    return [f"from metric_rows('{spec.scenario_metrics}', '{spec.ground_truth}', {str(spec.joint).lower()}, $runs, "
+            "$group_names, $group_cities)"]
 
 
 def _lines(kind: str, arg: str | None) -> list[str]:

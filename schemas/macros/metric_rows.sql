@@ -5,10 +5,12 @@
 -- trajectory type), its city group (`group_names` / `group_cities`, one city list per name;
 -- 'other' for cities in no group) and its difficulty tertile (cv_tertile: 1 easy .. 3 hard)
 -- among the scenarios each run scored, by the constant-velocity baseline's final displacement
--- error averaged over the tracks of the task's ground truth (`truth_view`: Task.ground_truth; one
--- track, the focal one, for single-agent; every scored track for multi-agent). A slice of
--- fmae_eval/vocabulary.py SLICES reads these columns.
-create or replace macro metric_rows(metrics_view, truth_view, runs, group_names, group_cities) as table
+-- error averaged over the tracks of the task's ground truth (`truth_view`: Task.ground_truth).
+-- `joint` (Task.joint): whether that ground truth has every scored track; without, it is the
+-- focal track alone, whose constant-velocity FDE (cv_fde_m), city and source scenario_slices
+-- already holds, so the average and the second look-up are skipped (the relations below are
+-- empty then). A slice of fmae_eval/vocabulary.py SLICES reads these columns.
+create or replace macro metric_rows(metrics_view, truth_view, joint, runs, group_names, group_cities) as table
 with groups as (
     select unnest(group_names) as city_group, unnest(group_cities) as cities
 ),
@@ -26,20 +28,27 @@ cv as (
             + (current_y + future_s * current_velocity_y - y[av2_future_num_timesteps()]) ^ 2
         )) as cv_avg_fde_m
     from query_table(truth_view), (select av2_future_num_timesteps() / av2_sampling_hz() as future_s)
+    where joint
     group by scenario_id
+),
+
+places as (  -- a scenario whose focal track has no ground truth has no scenario_slices row
+    select scenario_id, city, source
+    from scenarios
+    where joint
 )
 
 select
     m.*,
-    s.city,
-    s.source,
+    coalesce(v.city, p.city) as city,
+    coalesce(v.source, p.source) as source,
     v.* exclude (scenario_id, city, source),
     coalesce(g.city_group, 'other') as city_group,
     coalesce(g.group_order, 1000) as group_order,
-    ntile(3) over (partition by m.run order by cv.cv_avg_fde_m, m.scenario_id) as cv_tertile
+    ntile(3) over (partition by m.run order by coalesce(cv.cv_avg_fde_m, v.cv_fde_m), m.scenario_id) as cv_tertile
 from query_table(metrics_view) m
-join scenarios s using (scenario_id)
-join cv using (scenario_id)
 left join scenario_slices v using (scenario_id)
-left join city_groups g on g.city = s.city
+left join places p using (scenario_id)
+left join cv using (scenario_id)
+left join city_groups g on g.city = coalesce(v.city, p.city)
 where list_contains(runs, m.run);
