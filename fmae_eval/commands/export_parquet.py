@@ -22,7 +22,7 @@ def export_parquet(
 ) -> None:
     """Write every table of the database as Parquet files in OUT, hive-partitioned.
 
-    scenarios, object_states, lane_segments, focal_ground_truth and scenario_features are
+    scenarios, object_states, lane_segments and scenario_features are
     partitioned by the scenario's split and city (`object_states/split=val/city=austin/...`),
     predictions by run, the other tables are one file each; `_fmae_export.json` lists every table's
     columns and types. Spark, Trino, polars or DuckDB read the folder as it is (local or copied to
