@@ -9,10 +9,10 @@ from pathlib import Path
 
 import duckdb
 
-from fmae_eval import constants, sql
+from fmae_eval import constants, sql, vocabulary
 from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError, first_line
-from fmae_eval.tasks import MULTI_AGENT, TASKS, Task
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS, Task
 
 # Constants the SQL reads as macros (`select av2_miss_threshold_m()`), from their one Python definition.
 SQL_CONSTANTS: dict[str, int | float] = {
@@ -62,13 +62,32 @@ def _define_constants(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
 
 
 def _backfill_scored_ground_truth(con: duckdb.DuckDBPyConnection) -> None:
-    """Migration 026: the scored tracks' ground truth of the scenarios already ingested, by the
-    fragment ingest runs on each batch (here over the whole object_states)."""
+    """Migration 026: the scored tracks' ground truth of the scenarios already ingested, the scored
+    rows of the ground-truth fragment ingest runs on each batch (here over the whole object_states)."""
+    con.execute("create or replace temporary view _fmae_scenarios as select * from scenarios")
     con.execute("create or replace temporary view _fmae_object_states as select * from object_states")
     try:
-        con.execute(sql.internal("scored_ground_truth"))
+        con.execute("insert into scored_ground_truth (scenario_id, track_id, object_type, object_category, "
+                    "current_x, current_y, current_velocity_x, current_velocity_y, x, y) "
+                    "select scenario_id, track_id, object_type, object_category, current_x, current_y, "
+                    f"current_velocity_x, current_velocity_y, x, y from ({sql.internal('ground_truth')}) where scored")
     finally:
         con.execute("drop view if exists _fmae_object_states")
+        con.execute("drop view if exists _fmae_scenarios")
+
+
+def _move_ground_truth(con: duckdb.DuckDBPyConnection) -> None:
+    """Migration 040: the rows of the tables focal_ground_truth and scored_ground_truth moved into
+    ground_truth, then the two tables dropped (views of the same names replace them)."""
+    for table in ("focal_ground_truth", "scored_ground_truth"):
+        con.execute(f"create or replace temporary view _fmae_{table} as select * from main.{table}")
+    try:
+        con.execute(f"insert into ground_truth {sql.internal('ground_truth_moved')}")
+    finally:
+        for table in ("focal_ground_truth", "scored_ground_truth"):
+            con.execute(f"drop view if exists _fmae_{table}")
+    for table in ("focal_ground_truth", "scored_ground_truth"):
+        con.execute(f"drop table main.{table}")
 
 
 def rescore_rows(con: duckdb.DuckDBPyConnection, task: Task, scenarios_relation: str | None = None) -> None:
@@ -88,7 +107,7 @@ def rescore_rows(con: duckdb.DuckDBPyConnection, task: Task, scenarios_relation:
     try:
         con.execute(f"""
             update {table} p set ade_m = e.ade_m, fde_m = e.fde_m
-            from ({sql.internal(task.error_fragment)}) e
+            from ({sql.prediction_errors(task)}) e
             where p.run = e.run and p.scenario_id = e.scenario_id and p.track_id = e.track_id
               and p.mode = e.mode
         """)
@@ -103,8 +122,27 @@ def _backfill_joint_prediction_errors(con: duckdb.DuckDBPyConnection) -> None:
 
 # Migrations whose new table or columns derive from rows the file already holds: filled in the
 # migration's own transaction, right after its DDL (the SQL constants are defined before any
-# migration runs, so the fragments can use them).
-BACKFILLS = {26: _backfill_scored_ground_truth, 27: _backfill_joint_prediction_errors}
+# migration runs, so the fragments can use them); 040 also drops the two tables it replaces.
+BACKFILLS = {26: _backfill_scored_ground_truth, 27: _backfill_joint_prediction_errors, 40: _move_ground_truth}
+
+
+def metric_columns() -> dict[str, tuple[str, ...]]:
+    """The tables holding one column per metric, named as the metric, and those columns, from the
+    vocabulary (fmae_eval/vocabulary.py METRICS): train_epochs has the single-agent metrics training
+    validation computes (`training`), sweep_results those of the sweep table (`sweep`)."""
+    return {"train_epochs": vocabulary.metric_names(SINGLE_AGENT, training=True),
+            "sweep_results": tuple(m.name for m in vocabulary.METRICS if m.sweep)}
+
+
+def missing_metric_columns(con: duckdb.DuckDBPyConnection) -> list[tuple[str, str]]:
+    """(table, column) of each metric column (`metric_columns`) an existing table lacks: a metric
+    added to the vocabulary since the file was made."""
+    have = {(t.lower(), c.lower()) for t, c in con.execute(
+        "select table_name, column_name from information_schema.columns where table_schema = 'main' "
+        "and table_catalog = current_database()").fetchall()}
+    tables = {t for t, _ in have}
+    return [(table, column) for table, columns in metric_columns().items() if table in tables
+            for column in columns if (table, column.lower()) not in have]
 
 
 def pending_migrations(con: duckdb.DuckDBPyConnection) -> list[int]:
@@ -146,8 +184,9 @@ def define_sql_objects(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
 
 
 def apply_schema(con: duckdb.DuckDBPyConnection, path: Path | str = "") -> list[int]:
-    """Applies the migrations not yet recorded in ``schema_version``, then the constants and
-    views; returns the versions applied."""
+    """Applies the migrations not yet recorded in ``schema_version``, then adds the metric columns
+    a table lacks (`missing_metric_columns`: a new metric needs no migration of its own), then the
+    constants and views; returns the versions applied."""
     con.execute(
         "create table if not exists schema_version ("
         " version integer primary key, name varchar not null, applied_at timestamp not null)"
@@ -171,5 +210,7 @@ def apply_schema(con: duckdb.DuckDBPyConnection, path: Path | str = "") -> list[
             raise FmaeError(f"{migration.origin}: failed to apply to {path}: {first_line(exc)}") from exc
         applied.append(migration.version)
     with transaction(con):
+        for table, column in missing_metric_columns(con):
+            con.execute(f'alter table {table} add column "{column}" double')
         define_sql_objects(con, temporary=False)
     return applied
