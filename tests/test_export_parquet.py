@@ -58,7 +58,8 @@ def test_duckdb_reads_the_folder_as_hive_partitioned_parquet(exported) -> None:
                                   ).fetchall()
     plain = duckdb.connect()  # no fmae: what any engine sees
     for split, city in cities:
-        assert (out / "object_states" / f"split={split}" / f"city={city}").is_dir()
+        for table in ("object_states", "ground_truth"):  # scenario-keyed tables go by their scenario's split and city
+            assert (out / table / f"split={split}" / f"city={city}").is_dir(), table
     for table, count in counts.items():
         files = str(out / table / "**" / "*.parquet")
         assert plain.execute(f"select count(*) from read_parquet('{files}', hive_partitioning = true)"

@@ -49,8 +49,7 @@ from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.files import display_path, owned_prefix, remove_orphans
 from fmae_eval.version import __version__
 
-SCENARIO_KEYED = ("scenarios", "object_states", "lane_segments", "focal_ground_truth", "scored_ground_truth",
-                  "scenario_features")
+SCENARIO_KEYED = ("scenarios", "object_states", "lane_segments", "ground_truth", "scenario_features")
 BY_RUN_TABLES = ("predictions", "joint_predictions")  # forecasts, partitioned by run
 BY_SCENARIO = ("split", "city")
 BY_RUN = ("run",)
