@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -191,8 +192,14 @@ def test_finetune_reads_the_init_checkpoint_once(db: Path, tmp_path: Path, monke
     reads = []
     load = torch.load
 
+    def is_init(f) -> bool:  # a path, or a file opened on it (checkpoints are read through open_regular)
+        if isinstance(f, (str, Path)):
+            return Path(f).resolve() == init.resolve()
+        status, wanted = os.fstat(f.fileno()), os.stat(init)
+        return (status.st_dev, status.st_ino) == (wanted.st_dev, wanted.st_ino)
+
     def counting_load(f, *args, **kwargs):
-        if isinstance(f, (str, Path)) and Path(f).resolve() == init.resolve():
+        if is_init(f):
             reads.append(f)
         return load(f, *args, **kwargs)
 
