@@ -4,7 +4,8 @@
   (``fast_multiagent``), over the rewrites in ``agent_inference``, ``lane_inference``,
   ``encoder_inference`` and ``inference`` (eval mode, no autograd);
 - training: ``training_forward(model)`` (``train_fast``), over ``train_embeddings``: the train-mode
-  forward with autograd, the same losses and RNG draws as the model's own ``forward``.
+  forward with autograd, the same losses and RNG draws as the model's own ``forward``;
+- ``submodules``: typed views of the networks' module containers, for the type checker.
 
 Each computes the same function of the same parameters as the reference, up to float rounding, and
 falls back to the reference where its rewrite does not apply.

@@ -37,13 +37,16 @@ from fmae_eval.models.fast.inference import (
     conv_weight_as_linear,
     softmax_,
 )
+from fmae_eval.models.fast.submodules import lateral_convs, level_blocks, pyramid_levels
 from fmae_eval.models.nets.agent_embedding import (
     CONV_KERNEL,
     CONV_PADDING,
     DOWNSAMPLE_STRIDE,
     AgentEmbedding,
     NALayer,
+    NALevel,
 )
+from fmae_eval.models.nets.layers import Mlp
 
 
 def window_start(query: int, length: int, kernel: int) -> int:
@@ -99,7 +102,7 @@ def compose_head(module: AgentEmbedding, lengths: list[int],
         _accumulate(carried, p, fpn_weight[:, :, w])
     levels = []
     for i, length in enumerate(lengths):
-        lateral = module.lateral_convs[i]
+        lateral = lateral_convs(module)[i]
         weight = lateral.weight.to(dtype)
         per_position: dict[int, Tensor] = {}
         for t, coef in carried.items():
@@ -131,10 +134,11 @@ class LevelPlan:
 def plan(module: AgentEmbedding, length: int, head: list[HeadLevel]) -> list[LevelPlan]:
     """Per level, the suffix each block must compute for the positions `head` reads (see the module docstring)."""
     lengths = level_lengths(length, len(module.levels))
+    pyramid = pyramid_levels(module)
     levels: list[LevelPlan] = []
     next_needs: int | None = None  # first input position the next level reads
     for i in reversed(range(len(lengths))):
-        level_length, blocks = lengths[i], module.levels[i].blocks
+        level_length, blocks = lengths[i], level_blocks(pyramid[i])
         kernel = blocks[0].attn.kernel_size
         start = min(head[i].positions) if head[i].positions else level_length - 1
         if next_needs is not None:
@@ -187,6 +191,11 @@ def _block_weights(block: NALayer) -> BlockWeights:
     )
 
 
+# per sequence length: the level plans, each level's band masks per block, the composed head's levels,
+# its weight and its bias (see ``_for_length``)
+Prepared = tuple[list[LevelPlan], list[list[Tensor]], list[HeadLevel], Tensor, Tensor]
+
+
 @dataclass
 class PyramidWeights:
     """Derived weights of one parameter state; plans and masks are filled per sequence length."""
@@ -196,16 +205,15 @@ class PyramidWeights:
     downsample: list[Tensor | None]
     lateral_dim: int
     dtype: torch.dtype
-    per_length: dict[int, tuple[list[LevelPlan], list[list[Tensor]], list[HeadLevel], Tensor, Tensor]] = field(
-        default_factory=dict
-    )
+    per_length: dict[int, Prepared] = field(default_factory=dict)
 
 
 def _build(module: AgentEmbedding) -> PyramidWeights:
-    qkv = [[_block_weights(block) for block in level.blocks] for level in module.levels]
-    downsample = [
+    levels = pyramid_levels(module)
+    qkv = [[_block_weights(block) for block in level_blocks(level)] for level in levels]
+    downsample: list[Tensor | None] = [
         None if level.downsample is None else conv_weight_as_linear(level.downsample.reduction.weight)
-        for level in module.levels
+        for level in levels
     ]
     return PyramidWeights(
         tokenizer=conv_weight_as_linear(module.embed.proj.weight),
@@ -216,18 +224,18 @@ def _build(module: AgentEmbedding) -> PyramidWeights:
     )
 
 
-def _for_length(module: AgentEmbedding, weights: PyramidWeights, length: int):
+def _for_length(module: AgentEmbedding, weights: PyramidWeights, length: int) -> Prepared:
     if length not in weights.per_length:
         with torch.inference_mode(False), torch.no_grad():
             lengths = level_lengths(length, len(module.levels))
             head, bias = compose_head(module, lengths)
             levels = plan(module, length, head)
-            masks = []
-            for level, level_plan in zip(module.levels, levels):
+            masks: list[list[Tensor]] = []
+            for level, level_plan in zip(pyramid_levels(module), levels):
                 masks.append([] if level_plan.full else [
                     band_mask(block.attn.rpb, level_plan.length, block.attn.kernel_size,
                               level_plan.starts[d], level_plan.starts[d + 1])
-                    for d, block in enumerate(level.blocks)
+                    for d, block in enumerate(level_blocks(level))
                 ])
             device = module.fpn_conv.weight.device
             head_weight = torch.cat([h.weight for h in head], dim=1).to(weights.dtype).to(device)
@@ -252,7 +260,7 @@ def _na_block(block: NALayer, weights: BlockWeights, mask: Tensor, x: Tensor, sk
     return _mlp_residual_(block.mlp, block.norm2(x), x)
 
 
-def _mlp_residual_(mlp, normed: Tensor, x: Tensor) -> Tensor:
+def _mlp_residual_(mlp: Mlp, normed: Tensor, x: Tensor) -> Tensor:
     """``x + mlp(normed)`` into ``x`` (contiguous): fc2 accumulates onto x, no separate sum."""
     hidden = mlp.act(mlp.fc1(normed))
     if mlp.fc2.bias is not None:
@@ -261,9 +269,9 @@ def _mlp_residual_(mlp, normed: Tensor, x: Tensor) -> Tensor:
     return x
 
 
-def _level_width(level, level_plan: LevelPlan) -> int:
+def _level_width(level: NALevel, level_plan: LevelPlan) -> int:
     """Floats per row of the largest activation of one level (to size chunks)."""
-    block = level.blocks[0]
+    block = level_blocks(level)[0]
     keys = level_plan.length - level_plan.starts[0]
     queries = level_plan.length - level_plan.starts[1] if len(level_plan.starts) > 1 else keys
     return max(block.mlp.fc1.out_features * queries, block.attn.num_heads * queries * keys,
@@ -273,25 +281,25 @@ def _level_width(level, level_plan: LevelPlan) -> int:
 def _run_level(module: AgentEmbedding, weights: PyramidWeights, masks: list[Tensor], i: int,
                level_plan: LevelPlan, h: Tensor) -> Tensor:
     """Level i's blocks on its input suffix (rows, L - starts[0], dim) -> output suffix."""
-    level = module.levels[i]
+    blocks = level_blocks(pyramid_levels(module)[i])
     if level_plan.full:
-        for block in level.blocks:
+        for block in blocks:
             h = block(h)
         return h
     starts = level_plan.starts
-    for d, block in enumerate(level.blocks):
+    for d, block in enumerate(blocks):
         h = _na_block(block, weights.qkv[i][d], masks[d], h, starts[d + 1] - starts[d])
     return h
 
 
-def _pyramid(module: AgentEmbedding, weights: PyramidWeights, prepared, x: Tensor) -> Tensor:
+def _pyramid(module: AgentEmbedding, weights: PyramidWeights, prepared: Prepared, x: Tensor) -> Tensor:
     """Level by level over all rows, each level in cache-sized chunks of rows."""
     levels, masks, head, head_weight, head_bias = prepared
     length = x.shape[1]
     h = conv1d_channels_last(x, 0, length, weights.tokenizer, module.embed.proj.bias, 1, CONV_PADDING,
                              levels[0].starts[0], length)
     features = []
-    for i, (level, level_plan) in enumerate(zip(module.levels, levels)):
+    for i, (level, level_plan) in enumerate(zip(pyramid_levels(module), levels)):
         step = chunk_rows(h, _level_width(level, level_plan))
         if step >= h.shape[0]:
             h = _run_level(module, weights, masks[i], i, level_plan, h)
@@ -306,9 +314,10 @@ def _pyramid(module: AgentEmbedding, weights: PyramidWeights, prepared, x: Tenso
             else:
                 picked = h[:, [p - out_start for p in positions]]
             features.append(module.level_norm(i)(picked).flatten(1))
-        if level.downsample is not None:
+        downsample = weights.downsample[i]
+        if level.downsample is not None and downsample is not None:  # both or neither (``_build``)
             nxt = levels[i + 1]
-            h = conv1d_channels_last(h, out_start, level_plan.length, weights.downsample[i], None,
+            h = conv1d_channels_last(h, out_start, level_plan.length, downsample, None,
                                      DOWNSAMPLE_STRIDE, CONV_PADDING, nxt.starts[0], nxt.length)
             h = level.downsample.norm(h)
     return F.linear(torch.cat(features, dim=1), head_weight, head_bias)

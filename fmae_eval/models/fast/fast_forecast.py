@@ -18,15 +18,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
 from fmae_eval.models.constants import FOCAL_AGENT
 from fmae_eval.models.fast import encoder_inference
 from fmae_eval.models.fast.agent_inference import agent_embedding_fast
 from fmae_eval.models.fast.lane_inference import lane_embedding_fast
+from fmae_eval.models.fast.submodules import transformer_blocks
 from fmae_eval.models.nets import scene
 from fmae_eval.models.nets.forecast import ForecastModel
+from fmae_eval.models.nets.multiagent import MultiAgentModel
 
 
 @dataclass(frozen=True)
@@ -39,10 +41,11 @@ class PackedScene:
     valid: Tensor  # (B, N + L) the real agent slots, then the real lane slots
 
 
-def embed_packed(model: nn.Module, batch: scene.Batch, agents: Tensor) -> PackedScene:
+def embed_packed(model: ForecastModel | MultiAgentModel, batch: scene.Batch, agents: Tensor) -> PackedScene:
     """The encoder's input tokens of the real ``agents`` (B, N) and real lanes of ``batch``, computed
     by the exact embedding rewrites from the parameters of ``model`` (a ``ForecastModel`` or a model
-    with its encoder's modules: hist_embed, lane_embed, actor_type_embed, lane_type_embed, pos_embed)."""
+    with its encoder's modules, the ``MultiAgentModel``: hist_embed, lane_embed, actor_type_embed,
+    lane_type_embed, pos_embed)."""
     lanes = scene.lane_valid(batch)
     num_agents = agents.shape[1]
     valid = torch.cat([agents, lanes], dim=1)
@@ -99,7 +102,7 @@ class FastForecaster:
         device_type = first.device.type if first is not None else "cpu"
         return (
             not torch.is_autocast_enabled(device_type)
-            and all(encoder_inference.supports_fast_path(block) for block in model.blocks)
+            and all(encoder_inference.supports_fast_path(block) for block in transformer_blocks(model.blocks))
             and bool(scene.agent_valid(batch)[:, FOCAL_AGENT].all())
         )
 
@@ -122,9 +125,10 @@ class FastForecaster:
         query_layout = encoder_inference.PackedLayout(
             batch_size, query_width, layout.scenario[queries], layout.rank[queries], layout.key_mask
         )
-        for block in model.blocks[:-1]:
+        blocks = transformer_blocks(model.blocks)
+        for block in blocks[:-1]:
             tokens = encoder_inference.block_fast(block, tokens, layout)
-        tokens = encoder_inference.block_fast(model.blocks[-1], tokens, layout, queries, query_layout)
+        tokens = encoder_inference.block_fast(blocks[-1], tokens, layout, queries, query_layout)
         tokens = model.norm(tokens)  # (queries, dim), in the order of ``queries``
 
         if focal_only:

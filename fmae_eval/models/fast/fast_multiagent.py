@@ -15,6 +15,7 @@ from torch import Tensor
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
 from fmae_eval.models.fast import encoder_inference
 from fmae_eval.models.fast.fast_forecast import embed_packed
+from fmae_eval.models.fast.submodules import linear_layer, transformer_blocks
 from fmae_eval.models.nets import scene
 from fmae_eval.models.nets.multiagent import MultiAgentModel
 
@@ -35,7 +36,7 @@ class FastMultiAgent:
         first = next(model.parameters(), None)
         device_type = first.device.type if first is not None else "cpu"
         return not torch.is_autocast_enabled(device_type) and all(
-            encoder_inference.supports_fast_path(block) for block in model.blocks)
+            encoder_inference.supports_fast_path(block) for block in transformer_blocks(model.blocks))
 
     @torch.no_grad()
     def forecast(self, batch: scene.Batch, agents: Tensor | None = None) -> dict[str, Tensor]:
@@ -51,7 +52,7 @@ class FastMultiAgent:
         batch_size, num_agents = real.shape
         packed = embed_packed(model, batch, real)
         tokens, layout, packed_index, valid = packed.tokens, packed.layout, packed.packed_index, packed.valid
-        for block in model.blocks:  # every token: the world logits read the mean of all of them
+        for block in transformer_blocks(model.blocks):  # every token: the world logits read the mean of all of them
             tokens = encoder_inference.block_fast(block, tokens, layout)
         tokens = model.norm(tokens)
 
@@ -62,7 +63,7 @@ class FastMultiAgent:
         pi = model.prob_decoder(worlds).squeeze(-1)
 
         mlp = model.traj_decoder.mlp
-        first, rest = mlp[0], mlp[1:]
+        first, rest = linear_layer(mlp, 0), mlp[1:]
         rows = packed_index[:, :num_agents][wanted]  # (A,) packed rows of the agents asked for
         token_part = tokens[rows] @ first.weight[:, :dim].t()  # (A, hidden), once for all worlds
         world_part = one_hot @ first.weight[:, dim:].t() + first.bias  # (K, hidden)

@@ -99,7 +99,9 @@ def softmax_(x: Tensor) -> Tensor:
 
 
 def batchnorm_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
-    """Eval-mode BatchNorm as y = x * scale + shift (float64)."""
+    """Eval-mode BatchNorm as y = x * scale + shift (float64); it must have running statistics."""
+    if bn.running_mean is None or bn.running_var is None:
+        raise ValueError("an eval-mode BatchNorm without running statistics has no affine form")
     mean = bn.running_mean.double()
     inv_std = torch.rsqrt(bn.running_var.double() + bn.eps)
     weight = bn.weight.double() if bn.weight is not None else torch.ones_like(mean)

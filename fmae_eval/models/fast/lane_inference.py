@@ -14,19 +14,20 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from fmae_eval.models.fast.inference import batchnorm_affine, cached, chunk_rows
+from fmae_eval.models.fast.submodules import pointnet_stage
 from fmae_eval.models.nets.layers import LaneEmbedding
 
 
 def folds_batchnorm(module: LaneEmbedding) -> bool:
     """Both BatchNorms have running statistics (what eval mode normalises with)."""
     return all(m.track_running_stats and m.running_mean is not None
-               for m in (module.first_conv[1], module.second_conv[1]))
+               for m in (pointnet_stage(module.first_conv)[1], pointnet_stage(module.second_conv)[1]))
 
 
 def _fast_weights(module: LaneEmbedding) -> tuple[Tensor, ...]:
     """The eval-mode PointNet as four affine maps (see ``lane_embedding_fast``), folded in float64."""
-    conv1, bn1, _, conv2 = module.first_conv
-    conv3, bn2, _, conv4 = module.second_conv
+    conv1, bn1, _, conv2 = pointnet_stage(module.first_conv)
+    conv3, bn2, _, conv4 = pointnet_stage(module.second_conv)
     dtype = conv1.weight.dtype
 
     def affine(conv: nn.Conv1d) -> tuple[Tensor, Tensor]:

@@ -33,6 +33,7 @@ from fmae_eval.models.fast.agent_inference import (
     plan,
 )
 from fmae_eval.models.fast.inference import conv1d_channels_last, conv_weight_as_linear
+from fmae_eval.models.fast.submodules import level_blocks, pointnet_stage, pyramid_levels
 from fmae_eval.models.nets.agent_embedding import (
     CONV_PADDING,
     DOWNSAMPLE_STRIDE,
@@ -57,21 +58,23 @@ def _bn_train(bn: nn.BatchNorm1d, x: Tensor, constant: Tensor, constant_count: i
     if bn.weight is not None:
         scale = scale * bn.weight
     shift = -mean * scale if bn.bias is None else bn.bias - mean * scale
-    if bn.track_running_stats and bn.running_mean is not None:
+    # tracking running statistics means all three buffers exist (torch's _NormBase)
+    running_mean, running_var, batches = bn.running_mean, bn.running_var, bn.num_batches_tracked
+    if bn.track_running_stats and running_mean is not None and running_var is not None and batches is not None:
         with torch.no_grad():
-            bn.num_batches_tracked.add_(1)
-            factor = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
-            bn.running_mean.mul_(1.0 - factor).add_(mean.detach(), alpha=factor)
+            batches.add_(1)
+            factor = 1.0 / float(batches) if bn.momentum is None else bn.momentum
+            running_mean.mul_(1.0 - factor).add_(mean.detach(), alpha=factor)
             unbiased = var.detach() * (count / max(count - 1, 1))
-            bn.running_var.mul_(1.0 - factor).add_(unbiased, alpha=factor)
+            running_var.mul_(1.0 - factor).add_(unbiased, alpha=factor)
     return torch.addcmul(shift, x, scale), torch.addcmul(shift, constant, scale)
 
 
 def lane_embedding_train(module: LaneEmbedding, points: Tensor, padded_slots: int) -> Tensor:
     """Train-mode ``module`` over (rows, P, in) real lanes, its BatchNorm statistics also counting
     ``padded_slots`` zero-input lane slots (whose outputs are not returned). -> (rows, out)."""
-    conv1, bn1, _, conv2 = module.first_conv
-    conv3, bn2, _, conv4 = module.second_conv
+    conv1, bn1, _, conv2 = pointnet_stage(module.first_conv)
+    conv3, bn2, _, conv4 = pointnet_stage(module.second_conv)
     rows, num_points = points.shape[:2]
     padded_points = padded_slots * num_points
     if rows == 0 and padded_points == 0:
@@ -123,13 +126,13 @@ def agent_embedding_train(module: AgentEmbedding, x: Tensor) -> Tensor:
     h = conv1d_channels_last(x, 0, length, conv_weight_as_linear(module.embed.proj.weight), module.embed.proj.bias,
                              1, CONV_PADDING, levels[0].starts[0], length)
     features = []
-    for i, (level, level_plan) in enumerate(zip(module.levels, levels)):
+    for i, (level, level_plan) in enumerate(zip(pyramid_levels(module), levels)):
         if level_plan.full:
-            for block in level.blocks:
+            for block in level_blocks(level):
                 h = block(h)
         else:
             starts = level_plan.starts
-            for d, block in enumerate(level.blocks):
+            for d, block in enumerate(level_blocks(level)):
                 mask = band_mask(block.attn.rpb, level_plan.length, block.attn.kernel_size, starts[d], starts[d + 1])
                 h = _na_block_train(block, mask, h, starts[d + 1] - starts[d])
         out_start = level_plan.starts[-1]

@@ -44,6 +44,7 @@ from fmae_eval.constants import (
 )
 from fmae_eval.models.constants import FOCAL_AGENT
 from fmae_eval.models.fast.encoder_inference import supports_fast_path
+from fmae_eval.models.fast.submodules import transformer_blocks
 from fmae_eval.models.fast.train_embeddings import (
     agent_embedding_train,
     lane_embedding_train,
@@ -55,7 +56,7 @@ from fmae_eval.models.nets.masking import SceneMask
 from fmae_eval.models.nets.pretrain import PretrainModel
 
 
-def applies(model: nn.Module, batch: scene.Batch) -> bool:
+def applies(model: ForecastModel | PretrainModel, batch: scene.Batch) -> bool:
     """Whether the fast path computes this model's train-mode forward for this batch."""
     first = next(model.parameters(), None)
     device_type = first.device.type if first is not None else "cpu"
@@ -140,7 +141,7 @@ def block_train(block: TransformerBlock, x: Tensor, layout: Packed) -> Tensor:
     return x + _drop_path(block.drop_path2, block.mlp(block.norm2(x)), layout.scenario, layout.batch)
 
 
-def _lane_tokens(model: nn.Module, batch: scene.Batch) -> Tensor:
+def _lane_tokens(model: ForecastModel | PretrainModel, batch: scene.Batch) -> Tensor:
     """(real lanes, dim) lane embeddings, BatchNorm statistics as the reference takes them."""
     lanes = scene.lane_valid(batch)
     padded = 0 if model.config.encoder.bn_real_lanes_only else int(lanes.numel() - lanes.sum())
@@ -169,7 +170,7 @@ def _in_order(parts: list[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
     return torch.cat([r for _, r in parts]).index_select(0, order), valid
 
 
-def forecast_forward(model: nn.Module, batch: scene.Batch) -> dict[str, Tensor]:
+def forecast_forward(model: ForecastModel, batch: scene.Batch) -> dict[str, Tensor]:
     """``ForecastModel.forward`` in train mode (see the module docstring)."""
     agents, lanes = scene.agent_valid(batch), scene.lane_valid(batch)
     batch_size, num_agents = agents.shape
@@ -180,7 +181,7 @@ def forecast_forward(model: nn.Module, batch: scene.Batch) -> dict[str, Tensor]:
     positions = torch.cat([scene.agent_position_features(batch), scene.lane_position_features(batch)], dim=1)
     tokens = tokens + model.pos_embed(positions[valid])
     layout = pack(valid)
-    for block in model.blocks:
+    for block in transformer_blocks(model.blocks):
         tokens = block_train(block, tokens, layout)
 
     counts = valid.sum(dim=1)
@@ -207,7 +208,7 @@ def _encoder_padding_bias(mask: SceneMask, dtype: torch.dtype) -> Tensor:
     return torch.where(padded > 0, bias, float("-inf")).to(dtype)
 
 
-def pretrain_forward(model: nn.Module, batch: scene.Batch, mask: SceneMask) -> dict[str, Tensor]:
+def pretrain_forward(model: PretrainModel, batch: scene.Batch, mask: SceneMask) -> dict[str, Tensor]:
     """``PretrainModel.forward`` in train mode for a given mask (see the module docstring)."""
     agents, lanes = scene.agent_valid(batch), scene.lane_valid(batch)
     with_future = scene.has_future(batch)
@@ -241,7 +242,7 @@ def pretrain_forward(model: nn.Module, batch: scene.Batch, mask: SceneMask) -> d
                         torch.cat([layout.slot, pad_slots * layout.width + counts[pad_slots]]), layout.key_bias,
                         in_slot_order=False)
         encoded = torch.cat([encoded, encoded.new_zeros(pad_slots.shape[0], dim)])
-    for block in model.blocks:
+    for block in transformer_blocks(model.blocks):
         encoded = block_train(block, encoded, layout)
     encoded = model.decoder_embed(model.norm(encoded[: int(visible.sum())]))
 
@@ -255,7 +256,7 @@ def pretrain_forward(model: nn.Module, batch: scene.Batch, mask: SceneMask) -> d
     decoded = decoded.index_put((visible.nonzero().squeeze(1),), encoded)
     decoded = decoded + model.decoder_pos_embed(positions)
     layout = pack(exists)
-    for block in model.decoder_blocks:
+    for block in transformer_blocks(model.decoder_blocks):
         decoded = block_train(block, decoded, layout)
     decoded = model.decoder_norm(decoded)
     assert decoded.shape[0] == num_tokens
@@ -292,13 +293,14 @@ class FastTraining(nn.Module):
         if not applies(model, batch):
             return model(batch, *args, **kwargs)
         if isinstance(model, PretrainModel):
-            return self._pretrain(batch, *args, **kwargs)
+            return _pretrain(model, batch, *args, **kwargs)
         return forecast_forward(model, batch)
 
-    def _pretrain(self, batch: scene.Batch, mask: SceneMask | None = None,
-                  generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        model = self.model
-        return pretrain_forward(model, batch, model.mask_for(batch, mask, generator))
+
+def _pretrain(model: PretrainModel, batch: scene.Batch, mask: SceneMask | None = None,
+              generator: torch.Generator | None = None) -> dict[str, Tensor]:
+    """``pretrain_forward`` with the mask ``model.forward`` would use (``mask`` checked, or one drawn)."""
+    return pretrain_forward(model, batch, model.mask_for(batch, mask, generator))
 
 
 def training_forward(model: nn.Module) -> nn.Module:
