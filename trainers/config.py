@@ -133,7 +133,7 @@ class TrainConfig:
                 value = config_to_dict(value)
             elif isinstance(value, (Path, Database)):
                 value = str(value)
-            elif dataclasses.is_dataclass(value):
+            elif dataclasses.is_dataclass(value) and not isinstance(value, type):
                 value = dataclasses.asdict(value)
             out[f.name] = value
         if self.task != SINGLE_AGENT:  # runs of the default task keep the keys of runs made before tasks existed

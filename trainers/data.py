@@ -284,7 +284,7 @@ def per_rank_batch_size(batch_size: int, dist: Dist) -> int:
 def train_loader(data: ScenarioSamples, batch_size: int, dist: Dist, seed: int, workers: int) -> DataLoader:
     """Workers are started afresh each epoch (not persistent): each epoch then draws from the RNG alike,
     so a resumed run matches an uninterrupted one."""
-    sampler = DistributedSampler(data, num_replicas=dist.world_size, rank=dist.rank, shuffle=True, seed=seed)
+    sampler: DistributedSampler[int] = DistributedSampler(data, num_replicas=dist.world_size, rank=dist.rank, shuffle=True, seed=seed)
     return DataLoader(
         data,
         batch_size=per_rank_batch_size(batch_size, dist),

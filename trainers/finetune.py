@@ -14,6 +14,7 @@ which the run's ``TrainConfig.init_checkpoint`` carries to ``transfer_encoder``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +31,7 @@ from fmae_eval.models.checkpoint import (
     LoadedCheckpoint,
     load_pretrained_encoder,
 )
+from fmae_eval.models.config import EncoderConfig
 from fmae_eval.models.sizes import (
     PAPER_DROP_PATH,
     forecast_config_for_encoder,
@@ -37,7 +39,9 @@ from fmae_eval.models.sizes import (
 )
 from fmae_eval.tasks import SINGLE_AGENT, get_task
 
-CONFIG_FOR_ENCODER = {"forecast": forecast_config_for_encoder, "multiagent": multiagent_config_for_encoder}
+CONFIG_FOR_ENCODER: dict[str, Callable[[EncoderConfig, float], ForecastConfig | MultiAgentConfig]] = {
+    "forecast": forecast_config_for_encoder, "multiagent": multiagent_config_for_encoder,
+}
 """Model kind (Task.model_kind) -> the sized forecasting config that fits a pre-trained encoder."""
 
 

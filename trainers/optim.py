@@ -26,7 +26,8 @@ DECAYED_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.MultiheadAtten
 
 def decay_split(model: nn.Module) -> tuple[list[str], list[str]]:
     """(decayed, undecayed) parameter names of ``model``; every trainable parameter in exactly one."""
-    decayed, undecayed = [], []
+    decayed: list[str] = []
+    undecayed: list[str] = []
     for module_name, module in model.named_modules():
         for param_name, param in module.named_parameters(recurse=False):
             if not param.requires_grad:

@@ -7,7 +7,7 @@ runs any phase the same way.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from typing import Any, Callable, Iterable
 
 import torch
 from torch import Tensor, nn
@@ -22,7 +22,7 @@ from trainers.metrics import MetricSums
 PRETRAIN_TERMS = ("future_loss", "history_loss", "lane_loss")
 VAL_MASK_SEED = 20230607  # pre-training validation hides the same tokens every epoch
 
-Batches = Iterable[dict[str, object]]
+Batches = Iterable[dict[str, Any]]  # collated batches, as ``collate`` returns them
 
 
 @dataclass(frozen=True)

@@ -21,17 +21,18 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import torch
 from rich.console import Console
 from rich.markup import escape
 from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DistributedSampler
 
 from fmae_eval import distributed
 from fmae_eval.distributed import Dist
 from fmae_eval.errors import FmaeError
-from fmae_eval.models import fast, save_checkpoint
+from fmae_eval.models import ForecastModel, MultiAgentModel, fast, save_checkpoint
 from trainers import data as data_module
 from trainers.config import TrainConfig, config_json
 from trainers.data import (
@@ -241,6 +242,7 @@ def _build(config: TrainConfig, dist: Dist, console: Console) -> _Model:
     if config.init is not None:
         # the checkpoint the command read (read_init) is not read again; a config made without it reads it here
         init = config.init if config.init_checkpoint is None else config.init_checkpoint
+        assert isinstance(raw_model, (ForecastModel, MultiAgentModel))  # TrainConfig: --init is fine-tuning's
         transfer, init_format = transfer_encoder(raw_model, init, config.allow_partial_init)
         report = transfer_report(transfer, config.init, init_format)
         if dist.is_main:
@@ -321,9 +323,9 @@ def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, p
     epoch = progress.start_epoch - 1
     budget_spent = recipe.time_budget_s is not None and progress.elapsed_before_s > recipe.time_budget_s
     if progress.start_epoch > 0 and budget_spent:
-        return _Epochs(rows, best, progress.start_epoch, "time budget")  # resumed after the budget was spent
+        return _Epochs(rows, _best_epoch(best), progress.start_epoch, "time budget")  # resumed after the budget was spent
     for epoch in range(progress.start_epoch, recipe.epochs):
-        loader.sampler.set_epoch(epoch)
+        cast(DistributedSampler, loader.sampler).set_epoch(epoch)  # train_loader's sampler
         lr = model.optimizer.param_groups[0]["lr"]
         epoch_start = time.perf_counter()
         stats = _train_epoch(trained, phase, loader, model.optimizer, config, dist, epoch, console, len(data.train))
@@ -359,7 +361,15 @@ def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, p
         if dist.broadcast_object(over_budget) and epoch + 1 < recipe.epochs:
             stop_reason = "time budget"
             break
-    return _Epochs(rows, best, epoch + 1, stop_reason)
+    return _Epochs(rows, _best_epoch(best), epoch + 1, stop_reason)
+
+
+def _best_epoch(best: dict[str, Any] | None) -> dict[str, Any]:
+    """The best epoch so far, which a run that returns always has: each epoch validates, and a resumed
+    run's state holds the best of the epochs before it."""
+    if best is None:
+        raise RuntimeError("no epoch was validated, so there is no best epoch")
+    return best
 
 
 def _finish(history: History, folder: RunFolder, epochs: _Epochs) -> None:

@@ -16,9 +16,9 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
-from fmae_eval.models.config import ForecastConfig, PretrainConfig
+from fmae_eval.models.config import ModelConfig
 from fmae_eval.models.constants import NUM_MODES
 from fmae_eval.models.masking_strategies import MASKING_STRATEGIES
 from fmae_eval.vocabulary import TRAINING_SETTING_BY_NAME, TRAINING_SETTINGS
@@ -70,13 +70,24 @@ def _masking(text: str) -> str:
     return text
 
 
+ConfigT = TypeVar("ConfigT", bound=ModelConfig)
+
+
+class ConfigChange(Protocol):
+    """How a setting changes a model config: a config of the same class, with ``value`` applied."""
+
+    def __call__(self, config: ConfigT, value: Any, /) -> ConfigT:
+        """``config`` with the setting's ``value``."""
+        ...
+
+
 @dataclass(frozen=True)
 class VariantSetting:
     """A setting `--vary` can change: how to parse its value and apply it to the pre-training / forecasting model."""
     name: str  # the flag without its dashes, as --vary takes it
     parse: Callable[[str], Any]
-    pretrain: Callable[[PretrainConfig, Any], PretrainConfig] | None  # how it changes the pre-training model
-    forecast: Callable[[ForecastConfig, Any], ForecastConfig] | None  # ... the scratch / fine-tuned model
+    pretrain: ConfigChange | None  # how it changes the pre-training model
+    forecast: ConfigChange | None  # ... the scratch / fine-tuned model (single- or multi-agent)
     finetune: bool  # whether it applies to fine-tuning (False: the fine-tuned model inherits it, or not at all)
     help: str
 
@@ -121,8 +132,7 @@ def parse_value(name: str, text: str) -> Any:
         raise ValueError(f"{spec.name}={text}: {exc}") from None
 
 
-def apply_variant(config: ForecastConfig | PretrainConfig, values: dict[str, Any],
-                  phase: str) -> ForecastConfig | PretrainConfig:
+def apply_variant(config: ConfigT, values: dict[str, Any], phase: str) -> ConfigT:
     """``config`` (of ``phase``: pretrain, finetune or scratch) with the settings of ``values`` that belong to
     that phase; a setting that belongs to no phase of the experiment is refused by ``check_phases``."""
     for name, value in values.items():

@@ -23,7 +23,7 @@ class ParsedMap:
     """One scenario's parsed lane segments (converted to columns once per chunk)."""
 
     name: str
-    lanes: list
+    lanes: list[LaneFields]
 
 
 _POINT = pa.struct([("x", pa.float64()), ("y", pa.float64()), ("z", pa.float64())])
@@ -57,7 +57,27 @@ def _boundaries(boundaries: list[list[dict[str, float]]], side: str) -> tuple[np
     return xyz, lengths
 
 
-def _lane_columns(lanes: list[LaneFields]) -> dict[str, object]:
+@dataclass(frozen=True)
+class _LaneColumns:
+    """Columns of a chunk's lane segments: boundaries as numpy (waypoints and counts per lane), the rest
+    as Arrow arrays."""
+
+    left: np.ndarray  # (sum n_i, 3) left-boundary waypoints of every lane
+    right: np.ndarray
+    left_len: np.ndarray  # (lanes,) int64 waypoints per left boundary
+    right_len: np.ndarray
+    lane_id: pa.Array | pa.ChunkedArray
+    lane_type: pa.Array
+    is_intersection: pa.Array
+    left_lane_mark_type: pa.Array
+    right_lane_mark_type: pa.Array
+    successors: pa.Array | pa.ChunkedArray
+    predecessors: pa.Array | pa.ChunkedArray
+    left_neighbor_id: pa.Array | pa.ChunkedArray
+    right_neighbor_id: pa.Array | pa.ChunkedArray
+
+
+def _lane_columns(lanes: list[LaneFields]) -> _LaneColumns:
     """Columns of lane segments (boundaries as numpy, the rest as Arrow arrays).
 
     Raises ValueError/ArrowException on a waypoint without x, y and z, and OutOfRange (a
@@ -65,21 +85,21 @@ def _lane_columns(lanes: list[LaneFields]) -> dict[str, object]:
     """
     left, left_len = _boundaries([lane.left_lane_boundary for lane in lanes], "left_lane_boundary")
     right, right_len = _boundaries([lane.right_lane_boundary for lane in lanes], "right_lane_boundary")
-    return {
-        "left": left,
-        "right": right,
-        "left_len": left_len,
-        "right_len": right_len,
-        "lane_id": narrow([lane.id for lane in lanes], pa.int64(), "lane_id"),
-        "lane_type": pa.array([lane.lane_type for lane in lanes], pa.string()),
-        "is_intersection": pa.array([lane.is_intersection for lane in lanes], pa.bool_()),
-        "left_lane_mark_type": pa.array([lane.left_lane_mark_type for lane in lanes], pa.string()),
-        "right_lane_mark_type": pa.array([lane.right_lane_mark_type for lane in lanes], pa.string()),
-        "successors": narrow([lane.successors for lane in lanes], pa.list_(pa.int64()), "successors"),
-        "predecessors": narrow([lane.predecessors for lane in lanes], pa.list_(pa.int64()), "predecessors"),
-        "left_neighbor_id": narrow([lane.left_neighbor_id for lane in lanes], pa.int64(), "left_neighbor_id"),
-        "right_neighbor_id": narrow([lane.right_neighbor_id for lane in lanes], pa.int64(), "right_neighbor_id"),
-    }
+    return _LaneColumns(
+        left=left,
+        right=right,
+        left_len=left_len,
+        right_len=right_len,
+        lane_id=narrow([lane.id for lane in lanes], pa.int64(), "lane_id"),
+        lane_type=pa.array([lane.lane_type for lane in lanes], pa.string()),
+        is_intersection=pa.array([lane.is_intersection for lane in lanes], pa.bool_()),
+        left_lane_mark_type=pa.array([lane.left_lane_mark_type for lane in lanes], pa.string()),
+        right_lane_mark_type=pa.array([lane.right_lane_mark_type for lane in lanes], pa.string()),
+        successors=narrow([lane.successors for lane in lanes], pa.list_(pa.int64()), "successors"),
+        predecessors=narrow([lane.predecessors for lane in lanes], pa.list_(pa.int64()), "predecessors"),
+        left_neighbor_id=narrow([lane.left_neighbor_id for lane in lanes], pa.int64(), "left_neighbor_id"),
+        right_neighbor_id=narrow([lane.right_neighbor_id for lane in lanes], pa.int64(), "right_neighbor_id"),
+    )
 
 
 _MALFORMED_LANE = (ValueError, pa.ArrowException)
@@ -143,21 +163,21 @@ def lanes_table(
     try:
         cols = _lane_columns([lane for m in maps for lane in m.lanes])
     except _MALFORMED_LANE:
-        bad = {}
+        malformed: dict[int, BadInput] = {}
         for i, m in enumerate(maps):
             try:
                 _lane_columns(m.lanes)
             except _MALFORMED_LANE as exc:
-                bad[i] = _why_lanes_fail(m, exc)
-        if not bad:
+                malformed[i] = _why_lanes_fail(m, exc)
+        if not malformed:
             raise
-        return None, bad
+        return None, malformed
     counts = np.array([len(m.lanes) for m in maps], dtype=np.int64)
     scenario_of_lane = np.repeat(np.arange(len(maps)), counts)
-    left, right, left_len, right_len = cols["left"], cols["right"], cols["left_len"], cols["right_len"]
+    left, right, left_len, right_len = cols.left, cols.right, cols.left_len, cols.right_len
     bad: dict[int, BadInput] = {}
 
-    def first_lane(i: int, lane_is_bad: np.ndarray):
+    def first_lane(i: int, lane_is_bad: np.ndarray) -> LaneFields:
         """The map's first lane segment flagged in `lane_is_bad` (one flag per lane of the chunk)."""
         start = int(counts[:i].sum())
         return maps[i].lanes[int(np.argmax(lane_is_bad[start : start + counts[i]]))]
@@ -167,7 +187,7 @@ def lanes_table(
         lane = first_lane(int(i), empty)
         side = "right_lane_boundary" if lane.left_lane_boundary else "left_lane_boundary"
         bad.setdefault(int(i), _malformed(maps[i], f"lane segment {lane.id} has an empty {side}"))
-    lane_ids = cols["lane_id"].to_numpy(zero_copy_only=False)
+    lane_ids = cols.lane_id.to_numpy(zero_copy_only=False)
     end = np.cumsum(counts)
     for i, m in enumerate(maps):
         if len(np.unique(lane_ids[end[i] - counts[i] : end[i]])) != counts[i]:
@@ -194,13 +214,13 @@ def lanes_table(
     degenerate = ~(np.isfinite(centerline).all(axis=(1, 2)) & np.isfinite(width))
     if degenerate.any():
         left_start, right_start = np.cumsum(left_len) - left_len, np.cumsum(right_len) - right_len
-        for lane in np.flatnonzero(degenerate):
-            i = int(scenario_of_lane[lane])
-            left_xy = left[left_start[lane] : left_start[lane] + left_len[lane], :2]
-            right_xy = right[right_start[lane] : right_start[lane] + right_len[lane], :2]
+        for row in np.flatnonzero(degenerate):  # the lane's row in the chunk
+            i = int(scenario_of_lane[row])
+            left_xy = left[left_start[row] : left_start[row] + left_len[row], :2]
+            right_xy = right[right_start[row] : right_start[row] + right_len[row], :2]
             if i not in bad and _lane_query_can_select(left_xy, right_xy):
                 start = int(counts[:i].sum())
-                bad[i] = _degenerate(maps[i], maps[i].lanes[lane - start], "boundary waypoints coincide")
+                bad[i] = _degenerate(maps[i], maps[i].lanes[row - start], "boundary waypoints coincide")
     if bad:
         return None, bad
 
@@ -215,22 +235,22 @@ def lanes_table(
     table = pa.table(
         {
             "scenario_id": pa.DictionaryArray.from_arrays(pa.array(scenario_of_lane.astype(np.int32)), ids),
-            "lane_id": cols["lane_id"],
+            "lane_id": cols.lane_id,
             "lane_index": index_within(counts, "lane_index"),
-            "lane_type": cols["lane_type"],
-            "is_intersection": cols["is_intersection"],
-            "left_lane_mark_type": cols["left_lane_mark_type"],
-            "right_lane_mark_type": cols["right_lane_mark_type"],
+            "lane_type": cols.lane_type,
+            "is_intersection": cols.is_intersection,
+            "left_lane_mark_type": cols.left_lane_mark_type,
+            "right_lane_mark_type": cols.right_lane_mark_type,
             "left_boundary_x": ragged(left[:, 0], left_len),
             "left_boundary_y": ragged(left[:, 1], left_len),
             "left_boundary_z": ragged(left[:, 2], left_len),
             "right_boundary_x": ragged(right[:, 0], right_len),
             "right_boundary_y": ragged(right[:, 1], right_len),
             "right_boundary_z": ragged(right[:, 2], right_len),
-            "successors": cols["successors"],
-            "predecessors": cols["predecessors"],
-            "left_neighbor_id": cols["left_neighbor_id"],
-            "right_neighbor_id": cols["right_neighbor_id"],
+            "successors": cols.successors,
+            "predecessors": cols.predecessors,
+            "left_neighbor_id": cols.left_neighbor_id,
+            "right_neighbor_id": cols.right_neighbor_id,
             "centerline_x": fixed(centerline[:, :, 0]),
             "centerline_y": fixed(centerline[:, :, 1]),
             "centerline_z": fixed(centerline[:, :, 2]),
