@@ -80,7 +80,7 @@ def training_config(phase: str, db: str | Path | Database, out: str | Path, *, n
         model = _with_training_options(model, bn_real_lanes_only, mae_exclude_padding)
         parsed = {setting: parse_value(setting, value) if isinstance(value, str) else value
                   for setting, value in (settings or {}).items() if value is not None}
-        model = apply_variant(model, parsed, phase)  # type: ignore[arg-type]
+        model = apply_variant(model, parsed, phase)
         recipe = Recipe(epochs=epochs, batch_size=batch_size, lr=lr, min_lr=min_lr, weight_decay=weight_decay,
                         warmup_epochs=min(warmup_epochs, epochs), grad_clip_norm=grad_clip, time_budget_s=time_budget_s)
         return TrainConfig(
