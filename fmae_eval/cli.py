@@ -20,6 +20,7 @@ from fmae_eval.commands import (
     parts,
     predict,
     report,
+    runs,
     sql,
     submission,
     synth,
@@ -31,7 +32,7 @@ from fmae_eval.version import __version__
 
 # `fmae --help` lists the commands in the order a user runs them
 COMMAND_ORDER = (
-    "ingest", "merge", "features", "train", "predict", "ensemble", "metrics", "viz", "report", "sql", "import", "export", "synth",
+    "ingest", "merge", "features", "train", "predict", "ensemble", "runs", "metrics", "viz", "report", "sql", "import", "export", "synth",
     "experiment", "check",
 )
 
@@ -61,6 +62,7 @@ app.add_typer(features.app, name="features")
 app.add_typer(train.app, name="train")
 app.command("predict")(predict.predict)
 app.command("ensemble")(ensemble.ensemble)
+app.command("runs")(runs.runs)
 app.command("metrics")(metrics.metrics)
 app.add_typer(viz.app, name="viz")
 app.command("report")(report.report)

@@ -73,3 +73,21 @@ def sql(db: str | Path | Database, query: str | None = None, *, name: str | None
             raise FmaeError(f"query refused: {first_line(exc)}; fmae sql reaches only the database{hint}") from exc
         except duckdb.Error as exc:
             raise FmaeError(f"query failed: {first_line(exc)}") from exc
+
+
+# what `fmae runs` lists: one row per run of the `runs` table, oldest first
+_RUNS_LISTING = (
+    "select run, task, kind, num_modes, num_scenarios, date_trunc('second', created_at) as created_at, checkpoint_path "
+    "from runs "
+    "where $task is null or task = $task order by created_at, run"
+)
+
+
+def runs(db: str | Path | Database, *, task: str | None = None) -> pa.Table:
+    """The prediction runs of `db` (`fmae runs`), oldest first: run, task, kind (checkpoint, cv,
+    submission, ensemble, ...), num_modes, num_scenarios (integers), created_at (to the second) and
+    checkpoint_path
+    (the checkpoint or imported file; null for a baseline). `task`: only the runs of that task."""
+    database = db if isinstance(db, Database) else Database(db)
+    with database.reader() as con:
+        return con.sql(_RUNS_LISTING, params={"task": task}).to_arrow_table()

@@ -62,7 +62,8 @@ class Workspace:
             return _polars(con.sql(query, params=params or None).to_arrow_table())
 
     def runs(self) -> pl.DataFrame:
-        """One row per prediction run (kind, checkpoint, size, when it was made)."""
+        """One row per prediction run (kind, checkpoint, size, when it was made), every column of the
+        runs table; `fmae.api.runs(db)` is the shorter listing `fmae runs` prints."""
         return self.sql("select * from runs order by created_at, run")
 
     def scenarios(self, split: str | None = None, cities: Sequence[str] = (), where: str | None = None) -> pl.DataFrame:

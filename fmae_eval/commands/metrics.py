@@ -18,6 +18,7 @@ from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import DEFAULT_TASK, ForceOption, ReadDbOption, Task, TaskOption
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
 from fmae_eval.database.db import Database
+from fmae_eval.errors import FmaeError
 from fmae_eval.output import OutputFormat, emit
 from fmae_eval.tasks import TASKS
 from fmae_eval.vocabulary import METRICS, SLICE_NAMES, TABLE_CAPTIONS, metric_names
@@ -66,9 +67,26 @@ def _comparison_table(result: pa.Table, slice_name: str, runs: list[str], task: 
     return table
 
 
+def _name_the_runs(listing: pa.Table, task: Task) -> None:
+    """No --run given: raises the one-line error (exit 2) naming the runs of `task` there are."""
+    rows = listing.select(["run", "task"]).to_pylist()
+    names = [r["run"] for r in rows if r["task"] == task.value]
+    others = sorted({r["task"] for r in rows if r["task"] != task.value})
+    if names:
+        there = f"the {task.value} runs here: " + ", ".join(names[:10])
+        there += f", ... ({len(names)} in all; `fmae runs` lists them)" if len(names) > 10 else ""
+    elif others:
+        there = f"this database has no {task.value} runs, only {', '.join(others)} ones (add --task; `fmae runs` lists them)"
+    else:
+        there = "this database has no runs yet (`fmae predict` makes one)"
+    example = names[0] if names else "NAME"
+    raise FmaeError(f"give the runs to score with --run NAME (repeat to compare), e.g. --run {example}; {there}")
+
+
 def metrics(
     db: ReadDbOption,
-    run: Annotated[list[str], typer.Option("--run", help="Run to score; repeat to compare runs (differences are to the first).")],
+    run: Annotated[list[str], typer.Option("--run", help="Run to score; repeat to compare runs (differences are to the "
+                                           "first). Left out: a hint naming the runs there are (`fmae runs`).")] = [],
     split: Annotated[Slice, typer.Option(
         "--by", "--split", help="Slice the scenarios by this. --by and --split are the same option; --split is "
         "kept for the scripts that already use it.")] = Slice.overall,
@@ -97,6 +115,8 @@ def metrics(
 
     with user_errors(interrupted="nothing was written"):
         database = Database(db)
+        if not run:
+            _name_the_runs(api.runs(database), task)
         if out is not None:
             database.refuse_as_output(out, force=force)
         scores = api.metrics(database, run, by=split.value, city_groups=city_group or None, task=task.value)
