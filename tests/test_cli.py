@@ -55,7 +55,7 @@ def test_help_lists_the_commands_in_pipeline_order() -> None:
     panel = result.stdout[result.stdout.index("Commands"):]
     listed = [line.strip("│ ").split()[0] for line in panel.splitlines()[1:] if line.startswith("│ ") and
               not line.startswith("│  ")]
-    assert listed == ["ingest", "merge", "features", "train", "predict", "ensemble", "metrics", "viz", "report", "sql", "import",
+    assert listed == ["ingest", "merge", "features", "train", "predict", "ensemble", "runs", "metrics", "viz", "report", "sql", "import",
                       "export", "synth", "experiment", "check"]
 
 
