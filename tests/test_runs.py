@@ -125,3 +125,12 @@ def test_metrics_without_run_on_a_database_of_other_task_runs_says_add_task(synt
         assert runner.invoke(app, args).exit_code == 0
     result = runner.invoke(app, ["metrics", "--db", str(db)])
     assert result.exit_code == 2 and "no single-agent runs, only multi-agent" in result.stderr and "--task" in result.stderr
+
+
+def test_workspace_runs_keeps_every_column_and_filters_by_task(runs_db: Path) -> None:
+    ws = api.open(runs_db)
+    every = ws.runs()
+    assert set(COLUMNS) <= set(every.columns) and "model_config" in every.columns
+    assert sorted(every["run"].to_list()) == ["cv", "cv_val", "macv"]
+    assert ws.runs(task="multi-agent")["run"].to_list() == ["macv"]
+    assert every["num_scenarios"].dtype.is_integer()

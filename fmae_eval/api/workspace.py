@@ -61,10 +61,11 @@ class Workspace:
         with self.db.reader() as con:
             return _polars(con.sql(query, params=params or None).to_arrow_table())
 
-    def runs(self) -> pl.DataFrame:
+    def runs(self, task: str | None = None) -> pl.DataFrame:
         """One row per prediction run (kind, checkpoint, size, when it was made), every column of the
-        runs table; `fmae.api.runs(db)` is the shorter listing `fmae runs` prints."""
-        return self.sql("select * from runs order by created_at, run")
+        runs table, oldest first; `task`: only that task's runs. `fmae_eval.api.runs(db)` is the
+        shorter listing `fmae runs` prints."""
+        return self.sql("select * from runs where $task is null or task = $task order by created_at, run", task=task)
 
     def scenarios(self, split: str | None = None, cities: Sequence[str] = (), where: str | None = None) -> pl.DataFrame:
         """The scenarios table, narrowed like the commands' --split, --cities and --where."""
