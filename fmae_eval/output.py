@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import decimal
 import enum
 import io
 import json
@@ -29,11 +30,14 @@ class OutputFormat(str, enum.Enum):
     parquet = "parquet"
 
 
-def _cell(value: object) -> str:
+def _cell(value: object, digits: int | None = 4) -> str:
+    """A value as table text; floats with `digits` decimals, or as DuckDB gives them (shortest exact) for None."""
     if value is None:
         return "∅"
     if isinstance(value, float):
-        return f"{value:.4f}" if math.isfinite(value) and abs(value) < 1e6 else repr(value)
+        if digits is not None and math.isfinite(value) and abs(value) < 1e6:
+            return f"{value:.{digits}f}"
+        return repr(value)
     text = str(value)
     return text if len(text) <= 60 else text[:57] + "..."
 
@@ -47,6 +51,9 @@ def _jsonable(value: object) -> object:
         return {k: _jsonable(v) for k, v in value.items()}
     if isinstance(value, (int, float, str, bool)) or value is None:
         return value
+    if isinstance(value, decimal.Decimal) and value.is_finite():
+        # DuckDB's sum() of integers is a HUGEINT, a decimal in Arrow: a whole number stays an integer
+        return int(value) if value == value.to_integral_value() else float(value)
     return str(value)
 
 
@@ -59,16 +66,20 @@ def _flatten_nested(result: pa.Table) -> pa.Table:
     return result
 
 
-def rich_table(result: pa.Table, title: str | None = None) -> Table:
-    """A rich table of `result`; every name and value is plain text, never read as markup."""
+def _numeric(kind: pa.DataType) -> bool:
+    return pa.types.is_integer(kind) or pa.types.is_floating(kind) or pa.types.is_decimal(kind)
+
+
+def rich_table(result: pa.Table, title: str | None = None, digits: int | None = 4) -> Table:
+    """A rich table of `result`, numbers aligned right; every name and value is plain text, never markup.
+
+    Floats are shown with `digits` decimals, or as DuckDB gives them when `digits` is None.
+    """
     table = Table(title=None if title is None else Text(title), header_style="bold")
-    for name in result.column_names:
-        numeric = pa.types.is_integer(result.schema.field(name).type) or pa.types.is_floating(
-            result.schema.field(name).type
-        )
-        table.add_column(Text(name), justify="right" if numeric else "left")
+    for field in result.schema:
+        table.add_column(Text(field.name), justify="right" if _numeric(field.type) else "left")
     for row in result.to_pylist():
-        table.add_row(*(Text(_cell(v)) for v in row.values()))
+        table.add_row(*(Text(_cell(v, digits)) for v in row.values()))
     return table
 
 
@@ -82,17 +93,20 @@ def _shown_rows(result: pa.Table, notes: Console) -> pa.Table:
 
 
 def emit(result: pa.Table, fmt: OutputFormat, out: Path | None, console: Console, title: str | None = None,
-         notes: Console | None = None) -> None:
-    """Shows `result` on the console or writes it to `out` (written atomically); notes go to `notes` (stderr)."""
+         notes: Console | None = None, digits: int | None = 4) -> None:
+    """Shows `result` on the console or writes it to `out` (written atomically); notes go to `notes` (stderr).
+
+    `digits`: the decimals of floats in a table (None: as DuckDB gives them).
+    """
     if fmt is OutputFormat.parquet and out is None:
         raise FmaeError("--format parquet writes a binary file; give --out FILE.parquet")
     if fmt is OutputFormat.table:
         shown = _shown_rows(result, notes or Console(stderr=True))
         if out is None:
-            console.print(rich_table(shown, title))
+            console.print(rich_table(shown, title, digits))
             return
         with_console = Console(record=True, width=200, file=io.StringIO())
-        with_console.print(rich_table(shown, title))
+        with_console.print(rich_table(shown, title, digits))
         atomic_write(out, lambda p: Path(p).write_text(with_console.export_text()))
     elif fmt is OutputFormat.json:
         text = json.dumps([_jsonable(r) for r in result.to_pylist()], indent=2)

@@ -20,7 +20,7 @@ select
     run,
     slice,
     count(*) as count,
-    sum(num_tracks) as actors,
+    cast(sum(num_tracks) as bigint) as actors,  -- sum() of integers is a HUGEINT: a count stays an integer
     -- @generated metric_aggregates multi-agent
 from sliced
 group by run, slice, slice_order

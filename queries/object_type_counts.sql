@@ -17,7 +17,7 @@ select
     count(*) filter (where object_category = 2) as scored,
     count(*) filter (where object_category = 1) as unscored,
     count(*) filter (where object_category = 0) as fragments,
-    sum(states) as object_states
+    cast(sum(states) as bigint) as object_states  -- sum() of integers is a HUGEINT: keep an integer
 from tracks
 group by object_type
 order by tracks desc

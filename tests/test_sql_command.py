@@ -147,3 +147,32 @@ def test_the_workspace_sql_is_closed_too(db: Path, tmp_path: Path) -> None:
     with pytest.raises(duckdb.PermissionException):
         workspace.sql(f"copy (select 1) to '{tmp_path / 'x.csv'}'")
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_numbers_print_as_duckdb_gives_them_and_align_right(db: Path) -> None:
+    """round(x, 2) prints with its own decimals (not padded to four); a sum() of integers (a
+    HUGEINT, a decimal in Arrow) aligns right like every number and is an integer in JSON."""
+    query = ("select x, round(v, 2) as r, sum(n) as s from (values ('a', 1.0 / 3, 1), ('b', 2.5, 1000)) t(x, v, n) "
+             "group by x, v order by x")
+    table = runner.invoke(app, ["sql", query, "--db", str(db)])
+    assert table.exit_code == 0, table.output
+    assert "0.33" in table.output and "0.3300" not in table.output and "2.5000" not in table.output
+    rows = {line.split()[1]: line for line in table.output.splitlines() if line.split()[1:2] in (["a"], ["b"])}
+    # right-aligned: "1" ends in the column where "1000" ends, and so do 0.33 and 2.5
+    assert rows["a"].index(" 1 ") + 1 == rows["b"].index(" 1000 ") + 4
+    assert rows["a"].index("0.33") + 3 == rows["b"].index("2.5") + 2
+    as_json = runner.invoke(app, ["sql", query, "--db", str(db), "--format", "json"])
+    got = json.loads(as_json.stdout)
+    assert [type(r["s"]) for r in got] == [int, int] and [r["s"] for r in got] == [1, 1000]
+    assert [r["r"] for r in got] == pytest.approx([0.33, 2.5], abs=1e-9)
+
+
+def test_named_query_counts_are_integers(db: Path) -> None:
+    """The summed counts of the named queries come back as integers, not decimal strings."""
+    splits = runner.invoke(app, ["sql", "--query", "scenarios_by_split_city", "--db", str(db), "--format", "json"])
+    rows = json.loads(splits.stdout)
+    assert all(type(r[k]) is int for r in rows for k in ("scenarios", "tracks", "lane_segments"))
+    with connect(db, read_only=True) as con:
+        assert sum(r["tracks"] for r in rows) == con.execute("select sum(num_tracks) from scenarios").fetchone()[0]
+    objects = runner.invoke(app, ["sql", "--query", "object_type_counts", "--db", str(db), "--format", "json"])
+    assert all(type(r["object_states"]) is int for r in json.loads(objects.stdout))

@@ -10,11 +10,12 @@ import pyarrow as pa
 import typer
 from rich import box
 from rich.console import Console
+from rich.markup import escape
 from rich.measure import Measurement
 from rich.table import Table
 from rich.text import Text
 
-from fmae_eval.commands.common import console, err_console, user_errors
+from fmae_eval.commands.common import console, err_console, fail, user_errors
 from fmae_eval.commands.options import DEFAULT_TASK, ForceOption, ReadDbOption, Task, TaskOption
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
 from fmae_eval.database.db import Database
@@ -24,6 +25,17 @@ from fmae_eval.vocabulary import METRICS, SLICE_NAMES, TABLE_CAPTIONS, metric_na
 
 # `--by`: what the metrics are grouped by, the slices of fmae_eval/vocabulary.py
 Slice = enum.Enum("Slice", {name: name for name in SLICE_NAMES}, type=str)
+SLICE_METAVAR = "[" + "|".join(SLICE_NAMES) + "]"
+
+
+def _slice(value: str) -> str:
+    """The slice `--by`/`--split` names; anything else (a data split such as 'val') fails with a hint, exit 2."""
+    if value in SLICE_NAMES:
+        return value
+    fail(f"--by/--split {escape(repr(value))} is not a slice: here --split picks the slice the metrics are grouped "
+         f"by ({', '.join(SLICE_NAMES)}), not the data split; to score only some scenarios (e.g. split = 'val') "
+         "use `fmae sql` for now (queries/metrics.sql) until metrics has a --where filter")
+    raise AssertionError("fail() exits")  # pragma: no cover
 
 SHORT_NAMES = {m.name: m.short for m in METRICS}
 CAPTIONS = {task: TABLE_CAPTIONS[task.value] for task in Task}
@@ -69,9 +81,10 @@ def _comparison_table(result: pa.Table, slice_name: str, runs: list[str], task: 
 def metrics(
     db: ReadDbOption,
     run: Annotated[list[str], typer.Option("--run", help="Run to score; repeat to compare runs (differences are to the first).")],
-    split: Annotated[Slice, typer.Option(
-        "--by", "--split", help="Slice the scenarios by this. --by and --split are the same option; --split is "
-        "kept for the scripts that already use it.")] = Slice.overall,
+    split: Annotated[str, typer.Option(
+        "--by", "--split", metavar=SLICE_METAVAR, help="Slice the scenarios by this. --by and --split are the same "
+        "option; --split is kept for the scripts that already use it (it is the slice, not the data split).",
+        show_default=True)] = "overall",
     city_group: Annotated[
         list[str],
         typer.Option("--city-group", help="City group for --by city_group, as NAME=city,city (repeatable); "
@@ -95,14 +108,15 @@ def metrics(
     """
     from fmae_eval import api
 
+    slice_name = _slice(split)
     with user_errors(interrupted="nothing was written"):
         database = Database(db)
         if out is not None:
             database.refuse_as_output(out, force=force)
-        scores = api.metrics(database, run, by=split.value, city_groups=city_group or None, task=task.value)
+        scores = api.metrics(database, run, by=slice_name, city_groups=city_group or None, task=task.value)
         result, coverage = scores.table, scores.coverage
         if fmt is OutputFormat.table and out is None:
-            table = _comparison_table(result, split.value, run, task)
+            table = _comparison_table(result, slice_name, run, task)
             # never squeeze numbers into ellipses: a table wider than the terminal wraps instead
             needed = Measurement.get(console, console.options.update_width(1000), table).maximum
             if needed > console.width:

@@ -69,6 +69,6 @@ def sql(
         if result is None:  # a statement with no result, e.g. DDL with --write
             console.print("ok")
             return
-        emit(result, fmt, out, console, title=name)
+        emit(result, fmt, out, console, title=name, digits=None)  # numbers as DuckDB gives them
         if out is not None:
             err_console.print(f"wrote {result.num_rows} rows to {escape(str(out))}")

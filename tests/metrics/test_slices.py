@@ -124,3 +124,22 @@ def test_overlapping_or_duplicate_city_groups_are_refused(metrics_db) -> None:
     fine = runner.invoke(app, base + ["--city-group", "a=miami,austin", "--city-group", "b=dearborn", "--format", "json"])
     assert fine.exit_code == 0, fine.output
     assert sum(row["count"] for row in json.loads(fine.stdout)) == 60
+
+
+def test_a_data_split_given_to_split_gets_a_one_line_hint(metrics_db) -> None:
+    """`--split` is the slice (the card's `fmae metrics --split city`); a data split name such as
+    'val' fails with exit 2 and one line naming --by and where scenario filters are, no choice list."""
+    _fill(metrics_db)
+    db = metrics_db.execute("select path from duckdb_databases() where database_name = current_database()").fetchall()[0][0]
+    metrics_db.close()
+    runner = CliRunner()
+    by_city = runner.invoke(app, ["metrics", "--db", db, "--run", "model", "--split", "city", "--format", "json"])
+    assert by_city.exit_code == 0, by_city.output
+    assert {row["city"] for row in json.loads(by_city.stdout)} == set(CITIES)
+    for flag in ("--split", "--by"):
+        hint = runner.invoke(app, ["metrics", "--db", db, "--run", "model", flag, "val"])
+        assert hint.exit_code == 2, hint.output
+        lines = hint.output.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:"), hint.output
+        assert "'val' is not a slice" in lines[0] and "--by" in lines[0] and "fmae sql" in lines[0]
+        assert "Traceback" not in hint.output

@@ -4,9 +4,11 @@ several runs, on synthetic scenarios with several scored tracks and on the real 
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
@@ -155,6 +157,28 @@ def test_api_and_cli(ma_db: Path) -> None:
     table = pq.read_table(out).to_pylist()
     with Database(ma_db).reader() as con:
         assert_close(table[0], aggregate(list(references(con, "noisy").values())), "parquet")
+
+
+def test_actors_is_an_integer_in_every_format_and_in_polars(ma_db: Path) -> None:
+    """sum() of integers is a HUGEINT in DuckDB (decimal(38,0) in Arrow): actors must come back as integers."""
+    with Database(ma_db).reader() as con:
+        tracks = dict(con.execute("select run, sum(num_tracks)::bigint from joint_scenario_metrics group by run")
+                      .fetchall())
+    frame = api.open(ma_db).metrics(["noisy", "macv"], task=MULTI_AGENT)
+    assert frame.schema["actors"] == pl.Int64 and frame.schema["count"] == pl.Int64
+    assert dict(zip(frame["run"], frame["actors"])) == {"noisy": tracks["noisy"], "macv": tracks["macv"]}
+    runner = CliRunner()
+    base = ["metrics", "--db", str(ma_db), "--run", "noisy", "--task", "multi-agent", "--by", "city"]
+    as_json = runner.invoke(app, base + ["--format", "json"])
+    assert as_json.exit_code == 0, as_json.output
+    rows = json.loads(as_json.stdout)
+    assert all(type(r["actors"]) is int and type(r["count"]) is int for r in rows)
+    assert sum(r["actors"] for r in rows) == tracks["noisy"]
+    as_csv = runner.invoke(app, base + ["--format", "csv"])
+    assert as_csv.exit_code == 0, as_csv.output
+    header, *lines = as_csv.stdout.splitlines()
+    column = header.split(",").index('"actors"')
+    assert sum(int(line.split(",")[column]) for line in lines) == tracks["noisy"]
 
 
 def test_a_run_of_the_other_task_is_a_clear_error(ma_db: Path, tmp_path: Path) -> None:
