@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from fmae_eval.database.db import connect
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 REAL_SCENARIO_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"  # the real scenario in the shared data
 
@@ -74,3 +76,12 @@ def approx_rows(rows: list, rel: float = 1e-12) -> list:
         return pytest.approx(value, rel=rel) if isinstance(value, float) else value
 
     return [{k: cell(v) for k, v in row.items()} if isinstance(row, dict) else tuple(map(cell, row)) for row in rows]
+
+
+def query_rows(db: Path, sql: str, params=()) -> list[tuple]:
+    """The rows of `sql` on the database file `db`, opened read-only for this one query."""
+    con = connect(db, read_only=True)
+    try:
+        return con.execute(sql, list(params)).fetchall()
+    finally:
+        con.close()

@@ -10,21 +10,14 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.database.db import connect
 from fmae_eval.synth.ros2 import write_lanelet2
 from tests.consistency import assert_consistent
+from tests.helpers import query_rows
 from tests.mcap.helpers import road_frames, road_lanes, write_road_log
 from tests.ros2.helpers import lane_dicts, write_frames_bag
 
 runner = CliRunner()
 
-
-def _rows(db: Path, sql: str, params=()) -> list[tuple]:
-    con = connect(db, read_only=True)
-    try:
-        return con.execute(sql, list(params)).fetchall()
-    finally:
-        con.close()
 
 
 def _drive(seed: float) -> list:
@@ -54,16 +47,16 @@ def test_two_logs_of_one_name_without_log_id_are_two_logs(tmp_path: Path) -> Non
         write_frames_bag(_drive(seed), path)
     osm, db = _osm(tmp_path), tmp_path / "logs.duckdb"
     assert _ingest_ros2(first, db, osm).exit_code == 0
-    windows = _rows(db, "select count(*) from scenarios")[0][0]
+    windows = query_rows(db, "select count(*) from scenarios")[0][0]
     result = _ingest_ros2(second, db, osm)
     assert result.exit_code == 0 and "already present" not in result.output, result.output
-    assert _rows(db, "select count(*) from scenarios")[0][0] == 2 * windows
-    by_log = _rows(db, "select split_part(source_uri, '#', 1), count(*) from scenarios group by 1 order by 1")
+    assert query_rows(db, "select count(*) from scenarios")[0][0] == 2 * windows
+    by_log = query_rows(db, "select split_part(source_uri, '#', 1), count(*) from scenarios group by 1 order by 1")
     assert by_log == [(str(first), windows), (str(second), windows)]
     for bag in (first, second):
         again = _ingest_ros2(bag, db, osm)
         assert again.exit_code == 0 and f"{windows} already present" in again.output, again.output
-    assert _rows(db, "select count(*) from ingest_errors") == [(0,)]
+    assert query_rows(db, "select count(*) from ingest_errors") == [(0,)]
     assert_consistent(db)
 
 
@@ -76,17 +69,17 @@ def test_a_window_id_from_another_log_is_a_collision(tmp_path: Path) -> None:
         write_road_log(path, _drive(seed))  # log_id = the stem: "drive" for both
     db = tmp_path / "logs.duckdb"
     assert runner.invoke(app, ["ingest", "mcap", str(first), "--db", str(db)]).exit_code == 0
-    kept = _rows(db, "select scenario_id, source_uri, position_x from object_states join scenarios using (scenario_id) "
+    kept = query_rows(db, "select scenario_id, source_uri, position_x from object_states join scenarios using (scenario_id) "
                      "order by all")
     result = runner.invoke(app, ["ingest", "mcap", str(second), "--db", str(db)])
     assert result.exit_code == 1, result.output
     assert "already present" not in result.output
-    errors = _rows(db, "select source_uri, stage, error from ingest_errors")
-    windows = _rows(db, "select count(*) from scenarios")[0][0]
+    errors = query_rows(db, "select source_uri, stage, error from ingest_errors")
+    windows = query_rows(db, "select count(*) from scenarios")[0][0]
     assert len(errors) == windows and all(e[1] == "discover" for e in errors)
     assert all(e[0].startswith(f"{second}#") and f"already in the database from {first}#" in e[2] for e in errors)
     assert "give the logs distinct log_id metadata" in errors[0][2]
-    assert _rows(db, "select scenario_id, source_uri, position_x from object_states join scenarios using (scenario_id) "
+    assert query_rows(db, "select scenario_id, source_uri, position_x from object_states join scenarios using (scenario_id) "
                      "order by all") == kept
     assert_consistent(db)
 
@@ -102,8 +95,8 @@ def test_a_log_copied_elsewhere_is_the_same_log(tmp_path: Path) -> None:
     shutil.copyfile(first, copy)
     osm, db = _osm(tmp_path), tmp_path / "logs.duckdb"
     assert _ingest_ros2(first, db, osm).exit_code == 0
-    windows = _rows(db, "select count(*) from scenarios")[0][0]
+    windows = query_rows(db, "select count(*) from scenarios")[0][0]
     result = _ingest_ros2(copy, db, osm)
     assert result.exit_code == 1 and f"{windows} failed ({windows} discover)" in result.output, result.output
-    assert _rows(db, "select count(*) from scenarios")[0][0] == windows
+    assert query_rows(db, "select count(*) from scenarios")[0][0] == windows
     assert_consistent(db)

@@ -13,19 +13,12 @@ import pyarrow.parquet as pq
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
-from fmae_eval.database.db import connect
 from tests.consistency import assert_consistent
+from tests.helpers import query_rows
 from tests.mcap.helpers import road_frames, write_road_log
 
 runner = CliRunner()
 
-
-def _rows(db: Path, sql: str) -> list[tuple]:
-    con = connect(db, read_only=True)
-    try:
-        return con.execute(sql).fetchall()
-    finally:
-        con.close()
 
 
 def _rewrite(parquet: Path, edit) -> None:
@@ -52,13 +45,13 @@ def test_a_huge_track_position_is_refused_naming_the_file(scenario_copy, tmp_pat
     result = _ingest_av2(scenario_dir.parent, db)
     assert result.exit_code == 1, result.output
     assert str(parquet) in result.output and "beyond the plausible bound |x|, |y| < 1e7 m" in result.output
-    errors = _rows(db, "select source_uri, scenario_id, stage, error from ingest_errors")
+    errors = query_rows(db, "select source_uri, scenario_id, stage, error from ingest_errors")
     assert len(errors) == 1 and errors[0][:3] == (str(parquet), scenario_id, "validate")
     assert "position_x 1e+300" in errors[0][3]
-    assert _rows(db, "select count(*) from scenarios") == [(0,)]
-    assert _rows(db, "select count(*) from object_states") == [(0,)]
+    assert query_rows(db, "select count(*) from scenarios") == [(0,)]
+    assert query_rows(db, "select count(*) from object_states") == [(0,)]
     assert _ingest_av2(kept_dir.parent, db).exit_code == 0  # a plausible scenario still lands
-    assert _rows(db, "select scenario_id from scenarios") == [(kept_id,)]
+    assert query_rows(db, "select scenario_id from scenarios") == [(kept_id,)]
     assert_consistent(db)
 
 
@@ -82,10 +75,10 @@ def test_a_map_coordinate_beyond_the_bound_is_refused(scenario_copy, tmp_path: P
     db = tmp_path / "far.duckdb"
     result = _ingest_av2(scenario_dir.parent, db)
     assert result.exit_code == 1, result.output
-    errors = _rows(db, "select source_uri, stage, error from ingest_errors")
+    errors = query_rows(db, "select source_uri, stage, error from ingest_errors")
     assert len(errors) == 1 and errors[0][1] == "validate"
     assert f"lane segment {lane['id']}" in errors[0][2] and "beyond the plausible bound" in errors[0][2]
-    assert _rows(db, "select count(*) from lane_segments") == [(0,)]
+    assert query_rows(db, "select count(*) from lane_segments") == [(0,)]
     assert_consistent(db)
 
 
@@ -96,11 +89,11 @@ def test_a_huge_position_in_a_drive_log_refuses_its_windows(tmp_path: Path) -> N
     db = tmp_path / "log.duckdb"
     result = runner.invoke(app, ["ingest", "mcap", str(log), "--db", str(db)])
     assert result.exit_code == 1, result.output
-    errors = _rows(db, "select source_uri, stage, error from ingest_errors order by source_uri")
+    errors = query_rows(db, "select source_uri, stage, error from ingest_errors order by source_uri")
     assert len(errors) == 2 and all(e[0].startswith(f"{log}#/fmae/objects@") and e[1] == "validate" for e in errors)
     assert all("position_y 1e+300 (track 13" in e[2] for e in errors)
-    assert _rows(db, "select max(abs(position_y)) < 1e7 from object_states") == [(True,)]
-    assert _rows(db, "select count(*) from scenarios") == [(1,)]  # the history-only window of steps 150..199
+    assert query_rows(db, "select max(abs(position_y)) < 1e7 from object_states") == [(True,)]
+    assert query_rows(db, "select count(*) from scenarios") == [(1,)]  # the history-only window of steps 150..199
     assert_consistent(db)
 
 
@@ -117,10 +110,10 @@ def test_a_huge_position_in_a_ros2_bag_refuses_its_windows(tmp_path: Path) -> No
     db = tmp_path / "bag.duckdb"
     result = runner.invoke(app, ["ingest", "ros2", str(bag), "--map", str(osm), "--db", str(db), "--city", "austin"])
     assert result.exit_code == 1, result.output
-    errors = _rows(db, "select source_uri, stage, error from ingest_errors")
+    errors = query_rows(db, "select source_uri, stage, error from ingest_errors")
     assert len(errors) == 1 and errors[0][0].startswith(f"{bag}#") and errors[0][1] == "validate"
     assert "position_x -500000000.0" in errors[0][2] and "timestep 70" in errors[0][2]
-    assert _rows(db, "select max(abs(position_x)) < 1e7 from object_states") == [(True,)]
+    assert query_rows(db, "select max(abs(position_x)) < 1e7 from object_states") == [(True,)]
     assert_consistent(db)
 
 
@@ -140,13 +133,13 @@ def test_timesteps_1_to_110_are_refused_naming_the_file(scenario_copy, tmp_path:
     failure_lines = [line for line in result.output.splitlines() if "✗" in line]
     assert len(failure_lines) == 1 and str(parquet) in failure_lines[0] and "timesteps 1..110" in failure_lines[0]
     assert "renumber the scenario's timesteps from 0" in failure_lines[0]
-    assert _rows(db, "select count(*) from scenarios") == [(0,)]
+    assert query_rows(db, "select count(*) from scenarios") == [(0,)]
     assert_consistent(db)
 
     original_dir, original_id = scenario_copy("original")  # the same motion at 0..109 is ingested and scored
     assert _ingest_av2(original_dir.parent, db).exit_code == 0
     assert runner.invoke(app, ["predict", "--db", str(db), "--run", "cv", "--model", "cv"]).exit_code == 0
-    assert _rows(db, "select scenario_id, fde_m is not null from predictions") == [(original_id, True)]
+    assert query_rows(db, "select scenario_id, fde_m is not null from predictions") == [(original_id, True)]
     assert_consistent(db)
 
 
@@ -158,6 +151,6 @@ def test_a_step_without_any_row_is_refused(scenario_copy, tmp_path: Path) -> Non
     db = tmp_path / "gap.duckdb"
     result = _ingest_av2(gap_dir.parent, db)
     assert result.exit_code == 1, result.output
-    error = _rows(db, "select error from ingest_errors")[0][0]
+    error = query_rows(db, "select error from ingest_errors")[0][0]
     assert "timesteps 0..109 (109 distinct)" in error and "every timestep from 0 up to the last" in error
     assert_consistent(db)

@@ -10,19 +10,10 @@ import os
 import shutil
 from pathlib import Path
 
-from fmae_eval.database.db import connect
 from fmae_eval.files import MAP_SIZE_LIMIT_BYTES
 from tests.consistency import assert_consistent
-from tests.helpers import ingest_into, run_fmae
+from tests.helpers import ingest_into, query_rows, run_fmae
 from tests.mcap.helpers import road_frames, write_road_log
-
-
-def _rows(db: Path, sql: str) -> list[tuple]:
-    con = connect(db, read_only=True)
-    try:
-        return con.execute(sql).fetchall()
-    finally:
-        con.close()
 
 
 def test_fifos_devices_and_huge_maps_are_one_scenarios_failure_each(synthetic_datasets, tmp_path: Path) -> None:
@@ -49,14 +40,14 @@ def test_fifos_devices_and_huge_maps_are_one_scenarios_failure_each(synthetic_da
     db = tmp_path / "av2.duckdb"
     done = run_fmae("ingest", "av2", str(data), "--db", str(db), "--workers", "1")
     assert done.returncode == 1, done.stderr
-    errors = {uri: (stage, error) for uri, stage, error in _rows(db, "select source_uri, stage, error from ingest_errors")}
+    errors = {uri: (stage, error) for uri, stage, error in query_rows(db, "select source_uri, stage, error from ingest_errors")}
     assert errors.keys() == {str(fifo_map), str(zero_map), str(huge_map), str(fifo_parquet)}, errors
     assert errors[str(fifo_map)][0] == "read_map" and "a FIFO" in errors[str(fifo_map)][1]
     assert errors[str(zero_map)][0] == "read_map" and "a character device" in errors[str(zero_map)][1]
     assert errors[str(huge_map)][0] == "read_map" and "larger than 256 MiB" in errors[str(huge_map)][1]
     assert errors[str(fifo_parquet)][0] == "read_tracks" and "a FIFO" in errors[str(fifo_parquet)][1]
     assert all("not a regular file" in errors[str(p)][1] for p in (fifo_map, zero_map, fifo_parquet))
-    assert _rows(db, "select count(*) from scenarios")[0][0] == 1
+    assert query_rows(db, "select count(*) from scenarios")[0][0] == 1
     assert_consistent(db)
 
 
@@ -80,9 +71,9 @@ def test_an_mcap_log_that_is_a_fifo_is_one_logs_failure(tmp_path: Path) -> None:
     db = tmp_path / "mcap.duckdb"
     done = run_fmae("ingest", "mcap", str(logs), "--db", str(db))
     assert done.returncode == 1, done.stderr
-    (uri, stage, error), = _rows(db, "select source_uri, stage, error from ingest_errors")
+    (uri, stage, error), = query_rows(db, "select source_uri, stage, error from ingest_errors")
     assert (uri, stage) == (str(fifo), "read_log") and "a FIFO" in error, error
-    assert {s.split("#")[0] for (s,) in _rows(db, "select source_uri from scenarios")} == {str(good)}
+    assert {s.split("#")[0] for (s,) in query_rows(db, "select source_uri from scenarios")} == {str(good)}
     assert_consistent(db)
 
 
@@ -104,7 +95,7 @@ def test_a_checkpoint_that_is_a_fifo_is_one_line(synth_dataset: Path, tmp_path: 
     assert done.returncode == 2, done.stderr
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and str(fifo) in lines[0] and "a FIFO" in lines[0], lines
-    assert _rows(db, "select count(*) from runs") == [(0,)]
+    assert query_rows(db, "select count(*) from runs") == [(0,)]
     assert_consistent(db)
 
 

@@ -10,23 +10,15 @@ from pathlib import Path
 
 import pytest
 
-from fmae_eval.database.db import connect
 from fmae_eval.files import METADATA_SIZE_LIMIT_BYTES
 from fmae_eval.synth.ros2 import write_lanelet2, write_metadata
 from tests.consistency import assert_consistent
-from tests.helpers import run_fmae
+from tests.helpers import query_rows, run_fmae
 from tests.mcap.helpers import road_frames, road_lanes
 from tests.ros2.helpers import lane_dicts, write_frames_bag
 
 FRAMES = 300
 
-
-def _rows(db: Path, sql: str) -> list[tuple]:
-    con = connect(db, read_only=True)
-    try:
-        return con.execute(sql).fetchall()
-    finally:
-        con.close()
 
 
 def _bag(folder: Path, listed: list[str] | None = None) -> Path:
@@ -61,7 +53,7 @@ def test_a_bag_names_only_regular_files_in_its_folder(tmp_path: Path, road_map: 
     done = run_fmae("ingest", "ros2", *(str(b) for b in (good, parent, absolute, linked, piped, nested)),
                     "--map", str(road_map), "--db", str(db), "--city", "austin", timeout_s=180)
     assert done.returncode == 1, done.stderr
-    errors = dict(_rows(db, "select source_uri, error from ingest_errors"))
+    errors = dict(query_rows(db, "select source_uri, error from ingest_errors"))
     assert set(errors) == {str(b) for b in (parent, absolute, linked, piped, nested)}, errors
     for bag, named in ((parent, "../../plain.mcap"), (absolute, "/etc/hostname"), (linked, "inside.mcap")):
         assert f"metadata.yaml of {bag} lists {named}" in errors[str(bag)] and "outside the bag's folder" in errors[
@@ -69,7 +61,7 @@ def test_a_bag_names_only_regular_files_in_its_folder(tmp_path: Path, road_map: 
     assert str(piped / "fifo.mcap") in errors[str(piped)] and "a FIFO" in errors[str(piped)], errors[str(piped)]
     assert "where a list of file names is expected" in errors[str(nested)], errors[str(nested)]
     assert all("\n" not in e for e in errors.values())
-    uris = [s for (s,) in _rows(db, "select source_uri from scenarios")]
+    uris = [s for (s,) in query_rows(db, "select source_uri from scenarios")]
     assert uris and all(s.startswith(f"{good}#") for s in uris), uris  # the good bag still landed, alone
     assert_consistent(db)
 
@@ -90,7 +82,7 @@ def test_a_metadata_yaml_that_is_not_a_small_regular_file_is_refused(tmp_path: P
     db = tmp_path / "meta.duckdb"
     done = run_fmae("ingest", "ros2", str(bag), "--map", str(road_map), "--db", str(db), "--city", "austin")
     assert done.returncode == 1, done.stderr
-    (uri, error), = _rows(db, "select source_uri, error from ingest_errors")
+    (uri, error), = query_rows(db, "select source_uri, error from ingest_errors")
     assert uri == str(bag) and f"metadata.yaml of {bag} cannot be read" in error, error
     assert {"fifo": "a FIFO", "device": "a character device", "too large": "larger than 1 MiB"}[kind] in error
     assert_consistent(db)
