@@ -30,6 +30,7 @@ import argparse
 import datetime as dt
 import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -53,11 +54,15 @@ from fmae_eval.constants import (
     XY,
 )
 from fmae_eval.database.db import connect
+from fmae_eval.database.mode_scores import score_modes
 from fmae_eval.metrics import SLICES, compute_metrics
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
 from fmae_eval.scoring import fresh_drivable_flags
 from fmae_eval.tasks import SINGLE_AGENT, TASKS
 from fmae_eval.vocabulary import LEADERBOARD, MetricChoice
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from before_after import Before, interleaved, load_average, per_scenario_differences  # noqa: E402
 
 
 def synthetic_ground_truth(con, rng: np.random.Generator, num: int,
@@ -122,11 +127,18 @@ def drivable_corridors(con, ids: list[str], gt: np.ndarray) -> int:
     return int(ring.shape[0] * ring.shape[1])
 
 
-def build(db: Path, num: int, modes: int) -> float:
+def build(db: Path, num: int, modes: int, other_agents: int = 0, focal_states: bool = False) -> tuple[float, float, float]:
+    """The database: ground truth, drivable corridors, `other_agents` other tracks and (`focal_states`) the
+    focal track's states at 3 s and 6 s, then the run (write_run computes the per-mode scores from all of
+    them). Returns the seconds of write_run, of the other agents' rows and of the focal states' rows."""
     rng = np.random.default_rng(0)
     con = connect(db)
     ids, gt = synthetic_ground_truth(con, rng, num)
     drivable_corridors(con, ids, gt)  # before the run: write_run computes leaves_drivable with the errors
+    con.close()
+    agents_seconds = add_other_agents(db, other_agents) if other_agents else 0.0
+    states_seconds = add_focal_states(db) if focal_states else 0.0
+    con = connect(db)
     noise = rng.normal(scale=rng.uniform(0.2, 3.0, (num, modes, 1, 1)), size=(num, modes, AV2_FUTURE_NUM_TIMESTEPS, XY)).cumsum(axis=2) * 0.2
     forecasts = gt[:, None] + noise
     probabilities = rng.dirichlet(np.ones(modes), size=num)
@@ -135,7 +147,7 @@ def build(db: Path, num: int, modes: int) -> float:
     write_run(con, RunInfo("bench", "submission"), rows)
     write_seconds = time.perf_counter() - start
     con.close()
-    return write_seconds
+    return write_seconds, agents_seconds, states_seconds
 
 
 def reference_loop(db: Path) -> tuple[float, float, dict[str, float]]:
@@ -252,22 +264,43 @@ FAMILY_CHOICES: dict[str, MetricChoice] = {
 """The families the bench times (`fmae metrics --metrics ...`), by label."""
 
 
-def load_average() -> str:
-    """/proc/loadavg's first three fields ("" where there is none)."""
+def time_mode_scores(db: Path) -> float:
+    """Seconds of the per-mode scores of the bench run alone (`score_modes`, as write_run runs it), in a
+    transaction rolled back."""
+    con = connect(db)
     try:
-        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
-    except OSError:
-        return ""
+        con.execute("begin transaction")
+        start = time.perf_counter()
+        score_modes(con, TASKS[SINGLE_AGENT], "run = 'bench'")
+        seconds = time.perf_counter() - start
+        con.execute("rollback")
+    finally:
+        con.close()
+    return seconds
 
 
-def time_families(con, sql_times: dict[str, float], repeats: int = 2) -> None:
-    """Each FAMILY_CHOICES entry overall and per slice, printed beside the leaderboard's time of the slice."""
+def time_families(con, sql_times: dict[str, float], repeats: int = 2, before: Before | None = None) -> None:
+    """Each FAMILY_CHOICES entry overall and per slice, printed beside the leaderboard's time of the slice;
+    with `before`, the old SQL too, interleaved (old, new, old, new: best of each), and how many values differ."""
     print(f"load average before the families: {load_average()}")
+    if before is not None:
+        before.define(con)
     for label, choice in FAMILY_CHOICES.items():
         for slice_name in SLICES:
-            seconds, _ = best_of(lambda s=slice_name, c=choice: compute_metrics(con, ["bench"], s, choice=c), repeats)
-            print(f"family {label:18s} --by {slice_name:15s} {seconds * 1000:7.1f} ms   "
-                  f"(leaderboard {sql_times[slice_name] * 1000:6.1f} ms)")
+            run = lambda s=slice_name, c=choice: compute_metrics(con, ["bench"], s, choice=c)  # noqa: E731
+            if before is None:
+                seconds, _ = best_of(run, repeats)
+                print(f"family {label:18s} --by {slice_name:15s} {seconds * 1000:7.1f} ms   "
+                      f"(leaderboard {sql_times[slice_name] * 1000:6.1f} ms)")
+                continue
+            old_s, new_s, differ, largest = interleaved(run, before, repeats)
+            print(f"family {label:18s} --by {slice_name:15s} before {old_s * 1000:7.1f} ms  now "
+                  f"{new_s * 1000:7.1f} ms  ({old_s / new_s:5.1f}x; leaderboard "
+                  f"{sql_times[slice_name] * 1000:6.1f} ms; {differ} values differ, largest {largest:.3g}; "
+                  f"load {load_average()})")
+        if before is not None:
+            rows, differ = per_scenario_differences(con, TASKS[SINGLE_AGENT], ["bench"], choice, before)
+            print(f"family {label:18s} per-scenario rows before and now: {differ} values of {rows} rows differ bitwise")
     print(f"load average after the families: {load_average()}")
 
 
@@ -279,18 +312,24 @@ def main() -> None:
                         help="also time the metric families beyond the leaderboard (--metrics horizons, brier)")
     parser.add_argument("--other-agents", type=int, default=8,
                         help="other tracks per scenario in object_states, over the future (the overlap family's)")
+    parser.add_argument("--before", metavar="REV", default="",
+                        help="also time the families' SQL of git revision REV (e.g. main), interleaved with the "
+                             "current one on the same database, and check both give the same numbers")
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}")
     with tempfile.TemporaryDirectory(prefix="fmae-metrics-bench-") as tmp:
         db = Path(tmp) / "bench.duckdb"
-        write_seconds = build(db, args.scenarios, args.modes)
+        write_seconds, agents_seconds, states_seconds = build(
+            db, args.scenarios, args.modes, args.other_agents if args.families else 0, args.families)
         if args.families and args.other_agents:
-            agents_seconds = add_other_agents(db, args.other_agents)
             print(f"{args.other_agents} other agents x {AV2_FUTURE_NUM_TIMESTEPS} steps per scenario in object_states "
                   f"({agents_seconds:.1f} s to write)")
         if args.families:
-            print(f"focal track states at 3 s and 6 s in object_states, the map family's ({add_focal_states(db):.1f} s "
+            print(f"focal track states at 3 s and 6 s in object_states, the map family's ({states_seconds:.1f} s "
                   "to write)")
+        scores_seconds = time_mode_scores(db)
+        print(f"per-mode scores alone (overlaps_agents, map_matched: score_modes, what write_run runs once per run): "
+              f"{scores_seconds:.2f} s, {scores_seconds / args.scenarios * 1000:.3f} ms per scenario")
         print(f"{args.scenarios} scenarios x {args.modes} modes x {AV2_FUTURE_NUM_TIMESTEPS} steps")
         print(f"write_run incl. per-mode errors in SQL: {write_seconds:.3f} s (once per run)")
         con = connect(db, read_only=True)
@@ -302,7 +341,7 @@ def main() -> None:
                                                                         "(select * from predictions)")
         error_step, _ = best_of(lambda: con.sql(f"select count(*), sum(ade_m) from ({errors_sql})").fetchall())
         if args.families:
-            time_families(con, sql_times)
+            time_families(con, sql_times, before=Before(args.before) if args.before else None)
         drivable_step, _ = best_of(lambda: fresh_drivable_flags(con), 1)
         con.close()
         fetch, loop, reference = min((reference_loop(db) for _ in range(3)), key=lambda r: r[0] + r[1])

@@ -21,6 +21,7 @@ import argparse
 import datetime as dt
 import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -43,10 +44,14 @@ from fmae_eval.constants import (
     XY,
 )
 from fmae_eval.database.db import connect
+from fmae_eval.database.mode_scores import score_modes
 from fmae_eval.metrics import SLICES, compute_metrics
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
-from fmae_eval.tasks import MULTI_AGENT
+from fmae_eval.tasks import MULTI_AGENT, TASKS
 from fmae_eval.vocabulary import SLICE_BY_NAME, MetricChoice
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from before_after import Before, interleaved, load_average, per_scenario_differences  # noqa: E402
 
 MIN_TRACKS, MAX_TRACKS = 2, 4  # scored tracks per scenario (focal included)
 
@@ -147,6 +152,21 @@ def best_of(fn, repeats: int = 3) -> tuple[float, object]:
     return best, result
 
 
+def time_mode_scores(db: Path, runs: list[str]) -> float:
+    """Seconds of the per-mode scores of the runs alone (`score_modes`: joint_predictions.collides, as write_run
+    runs it), in a transaction rolled back."""
+    con = connect(db)
+    try:
+        con.execute("begin transaction")
+        start = time.perf_counter()
+        score_modes(con, TASKS[MULTI_AGENT], "list_contains($runs, run)", {"runs": runs})
+        seconds = time.perf_counter() - start
+        con.execute("rollback")
+    finally:
+        con.close()
+    return seconds
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", type=int, default=25_000)
@@ -154,6 +174,9 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=1, help="runs scored together (run comparison)")
     parser.add_argument("--families", action=argparse.BooleanOptionalAction, default=True,
                         help="also time the multi-agent families (--metrics calibration, collisions) per slice")
+    parser.add_argument("--before", metavar="REV", default="",
+                        help="also time the families' SQL of git revision REV (e.g. main), interleaved with the "
+                             "current one on the same database, and check both give the same numbers")
     args = parser.parse_args()
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, "
@@ -165,20 +188,38 @@ def main() -> None:
               f"{args.modes} joint worlds x {AV2_FUTURE_NUM_TIMESTEPS} steps, {args.runs} run(s)")
         print(f"write_run of the run(s): {write_seconds:.3f} s")
         runs = [f"bench{r}" for r in range(args.runs)]
+        scores_seconds = time_mode_scores(db, runs)
+        print(f"per-mode scores alone (collides: score_modes, what write_run runs once per run): {scores_seconds:.2f} s, "
+              f"{scores_seconds / args.scenarios / args.runs * 1000:.3f} ms per scenario")
         con = connect(db, read_only=True)
         sql_times = {}
         for slice_name in SLICES:
             sql_times[slice_name], _ = best_of(lambda s=slice_name: compute_metrics(con, runs, s, task=MULTI_AGENT))
         overall = compute_metrics(con, runs, task=MULTI_AGENT).to_pylist()[0]
+        before = Before(args.before) if args.before else None
+        if before is not None:
+            before.define(con)
         if args.families:
             print(f"load average before the families: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
             for family in ("calibration", "collisions"):
                 choice = MetricChoice(families=(family,))
                 for slice_name in [s for s in SLICES if not SLICE_BY_NAME[s].per_actor]:  # per scenario
-                    seconds, _ = best_of(lambda s=slice_name, c=choice: compute_metrics(con, runs, s, task=MULTI_AGENT,
-                                                                                        choice=c), 2)
-                    print(f"family {family:12s} --by {slice_name:15s} {seconds * 1000:7.1f} ms   "
-                          f"(leaderboard {sql_times[slice_name] * 1000:6.1f} ms)")
+                    run = lambda s=slice_name, c=choice: compute_metrics(con, runs, s, task=MULTI_AGENT,  # noqa: E731
+                                                                         choice=c)
+                    if before is None:
+                        seconds, _ = best_of(run, 2)
+                        print(f"family {family:12s} --by {slice_name:15s} {seconds * 1000:7.1f} ms   "
+                              f"(leaderboard {sql_times[slice_name] * 1000:6.1f} ms)")
+                        continue
+                    old_s, new_s, differ, largest = interleaved(run, before)
+                    print(f"family {family:12s} --by {slice_name:15s} before {old_s * 1000:7.1f} ms  now "
+                          f"{new_s * 1000:7.1f} ms  ({old_s / new_s:5.1f}x; leaderboard "
+                          f"{sql_times[slice_name] * 1000:6.1f} ms; {differ} values differ, largest {largest:.3g}; "
+                          f"load {load_average()})")
+                if before is not None:
+                    rows, differ = per_scenario_differences(con, TASKS[MULTI_AGENT], runs, choice, before)
+                    print(f"family {family:12s} per-scenario rows before and now: {differ} values of {rows} rows "
+                          "differ bitwise")
             print(f"load average after the families: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
         con.close()
         fetch, loop, reference = min((reference_loop(db, runs[0]) for _ in range(2)), key=lambda r: r[0] + r[1])

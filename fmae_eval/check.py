@@ -16,6 +16,7 @@ import numpy as np
 from fmae_eval import sql
 from fmae_eval.constants import COORDINATE_BOUND_TEXT, MAX_ABS_COORDINATE_M, PROBABILITY_SUM_TOLERANCE
 from fmae_eval.database.holders import holder_gone
+from fmae_eval.database.mode_scores import SCORED_MODES, fresh_scores, stage_rows, task_scores
 from fmae_eval.features.constants import FEATURE_VERSION, MULTIAGENT_FEATURE_VERSION
 from fmae_eval.scoring import fresh_drivable_flags
 from fmae_eval.tasks import SINGLE_AGENT, TASKS, Task
@@ -526,12 +527,42 @@ def _stale_displacements(con: duckdb.DuckDBPyConnection) -> list[str]:
     return found
 
 
+def _stale_mode_scores(con: duckdb.DuckDBPyConnection) -> list[str]:
+    """Forecast rows whose stored per-mode scores (schemas/047_mode_scores.sql: what the metric families read
+    of each mode) differ from a fresh computation against the current ground truth and object states (or
+    are missing), for every task that stores some (Task.mode_scores), one line per run, scenario and score."""
+    found: list[str] = []
+    for task in TASKS.values():
+        scores = task_scores(task)
+        if not scores:
+            continue
+        stage_rows(con, task)
+        try:
+            for score in scores:
+                fresh, parameters = fresh_scores(task, score)
+                rows = con.execute(f"""
+                    select p.run, p.scenario_id, count(*)
+                    from {task.predictions_table} p join ({fresh}) f using (run, scenario_id, track_id, mode)
+                    where p.{score.column} is distinct from f.value
+                    group by p.run, p.scenario_id
+                    order by p.run, p.scenario_id
+                """, parameters).fetchall()
+                found += [f"run {run}, scenario {scenario}: {n} {task.forecast_word}s' {score.column} ({score.description}) "
+                          "is missing or differs from the current ground truth; re-run fmae predict (or fmae ingest "
+                          "--replace the scenario again)" for run, scenario, n in rows]
+        finally:
+            con.execute(f"drop table if exists {SCORED_MODES}")
+    return found
+
+
 PYTHON_CHECKS: tuple[tuple[str, str, Callable[[duckdb.DuckDBPyConnection], list[str]]], ...] = (
     ("running_trainings", "a training marked running is held by a live process", _abandoned_trainings),
     ("drivable_flags_current", "every stored predictions.leaves_drivable is the one against the scenario's current "
      "drivable areas (null where it has none)", _stale_drivable_flags),
     ("prediction_displacements_current", "every stored per-step displacement (predictions.displacement_m) is the "
      "one against the current ground truth", _stale_displacements),
+    ("mode_scores_current", "every stored per-mode score the metric families read (predictions.overlaps_agents, "
+     "map_matched; joint_predictions.collides) is the one against the current ground truth", _stale_mode_scores),
 )
 
 

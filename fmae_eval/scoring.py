@@ -8,6 +8,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from fmae_eval.database.mode_scores import score_modes
 from fmae_eval.database.schema import rescore_rows
 from fmae_eval.database.transaction import registered
 from fmae_eval.geometry import points_in_polygons
@@ -23,12 +24,14 @@ def rescore_predictions(con: duckdb.DuckDBPyConnection, scenarios_relation: str)
     (a relation with a scenario_id column) against the current ground truth: each task's
     predictions table against its view of the ground truth (predictions against focal_ground_truth,
     joint_predictions against scored_ground_truth), by `rescore_rows`; and leaves_drivable of the
-    single-agent forecasts against the current drivable areas (`score_drivable`).
+    single-agent forecasts against the current drivable areas (`score_drivable`); then each task's per-mode
+    scores (`fmae_eval.database.mode_scores.score_modes`: what the metric families read of each mode).
 
     Ingest calls it inside the transaction that replaces those scenarios' ground truth.
     """
     for task in TASKS.values():
         rescore_rows(con, task, scenarios_relation)
+        score_modes(con, task, f"scenario_id in (select scenario_id from {scenarios_relation})")
     score_drivable(con, f"scenario_id in (select scenario_id from {scenarios_relation})")
 
 

@@ -75,7 +75,10 @@ class Task:
     Its stored per-row scores beyond ade_m / fde_m:
       step_displacements: whether its predictions table has displacement_m (schemas/046_*.sql: each
         row's displacement at every future step, which the horizons family reads), written with
-        ade_m / fde_m by the run store and on re-ingest, and checked by `fmae check`.
+        ade_m / fde_m by the run store and on re-ingest, and checked by `fmae check`;
+      mode_scores: the per-mode scores its predictions table stores (columns of schemas/047_mode_scores.sql,
+        fmae_eval/database/mode_scores.py MODE_SCORES: what the metric families read of each mode), written
+        the same way and checked the same way.
     Not built yet (False: the commands that need it say so): has_model (a model kind and features:
     `fmae predict --model cv` and imported submissions are the forecasts of such a task), scenes (`fmae viz scenario|worst|animate`
       draw its forecasts).
@@ -109,6 +112,7 @@ class Task:
     truth_rows: str = "ground_truth"
     intervals: bool = True
     step_displacements: bool = False
+    mode_scores: tuple[str, ...] = ()
     has_model: bool = True
     scenes: bool = True
     actor_metrics: str = ""
@@ -161,6 +165,7 @@ TASKS: dict[str, Task] = {
             packed_features=True, qualifier="", task_flag="", forecast_word="mode", tracks="focal track",
             count_columns=("count",), unscored_note="", figure_metrics=("minADE6", "minFDE6", "MR6"),
             rank_metric="minFDE6", best_forecast_column=None, step_displacements=True,
+            mode_scores=("overlaps_agents", "map_matched"),
         ),
         Task(
             MULTI_AGENT, predictions_table="joint_predictions", ground_truth="scored_ground_truth",
@@ -173,6 +178,7 @@ TASKS: dict[str, Task] = {
             unscored_note=" for every scored track (or lack a scored track's forecast)",
             figure_metrics=("AvgMinADE6", "AvgMinFDE6", "ActorMR6"), rank_metric="AvgMinFDE6",
             best_forecast_column="best_mode", actor_metrics="joint_scenario_metrics_by_actor",
+            mode_scores=("collides",),
         ),
         Task(
             WOMD, predictions_table="womd_predictions", ground_truth="womd_ground_truth",

@@ -64,8 +64,18 @@ def _dead_pid() -> int:
                     "from joint_predictions)"),
     ("joint_modes", "update joint_predictions set probability = 0.9 where scenario_id = (select min(scenario_id) "
                     "from joint_predictions)"),
-    ("joint_modes", "insert into joint_predictions select run, scenario_id, track_id, 1, 0.0, x, y, ade_m, fde_m "
+    ("joint_modes", "insert into joint_predictions (run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m) "
+                    "select run, scenario_id, track_id, 1, 0.0, x, y, ade_m, fde_m "
                     "from joint_predictions limit 1"),
+    ("mode_scores_current", "update predictions set overlaps_agents = not overlaps_agents where rowid = "
+                            "(select min(rowid) from predictions where fde_m is not null)"),
+    ("mode_scores_current", "update predictions set map_matched = null where rowid = "
+                            "(select min(rowid) from predictions where fde_m is not null)"),
+    ("mode_scores_current", "update joint_predictions set collides = not collides where rowid = "
+                            "(select min(rowid) from joint_predictions where fde_m is not null)"),
+    ("mode_scores_current", "insert into object_states select p.scenario_id, 'near', 49 + s.i, false, 'vehicle', 1, "
+                            "p.x[s.i], p.y[s.i], 0.0, 0.0, 0.0, 0 from (select * from predictions where not "
+                            "overlaps_agents limit 1) p cross join range(1, 61) s(i)"),  # another agent on a mode
     ("joint_prediction_errors_current", "update ground_truth set x = list_transform(x, lambda v: v + 3.0)"
                                         "::double[60] where rowid = (select min(rowid) from ground_truth where scored)"),
     ("coordinates_in_bound", "update object_states set position_x = 1e300 where rowid = (select min(rowid) "

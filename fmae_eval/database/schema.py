@@ -10,6 +10,7 @@ from pathlib import Path
 import duckdb
 
 from fmae_eval import constants, sql, vocabulary
+from fmae_eval.database.mode_scores import score_modes
 from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS, Task
@@ -149,11 +150,27 @@ def _backfill_step_displacements(con: duckdb.DuckDBPyConnection) -> None:
             con.execute(f"drop view if exists temp.{task.ground_truth}")
 
 
+def _backfill_mode_scores(con: duckdb.DuckDBPyConnection) -> None:
+    """Migration 047: the per-mode scores (fmae_eval/database/mode_scores.py) of the forecasts already stored,
+    for every task that stores some, each against its ground-truth view defined here (temporary, from its
+    current file), as migration 046 does."""
+    definitions = {view.name: view.text for view in sql.views()}
+    for task in TASKS.values():
+        if not task.mode_scores:
+            continue
+        con.execute(re.sub(r"\bcreate\s+or\s+replace\s+view\b", "create or replace temporary view",
+                           definitions[task.ground_truth], count=1, flags=re.IGNORECASE))
+        try:
+            score_modes(con, task)
+        finally:
+            con.execute(f"drop view if exists temp.{task.ground_truth}")
+
+
 # Migrations whose new table or columns derive from rows the file already holds: filled in the
 # migration's own transaction, right after its DDL (the SQL constants are defined before any
 # migration runs, so the fragments can use them); 040 also drops the two tables it replaces.
 BACKFILLS = {26: _backfill_scored_ground_truth, 27: _backfill_joint_prediction_errors, 40: _move_ground_truth,
-             46: _backfill_step_displacements}
+             46: _backfill_step_displacements, 47: _backfill_mode_scores}
 
 
 def metric_columns() -> dict[str, tuple[str, ...]]:

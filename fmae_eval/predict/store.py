@@ -32,6 +32,7 @@ from fmae_eval.constants import (
     MAX_ABS_COORDINATE_M,
     PROBABILITY_SUM_TOLERANCE,
 )
+from fmae_eval.database.mode_scores import score_modes
 from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, record_failures
@@ -275,6 +276,7 @@ def _replace_run(con: duckdb.DuckDBPyConnection, info: RunInfo, num_scenarios: i
     columns = "run, scenario_id, track_id, mode, probability, x, y, ade_m, fde_m" + (
         ", displacement_m" if task.step_displacements else "")
     con.execute(f"insert into {task.predictions_table} ({columns}) " + sql.prediction_errors(task))
+    score_modes(con, task, "run = $run", {"run": info.run})  # what the metric families read of each mode
     if task.predictions_table == DRIVABLE_PREDICTIONS:  # leaves_drivable, as ade_m / fde_m, on the way in
         score_drivable(con, "run = $run", {"run": info.run})
     record_failures(con, list(rejected))

@@ -8,14 +8,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from fmae_eval.constants import (
-    AV2_MAP_LATERAL_THRESHOLDS_M,
-    AV2_MAP_LONGITUDINAL_THRESHOLDS_M,
-    AV2_MAX_SCORED_MODES,
-    VEHICLE_LIKE_OBJECT_TYPES,
-    WOMD_SPEED_SCALE_BOUNDS_MPS,
-    WOMD_SPEED_SCALES,
-)
+from fmae_eval.constants import AV2_MAX_SCORED_MODES, VEHICLE_LIKE_OBJECT_TYPES
 from fmae_eval.sql import internal
 from fmae_eval.sql.generated import expand
 from fmae_eval.tasks import Task
@@ -89,10 +82,7 @@ FAMILY_RELATIONS: tuple[FamilyRelation, ...] = (
                                    "vehicle_types": list(VEHICLE_LIKE_OBJECT_TYPES)}, join="left join"),
     FamilyRelation("map", "family_map", {},
                    lambda choice: {"map_horizon_steps": [step for step, _ in map_horizons()],
-                                   "map_lateral_thresholds_m": list(AV2_MAP_LATERAL_THRESHOLDS_M),
-                                   "map_longitudinal_thresholds_m": list(AV2_MAP_LONGITUDINAL_THRESHOLDS_M),
-                                   "map_speed_scale_bounds_mps": list(WOMD_SPEED_SCALE_BOUNDS_MPS),
-                                   "map_speed_scales": list(WOMD_SPEED_SCALES), "map_top_k": AV2_MAX_SCORED_MODES},
+                                   "map_top_k": AV2_MAX_SCORED_MODES},
                    join="left join", sliced="family_map_sliced", sliced_columns={"map_columns": map_columns}),
 )
 """The families whose rows are joined to the leaderboard's (the horizons and brier families: at_horizons)."""

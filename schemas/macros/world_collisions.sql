@@ -5,39 +5,16 @@
 -- actor collides in a world when, at any future step, its forecast position is closer than
 -- `threshold_m` (av2's default: 1.0 m, strictly less) to the forecast position of any other scored
 -- actor of the same world at the same step. Only the scored tracks' forecasts (the ones the world is
--- scored on); `scenarios`: only these scenario ids when given.
+-- scored on); `scenarios`: only these scenario ids when given. Each world's flags are computed as its
+-- rows are written (joint_predictions.collides, by the actor_collisions macro at
+-- fmae_eval/vocabulary.py AV2_COLLISION_THRESHOLD_M: fmae_eval/database/mode_scores.py) and read here at
+-- the best world; `threshold_m` is that threshold, kept in the signature for the callers.
 create or replace macro world_collisions(metrics_view, predictions_view, truth_view, runs, threshold_m,
                                          scenarios := NULL) as table
-with best as materialized (  -- the scored actors' forecasts in each scored scenario's best world
-    select p.run, p.scenario_id, p.track_id, p.x, p.y
-    from query_table(metrics_view) m
-    join query_table(predictions_view) p on p.run = m.run and p.scenario_id = m.scenario_id and p.mode = m.best_mode
-    semi join query_table(truth_view) g on g.scenario_id = p.scenario_id and g.track_id = p.track_id
-    where list_contains(runs, m.run)
-        and (scenarios is null or m.scenario_id in (select unnest(scenarios)))
-),
-
-pairs as (  -- each pair of actors of a world (once: a before b) that comes closer than threshold_m at a step
-    select a.run, a.scenario_id, a.track_id as first_track, b.track_id as second_track
-    from best a
-    join best b on b.run = a.run and b.scenario_id = a.scenario_id and a.track_id < b.track_id
-    where list_bool_or(list_transform(
-        list_zip(a.x::double[], a.y::double[], b.x::double[], b.y::double[]),
-        lambda s: sqrt((s[1] - s[3]) ^ 2 + (s[2] - s[4]) ^ 2) < threshold_m
-    ))
-),
-
-collided as (  -- both actors of such a pair collide
-    select run, scenario_id, first_track as track_id from pairs
-    union
-    select run, scenario_id, second_track from pairs
-),
-
-scored as (
-    select distinct run, scenario_id from best
-)
-
-select s.run, s.scenario_id, count(c.track_id) as collided_actors
-from scored s
-left join collided c using (run, scenario_id)
-group by s.run, s.scenario_id;
+select m.run, m.scenario_id, count(*) filter (where p.collides) as collided_actors
+from query_table(metrics_view) m
+join query_table(predictions_view) p on p.run = m.run and p.scenario_id = m.scenario_id and p.mode = m.best_mode
+semi join query_table(truth_view) g on g.scenario_id = p.scenario_id and g.track_id = p.track_id
+where list_contains(runs, m.run)
+    and (scenarios is null or m.scenario_id in (select unnest(scenarios)))
+group by m.run, m.scenario_id;
