@@ -279,13 +279,17 @@ def time_mode_scores(db: Path) -> float:
     return seconds
 
 
-def time_families(con, sql_times: dict[str, float], repeats: int = 2, before: Before | None = None) -> None:
+def time_families(con, sql_times: dict[str, float], repeats: int = 2, before: Before | None = None,
+                  only: tuple[str, ...] = ()) -> None:
     """Each FAMILY_CHOICES entry overall and per slice, printed beside the leaderboard's time of the slice;
-    with `before`, the old SQL too, interleaved (old, new, old, new: best of each), and how many values differ."""
+    with `before`, the old SQL too, interleaved (old, new, old, new: best of each), and how many values differ;
+    `only`: the entries whose families include one of these (all when empty)."""
     print(f"load average before the families: {load_average()}")
     if before is not None:
         before.define(con)
     for label, choice in FAMILY_CHOICES.items():
+        if only and not set(only) & set(choice.families):
+            continue
         for slice_name in SLICES:
             run = lambda s=slice_name, c=choice: compute_metrics(con, ["bench"], s, choice=c)  # noqa: E731
             if before is None:
@@ -315,6 +319,8 @@ def main() -> None:
     parser.add_argument("--before", metavar="REV", default="",
                         help="also time the families' SQL of git revision REV (e.g. main), interleaved with the "
                              "current one on the same database, and check both give the same numbers")
+    parser.add_argument("--only", metavar="FAMILY,...", default="",
+                        help="time only the FAMILY_CHOICES entries with one of these families (e.g. overlap,map)")
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}")
     with tempfile.TemporaryDirectory(prefix="fmae-metrics-bench-") as tmp:
@@ -341,7 +347,8 @@ def main() -> None:
                                                                         "(select * from predictions)")
         error_step, _ = best_of(lambda: con.sql(f"select count(*), sum(ade_m) from ({errors_sql})").fetchall())
         if args.families:
-            time_families(con, sql_times, before=Before(args.before) if args.before else None)
+            time_families(con, sql_times, before=Before(args.before) if args.before else None,
+                          only=tuple(f for f in args.only.split(",") if f))
         drivable_step, _ = best_of(lambda: fresh_drivable_flags(con), 1)
         con.close()
         fetch, loop, reference = min((reference_loop(db) for _ in range(3)), key=lambda r: r[0] + r[1])
