@@ -68,6 +68,19 @@ def _error(a: Tensor, exact: Tensor) -> float:
     return float((a.double() - exact).abs().max())
 
 
+def _assert_within_bf16_bound(fast: dict[str, Tensor], reference: dict[str, Tensor],
+                              exact: dict[str, Tensor], fast_ran: bool = True) -> None:
+    """Each output of the fast path is within ``BF16_FACTOR`` times the reference's own error from the
+    exact outputs (plus the floor); with ``fast_ran`` the two must differ, so the fast path ran."""
+    for key in exact:
+        if fast_ran:
+            assert not torch.equal(fast[key], reference[key]), f"{key}: the reference ran, not the fast path"
+        reference_error = _error(reference[key], exact[key])
+        allowed = BF16_FACTOR * reference_error + BF16_FLOOR**2 * float(exact[key].abs().max())
+        error = _error(fast[key], exact[key])
+        assert error <= allowed, f"{key}: fast {error:.3g} from exact, reference {reference_error:.3g}"
+
+
 def _forecast_model(seed: int = 0) -> ForecastModel:
     torch.manual_seed(seed)
     return _perturb(ForecastModel(FORECAST))
@@ -98,12 +111,7 @@ def test_inference_under_cpu_bf16_autocast():
         fast = _real(fast_forecaster(model)(batch), batch)
         reference = _real(model(batch), batch)
     exact = _exact_forecast(model)
-    for key in exact:
-        assert not torch.equal(fast[key], reference[key]), f"{key}: the reference ran, not the fast path"
-        reference_error = _error(reference[key], exact[key])
-        allowed = BF16_FACTOR * reference_error + BF16_FLOOR**2 * float(exact[key].abs().max())
-        error = _error(fast[key], exact[key])
-        assert error <= allowed, f"{key}: fast {error:.3g} from exact, reference {reference_error:.3g}"
+    _assert_within_bf16_bound(fast, reference, exact)
 
 
 # ---- multi-agent inference ----
@@ -155,12 +163,7 @@ def test_multiagent_inference_under_cpu_bf16_autocast():
         fast = _multiagent_real(fast_multiagent(model).forecast(batch, asked), asked)
         reference = _multiagent_real(model(batch), asked)
     exact = _exact_multiagent(model)
-    for key in exact:
-        assert not torch.equal(fast[key], reference[key]), f"{key}: the reference ran, not the fast path"
-        reference_error = _error(reference[key], exact[key])
-        allowed = BF16_FACTOR * reference_error + BF16_FLOOR**2 * float(exact[key].abs().max())
-        error = _error(fast[key], exact[key])
-        assert error <= allowed, f"{key}: fast {error:.3g} from exact, reference {reference_error:.3g}"
+    _assert_within_bf16_bound(fast, reference, exact)
 
 
 # ---- training ----
@@ -272,13 +275,11 @@ def test_cuda_inference_batch(bf16):
         fast = _real(fast_forecaster(model)(batch), batch)
         reference = _real(model(batch), batch)
     exact = {k: v.cuda() for k, v in _exact_forecast(model.cpu()).items()}
-    for key in exact:
-        assert fast[key].device.type == "cuda"
-        if bf16:
-            reference_error = _error(reference[key], exact[key])
-            allowed = BF16_FACTOR * reference_error + BF16_FLOOR**2 * float(exact[key].abs().max())
-            assert _error(fast[key], exact[key]) <= allowed, key
-        else:  # TF32 may be on for matrix products: 10 bits, as bfloat16's 8 are checked above
+    assert all(fast[key].device.type == "cuda" for key in exact)
+    if bf16:
+        _assert_within_bf16_bound(fast, reference, exact, fast_ran=False)
+    else:  # TF32 may be on for matrix products: 10 bits, as bfloat16's 8 are checked above
+        for key in exact:
             torch.testing.assert_close(fast[key], reference[key], atol=1e-2, rtol=1e-2)
 
 
@@ -292,13 +293,11 @@ def test_cuda_multiagent_inference_batch(bf16):
         fast = _multiagent_real(fast_multiagent(model).forecast(batch, asked), asked)
         reference = _multiagent_real(model(batch), asked)
     exact = {k: v.cuda() for k, v in _exact_multiagent(model.cpu()).items()}
-    for key in exact:
-        assert fast[key].device.type == "cuda"
-        if bf16:
-            reference_error = _error(reference[key], exact[key])
-            allowed = BF16_FACTOR * reference_error + BF16_FLOOR**2 * float(exact[key].abs().max())
-            assert _error(fast[key], exact[key]) <= allowed, key
-        else:  # TF32 may be on for matrix products, as in test_cuda_inference_batch
+    assert all(fast[key].device.type == "cuda" for key in exact)
+    if bf16:
+        _assert_within_bf16_bound(fast, reference, exact, fast_ran=False)
+    else:  # TF32 may be on for matrix products, as in test_cuda_inference_batch
+        for key in exact:
             torch.testing.assert_close(fast[key], reference[key], atol=1e-2, rtol=1e-2)
 
 
