@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.costs import read_costly
 from tests.helpers import REAL_SCENARIO_ID
 
 
@@ -90,3 +91,33 @@ def scenario_copy(synth_dataset: Path, tmp_path: Path):
         return dest, source.name
 
     return make
+
+
+def _cpu_seconds() -> float:
+    """This process's CPU time plus that of its finished children (the `fmae` subprocesses)."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    """With FMAE_TEST_CPU_LOG=FILE, appends each test's CPU seconds (setup, call and teardown, its
+    subprocesses included) and its id to FILE: a ranking of what the suite costs that the machine's
+    load does not distort, as wall-clock durations are (`make test-fast` and its 3-minute goal)."""
+    log = os.environ.get("FMAE_TEST_CPU_LOG")
+    start = _cpu_seconds() if log else 0.0
+    yield
+    if log:
+        with open(log, "a", encoding="utf-8") as out:
+            out.write(f"{_cpu_seconds() - start:.3f}\t{item.nodeid}\n")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The tests listed in tests/costly.txt (the most CPU, tests/costs.py) are marked slow."""
+    listed = read_costly()
+    for item in items:
+        if item.nodeid in listed:
+            item.add_marker(pytest.mark.slow)
