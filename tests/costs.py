@@ -10,6 +10,10 @@ The conftest marks the listed tests `slow` at collection; `make test` runs them 
 
     FMAE_TEST_CPU_LOG=/tmp/cpu.log python -m pytest -m "not slow" -n 2
     python -m tests.costs /tmp/cpu.log          # rewrites tests/costly.txt
+    python -m tests.costs /tmp/cpu.log --add    # adds to it (a log of the fast set as it now is)
+
+A module-scoped fixture's cost falls on the first test that uses it, so leaving a test out moves
+that cost to the next one; a second log of the remaining fast set, added with `--add`, sees that.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from collections import defaultdict
 from pathlib import Path
 
 COSTLY = Path(__file__).with_name("costly.txt")
-THRESHOLD_S = 1.2
+THRESHOLD_S = 1.0
 HEADER = (
     "# Tests of {threshold} s of CPU or more (tests/costs.py, from a FMAE_TEST_CPU_LOG run), marked slow\n"
     "# at collection: `make test-fast` leaves them out, `make test` runs them. One node id a line.\n"
@@ -72,8 +76,11 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("log", type=Path, help="a FMAE_TEST_CPU_LOG file")
     parser.add_argument("--threshold", type=float, default=THRESHOLD_S, help="CPU seconds (default %(default)s)")
+    parser.add_argument("--add", action="store_true", help="keep the tests listed now and add the new ones")
     args = parser.parse_args(argv)
     nodes = costly(read_log(args.log), args.threshold)
+    if args.add:
+        nodes = sorted(read_costly() | set(nodes))
     COSTLY.write_text(HEADER.format(threshold=args.threshold) + "".join(f"{n}\n" for n in nodes), encoding="utf-8")
     print(f"{len(nodes)} tests listed in {COSTLY}")
 
