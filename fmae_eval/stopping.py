@@ -102,7 +102,13 @@ def signals_deferred() -> Iterator[None]:
         for s, h in previous.items():
             signal.signal(s, h)
         if received:
-            signal.raise_signal(received[0])  # handled at once, by the handler just restored
+            handler = signal.getsignal(received[0])
+            if callable(handler):
+                # called here rather than re-raised: the interpreter runs a raised signal's handler at
+                # its next check, which may fall in a finaliser that swallows the handler's exception
+                handler(received[0], None)
+            else:
+                signal.raise_signal(received[0])  # the default action, by the disposition just restored
 
 
 def stopped_by(exc: BaseException, request: StopRequest) -> Stopped | None:
