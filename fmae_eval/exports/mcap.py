@@ -43,7 +43,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 import duckdb
 import numpy as np
@@ -217,9 +217,40 @@ def choose_scenarios(con: duckdb.DuckDBPyConnection, config: ExportConfig, chose
     return plan_timeline(rows)
 
 
-def _batches(items: list) -> Iterator[list]:
-    for start in range(0, len(items), BATCH_SCENARIOS):
-        yield items[start : start + BATCH_SCENARIOS]
+class _Scenario(Protocol):
+    """What an export writes one after another: a scenario (a Placement, a side-car's window)."""
+
+    @property
+    def scenario_id(self) -> str:
+        """The scenario's id."""
+
+
+ScenarioT = TypeVar("ScenarioT", bound=_Scenario)
+
+
+@dataclass(frozen=True)
+class ScenarioRows:
+    """What a batch of scenarios is drawn from: their tracks, lanes, the runs' forecasts and the ground truth."""
+
+    tracks: Tracks
+    lanes: dict[str, list[dict]]  # scenario -> its lane segments
+    forecasts: dict[tuple[str, str], list[foxglove.Forecast]]  # (run, scenario) -> its forecasts
+    truth: dict[str, list[tuple[str, np.ndarray, np.ndarray]]]  # scenario -> (track, x, y) of each ground truth
+
+    @classmethod
+    def read(cls, con: duckdb.DuckDBPyConnection, ids: list[str], runs: Sequence[str],
+             tasks: dict[str, Task]) -> ScenarioRows:
+        """The rows of scenarios `ids`: each run's forecasts from its task's table, the ground truth of the runs' tasks."""
+        return cls(Tracks.read(con, ids), read_lanes(con, ids), read_forecasts(con, ids, runs_by_table(runs, tasks)),
+                   read_ground_truth(con, ids, truth_views(runs, tasks)))
+
+
+def read_batches(con: duckdb.DuckDBPyConnection, scenarios: Sequence[ScenarioT], runs: Sequence[str],
+                 tasks: dict[str, Task]) -> Iterator[tuple[Sequence[ScenarioT], ScenarioRows]]:
+    """The scenarios in batches of BATCH_SCENARIOS (one SQL round trip each), in order, with their rows."""
+    for start in range(0, len(scenarios), BATCH_SCENARIOS):
+        batch = scenarios[start : start + BATCH_SCENARIOS]
+        yield batch, ScenarioRows.read(con, [s.scenario_id for s in batch], runs, tasks)
 
 
 
@@ -264,21 +295,45 @@ class SceneChannels:
         self.log.write(channel, log_time_ns, message.SerializeToString())
 
 
-def _write_scenario(log: ProfileWriter, scene: SceneChannels, p: Placement, tracks: Tracks, lanes: list[dict],
-                    forecasts: dict, truth: dict, summary: ExportSummary, tasks: dict[str, Task]) -> None:
+def write_lanes(scene: SceneChannels, scenario_id: str, lanes: list[dict], log_time_ns: int) -> None:
+    """With the scene: the scenario's lanes (boundaries and centerlines) at `log_time_ns`."""
+    if not scene.scene:
+        return
+    boundaries = [(np.asarray(r[f"{side}_boundary_x"]), np.asarray(r[f"{side}_boundary_y"]))
+                  for r in lanes for side in ("left", "right")]
+    centerlines = [(np.asarray(r["centerline_x"]), np.asarray(r["centerline_y"])) for r in lanes]
+    scene.write(scene.lanes, log_time_ns, foxglove.lanes_update(scenario_id, boundaries, centerlines, log_time_ns))
+
+
+def focal_index(cols: dict[str, list], focal_track_id: str) -> int | None:
+    """The focal track's place in a frame's columns, or None when the frame does not hold it."""
+    return cols["track_id"].index(focal_track_id) if focal_track_id in cols["track_id"] else None
+
+
+def write_agents(scene: SceneChannels, scenario_id: str, focal_track_id: str, cols: dict[str, list], t: int) -> None:
+    """One frame of the scene at log time `t`: every object as a cube, and the focal frame where the frame
+    holds the focal track."""
+    scene.write(scene.agents, t, foxglove.agents_update(
+        scenario_id, cols["track_id"], cols["object_type"], cols["object_category"], cols["position_x"],
+        cols["position_y"], cols["heading"], t, AGENTS_LIFETIME_NS))
+    i = focal_index(cols, focal_track_id)
+    if i is not None:
+        scene.write(scene.transform, t, foxglove.focal_transform(
+            cols["position_x"][i], cols["position_y"][i], cols["heading"][i], t))
+
+
+def _write_scenario(log: ProfileWriter, scene: SceneChannels, p: Placement, rows: ScenarioRows,
+                    summary: ExportSummary, tasks: dict[str, Task]) -> None:
     start = p.time_ns(0)
     log.writer.add_metadata(SCENARIO_METADATA, {
         "scenario_id": p.scenario_id, "split": p.split, "city": p.city, "focal_track_id": p.focal_track_id,
         "source": p.source, "source_uri": p.source_uri, "num_timesteps": str(p.num_timesteps),
         "start_timestamp_ns": "" if p.own_start_timestamp_ns is None else str(p.own_start_timestamp_ns),
         "log_time_ns": str(start)})
+    lanes = rows.lanes.get(p.scenario_id, [])
     log.write_map([lane_segment(row) for row in lanes], log_time_ns=start)
-    if scene.scene:
-        boundaries = [(np.asarray(r[f"{side}_boundary_x"]), np.asarray(r[f"{side}_boundary_y"]))
-                      for r in lanes for side in ("left", "right")]
-        centerlines = [(np.asarray(r["centerline_x"]), np.asarray(r["centerline_y"])) for r in lanes]
-        scene.write(scene.lanes, start, foxglove.lanes_update(p.scenario_id, boundaries, centerlines, start))
-    for step, cols in tracks.frames(p.scenario_id, p.num_timesteps):
+    write_lanes(scene, p.scenario_id, lanes, start)
+    for step, cols in rows.tracks.frames(p.scenario_id, p.num_timesteps):
         t = p.time_ns(step)
         log.write_frame(Frame(timestamp_ns=t, track_id=cols["track_id"], object_type=cols["object_type"],
                               position_x=cols["position_x"], position_y=cols["position_y"], heading=cols["heading"],
@@ -286,15 +341,9 @@ def _write_scenario(log: ProfileWriter, scene: SceneChannels, p: Placement, trac
                               object_category=cols["object_category"]))
         summary.frames += 1
         if scene.scene:
-            scene.write(scene.agents, t, foxglove.agents_update(
-                p.scenario_id, cols["track_id"], cols["object_type"], cols["object_category"], cols["position_x"],
-                cols["position_y"], cols["heading"], t, AGENTS_LIFETIME_NS))
-            if p.focal_track_id in cols["track_id"]:
-                i = cols["track_id"].index(p.focal_track_id)
-                scene.write(scene.transform, t, foxglove.focal_transform(
-                    cols["position_x"][i], cols["position_y"][i], cols["heading"][i], t))
+            write_agents(scene, p.scenario_id, p.focal_track_id, cols, t)
         if step == AV2_CURRENT_TIMESTEP_INDEX:
-            write_forecasts(scene, p.scenario_id, t, forecasts, truth, summary, tasks)
+            write_forecasts(scene, p.scenario_id, t, rows.forecasts, rows.truth, summary, tasks)
 
 
 def write_forecasts(scene: SceneChannels, scenario_id: str, t: int, forecasts: dict, truth: dict, summary: ExportSummary,
@@ -324,14 +373,6 @@ class ExportPlan:
     log_id: str
     tasks: dict[str, Task] = field(default_factory=dict)  # run -> its task
 
-    def runs_by_table(self) -> dict[str, list[str]]:
-        """The runs of each predictions table, in the runs' order."""
-        return runs_by_table(self.runs, self.tasks)
-
-    def truth_views(self) -> tuple[str, ...]:
-        """The ground-truth views of the runs' tasks (the single-agent focal one without runs)."""
-        return truth_views(self.runs, self.tasks)
-
 
 def runs_by_table(runs: Sequence[str], tasks: dict[str, Task]) -> dict[str, list[str]]:
     """The runs of each predictions table (`Task.predictions_table`), in the runs' order."""
@@ -358,14 +399,21 @@ def run_tasks(con: duckdb.DuckDBPyConnection, runs: Sequence[str]) -> dict[str, 
     return {run: TASKS[known[run]] for run in runs}
 
 
-def plan_export(config: ExportConfig) -> ExportPlan:
-    """Checks everything (options, output path, scenarios, cities, runs) before anything is written."""
+def check_export(config: ExportConfig) -> tuple[tuple[str, ...], list[str] | None]:
+    """Checks the options and the output path; returns the runs (each once, in order) and the ids of the
+    scenarios a --split chose (None when they are given by id, or a side-car's --log alone chooses them)."""
     config.check()
     config.db.require()
     config.db.refuse_as_output(config.out, force=config.force)
     runs = tuple(dict.fromkeys(config.runs))
-    chosen = None if config.scenario_ids else select_scenario_ids(config.db, ScenarioSelection(
-        split=config.split, cities=(config.city,) if config.city else ()))
+    chosen = None if config.scenario_ids or config.split is None else select_scenario_ids(
+        config.db, ScenarioSelection(split=config.split, cities=(config.city,) if config.city else ()))
+    return runs, chosen
+
+
+def plan_export(config: ExportConfig) -> ExportPlan:
+    """Checks everything (options, output path, scenarios, cities, runs) before anything is written."""
+    runs, chosen = check_export(config)
     with config.db.reader() as con:
         placements = choose_scenarios(con, config, chosen)
         tasks = run_tasks(con, runs)
@@ -385,16 +433,11 @@ def write_export(plan: ExportPlan, on_progress: Callable[[int], None] | None = N
                                 map_topic=config.map_topic)
             scene = SceneChannels(log, list(plan.runs), config.scene)
             previous_end: int | None = None
-            for batch in _batches(list(plan.placements)):
-                ids = [p.scenario_id for p in batch]
-                tracks, lanes = Tracks.read(con, ids), read_lanes(con, ids)
-                forecasts = read_forecasts(con, ids, plan.runs_by_table())
-                truth = read_ground_truth(con, ids, plan.truth_views())
+            for batch, rows in read_batches(con, plan.placements, plan.runs, plan.tasks):
                 for p in batch:
                     if previous_end is not None:
                         _write_gap(log, previous_end, p.start_ns)
-                    _write_scenario(log, scene, p, tracks, lanes.get(p.scenario_id, []), forecasts, truth, summary,
-                                    plan.tasks)
+                    _write_scenario(log, scene, p, rows, summary, plan.tasks)
                     previous_end = p.time_ns(p.num_timesteps)
                     summary.scenarios += 1
                     if on_progress:

@@ -33,27 +33,26 @@ from pathlib import Path
 from typing import IO
 
 import duckdb
-import numpy as np
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX
-from fmae_eval.database.selection import ScenarioSelection, select_scenario_ids
 from fmae_eval.errors import FmaeError
 from fmae_eval.exports import foxglove
 from fmae_eval.exports.mcap import (
-    AGENTS_LIFETIME_NS,
-    BATCH_SCENARIOS,
     FORECAST_LIFETIME_NS,
     STEP_NS,
     ExportConfig,
     ExportSummary,
+    ScenarioRows,
     SceneChannels,
+    check_export,
     choose_scenarios,
+    focal_index,
+    read_batches,
     run_tasks,
-    runs_by_table,
-    truth_views,
+    write_agents,
     write_forecasts,
+    write_lanes,
 )
-from fmae_eval.exports.mcap_rows import Tracks, read_forecasts, read_ground_truth, read_lanes
 from fmae_eval.files import atomic_write
 from fmae_eval.ingest.logs.source import LogSource
 from fmae_eval.ingest.logs.windows import WindowSource
@@ -193,12 +192,7 @@ class SidecarPlan:
 
 def plan_sidecar(config: ExportConfig) -> SidecarPlan:
     """Checks everything (options, output path, windows and their log times, runs) before anything is written."""
-    config.check()
-    config.db.require()
-    config.db.refuse_as_output(config.out, force=config.force)
-    runs = tuple(dict.fromkeys(config.runs))
-    chosen = None if config.scenario_ids or config.split is None else select_scenario_ids(
-        config.db, ScenarioSelection(split=config.split, cities=(config.city,) if config.city else ()))
+    runs, chosen = check_export(config)
     with config.db.reader() as con:
         windows = choose_windows(con, config, chosen)
         tasks = run_tasks(con, runs)
@@ -282,38 +276,26 @@ class _Channels:
 
 
 def _write_window(writer: SidecarWriter, channels: _Channels, plan: SidecarPlan, w: SourceWindow, steps: list[int],
-                  data: dict, summary: ExportSummary) -> None:
+                  rows: ScenarioRows, metrics: dict[tuple[str, str], dict[str, float | None]],
+                  summary: ExportSummary) -> None:
     scene = channels.scene
     owned = set(steps)
-    lanes = data["lanes"].get(w.scenario_id, [])
-    if scene.scene and steps:
-        start = w.time_ns(steps[0])
-        boundaries = [(np.asarray(r[f"{side}_boundary_x"]), np.asarray(r[f"{side}_boundary_y"]))
-                      for r in lanes for side in ("left", "right")]
-        centerlines = [(np.asarray(r["centerline_x"]), np.asarray(r["centerline_y"])) for r in lanes]
-        scene.write(scene.lanes, start, foxglove.lanes_update(w.scenario_id, boundaries, centerlines, start))
-    for step, cols in data["tracks"].frames(w.scenario_id, w.num_steps):
+    if steps:
+        write_lanes(scene, w.scenario_id, rows.lanes.get(w.scenario_id, []), w.time_ns(steps[0]))
+    for step, cols in rows.tracks.frames(w.scenario_id, w.num_steps):
         t = w.time_ns(step)
         if step in owned and cols["track_id"] and scene.scene:
             summary.frames += 1
-            scene.write(scene.agents, t, foxglove.agents_update(
-                w.scenario_id, cols["track_id"], cols["object_type"], cols["object_category"], cols["position_x"],
-                cols["position_y"], cols["heading"], t, AGENTS_LIFETIME_NS))
-            if w.focal_track_id in cols["track_id"]:
-                i = cols["track_id"].index(w.focal_track_id)
-                scene.write(scene.transform, t, foxglove.focal_transform(
-                    cols["position_x"][i], cols["position_y"][i], cols["heading"][i], t))
+            write_agents(scene, w.scenario_id, w.focal_track_id, cols, t)
         if step == AV2_CURRENT_TIMESTEP_INDEX:
-            write_forecasts(scene, w.scenario_id, t, data["forecasts"], data["truth"], summary, plan.tasks)
-            x = y = 0.0
-            if w.focal_track_id in cols["track_id"]:
-                i = cols["track_id"].index(w.focal_track_id)
-                x, y = cols["position_x"][i], cols["position_y"][i]
-            lines = window_lines(w.scenario_id, plan.runs, data["metrics"])
+            write_forecasts(scene, w.scenario_id, t, rows.forecasts, rows.truth, summary, plan.tasks)
+            i = focal_index(cols, w.focal_track_id)
+            x, y = (0.0, 0.0) if i is None else (cols["position_x"][i], cols["position_y"][i])
+            lines = window_lines(w.scenario_id, plan.runs, metrics)
             writer.write(channels.windows, t, foxglove.window_update(
                 w.scenario_id, lines, x, y, t, FORECAST_LIFETIME_NS).SerializeToString())
             for run, channel in channels.metrics.items():
-                values = data["metrics"].get((run, w.scenario_id))
+                values = metrics.get((run, w.scenario_id))
                 if values is not None:
                     writer.write(channel, t, foxglove.metrics_message(w.scenario_id, run, values))
 
@@ -324,7 +306,7 @@ def write_sidecar(plan: SidecarPlan, on_progress: Callable[[int], None] | None =
     config = plan.config
     windows = list(plan.windows)
     summary = ExportSummary(config.out, "", "", forecasts={run: 0 for run in plan.runs}, source_log=plan.log)
-    owned = ownership(windows)
+    owned = iter(ownership(windows))  # the steps each window draws, in the windows' order
 
     def write(con: duckdb.DuckDBPyConnection, tmp: str) -> None:
         with open(tmp, "wb") as stream:
@@ -332,15 +314,10 @@ def write_sidecar(plan: SidecarPlan, on_progress: Callable[[int], None] | None =
                                             "objects_topic": windows[0].source.topic, "windows": str(len(windows)),
                                             "runs": ",".join(plan.runs)})
             channels = _Channels(writer, plan)
-            tables, views = runs_by_table(plan.runs, plan.tasks), truth_views(plan.runs, plan.tasks)
-            for start in range(0, len(windows), BATCH_SCENARIOS):
-                batch = windows[start : start + BATCH_SCENARIOS]
-                ids = [w.scenario_id for w in batch]
-                data = {"tracks": Tracks.read(con, ids), "lanes": read_lanes(con, ids),
-                        "forecasts": read_forecasts(con, ids, tables), "truth": read_ground_truth(con, ids, views),
-                        "metrics": read_window_metrics(con, ids, plan.runs, plan.tasks)}
-                for offset, w in enumerate(batch):
-                    _write_window(writer, channels, plan, w, owned[start + offset], data, summary)
+            for batch, rows in read_batches(con, windows, plan.runs, plan.tasks):
+                metrics = read_window_metrics(con, [w.scenario_id for w in batch], plan.runs, plan.tasks)
+                for w in batch:
+                    _write_window(writer, channels, plan, w, next(owned), rows, metrics, summary)
                     summary.scenarios += 1
                     if on_progress:
                         on_progress(1)
