@@ -174,7 +174,7 @@ def forecast_forward(model: ForecastModel, batch: scene.Batch) -> dict[str, Tens
     agents, lanes = scene.agent_valid(batch), scene.lane_valid(batch)
     batch_size, num_agents = agents.shape
     agent_tokens = agent_embedding_train(model.hist_embed, scene.history_features(batch)[agents])
-    agent_tokens = agent_tokens + model.actor_type_embed[scene.agent_types(batch)[agents]]
+    agent_tokens = agent_tokens + scene.type_rows(model.actor_type_embed, scene.agent_types(batch)[agents])
     lane_tokens = _lane_tokens(model, batch) + model.lane_type_embed[0]
     tokens, valid = _in_order([(agents, agent_tokens), (lanes, lane_tokens)])
     positions = torch.cat([scene.agent_position_features(batch), scene.lane_position_features(batch)], dim=1)
@@ -215,7 +215,7 @@ def pretrain_forward(model: PretrainModel, batch: scene.Batch, mask: SceneMask) 
     num_lanes = lanes.shape[1]
     dim = model.config.encoder.embed_dim
 
-    types = model.actor_type_embed[scene.agent_types(batch)]
+    types = scene.type_rows(model.actor_type_embed, scene.agent_types(batch))
     hist = agent_embedding_train(model.hist_embed, scene.history_features(batch)[agents]) + types[agents]
     if bool(with_future.any()):
         fut = agent_embedding_train(model.future_embed, scene.future_features(batch)[with_future]) + types[with_future]

@@ -87,7 +87,7 @@ class ForecastModel(nn.Module):
         lanes = scene.lane_valid(batch)
         agent_tokens = scene.embed_rows(self.hist_embed, scene.history_features(batch), agents, dim)
         lane_tokens = scene.embed_lanes(self.lane_embed, batch, dim, self.lane_bn_over_all_slots())
-        agent_tokens = agent_tokens + self.actor_type_embed[scene.agent_types(batch)]
+        agent_tokens = agent_tokens + scene.type_rows(self.actor_type_embed, scene.agent_types(batch))
         lane_tokens = lane_tokens + self.lane_type_embed
         tokens = torch.cat([agent_tokens, lane_tokens], dim=1)
         positions = torch.cat([scene.agent_position_features(batch), scene.lane_position_features(batch)], dim=1)

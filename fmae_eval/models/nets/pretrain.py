@@ -152,7 +152,7 @@ class PretrainModel(nn.Module):
         fut = scene.embed_rows(self.future_embed, scene.future_features(batch), with_future, dim)
         all_slots = self.training and not self.config.encoder.bn_real_lanes_only  # see ForecastModel
         lanes = scene.embed_lanes(self.lane_embed, batch, dim, all_slots)
-        types = self.actor_type_embed[scene.agent_types(batch)]
+        types = scene.type_rows(self.actor_type_embed, scene.agent_types(batch))
         tokens = torch.cat([hist + types, fut + types, lanes + self.lane_type_embed], dim=1)
         agent_pos = scene.agent_position_features(batch)
         positions = torch.cat([agent_pos, agent_pos, scene.lane_position_features(batch)], dim=1)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.models.constants import AGENT_ATTR_COMBINED_TYPE
@@ -21,6 +22,17 @@ def tensor(batch: Batch, key: str) -> Tensor:
     if not isinstance(value, Tensor):
         raise TypeError(f"batch[{key!r}] must be a tensor, got {type(value).__name__}")
     return value
+
+
+def type_rows(table: Tensor, types: Tensor) -> Tensor:
+    """``table[types]``: (..., D) rows of the (T, D) type embedding ``table`` for the long ``types``.
+
+    The same values as indexing, with a backward whose sums are the same from run to run: indexing's
+    backward (``index_put_`` with accumulate) adds each token's gradient into its type's row with
+    atomic adds spread over the CPU threads once a batch has enough tokens, so the order of the adds,
+    and the gradient's last bits, followed the threads' timing (the machine's load);
+    ``F.embedding``'s backward gives each thread its own rows and adds the tokens in order."""
+    return F.embedding(types, table)
 
 
 def agent_valid(batch: Batch) -> Tensor:
