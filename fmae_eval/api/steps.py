@@ -138,7 +138,9 @@ def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_p
 def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | None = None, cv: bool = False,
             split: str | None = None, cities: Sequence[str] = (), where: str | None = None, batch_size: int = 32,
             lock_wait_s: float | None = None, console: "Console | None" = None,
-            task: str | None = None, device: str | None = "cpu", bf16: bool = False) -> "RunWrite":
+            task: str | None = None, device: str | None = "cpu", bf16: bool = False, engine: str = "local",
+            ray_address: str | None = None, ray_cpus: int = 0, num_actors: int = 0,
+            num_gpus_per_actor: float = 0.0) -> "RunWrite":
     """`fmae predict`: forecasts of the selected scenarios written as run `run`.
 
     `task` ("single-agent" or "multi-agent"; None: the checkpoint's, single-agent for cv) must match
@@ -157,12 +159,17 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
     A checkpoint's model runs on `device` ("cpu", the default; "cuda", "cuda:N"; None: the GPU if any,
     else the CPU), under bfloat16 autocast with `bf16`; a device this machine lacks is a one-line
     FmaeError before anything is read. The constant-velocity baseline ignores both.
+    `engine` "ray" (docs/cluster.md): the forecasts are made by `num_actors` Ray actors (0: one per
+    cluster CPU), each holding the model once, on `num_gpus_per_actor` of a GPU each (0: on CPUs; the
+    actors' device, instead of `device`), on the cluster at `ray_address` or a local Ray of `ray_cpus`
+    CPUs; the features are read and the run written here, as with "local".
     """
     from fmae_eval.predict.runs import predict_run
 
     return predict_run(db, run, checkpoint=checkpoint, cv=cv, split=split, cities=cities, where=where,
                        batch_size=batch_size, lock_wait_s=lock_wait_s, console=console, task=task, device=device,
-                       bf16=bf16)
+                       bf16=bf16, engine=engine, ray_address=ray_address, ray_cpus=ray_cpus, num_actors=num_actors,
+                       num_gpus_per_actor=num_gpus_per_actor)
 
 
 def ensemble(db: str | Path | Database, runs: Sequence[str], out_run: str, *, method: str = "kmeans",

@@ -13,7 +13,7 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, fail, user_errors
-from fmae_eval.commands.options import DbOption
+from fmae_eval.commands.options import DbOption, RayAddressOption, RayCpusOption
 from fmae_eval.defaults import INGEST_MEMORY_LIMIT, MCAP_MAP_TOPIC, MCAP_OBJECTS_TOPIC, WOMD_CITY
 from fmae_eval.progress import rate_progress
 from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE, WorkStopped
@@ -24,10 +24,6 @@ if TYPE_CHECKING:
 # `--engine ray` (docs/cluster.md): the options of every ingest command that has the Ray engine
 EngineOption = Annotated[str, typer.Option(help="Where the inputs are read: local (this machine) or ray (Ray tasks; "
                                            "needs the ray extra, see docs/cluster.md); the database is written here either way.")]
-RayAddressOption = Annotated[Optional[str], typer.Option(help="With --engine ray: the cluster to join (as `ray start --head` "
-                                                         "prints it); default: start a local Ray.")]
-RayCpusOption = Annotated[int, typer.Option(help="With --engine ray and no --ray-address: the local Ray's CPUs; 0 = one per core.",
-                                            min=0)]
 
 app = typer.Typer(help="Read driving data into the raw DuckDB tables.", no_args_is_help=True,
                   rich_markup_mode="markdown")

@@ -135,3 +135,11 @@ ReferenceStepOption = Annotated[bool, typer.Option(
     "--reference-step", help="Train with the models' reference computation (the paper code's, module by "
     "module) instead of its exact rewrite, which computes the same losses and gradients up to float "
     "rounding in about half the time.")]
+
+
+# `--engine ray` (docs/cluster.md): the options every command with the Ray engine shares (its own
+# `--engine` says what runs there)
+RayAddressOption = Annotated[Optional[str], typer.Option(help="With --engine ray: the cluster to join (as `ray start --head` "
+                                                         "prints it); default: start a local Ray.")]
+RayCpusOption = Annotated[int, typer.Option(help="With --engine ray and no --ray-address: the local Ray's CPUs; 0 = one per core.",
+                                            min=0)]

@@ -18,6 +18,8 @@ from fmae_eval.commands.options import (
     CitiesOption,
     DbOption,
     Device,
+    RayAddressOption,
+    RayCpusOption,
     SplitOption,
     Task,
     WhereOption,
@@ -63,6 +65,15 @@ def predict(
     device: Annotated[Device, typer.Option("--device", help="Where the checkpoint's model runs: cpu (default), cuda, "
                                            "or auto (the GPU when there is one, else the CPU).")] = Device.cpu,
     bf16: Bf16Option = False,
+    engine: Annotated[str, typer.Option(help="Where the forecasts are made: local (this process) or ray (Ray actors, "
+                                        "each holding the model once; needs the ray extra, see docs/cluster.md); the "
+                                        "features are read and the run written here either way.")] = "local",
+    ray_address: RayAddressOption = None,
+    ray_cpus: RayCpusOption = 0,
+    num_actors: Annotated[int, typer.Option(help="With --engine ray: how many actors forecast; 0 = one per cluster CPU "
+                                            "(or per GPU share with --num-gpus-per-actor).", min=0)] = 0,
+    num_gpus_per_actor: Annotated[float, typer.Option(help="With --engine ray: each actor's share of a GPU (1, 0.5); "
+                                                      "0 = the actors run on CPUs.", min=0.0)] = 0.0,
 ) -> None:
     """Forecast the focal track of the selected scenarios and store the run in the database.
 
@@ -80,7 +91,8 @@ def predict(
     The database is read in short read-only spans and written only by that final transaction,
     so other processes can write it meanwhile; forecasts are staged in a folder beside the
     database until then. Under `torchrun --nproc_per_node N -m fmae_eval predict ...` the
-    selection is split over the processes and rank 0 writes the run.
+    selection is split over the processes and rank 0 writes the run. With `--engine ray` the
+    forecasts are made by Ray actors instead (docs/cluster.md); the run is written here the same way.
     """
     from fmae_eval import api
 
@@ -95,7 +107,8 @@ def predict(
         written = api.predict(db, run, checkpoint=checkpoint, cv=model is ModelKind.cv, split=chosen.split,
                               cities=chosen.cities, where=chosen.where, batch_size=batch_size, lock_wait_s=lock_wait,
                               console=err_console, task=None if task is None else task.value,
-                              device=device.torch_device(), bf16=bf16)
+                              device=device.torch_device(), bf16=bf16, engine=engine, ray_address=ray_address,
+                              ray_cpus=ray_cpus, num_actors=num_actors, num_gpus_per_actor=num_gpus_per_actor)
     if not main:
         return
     console.print(f"run [bold]{escape(run)}[/]: {written.scenarios} scenarios forecast ({escape(chosen.describe())}) "

@@ -244,3 +244,9 @@ def apply_schema(con: duckdb.DuckDBPyConnection, path: Path | str = "") -> list[
             con.execute(f'alter table {table} add column "{column}" double')
         define_sql_objects(con, temporary=False)
     return applied
+
+
+def define_sql_constants(con: duckdb.DuckDBPyConnection) -> None:
+    """The SQL constants (SQL_CONSTANTS as macros) on a connection that has no fmae schema, such as the
+    in-memory one on which a Ray actor runs the constant-velocity fragment over rows it was sent."""
+    _define_constants(con, temporary=True)

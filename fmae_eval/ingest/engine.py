@@ -14,7 +14,7 @@ import os
 import signal
 import socket
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +25,8 @@ from fmae_eval.stopping import Stopped, signals_deferred
 
 ENGINES = ("local", "ray")
 RAY_PIN = "ray==2.40.0"
+TASK_RETRIES = 3  # a task (or an actor's call) whose worker process dies is run again up to this many times
+IN_FLIGHT_PER_ACTOR = 2  # items sent ahead per actor: the next one is there when an actor finishes
 IN_FLIGHT_PER_CPU = 4  # tasks submitted ahead per cluster CPU: reading goes on while the driver writes
 # how long `--ray-address` may take to accept a TCP connection before the run is refused: a closed port
 # refuses at once, a host that does not answer (firewalled, down) takes this long; a head node that
@@ -158,36 +160,101 @@ def map_in_order(engine: Engine, task: Callable[[T], R], items: Sequence[T]) -> 
     """`task(item)` for each of `items` as Ray tasks (retried by Ray when a worker dies), the results
     yielded in the order of `items`, with a bounded number in flight so the driver's memory stays flat.
     `task` must be importable on the workers (a module-level function of fmae)."""
-    with _joined(engine) as ray, ThreadPoolExecutor(max_workers=1, thread_name_prefix="fmae-ray-get") as getter:
-        remote = ray.remote(num_cpus=1, max_retries=3)(task)
+    with _joined(engine) as ray:
+        remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES)(task)
         window = max(2, IN_FLIGHT_PER_CPU * int(ray.cluster_resources().get("CPU", 1)))
-        in_flight: deque = deque()
+        yield from _in_order(ray, remote.remote, items, window)
 
-        def receive() -> R:
-            # ray.get waits in another thread: this one waits on a Python lock, where Ctrl-C and
-            # SIGTERM raise as they do in a local run (inside ray.get, Ray's own signal check
-            # would print and drop the exception the stop handler raises)
-            ref = in_flight[0]
-            try:
-                result = getter.submit(ray.get, ref).result()
-            except ray.exceptions.RayError as exc:  # a worker lost beyond its retries, a node gone
-                raise FmaeError(f"a Ray task failed ({type(exc).__name__}: {_first_line(exc)}); the batch being "
-                                "written was not committed, earlier ones were: run the same command again to go on"
-                                ) from None
-            in_flight.popleft()
-            return result
 
+class _Holder:
+    """A Ray actor's state: what `make()` built once (a loaded model), applied to each item sent."""
+
+    def __init__(self, make: Callable[[], Callable[[Any], Any]]) -> None:
+        self.apply = make()
+
+    def pid(self) -> int:
+        """The actor's process id (the fault tests kill it)."""
+        return os.getpid()
+
+    def run(self, item: Any) -> Any:
+        """`apply(item)` on this actor."""
+        return self.apply(item)
+
+
+def actor_count(ray: Any, actors: int, gpus_per_actor: float) -> int:
+    """`actors`, or when 0 as many as the cluster holds: one per GPU share with `gpus_per_actor`, else
+    one per CPU; FmaeError when the cluster has fewer GPUs than one actor asks for."""
+    resources = ray.cluster_resources()
+    if gpus_per_actor > 0:
+        fits = int(resources.get("GPU", 0) // gpus_per_actor)
+        if fits < 1:
+            raise FmaeError(f"--num-gpus-per-actor {gpus_per_actor:g}: the Ray cluster has "
+                            f"{resources.get('GPU', 0):g} GPU(s); leave the option out to run on CPUs")
+        return actors or fits
+    return actors or max(1, int(resources.get("CPU", 1)))
+
+
+def map_on_actors(engine: Engine, make: Callable[[], Callable[[T], R]], items: Iterable[T], *, actors: int = 0,
+                  gpus_per_actor: float = 0.0, on_actors: Callable[[list[int]], None] | None = None) -> Iterator[R]:
+    """`make()` once per Ray actor (a model loaded once per actor, not per item), then each item of
+    `items` through one actor's `make()` result, round robin, yielded in the order of `items`. An actor
+    whose process dies is restarted (its `make()` again) and its items retried, up to TASK_RETRIES times.
+    `actors`: how many (0: `actor_count`); `gpus_per_actor`: each actor's GPU share (0: CPU only);
+    `on_actors(pids)`: told the actors' process ids once they are up. `items` is read lazily, a bounded
+    number ahead, so the driver's memory stays flat."""
+    with _joined(engine) as ray:
+        count = actor_count(ray, actors, gpus_per_actor)
+        holder = ray.remote(num_cpus=1, num_gpus=gpus_per_actor,
+                            max_restarts=TASK_RETRIES, max_task_retries=TASK_RETRIES)(_Holder)
+        pool = [holder.remote(make) for _ in range(count)]
         try:
-            for item in items:
-                in_flight.append(remote.remote(item))
-                if len(in_flight) >= window:
-                    yield receive()
-            while in_flight:
-                yield receive()
+            if on_actors is not None:
+                on_actors(_get(ray, [actor.pid.remote() for actor in pool]))
+            turn = iter(range(1 << 62))
+            yield from _in_order(ray, lambda item: pool[next(turn) % count].run.remote(item), items,
+                                 max(2, IN_FLIGHT_PER_ACTOR * count))
         finally:
-            for ref in in_flight:  # a stopped run (Ctrl-C, a full disk) leaves no task reading
+            for actor in pool:
                 with contextlib.suppress(Exception):
-                    ray.cancel(ref, force=True)
+                    ray.kill(actor, no_restart=True)
+
+
+def _get(ray: Any, ref: Any, getter: ThreadPoolExecutor | None = None) -> Any:
+    """`ray.get(ref)` waited for in another thread: this one waits on a Python lock, where Ctrl-C and
+    SIGTERM raise as they do in a local run (inside ray.get, Ray's own signal check would print and
+    drop the exception the stop handler raises). A task lost beyond its retries is FmaeError."""
+    if getter is None:
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fmae-ray-get") as own:
+            return _get(ray, ref, own)
+    try:
+        return getter.submit(ray.get, ref).result()
+    except ray.exceptions.RayError as exc:  # a worker lost beyond its retries, a node gone
+        raise FmaeError(f"a Ray task failed ({type(exc).__name__}: {_first_line(exc)}); the batch being "
+                        "written was not committed, earlier ones were: run the same command again to go on"
+                        ) from None
+
+
+def _in_order(ray: Any, submit: Callable[[T], Any], items: Iterable[T], window: int) -> Iterator[Any]:
+    """The results of `submit(item)` (an object ref) for each of `items`, in their order, at most
+    `window` submitted ahead; the refs still in flight are cancelled when the caller stops early."""
+    in_flight: deque = deque()
+    getter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fmae-ray-get")
+    try:
+        for item in items:
+            in_flight.append(submit(item))
+            if len(in_flight) >= window:
+                result = _get(ray, in_flight[0], getter)
+                in_flight.popleft()
+                yield result
+        while in_flight:
+            result = _get(ray, in_flight[0], getter)
+            in_flight.popleft()
+            yield result
+    finally:
+        getter.shutdown(wait=False)
+        for ref in in_flight:  # a stopped run (Ctrl-C, a full disk) leaves no task reading
+            with contextlib.suppress(Exception):
+                ray.cancel(ref, force=True)
 
 def _first_line(exc: BaseException) -> str:
     lines = [line.strip() for line in str(exc).splitlines() if line.strip()]

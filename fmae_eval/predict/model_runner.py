@@ -8,7 +8,9 @@ in joint_predictions: one per scenario, scored track and joint mode). One predic
 
 from __future__ import annotations
 
+import tempfile
 from dataclasses import asdict, is_dataclass
+from functools import partial
 from pathlib import Path
 
 import duckdb
@@ -33,6 +35,7 @@ from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import CheckpointInfo, load_model
 from fmae_eval.models.kinds import MODEL_KINDS, SceneForecast
 from fmae_eval.predict.pipeline import staged_predict
+from fmae_eval.predict.ray_predict import RAY_BATCHES_PER_CALL, RayPredict
 from fmae_eval.predict.store import (
     RunInfo,
     RunWrite,
@@ -80,7 +83,7 @@ def checkpoint_task(checkpoint: Path, model_kind: str, task: str | None) -> str:
 
 def predict_checkpoint(db: Database, checkpoint: Path, run: str, scenario_ids: list[str], batch_size: int,
                        console: Console, lock_wait_s: float = LOCK_WAIT_S, task: str | None = None,
-                       device: str | None = "cpu", bf16: bool = False) -> RunWrite:
+                       device: str | None = "cpu", bf16: bool = False, ray: RayPredict | None = None) -> RunWrite:
     """Forecasts `scenario_ids` with `checkpoint` and writes run `run`: the focal track, or with a
     multi-agent checkpoint every scored track jointly (`task`, when given, must be the checkpoint's).
 
@@ -91,15 +94,16 @@ def predict_checkpoint(db: Database, checkpoint: Path, run: str, scenario_ids: l
     result lists them. With none left, the old run stays (`EmptyRunError`).
     The model runs on `device` (``--device``: cpu, cuda, cuda:N, None for the GPU if any; checked before
     anything is read), under bfloat16 autocast with `bf16`, through its fast inference path either way.
+    `ray`: on Ray actors instead (`RayPredict`: their number and GPU share), the model loaded once per actor.
     """
-    torch_device = pick_device(device)
+    torch_device = pick_device("cpu" if ray is not None else device)
     model, info = load_model(checkpoint)
     spec = feature_task(checkpoint_task(checkpoint, info.model_kind, task))
     if info.feature_version is not None and str(info.feature_version) != str(spec.version):
         console.print(f"[yellow]note:[/] {escape(str(checkpoint))} was trained on {spec.task.qualified('features')} "
                       f"{info.feature_version}; this fmae extracts {spec.version}")
     return predict_forecasts(db, checkpoint, model.to(torch_device), info, spec, run, scenario_ids, batch_size, console,
-                             lock_wait_s, bf16)
+                             lock_wait_s, bf16, ray)
 
 
 def forecast_rows(features: list[ScenarioFeatures],
@@ -125,22 +129,75 @@ def _to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
+class ChunkForecast:
+    """One chunk's forecasts from its features (what `staged_predict` calls with the file closed): the
+    model's rows, and the scenarios its task could not featurise as rejections. The same object runs in
+    this process and, with `--engine ray`, once per Ray actor (`actor_forecast`)."""
+
+    def __init__(self, model: torch.nn.Module, model_kind: str, spec: FeatureTask, source: str, batch_size: int,
+                 bf16: bool = False) -> None:
+        kind = MODEL_KINDS[model_kind]
+        if kind.forecaster is None:  # checkpoint_task refused it: a kind without a task forecasts nothing
+            raise FmaeError(f"{source}: a {kind.name} checkpoint cannot forecast")
+        first = next(model.parameters(), None)
+        self.device = first.device if first is not None else torch.device("cpu")
+        self.forecaster = kind.forecaster(model.eval())
+        self.spec = spec
+        self.source = source
+        self.batch_size = batch_size
+        self.bf16 = bf16
+
+    def __call__(self, payload: tuple[list[ScenarioFeatures], list[FeatureFailure]]) -> tuple[pa.Table, list[IngestFailure]]:
+        """The prediction rows of `payload`'s featurised scenarios and its failures as rejections."""
+        features, failures = payload
+        spec = self.spec
+        rejected = [IngestFailure(self.source, f.scenario_id, failure_stage("checkpoint"),
+                                  f"{spec.task.qualified('features')}: {f.error}")
+                    for f in failures]
+        ids: list[str] = []
+        tracks: list[str] = []
+        xy: list[np.ndarray] = []
+        probs: list[np.ndarray] = []
+        device = self.device
+        with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            for b in range(0, len(features), self.batch_size):
+                part = features[b : b + self.batch_size]
+                batch = _to_device(collate([f.to_sample() for f in part]), device)
+                part_ids, part_tracks, part_xy, part_probs = forecast_rows(part, self.forecaster(batch))
+                ids.extend(part_ids)
+                tracks.extend(part_tracks)
+                xy.append(part_xy)
+                probs.append(part_probs)
+        if not ids:
+            return predictions_table([], [], np.zeros((0, 1, AV2_FUTURE_NUM_TIMESTEPS, XY)), np.zeros((0, 1))), rejected
+        return predictions_table(ids, tracks, np.concatenate(xy), np.concatenate(probs)), rejected
+
+
+def actor_forecast(checkpoint: bytes, source: str, task: str, batch_size: int, bf16: bool,
+                   device: str) -> ChunkForecast:
+    """A Ray actor's `ChunkForecast` (`--engine ray`): the checkpoint's bytes (sent by the driver, so
+    the workers need not see its file) loaded once, checked as a local load is, onto `device`."""
+    with tempfile.TemporaryDirectory(prefix="fmae-actor-") as folder:
+        path = Path(folder) / "checkpoint.pt"
+        path.write_bytes(checkpoint)
+        model, info = load_model(path)
+    return ChunkForecast(model.to(pick_device(device)), info.model_kind, feature_task(task), source, batch_size, bf16)
+
+
 def predict_forecasts(db: Database, checkpoint: Path, model: torch.nn.Module, info: CheckpointInfo, spec: FeatureTask,
                       run: str, scenario_ids: list[str], batch_size: int, console: Console,
-                      lock_wait_s: float = LOCK_WAIT_S, bf16: bool = False) -> RunWrite:
+                      lock_wait_s: float = LOCK_WAIT_S, bf16: bool = False,
+                      ray: RayPredict | None = None) -> RunWrite:
     """Forecasts of `spec`'s task by `model` (of `info.model_kind`, its ``ModelKind.forecaster``), one row
     per scenario, forecast track and mode (world frame), in the task's predictions table. A scenario that
     cannot be featurised for the task is left out and recorded in ingest_errors (stage predict) where the
     kind says so (``ModelKind.leaves_out_unfeaturisable``: the multi-agent task, e.g. without a scored
     track); otherwise it fails the run (the single-agent task). Batches go to the device of `model`'s
-    parameters; `bf16`: the model runs under bfloat16 autocast there."""
+    parameters; `bf16`: the model runs under bfloat16 autocast there. `ray`: the forecasts are made by
+    Ray actors, each holding the model once (`RayPredict`); the features are read here either way."""
     kind = MODEL_KINDS[info.model_kind]
-    first = next(model.parameters(), None)
-    device = first.device if first is not None else torch.device("cpu")
-    if kind.forecaster is None:  # checkpoint_task refused it: a kind without a task forecasts nothing
-        raise FmaeError(f"{checkpoint}: a {kind.name} checkpoint cannot forecast")
     source = str(Path(checkpoint).resolve())
-    forecaster = kind.forecaster(model.eval())
+    forecast = ChunkForecast(model, info.model_kind, spec, source, batch_size, bf16)
     info_row = RunInfo(run=run, kind="checkpoint", checkpoint_path=source, checkpoint_sha256=file_sha256(checkpoint),
                        model_config={"kind": info.model_kind, "format": info.source_format,
                                      "config": _plain(info.model_config), "feature_version": info.feature_version},
@@ -153,26 +210,11 @@ def predict_forecasts(db: Database, checkpoint: Path, model: torch.nn.Module, in
             raise FmaeError(f"cannot featurise {len(failures)} scenario(s): {failures[0].message()}")
         return features, failures
 
-    def forecast(payload: tuple[list[ScenarioFeatures], list[FeatureFailure]]) -> tuple[pa.Table, list[IngestFailure]]:
-        features, failures = payload
-        rejected = [IngestFailure(source, f.scenario_id, failure_stage("checkpoint"),
-                                  f"{spec.task.qualified('features')}: {f.error}")
-                    for f in failures]
-        ids: list[str] = []
-        tracks: list[str] = []
-        xy: list[np.ndarray] = []
-        probs: list[np.ndarray] = []
-        with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            for b in range(0, len(features), batch_size):
-                part = features[b : b + batch_size]
-                batch = _to_device(collate([f.to_sample() for f in part]), device)
-                part_ids, part_tracks, part_xy, part_probs = forecast_rows(part, forecaster(batch))
-                ids.extend(part_ids)
-                tracks.extend(part_tracks)
-                xy.append(part_xy)
-                probs.append(part_probs)
-        if not ids:
-            return predictions_table([], [], np.zeros((0, 1, AV2_FUTURE_NUM_TIMESTEPS, XY)), np.zeros((0, 1))), rejected
-        return predictions_table(ids, tracks, np.concatenate(xy), np.concatenate(probs)), rejected
-
-    return staged_predict(db, info_row, scenario_ids, read, forecast, console, lock_wait_s)
+    forecast_all, chunk_size = None, None
+    if ray is not None:
+        chunk_size = batch_size * RAY_BATCHES_PER_CALL
+        make = partial(actor_forecast, Path(checkpoint).read_bytes(), source, spec.name, batch_size, bf16,
+                       ray.device)
+        forecast_all = ray.forecasts(make)
+    return staged_predict(db, info_row, scenario_ids, read, forecast, console, lock_wait_s, chunk_size=chunk_size,
+                          forecast_all=forecast_all)

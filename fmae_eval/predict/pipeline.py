@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import os
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from functools import partial
 from typing import Any, TypeVar
 
 import duckdb
@@ -46,6 +48,8 @@ Read = Callable[[duckdb.DuckDBPyConnection, list[str], StorageRanges], T]  # wit
 # with the file closed: PREDICTION_COLUMNS rows, or those and the chunk's scenarios left out (each
 # an IngestFailure, recorded in ingest_errors with the run)
 Forecast = Callable[[T], "pa.Table | tuple[pa.Table, list[IngestFailure]]"]
+# the chunks read -> their forecasts, in order (`map(forecast, chunks)`, or Ray actors')
+ForecastAll = Callable[[Iterator[Any]], Iterator[Any]]
 
 
 class ChunkReader:
@@ -114,19 +118,23 @@ def _block(ids: list[str], rank: int, world_size: int) -> list[str]:
 
 
 def staged_predict(db: Database, info: RunInfo, scenario_ids: list[str], read: Read, forecast: Forecast,
-                   console: Console, lock_wait_s: float = LOCK_WAIT_S, chunk_size: int | None = None) -> RunWrite:
+                   console: Console, lock_wait_s: float = LOCK_WAIT_S, chunk_size: int | None = None,
+                   forecast_all: ForecastAll | None = None) -> RunWrite:
     """Forecasts `scenario_ids` chunk by chunk (`read` then `forecast`) and writes run `info.run`; see
-    the module docstring. Returns on every rank with the same result or the same FmaeError."""
+    the module docstring. Returns on every rank with the same result or the same FmaeError.
+    `forecast_all`: given the chunks read (an iterator), their forecasts in the same order, made
+    elsewhere (Ray actors, `fmae_eval.predict.ray_predict`) instead of by `forecast` in this process."""
     ranks = _Ranks()
     try:
         return _staged_predict(ranks, db, info, scenario_ids, read, forecast, console, lock_wait_s,
-                               chunk_size or FEATURE_CHUNK)
+                               chunk_size or FEATURE_CHUNK, forecast_all)
     finally:
         ranks.close()
 
 
 def _staged_predict(ranks: _Ranks, db: Database, info: RunInfo, scenario_ids: list[str], read: Read,
-                    forecast: Forecast, console: Console, lock_wait_s: float, chunk_size: int) -> RunWrite:
+                    forecast: Forecast, console: Console, lock_wait_s: float, chunk_size: int,
+                    forecast_all: ForecastAll | None = None) -> RunWrite:
     reader = ChunkReader(db, lock_wait_s)
     setup: tuple[list[str], str] | str | None = None  # rank 0's: the order and the folder, or its error
     if ranks.is_main:
@@ -145,7 +153,8 @@ def _staged_predict(ranks: _Ranks, db: Database, info: RunInfo, scenario_ids: li
     error: str | None = None
     rejected: list[IngestFailure] = []
     try:
-        _stage(reader, staging, ranks, mine, read, forecast, console, info.run, chunk_size, rejected)
+        _stage(reader, staging, ranks, mine, read, forecast_all or partial(map, forecast), console, info.run,
+               chunk_size, rejected)
     except FmaeError as exc:
         error = str(exc)
     except BaseException:
@@ -176,19 +185,26 @@ def _staged_predict(ranks: _Ranks, db: Database, info: RunInfo, scenario_ids: li
     return written
 
 
-def _stage(reader: ChunkReader, staging: Staging, ranks: _Ranks, ids: list[str], read: Read, forecast: Forecast,
-           console: Console, run: str, chunk_size: int, rejected: list[IngestFailure]) -> None:
-    def chunks(advance: Callable[[int], None]) -> None:
+def _stage(reader: ChunkReader, staging: Staging, ranks: _Ranks, ids: list[str], read: Read,
+           forecast_all: ForecastAll, console: Console, run: str, chunk_size: int,
+           rejected: list[IngestFailure]) -> None:
+    sizes: deque[int] = deque()  # the chunks read and not yet forecast (several, when actors forecast)
+
+    def payloads() -> Iterator[Any]:
         for start in range(0, len(ids), chunk_size):
             chunk = ids[start : start + chunk_size]
             with reader.open() as (con, ranges):
                 payload = read(con, chunk, ranges)
-            rows = forecast(payload)  # the file is closed while the model runs
+            sizes.append(len(chunk))
+            yield payload  # the file is closed while the model runs
+
+    def chunks(advance: Callable[[int], None]) -> None:
+        for rows in forecast_all(payloads()):
             if isinstance(rows, tuple):
                 rows, left_out = rows
                 rejected.extend(left_out)
-            staging.add(rows, ranks.rank)
-            advance(len(chunk))
+            staging.add(rows, ranks.rank)  # only here: a chunk forecast twice (a retry) is staged once
+            advance(sizes.popleft())
 
     if not ranks.is_main:
         chunks(lambda n: None)
