@@ -20,7 +20,8 @@ def _database(db: str | Path | Database) -> Database:
 
 def build_features(db: str | Path | Database, *, split: str | None = None, rebuild: bool = False,
                    batch_size: int = 256, task: str = SINGLE_AGENT, on_start: Callable[[int], None] | None = None,
-                   on_progress: Callable[[int], None] | None = None) -> "FeatureBuildSummary":
+                   on_progress: Callable[[int], None] | None = None, engine: str = "local",
+                   ray_address: str | None = None, ray_cpus: int = 0) -> "FeatureBuildSummary":
     """`fmae features build`: the features of `task` ("single-agent" or "multi-agent") of every scenario of
     `split` (all when None) of `db` computed and cached, `batch_size` scenarios per write transaction.
 
@@ -29,19 +30,25 @@ def build_features(db: str | Path | Database, *, split: str | None = None, rebui
     how many scenarios the split has once they are counted, `on_progress(n)` as n more are done.
     Raises FmaeError for a database that cannot be opened or a split without scenarios, and
     FeatureBuildStopped (a `fmae_eval.stopping.WorkStopped`) when Ctrl-C or SIGTERM stops it between
-    two batches (those written are kept)."""
+    two batches (those written are kept). `engine` "ray" (docs/cluster.md): each batch read here, its
+    features computed by a Ray task (on the cluster at `ray_address`, or a local Ray of `ray_cpus` CPUs)
+    and written here, the same rows as "local"."""
     from fmae_eval.features.cache import FeatureBuildConfig, split_scenario_ids
     from fmae_eval.features.cache import build_features as build
+    from fmae_eval.ingest.engine import Engine
 
-    con = _database(db).connect(read_only=False)
-    try:
-        config = FeatureBuildConfig(split=split, rebuild=rebuild, batch_size=batch_size, task=task)
-        total = len(split_scenario_ids(con, split))
-        if on_start is not None:
-            on_start(total)
-        return build(con, None, on_progress, config)
-    finally:
-        con.close()
+    where = Engine(engine, ray_address, ray_cpus)
+    where.check()
+    with where.joined():  # Ray joined (or started) before the database is opened
+        con = _database(db).connect(read_only=False)
+        try:
+            config = FeatureBuildConfig(split=split, rebuild=rebuild, batch_size=batch_size, task=task, engine=where)
+            total = len(split_scenario_ids(con, split))
+            if on_start is not None:
+                on_start(total)
+            return build(con, None, on_progress, config)
+        finally:
+            con.close()
 
 
 def feature_status(db: str | Path | Database, *, split: str | None = None, task: str = SINGLE_AGENT) -> "FeatureStatus":

@@ -10,7 +10,14 @@ import typer
 from rich.markup import escape
 
 from fmae_eval.commands.common import console, err_console, fail, user_errors
-from fmae_eval.commands.options import DEFAULT_TASK, DbOption, SplitOption, TaskOption
+from fmae_eval.commands.options import (
+    DEFAULT_TASK,
+    DbOption,
+    RayAddressOption,
+    RayCpusOption,
+    SplitOption,
+    TaskOption,
+)
 from fmae_eval.progress import rate_progress
 from fmae_eval.stopping import EXIT_BY_SIGNAL_BASE, WorkStopped
 from fmae_eval.tasks import TASKS
@@ -33,6 +40,11 @@ def build(
                                           "already current too.")] = False,
     batch_size: Annotated[int, typer.Option(help="Scenarios per SQL fetch and per write transaction.", min=1)] = 256,
     task: TaskOption = DEFAULT_TASK,
+    engine: Annotated[str, typer.Option(help="Where the features are computed: local (this process) or ray (Ray "
+                                        "tasks, a batch each; needs the ray extra, see docs/cluster.md); the raw rows "
+                                        "are read and the features written here either way.")] = "local",
+    ray_address: RayAddressOption = None,
+    ray_cpus: RayCpusOption = 0,
 ) -> None:
     """Compute and cache the model inputs of every ingested scenario (or of one split).
 
@@ -50,13 +62,16 @@ def build(
     A scenario that cannot be featurised (e.g. its focal track has no state at the current
     step) does not stop the run: it is listed below and recorded in the feature_errors table.
 
+    With `--engine ray` the features of each batch are computed by a Ray task (docs/cluster.md);
+    they are read and written here, the same rows as a local build.
+
     Needs the database to itself (DuckDB allows one writer): stop trainings or predictions
     reading it first. Ctrl-C (or SIGTERM) stops after the batch being written, which is kept.
     Exit codes: 0 all built or current; 1 some scenarios failed; 2 bad input; 130 interrupted
     (Ctrl-C); 143 stopped by SIGTERM.
     """
     try:
-        summary = _build(db, split, rebuild, batch_size, task.value)
+        summary = _build(db, split, rebuild, batch_size, task.value, (engine, ray_address, ray_cpus))
     except WorkStopped as stopped:  # the build's FeatureBuildStopped
         fail(escape(str(stopped)), stopped.exit_code)
     except KeyboardInterrupt:  # before the build itself began
@@ -64,7 +79,8 @@ def build(
     _print_build_summary(db, summary)
 
 
-def _build(db: Path, split: Optional[str], rebuild: bool, batch_size: int, task: str):
+def _build(db: Path, split: Optional[str], rebuild: bool, batch_size: int, task: str,
+           where: tuple[str, Optional[str], int] = ("local", None, 0)):
     from fmae_eval import api
 
     progress = rate_progress("scenarios", err_console)  # shown once the scenarios are counted
@@ -77,7 +93,8 @@ def _build(db: Path, split: Optional[str], rebuild: bool, batch_size: int, task:
     with user_errors():
         try:
             return api.build_features(db, split=split, rebuild=rebuild, batch_size=batch_size, task=task,
-                                      on_start=start, on_progress=lambda n: progress.advance(bars[0], n))
+                                      on_start=start, on_progress=lambda n: progress.advance(bars[0], n),
+                                      engine=where[0], ray_address=where[1], ray_cpus=where[2])
         finally:
             progress.stop()
 

@@ -14,7 +14,7 @@ all, and a build stopped half way keeps the batches it committed.
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import duckdb
@@ -23,9 +23,16 @@ import pyarrow as pa
 from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.features import constants
-from fmae_eval.features.extract import ScenarioFeatures, extract_batch
-from fmae_eval.features.fetch import storage_ranges
+from fmae_eval.features.extract import (
+    ScenarioFeatures,
+    compute_batch,
+    extract_batch,
+    fetch_batch,
+    resolve_failures,
+)
+from fmae_eval.features.fetch import StorageRanges, storage_ranges
 from fmae_eval.features.sample import FeatureFailure, encode_tensors
+from fmae_eval.ingest.engine import Engine, map_in_order
 from fmae_eval.stopping import WorkStopped, signals_deferred, stop_on_signals, stopped_by
 from fmae_eval.tasks import SINGLE_AGENT
 
@@ -42,6 +49,7 @@ class FeatureBuildConfig:
     rebuild: bool = False  # recompute scenarios whose cached features are current too
     batch_size: int = DEFAULT_BATCH_SIZE  # scenarios per SQL fetch and per write transaction
     task: str = SINGLE_AGENT  # a task name (fmae_eval/tasks.py): whose features, in its own table and version
+    engine: Engine = Engine()  # where the features are computed (`--engine ray`: Ray tasks); read and written here
 
 
 class FeatureBuildStopped(WorkStopped):
@@ -174,11 +182,10 @@ def build_features(
     ranges = storage_ranges(con) if ids else None
     if ranges is not None:
         ids = ranges.storage_order(ids)  # batches of scenarios stored together read few row groups
+    batches = [ids[start : start + config.batch_size] for start in range(0, len(ids), config.batch_size)]
     with stop_on_signals() as stop:
         try:
-            for start in range(0, len(ids), config.batch_size):
-                batch = ids[start : start + config.batch_size]
-                features, failures = extract_batch(con, batch, ranges, spec)
+            for batch, (features, failures) in zip(batches, _extracted(con, batches, ranges, spec, config.engine)):
                 with signals_deferred():  # Ctrl-C never lands between a commit and its count
                     _write_batch(con, batch, features, failures, spec)
                     summary.built += len(features)
@@ -194,6 +201,21 @@ def build_features(
                 "kept; run the same command again to build the rest", stopped.exit_code
             ) from None
     return summary
+
+
+def _extracted(con: duckdb.DuckDBPyConnection, batches: list[list[str]], ranges: StorageRanges | None,
+               spec: constants.FeatureTask, engine: Engine) -> Iterator[tuple[list[ScenarioFeatures],
+                                                                       list[FeatureFailure]]]:
+    """Each batch's features and failures, in order: extracted here, or with `--engine ray` read here
+    (`fetch_batch`, a bounded number ahead) and computed by Ray tasks (`compute_batch`), the failures of
+    an unknown type then named from the database here, so the rows are the local ones."""
+    if not engine.is_ray:
+        for batch in batches:
+            yield extract_batch(con, batch, ranges, spec)
+        return
+    fetched = (fetch_batch(con, batch, ranges, spec) for batch in batches)
+    for computed in map_in_order(engine, compute_batch, fetched):
+        yield resolve_failures(con, computed)
 
 
 @dataclass(frozen=True)

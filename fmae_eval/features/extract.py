@@ -21,7 +21,7 @@ from fmae_eval.features.constants import (
     FeatureTask,
     feature_task,
 )
-from fmae_eval.features.fetch import StorageRanges, fetch_rows, fetch_scenes
+from fmae_eval.features.fetch import AgentRows, LaneRows, Scenes, StorageRanges, fetch_rows, fetch_scenes
 from fmae_eval.features.lanes import lane_features
 from fmae_eval.features.multiagent import NO_SCORED_TRACK, scored_mask, unscored_scenes
 from fmae_eval.features.sample import (
@@ -75,6 +75,62 @@ def _failure_texts(con: duckdb.DuckDBPyConnection, scenario_id: str, column: str
             "fix the source data or extend the type table and bump FEATURE_VERSION")
 
 
+@dataclass(frozen=True)
+class FetchedBatch:
+    """A batch's raw rows as `extract_batch` reads them from the database (`fetch_batch`): what
+    `compute_batch` featurises without the database, here or on a Ray worker (`--engine ray`)."""
+
+    scenario_ids: list[str]
+    joint: bool
+    failures: list[FeatureFailure]  # scenarios already refused by the read (no origin, ...)
+    scenes: Scenes | None = None  # None: no scenario of the batch has an origin
+    agent_rows: AgentRows | None = None
+    lane_rows: LaneRows | None = None
+
+
+@dataclass(frozen=True)
+class ComputedBatch:
+    """`compute_batch`'s result: the features, the failures, and the scenarios whose failure is an
+    unknown type, named by `resolve_failures` from the database (`pending`: failure index -> column)."""
+
+    scenario_ids: list[str]
+    features: list[ScenarioFeatures]
+    failures: list[FeatureFailure]
+    pending: dict[int, str]
+
+
+# an unknown type's failure text is read from these (column -> table, the known types, what it is)
+_TYPE_COLUMNS: dict[str, tuple[str, dict[str, int], str]] = {
+    "object_type": ("object_states", OBJECT_TYPE_INDEX, "object_type"),
+    "lane_type": ("lane_segments", LANE_TYPE_INDEX, "lane_type"),
+}
+
+
+def fetch_batch(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str], ranges: StorageRanges | None = None,
+                task: str | FeatureTask = SINGLE_AGENT) -> FetchedBatch:
+    """The raw rows `compute_batch` featurises for `scenario_ids` (`extract_batch`'s SQL round trip)."""
+    joint = feature_task(task).task.joint  # every scored track, the scene around the AV
+    ids = list(scenario_ids)
+    if not ids:
+        return FetchedBatch(ids, joint, [])
+    scenes, failures = fetch_scenes(con, ids, ranges, joint)
+    if len(scenes.scenario_ids) == 0:
+        return FetchedBatch(ids, joint, failures)
+    agent_rows, lane_rows = fetch_rows(con, scenes, ranges, joint)
+    return FetchedBatch(ids, joint, failures, scenes, agent_rows, lane_rows)
+
+
+def resolve_failures(con: duckdb.DuckDBPyConnection, computed: ComputedBatch) -> tuple[list[ScenarioFeatures],
+                                                                                      list[FeatureFailure]]:
+    """`computed`'s features and failures, each unknown type's failure named from the database."""
+    failures = list(computed.failures)
+    for index, column in computed.pending.items():
+        table, known, what = _TYPE_COLUMNS[column]
+        scenario_id = failures[index].scenario_id
+        failures[index] = FeatureFailure(scenario_id, _failure_texts(con, scenario_id, column, table, known, what))
+    return computed.features, failures
+
+
 def extract_batch(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],
                   ranges: StorageRanges | None = None,
                   task: str | FeatureTask = SINGLE_AGENT) -> tuple[list[ScenarioFeatures], list[FeatureFailure]]:
@@ -85,30 +141,35 @@ def extract_batch(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],
     `ranges` (from `fetch.storage_ranges`, computed once for many batches) lets every scan skip
     the row groups that hold none of the batch's scenarios. `task` "multi-agent" gives the
     multi-agent task's features (fmae_eval/features/multiagent.py says what differs).
+    The read (`fetch_batch`) and the numpy after it (`compute_batch`) are apart, so that the second
+    can run elsewhere (`fmae features build --engine ray`).
     """
-    joint = feature_task(task).task.joint  # every scored track, the scene around the AV
-    ids = list(scenario_ids)
-    if not ids:
-        return [], []
-    scenes, failures = fetch_scenes(con, ids, ranges, joint)
+    return resolve_failures(con, compute_batch(fetch_batch(con, scenario_ids, ranges, task)))
+
+
+def compute_batch(fetched: FetchedBatch) -> ComputedBatch:
+    """The features of a fetched batch, in the order of its ids, and its failures (those of an unknown
+    type pending: `resolve_failures` names them). Needs no database: a Ray task's work."""
+    ids, joint, failures = fetched.scenario_ids, fetched.joint, list(fetched.failures)
+    scenes, agent_rows, lane_rows = fetched.scenes, fetched.agent_rows, fetched.lane_rows
+    if scenes is None or agent_rows is None or lane_rows is None:
+        return ComputedBatch(ids, [], failures, {})
     num_scenes = len(scenes.scenario_ids)
-    if num_scenes == 0:
-        return [], failures
-    agent_rows, lane_rows = fetch_rows(con, scenes, ranges, joint)
     lanes = lane_features(lane_rows, scenes.origin, scenes.theta, num_scenes)
     agents = agent_features(agent_rows, scenes.origin, scenes.theta)
     always = scored_mask(agents.attr) if joint else None
     keep = near_lane_mask(agents.centers, agent_rows.agent_scene, agent_rows.agent_starts, lanes, always)
 
     bad: dict[int, str] = {}
+    unknown_type: dict[int, str] = {}  # scene -> the column whose types to name
     for s in agents.duplicate_scenes:
         bad[int(s)] = "a track has two rows at one timestep; re-ingest the scenario"
     for s in agents.bad_type_scenes:
-        bad[int(s)] = _failure_texts(con, scenes.scenario_ids[s], "object_type", "object_states",
-                                     OBJECT_TYPE_INDEX, "object_type")
+        bad[int(s)] = ""
+        unknown_type[int(s)] = "object_type"
     for s in lanes.bad_type_scenes:
-        bad[int(s)] = _failure_texts(con, scenes.scenario_ids[s], "lane_type", "lane_segments",
-                                     LANE_TYPE_INDEX, "lane_type")
+        bad[int(s)] = ""
+        unknown_type[int(s)] = "lane_type"
     if joint:
         for s in unscored_scenes(always, agent_rows.agent_scene, num_scenes):
             bad.setdefault(int(s), NO_SCORED_TRACK)
@@ -130,8 +191,11 @@ def extract_batch(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],
     track_ids = np.array(agent_rows.track_ids, dtype=object)[kept]
 
     by_id: dict[str, ScenarioFeatures] = {}
+    pending: dict[int, str] = {}
     for s, scenario_id in enumerate(scenes.scenario_ids):
         if s in bad:
+            if s in unknown_type and not bad[s]:
+                pending[len(failures)] = unknown_type[s]
             failures.append(FeatureFailure(scenario_id, bad[s]))
             continue
         a0, a1 = agent_starts[s], agent_starts[s + 1]
@@ -147,7 +211,7 @@ def extract_batch(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],
             track_ids=list(track_ids[a0:a1]),
             arrays=arrays,
         )
-    return [by_id[i] for i in ids if i in by_id], failures
+    return ComputedBatch(ids, [by_id[i] for i in ids if i in by_id], failures, pending)
 
 
 def extract_features(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],

@@ -14,7 +14,7 @@ import os
 import signal
 import socket
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -156,9 +156,10 @@ def _joined(engine: Engine) -> Iterator[Any]:
             ray.shutdown()
 
 
-def map_in_order(engine: Engine, task: Callable[[T], R], items: Sequence[T]) -> Iterator[R]:
+def map_in_order(engine: Engine, task: Callable[[T], R], items: Iterable[T]) -> Iterator[R]:
     """`task(item)` for each of `items` as Ray tasks (retried by Ray when a worker dies), the results
-    yielded in the order of `items`, with a bounded number in flight so the driver's memory stays flat.
+    yielded in the order of `items`, with a bounded number in flight so the driver's memory stays flat
+    (`items` is read lazily, that many ahead).
     `task` must be importable on the workers (a module-level function of fmae)."""
     with _joined(engine) as ray:
         remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES)(task)
