@@ -120,19 +120,22 @@ def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_p
                 focal: str = "auto", city: str | None = None, objects_topic: str | None = None,
                 ego_topic: str | None = None, map_frame: str = "map", replace: bool = False, batch_size: int = 64,
                 memory_limit: str | None = None, on_progress: Callable[[int], None] | None = None,
-                on_start: Callable[[int | None], None] | None = None) -> "IngestSummary":
+                on_start: Callable[[int | None], None] | None = None, engine: str = "local",
+                ray_address: str | None = None, ray_cpus: int = 0) -> "IngestSummary":
     """`fmae ingest ros2`: the windows of ROS 2 bags (Autoware TrackedObjects and the ego's Odometry)
     with a Lanelet2 map, into `db`, exactly as `ingest_mcap` cuts logs (source 'ros2').
 
     `paths`: `.mcap` / `.db3` files, rosbag2 folders or folders of them. `city` defaults to the
     map file's stem. Topics default to Autoware's. `map_origin` as `ingest_mcap` takes it.
+    `engine` "ray": each bag read by a Ray task, as `ingest_mcap` does (`ray_address`, `ray_cpus`).
     """
     from fmae_eval.ingest.logs.source import LogOptions
 
     return ingest_source("ros2", paths, db, LogOptions(
         split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic, ego_topic=ego_topic,
         map_path=map_path, map_origin=_map_origin(map_origin), map_frame=map_frame, replace=replace, batch_size=batch_size,
-        memory_limit=memory_limit), on_progress=on_progress, on_start=on_start)
+        memory_limit=memory_limit, engine=engine, ray_address=ray_address, ray_cpus=ray_cpus),
+        on_progress=on_progress, on_start=on_start)
 
 
 def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | None = None, cv: bool = False,

@@ -241,6 +241,9 @@ def ros2(
     memory_limit: Annotated[
         str, typer.Option(help="DuckDB's buffer pool during ingest (e.g. 128MB, 1GB).")
     ] = INGEST_MEMORY_LIMIT,
+    engine: EngineOption = "local",
+    ray_address: RayAddressOption = None,
+    ray_cpus: RayCpusOption = 0,
 ) -> None:
     """Ingest ROS 2 drive logs (Autoware perception bags) with their Lanelet2 map, as `fmae ingest mcap` does.
 
@@ -257,7 +260,8 @@ def ros2(
     _run_and_report(db, "frames", "ingest ros2", "windows", lambda found, advance: api.ingest_ros2(
         bags, db, map_path=map_file, map_origin=map_origin, split=split, stride=stride, focal=focal, city=city,
         objects_topic=objects_topic, ego_topic=ego_topic, map_frame=map_frame, replace=replace,
-        batch_size=batch_size, memory_limit=memory_limit, on_start=found, on_progress=advance))
+        batch_size=batch_size, memory_limit=memory_limit, engine=engine, ray_address=ray_address, ray_cpus=ray_cpus,
+        on_start=found, on_progress=advance))
 
 
 @app.command("womd")
