@@ -48,7 +48,9 @@ class Metric:
     ``sweep_results``); short: its ``fmae metrics`` table heading; caption: what it is, with its unit
     (chart axes); task: the task name it belongs to; aggregate: the SQL that takes a slice's scenario rows
     to its value (default: the mean over the scenarios); training: whether training validation computes it
-    (``train_epochs`` stores the single-agent ones); sweep: its heading in the sweep table (None: not there).
+    (``train_epochs`` stores the single-agent ones); sweep: its heading in the sweep table (None: not there);
+    better: which way is better, "lower" (errors, miss and overlap rates, ECE), "higher" (mAP) or "" (neither: a
+    share of coverage such as drivable_known), which the report's bold best value and coloured differences read.
     """
 
     name: str
@@ -58,6 +60,7 @@ class Metric:
     aggregate: str = ""
     training: bool = False
     sweep: str | None = None
+    better: str = "lower"
 
     @property
     def sql(self) -> str:
@@ -86,9 +89,9 @@ METRICS: tuple[Metric, ...] = (
                "speed-scaled thresholds)", WOMD),
         # one value per slice value, from the query's per-group average precision (no interval)
         Metric(f"mAP_{h}", f"mAP@{h}", f"mAP at {h} (WOMD's, over trajectory-type buckets)", WOMD,
-               aggregate=f"any_value(ap_{h})"),
+               aggregate=f"any_value(ap_{h})", better="higher"),
         Metric(f"soft_mAP_{h}", f"sAP@{h}", f"soft mAP at {h} (duplicate matches ignored)", WOMD,
-               aggregate=f"any_value(soft_ap_{h})"),
+               aggregate=f"any_value(soft_ap_{h})", better="higher"),
     )),
 )
 
@@ -233,9 +236,9 @@ def map_metrics(choice: MetricChoice) -> tuple[Metric, ...]:
                                              AV2_MAP_LONGITUDINAL_THRESHOLDS_M):
         found.append(Metric(f"mAP@{h}", f"mAP@{h}", f"mAP at {h} (WOMD's definition, lateral {lateral:g} m / "
                             f"longitudinal {longitudinal:g} m before the speed scale)", SINGLE_AGENT,
-                            aggregate=f"any_value(map_ap_{h})"))
+                            aggregate=f"any_value(map_ap_{h})", better="higher"))
         found.append(Metric(f"soft_mAP@{h}", f"sAP@{h}", f"soft mAP at {h} (duplicate matches ignored)",
-                            SINGLE_AGENT, aggregate=f"any_value(map_soft_ap_{h})"))
+                            SINGLE_AGENT, aggregate=f"any_value(map_soft_ap_{h})", better="higher"))
     return tuple(found)
 
 
@@ -365,7 +368,7 @@ class MetricChoice:
             return ()
         found = [DrivableMetric(Metric("drivable_known", "DAknown", "share of scenarios with a known drivable area "
                                        "and a vehicle-like focal track", SINGLE_AGENT,
-                                       aggregate="avg(drivable_known_1)"), "drivable_known_1", 1, "known")]
+                                       aggregate="avg(drivable_known_1)", better=""), "drivable_known_1", 1, "known")]
         for k in sorted(set(self.ks) | {1}):
             found.append(DrivableMetric(Metric(f"offroad{k}", f"off{k}", f"offroad{k} (share of scenarios: any of "
                                                f"the {k} most likely modes leaves the drivable area)" if k > 1 else

@@ -25,6 +25,8 @@ from fmae_eval.errors import FmaeError
 from fmae_eval.tasks import SINGLE_AGENT
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
     from fmae_eval.models import PretrainModel
     from fmae_eval.report import ReportResult
 
@@ -45,6 +47,8 @@ def report(db: str | Path | Database, runs: Sequence[str], out: str | Path, *, c
            worst_rows: int = REPORT_WORST_TABLE_ROWS, train_runs: Sequence[str] = (),
            split: str | None = None, cities: Sequence[str] = (), where: str | None = None, common: bool = True,
            baseline: str | None = None, focus: str | None = None, drill_rows: int = REPORT_DRILL_ROWS,
+           families: Sequence[str] | None = None, k: Sequence[int] | None = None,
+           horizons: Sequence[float] | None = None, miss_threshold: float | None = None,
            on_start: Callable[[int | None], None] | None = None,
            on_step: Callable[[], None] | None = None) -> "ReportResult":
     """`fmae report`: one self-contained HTML page at `out` comparing `runs` of `db` overall and for every
@@ -61,20 +65,30 @@ def report(db: str | Path | Database, runs: Sequence[str], out: str | Path, *, c
     `city_groups`: for the city_group slice, as `metrics` takes them (None: the paper's two). `split`,
     `cities`, `where`, `common`: the scenarios, as `metrics` takes them: several runs are compared on the
     scenarios they all scored (the worst table and the gallery are of those too) unless `common=False`.
+    `families`, `k`, `horizons`, `miss_threshold`: the metric families shown beyond the leaderboard, as `metrics`
+    takes them (`fmae report --metrics/--k/--horizons/--miss-threshold`; docs/report.md "Metric families"): per
+    slice a pivot table of each of their metrics, the calibration family's reliability diagrams; a family the
+    runs' task does not score is left out of them with a note (in the result's `notes`).
     `on_start(None)` is called once the options are checked, then `on_start(total)` with the number of
     steps (again once the gallery is chosen), `on_step()` after each. Raises FmaeError for an `out` that is not an .html file, a database that
-    cannot be opened, unknown runs, or a `baseline` or `focus` that is not one of `runs`."""
+    cannot be opened, unknown runs, a `baseline` or `focus` that is not one of `runs`, or a family, K, horizon
+    or miss threshold `metrics` refuses."""
     from fmae_eval.report import ReportConfig, build_report
     from fmae_eval.report.collect import check_roles
+    from fmae_eval.report.families import check_choice
+    from fmae_eval.vocabulary import MetricChoice
 
     out = Path(out)
     if out.suffix.lower() not in (".html", ".htm"):
         raise FmaeError(f"--out {out}: the report is an HTML file; give a name ending in .html")
     check_roles(tuple(runs), baseline, focus)
+    choice = MetricChoice.from_options(families, k, horizons, miss_threshold)
+    if choice is not None:
+        check_choice(choice)
     config = ReportConfig(runs=tuple(runs), city_groups=_city_groups(city_groups), gallery_worst=gallery_worst,
                           gallery_sample=gallery_sample, seed=seed, worst_rows=worst_rows, train_runs=tuple(train_runs),
                           selection=selection(split, cities, where), common=common, baseline=baseline, focus=focus,
-                          drill_rows=drill_rows)
+                          drill_rows=drill_rows, choice=choice)
     database = (db if isinstance(db, Database) else Database(db)).require()
     if on_start is not None:
         on_start(None)
@@ -214,29 +228,52 @@ def viz_reconstruct(db: str | Path | Database, checkpoint: str | Path, scenario_
 
 def viz_metrics(db: str | Path | Database, runs: Sequence[str], out: str | Path, *, by: str = "city",
                 city_groups: CityGroups | None = None, split: str | None = None, cities: Sequence[str] = (),
-                where: str | None = None, common: bool = True,
-                on_note: Callable[[str], None] | None = None) -> Path:
+                where: str | None = None, common: bool = True, families: Sequence[str] | None = None,
+                k: Sequence[int] | None = None, horizons: Sequence[float] | None = None,
+                miss_threshold: float | None = None, on_note: Callable[[str], None] | None = None) -> Path:
     """`fmae viz metrics`: grouped bars of minADE6, minFDE6 and MR6 (multi-agent runs: AvgMinADE6,
     AvgMinFDE6 and ActorMR6; the task is the runs', as the runs table records it) of `runs` per value of the slice `by`
     (or of two, "source,city": one bar group per pair) (one colour per run, each value's scenario count
     under it, each bar's 95 % bootstrap interval as a whisker) at `out`: the numbers of `metrics`, with
     its scenarios (`split`, `cities`, `where`, `common`: several runs on the scenarios they all scored;
     `on_note(line)` is told what `metrics` says of them).
-    `city_groups` as `metrics` takes them. Returns `out`.
+    `city_groups` as `metrics` takes them. `families`, `k`, `horizons`, `miss_threshold` as `metrics` takes
+    them (`fmae viz metrics --metrics ...`): the chosen families' metrics, a panel each (with the leaderboard:
+    the three above first), whiskers where a metric has an interval. Returns `out`.
 
-    Raises FmaeError for unknown runs, runs of two tasks, runs without a scored scenario, or an `out` that
-    is not .png / .svg or is the database."""
-    from fmae_eval.metrics import runs_task
-    from fmae_eval.viz.charts import metrics_chart
-    from fmae_eval.viz.colors import run_colors
+    Raises FmaeError for unknown runs, runs of two tasks, runs without a scored scenario, a family the runs'
+    task does not score (or a K, horizon or threshold `metrics` refuses), or an `out` that is not .png / .svg
+    or is the database."""
     from fmae_eval.viz.output import save_figure
 
     out = Path(out)
     database = _figure_database(db, out)
+    figure = metrics_figure(database, runs, by=by, city_groups=city_groups, split=split, cities=cities,
+                            where=where, common=common, families=families, k=k, horizons=horizons,
+                            miss_threshold=miss_threshold, on_note=on_note)
+    return save_figure(figure, out)
+
+
+def metrics_figure(db: str | Path | Database, runs: Sequence[str], *, by: str = "city",
+                   city_groups: CityGroups | None = None, split: str | None = None, cities: Sequence[str] = (),
+                   where: str | None = None, common: bool = True, families: Sequence[str] | None = None,
+                   k: Sequence[int] | None = None, horizons: Sequence[float] | None = None,
+                   miss_threshold: float | None = None,
+                   on_note: Callable[[str], None] | None = None) -> "Figure":
+    """The matplotlib figure `viz_metrics` writes (the same arguments, no file): each panel's gid is
+    ``metric:NAME``, each run's bars in it ``run:RUN`` (their heights the values of `metrics`)."""
+    from fmae_eval.metrics import runs_task
+    from fmae_eval.viz.charts import chart_metrics, metrics_chart
+    from fmae_eval.viz.colors import run_colors
+    from fmae_eval.vocabulary import MetricChoice
+
+    database = (db if isinstance(db, Database) else Database(db)).require()
     with database.reader() as con:
         task = runs_task(con, runs)
     scores = metrics(database, runs, by=by, city_groups=city_groups, split=split, cities=cities, where=where,
-                     common=common, task=task.name)
+                     common=common, task=task.name, families=families, k=k, horizons=horizons,
+                     miss_threshold=miss_threshold)
+    choice = MetricChoice.from_options(families, k, horizons, miss_threshold)
     result = scores.table
     if result.num_rows == 0:
         raise FmaeError(f"no scored scenario in run(s) {', '.join(runs)} (none has ground truth)")
@@ -252,7 +289,8 @@ def viz_metrics(db: str | Path | Database, runs: Sequence[str], out: str | Path,
     note = "" if scores.scenarios.comparable else "each run on its own scenarios: not comparable"
     with database.reader() as con:
         colors = run_colors(con, list(runs)).runs
-    return save_figure(metrics_chart(result, by, list(runs), colors, note=note, task=task), out)
+    return metrics_chart(result, by, list(runs), colors, note=note, task=task,
+                         metrics=None if choice is None else chart_metrics(task, choice))
 
 
 def viz_worst(db: str | Path | Database, run: str, out: str | Path, *, n: int = 12, by: str | None = None,
@@ -354,7 +392,7 @@ def viz_reliability(db: str | Path | Database, runs: Sequence[str], out: str | P
     `right`, or an `out` that is not .png / .svg or is the database."""
     from fmae_eval.constants import AV2_MISS_THRESHOLD_M
     from fmae_eval.metrics import check_runs, comparison_scenarios, compute_reliability
-    from fmae_eval.viz.charts import reliability_chart
+    from fmae_eval.viz.charts import reliability_chart, reliability_words
     from fmae_eval.viz.colors import run_colors
     from fmae_eval.viz.output import save_figure
 
@@ -373,6 +411,6 @@ def viz_reliability(db: str | Path | Database, runs: Sequence[str], out: str | P
     for line in scenarios.notes():
         if on_note is not None:
             on_note(line)
-    words = "the best mode" if right == "best" else f"FDE within {threshold:g} m"
+    words = reliability_words(right, threshold)
     note = "" if scenarios.comparable else "each run on its own scenarios: not comparable"
     return save_figure(reliability_chart(table, names, colors, right=words, note=note), out)

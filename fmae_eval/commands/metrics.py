@@ -21,11 +21,16 @@ from fmae_eval.commands.options import (
     CitiesOption,
     DataSplitOption,
     ForceOption,
+    HorizonsOption,
+    KOption,
+    MetricFamiliesOption,
+    MissThresholdOption,
     OwnScenariosOption,
     ReadDbOption,
     Task,
     TaskOption,
     WhereOption,
+    metric_choice,
     selection,
 )
 from fmae_eval.constants import AV2_MAX_SCORED_MODES
@@ -40,7 +45,6 @@ from fmae_eval.defaults import (
 from fmae_eval.output import OutputFormat, emit
 from fmae_eval.tasks import TASKS
 from fmae_eval.vocabulary import (
-    METRIC_FAMILIES,
     METRICS,
     SLICE_NAMES,
     TABLE_CAPTIONS,
@@ -80,22 +84,6 @@ _FAMILY_CAPTION = ("K@Ns: best of the K most probable modes (lowest FDE at N s o
 _DRIVABLE_CAPTION = ("DAknown = share of scenarios with a drivable area and a vehicle-like focal track; offK / offMK = "
                      "share of those whose K most likely modes leave it (any mode / the modes' mean share); "
                      "docs/drivable-area.md")
-FAMILY_HELP = "; ".join(f"{f.name}: {f.help}" for f in METRIC_FAMILIES)
-
-
-def _numbers(option: str, value: str | None, kind: type) -> list | None:
-    """A comma-separated option's numbers ("1,3,6"), None when not given; exit 2 naming the option otherwise."""
-    if value is None:
-        return None
-    try:
-        numbers = [kind(v) for v in value.split(",")]
-    except ValueError:
-        numbers = []
-    if not numbers:
-        fail(f"{option} {escape(repr(value))}: give comma-separated numbers, e.g. {option} 1,3,6")
-    return numbers
-
-
 def _interval_caption(task: Task, resamples: int, seed: int, runs: int) -> str:
     """The table's caption: the task's, and what the intervals' marks mean."""
     if not resamples:
@@ -211,18 +199,10 @@ def metrics(
     seed: Annotated[int, typer.Option("--seed", min=0, help="The bootstrap's seed.", show_default=True)] = BOOTSTRAP_SEED,
     task: TaskOption = DEFAULT_TASK,
     force: ForceOption = False,
-    families: Annotated[Optional[str], typer.Option(
-        "--metrics", metavar="FAMILY[,FAMILY]", help=f"Metric families to compute, comma-separated: {FAMILY_HELP}. "
-        "Left out: the leaderboard alone (with --k/--horizons/--miss-threshold: leaderboard,horizons).")] = None,
-    ks: Annotated[Optional[str], typer.Option(
-        "--k", metavar="K[,K]", help="K values (1 to 6) of the horizons, brier and drivable families, e.g. 1,3,6 "
-        "[default: 1,6].")] = None,
-    horizons: Annotated[Optional[str], typer.Option(
-        "--horizons", metavar="S[,S]", help="Horizons of the horizons family, seconds of the future (0.1 to 6, in "
-        "0.1 s steps), e.g. 1,3,6 [default: 1,3,6].")] = None,
-    miss_threshold: Annotated[Optional[float], typer.Option(
-        "--miss-threshold", metavar="M", help="Miss threshold in metres of the horizons family's MR (the "
-        "leaderboard's MR1/MR6 stay at AV2's 2.0 m) [default: 2.0].")] = None,
+    families: MetricFamiliesOption = None,
+    ks: KOption = None,
+    horizons: HorizonsOption = None,
+    miss_threshold: MissThresholdOption = None,
 ) -> None:
     """Score runs with the Argoverse 2 leaderboard metrics, computed in SQL (queries/metrics.sql).
 
@@ -263,9 +243,7 @@ def metrics(
 
     slice_name = parse_slice(split)
     chosen = selection(data_split, cities, where)
-    family_names = None if families is None else [f.strip() for f in families.split(",") if f.strip()]
-    k_values = _numbers("--k", ks, int)
-    horizons_s = _numbers("--horizons", horizons, float)
+    family_names, k_values, horizons_s = metric_choice(families, ks, horizons)
     with user_errors(interrupted="nothing was written"):
         database = Database(db)
         runs = list(run)

@@ -11,9 +11,12 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 
+from fmae_eval.commands.common import fail
 from fmae_eval.database.selection import ScenarioSelection, parse_cities
 from fmae_eval.tasks import SINGLE_AGENT, TASKS
+from fmae_eval.vocabulary import METRIC_FAMILIES
 
 WHERE_HELP = (
     "SQL predicate over the scenarios table only (its columns, operators, functions; no subqueries, no ';'), "
@@ -72,6 +75,45 @@ OwnScenariosOption = Annotated[bool, typer.Option(
     "--own-scenarios", help="Score each run on all of its own scored scenarios. Default: several runs are scored "
     "on the scenarios they all scored (stderr says how many each has and how many were left out); with this "
     "the rows are not comparable and no differences are shown.")]
+
+# the metric families beyond the leaderboard and their parameters (metrics, report, viz metrics): one definition,
+# parsed by `metric_choice`; the API's keywords of the same names (families=, k=, horizons=, miss_threshold=) take
+# what it returns
+FAMILY_HELP = "; ".join(f"{f.name}: {f.help}" for f in METRIC_FAMILIES)
+MetricFamiliesOption = Annotated[Optional[str], typer.Option(
+    "--metrics", metavar="FAMILY[,FAMILY]", help=f"Metric families to compute, comma-separated: {FAMILY_HELP}. "
+    "Left out: the leaderboard alone (with --k/--horizons/--miss-threshold: leaderboard,horizons).")]
+KOption = Annotated[Optional[str], typer.Option(
+    "--k", metavar="K[,K]", help="K values (1 to 6) of the horizons, brier and drivable families, e.g. 1,3,6 "
+    "[default: 1,6].")]
+HorizonsOption = Annotated[Optional[str], typer.Option(
+    "--horizons", metavar="S[,S]", help="Horizons of the horizons family, seconds of the future (0.1 to 6, in "
+    "0.1 s steps), e.g. 1,3,6 [default: 1,3,6].")]
+MissThresholdOption = Annotated[Optional[float], typer.Option(
+    "--miss-threshold", metavar="M", help="Miss threshold in metres of the horizons family's MR (the "
+    "leaderboard's MR1/MR6 stay at AV2's 2.0 m) and the calibration family's ECE_hit [default: 2.0].")]
+
+
+def _numbers(option: str, value: str | None, kind: type) -> list | None:
+    """A comma-separated option's numbers ("1,3,6"), None when not given; exit 2 naming the option otherwise."""
+    if value is None:
+        return None
+    try:
+        numbers = [kind(v) for v in value.split(",")]
+    except ValueError:
+        numbers = []
+    if not numbers:
+        fail(f"{option} {escape(repr(value))}: give comma-separated numbers, e.g. {option} 1,3,6")
+    return numbers
+
+
+def metric_choice(families: str | None, ks: str | None,
+                  horizons: str | None) -> tuple[list[str] | None, list[int] | None, list[float] | None]:
+    """--metrics, --k and --horizons as the API's `families`, `k` and `horizons` (None where not given); exit 2
+    naming the option for --k or --horizons values that are not numbers (the API checks the rest)."""
+    names = None if families is None else [f.strip() for f in families.split(",") if f.strip()]
+    return names, _numbers("--k", ks, int), _numbers("--horizons", horizons, float)
+
 
 # the training and validation scenarios of train and experiment
 TrainSplit = Annotated[Optional[str], typer.Option("--split", help="Training scenarios: this split ('' = any).")]

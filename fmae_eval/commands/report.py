@@ -13,8 +13,13 @@ from fmae_eval.commands.options import (
     CitiesOption,
     DataSplitOption,
     DbOption,
+    HorizonsOption,
+    KOption,
+    MetricFamiliesOption,
+    MissThresholdOption,
     OwnScenariosOption,
     WhereOption,
+    metric_choice,
     selection,
 )
 from fmae_eval.defaults import (
@@ -55,6 +60,10 @@ def report(
     cities: CitiesOption = None,
     where: WhereOption = None,
     own_scenarios: OwnScenariosOption = False,
+    families: MetricFamiliesOption = None,
+    ks: KOption = None,
+    horizons: HorizonsOption = None,
+    miss_threshold: MissThresholdOption = None,
 ) -> None:
     """Write one self-contained HTML report (no server, nothing loaded at view time).
 
@@ -71,6 +80,11 @@ def report(
     The numbers are those of `fmae metrics --split SLICE --format json`: several runs are compared
     on the scenarios they all scored (the worst table and the gallery too; --own-scenarios: each on
     all of its own, without differences), of those --data-split, --cities and --where choose.
+
+    --metrics FAMILIES (with --k, --horizons, --miss-threshold, as `fmae metrics` takes them) adds a "Metric
+    families" section: per slice a pivot table of each chosen family's metrics, with intervals where the metric
+    has one and differences to the baseline, and with calibration the reliability diagrams of `fmae viz
+    reliability`. A family the runs' task does not score is left out of them with a note.
     """
     from fmae_eval import api
 
@@ -86,10 +100,12 @@ def report(
     with user_errors():
         try:
             chosen = selection(data_split, cities, where)
+            family_names, k_values, horizons_s = metric_choice(families, ks, horizons)
             result = api.report(db, run, out, city_groups=city_group or None, gallery_worst=worst,
                                 gallery_sample=sample, seed=seed, worst_rows=worst_rows, train_runs=train_run,
                                 split=chosen.split, cities=chosen.cities, where=chosen.where,
                                 common=not own_scenarios, baseline=baseline, focus=focus, drill_rows=drill_rows,
+                                families=family_names, k=k_values, horizons=horizons_s, miss_threshold=miss_threshold,
                                 on_start=start, on_step=lambda: progress.advance(tasks[0]))
         finally:
             progress.stop()

@@ -21,9 +21,14 @@ from fmae_eval.commands.options import (
     CitiesOption,
     DataSplitOption,
     DbOption,
+    HorizonsOption,
+    KOption,
+    MetricFamiliesOption,
+    MissThresholdOption,
     OwnScenariosOption,
     TaskOption,
     WhereOption,
+    metric_choice,
     selection,
 )
 from fmae_eval.progress import rate_progress
@@ -166,18 +171,28 @@ def metrics(
     cities: CitiesOption = None,
     where: WhereOption = None,
     own_scenarios: OwnScenariosOption = False,
+    families: MetricFamiliesOption = None,
+    ks: KOption = None,
+    horizons: HorizonsOption = None,
+    miss_threshold: MissThresholdOption = None,
 ) -> None:
     """Grouped bars of minADE6, minFDE6 and MR6 per slice value, one colour per run, with each
     value's scenario count under it: the numbers of `fmae metrics --split ...`, over the same
     scenarios (several runs: those they all scored, unless --own-scenarios). Multi-agent runs
-    (their own task, no --task needed): AvgMinADE6, AvgMinFDE6 and ActorMR6."""
+    (their own task, no --task needed): AvgMinADE6, AvgMinFDE6 and ActorMR6.
+
+    --metrics FAMILIES (with --k, --horizons, --miss-threshold, as `fmae metrics` takes them): a panel per
+    metric of the chosen families (with leaderboard: the three above first), whiskers where the metric has a
+    bootstrap interval (ECE and mAP have none)."""
     from fmae_eval import api
 
     slice_name = parse_slice(split)
     chosen = selection(data_split, cities, where)
+    family_names, k_values, horizons_s = metric_choice(families, ks, horizons)
     with user_errors():
         _wrote(api.viz_metrics(db, run, out, by=slice_name, city_groups=city_group or None, split=chosen.split,
                                cities=chosen.cities, where=chosen.where, common=not own_scenarios,
+                               families=family_names, k=k_values, horizons=horizons_s, miss_threshold=miss_threshold,
                                on_note=lambda line: err_console.print(line, highlight=False, markup=False)))
 
 

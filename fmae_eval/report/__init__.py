@@ -21,6 +21,7 @@ from fmae_eval.database.db import Database
 from fmae_eval.files import atomic_write
 from fmae_eval.metrics import SLICES
 from fmae_eval.report.collect import GalleryEntry, ReportConfig, ReportData, collect
+from fmae_eval.report.families import collect_families, families_section
 from fmae_eval.report.layers import Layers, layered_png
 from fmae_eval.viz.colors import run_colors
 
@@ -61,14 +62,16 @@ def build_report(db: Database, config: ReportConfig, out: Path,
 
     db.refuse_as_output(out)
     total = config.gallery_worst + config.gallery_sample
+    chosen = 0 if config.choice is None or config.choice.only_leaderboard else len(SLICES)  # the families' slices
     if on_start:
-        on_start(2 * total + config.drill_rows + len(SLICES) + 1)
+        on_start(2 * total + config.drill_rows + len(SLICES) + 1 + chosen)
     with db.reader() as con:
         data: ReportData = collect(con, str(db.path), config, on_scene=on_step)
+        families = collect_families(con, config, data.roles.baseline, str(db.path), on_step=on_step)
         colors = run_colors(con, config.runs, [h.name for h in data.histories])
     drawn = len(data.worst_gallery) + len(data.sample_gallery)
     if on_start:
-        on_start(drawn + len(data.drill) + len(SLICES) + 1)  # the drill-down holds the gallery's scenes
+        on_start(drawn + len(data.drill) + len(SLICES) + 1 + chosen)  # the drill-down holds the gallery's scenes
     step = on_step or (lambda: None)
     charts = {}
     for slice_name in SLICES:
@@ -85,9 +88,11 @@ def build_report(db: Database, config: ReportConfig, out: Path,
     def image(entry: GalleryEntry) -> Layers:
         return images[id(entry)]
 
-    page = render(data, charts, training, image, dt.datetime.now(), colors.runs)
+    section = "" if families is None else families_section(families, colors.runs, config.city_groups)
+    page = render(data, charts, training, image, dt.datetime.now(), colors.runs, families=section)
     encoded = page.encode("utf-8")
     atomic_write(out, lambda tmp: Path(tmp).write_bytes(encoded))
     return ReportResult(Path(out), len(encoded), data.scored, len(images),
                         tuple(h.name for h in data.histories),
-                        tuple(data.scenarios.notes()) if data.scenarios is not None else ())
+                        (tuple(data.scenarios.notes()) if data.scenarios is not None else ())
+                        + (tuple(families.notes()) if families is not None else ()))

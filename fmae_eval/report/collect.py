@@ -41,6 +41,7 @@ from fmae_eval.viz.data import (
     training_history,
     training_runs_of,
 )
+from fmae_eval.vocabulary import MetricChoice
 
 if TYPE_CHECKING:  # the feature modules import torch: only when scenes are drawn
     from fmae_eval.features.fetch import StorageRanges
@@ -57,7 +58,8 @@ class ReportConfig:
     they all scored, else each on all of its own), and the runs' roles (`baseline`: the run the differences are
     to; `focus`: the run whose worst scenarios fill the worst table and the gallery; None: `report_roles`'
     defaults); `drill_rows`: the worst table's first rows whose scenes are embedded for the drill-down
-    (the gallery's always are)."""
+    (the gallery's always are); `choice`: the metric families shown beyond the leaderboard (report/families.py;
+    None: none)."""
     runs: tuple[str, ...]
     city_groups: tuple[tuple[str, tuple[str, ...]], ...] = DEFAULT_CITY_GROUPS
     gallery_worst: int = GALLERY_WORST
@@ -71,6 +73,7 @@ class ReportConfig:
     baseline: str | None = None
     focus: str | None = None
     drill_rows: int = REPORT_DRILL_ROWS
+    choice: MetricChoice | None = None
 
 
 @dataclass(frozen=True)

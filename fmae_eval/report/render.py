@@ -81,19 +81,22 @@ def _num(value: float | int | None, extra: str = "", metric: str | None = None, 
 
 
 def _delta(value: float, base: float | None, interval: tuple[float | None, float | None, float | None] | None = None,
-           small: bool = False, baseline: str = "the first run") -> str:
+           small: bool = False, baseline: str = "the first run", better: str = "lower") -> str:
     """The difference to the `baseline` run's `base`; with `interval` (the paired difference and its bounds) that
-    interval too, coloured only where it excludes 0 and the slice value is not `small`."""
+    interval too, coloured only where it excludes 0 and the slice value is not `small`. `better`: the metric's
+    direction (`Metric.better`: "lower", "higher", or "" for neither, never coloured)."""
     if base is None or value is None:
         return ""
     d = value - base
-    kind = "better" if d < 0 else "worse" if d > 0 else "same"
+    sign = {"lower": 1, "higher": -1}.get(better, 0)  # a difference of this sign times d < 0 is better
+    kind = "same" if d == 0 else "unsure" if not sign else "better" if sign * d < 0 else "worse"
     bounds = ""
     if interval is not None and interval[0] is not None:
         d, lo, hi = interval
         assert d is not None
         sure = lo is not None and hi is not None and (lo > 0 or hi < 0)
-        kind = ("better" if d < 0 else "worse") if sure and not small else "same" if d == 0 else "unsure"
+        kind = (("better" if sign * d < 0 else "worse") if sure and not small and sign else
+                "same" if d == 0 else "unsure")
         if lo is not None and hi is not None:
             bounds = (f' <span class="ci" title="{BOOTSTRAP_CONFIDENCE:.0%} paired bootstrap interval of the '
                       f'difference">[{lo:+.3f}, {hi:+.3f}]{"*" if sure else ""}</span>')
@@ -162,13 +165,17 @@ SMALL_MARK = f' <span class="ci" title="under {MIN_INTERVAL_SCENARIOS} scenarios
 
 
 def pivot_table(result: pa.Table, slice_name: str, metric: str, runs: Sequence[str], baseline: str | None = None,
-                colors: Mapping[str, str] | None = None, differences: bool = True) -> str:
+                colors: Mapping[str, str] | None = None, differences: bool = True, *, caption: str | None = None,
+                better: str = "lower", family: str | None = None) -> str:
     """`metric` pivoted: one row per slice value (with its scenario count), one column per run (the baseline's
     first, then the others in `runs` order), each cell the value ± half its interval and, for a run other than
     `baseline` (default: the first run), its paired difference to the baseline's value with that interval (none without `differences`),
     coloured only where it excludes 0 and the slice value holds MIN_INTERVAL_SCENARIOS scenarios (†
     marks those with fewer); the lowest of a row in bold. A run's cell carries data-run, data-key (the
-    slice value) and data-metric; `colors` each run's swatch (default: the palette in `runs` order)."""
+    slice value) and data-metric; `colors` each run's swatch (default: the palette in `runs` order).
+    A metric beyond the leaderboard (report/families.py) gives its `caption` (default: METRIC_BY_NAME's),
+    its direction `better` (`Metric.better`: the highest of a row in bold for "higher", none for "") and its
+    `family` (the table's data-family)."""
     colors = colors if colors is not None else colors_in_order(runs)
     baseline = runs[0] if baseline is None else baseline
     runs = [baseline, *(run for run in runs if run != baseline)]
@@ -182,7 +189,7 @@ def pivot_table(result: pa.Table, slice_name: str, metric: str, runs: Sequence[s
         count = by[(k, baseline)]["count"] if (k, baseline) in by else max(counts)
         intervals = f"{metric}_lo" in present[0]
         values = [r[metric] for r in present if r[metric] is not None]
-        lowest = min(values) if values else None
+        lowest = (max(values) if better == "higher" else min(values)) if values and better else None
         base = by.get((k, baseline)) if differences else None
         cells = [] if slice_name == "overall" else [f"<td>{escape(k)}</td>"]
         cells.append(_num(count, extra=SMALL_MARK if intervals and min(counts) < MIN_INTERVAL_SCENARIOS else "",
@@ -201,7 +208,9 @@ def pivot_table(result: pa.Table, slice_name: str, metric: str, runs: Sequence[s
             extra = _spread(r.get(f"{metric}_lo"), r.get(f"{metric}_hi"))
             if r["count"] != count:
                 extra += f' <span class="ci" title="scenarios of this run">n={r["count"]:,}</span>'
-            extra += _delta(r[metric], None if against is None else against[metric], interval, small, baseline)
+            # a metric without an interval (ECE, mAP): its plain difference, never coloured
+            extra += _delta(r[metric], None if against is None else against[metric], interval, small, baseline,
+                            better if intervals else "")
             cells.append(_num(r[metric], extra=extra, metric=metric, attrs=where,
                               best=len(present) > 1 and r[metric] is not None and r[metric] == lowest))
         out.append(f'<tr data-key="{escape(k)}">{"".join(cells)}</tr>')
@@ -209,9 +218,11 @@ def pivot_table(result: pa.Table, slice_name: str, metric: str, runs: Sequence[s
     head += ["scenarios"] + [f'{_swatch(colors[run])}{escape(run)}'
                              f'{" <span class=role>baseline</span>" if run == baseline else ""}' for run in runs]
     numeric = ([] if slice_name == "overall" else [False]) + [True] * (1 + len(runs))
-    caption = METRIC_BY_NAME[metric].caption if metric in METRIC_BY_NAME else metric
+    if caption is None:
+        caption = METRIC_BY_NAME[metric].caption if metric in METRIC_BY_NAME else metric
+    grouped = "" if family is None else f' data-family="{escape(family)}"'
     return _table(head, out, cls="pivot", caption=caption, numeric=numeric, markup=True,
-                  attrs=f' data-slice="{slice_name}" data-metric="{escape(metric)}"')
+                  attrs=f' data-slice="{slice_name}" data-metric="{escape(metric)}"{grouped}')
 
 
 def _svg(data: bytes, prefix: str) -> str:
@@ -402,13 +413,15 @@ def _gallery_section(data: ReportData, images: Callable[[GalleryEntry], Layers],
 
 def render(data: ReportData, charts: dict[str, bytes], training_chart: bytes | None,
            images: Callable[[GalleryEntry], Layers], generated_at: dt.datetime,
-           colors: Mapping[str, str] | None = None) -> str:
+           colors: Mapping[str, str] | None = None, families: str = "") -> str:
     """The page. `charts`: slice name -> SVG of its metric chart; `images(entry)`: its picture's layers;
     `colors`: each run's (`fmae_eval.viz.colors.run_colors`, as the figures had; default: the palette in
-    order). The drill-down's scenes (`data.drill`) go into the page's one script as its data."""
+    order); `families`: the metric families' section (report/families.py; "" for none), after the slices.
+    The drill-down's scenes (`data.drill`) go into the page's one script as its data."""
     runs = data.config.runs
     colors = colors if colors is not None else colors_in_order(runs)
     nav = "".join(f'<a href="#slice-{s}">{SLICE_TITLES[s]}</a>' for s in SLICES)
+    nav += '<a href="#families">Metric families</a>' if families else ""
     slices = "".join(_slice_section(data, s, _svg(charts[s], f"chart-{s}"), colors) for s in SLICES)
     training = _training_section(data, _svg(training_chart, "chart-training") if training_chart else None)
     title = f"fmae report: {' vs '.join(runs)}"
@@ -440,6 +453,7 @@ the lowest value of each slice value is bold. {escape(INTERVAL_NOTE)} Each slice
 slice values as rows and runs as columns: a metric's button shows its table in every section, and the folded rows
 under it hold every metric, one row per run and value. Click a column heading to sort.</p></section>
 {slices}
+{families}
 {distributions_section(data.distributions, runs, colors, toggles)}
 {training}
 {_worst_section(data, drilled)}

@@ -35,14 +35,18 @@
     });
   }
 
-  function showMetric(metric) {
-    for (const view of document.querySelectorAll(".pivot-view")) view.hidden = view.dataset.metric !== metric;
+  // a tab switches the views of its group (data-group: a metric family's section; none: the slices' sections)
+  function showMetric(metric, group) {
+    const inGroup = (element) => (element.dataset.group || "") === group;
+    for (const view of document.querySelectorAll(".pivot-view")) {
+      if (inGroup(view)) view.hidden = view.dataset.metric !== metric;
+    }
     for (const tab of document.querySelectorAll(".metric-tab")) {
-      tab.setAttribute("aria-pressed", tab.dataset.metric === metric ? "true" : "false");
+      if (inGroup(tab)) tab.setAttribute("aria-pressed", tab.dataset.metric === metric ? "true" : "false");
     }
   }
   for (const tab of document.querySelectorAll(".metric-tab")) {
-    tab.addEventListener("click", () => showMetric(tab.dataset.metric));
+    tab.addEventListener("click", () => showMetric(tab.dataset.metric, tab.dataset.group || ""));
   }
 
   // ---- run toggles: one state for the whole page (gallery layers, drill-down paths, distribution lines) ----

@@ -14,18 +14,25 @@ from fmae_eval.tasks import SINGLE_AGENT, TASKS, Task
 from fmae_eval.viz.colors import colors_in_order
 from fmae_eval.viz.data import TrainingHistory
 from fmae_eval.viz.output import new_figure, styled
-from fmae_eval.vocabulary import METRIC_BY_NAME
+from fmae_eval.vocabulary import METRIC_BY_NAME, MetricChoice, task_metrics
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-def chart_metrics(task: Task = TASKS[SINGLE_AGENT]) -> tuple[tuple[str, str], ...]:
+def chart_metrics(task: Task = TASKS[SINGLE_AGENT], choice: MetricChoice | None = None) -> tuple[tuple[str, str], ...]:
     """The metrics `fmae viz metrics` draws for runs of `task` (`Task.figure_metrics`), with their axis
-    labels (fmae_eval/vocabulary.py captions)."""
-    return tuple((name, METRIC_BY_NAME[name].caption) for name in task.figure_metrics)
+    labels (fmae_eval/vocabulary.py captions). `choice` (`--metrics`, `--k`, `--horizons`, `--miss-threshold`):
+    those when it has the leaderboard, then every metric of its other families (their `Metric.caption`)."""
+    drawn = tuple((name, METRIC_BY_NAME[name].caption) for name in task.figure_metrics)
+    if choice is None:
+        return drawn
+    chosen = choice.metrics(task.name)  # the leaderboard's first, when chosen
+    others = chosen[len(task_metrics(task.name)):] if choice.leaderboard else chosen
+    return (drawn if choice.leaderboard else ()) + tuple((m.name, m.caption) for m in others)
 
 MAX_PANEL_IN = 6.0
+CHART_COLUMNS = 3  # panels in a row of `metrics_chart`; more metrics than this take more rows
 MAX_LABELLED_BARS = 40  # more bars than this: the values are left to the axis
 MIN_LEVEL_LABEL_IN = 0.22  # bars narrower than this (inches) carry their value upright, not level
 LOG_SCALE_RATIO = 20.0  # losses spanning more than this get a log axis
@@ -57,10 +64,12 @@ def _counts_label(value: str, counts: Sequence[int | None]) -> str:
 
 def metrics_chart(result: pa.Table, slice_name: str, runs: Sequence[str],
                   colors: Mapping[str, str] | None = None, note: str = "",
-                  task: Task = TASKS[SINGLE_AGENT]) -> "Figure":
+                  task: Task = TASKS[SINGLE_AGENT], metrics: Sequence[tuple[str, str]] | None = None) -> "Figure":
     """Grouped bars of minADE6, minFDE6 and MR6 (the `chart_metrics` of the runs' `task`: multi-agent
     AvgMinADE6, AvgMinFDE6 and ActorMR6) for each slice value, one colour per run; the counts under each
-    value (one number when every run scored the same scenarios, else one per run).
+    value (one number when every run scored the same scenarios, else one per run). `metrics`: other
+    (name, axis label) pairs to draw instead (`chart_metrics(task, choice)`), CHART_COLUMNS panels a row; each
+    panel's gid is ``metric:NAME``, each run's bars ``run:RUN``.
 
     `result` is `compute_metrics(con, runs, slice_name, task=task.name)`; with compute_intervals' columns attached
     (``<metric>_lo`` / ``<metric>_hi``, fmae_eval.metrics.attach_intervals) each bar gets its interval
@@ -80,14 +89,21 @@ def metrics_chart(result: pa.Table, slice_name: str, runs: Sequence[str],
     # a value label ("12.34" at 6 pt) is about 0.2 in wide: narrower bars carry it upright so
     # neighbouring labels never run into each other
     upright = panel_in * 0.85 / max(1, len(values)) * width < MIN_LEVEL_LABEL_IN
-    drawn = chart_metrics(task)
+    drawn = tuple(metrics) if metrics is not None else chart_metrics(task)
+    columns = min(CHART_COLUMNS, len(drawn)) if metrics is not None else len(drawn)
+    rows_of_panels = -(-len(drawn) // columns)
     with styled():
-        fig = new_figure(len(drawn) * panel_in, 3.9 if rotate else 3.5)
-        axes = fig.subplots(1, len(drawn))
+        fig = new_figure(columns * panel_in, (3.9 if rotate else 3.5) * rows_of_panels)
+        grid = list(fig.subplots(rows_of_panels, columns, squeeze=False).flat)
+        axes = grid[:len(drawn)]
+        for ax in grid[len(drawn):]:
+            ax.set_axis_off()
         ticks = [_counts_label(v, [by[(r, v)]["count"] if (r, v) in by else None for r in runs]) for v in values]
         for ax, (metric, label) in zip(axes, drawn):
+            ax.set_gid(f"metric:{metric}")
             for i, run in enumerate(runs):
-                heights = [by[(run, v)][metric] if (run, v) in by else np.nan for v in values]
+                heights = [by[(run, v)][metric] if (run, v) in by and by[(run, v)][metric] is not None else np.nan
+                           for v in values]
                 bounds = [(by[(run, v)].get(f"{metric}_lo"), by[(run, v)].get(f"{metric}_hi")) if (run, v) in by
                           else (None, None) for v in values]
                 errors = None  # the 95 % bootstrap interval of each bar, where the result has them
@@ -117,7 +133,7 @@ def metrics_chart(result: pa.Table, slice_name: str, runs: Sequence[str],
                     tick.set_rotation_mode("anchor")
         title = "metrics, all scored scenarios" if slice_name == "overall" else f"metrics by {slice_name}"
         title = task.qualified(title)
-        if f"{drawn[0][0]}_lo" in result.column_names:
+        if any(f"{metric}_lo" in result.column_names for metric, _ in drawn):
             title += " (whiskers: 95 % bootstrap intervals over scenarios)"
         title += f" ({note})" if note else ""
         fig.suptitle(title, x=0.01, ha="left", fontsize=10)
@@ -326,6 +342,11 @@ def training_figure(histories: Sequence[TrainingHistory], colors: Mapping[str, s
                 handles, labels = handles + h, labels + lab
         fig.legend(handles, labels, loc="outside lower left", ncols=min(3, len(labels)), frameon=False)
     return fig
+
+
+def reliability_words(right: str, miss_threshold_m: float) -> str:
+    """What makes a mode right in a reliability diagram, in words: `right` "best" or "hit" (RELIABILITY_RIGHT)."""
+    return "the best mode" if right == "best" else f"FDE within {miss_threshold_m:g} m"
 
 
 def reliability_chart(table: pa.Table, runs: Sequence[str], colors: Mapping[str, str] | None = None,
