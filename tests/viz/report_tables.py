@@ -116,29 +116,42 @@ _DELTA = re.compile(r'<span class="delta (\w+)"><span title="difference to ([^"]
                     r'(?: <span class="ci" [^>]*>\[([^,]*), ([^\]]*)\](\*?)</span>)?</span>')
 
 
+_FAMILY_PIVOT = re.compile(r'<table class="sortable pivot" data-slice="([^"]*)" data-metric="([^"]*)" '
+                           r'data-family="([^"]*)">(.*?)</table>', re.S)
+
+
+def family_pivot_tables(html: str) -> dict[tuple[str, str, str], dict]:
+    """Every pivot table of the metric families' section (report/families.py), keyed (family, slice, metric),
+    each as `pivot_tables` gives it."""
+    return {(family, slice_name, metric): _pivot(metric, body)
+            for slice_name, metric, family, body in _FAMILY_PIVOT.findall(html)}
+
+
 def pivot_tables(html: str) -> dict[tuple[str, str], dict]:
     """Every `table.pivot`, keyed (slice, metric): its heading texts, and per row (in page order) its slice
     value, count (and whether it carries †) and per run the cell: value (data-value), text, bold, ± and
     the difference (kind, baseline, text, bounds, *)."""
-    found = {}
-    for slice_name, metric, body in _PIVOT.findall(html):
-        head = [unescape(re.sub(r"<[^>]+>", "", h)).strip() for h in _HEAD.findall(body)]
-        rows = []
-        for key, row in _ROW.findall(body):
-            count = _COUNT.search(row)
-            assert count is not None, row
-            cells = {}
-            for best, run, cell_key, value, cell_metric, text, extra in _CELL.findall(row):
-                assert unescape(cell_key) == unescape(key) and cell_metric in (metric, "")
-                spread = _SPREAD.search(extra)
-                delta = _DELTA.search(extra)
-                cells[unescape(run)] = {
-                    "value": value or None, "text": text, "best": bool(best),
-                    "spread": spread.group(1) if spread else None,
-                    "delta": None if delta is None else {
-                        "kind": delta.group(1), "baseline": unescape(delta.group(2)), "text": delta.group(3),
-                        "lo": delta.group(4), "hi": delta.group(5), "sure": delta.group(6) == "*"}}
-            rows.append({"key": unescape(key), "count": int(count.group(1)), "small": "†" in count.group(2),
-                         "cells": cells})
-        found[(slice_name, metric)] = {"head": head, "rows": rows}
-    return found
+    return {(slice_name, metric): _pivot(metric, body) for slice_name, metric, body in _PIVOT.findall(html)}
+
+
+def _pivot(metric: str, body: str) -> dict:
+    """One pivot table's heading texts and rows (`pivot_tables`)."""
+    head = [unescape(re.sub(r"<[^>]+>", "", h)).strip() for h in _HEAD.findall(body)]
+    rows = []
+    for key, row in _ROW.findall(body):
+        count = _COUNT.search(row)
+        assert count is not None, row
+        cells = {}
+        for best, run, cell_key, value, cell_metric, text, extra in _CELL.findall(row):
+            assert unescape(cell_key) == unescape(key) and cell_metric in (metric, "")
+            spread = _SPREAD.search(extra)
+            delta = _DELTA.search(extra)
+            cells[unescape(run)] = {
+                "value": value or None, "text": text, "best": bool(best),
+                "spread": spread.group(1) if spread else None,
+                "delta": None if delta is None else {
+                    "kind": delta.group(1), "baseline": unescape(delta.group(2)), "text": delta.group(3),
+                    "lo": delta.group(4), "hi": delta.group(5), "sure": delta.group(6) == "*"}}
+        rows.append({"key": unescape(key), "count": int(count.group(1)), "small": "†" in count.group(2),
+                     "cells": cells})
+    return {"head": head, "rows": rows}
