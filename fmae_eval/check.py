@@ -16,7 +16,7 @@ import numpy as np
 from fmae_eval import sql
 from fmae_eval.constants import COORDINATE_BOUND_TEXT, MAX_ABS_COORDINATE_M, PROBABILITY_SUM_TOLERANCE
 from fmae_eval.database.holders import holder_gone
-from fmae_eval.features.constants import FEATURE_VERSION, MULTIAGENT_FEATURE_VERSION
+from fmae_eval.features.constants import FEATURE_TASKS, FeatureTask
 from fmae_eval.scoring import fresh_drivable_flags
 from fmae_eval.tasks import SINGLE_AGENT, TASKS, Task
 
@@ -134,7 +134,7 @@ _COORDINATES = "\n        union all\n        ".join([
       f"|| ' {table} rows with a position that is not finite or not within {_BOUND_TEXT}' from {table} "
       f"where not (abs(current_x) < {_BOUND} and abs(current_y) < {_BOUND} and {_within('x')} and {_within('y')}) "
       "group by scenario_id"
-      for table in ("focal_ground_truth", "scored_ground_truth", "womd_ground_truth")),
+      for table in (t.ground_truth for t in TASKS.values())),
     *(f"select run, scenario_id, 'run ' || run || ', scenario ' || scenario_id || ': ' || count(*)::varchar "
       f"|| ' rows of {t.predictions_table} with a forecast position that is not finite or not within {_BOUND_TEXT}' "
       f"from {t.predictions_table} where not ({_within('x')} and {_within('y')}) group by run, scenario_id"
@@ -161,7 +161,53 @@ _ERRORS = "\n        union all\n        ".join(
     f"from {t.predictions_table} where not isfinite(ade_m) or not isfinite(fde_m) group by run, scenario_id"
     for t in TASKS.values())
 
+# the rows of every task of joint forecasts (Task.joint), which the joint_modes check reads
+_JOINT_ROWS = "(" + " union all ".join(f"select run, scenario_id, mode, probability from {t.predictions_table}"
+                                       for t in TASKS.values() if t.joint) + ")"
 _TABLE_OF = "case {task} " + " ".join(f"when '{t.name}' then '{t.predictions_table}'" for t in TASKS.values()) + " end"
+
+
+def _task_rows(task: Task) -> tuple[Check, ...]:
+    """`task`'s row checks, from its fields: no two rows of its ground truth (Task.ground_truth), its cached
+    features (Task.feature_table, a task with features) or its forecasts (Task.predictions_table) share their
+    key (a task of one track per scenario, Task.one_track, leaves track_id out of it), and each row belongs to
+    an ingested scenario (a forecast row to a run)."""
+    track = () if task.one_track else ("track_id",)
+    features = (task.feature_table,) if task.has_model and task.feature_table else ()  # as FEATURE_TASKS has it
+    return (
+        _duplicates(task.ground_truth, ("scenario_id", *track)),
+        *(_duplicates(table, ("scenario_id",)) for table in features),
+        _duplicates(task.predictions_table, ("run", "scenario_id", *track, "mode")),
+        _orphans(task.ground_truth, "scenario_id", "scenarios", "scenario_id"),
+        *(_orphans(table, "scenario_id", "scenarios", "scenario_id") for table in features),
+        _orphans(task.predictions_table, "run", "runs", "run"),
+    )
+
+
+def _feature_check(features: FeatureTask) -> Check:
+    """The check that a task's cached feature rows (its Task.feature_table) are current or stale, never from the
+    future nor of an extractor version newer than this fmae's (FeatureTask.version, as the module is imported);
+    named after the table less "scenario_features" or "features" (feature_rows for scenario_features,
+    multiagent_feature_rows for scenario_features_multiagent, womd_feature_rows for womd_features)."""
+    table, task = features.table, features.task
+    named = table.replace("scenario_features", "").replace("features", "").strip("_")
+    version = features.version
+    qualifier = f"{task.qualifier} " if task.qualifier else ""
+    return Check(
+        f"{named}_feature_rows" if named else "feature_rows",
+        f"a cached {qualifier}feature row is from the scenario's latest ingest or older (then stale, rebuilt on the "
+        f"next build), never from the future nor of an unknown {qualifier}extractor version",
+        f"""
+        select 'scenario ' || f.scenario_id || ': {qualifier}'
+               || case when f.feature_version > {version}
+                       then 'features of extractor version ' || f.feature_version::varchar
+                            || ', newer than this fmae''s {version}'
+                       else 'features built from an ingest newer than the scenario''s own' end
+        from {table} f join scenarios s using (scenario_id)
+        where f.feature_version > {version} or f.source_ingested_at > s.ingested_at
+        order by f.scenario_id
+        """,
+    )
 
 
 def _error_check(task: Task) -> Check:
@@ -244,17 +290,9 @@ CHECKS: tuple[Check, ...] = (
     ),
     _duplicates("object_states", ("scenario_id", "track_id", "timestep"), screen="steps"),
     _duplicates("lane_segments", ("scenario_id", "lane_id"), screen="hash"),
-    _duplicates("focal_ground_truth", ("scenario_id",)),
-    _duplicates("scenario_features", ("scenario_id",)),
-    _duplicates("scenario_features_multiagent", ("scenario_id",)),
-    _duplicates("predictions", ("run", "scenario_id", "mode")),
     _duplicates("train_epochs", ("run_name", "epoch")),
     _orphans("object_states", "scenario_id", "scenarios", "scenario_id"),
     _orphans("lane_segments", "scenario_id", "scenarios", "scenario_id"),
-    _orphans("focal_ground_truth", "scenario_id", "scenarios", "scenario_id"),
-    _orphans("scenario_features", "scenario_id", "scenarios", "scenario_id"),
-    _orphans("scenario_features_multiagent", "scenario_id", "scenarios", "scenario_id"),
-    _orphans("predictions", "run", "runs", "run"),
     _orphans("train_epochs", "run_name", "train_runs", "name"),
     Check(
         "scored_ground_truth",
@@ -283,14 +321,7 @@ CHECKS: tuple[Check, ...] = (
         order by scenario_id
         """,
     ),
-    _duplicates("scored_ground_truth", ("scenario_id", "track_id")),
-    _duplicates("joint_predictions", ("run", "scenario_id", "track_id", "mode")),
-    _orphans("scored_ground_truth", "scenario_id", "scenarios", "scenario_id"),
-    _orphans("joint_predictions", "run", "runs", "run"),
-    _duplicates("womd_ground_truth", ("scenario_id", "track_id")),
-    _duplicates("womd_predictions", ("run", "scenario_id", "track_id", "mode")),
-    _orphans("womd_ground_truth", "scenario_id", "scenarios", "scenario_id"),
-    _orphans("womd_predictions", "run", "runs", "run"),
+    *(check for task in TASKS.values() for check in _task_rows(task)),
     Check(
         "run_counts",
         "each run's num_scenarios and num_modes match its rows (predictions for single-agent runs, "
@@ -319,7 +350,7 @@ CHECKS: tuple[Check, ...] = (
         """
         with modes as (
             select run, scenario_id, mode, count(*) as tracks, min(probability) as p_min, max(probability) as p_max
-            from joint_predictions group by run, scenario_id, mode
+            from """ + _JOINT_ROWS + """ group by run, scenario_id, mode
         ),
         per_scenario as (
             select run, scenario_id, min(tracks) as fewest, max(tracks) as most,
@@ -372,36 +403,7 @@ CHECKS: tuple[Check, ...] = (
         order by k1, k2
         """,
     ),
-    Check(
-        "feature_rows",
-        "a cached feature row is from the scenario's latest ingest or older (then stale, rebuilt on the next "
-        "build), never from the future nor of an unknown extractor version",
-        """
-        select 'scenario ' || f.scenario_id || ': '
-               || case when f.feature_version > {feature_version}
-                       then 'features of extractor version ' || f.feature_version::varchar
-                            || ', newer than this fmae''s {feature_version}'
-                       else 'features built from an ingest newer than the scenario''s own' end
-        from scenario_features f join scenarios s using (scenario_id)
-        where f.feature_version > {feature_version} or f.source_ingested_at > s.ingested_at
-        order by f.scenario_id
-        """,
-    ),
-    Check(
-        "multiagent_feature_rows",
-        "a cached multi-agent feature row is from the scenario's latest ingest or older, never from the future "
-        "nor of an unknown multi-agent extractor version",
-        """
-        select 'scenario ' || f.scenario_id || ': multi-agent '
-               || case when f.feature_version > {multiagent_feature_version}
-                       then 'features of extractor version ' || f.feature_version::varchar
-                            || ', newer than this fmae''s {multiagent_feature_version}'
-                       else 'features built from an ingest newer than the scenario''s own' end
-        from scenario_features_multiagent f join scenarios s using (scenario_id)
-        where f.feature_version > {multiagent_feature_version} or f.source_ingested_at > s.ingested_at
-        order by f.scenario_id
-        """,
-    ),
+    *(_feature_check(features) for features in FEATURE_TASKS.values()),
     Check(
         "drivable_areas",
         "every drivable_areas polygon belongs to an ingested scenario, once per (scenario, area_index), with "
@@ -452,9 +454,7 @@ def _format(check: Check) -> str:
     differs = {"differs_fde": _differs("p.fde_m", "f.fde_m"), "differs_ade": _differs("p.ade_m", "f.ade_m")}
     return check.query.format(**{k: v.format(tolerance=ERROR_TOLERANCE_M) for k, v in differs.items()},
                               **{f"errors_{t.predictions_table}": sql.prediction_errors(t) for t in TASKS.values()},
-                              tolerance=ERROR_TOLERANCE_M,
-                              feature_version=int(FEATURE_VERSION), tolerance_probability=PROBABILITY_TOLERANCE,
-                              multiagent_feature_version=int(MULTIAGENT_FEATURE_VERSION))
+                              tolerance=ERROR_TOLERANCE_M, tolerance_probability=PROBABILITY_TOLERANCE)
 
 
 def _abandoned_trainings(con: duckdb.DuckDBPyConnection) -> list[str]:

@@ -19,7 +19,7 @@ from fmae_eval.intervals import DEFAULT_BOOTSTRAP, Bootstrap, BootstrapRows, Rat
 from fmae_eval.sql import load_query, metric_scenarios
 from fmae_eval.sql.families import family_metrics_query, family_parameters, family_scenarios
 from fmae_eval.sql.generated import per_actor_rows
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS, WOMD, Task, get_task
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS, Task, get_task
 from fmae_eval.vocabulary import (
     CALIBRATION_BINS,
     SLICE_BY_NAME,
@@ -40,8 +40,8 @@ METRIC_COLUMNS: tuple[str, ...] = metric_names(SINGLE_AGENT)
 MULTI_AGENT_METRIC_COLUMNS: tuple[str, ...] = metric_names(MULTI_AGENT)
 """The Argoverse 2 multi-agent leaderboard metrics, as the ``joint_scenario_metrics`` view and
 ``queries/multiagent_metrics.sql`` name them; a multi-agent result also has ``actors`` (scored tracks)."""
-TASK_METRIC_COLUMNS: dict[str, tuple[str, ...]] = {SINGLE_AGENT: METRIC_COLUMNS, MULTI_AGENT: MULTI_AGENT_METRIC_COLUMNS,
-                                                   WOMD: metric_names(WOMD)}
+TASK_METRIC_COLUMNS: dict[str, tuple[str, ...]] = {name: metric_names(name) for name in TASKS}
+"""Task name -> its leaderboard metrics (its `Metric`s in fmae_eval/vocabulary.py METRICS, in their order)."""
 TASK_QUERIES: dict[str, str] = {name: t.metrics_query for name, t in TASKS.items()}
 ACTOR_ROWS = "actor rows"  # compute_slice_intervals' count of a scenario's actors in a per-actor slice value
 UNGROUPED = "other"  # the city_group of cities in no group (queries/metrics.sql)

@@ -72,6 +72,9 @@ class Task:
         batch's source's (fmae_eval/ingest/writer.py), so a source of another layout gets its own rows;
       intervals: whether `fmae metrics` gives bootstrap intervals (a task whose metrics are not
         all means over scenarios, such as WOMD's mAP, has none).
+    Its rows' keys:
+      one_track: whether it forecasts and scores one track per scenario (the focal track): the keys of its
+        ground truth and forecast rows leave track_id out (`fmae check`'s duplicate checks).
     Its stored per-row scores beyond ade_m / fde_m:
       step_displacements: whether its predictions table has displacement_m (schemas/046_*.sql: each
         row's displacement at every future step, which the horizons family reads), written with
@@ -112,6 +115,7 @@ class Task:
     has_model: bool = True
     scenes: bool = True
     actor_metrics: str = ""
+    one_track: bool = False
 
     @property
     def current_step(self) -> int:
@@ -160,7 +164,7 @@ TASKS: dict[str, Task] = {
             ensembles=True, feature_table="scenario_features", feature_version_name="FEATURE_VERSION",
             packed_features=True, qualifier="", task_flag="", forecast_word="mode", tracks="focal track",
             count_columns=("count",), unscored_note="", figure_metrics=("minADE6", "minFDE6", "MR6"),
-            rank_metric="minFDE6", best_forecast_column=None, step_displacements=True,
+            rank_metric="minFDE6", best_forecast_column=None, step_displacements=True, one_track=True,
         ),
         Task(
             MULTI_AGENT, predictions_table="joint_predictions", ground_truth="scored_ground_truth",

@@ -169,3 +169,38 @@ def test_screened_duplicate_checks_list_exactly_what_grouping_by_the_whole_key_l
     con.close()
     result = runner.invoke(app, ["check", "--db", str(db)])
     assert result.exit_code == 1 and "duplicate_object_states: object_states: 2 rows with" in result.stdout
+
+
+def test_a_fourth_task_gets_its_row_and_feature_checks_from_its_task_fields(good_db: Path, tmp_path: Path) -> None:
+    """The per-task checks are made from a Task's fields, not written per task: a fourth task (the multi-agent
+    one under other table names, real tables copied from the stored ones) has its duplicate, orphan and
+    feature-currency checks, and they find its broken rows."""
+    import dataclasses
+
+    from fmae_eval.check import _feature_check, _format, _task_rows
+    from fmae_eval.features.constants import FeatureTask
+    from fmae_eval.tasks import MULTI_AGENT, TASKS
+
+    fourth = dataclasses.replace(TASKS[MULTI_AGENT], name="fourth", predictions_table="fourth_predictions",
+                                 ground_truth="fourth_ground_truth", feature_table="fourth_features")
+    db = tmp_path / "fourth.duckdb"
+    shutil.copy(good_db, db)
+    con = duckdb.connect(str(db))
+    con.execute("create table fourth_predictions as select * from joint_predictions")
+    con.execute("create table fourth_ground_truth as select * from scored_ground_truth")
+    con.execute("create table fourth_features as select * from scenario_features")  # the build made these
+    checks = [*_task_rows(fourth), _feature_check(FeatureTask(fourth))]
+    assert [c.name for c in checks] == [
+        "duplicate_fourth_ground_truth", "duplicate_fourth_features", "duplicate_fourth_predictions",
+        "orphan_fourth_ground_truth", "orphan_fourth_features", "orphan_fourth_predictions", "fourth_feature_rows"]
+    assert all(not con.execute(_format(c)).fetchall() for c in checks)  # copies of consistent tables pass
+    con.execute("insert into fourth_predictions select * from fourth_predictions limit 1")
+    con.execute("insert into fourth_ground_truth select * replace ('ghost' as scenario_id) from fourth_ground_truth "
+                "limit 1")
+    con.execute("update fourth_features set feature_version = feature_version + 1 where scenario_id = "
+                "(select min(scenario_id) from fourth_features)")
+    found = {c.name: [r[0] for r in con.execute(_format(c)).fetchall()] for c in checks}
+    con.close()
+    assert [n for n, rows in found.items() if rows] == ["duplicate_fourth_predictions", "orphan_fourth_ground_truth",
+                                                       "fourth_feature_rows"], found
+    assert "multi-agent features of extractor version" in found["fourth_feature_rows"][0]
