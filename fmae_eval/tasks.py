@@ -55,9 +55,10 @@ class Task:
         says otherwise; best_forecast_column: the column of its per-scenario metrics view holding the
         best mode (joint world) of a scored forecast, which a scene marks (None: not marked).
     Its features:
-      feature_table: where its cached features live; feature_version_name: the constant of
-        fmae_eval/features/constants.py holding its extractor version (read there when asked, so a
-        bump reaches every reader); packed_features: whether feature packs (trainers/data.py) hold it.
+      feature_table: where its cached features live; feature_version_name: the constant holding its
+        extractor version, a name of fmae_eval/features/constants.py or, for a task whose extractor is a
+        module of its own, `fmae_eval.features.MODULE:NAME` (read there when asked, so a bump reaches every
+        reader); packed_features: whether feature packs (trainers/data.py) hold it.
     The words of its messages:
       qualifier: put before "metrics", "features", "feature version" ("" for the single-agent task,
         whose messages predate tasks); task_flag: what a suggested command line adds to choose it;

@@ -88,3 +88,32 @@ def test_no_code_compares_task_names() -> None:
                 if NAME_COMPARISON.search(code) and KEPT.get(relative, "\0") not in line:
                     found.append(f"{relative}:{number}: {line.strip()}")
     assert found == [], "read a field of the task's Task (fmae_eval/tasks.py) instead of comparing its name"
+
+
+def test_a_task_s_feature_version_may_live_in_its_own_extractor_module(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A new task's extractor version is a constant of its own module (`fmae_eval.features.MODULE:NAME`),
+    so adding the task edits no features/constants.py; it is read when asked, and only from fmae_eval.features."""
+    import dataclasses
+
+    from fmae_eval.features import multiagent
+
+    monkeypatch.setattr(multiagent, "FOURTH_FEATURE_VERSION", 7, raising=False)
+    fourth = dataclasses.replace(TASKS[SINGLE_AGENT], name="fourth",
+                                 feature_version_name="fmae_eval.features.multiagent:FOURTH_FEATURE_VERSION")
+    assert constants.FeatureTask(fourth).version == 7
+    monkeypatch.setattr(multiagent, "FOURTH_FEATURE_VERSION", 8)
+    assert constants.FeatureTask(fourth).version == 8  # a bump reaches every reader
+    elsewhere = dataclasses.replace(fourth, feature_version_name="fmae_eval.constants:AV2_CURRENT_TIMESTEP_INDEX")
+    with pytest.raises(ValueError, match="not in fmae_eval.features"):
+        _ = constants.FeatureTask(elsewhere).version
+
+
+def test_a_submission_layout_of_its_own_is_read_from_its_task_s_module() -> None:
+    """LAYOUTS holds av2's two layouts and, for every other Task.submission_layout NAME, the LAYOUT of
+    fmae_eval/exports/NAME_submission.py (WOMD's), so a task of a new format adds a module instead of
+    editing submission.py."""
+    from fmae_eval.exports import submission, womd_submission
+
+    assert LAYOUTS["womd"] is womd_submission.LAYOUT
+    assert set(LAYOUTS) == {"focal", "joint"} | {t.submission_layout for t in TASKS.values() if t.submission_layout}
+    assert "from fmae_eval.exports.womd_submission" not in Path(submission.__file__).read_text()  # not imported there

@@ -13,8 +13,7 @@ lists its worlds in the same order, as fmae writes them and the import requires.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+import importlib
 from pathlib import Path
 
 import duckdb
@@ -27,10 +26,10 @@ from fmae_eval.constants import AV2_MAX_SCORED_MODES as MAX_MODES
 from fmae_eval.database.db import refuse_database_overwrite
 from fmae_eval.database.transaction import registered
 from fmae_eval.errors import FmaeError, first_line
-from fmae_eval.exports.womd_submission import read_womd_submission, write_womd_submission
+from fmae_eval.exports.submission_layout import SubmissionLayout, SubmissionProblem
 from fmae_eval.files import atomic_write, check_regular
 from fmae_eval.predict.store import predictions_table
-from fmae_eval.tasks import SINGLE_AGENT, get_task
+from fmae_eval.tasks import SINGLE_AGENT, TASKS, get_task
 
 SUBMISSION_COLUMNS: tuple[str, ...] = (
     "scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y",
@@ -147,13 +146,6 @@ def _tracks(ids: list[str]) -> str:
     return ", ".join(ids[:SHOWN_TRACKS]) + more
 
 
-@dataclass(frozen=True)
-class SubmissionProblem:
-    """A scenario left out of an imported submission and why (scenario_id None: rows without one)."""
-    scenario_id: str | None  # None: rows without a scenario id (the reason names them)
-    reason: str
-
-
 def _problem(row: dict, task: str = SINGLE_AGENT) -> str | None:
     # NULLs first: SQL's aggregates and list functions skip them, so the checks below would not see them
     if row["scenario_id"] is None:
@@ -210,43 +202,6 @@ def _joint_problem(row: dict) -> str | None:
         return ("the k-th forecasts of the tracks have different probabilities; world k's probability must be "
                 "repeated on every track's k-th row")
     return None
-
-
-def _no_rules(row: dict) -> str | None:
-    """A layout without check rows (one of its own file format)."""
-    return None
-
-
-def _no_modes(row: dict) -> Sequence[int]:
-    """A layout without check rows numbers no modes from them."""
-    return ()
-
-
-@dataclass(frozen=True)
-class SubmissionLayout:
-    """How a task's submission files are laid out (`Task.submission_layout` names one of LAYOUTS).
-
-    read / write: the import's reader of a file (its prediction rows and a problem per scenario left
-    out; nothing written) and the export's writer of a run (atomically; the scenarios written). The
-    fields after them are those of av2's ChallengeSubmission parquet, the two AV2 layouts' format."""
-
-    read: Callable[[duckdb.DuckDBPyConnection, Path, str], tuple[pa.Table, list[SubmissionProblem]]]
-    write: Callable[[duckdb.DuckDBPyConnection, str, Path, str], int]
-    check_sql: str = ""  # one row per submitted scenario with every check of the import (reads staged_submission)
-    problem: Callable[[dict], str | None] = _no_rules  # the layout's own rules over a check row (tracks, worlds)
-    modes: Callable[[dict], Sequence[int]] = _no_modes  # a valid scenario's kept rows -> the mode of each
-    order: str = ""  # the export's row order (of the task's predictions table)
-
-
-def _read_womd(con: duckdb.DuckDBPyConnection, path: Path, task: str) -> tuple[pa.Table, list[SubmissionProblem]]:
-    """A WOMD MotionChallengeSubmission proto's rows (fmae_eval/exports/womd_submission.py)."""
-    rows, problems = read_womd_submission(con, path)
-    return rows, [SubmissionProblem(sid, reason) for sid, reason in problems]
-
-
-def _write_womd(con: duckdb.DuckDBPyConnection, run: str, out: Path, task: str) -> int:
-    """A run written as a WOMD MotionChallengeSubmission proto (fmae_eval/exports/womd_submission.py)."""
-    return write_womd_submission(con, run, get_task(task).predictions_table, out)
 
 
 def read_submission(
@@ -341,13 +296,26 @@ def _write_av2(con: duckdb.DuckDBPyConnection, run: str, out: Path, task: str) -
     return len(set(table.column("scenario_id").to_pylist()))
 
 
-LAYOUTS: dict[str, SubmissionLayout] = {
+_AV2_LAYOUTS: dict[str, SubmissionLayout] = {
     # modes numbered in file order within each scenario
     "focal": SubmissionLayout(_read_av2, _write_av2, _CHECK_SQL, _focal_problem,
                               lambda row: range(len(row["row_numbers"])), "scenario_id, mode"),
     # a track's k-th row in file order is joint world k
     "joint": SubmissionLayout(_read_av2, _write_av2, _JOINT_CHECK_SQL, _joint_problem, lambda row: row["worlds"],
                               "scenario_id, track_id, mode"),
-    # WOMD's MotionChallengeSubmission proto, 2 Hz (docs/womd-submission.md)
-    "womd": SubmissionLayout(_read_womd, _write_womd),
 }
+
+
+def _task_layout(name: str) -> SubmissionLayout:
+    """The layout a task names that is not one of av2's: the LAYOUT of its own module,
+    fmae_eval/exports/NAME_submission.py (WOMD's MotionChallengeSubmission proto: womd_submission.py)."""
+    layout: SubmissionLayout = importlib.import_module(f"fmae_eval.exports.{name}_submission").LAYOUT
+    return layout
+
+
+LAYOUTS: dict[str, SubmissionLayout] = {
+    **_AV2_LAYOUTS,
+    **{name: _task_layout(name) for name in dict.fromkeys(t.submission_layout for t in TASKS.values())
+       if name and name not in _AV2_LAYOUTS},
+}
+"""Task.submission_layout -> its layout: av2's two (focal, joint), then each task's own (womd)."""

@@ -37,8 +37,10 @@ import pyarrow as pa
 
 from fmae_eval.constants import WOMD_FUTURE_NUM_TIMESTEPS, WOMD_MAX_SCORED_MODES
 from fmae_eval.errors import FmaeError, first_line
+from fmae_eval.exports.submission_layout import SubmissionLayout, SubmissionProblem
 from fmae_eval.files import atomic_write, check_regular
 from fmae_eval.sources.womd.schema import Enums, Fields, Oneofs, build_message_classes
+from fmae_eval.tasks import get_task
 
 SAMPLE_EVERY = 5  # 10 Hz steps per 2 Hz sample
 SAMPLES = WOMD_FUTURE_NUM_TIMESTEPS // SAMPLE_EVERY  # 16: future steps 5, 10, ..., 80 (scenario steps 15..90)
@@ -210,3 +212,19 @@ def write_womd_submission(con: duckdb.DuckDBPyConnection, run: str, table: str, 
     data = submission.SerializeToString()
     atomic_write(out, lambda tmp: Path(tmp).write_bytes(data))
     return len(scenarios)
+
+
+def _read_layout(con: duckdb.DuckDBPyConnection, path: Path, task: str) -> tuple[pa.Table, list[SubmissionProblem]]:
+    """A WOMD MotionChallengeSubmission proto's rows, the layout's reader."""
+    rows, problems = read_womd_submission(con, path)
+    return rows, [SubmissionProblem(sid, reason) for sid, reason in problems]
+
+
+def _write_layout(con: duckdb.DuckDBPyConnection, run: str, out: Path, task: str) -> int:
+    """A run written as a WOMD MotionChallengeSubmission proto, the layout's writer."""
+    return write_womd_submission(con, run, get_task(task).predictions_table, out)
+
+
+LAYOUT = SubmissionLayout(_read_layout, _write_layout)
+"""WOMD's submission layout (Task.submission_layout "womd"): its MotionChallengeSubmission proto, 2 Hz
+(docs/womd-submission.md); fmae_eval/exports/submission.py LAYOUTS reads it from here."""

@@ -6,6 +6,7 @@ features of the old extractor are rebuilt instead of silently mixed with new one
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 from typing import Final
 
@@ -89,13 +90,20 @@ class FeatureTask:
 
     @property
     def version_name(self) -> str:
-        """The constant of this module holding the task's extractor version."""
+        """The constant holding the task's extractor version: a name of this module, or
+        `fmae_eval.features.MODULE:NAME` for one in the task's own extractor module."""
         return self.task.feature_version_name
 
     @property
     def version(self) -> int:
-        """The task's current extractor version (read from this module now)."""
-        return int(globals()[self.task.feature_version_name])
+        """The task's current extractor version (read from its module now)."""
+        module, named, name = self.task.feature_version_name.rpartition(":")
+        if not named:
+            return int(globals()[name])
+        if not module.startswith(f"{__package__}."):
+            raise ValueError(f"the {self.name} task's feature_version_name {self.version_name!r} is not in "
+                             f"{__package__}")
+        return int(getattr(importlib.import_module(module), name))
 
 
 FEATURE_TASKS: Final[dict[str, FeatureTask]] = {name: FeatureTask(task) for name, task in TASKS.items()
