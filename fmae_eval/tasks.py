@@ -38,7 +38,8 @@ class Task:
         scenario_metrics'), the rows of the per-actor slices (vocabulary.py Slice.per_actor); "": the
         scenario view's rows are already one actor's (the focal track);
       metrics_query: the queries/ file of the leaderboard metrics; cv_fragment: the sql/internal/
-        fragment of the constant-velocity baseline (reads `selected_scenarios`).
+        fragment of the constant-velocity baseline (reads `selected_scenarios`, bound to the task's
+        current_step and future_steps: one fragment serves every task that forecasts the same tracks).
     What it forecasts:
       joint: every scored track (category 2 or 3) jointly, one probability per joint world, the
         scene centred on the AV; False: the focal track alone, the scene centred on it;
@@ -170,7 +171,7 @@ TASKS: dict[str, Task] = {
         Task(
             MULTI_AGENT, predictions_table="joint_predictions", ground_truth="scored_ground_truth",
             scenario_metrics="joint_scenario_metrics",
-            metrics_query="multiagent_metrics", cv_fragment="joint_cv_forecasts", joint=True,
+            metrics_query="multiagent_metrics", cv_fragment="scored_cv_forecasts", joint=True,
             submission_layout="joint", model_kind="multiagent", ensembles=False,
             feature_table="scenario_features_multiagent", feature_version_name="MULTIAGENT_FEATURE_VERSION",
             packed_features=False, qualifier="multi-agent", task_flag=f" --task {MULTI_AGENT}",
@@ -181,7 +182,7 @@ TASKS: dict[str, Task] = {
         ),
         Task(
             WOMD, predictions_table="womd_predictions", ground_truth="womd_ground_truth",
-            scenario_metrics="womd_scenario_metrics", metrics_query="womd_metrics", cv_fragment="womd_cv_forecasts",
+            scenario_metrics="womd_scenario_metrics", metrics_query="womd_metrics", cv_fragment="scored_cv_forecasts",
             joint=False, submission_layout="womd", model_kind="", ensembles=False, feature_table="",
             feature_version_name="", packed_features=False, qualifier="WOMD", task_flag=f" --task {WOMD}",
             forecast_word="mode", tracks="every track to predict",

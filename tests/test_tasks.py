@@ -117,3 +117,13 @@ def test_a_submission_layout_of_its_own_is_read_from_its_task_s_module() -> None
     assert LAYOUTS["womd"] is womd_submission.LAYOUT
     assert set(LAYOUTS) == {"focal", "joint"} | {t.submission_layout for t in TASKS.values() if t.submission_layout}
     assert "from fmae_eval.exports.womd_submission" not in Path(submission.__file__).read_text()  # not imported there
+
+
+def test_the_tasks_of_the_scored_tracks_share_one_constant_velocity_fragment() -> None:
+    """The constant-velocity baseline is one fragment per choice of tracks, bound to each task's current
+    step and future steps (fmae_eval/predict/store.py cv_forecasts): the multi-agent task and WOMD's (every
+    scored track) name the same one, and every cv fragment in sql/internal/ is some task's."""
+    scored = {t.cv_fragment for t in TASKS.values() if not t.one_track}
+    assert len(scored) == 1
+    fragments = {p.stem for p in (ROOT / "fmae_eval" / "sql" / "internal").glob("*cv_forecasts.sql")}
+    assert fragments == {t.cv_fragment for t in TASKS.values()}

@@ -344,11 +344,12 @@ def write_run(
 
 def cv_forecasts(con: duckdb.DuckDBPyConnection, scenario_ids: list[str], task: Task) -> pa.Table:
     """The constant-velocity baseline of `task` for `scenario_ids` (its sql/internal/ fragment,
-    `task.cv_fragment`): columns PREDICTION_COLUMNS, rows for the task's predictions table, one
-    mode per scenario, probability 1."""
+    `task.cv_fragment`, bound to the task's current step and future steps): columns PREDICTION_COLUMNS,
+    rows for the task's predictions table, one mode per scenario, probability 1."""
     selected = pa.table({"scenario_id": pa.array(scenario_ids, pa.string())})
+    steps = {"current_step": task.current_step, "future_steps": task.future_steps}
     with registered(con, selected_scenarios=selected):
-        return con.sql(sql.internal(task.cv_fragment)).to_arrow_table()
+        return con.sql(sql.internal(task.cv_fragment), params=steps).to_arrow_table()
 
 
 def cv_predictions(con: duckdb.DuckDBPyConnection, scenario_ids: list[str]) -> pa.Table:
@@ -361,7 +362,7 @@ def cv_predictions(con: duckdb.DuckDBPyConnection, scenario_ids: list[str]) -> p
 
 
 def joint_cv_predictions(con: duckdb.DuckDBPyConnection, scenario_ids: list[str]) -> pa.Table:
-    """The multi-agent constant-velocity baseline for `scenario_ids` (sql/internal/joint_cv_forecasts.sql).
+    """The multi-agent constant-velocity baseline for `scenario_ids` (sql/internal/scored_cv_forecasts.sql).
 
     Columns PREDICTION_COLUMNS, rows for joint_predictions: one joint mode per scenario, every
     scored track (category 2 or 3) at its current step moved on at its current velocity, probability 1.
