@@ -124,37 +124,57 @@ class Task:
         """The current step (the last of the history)."""
         return self.history_steps - 1
 
-    def built(self, part: str) -> Task:
-        """The task itself when it has its model and features; an FmaeError saying `part` (what was asked
-        for: "model", "features") is not built yet and what it can do instead, for a task without them
-        (has_model False)."""
-        if not self.has_model:
-            raise FmaeError(f"the {self.name} task has no {part} yet (only its ground truth, the constant-velocity "
-                            f"baseline and its metrics): use `fmae predict --model cv{self.task_flag}` and "
-                            f"`fmae metrics{self.task_flag}`")
+    def requires(self, part: str) -> Task:
+        """The task itself when it has `part` (a key of REQUIREMENTS: "model", "features", "submission",
+        "scenes"); an FmaeError of one line saying it has not and what works instead otherwise."""
+        requirement = REQUIREMENTS[part]
+        if not getattr(self, requirement.field):
+            raise FmaeError(requirement.refusal.format(name=self.name, part=part, flag=self.task_flag,
+                                                       future_steps=self.future_steps))
         return self
+
+    def built(self, part: str) -> Task:
+        """The task itself when it has its model and features (`part`: "model" or "features"); the one-line
+        refusal of `requires` otherwise (has_model False)."""
+        return self.requires(part)
 
     def submittable(self) -> Task:
-        """The task itself when `fmae export|import submission` have its layout (submission_layout not ""); an
-        FmaeError saying what works instead otherwise."""
-        if not self.submission_layout:
-            raise FmaeError(f"the {self.name} task has no submission layout yet: score its runs with "
-                            f"`fmae metrics{self.task_flag}` or write them out with `fmae export parquet`")
-        return self
+        """The task itself when `fmae export|import submission` have its layout (submission_layout not "");
+        the one-line refusal of `requires` otherwise."""
+        return self.requires("submission")
 
     def drawable(self) -> Task:
-        """The task itself when `fmae viz scenario|worst|animate` can draw its forecasts (scenes True); an
-        FmaeError saying what works instead otherwise."""
-        if not self.scenes:
-            raise FmaeError(f"the {self.name} task's forecasts ({self.future_steps} future steps) cannot be drawn "
-                            f"as scenes yet: score them with `fmae metrics{self.task_flag}` or look at them in "
-                            "Foxglove with `fmae export mcap`")
-        return self
+        """The task itself when `fmae viz scenario|worst|animate` can draw its forecasts (scenes True); the
+        one-line refusal of `requires` otherwise."""
+        return self.requires("scenes")
 
     def qualified(self, noun: str) -> str:
         """`noun` with the task's qualifier ("metrics" -> "multi-agent metrics")."""
         return f"{self.qualifier} {noun}" if self.qualifier else noun
 
+
+@dataclass(frozen=True)
+class Requirement:
+    """A part of a task that a command needs and a task may not have yet: the Task field that says it has
+    it (true when it has) and the one-line refusal for a task without it (formatted with the task's name,
+    the part asked for, its task_flag as flag and its future_steps)."""
+
+    field: str
+    refusal: str
+
+
+_NOT_BUILT = ("the {name} task has no {part} yet (only its ground truth, the constant-velocity baseline and its "
+              "metrics): use `fmae predict --model cv{flag}` and `fmae metrics{flag}`")
+REQUIREMENTS: dict[str, Requirement] = {
+    "model": Requirement("has_model", _NOT_BUILT),
+    "features": Requirement("has_model", _NOT_BUILT),
+    "submission": Requirement("submission_layout", "the {name} task has no submission layout yet: score its runs "
+                              "with `fmae metrics{flag}` or write them out with `fmae export parquet`"),
+    "scenes": Requirement("scenes", "the {name} task's forecasts ({future_steps} future steps) cannot be drawn as "
+                          "scenes yet: score them with `fmae metrics{flag}` or look at them in Foxglove with "
+                          "`fmae export mcap`"),
+}
+"""What `Task.requires(part)` checks, one entry per part (Task.built, submittable and drawable ask for theirs)."""
 
 TASKS: dict[str, Task] = {
     t.name: t

@@ -127,3 +127,23 @@ def test_the_tasks_of_the_scored_tracks_share_one_constant_velocity_fragment() -
     assert len(scored) == 1
     fragments = {p.stem for p in (ROOT / "fmae_eval" / "sql" / "internal").glob("*cv_forecasts.sql")}
     assert fragments == {t.cv_fragment for t in TASKS.values()}
+
+
+def test_every_missing_part_of_a_task_is_refused_by_the_one_requires_mechanism() -> None:
+    """Task.requires is the one guard (built, submittable and drawable ask it): each REQUIREMENTS entry names
+    a Task field, and a task without that part gets one line naming the task and the command that works."""
+    import dataclasses
+
+    from fmae_eval.tasks import REQUIREMENTS
+
+    fields = {f.name for f in dataclasses.fields(TASKS[SINGLE_AGENT])}
+    for part, requirement in REQUIREMENTS.items():
+        assert requirement.field in fields
+        for task in TASKS.values():
+            lacking = dataclasses.replace(task, **{requirement.field: type(getattr(task, requirement.field))()})
+            with pytest.raises(FmaeError) as refused:
+                lacking.requires(part)
+            line = str(refused.value)
+            assert "\n" not in line and line.startswith(f"the {task.name} task") and f"fmae metrics{task.task_flag}`" in line
+            if getattr(task, requirement.field):
+                assert task.requires(part) is task
