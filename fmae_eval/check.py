@@ -134,7 +134,7 @@ _COORDINATES = "\n        union all\n        ".join([
       f"|| ' {table} rows with a position that is not finite or not within {_BOUND_TEXT}' from {table} "
       f"where not (abs(current_x) < {_BOUND} and abs(current_y) < {_BOUND} and {_within('x')} and {_within('y')}) "
       "group by scenario_id"
-      for table in (t.ground_truth for t in TASKS.values())),
+      for table in dict.fromkeys(t.ground_truth for t in TASKS.values())),
     *(f"select run, scenario_id, 'run ' || run || ', scenario ' || scenario_id || ': ' || count(*)::varchar "
       f"|| ' rows of {t.predictions_table} with a forecast position that is not finite or not within {_BOUND_TEXT}' "
       f"from {t.predictions_table} where not ({_within('x')} and {_within('y')}) group by run, scenario_id"
@@ -171,17 +171,26 @@ def _task_rows(task: Task) -> tuple[Check, ...]:
     """`task`'s row checks, from its fields: no two rows of its ground truth (Task.ground_truth), its cached
     features (Task.feature_table, a task with features) or its forecasts (Task.predictions_table) share their
     key (a task of one track per scenario, Task.one_track, leaves track_id out of it), and each row belongs to
-    an ingested scenario (a forecast row to a run)."""
+    an ingested scenario (a forecast row to a run). A ground truth or feature table that an earlier task of
+    TASKS names too is checked with that task's rows only (once)."""
     track = () if task.one_track else ("track_id",)
-    features = (task.feature_table,) if task.has_model and task.feature_table else ()  # as FEATURE_TASKS has it
+    truth = (task.ground_truth,) if _first_naming(task, "ground_truth") else ()
+    features = ((task.feature_table,) if task.has_model and task.feature_table and _first_naming(task, "feature_table")
+                else ())  # as FEATURE_TASKS has them
     return (
-        _duplicates(task.ground_truth, ("scenario_id", *track)),
+        *(_duplicates(table, ("scenario_id", *track)) for table in truth),
         *(_duplicates(table, ("scenario_id",)) for table in features),
         _duplicates(task.predictions_table, ("run", "scenario_id", *track, "mode")),
-        _orphans(task.ground_truth, "scenario_id", "scenarios", "scenario_id"),
+        *(_orphans(table, "scenario_id", "scenarios", "scenario_id") for table in truth),
         *(_orphans(table, "scenario_id", "scenarios", "scenario_id") for table in features),
         _orphans(task.predictions_table, "run", "runs", "run"),
     )
+
+
+def _first_naming(task: Task, field: str) -> bool:
+    """Whether no task before `task` in TASKS (none, for a task not in TASKS) has the same `field` value."""
+    value = getattr(task, field)
+    return next((t for t in TASKS.values() if getattr(t, field) == value), task).name == task.name
 
 
 def _feature_check(features: FeatureTask) -> Check:

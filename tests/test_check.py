@@ -204,3 +204,18 @@ def test_a_fourth_task_gets_its_row_and_feature_checks_from_its_task_fields(good
     assert [n for n, rows in found.items() if rows] == ["duplicate_fourth_predictions", "orphan_fourth_ground_truth",
                                                        "fourth_feature_rows"], found
     assert "multi-agent features of extractor version" in found["fourth_feature_rows"][0]
+
+
+def test_a_task_scoring_another_task_s_ground_truth_adds_only_its_own_table_s_checks() -> None:
+    """A task whose ground truth is another's view (a marginal task of the scored tracks) gets the checks of
+    its predictions table; the view keeps its one duplicate and orphan check (no check name twice)."""
+    import dataclasses
+
+    from fmae_eval.check import CHECKS, _task_rows
+    from fmae_eval.tasks import MULTI_AGENT, TASKS
+
+    fifth = dataclasses.replace(TASKS[MULTI_AGENT], name="fifth", predictions_table="fifth_predictions",
+                                has_model=False, feature_table="")
+    assert [c.name for c in _task_rows(fifth)] == ["duplicate_fifth_predictions", "orphan_fifth_predictions"]
+    names = [c.name for c in CHECKS]
+    assert len(names) == len(set(names))
