@@ -94,6 +94,7 @@ class CvForecast:
 
     def __init__(self, task: str) -> None:
         self.fragment = sql.internal(TASKS[task].cv_fragment)
+        self.steps = {"current_step": TASKS[task].current_step, "future_steps": TASKS[task].future_steps}
         self.con = open_duckdb(":memory:", read_only=False, closed=True)
         define_sql_constants(self.con)
 
@@ -102,7 +103,7 @@ class CvForecast:
         selected = pa.table({"scenario_id": pa.array(inputs.scenario_ids, pa.string())})
         with registered(self.con, selected_scenarios=selected, scenarios=inputs.scenarios,
                         object_states=inputs.object_states):
-            return self.con.sql(self.fragment).to_arrow_table()
+            return self.con.sql(self.fragment, params=self.steps).to_arrow_table()
 
 
 def cv_actor(task: str) -> Callable[[], CvForecast]:
