@@ -1,9 +1,12 @@
 """Per-run distributions of the report, computed in SQL over the stored per-scenario rows of the compared
-scenarios: the minFDE6 CDF (as quantiles at fixed levels, so the page's size does not grow with the
-scenarios) and the miss rate against the miss threshold, from 0.5 to 5 m; and the inline SVG chart of both.
+scenarios: the CDF of the task's rank metric (`Task.rank_metric`: minFDE6, multi-agent AvgMinFDE6; as
+quantiles at fixed levels, so the page's size does not grow with the scenarios) and the miss rate against
+the miss threshold, from 0.5 to 5 m; and the inline SVG chart of both.
 
-A miss at threshold t is a scenario whose minFDE6 exceeds t (strictly, as MR6 at AV2_MISS_THRESHOLD_M):
-the curve at 2.0 m is the MR6 of the overall table.
+A miss at threshold t is an actor whose final error exceeds t (strictly, as the task's miss rate at
+AV2_MISS_THRESHOLD_M), read from the task's per-actor rows (`Task.actor_metrics`, whose FDE column is
+named as the rank metric) or, where the scenario's rows are one actor's, from those: the curve at 2.0 m is
+the MR6 (multi-agent: ActorMR6, missed actors over actors) of the overall table.
 """
 
 from __future__ import annotations
@@ -16,16 +19,18 @@ from html import escape
 import duckdb
 
 from fmae_eval.constants import AV2_MISS_THRESHOLD_M
+from fmae_eval.tasks import SINGLE_AGENT, TASKS, Task
 
 CDF_LEVELS = 200  # quantiles at 0, 1/200, ..., 1: visually the exact CDF of any number of scenarios
 MISS_THRESHOLDS_M: tuple[float, ...] = tuple(0.5 + 0.25 * i for i in range(19))  # 0.5, 0.75, ..., 5.0
-DISTRIBUTION_METRIC = "minFDE6"
+DISTRIBUTION_METRIC = TASKS[SINGLE_AGENT].rank_metric  # the single-agent task's; a task's own: its rank_metric
 
 
 @dataclass(frozen=True)
 class Distribution:
-    """One run's minFDE6 over the compared scenarios: how many, its quantiles at levels i / CDF_LEVELS
-    (i = 0..CDF_LEVELS) in metres, and its miss rate at each of MISS_THRESHOLDS_M."""
+    """One run's rank metric (minFDE6; multi-agent AvgMinFDE6) over the compared scenarios: how many, its
+    quantiles at levels i / CDF_LEVELS (i = 0..CDF_LEVELS) in metres, and its miss rate (of its actors) at
+    each of MISS_THRESHOLDS_M."""
     run: str
     count: int
     quantiles: tuple[float, ...]
@@ -33,20 +38,24 @@ class Distribution:
 
 
 def distributions(con: duckdb.DuckDBPyConnection, runs: Sequence[str],
-                  ids: Sequence[str] | None) -> list[Distribution]:
-    """Each of `runs` (in that order; a run without a scored scenario left out) on the scenarios `ids`
-    (None: each run on all it scored)."""
+                  ids: Sequence[str] | None, task: Task = TASKS[SINGLE_AGENT]) -> list[Distribution]:
+    """Each of `runs` (runs of `task`, in that order; a run without a scored scenario left out) on the
+    scenarios `ids` (None: each run on all it scored)."""
+    metric = task.rank_metric
     params: dict[str, object] = {"runs": list(runs), "ids": None if ids is None else list(ids),
                                  "levels": [i / CDF_LEVELS for i in range(CDF_LEVELS + 1)],
                                  "thresholds": list(MISS_THRESHOLDS_M)}
     rows = con.execute(
         f"""
         with chosen as (
-            select run, {DISTRIBUTION_METRIC} as fde from scenario_metrics
+            select run, "{metric}" as fde from {task.scenario_metrics}
+            where list_contains($runs, run) and ($ids is null or scenario_id in (select unnest($ids)))
+        ), actors as (
+            select run, "{metric}" as fde from {task.actor_metrics or task.scenario_metrics}
             where list_contains($runs, run) and ($ids is null or scenario_id in (select unnest($ids)))
         ), misses as (
             select c.run, t.threshold, avg((c.fde > t.threshold)::double) as miss_rate
-            from chosen c, (select unnest($thresholds) as threshold) t
+            from actors c, (select unnest($thresholds) as threshold) t
             group by c.run, t.threshold
         ), quantiles as (
             select run, count(*) as n, quantile_cont(fde, $levels) as q from chosen group by run
@@ -117,9 +126,16 @@ def _panel(x0: int, title: str, x_label: str, y_label: str, x_max: float, y_max:
     return "".join(out)
 
 
-def distribution_chart(dists: Sequence[Distribution], runs: Sequence[str], colors: Mapping[str, str]) -> str:
-    """The inline SVG: the minFDE6 CDF (left, x to the 99th percentile's 1/2/5 x 10^k, at most 100 m; a
-    longer tail is cut at the edge) and the miss rate against the threshold (right), one line per run in
+def miss_label(task: Task) -> str:
+    """What the miss-rate curve counts: the scenarios over the threshold, or the actors (a task with per-actor
+    rows, Task.actor_metrics)."""
+    return "share of actors with FDE over it" if task.actor_metrics else f"share with {task.rank_metric} over it"
+
+
+def distribution_chart(dists: Sequence[Distribution], runs: Sequence[str], colors: Mapping[str, str],
+                       task: Task = TASKS[SINGLE_AGENT]) -> str:
+    """The inline SVG: the CDF of the task's rank metric (left, x to the 99th percentile's 1/2/5 x 10^k, at
+    most 100 m; a longer tail is cut at the edge) and the miss rate against the threshold (right), one line per run in
     its colour; `runs` gives each run's index (data-run)."""
     if not dists:
         return ""
@@ -130,12 +146,13 @@ def distribution_chart(dists: Sequence[Distribution], runs: Sequence[str], color
            for d in dists]
     miss = [(runs.index(d.run), d.run, colors[d.run], list(zip(MISS_THRESHOLDS_M, d.miss_rates))) for d in dists]
     y = [0, 0.2, 0.4, 0.6, 0.8, 1]
-    left = _panel(0, f"CDF of per-scenario {DISTRIBUTION_METRIC}", f"{DISTRIBUTION_METRIC} (m)",
+    metric = task.rank_metric
+    left = _panel(0, f"CDF of per-scenario {metric}", f"{metric} (m)",
                   "share of scenarios at or below", x_max, 1.0, cdf, _ticks(x_max), y,
                   marker_x=AV2_MISS_THRESHOLD_M)
     right = _panel(PANEL_W, "miss rate against the threshold", "miss threshold (m)",
-                   f"share with {DISTRIBUTION_METRIC} over it", 5.0, 1.0, miss, [0.5, 1, 2, 3, 4, 5], y,
+                   miss_label(task), 5.0, 1.0, miss, [0.5, 1, 2, 3, 4, 5], y,
                    marker_x=AV2_MISS_THRESHOLD_M)
     return (f'<svg class="dist" viewBox="0 0 {2 * PANEL_W} {PANEL_H}" width="{2 * PANEL_W}" height="{PANEL_H}" '
-            f'xmlns="http://www.w3.org/2000/svg" role="img" aria-label="distributions of {DISTRIBUTION_METRIC}">'
+            f'xmlns="http://www.w3.org/2000/svg" role="img" aria-label="distributions of {metric}">'
             f"{left}{right}</svg>")

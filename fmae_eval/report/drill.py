@@ -6,6 +6,11 @@ and its coordinates are integers relative to the view's centre, each path delta-
 the step to each next one): the map and the other agents in decimetres (DM), the focal track, its ground
 truth and the forecasts in centimetres (CM). The other agents' histories keep every AGENT_STEP-th step
 and their position now. Everything is read from the database by `collect`; nothing here queries.
+
+A scene of a joint task (`Task.joint`: the multi-agent one) also holds every other scored track's history
+(`scored`) and every scored track's ground truth (`truths`, in place of the focal track's `truth`), and each
+forecast its joint worlds (`w`: per world, one path per track it forecasts, in place of the focal track's
+modes `m`) and its best world (`best`, `Forecast.best`, which the drill-down marks).
 """
 
 from __future__ import annotations
@@ -18,8 +23,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX
+from fmae_eval.tasks import Task
 from fmae_eval.viz.data import Scene
 from fmae_eval.viz.draw import scene_view
+from fmae_eval.vocabulary import metric_names
 
 DM = 10  # units per metre: the map, the other agents
 CM = 100  # the focal track, its ground truth, the forecasts
@@ -66,12 +73,17 @@ def scene_json(scene: Scene, info: SceneInfo, runs: Sequence[str]) -> dict[str, 
             continue
         polygon = np.concatenate([lane.left, lane.right[::-1]]) if len(lane.left) and len(lane.right) else lane.left
         lanes.append([delta_code(polygon, origin, DM), delta_code(lane.centerline, origin, DM)])
-    agents, focal = [], None
+    joint = scene.task.joint
+    subjects = {t.track_id for t in scene.subjects} if joint else {scene.focal_track_id}
+    agents, focal, scored = [], None, []
     for track in scene.tracks:
         past = track.steps <= AV2_CURRENT_TIMESTEP_INDEX
         history, steps = track.xy[past], track.steps[past]
         if track.track_id == scene.focal_track_id:
             focal = delta_code(history, origin, CM)
+            continue
+        if track.track_id in subjects:
+            scored.append(delta_code(history, origin, CM))
             continue
         if not len(history) or not _inside(history, low, high):
             continue
@@ -80,25 +92,46 @@ def scene_json(scene: Scene, info: SceneInfo, runs: Sequence[str]) -> dict[str, 
     forecasts = []
     for forecast in scene.forecasts:
         fde = list(info.mode_fde.get(forecast.run, ()))
+        paths: dict[str, object] = (
+            {"w": [[delta_code(track[world], origin, CM) for track in forecast.paths]
+                   for world in range(forecast.paths.shape[1])], "best": forecast.best} if joint
+            else {"m": [delta_code(mode, origin, CM) for mode in forecast.xy]})
         forecasts.append({
             "r": runs.index(forecast.run),
             "p": [round(float(p), 4) if math.isfinite(p) else None for p in forecast.probability],
-            "m": [delta_code(mode, origin, CM) for mode in forecast.xy],
+            **paths,
             "fde": [round(float(v), 3) if v is not None and math.isfinite(v) else None for v in fde],
             "metrics": {k: round(v, 4) for k, v in forecast.metrics.items() if math.isfinite(v)},
         })
+    truths = ({"truth": None, "scored": scored,
+               "truths": [delta_code(xy, origin, CM) for xy in scene.truths.values()]} if joint else
+              {"truth": None if scene.future is None else delta_code(scene.future, origin, CM)})
     return {"id": scene.scenario_id, "city": scene.city, "source": scene.source, "split": scene.split,
             "type": info.object_type, "trajectory": info.trajectory_type, "rank": info.rank,
             "focal": scene.focal_track_id, "origin": origin.tolist(), "half": round(half, 1),
-            "lanes": lanes, "agents": agents, "history": focal or [],
-            "truth": None if scene.future is None else delta_code(scene.future, origin, CM),
+            "lanes": lanes, "agents": agents, "history": focal or [], **truths,
             "forecasts": forecasts}
 
 
-def page_data(scenes: Sequence[dict[str, object]], runs: Sequence[str], colors: Mapping[str, str]) -> str:
+@dataclass(frozen=True)
+class DrillSection:
+    """One section's drill-down scenes (`scene_json`'s) and their task; `prefix` starts the page key of each
+    (FMAE_DATA.scenes: prefix + scenario id; the section's element ids start with it too)."""
+    prefix: str
+    task: Task
+    scenes: Sequence[dict[str, object]]
+    runs: Sequence[str] = ()  # the section's runs (empty: every run of the page)
+
+
+def page_data(sections: Sequence[DrillSection], runs: Sequence[str], colors: Mapping[str, str]) -> str:
     """The script's data as a JS statement: `const FMAE_DATA = {...};`, safe inside a <script> element
-    (every "<" escaped, so no string can close it)."""
+    (every "<" escaped, so no string can close it). Each scene carries its section's index (`s`); each
+    section says what its scenes' side tables show (the task's metrics, the FDE that picks the best)."""
+    described = [{"prefix": s.prefix, "task": s.task.name, "metrics": list(metric_names(s.task.name)),
+                  "fde": s.task.rank_metric, "forecast": s.task.forecast_word, "runs": list(s.runs or runs)}
+                 for s in sections]
+    scenes = {f"{s.prefix}{scene['id']}": {**scene, "s": i} for i, s in enumerate(sections) for scene in s.scenes}
     data = {"units": {"map": DM, "path": CM}, "runs": [{"name": r, "color": colors[r]} for r in runs],
-            "scenes": {s["id"]: s for s in scenes}}
+            "sections": described, "scenes": scenes}
     text = json.dumps(data, separators=(",", ":"), ensure_ascii=True, allow_nan=False).replace("<", "\\u003c")
     return f"const FMAE_DATA = {text};\n"

@@ -56,7 +56,7 @@ def layered_png(scene: Scene, runs: Sequence[str], size_in: float, colors: Mappi
     """The scene's picture as layers (module docstring), all of one size and placement."""
     from fmae_eval.viz.scenes import scene_panel  # lazy: matplotlib: only when a report is written
 
-    fig = scene_panel(scene, runs, size_in, colors)
+    fig = scene_panel(scene, runs, size_in, colors, run_worlds=True)  # one colour per run in the page
     fig.canvas.draw()  # place the axes once, then keep them where they are for every layer
     fig.set_layout_engine("none")
     artists = [(a, _layer_of(a), a.get_visible()) for a in _artists(fig)]

@@ -17,6 +17,7 @@ import hashlib
 import math
 import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from html import escape
 from importlib import resources
 
@@ -24,14 +25,15 @@ import pyarrow as pa
 
 from fmae_eval.defaults import BOOTSTRAP_CONFIDENCE, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, MIN_INTERVAL_SCENARIOS
 from fmae_eval.metrics import METRIC_COLUMNS, SLICES
-from fmae_eval.report.collect import GalleryEntry, ReportData, ReportRoles
-from fmae_eval.report.drill import page_data
+from fmae_eval.report.collect import GalleryEntry, ReportData, ReportRoles, worst_metrics
+from fmae_eval.report.drill import DrillSection, page_data
 from fmae_eval.report.finding import distributions_section, drill_dialog, run_toggles, swatch, worst_filter
 from fmae_eval.report.layers import Layers
+from fmae_eval.tasks import SINGLE_AGENT, Task
 from fmae_eval.version import __version__
 from fmae_eval.viz.colors import colors_in_order
 from fmae_eval.viz.output import AGENT_COLOR, HISTORY_COLOR, TRUTH_COLOR
-from fmae_eval.vocabulary import METRIC_BY_NAME
+from fmae_eval.vocabulary import METRIC_BY_NAME, TABLE_CAPTIONS, metric_names
 from fmae_eval.vocabulary import SLICES as VOCABULARY_SLICES
 
 CSP_BASE = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"
@@ -47,6 +49,14 @@ SLICE_NOTES = {s.name: s.note for s in VOCABULARY_SLICES if s.note}
 METRIC_NOTES = ("minADE/minFDE: average/final displacement error in metres of the best of K modes (K=6: the "
                 "mode with the smallest FDE; K=1: the most probable mode); MR: share of scenarios whose FDE "
                 "exceeds 2 m; brier_minFDE6 adds (1 - p)² of the K=6 mode. Lower is better everywhere.")
+TASK_NOTES = {SINGLE_AGENT: METRIC_NOTES}
+"""A task's note on its metrics, where it has one beyond its `fmae metrics` table caption."""
+
+
+def metric_notes(task: Task) -> str:
+    """What the task's metrics are, in words (the runs section's note)."""
+    return TASK_NOTES.get(task.name) or f"{TABLE_CAPTIONS[task.name][:1].upper()}{TABLE_CAPTIONS[task.name][1:]}. " \
+        "Lower is better everywhere."
 
 
 INTERVAL_NOTE = (f"± is half a value's {BOOTSTRAP_CONFIDENCE:.0%} confidence interval (Poisson percentile bootstrap over "
@@ -122,8 +132,9 @@ def _table(head: Sequence[str], rows: Iterable[str], cls: str = "", caption: str
 
 def metric_table(result: pa.Table, slice_name: str, runs: Sequence[str],
                  colors: Mapping[str, str] | None = None, differences: bool = True,
-                 baseline: str | None = None) -> str:
-    """One row per slice value and run: count and METRIC_COLUMNS, differences to `baseline` (default: the
+                 baseline: str | None = None, metrics: Sequence[str] = METRIC_COLUMNS) -> str:
+    """One row per slice value and run: count and `metrics` (the runs' task's; default the single-agent
+    METRIC_COLUMNS), differences to `baseline` (default: the
     first run; none without `differences`: runs scored each on its own scenarios are not comparable);
     `colors` each run's swatch (default: the palette in `runs` order)."""
     colors = colors if colors is not None else colors_in_order(runs)
@@ -133,7 +144,7 @@ def metric_table(result: pa.Table, slice_name: str, runs: Sequence[str],
     first = {key(r): r for r in rows if r["run"] == baseline}
     best: dict[tuple[object, str], float] = {}
     for r in rows:
-        for m in METRIC_COLUMNS:
+        for m in metrics:
             best[(key(r), m)] = min(best.get((key(r), m), math.inf), r[m])
     out = []
     for r in rows:
@@ -141,20 +152,20 @@ def metric_table(result: pa.Table, slice_name: str, runs: Sequence[str],
         cells = [] if slice_name == "overall" else [f"<td>{escape(str(key(r)))}</td>"]
         cells += [f'<td class="run">{_swatch(colors[r["run"]])}{escape(r["run"])}</td>',
                   _num(r["count"], metric="count")]
-        small = f"{METRIC_COLUMNS[0]}_lo" in r and (r["count"] < MIN_INTERVAL_SCENARIOS or (
+        small = f"{metrics[0]}_lo" in r and (r["count"] < MIN_INTERVAL_SCENARIOS or (
             base is not None and (r.get("paired") or 0) < MIN_INTERVAL_SCENARIOS))
-        for m in METRIC_COLUMNS:
+        for m in metrics:
             interval = (r.get(f"{m}_diff"), r.get(f"{m}_diff_lo"), r.get(f"{m}_diff_hi")) if base is not None else None
             extra = _spread(r.get(f"{m}_lo"), r.get(f"{m}_hi"))
             extra += _delta(r[m], None if base is None else base[m], interval, small, baseline)
             cells.append(_num(r[m], extra=extra, metric=m, best=len(runs) > 1 and r[m] == best[(key(r), m)]))
         if small:
-            cells[-1 - len(METRIC_COLUMNS)] = _num(r["count"], extra=' <span class="ci" title="under '
+            cells[-1 - len(metrics)] = _num(r["count"], extra=' <span class="ci" title="under '
                                                    f'{MIN_INTERVAL_SCENARIOS} scenarios: too small">†</span>',
                                                    metric="count")
         out.append(f'<tr data-run="{escape(r["run"])}" data-key="{escape(str(key(r)))}">{"".join(cells)}</tr>')
-    head = ([] if slice_name == "overall" else [slice_name]) + ["run", "count", *METRIC_COLUMNS]
-    numeric = ([] if slice_name == "overall" else [False]) + [False] + [True] * (1 + len(METRIC_COLUMNS))
+    head = ([] if slice_name == "overall" else [slice_name]) + ["run", "count", *metrics]
+    numeric = ([] if slice_name == "overall" else [False]) + [False] + [True] * (1 + len(metrics))
     return _table(head, out, cls="metrics", numeric=numeric, attrs=f' data-slice="{slice_name}"')
 
 
@@ -257,23 +268,29 @@ def _scenarios_note(data: ReportData) -> str:
     return f'<p class="note scenarios">{escape(text)}</p>'
 
 
-def _slice_section(data: ReportData, slice_name: str, chart: str, colors: Mapping[str, str]) -> str:
+def _metrics(data: ReportData) -> tuple[str, ...]:
+    """The leaderboard metrics of the section's task, in table order."""
+    return metric_names(data.task.name)
+
+
+def _slice_section(data: ReportData, slice_name: str, chart: str, colors: Mapping[str, str], prefix: str = "") -> str:
     groups = "; ".join(f"{name} = {', '.join(cities)}" for name, cities in data.config.city_groups)
     note = SLICE_NOTES.get(slice_name, "").format(groups=groups)
     note_html = f'<p class="note">{escape(note)}</p>' if note else ""
     runs, baseline, result = data.config.runs, data.roles.baseline, data.metrics[slice_name]
-    shown = data.config.ranked_by if data.config.ranked_by in METRIC_COLUMNS else METRIC_COLUMNS[0]
+    metrics = _metrics(data)
+    shown = data.config.ranked_by if data.config.ranked_by in metrics else metrics[0]
     tabs = "".join(f'<button type="button" class="metric-tab" data-metric="{m}" '
-                   f'aria-pressed="{"true" if m == shown else "false"}">{escape(m)}</button>' for m in METRIC_COLUMNS)
+                   f'aria-pressed="{"true" if m == shown else "false"}">{escape(m)}</button>' for m in metrics)
     pivots = "".join(
         f'<div class="pivot-view" data-metric="{m}"{"" if m == shown else " hidden"}>'
         f"{pivot_table(result, slice_name, m, runs, baseline, colors, _comparable(data))}</div>"
-        for m in METRIC_COLUMNS)
-    rows = metric_table(result, slice_name, runs, colors, _comparable(data), baseline)
-    return (f'<section id="slice-{slice_name}"><h2>{SLICE_TITLES[slice_name]}</h2>{note_html}'
+        for m in metrics)
+    rows = metric_table(result, slice_name, runs, colors, _comparable(data), baseline, metrics)
+    return (f'<section id="{prefix}slice-{slice_name}"><h2>{SLICE_TITLES[slice_name]}</h2>{note_html}'
             f'<div class="metric-tabs" role="group" aria-label="metric shown">{tabs}</div>{pivots}'
-            f'<details class="rows"><summary>Every metric, one row per run and value (as <code>fmae metrics '
-            f"--split {slice_name}</code> prints them)</summary>{rows}</details>"
+            f'<details class="rows"><summary>Every metric, one row per run and value (as <code>fmae metrics'
+            f"{escape(data.task.task_flag)} --split {slice_name}</code> prints them)</summary>{rows}</details>"
             f'<div class="chart">{chart}</div></section>')
 
 
@@ -291,11 +308,11 @@ def _roles(roles: ReportRoles, colors: Mapping[str, str], runs: int, comparable:
             "are its scenarios.</span></p>")
 
 
-def _training_section(data: ReportData, chart: str | None) -> str:
+def _training_section(data: ReportData, chart: str | None, prefix: str = "") -> str:
     if not data.histories:
-        return ('<section id="training"><h2>Training</h2><p class="note">No training history recorded for these '
-                "runs (none was predicted from a checkpoint that <code>fmae train</code> wrote into this database; "
-                "<code>--train-run NAME</code> adds one).</p></section>")
+        return (f'<section id="{prefix}training"><h2>Training</h2><p class="note">No training history recorded for '
+                "these runs (none was predicted from a checkpoint that <code>fmae train</code> wrote into this "
+                "database; <code>--train-run NAME</code> adds one).</p></section>")
     rows = []
     for r in data.train_runs.to_pylist():
         rows.append(f'<tr><td class="run">{escape(r["name"])}</td><td>{escape(r["phase"])}</td>'
@@ -305,11 +322,12 @@ def _training_section(data: ReportData, chart: str | None) -> str:
     head = ["training run", "phase", "status", "epochs", "best epoch", "best by", "best value", "training scenarios",
             "validation scenarios", "device"]
     table = _table(head, rows, numeric=[False, False, False, True, True, False, True, True, True, False])
-    return f'<section id="training"><h2>Training</h2>{table}<div class="chart">{chart}</div></section>'
+    return f'<section id="{prefix}training"><h2>Training</h2>{table}<div class="chart">{chart}</div></section>'
 
 
-def _worst_section(data: ReportData, drilled: set[str]) -> str:
+def _worst_section(data: ReportData, drilled: set[str], prefix: str = "") -> str:
     runs = data.config.runs
+    fde, ade = worst_metrics(data.task)
     rows = []
     worst = data.worst.to_pylist()
     for rank, r in enumerate(worst, start=1):
@@ -318,13 +336,13 @@ def _worst_section(data: ReportData, drilled: set[str]) -> str:
                  f"<td>{escape(r['city'])}</td><td>{escape(r['object_type'])}</td>"
                  f"<td>{escape(r['trajectory_type'])}</td>"]
         for i in range(len(runs)):
-            cells += [_num(r[f"minFDE6 {i}"]), _num(r[f"minADE6 {i}"])]
+            cells += [_num(r[f"fde {i}"]), _num(r[f"ade {i}"])]
         opens = ' tabindex="0" class="drill-row"' if r["scenario_id"] in drilled else ""
         rows.append(f'<tr data-scenario="{sid}" data-city="{escape(r["city"])}" '
                     f'data-type="{escape(r["object_type"])}"{opens}>{"".join(cells)}</tr>')
     head = ["rank", "scenario", "city", "object type", "trajectory type"]
     for run in runs:
-        head += [f"{run} minFDE6", f"{run} minADE6"]
+        head += [f"{run} {fde}", f"{run} {ade}"]
     numeric = [True, False, False, False, False] + [True] * (2 * len(runs))
     caption = (f"The {_plural(data.worst.num_rows, 'scenario')} with the highest {data.config.ranked_by} of run "
                f"{data.roles.focus}, of {data.scored:,} scored.")
@@ -334,29 +352,36 @@ def _worst_section(data: ReportData, drilled: set[str]) -> str:
               f"rows (--drill-rows) and of the gallery, {embedded:,} of these {len(worst):,}.")
     cities = sorted({r["city"] for r in worst})
     types = sorted({r["object_type"] for r in worst})
-    return (f'<section id="worst"><h2>Worst scenarios</h2><p class="note">{escape(caption)} {opened} Paste an id into '
-            f"<code>fmae viz scenario --scenario ID</code> to draw it.</p>{worst_filter(cities, types)}"
-            f'{_table(head, rows, numeric=numeric, attrs=" id=worst-table")}</section>')
+    flags = "".join(f" --run {run}" for run in runs)
+    table = _table(head, rows, numeric=numeric, attrs=f' id="{prefix}worst-table" data-prefix="{escape(prefix)}"'
+                   if prefix else " id=worst-table")
+    return (f'<section id="{prefix}worst"><h2>Worst scenarios</h2><p class="note">{escape(caption)} '
+            f"{opened} Paste an id into <code>fmae viz scenario --scenario ID{escape(flags)}</code> to draw it.</p>"
+            f"{worst_filter(cities, types, prefix)}{table}</section>")
 
 
-def _card(entry: GalleryEntry, layers: Layers, runs: Sequence[str], colors: Mapping[str, str]) -> str:
-    """A gallery card: the map's picture, then (laid over it) each run's and the ground truth's layer."""
+def _card(entry: GalleryEntry, layers: Layers, runs: Sequence[str], colors: Mapping[str, str],
+          metrics: tuple[str, str], prefix: str = "") -> str:
+    """A gallery card: the map's picture, then (laid over it) each run's and the ground truth's layer; `runs`
+    the page's (each layer carries its run's index), `metrics` the FDE and ADE of its caption's table."""
     scene = entry.scene
     label = f"#{entry.rank} worst" if entry.rank is not None else "random"
+    fde, ade = metrics
     rows = "".join(
         f'<tr><td class="run">{_swatch(colors[f.run])}{escape(f.run)}</td>'
-        f'{_num(f.metrics.get("minFDE6"))}{_num(f.metrics.get("minADE6"))}</tr>' for f in scene.forecasts)
+        f'{_num(f.metrics.get(fde))}{_num(f.metrics.get(ade))}</tr>' for f in scene.forecasts)
     sid = escape(scene.scenario_id)
     over = "".join(f'<img src="{_png_uri(png)}" alt="" class="layer" data-run="{runs.index(run)}">'
                    for run, png in layers.runs)
     if layers.truth is not None:
         over += f'<img src="{_png_uri(layers.truth)}" alt="" class="layer truth">'
-    return (f'<figure class="card" id="scenario-{sid}">'
+    return (f'<figure class="card" id="{prefix}scenario-{sid}">'
             f'{_png(layers.base, f"scenario {scene.scenario_id}")}<figcaption>'
             f'<div><span class="tag">{escape(label)}</span> {escape(scene.city)} · {escape(entry.trajectory_type)} · '
             f'{escape(scene.source)}</div><div><code class="sid">{sid}</code></div>'
-            f'<table class="mini"><thead><tr><th>run</th><th class="num">minFDE6</th><th class="num">minADE6</th>'
-            f'</tr></thead><tbody>{rows}</tbody></table></figcaption><div class="layers">{over}</div></figure>')
+            f'<table class="mini"><thead><tr><th>run</th><th class="num">{escape(fde)}</th><th class="num">'
+            f'{escape(ade)}</th></tr></thead><tbody>{rows}</tbody></table></figcaption><div class="layers">{over}'
+            "</div></figure>")
 
 
 def _plural(count: int, noun: str) -> str:
@@ -366,59 +391,128 @@ def _plural(count: int, noun: str) -> str:
 _swatch = swatch
 
 
-def _gallery_legend(runs: Sequence[str], colors: Mapping[str, str]) -> str:
-    items = [f'<span><span class="swatch line" style="background:{HISTORY_COLOR}"></span>focal track history, '
-             "○ its position now</span>",
-             f'<span><span class="swatch line" style="background:{TRUTH_COLOR}"></span>ground truth (6 s), ★ its end, '
-             "drawn above the forecasts</span>",
+def _gallery_legend(runs: Sequence[str], colors: Mapping[str, str], task: Task) -> str:
+    if task.joint:
+        tracks = (f'<span><span class="swatch line" style="background:{HISTORY_COLOR}"></span>{escape(task.tracks)}: '
+                  "history, ○ position now</span>")
+        whose = f" of {escape(task.tracks)}"
+        forecasts = (f"Each run's {escape(task.forecast_word)}s, in the run's colour: one line per scored track for "
+                     "each, translucent, opacity by probability; the best (lowest average FDE) thickest, its ends "
+                     "white-rimmed dots.")
+    else:
+        tracks = (f'<span><span class="swatch line" style="background:{HISTORY_COLOR}"></span>focal track history, '
+                  "○ its position now</span>")
+        whose = ""
+        forecasts = ("Each run's modes: translucent, opacity by probability; the most probable mode thickest, its end "
+                     "a white-rimmed dot.")
+    items = [tracks,
+             f'<span><span class="swatch line" style="background:{TRUTH_COLOR}"></span>ground truth{whose} (6 s), ★ '
+             "its end, drawn above the forecasts</span>",
              f'<span><span class="swatch line" style="background:{AGENT_COLOR}"></span>other agents</span>']
     items += [f"<span>{_swatch(colors[run])}{escape(run)}</span>" for run in runs]
-    return (f'<p class="legend">{"".join(items)}</p><p class="note">Each run\'s modes: translucent, opacity by '
-            "probability; the most probable mode thickest, its end a white-rimmed dot.</p>")
+    return f'<p class="legend">{"".join(items)}</p><p class="note">{forecasts}</p>'
 
 
 def _cards(entries: Sequence[GalleryEntry], images: Callable[[GalleryEntry], Layers], runs: Sequence[str],
-           colors: Mapping[str, str], empty: str) -> str:
+           colors: Mapping[str, str], empty: str, metrics: tuple[str, str], prefix: str) -> str:
     if not entries:
         return f'<p class="note">{escape(empty)}</p>'
-    cards = "".join(_card(e, images(e), runs, colors) for e in entries)
-    return f'<div class="gallery">{cards}</div>'
+    cards = "".join(_card(e, images(e), runs, colors, metrics, prefix) for e in entries)
+    return f'<div class="gallery" data-prefix="{escape(prefix)}">{cards}</div>'
 
 
-def _gallery_section(data: ReportData, images: Callable[[GalleryEntry], Layers], colors: Mapping[str, str]) -> str:
+def _gallery_section(data: ReportData, images: Callable[[GalleryEntry], Layers], colors: Mapping[str, str],
+                     prefix: str = "") -> str:
     c = data.config
     others = max(0, data.scored - len(data.worst_gallery))
-    worst = _cards(data.worst_gallery, images, c.runs, colors, "None asked for (--worst 0).")
-    sample = _cards(data.sample_gallery, images, c.runs, colors,
+    metrics = worst_metrics(data.task)
+    worst = _cards(data.worst_gallery, images, c.indexed, colors, "None asked for (--worst 0).", metrics, prefix)
+    sample = _cards(data.sample_gallery, images, c.indexed, colors,
                     "None: every scored scenario is among the worst above." if c.gallery_sample else
-                    "None asked for (--sample 0).")
-    return (f'<section id="gallery"><h2>Gallery</h2><p class="note">A sample, not every scenario: the '
+                    "None asked for (--sample 0).", metrics, prefix)
+    return (f'<section id="{prefix}gallery"><h2>Gallery</h2><p class="note">A sample, not every scenario: the '
             f"{len(data.worst_gallery)} worst by {c.ranked_by} of run {escape(data.roles.focus)}, then "
             f"{len(data.sample_gallery)} drawn at random (seed {c.seed}) from the other "
             f"{_plural(others, 'scored scenario')}. Click a picture to open its scenario; the checkboxes hide a "
-            f"run's paths.</p>{_gallery_legend(c.runs, colors)}{run_toggles(c.runs, colors, 'gallery')}"
+            f"run's paths.</p>{_gallery_legend(c.runs, colors, data.task)}"
+            f"{run_toggles(c.runs, colors, 'gallery', c.indexed)}"
             f"<h3>Worst</h3>{worst}<h3>Random sample</h3>{sample}</section>")
 
 
-def render(data: ReportData, charts: dict[str, bytes], training_chart: bytes | None,
-           images: Callable[[GalleryEntry], Layers], generated_at: dt.datetime,
-           colors: Mapping[str, str] | None = None) -> str:
-    """The page. `charts`: slice name -> SVG of its metric chart; `images(entry)`: its picture's layers;
-    `colors`: each run's (`fmae_eval.viz.colors.run_colors`, as the figures had; default: the palette in
-    order). The drill-down's scenes (`data.drill`) go into the page's one script as its data."""
+@dataclass(frozen=True)
+class SectionView:
+    """One section of the page as drawn: its data, its charts (slice name -> SVG of its metric chart), its
+    training chart, the prefix of its element ids and scene keys, and whether it has a heading of its own."""
+    data: ReportData
+    charts: dict[str, bytes]
+    training: bytes | None
+    prefix: str = ""
+    titled: bool = False
+
+
+def _nav(view: SectionView) -> str:
+    p = view.prefix
+    links = "".join(f'<a href="#{p}slice-{s}">{SLICE_TITLES[s]}</a>' for s in SLICES)
+    return (f'<a href="#{p}runs">Runs</a>{links}<a href="#{p}distributions">Distributions</a>'
+            f'<a href="#{p}training">Training</a><a href="#{p}worst">Worst scenarios</a>\n<a href="#{p}gallery">'
+            "Gallery</a>")
+
+
+def _section(view: SectionView, images: Callable[[GalleryEntry], Layers], colors: Mapping[str, str]) -> str:
+    """One task's part of the page: its runs, slices, distributions, training, worst table and gallery (with a
+    heading and its roles when the page has several tasks)."""
+    data, p = view.data, view.prefix
     runs = data.config.runs
-    colors = colors if colors is not None else colors_in_order(runs)
-    nav = "".join(f'<a href="#slice-{s}">{SLICE_TITLES[s]}</a>' for s in SLICES)
-    slices = "".join(_slice_section(data, s, _svg(charts[s], f"chart-{s}"), colors) for s in SLICES)
-    training = _training_section(data, _svg(training_chart, "chart-training") if training_chart else None)
-    title = f"fmae report: {' vs '.join(runs)}"
+    slices = "".join(_slice_section(data, s, _svg(view.charts[s], f"{p}chart-{s}"), colors, p) for s in SLICES)
+    training = _training_section(data, _svg(view.training, f"{p}chart-training") if view.training else None, p)
     differences = (f"Differences (small, under a value) are to the baseline, {escape(data.roles.baseline)};"
                    if _comparable(data)
                    else "Each run is scored on its own scenarios: the rows are not comparable, so no differences "
                    "are shown;")
-    script = page_data(data.drill, runs, colors) + _asset("report.js")
     drilled = {str(scene["id"]) for scene in data.drill}
-    toggles = run_toggles(runs, colors, "distributions")
+    toggles = run_toggles(runs, colors, "distributions", data.config.indexed)
+    head = ""
+    if view.titled:
+        head = (f'<h2 class="task-title" id="task-{escape(data.task.name)}">'
+                f"{escape(data.task.name[:1].upper() + data.task.name[1:])} runs: {escape(', '.join(runs))}</h2>"
+                f'<p class="meta">{_plural(data.scored, "scored scenario")} · forecasts of {escape(data.task.tracks)}'
+                f'</p>{_roles(data.roles, colors, len(runs), _comparable(data))}<nav>{_nav(view)}</nav>')
+    return f"""<div class="task" data-task="{escape(data.task.name)}">{head}
+<section id="{p}runs"><h2>Runs</h2>{_runs_section(data, colors)}{_scenarios_note(data)}
+<p class="note">{escape(metric_notes(data.task))} {differences}
+the lowest value of each slice value is bold. {escape(INTERVAL_NOTE)} Each slice shows one metric at a time,
+slice values as rows and runs as columns: a metric's button shows its table in every section, and the folded rows
+under it hold every metric, one row per run and value. Click a column heading to sort.</p></section>
+{slices}
+{distributions_section(data.distributions, runs, colors, toggles, data.task, data.config.indexed, p)}
+{training}
+{_worst_section(data, drilled, p)}
+{_gallery_section(data, images, colors, p)}
+</div>"""
+
+
+def render(views: Sequence[SectionView], images: Callable[[GalleryEntry], Layers], generated_at: dt.datetime,
+           colors: Mapping[str, str] | None = None) -> str:
+    """The page: one section per view (a task's runs). `images(entry)`: a gallery picture's layers; `colors`:
+    each run's (`fmae_eval.viz.colors.run_colors`, as the figures had; default: the palette in order). The
+    drill-down's scenes (each view's `data.drill`) go into the page's one script as its data."""
+    runs = views[0].data.config.indexed
+    colors = colors if colors is not None else colors_in_order(runs)
+    title = f"fmae report: {' vs '.join(runs)}"
+    first = views[0].data
+    script = page_data([DrillSection(v.prefix, v.data.task, v.data.drill, v.data.config.runs) for v in views], runs,
+                       colors) + \
+        _asset("report.js")
+    if len(views) == 1:
+        scored = _plural(first.scored, "scored scenario")
+        top = f"{_roles(first.roles, colors, len(runs), _comparable(first))}\n<nav>{_nav(views[0])}</nav>"
+    else:
+        scored = " · ".join(f"{escape(v.data.task.name)}: {_plural(v.data.scored, 'scored scenario')}" for v in views)
+        top = ("<nav>" + "".join(f'<a href="#task-{escape(v.data.task.name)}">{escape(v.data.task.name)} runs</a>'
+                                 for v in views) +
+               '</nav><p class="note">One section per task: each has its own runs, baseline and focus, metrics, '
+               "worst scenarios and gallery; a run keeps its colour across the page.</p>")
+    sections = "\n".join(_section(v, images, colors) for v in views)
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
 <meta http-equiv="Content-Security-Policy" content="{content_security_policy(script)}">
@@ -428,24 +522,13 @@ def render(data: ReportData, charts: dict[str, bytes], training_chart: bytes | N
 <style>{_asset("report.css")}</style></head>
 <body>
 <header><h1>{escape(title)}</h1>
-<p class="meta">Database <code>{escape(data.database)}</code> · {_plural(data.scored, "scored scenario")} · generated
+<p class="meta">Database <code>{escape(first.database)}</code> · {scored} · generated
 {escape(generated_at.strftime("%Y-%m-%d %H:%M"))} by fmae {escape(__version__)}</p>
-{_roles(data.roles, colors, len(runs), _comparable(data))}
-<nav><a href="#runs">Runs</a>{nav}<a href="#distributions">Distributions</a><a href="#training">Training</a><a href="#worst">Worst scenarios</a>
-<a href="#gallery">Gallery</a></nav></header>
+{top}</header>
 <main>
-<section id="runs"><h2>Runs</h2>{_runs_section(data, colors)}{_scenarios_note(data)}
-<p class="note">{escape(METRIC_NOTES)} {differences}
-the lowest value of each slice value is bold. {escape(INTERVAL_NOTE)} Each slice shows one metric at a time,
-slice values as rows and runs as columns: a metric's button shows its table in every section, and the folded rows
-under it hold every metric, one row per run and value. Click a column heading to sort.</p></section>
-{slices}
-{distributions_section(data.distributions, runs, colors, toggles)}
-{training}
-{_worst_section(data, drilled)}
-{_gallery_section(data, images, colors)}
+{sections}
 </main>
-{drill_dialog(runs, colors)}
+{drill_dialog(runs, colors, [v.data.config.runs for v in views])}
 <script>{script}</script>
 </body></html>
 """

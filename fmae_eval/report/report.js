@@ -1,7 +1,8 @@
 // fmae report: sortable tables (click a heading), one metric's pivot tables shown at a time (a metric's button
-// switches every section), run toggles, the worst table's filter, and the drill-down: a worst-table row or a
-// gallery picture opens its scene, drawn into SVG from FMAE_DATA (the page's embedded scenes, defined just
-// above this script by fmae_eval/report/drill.py). No dependencies.
+// switches every section of its task), run toggles, the worst tables' filters, and the drill-down: a worst-table
+// row or a gallery picture opens its scene, drawn into SVG from FMAE_DATA (the page's embedded scenes, defined
+// just above this script by fmae_eval/report/drill.py; a page of several tasks has a part per task, and the
+// element ids and scene keys of each part after the first start with its prefix). No dependencies.
 "use strict";
 (function () {
   function cellKey(row, index) {
@@ -35,14 +36,14 @@
     });
   }
 
-  function showMetric(metric) {
-    for (const view of document.querySelectorAll(".pivot-view")) view.hidden = view.dataset.metric !== metric;
-    for (const tab of document.querySelectorAll(".metric-tab")) {
+  function showMetric(metric, within) { // every section of one task's part: its metrics are its own
+    for (const view of within.querySelectorAll(".pivot-view")) view.hidden = view.dataset.metric !== metric;
+    for (const tab of within.querySelectorAll(".metric-tab")) {
       tab.setAttribute("aria-pressed", tab.dataset.metric === metric ? "true" : "false");
     }
   }
   for (const tab of document.querySelectorAll(".metric-tab")) {
-    tab.addEventListener("click", () => showMetric(tab.dataset.metric));
+    tab.addEventListener("click", () => showMetric(tab.dataset.metric, tab.closest(".task") || document));
   }
 
   // ---- run toggles: one state for the whole page (gallery layers, drill-down paths, distribution lines) ----
@@ -61,33 +62,33 @@
     applyToggles();
   });
 
-  // ---- the worst table's filter: city, object type, a scenario id substring ----
-  const worstTable = document.getElementById("worst-table");
-  const filterCity = document.getElementById("worst-city");
-  const filterType = document.getElementById("worst-type");
-  const filterId = document.getElementById("worst-id");
-  const filterCount = document.getElementById("worst-count");
-  function applyFilter() {
-    if (!worstTable) return;
-    const city = filterCity.value, type = filterType.value, id = filterId.value.trim().toLowerCase();
-    let shown = 0;
-    const rows = Array.from(worstTable.tBodies[0].rows);
-    for (const row of rows) {
-      const keep = (!city || row.dataset.city === city) && (!type || row.dataset.type === type) &&
-        (!id || row.dataset.scenario.toLowerCase().includes(id));
-      row.hidden = !keep;
-      if (keep) shown += 1;
-    }
-    filterCount.textContent = `${shown} of ${rows.length} rows shown`;
-  }
-  if (worstTable) {
+  // ---- each worst table's filter: city, object type, a scenario id substring ----
+  const worstTables = Array.from(document.querySelectorAll("table[id$='worst-table']"));
+  const prefixOf = (element) => (element && element.dataset.prefix) || "";
+  for (const table of worstTables) {
+    const prefix = prefixOf(table);
+    const [filterCity, filterType, filterId, filterCount] = ["city", "type", "id", "count"]
+      .map(name => document.getElementById(`${prefix}worst-${name}`));
+    const applyFilter = () => {
+      const city = filterCity.value, type = filterType.value, id = filterId.value.trim().toLowerCase();
+      let shown = 0;
+      const rows = Array.from(table.tBodies[0].rows);
+      for (const row of rows) {
+        const keep = (!city || row.dataset.city === city) && (!type || row.dataset.type === type) &&
+          (!id || row.dataset.scenario.toLowerCase().includes(id));
+        row.hidden = !keep;
+        if (keep) shown += 1;
+      }
+      filterCount.textContent = `${shown} of ${rows.length} rows shown`;
+    };
     for (const control of [filterCity, filterType]) control.addEventListener("change", applyFilter);
     filterId.addEventListener("input", applyFilter);
     applyFilter();
   }
 
   // ---- the drill-down: a scene drawn into SVG from the embedded data ----
-  const DATA = typeof FMAE_DATA === "undefined" ? { runs: [], scenes: {}, units: { map: 10, path: 100 } } : FMAE_DATA;
+  const DATA = typeof FMAE_DATA === "undefined" ? { runs: [], sections: [], scenes: {}, units: { map: 10, path: 100 } }
+    : FMAE_DATA;
   const SVG = "http://www.w3.org/2000/svg";
   const SIZE = 640; // pixels of the drawn square
   const COLORS = { truth: "#d62728", history: "#1a1a1a", agent: "#8f8f8f", drivable: "#ececec", lane: "#dadada",
@@ -133,8 +134,9 @@
     return element("polygon", { points: points.join(" "), ...attrs }, parent);
   }
   function fmt(value, digits) { return value === null || value === undefined ? "–" : Number(value).toFixed(digits); }
-  function modeStyles(probabilities) { // as fmae_eval.viz.draw.mode_styles: the most probable last, thickest
-    const top = probabilities.indexOf(Math.max(...probabilities));
+  function modeStyles(probabilities, marked) { // as fmae_eval.viz.draw.mode_styles: the most probable (a joint
+    // forecast's: its best world, `marked`, as draw.world_styles) last, thickest
+    const top = marked === null || marked === undefined ? probabilities.indexOf(Math.max(...probabilities)) : marked;
     const peak = Math.max(...probabilities) > 0 ? Math.max(...probabilities) : 1;
     return probabilities.map((p, mode) => ({ mode, p, top: mode === top,
                                               width: mode === top ? 2.6 : 1.2,
@@ -162,13 +164,15 @@
 
   function drawScene(scene) {
     const mapUnit = DATA.units.map, pathUnit = DATA.units.path;
-    const history = decode(scene.history, pathUnit);
-    const truth = scene.truth ? decode(scene.truth, pathUnit) : [];
-    const forecasts = scene.forecasts.map(f => ({ ...f, modes: f.m.map(m => decode(m, pathUnit)) }));
+    const histories = [scene.history, ...(scene.scored || [])].map(h => decode(h, pathUnit));
+    const truths = (scene.truths || (scene.truth ? [scene.truth] : [])).map(t => decode(t, pathUnit));
+    // each mode (a joint world) as one path per track it forecasts
+    const forecasts = scene.forecasts.map(f => ({ ...f, modes: f.w ? f.w.map(w => w.map(m => decode(m, pathUnit)))
+                                                                   : f.m.map(m => [decode(m, pathUnit)]) }));
     let cx = 0, cy = 0, half = scene.half;
     if (zoomed) {
-      const now = history.length ? [history[history.length - 1]] : [];
-      const zoom = futureBox(scene, [...now, ...truth, ...forecasts.flatMap(f => f.modes.flat())]);
+      const now = histories.filter(h => h.length).map(h => h[h.length - 1]);
+      const zoom = futureBox(scene, [...now, ...truths.flat(), ...forecasts.flatMap(f => f.modes.flat(2))]);
       if (zoom) [cx, cy, half] = zoom;
     }
     const scale = 2 * half / SIZE; // metres per pixel
@@ -192,41 +196,53 @@
       line(agents, track, { stroke: COLORS.agent, "stroke-width": 1.1, opacity: 0.8 });
       if (track.length) dot(agents, track[track.length - 1], 2.5, scale, { fill: COLORS.agent });
     }
-    line(world, history, { stroke: COLORS.history, "stroke-width": 2.2, class: "history" });
-    if (history.length) dot(world, history[history.length - 1], 5, scale, { fill: "white", stroke: COLORS.history,
-                                                                          "stroke-width": 1.4 * scale });
+    for (const history of histories) {
+      line(world, history, { stroke: COLORS.history, "stroke-width": 2.2, class: "history" });
+      if (history.length) dot(world, history[history.length - 1], 5, scale, { fill: "white", stroke: COLORS.history,
+                                                                            "stroke-width": 1.4 * scale });
+    }
+    const word = scene.forecasts.some(f => f.w) ? "world" : "mode";
     for (const forecast of forecasts) {
       const run = DATA.runs[forecast.r];
       const group = element("g", { class: "run", "data-run": String(forecast.r) }, world);
-      for (const style of modeStyles(forecast.p)) {
-        const mode = forecast.modes[style.mode];
-        const path = line(group, mode, { stroke: run.color, "stroke-width": style.width, opacity: style.alpha,
-                                          class: style.top ? "mode top" : "mode" });
-        if (path) {
-          const title = element("title", {}, path);
-          title.textContent = `${run.name} · mode ${style.mode} · p ${fmt(style.p, 3)} · final error ` +
-            `${fmt(forecast.fde[style.mode], 2)} m${style.top ? " · most probable" : ""}`;
-        }
-        if (mode.length) {
-          dot(group, mode[mode.length - 1], style.top ? 4 : 2, scale, style.top
-            ? { fill: run.color, stroke: "white", "stroke-width": 1.2 * scale }
-            : { fill: run.color, opacity: style.alpha });
+      for (const style of modeStyles(forecast.p, forecast.best)) {
+        for (const mode of forecast.modes[style.mode]) {
+          const path = line(group, mode, { stroke: run.color, "stroke-width": style.width, opacity: style.alpha,
+                                            class: style.top ? "mode top" : "mode" });
+          if (path) {
+            const title = element("title", {}, path);
+            title.textContent = `${run.name} · ${word} ${style.mode} · p ${fmt(style.p, 3)} · final error ` +
+              `${fmt(forecast.fde[style.mode], 2)} m${style.top ? (forecast.w ? " · the best" : " · most probable") : ""}`;
+          }
+          if (mode.length) {
+            dot(group, mode[mode.length - 1], style.top ? 4 : 2, scale, style.top
+              ? { fill: run.color, stroke: "white", "stroke-width": 1.2 * scale }
+              : { fill: run.color, opacity: style.alpha });
+          }
         }
       }
     }
-    if (truth.length) { // above every forecast, with a white halo
+    if (truths.length) { // above every forecast, with a white halo
       const g = element("g", { class: "truth" }, world);
-      line(g, truth, { stroke: "white", "stroke-width": 4.2 });
-      line(g, truth, { stroke: COLORS.truth, "stroke-width": 2.2 });
-      star(g, truth[truth.length - 1], 8, scale, { fill: COLORS.truth, stroke: "white", "stroke-width": 0.9 * scale });
+      for (const truth of truths) {
+        line(g, truth, { stroke: "white", "stroke-width": 4.2 });
+        line(g, truth, { stroke: COLORS.truth, "stroke-width": 2.2 });
+      }
+      for (const truth of truths) {
+        if (truth.length) star(g, truth[truth.length - 1], 8, scale, { fill: COLORS.truth, stroke: "white",
+                                                                       "stroke-width": 0.9 * scale });
+      }
     }
     element("rect", { x: 0.5, y: 0.5, width: SIZE - 1, height: SIZE - 1, fill: "none", stroke: "#bbbbbb" }, svg);
     scaleBar(svg, 2 * half);
     return svg;
   }
 
+  const SIDE_FIRST = ["minFDE6", "minADE6", "MR6"]; // a single-agent scene's first columns, as the worst table's
   function sideTable(scene) {
-    const metrics = ["minFDE6", "minADE6", "MR6", "minFDE1", "minADE1", "MR1", "brier_minFDE6"];
+    const section = DATA.sections[scene.s] || { metrics: SIDE_FIRST, fde: "minFDE6", forecast: "mode" };
+    const first = section.metrics.filter(m => SIDE_FIRST.includes(m));
+    const metrics = [...first, ...section.metrics.filter(m => !first.includes(m))];
     const head = `<tr><th>run</th>${metrics.map(m => `<th class="num">${m}</th>`).join("")}</tr>`;
     const text = (s) => { const span = document.createElement("span"); span.textContent = s; return span.innerHTML; };
     const rows = scene.forecasts.map(f => {
@@ -238,35 +254,42 @@
     const modes = scene.forecasts.map(f => {
       const run = DATA.runs[f.r];
       const ranked = f.p.map((p, mode) => ({ p, mode })).sort((a, b) => b.p - a.p || a.mode - b.mode);
-      const best = f.fde.indexOf(Math.min(...f.fde.filter(v => v !== null)));
+      const best = f.best !== undefined && f.best !== null ? f.best : f.fde.indexOf(Math.min(...f.fde.filter(v => v !== null)));
       const items = ranked.map(({ p, mode }) => `<tr><td>${mode}</td><td class="num">${fmt(p, 3)}</td>` +
-        `<td class="num">${fmt(f.fde[mode], 2)}</td><td>${mode === best ? "best (minFDE6)" : ""}</td></tr>`).join("");
+        `<td class="num">${fmt(f.fde[mode], 2)}</td><td>${mode === best ? `best (${text(section.fde)})` : ""}</td></tr>`).join("");
+      const word = f.w ? "world" : "mode", error = f.w ? "average final error (m)" : "final error (m)";
       return `<div class="modes" data-run="${f.r}"><h4><span class="swatch" style="background:${run.color}"></span>` +
-        `${text(run.name)}: ${f.p.length} mode${f.p.length === 1 ? "" : "s"}</h4><table class="mini"><thead><tr><th>mode</th><th class="num">` +
-        `probability</th><th class="num">final error (m)</th><th></th></tr></thead><tbody>${items}</tbody></table></div>`;
+        `${text(run.name)}: ${f.p.length} ${text(section.forecast)}${f.p.length === 1 ? "" : "s"}</h4><table class="mini"><thead><tr><th>${word}</th><th class="num">` +
+        `probability</th><th class="num">${error}</th><th></th></tr></thead><tbody>${items}</tbody></table></div>`;
     }).join("");
-    const missing = DATA.runs.map((r, i) => i).filter(i => !scene.forecasts.some(f => f.r === i))
-      .map(i => text(DATA.runs[i].name));
+    const mine = section.runs || DATA.runs.map(r => r.name);
+    const missing = DATA.runs.map((r, i) => i).filter(i => mine.includes(DATA.runs[i].name) &&
+      !scene.forecasts.some(f => f.r === i)).map(i => text(DATA.runs[i].name));
     return `<table class="mini drill-metrics"><thead>${head}</thead><tbody>${rows}</tbody></table>` +
       (missing.length ? `<p class="note">No forecast of this scenario from ${missing.join(", ")}.</p>` : "") +
-      modes + `<p class="note">Draw it as a figure: <code>fmae viz scenario --scenario ${text(scene.id)}</code></p>`;
+      modes + `<p class="note">Draw it as a figure: <code>fmae viz scenario --scenario ${text(scene.id)}` +
+      `${mine.map(name => ` --run ${text(name)}`).join("")}</code></p>`;
   }
 
-  function showScene(id) {
-    const scene = DATA.scenes[id];
-    document.getElementById("drill-id").textContent = id;
+  function showScene(key) {
+    const scene = DATA.scenes[key];
+    document.getElementById("drill-id").textContent = scene ? scene.id : key;
     const meta = document.getElementById("drill-meta");
     if (!scene) {
       meta.textContent = "its scene is not in this page (--drill-rows): draw it with fmae viz scenario";
       drillScene.replaceChildren();
       drillSide.replaceChildren();
     } else {
+      const tracks = scene.scored ? `${scene.scored.length + 1} scored tracks` : "";
       meta.textContent = [scene.rank ? `#${scene.rank} worst` : "", scene.city, scene.type, scene.trajectory,
-                          `source ${scene.source}`, `focal track ${scene.focal}`].filter(Boolean).join(" · ");
+                          `source ${scene.source}`, `focal track ${scene.focal}`, tracks].filter(Boolean).join(" · ");
       drillScene.replaceChildren(drawScene(scene));
       drillSide.innerHTML = sideTable(scene);
+      for (const label of document.querySelectorAll(".drill .run-toggles label[data-section]")) {
+        label.hidden = label.dataset.section !== String(scene.s); // the toggles of the scene's section
+      }
     }
-    box.dataset.scenario = id;
+    box.dataset.scenario = key;
     applyToggles();
   }
   function openDrill(id, sequence) {
@@ -282,26 +305,32 @@
     at = (at + by + order.length) % order.length;
     showScene(order[at]);
   }
-  function visibleWorstIds() {
-    return worstTable ? Array.from(worstTable.tBodies[0].rows).filter(r => !r.hidden && r.classList.contains("drill-row"))
-      .map(r => r.dataset.scenario) : [];
-  }
-  if (worstTable) {
-    worstTable.tBodies[0].addEventListener("click", (event) => {
+  for (const table of worstTables) {
+    const prefix = prefixOf(table);
+    const visibleRows = () => Array.from(table.tBodies[0].rows)
+      .filter(r => !r.hidden && r.classList.contains("drill-row")).map(r => prefix + r.dataset.scenario);
+    table.tBodies[0].addEventListener("click", (event) => {
       const row = event.target.closest("tr.drill-row");
-      if (row && !window.getSelection().toString()) openDrill(row.dataset.scenario, visibleWorstIds());
+      if (row && !window.getSelection().toString()) openDrill(prefix + row.dataset.scenario, visibleRows());
     });
-    worstTable.tBodies[0].addEventListener("keydown", (event) => {
+    table.tBodies[0].addEventListener("keydown", (event) => {
       const row = event.target.closest("tr.drill-row");
-      if (row && event.key === "Enter") openDrill(row.dataset.scenario, visibleWorstIds());
+      if (row && event.key === "Enter") openDrill(prefix + row.dataset.scenario, visibleRows());
     });
   }
-  const cardId = (card) => card.id.slice("scenario-".length); // a card's id: scenario-<its scenario id>
-  const cards = Array.from(document.querySelectorAll("figure.card[id^='scenario-']"));
-  for (const card of cards) {
-    card.addEventListener("click", (event) => {
-      if (event.target.tagName === "IMG") openDrill(cardId(card), cards.map(cardId));
-    });
+  // a card's id: its section's prefix, then scenario-<its scenario id>; its scene's key: the prefix and the id
+  const cardKey = (card) => {
+    const prefix = prefixOf(card.closest(".gallery"));
+    return prefix + card.id.slice(prefix.length + "scenario-".length);
+  };
+  for (const gallery of document.querySelectorAll(".gallery")) {
+    const cards = Array.from(gallery.querySelectorAll("figure.card[id*='scenario-']"));
+    const section = Array.from((gallery.closest(".task") || document).querySelectorAll("figure.card[id*='scenario-']"));
+    for (const card of cards) {
+      card.addEventListener("click", (event) => {
+        if (event.target.tagName === "IMG") openDrill(cardKey(card), section.map(cardKey));
+      });
+    }
   }
   box.addEventListener("click", (event) => { if (event.target === box) closeDrill(); });
   document.getElementById("drill-close").addEventListener("click", closeDrill);

@@ -207,27 +207,28 @@ def world_label(forecast: Forecast, world: int, fde: str) -> str:
     return label
 
 
-def _draw_worlds(ax: "Axes", forecast: Forecast, fde: str, thumb: bool) -> list["Artist"]:
-    """Each joint world as one group of lines across every track it forecasts, in the world's colour,
-    an end dot per track (white-rimmed and larger on the best world); returns a legend handle per world,
-    the most probable first, each with gid world:RUN:K."""
+def _draw_worlds(ax: "Axes", forecast: Forecast, fde: str, thumb: bool, color: str | None = None) -> list["Artist"]:
+    """Each joint world as one group of lines across every track it forecasts, in the world's colour (or
+    every world in `color`, the run's, when several runs share the panel: opacity and width then tell the
+    worlds apart), an end dot per track (white-rimmed and larger on the best world); returns a legend handle
+    per world, the most probable first, each with gid world:RUN:K."""
     from matplotlib.collections import LineCollection  # lazy: matplotlib: only when a figure is drawn
     from matplotlib.lines import Line2D  # lazy: matplotlib: only when a figure is drawn
 
     for world, width, alpha, best in world_styles(forecast, thumb):
-        color, paths = world_color(world), forecast.paths[:, world]
+        shade, paths = color or world_color(world), forecast.paths[:, world]
         z = FORECAST_Z + (0.5 if best else 0)
-        ax.add_collection(LineCollection(list(paths), colors=color, linewidths=width, alpha=alpha, zorder=z,
+        ax.add_collection(LineCollection(list(paths), colors=shade, linewidths=width, alpha=alpha, zorder=z,
                                          capstyle="round", gid=f"world:{forecast.run}:{world}"))
         ends = paths[:, -1]
         if best:
-            ax.scatter(ends[:, 0], ends[:, 1], s=22 if thumb else 48, color=color, edgecolors="white",
+            ax.scatter(ends[:, 0], ends[:, 1], s=22 if thumb else 48, color=shade, edgecolors="white",
                        linewidths=0.8 if thumb else 1.2, zorder=z, gid=f"best:{forecast.run}:{world}")
         else:
-            ax.scatter(ends[:, 0], ends[:, 1], s=5 if thumb else 10, color=color, alpha=alpha, zorder=z,
+            ax.scatter(ends[:, 0], ends[:, 1], s=5 if thumb else 10, color=shade, alpha=alpha, zorder=z,
                        linewidths=0, gid=f"end:{forecast.run}")
     order = sorted(range(len(forecast.probability)), key=lambda k: (-float(forecast.probability[k]), k))
-    return [Line2D([], [], color=world_color(k), lw=2.6 if k == forecast.best else 1.6, marker="o",
+    return [Line2D([], [], color=color or world_color(k), lw=2.6 if k == forecast.best else 1.6, marker="o",
                    ms=5 if k == forecast.best else 3, mec="white" if k == forecast.best else None,
                    gid=f"world:{forecast.run}:{k}", label=world_label(forecast, k, fde)) for k in order]
 
@@ -284,7 +285,8 @@ def _inset_corner(ax: "Axes", scene: Scene, view: tuple[float, float, float, flo
     return [best[0], best[1], INSET_SIZE, INSET_SIZE]
 
 
-def _draw_layers(ax: "Axes", scene: Scene, thumb: bool, colors: Mapping[str, str]) -> list["Artist"]:
+def _draw_layers(ax: "Axes", scene: Scene, thumb: bool, colors: Mapping[str, str],
+                 run_worlds: bool = False) -> list["Artist"]:
     from matplotlib.lines import Line2D  # lazy: matplotlib: only when a figure is drawn
 
     draw_lanes(ax, scene, thumb)
@@ -297,10 +299,10 @@ def _draw_layers(ax: "Axes", scene: Scene, thumb: bool, colors: Mapping[str, str
         handles.append(Line2D([], [], color=TRUTH_COLOR, lw=2.2, marker="*", ms=9, gid="truth",
                               label=f"ground truth{whose} (6 s), drawn above the forecasts"))
     for forecast in scene.forecasts:
-        if scene.task.joint:  # one colour per world: the run is named by the panel
-            handles += _draw_worlds(ax, forecast, scene.task.figure_metrics[1], thumb)
-            continue
         color = colors.get(forecast.run) or colors_in_order([*colors, forecast.run])[forecast.run]
+        if scene.task.joint:  # one colour per world, the run named by the panel; or every world in the run's
+            handles += _draw_worlds(ax, forecast, scene.task.figure_metrics[1], thumb, color if run_worlds else None)
+            continue
         _draw_forecast(ax, forecast, color, thumb)
         handles.append(Line2D([], [], color=color, lw=2.4, marker="o", ms=5, gid=f"run:{forecast.run}",
                               label=forecast_label(forecast, scene.task)))
@@ -321,7 +323,7 @@ def frame_axes(ax: "Axes", view: tuple[float, float, float, float], fontsize: fl
 
 
 def _add_inset(ax: "Axes", scene: Scene, view: tuple[float, float, float, float],
-               colors: Mapping[str, str]) -> None:
+               colors: Mapping[str, str], run_worlds: bool = False) -> None:
     """A zoom on the future when it is small in the view, so a stop or a slow turn stays readable."""
     region = future_region(scene)
     if region is None:
@@ -334,7 +336,7 @@ def _add_inset(ax: "Axes", scene: Scene, view: tuple[float, float, float, float]
     half = max(size / 2 + INSET_MARGIN_M, INSET_MIN_EXTENT_M / 2)
     zoom = (center[0] - half, center[0] + half, center[1] - half, center[1] + half)
     inset = ax.inset_axes(_inset_corner(ax, scene, view))
-    _draw_layers(inset, scene, False, colors)
+    _draw_layers(inset, scene, False, colors, run_worlds)
     frame_axes(inset, zoom, fontsize=7)
     inset.set_title(f"zoom ×{extent / (2 * half):.0f}: the next 6 s", fontsize=7, loc="left", pad=2)
     for spine in inset.spines.values():
@@ -343,19 +345,21 @@ def _add_inset(ax: "Axes", scene: Scene, view: tuple[float, float, float, float]
 
 
 def draw_scene(ax: "Axes", scene: Scene, thumb: bool = False, runs: list[str] | None = None,
-               colors: Mapping[str, str] | None = None) -> list["Artist"]:
+               colors: Mapping[str, str] | None = None, run_worlds: bool = False) -> list["Artist"]:
     """Draws `scene` on `ax` (equal scale, square window, scale bar); returns the legend handles,
     each with a gid saying what it stands for: focal (the tracks forecast), agents, truth, and run:NAME
     per single-agent run or world:NAME:K per joint world of a multi-agent run.
 
     `colors`: each run's colour (`fmae_eval.viz.colors.run_colors`, the same in every figure of
     one database); without it, the palette in the order of `runs` (default: the scene's forecasts).
+    `run_worlds`: a multi-agent run's joint worlds all in the run's colour (opacity by probability, the best
+    world thickest), for several runs in one picture (the report's gallery); else one colour per world.
     """
     if colors is None:
         colors = colors_in_order(runs if runs is not None else [f.run for f in scene.forecasts])
-    handles = _draw_layers(ax, scene, thumb, colors)
+    handles = _draw_layers(ax, scene, thumb, colors, run_worlds)
     view = scene_view(scene)
     frame_axes(ax, view, fontsize=6 if thumb else 8)
     if not thumb:
-        _add_inset(ax, scene, view, colors)
+        _add_inset(ax, scene, view, colors, run_worlds)
     return handles

@@ -76,12 +76,14 @@ def _joint_figure(scene: Scene, size_in: float) -> "Figure":
 
 
 def scene_panel(scene: Scene, runs: Sequence[str] | None = None, size_in: float = 4.0,
-                colors: Mapping[str, str] | None = None) -> "Figure":
-    """The scene alone (no title, no legend): a gallery picture whose caption lives beside it."""
+                colors: Mapping[str, str] | None = None, run_worlds: bool = False) -> "Figure":
+    """The scene alone (no title, no legend): a gallery picture whose caption lives beside it;
+    `run_worlds`: a multi-agent run's worlds in the run's colour (`draw_scene`)."""
     with styled():
         fig = new_figure(size_in, size_in)
         fig.get_layout_engine().set(w_pad=0.02, h_pad=0.02)
-        draw_scene(fig.add_subplot(), scene, runs=list(runs) if runs is not None else None, colors=colors)
+        draw_scene(fig.add_subplot(), scene, runs=list(runs) if runs is not None else None, colors=colors,
+                   run_worlds=run_worlds)
     return fig
 
 
