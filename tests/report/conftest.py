@@ -2,10 +2,11 @@
 ground truth) with the constant-velocity run `cv` and two runs whose six modes fan out around the ground
 truth, `scratch` (wide) and `pretrain+finetune` (narrow, its name a character that needs escaping in a
 selector), their probabilities rising with the mode; `scratch` lacks one scenario, so the report compares
-the runs on the others."""
+the runs on the others. `mixed_db` adds multi-agent runs to a copy of it."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,8 @@ import pytest
 from fmae_eval import api
 from fmae_eval.database.db import connect
 from fmae_eval.predict.store import RunInfo, predictions_table, write_run
+from fmae_eval.tasks import MULTI_AGENT
+from tests.multiagent.helpers import noisy_worlds, scored_scenes, write_joint_run
 
 FAN_RUNS = {"scratch": 1.0, "pretrain+finetune": 0.4}  # run -> the fan's spread
 SCENARIOS = 14
@@ -48,4 +51,25 @@ def finding_db(synthetic_datasets, tmp_path_factory: pytest.TempPathFactory) -> 
     api.predict(db, "cv", cv=True)
     for i, (run, spread) in enumerate(FAN_RUNS.items()):
         fan_run(db, run, spread, skip=1 if i == 0 else 0)
+    return db
+
+
+MA_RUNS = ("cv-ma", "worlds")  # the multi-agent runs of `mixed_db`
+MA_WORLDS = 6
+
+
+@pytest.fixture(scope="session")
+def mixed_db(finding_db: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`finding_db` (copied) with two multi-agent runs beside its single-agent ones: `cv-ma`, the
+    constant-velocity baseline of every scored track, and `worlds`, six seeded joint worlds around the scored
+    tracks' ground truth (the multi-agent tests' writer)."""
+    db = tmp_path_factory.mktemp("report_mixed") / "fmae.duckdb"
+    shutil.copy(finding_db, db)
+    api.predict(db, MA_RUNS[0], cv=True, task=MULTI_AGENT)
+    con = connect(db)
+    try:
+        scenes = scored_scenes(con)
+        write_joint_run(con, MA_RUNS[1], scenes, noisy_worlds(scenes, seed=3, modes=MA_WORLDS))
+    finally:
+        con.close()
     return db
