@@ -55,6 +55,9 @@ def report(db: str | Path | Database, runs: Sequence[str], out: str | Path, *, c
     `baseline`: the run every difference is to (default: the first constant-velocity run of `runs`, by
     runs.kind, else the first run); `focus`: the run whose worst scenarios are shown (default: the first
     run that is not the baseline; the only run when there is one). The page states both.
+    Runs of several tasks (runs.task) make one part of the page per task (fmae_eval/report/sections.py),
+    each with its own roles (`baseline` and `focus` apply to the part of the run they name), its task's
+    metrics, rank metric and scenes.
     `drill_rows`: the worst table's first rows whose scenes the page holds for its drill-down (the gallery's
     always are).
 

@@ -68,6 +68,9 @@ def report(
     drawn (checkboxes hide a run). A click on a worst-table row or a picture opens the scenario: its map,
     every run's modes with their probabilities, the ground truth and each run's metrics.
     Tables sort by a click on their heading; scenario ids can be pasted into `fmae viz scenario`.
+    Multi-agent runs (each run's task is read from the database) get a part of the page of their own,
+    with their task's metrics (AvgMinFDE6, ActorMR6, ...), worst scenarios by AvgMinFDE6 and joint worlds
+    drawn across every scored track; --baseline and --focus apply to the part of the run they name.
     The numbers are those of `fmae metrics --split SLICE --format json`: several runs are compared
     on the scenarios they all scored (the worst table and the gallery too; --own-scenarios: each on
     all of its own, without differences), of those --data-split, --cities and --where choose.
