@@ -57,7 +57,9 @@ class Task:
     Its features:
       feature_table: where its cached features live; feature_version_name: the constant of
         fmae_eval/features/constants.py holding its extractor version (read there when asked, so a
-        bump reaches every reader); packed_features: whether feature packs (trainers/data.py) hold it.
+        bump reaches every reader); packed_features: whether feature packs (trainers/data.py) hold it;
+        scene_on_av: its features are the multi-agent extractor's (fmae_eval/features/multiagent.py): the
+        scene centred on the AV, every scored track (category 2 or 3) kept; False: centred on the focal track.
     The words of its messages:
       qualifier: put before "metrics", "features", "feature version" ("" for the single-agent task,
         whose messages predate tasks); task_flag: what a suggested command line adds to choose it;
@@ -112,6 +114,7 @@ class Task:
     has_model: bool = True
     scenes: bool = True
     actor_metrics: str = ""
+    scene_on_av: bool = False
 
     @property
     def current_step(self) -> int:
@@ -172,20 +175,21 @@ TASKS: dict[str, Task] = {
             forecast_word="joint world", tracks="every scored track", count_columns=("count", "actors"),
             unscored_note=" for every scored track (or lack a scored track's forecast)",
             figure_metrics=("AvgMinADE6", "AvgMinFDE6", "ActorMR6"), rank_metric="AvgMinFDE6",
-            best_forecast_column="best_mode", actor_metrics="joint_scenario_metrics_by_actor",
+            best_forecast_column="best_mode", actor_metrics="joint_scenario_metrics_by_actor", scene_on_av=True,
         ),
         Task(
             WOMD, predictions_table="womd_predictions", ground_truth="womd_ground_truth",
             scenario_metrics="womd_scenario_metrics", metrics_query="womd_metrics", cv_fragment="womd_cv_forecasts",
-            joint=False, submission_layout="womd", model_kind="", ensembles=False, feature_table="",
-            feature_version_name="", packed_features=False, qualifier="WOMD", task_flag=f" --task {WOMD}",
+            joint=False, submission_layout="womd", model_kind="womd", ensembles=False,
+            feature_table="scenario_features_womd", feature_version_name="WOMD_FEATURE_VERSION", packed_features=False, qualifier="WOMD", task_flag=f" --task {WOMD}",
             forecast_word="mode", tracks="every track to predict",
             count_columns=("count", "tracks"),
             unscored_note=" for a track to predict (or lack a track's forecast)",
             history_steps=WOMD_HISTORY_NUM_TIMESTEPS, future_steps=WOMD_FUTURE_NUM_TIMESTEPS,
             figure_metrics=("minADE_8s", "minFDE_8s", "MR_8s"), rank_metric="minFDE_8s",
             best_forecast_column=None,
-            truth_table="womd_ground_truth", truth_rows="womd_ground_truth", intervals=False, has_model=False, scenes=False,
+            truth_table="womd_ground_truth", truth_rows="womd_ground_truth", intervals=False, scenes=False,
+            scene_on_av=True,
         ),
     )
 }

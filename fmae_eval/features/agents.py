@@ -7,12 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fmae_eval.constants import (
-    AV2_CURRENT_TIMESTEP_INDEX,
-    AV2_HISTORY_NUM_TIMESTEPS,
-    AV2_SCENARIO_NUM_TIMESTEPS,
-    XY,
-)
+from fmae_eval.constants import XY
 from fmae_eval.features.constants import (
     COMBINED_TYPE,
     FIRST_NO_FUTURE_TYPE,
@@ -20,6 +15,7 @@ from fmae_eval.features.constants import (
 )
 from fmae_eval.features.fetch import AgentRows
 from fmae_eval.features.lanes import LaneFeatures, to_local
+from fmae_eval.features.sample import AV2_LAYOUT
 
 
 @dataclass(frozen=True)
@@ -43,27 +39,32 @@ def _wrap_angle(angle: np.ndarray) -> np.ndarray:
     return np.mod(angle + math.pi, 2.0 * math.pi) - math.pi
 
 
-def agent_features(rows: AgentRows, origin: np.ndarray, theta: np.ndarray) -> AgentFeatures:
+def agent_features(rows: AgentRows, origin: np.ndarray, theta: np.ndarray,
+                   steps: tuple[int, int] = AV2_LAYOUT) -> AgentFeatures:
     """Local-frame tracks of every candidate agent (before the lane-distance drop rule).
 
-    origin: (S, 2) world origin per scene; theta: (S,) focal heading per scene.
+    origin: (S, 2) world origin per scene; theta: (S,) focal heading per scene; steps: the task's
+    (history, future) steps (Argoverse 2's 50 + 60, WOMD's 11 + 80), the current step the last of the history.
     """
+    history_steps = steps[0]
+    current = history_steps - 1
+    total = steps[0] + steps[1]
     num_agents = len(rows.agent_scene)
-    cell = rows.row_agent * AV2_SCENARIO_NUM_TIMESTEPS + rows.row_step
-    rows_per_cell = np.bincount(cell, minlength=num_agents * AV2_SCENARIO_NUM_TIMESTEPS)
-    duplicate_scenes = np.unique(rows.agent_scene[np.flatnonzero(rows_per_cell > 1) // AV2_SCENARIO_NUM_TIMESTEPS])
+    cell = rows.row_agent * total + rows.row_step
+    rows_per_cell = np.bincount(cell, minlength=num_agents * total)
+    duplicate_scenes = np.unique(rows.agent_scene[np.flatnonzero(rows_per_cell > 1) // total])
 
     scene = rows.agent_scene[rows.row_agent]
-    observed = (rows_per_cell > 0).reshape(num_agents, AV2_SCENARIO_NUM_TIMESTEPS)
-    positions = np.zeros((num_agents * AV2_SCENARIO_NUM_TIMESTEPS, XY))
+    observed = (rows_per_cell > 0).reshape(num_agents, total)
+    positions = np.zeros((num_agents * total, XY))
     positions[cell] = to_local(rows.row_xy, origin[scene], theta[scene])
-    angles = np.zeros(num_agents * AV2_SCENARIO_NUM_TIMESTEPS)
+    angles = np.zeros(num_agents * total)
     angles[cell] = _wrap_angle(rows.row_heading - theta[scene])
-    speed = np.zeros(num_agents * AV2_SCENARIO_NUM_TIMESTEPS)
+    speed = np.zeros(num_agents * total)
     speed[cell] = np.sqrt(rows.row_velocity[:, 0] ** 2 + rows.row_velocity[:, 1] ** 2)
-    positions = positions.reshape(num_agents, AV2_SCENARIO_NUM_TIMESTEPS, XY)
-    angles = angles.reshape(num_agents, AV2_SCENARIO_NUM_TIMESTEPS)
-    speed = speed.reshape(num_agents, AV2_SCENARIO_NUM_TIMESTEPS)
+    positions = positions.reshape(num_agents, total, XY)
+    angles = angles.reshape(num_agents, total)
+    speed = speed.reshape(num_agents, total)
 
     # object type and category of each track's first row in the source file
     first_row = np.full(num_agents, np.iinfo(np.int64).max)
@@ -78,26 +79,26 @@ def agent_features(rows: AgentRows, origin: np.ndarray, theta: np.ndarray) -> Ag
     combined = np.asarray(COMBINED_TYPE)[type_index]
 
     padding = ~observed
-    no_future = (type_index >= FIRST_NO_FUTURE_TYPE) | padding[:, AV2_CURRENT_TIMESTEP_INDEX]
-    padding[no_future, AV2_HISTORY_NUM_TIMESTEPS:] = True
+    no_future = (type_index >= FIRST_NO_FUTURE_TYPE) | padding[:, current]
+    padding[no_future, history_steps:] = True
 
-    history, history_pad = positions[:, :AV2_HISTORY_NUM_TIMESTEPS], padding[:, :AV2_HISTORY_NUM_TIMESTEPS]
+    history, history_pad = positions[:, :history_steps], padding[:, :history_steps]
     both_seen = ~(history_pad[:, 1:] | history_pad[:, :-1])
-    x = np.zeros((num_agents, AV2_HISTORY_NUM_TIMESTEPS, XY))
+    x = np.zeros((num_agents, history_steps, XY))
     x[:, 1:] = np.where(both_seen[..., None], history[:, 1:] - history[:, :-1], 0.0)
-    velocity_diff = np.zeros((num_agents, AV2_HISTORY_NUM_TIMESTEPS))
-    history_speed = speed[:, :AV2_HISTORY_NUM_TIMESTEPS]
+    velocity_diff = np.zeros((num_agents, history_steps))
+    history_speed = speed[:, :history_steps]
     velocity_diff[:, 1:] = np.where(both_seen, history_speed[:, 1:] - history_speed[:, :-1], 0.0)
-    now = positions[:, AV2_CURRENT_TIMESTEP_INDEX : AV2_CURRENT_TIMESTEP_INDEX + 1]
-    future_seen = ~padding[:, AV2_HISTORY_NUM_TIMESTEPS:] & ~padding[:, AV2_CURRENT_TIMESTEP_INDEX : AV2_CURRENT_TIMESTEP_INDEX + 1]
-    y = np.where(future_seen[..., None], positions[:, AV2_HISTORY_NUM_TIMESTEPS:] - now, 0.0)
+    now = positions[:, current : current + 1]
+    future_seen = ~padding[:, history_steps:] & ~padding[:, current : current + 1]
+    y = np.where(future_seen[..., None], positions[:, history_steps:] - now, 0.0)
 
     return AgentFeatures(
         x=x,
         y=y,
         attr=np.stack([type_index, category, combined], axis=1).astype(np.uint8),
         positions=history,
-        centers=positions[:, AV2_CURRENT_TIMESTEP_INDEX],
+        centers=positions[:, current],
         angles=angles,
         velocity=speed,
         velocity_diff=velocity_diff,

@@ -60,6 +60,10 @@ MULTIAGENT_FEATURE_VERSION: Final[int] = 1
 """Version of the multi-agent extractor (its own counter and cache table): bump on any change of
 what multi-agent features hold; a single-agent change that reaches them (shared code) bumps both."""
 
+WOMD_FEATURE_VERSION: Final[int] = 1
+"""Version of the WOMD task's features (the multi-agent extractor on WOMD's 11 + 80 steps, its own
+cache table ``scenario_features_womd``): bump on any change of what they hold."""
+
 SCORED_CATEGORY_MIN: Final[int] = AV2_SCORED_CATEGORY_MIN  # the tracks the multi-agent task scores: category 2, 3
 
 AV_TRACK_ID: Final[str] = "AV"
@@ -91,6 +95,11 @@ class FeatureTask:
     def version_name(self) -> str:
         """The constant of this module holding the task's extractor version."""
         return self.task.feature_version_name
+
+    @property
+    def steps(self) -> tuple[int, int]:
+        """(history, future): the task's step layout, the shapes of its samples' tensors."""
+        return self.task.history_steps, self.task.future_steps
 
     @property
     def version(self) -> int:

@@ -25,7 +25,7 @@ from fmae_eval.database.db import Database
 from fmae_eval.database.transaction import registered
 from fmae_eval.features import constants
 from fmae_eval.features.cache import split_scenario_ids
-from fmae_eval.features.sample import FeatureError, decode_tensors, make_sample
+from fmae_eval.features.sample import AV2_LAYOUT, FeatureError, decode_tensors, make_sample
 from fmae_eval.tasks import SINGLE_AGENT
 
 _IDS = "_fmae_feature_read_ids"
@@ -130,6 +130,7 @@ class CachedFeatures:
     offsets: np.ndarray  # (S + 1,) byte offsets into buffer
     buffer: np.ndarray  # uint8
     skipped_failed: list[str]  # scenarios left out because they cannot be featurised (split reads)
+    steps: tuple[int, int] = AV2_LAYOUT  # (history, future) steps of the task's samples
 
     def __len__(self) -> int:
         return len(self.scenario_ids)
@@ -137,12 +138,14 @@ class CachedFeatures:
     def sample(self, i: int) -> dict[str, Any]:
         """Sample `i` as the model contract's dict (tensors decoded from the buffer)."""
         blob = self.buffer[self.offsets[i] : self.offsets[i + 1]]
-        tensors = decode_tensors(blob, int(self.num_agents[i]), int(self.num_lanes[i]), self.scenario_ids[i])
+        tensors = decode_tensors(blob, int(self.num_agents[i]), int(self.num_lanes[i]), self.scenario_ids[i],
+                                 self.steps)
         return make_sample(tensors, scenario_id=self.scenario_ids[i], city=self.cities[i], track_ids=self.track_ids[i],
                            origin_xy=(float(self.origin[i, 0]), float(self.origin[i, 1])), theta=float(self.theta[i]))
 
 
-def _cached_from_table(table: pa.Table, keep: list[int], skipped: list[str]) -> CachedFeatures:
+def _cached_from_table(table: pa.Table, keep: list[int], skipped: list[str],
+                       steps: tuple[int, int] = AV2_LAYOUT) -> CachedFeatures:
     table = table.take(pa.array(keep, pa.int64()))
     blobs = table.column("tensors").cast(pa.large_binary()).combine_chunks()
     _, offsets_buffer, data_buffer = blobs.buffers()
@@ -163,6 +166,7 @@ def _cached_from_table(table: pa.Table, keep: list[int], skipped: list[str]) -> 
         offsets=offsets - offsets[0] if len(offsets) else np.zeros(1, np.int64),
         buffer=data[offsets[0] : offsets[-1]] if len(offsets) else data,
         skipped_failed=skipped,
+        steps=steps,
     )
 
 
@@ -182,7 +186,7 @@ def read_cached(source: Source, scenario_ids: Sequence[str] | None = None, split
     keep = _check(rows, skip_failed=scenario_ids is None, db_hint=_db_hint(source), spec=spec)
     kept = set(keep)
     skipped = [r["scenario_id"] for i, r in enumerate(rows) if i not in kept]
-    return _cached_from_table(table, keep, skipped)
+    return _cached_from_table(table, keep, skipped, spec.steps)
 
 
 def load_features(source: Source, scenario_ids: Sequence[str] | None = None,
@@ -246,7 +250,7 @@ class FeatureDataset(torch.utils.data.Dataset):
         table = _query(self._connection(), ids, f"{_META}, f.tensors", self.spec)
         rows = table.drop_columns(["tensors", "track_ids"]).to_pylist()
         keep = _check(rows, skip_failed=False, db_hint=str(self.db), spec=self.spec)
-        cached = _cached_from_table(table, keep, [])
+        cached = _cached_from_table(table, keep, [], self.spec.steps)
         return [cached.sample(i) for i in range(len(cached))]
 
     def close(self) -> None:

@@ -84,19 +84,22 @@ def extract_batch(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],
     read-only connection. Never raises for one bad scenario: it comes back as a FeatureFailure.
     `ranges` (from `fetch.storage_ranges`, computed once for many batches) lets every scan skip
     the row groups that hold none of the batch's scenarios. `task` "multi-agent" gives the
-    multi-agent task's features (fmae_eval/features/multiagent.py says what differs).
+    multi-agent task's features (fmae_eval/features/multiagent.py says what differs); "womd" those of the
+    WOMD task: the multi-agent rules on WOMD's 11 + 80 steps (the task's ``scene_on_av``, ``history_steps``,
+    ``future_steps``).
     """
-    joint = feature_task(task).task.joint  # every scored track, the scene around the AV
+    spec = feature_task(task)
+    joint = spec.task.scene_on_av  # every scored track, the scene around the AV
     ids = list(scenario_ids)
     if not ids:
         return [], []
-    scenes, failures = fetch_scenes(con, ids, ranges, joint)
+    scenes, failures = fetch_scenes(con, ids, ranges, joint, spec.steps)
     num_scenes = len(scenes.scenario_ids)
     if num_scenes == 0:
         return [], failures
     agent_rows, lane_rows = fetch_rows(con, scenes, ranges, joint)
     lanes = lane_features(lane_rows, scenes.origin, scenes.theta, num_scenes)
-    agents = agent_features(agent_rows, scenes.origin, scenes.theta)
+    agents = agent_features(agent_rows, scenes.origin, scenes.theta, spec.steps)
     always = scored_mask(agents.attr) if joint else None
     keep = near_lane_mask(agents.centers, agent_rows.agent_scene, agent_rows.agent_starts, lanes, always)
 

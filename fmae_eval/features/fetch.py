@@ -26,8 +26,6 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from fmae_eval.constants import (
-    AV2_CURRENT_TIMESTEP_INDEX,
-    AV2_SCENARIO_NUM_TIMESTEPS,
     CENTERLINE_NUM_POINTS,
     XY,
 )
@@ -41,7 +39,7 @@ from fmae_eval.features.constants import (
     SCORED_CATEGORY_MIN,
     UNKNOWN_INDEX,
 )
-from fmae_eval.features.sample import FeatureFailure
+from fmae_eval.features.sample import AV2_LAYOUT, FeatureFailure
 
 _IDS = "_fmae_feature_ids"
 _SCENES = "_fmae_feature_scenes"
@@ -55,9 +53,9 @@ def _case(column: str, mapping: dict[str, int]) -> str:
     return f"(case {column} {whens} else {UNKNOWN_INDEX} end)::tinyint"
 
 
-def _scenes_sql() -> str:
+def _scenes_sql(current: int) -> str:
     """One row per requested scenario (two for a duplicated focal row): its steps, the focal state at
-    the current step, and the AV's (count and state, for the multi-agent scene's origin)."""
+    the current step (index `current`), and the AV's (count and state, for the multi-agent scene's origin)."""
     return f"""
 with steps as (
     select o.scenario_id, list_sort(list_distinct(list(o.timestep))) as timesteps
@@ -74,16 +72,16 @@ av as (
     group by all
 )
 select i.pos, i.scenario_id, s.scenario_id is not null as present, s.city, s.focal_track_id, s.ingested_at,
-       coalesce(len(st.timesteps), 0) as num_timesteps, st.timesteps[{AV2_CURRENT_TIMESTEP_INDEX + 1}] as now_timestep,
+       coalesce(len(st.timesteps), 0) as num_timesteps, st.timesteps[{current + 1}] as now_timestep,
        coalesce(st.timesteps, []::smallint[]) as timesteps,
        f.position_x as origin_x, f.position_y as origin_y, f.heading as theta,
        coalesce(av.av_rows, 0) as av_rows, av.av_x, av.av_y, av.av_heading
 from {_IDS} i
 left join scenarios s on s.scenario_id = i.scenario_id
 left join steps st on st.scenario_id = i.scenario_id
-left join av on av.scenario_id = i.scenario_id and av.timestep = st.timesteps[{AV2_CURRENT_TIMESTEP_INDEX + 1}]
+left join av on av.scenario_id = i.scenario_id and av.timestep = st.timesteps[{current + 1}]
 left join object_states f
-    on f.scenario_id = i.scenario_id and f.track_id = s.focal_track_id and f.timestep = st.timesteps[{AV2_CURRENT_TIMESTEP_INDEX + 1}]
+    on f.scenario_id = i.scenario_id and f.track_id = s.focal_track_id and f.timestep = st.timesteps[{current + 1}]
    and f.rowid between $object_lo and $object_hi
 order by i.pos
 """
@@ -195,6 +193,7 @@ class Scenes:
     theta: np.ndarray  # (S,) float64
     timestep_keys: np.ndarray  # sorted (scene, timestep) keys of every scene's distinct timesteps
     timestep_starts: np.ndarray  # (S,) index of each scene's first key
+    current: int = AV2_LAYOUT[0] - 1  # index of the current step among a scene's timesteps
 
 
 @dataclass(frozen=True)
@@ -239,19 +238,20 @@ def _flat(table: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
     return values, pc.list_value_length(column).to_numpy()
 
 
-def _scene_failure(row: dict) -> str | None:
+def _scene_failure(row: dict, steps: tuple[int, int] = AV2_LAYOUT) -> str | None:
+    current, total = steps[0] - 1, steps[0] + steps[1]
     if not row["present"]:
         return "not in the database; ingest it first (`fmae ingest av2 PATH --db DB`)"
     num_steps = row["num_timesteps"]
-    if num_steps <= AV2_CURRENT_TIMESTEP_INDEX:
-        return (f"has {num_steps} distinct timesteps; features need at least {AV2_CURRENT_TIMESTEP_INDEX + 1} "
-                f"(the current step is index {AV2_CURRENT_TIMESTEP_INDEX}); re-ingest the complete scenario or leave it out")
-    if num_steps > AV2_SCENARIO_NUM_TIMESTEPS:
-        return (f"has {num_steps} distinct timesteps; features hold at most {AV2_SCENARIO_NUM_TIMESTEPS}; "
-                "cut the log into 110-step windows when ingesting it")
+    if num_steps <= current:
+        return (f"has {num_steps} distinct timesteps; features need at least {current + 1} "
+                f"(the current step is index {current}); re-ingest the complete scenario or leave it out")
+    if num_steps > total:
+        return (f"has {num_steps} distinct timesteps; features hold at most {total}; "
+                f"cut the log into {total}-step windows when ingesting it")
     if row["origin_x"] is None:
         return (f"focal track {row['focal_track_id']} has no state at the current step (timestep "
-                f"{row['now_timestep']}, index {AV2_CURRENT_TIMESTEP_INDEX}), so there is no origin; "
+                f"{row['now_timestep']}, index {current}), so there is no origin; "
                 "check the scenario's focal_track_id or leave the scenario out")
     return None
 
@@ -268,14 +268,16 @@ def _centre_on_av(row: dict) -> str | None:
 
 
 def fetch_scenes(con: duckdb.DuckDBPyConnection, scenario_ids: list[str],
-                 ranges: StorageRanges | None = None, joint: bool = False) -> tuple[Scenes, list[FeatureFailure]]:
+                 ranges: StorageRanges | None = None, joint: bool = False,
+                 layout: tuple[int, int] = AV2_LAYOUT) -> tuple[Scenes, list[FeatureFailure]]:
     """The scenes of a batch and the scenarios that have none (a FeatureFailure each). The origin is
-    the focal track's current state; ``joint`` (Task.joint): the AV's, where the scenario has an AV track."""
+    the focal track's current state; ``joint`` (Task.scene_on_av): the AV's, where the scenario has an
+    AV track. `layout`: the task's (history, future) steps, the current step the last of the history."""
     ids = pa.table({"scenario_id": pa.array(scenario_ids, pa.string()),
                     "pos": pa.array(np.arange(len(scenario_ids), dtype=np.int32))})
     params = _params(ranges, scenario_ids)
     with registered(con, **{_IDS: ids}):
-        table = con.sql(_scenes_sql(), params={k: params[k] for k in ("object_lo", "object_hi")}).to_arrow_table()
+        table = con.sql(_scenes_sql(layout[0] - 1), params={k: params[k] for k in ("object_lo", "object_hi")}).to_arrow_table()
     meta = table.drop_columns(["timesteps"]).to_pylist()
     pos = _column(table, "pos", np.int64)
     rows_per_pos = np.bincount(pos, minlength=len(scenario_ids))
@@ -288,7 +290,7 @@ def fetch_scenes(con: duckdb.DuckDBPyConnection, scenario_ids: list[str],
             reason = (f"focal track {row['focal_track_id']} has {rows_per_pos[pos[i]]} rows at timestep "
                       f"{row['now_timestep']}; re-ingest the scenario")
         else:
-            reason = _scene_failure(row)
+            reason = _scene_failure(row, layout)
             if reason is None and joint:
                 reason = _centre_on_av(row)
         if reason is None:
@@ -309,12 +311,13 @@ def fetch_scenes(con: duckdb.DuckDBPyConnection, scenario_ids: list[str],
         theta=np.array([meta[g]["theta"] for g in good], dtype=np.float64),
         timestep_keys=keys,
         timestep_starts=np.concatenate([[0], np.cumsum(lengths[good])[:-1]]).astype(np.int64),
+        current=layout[0] - 1,
     )
     return scenes, failures
 
 
 def _scenes_table(scenes: Scenes) -> pa.Table:
-    now = scenes.timestep_keys[scenes.timestep_starts + AV2_CURRENT_TIMESTEP_INDEX] % _TIMESTEP_KEY_SPAN
+    now = scenes.timestep_keys[scenes.timestep_starts + scenes.current] % _TIMESTEP_KEY_SPAN
     return pa.table({
         "scenario_id": pa.array(scenes.scenario_ids, pa.string()),
         "scene": pa.array(np.arange(len(scenes.scenario_ids), dtype=np.int32)),

@@ -21,7 +21,10 @@ import numpy as np
 import torch
 
 from fmae_eval.errors import FmaeError
-from fmae_eval.models.batch import AGENT_FIELDS, LANE_FIELDS, SCENE_FIELDS
+from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_HISTORY_NUM_TIMESTEPS
+from fmae_eval.models.batch import AGENT_FIELDS, LANE_FIELDS, SCENE_FIELDS, agent_fields
+
+AV2_LAYOUT = (AV2_HISTORY_NUM_TIMESTEPS, AV2_FUTURE_NUM_TIMESTEPS)  # (history, future) steps of an AV2 sample
 
 
 @dataclass(frozen=True)
@@ -40,17 +43,18 @@ _NUMPY_DTYPES: dict[torch.dtype, np.dtype] = {
 }
 
 
-def _cache_layout() -> tuple[TensorSpec, ...]:
-    """The sample's tensors (``fmae_eval.models.batch``), wider dtypes first, else in the contract's order."""
+def tensor_layout(steps: tuple[int, int] = AV2_LAYOUT) -> tuple[TensorSpec, ...]:
+    """The sample's tensors (``fmae_eval.models.batch``) for `steps` (history, future; a task's
+    ``history_steps``, ``future_steps``), wider dtypes first, else in the contract's order."""
     specs = [
         TensorSpec(key, per, shape, _NUMPY_DTYPES[dtype])
-        for fields, per in ((AGENT_FIELDS, "agents"), (LANE_FIELDS, "lanes"))
+        for fields, per in ((agent_fields(*steps), "agents"), (LANE_FIELDS, "lanes"))
         for key, (shape, dtype) in fields.items()
     ]
     return tuple(sorted(specs, key=lambda spec: -spec.dtype.itemsize))  # stable: ties keep their order
 
 
-TENSOR_LAYOUT: tuple[TensorSpec, ...] = _cache_layout()
+TENSOR_LAYOUT: tuple[TensorSpec, ...] = tensor_layout()
 TENSOR_KEYS: tuple[str, ...] = tuple(spec.key for spec in TENSOR_LAYOUT)
 AGENT_KEYS: tuple[str, ...] = tuple(AGENT_FIELDS)
 LANE_KEYS: tuple[str, ...] = tuple(LANE_FIELDS)
@@ -72,10 +76,10 @@ class FeatureFailure:
         return f"scenario {self.scenario_id}: {self.error}"
 
 
-def blob_size(num_agents: int, num_lanes: int) -> int:
-    """Bytes of the encoded tensors of a scenario with `num_agents` agents and `num_lanes` lanes."""
+def blob_size(num_agents: int, num_lanes: int, steps: tuple[int, int] = AV2_LAYOUT) -> int:
+    """Bytes of the encoded tensors of a scenario with `num_agents` agents and `num_lanes` lanes (of `steps`)."""
     counts = {"agents": num_agents, "lanes": num_lanes}
-    return sum(counts[s.per] * int(np.prod(s.shape, dtype=np.int64)) * s.dtype.itemsize for s in TENSOR_LAYOUT)
+    return sum(counts[s.per] * int(np.prod(s.shape, dtype=np.int64)) * s.dtype.itemsize for s in tensor_layout(steps))
 
 
 def encode_tensors(arrays: dict[str, np.ndarray]) -> bytes:
@@ -84,10 +88,10 @@ def encode_tensors(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def decode_tensors(blob: memoryview | bytes | np.ndarray, num_agents: int, num_lanes: int,
-                   scenario_id: str) -> dict[str, torch.Tensor]:
-    """Tensors of a cache blob (copies, so callers may modify them)."""
+                   scenario_id: str, steps: tuple[int, int] = AV2_LAYOUT) -> dict[str, torch.Tensor]:
+    """Tensors of a cache blob of a task of `steps` (history, future) (copies, so callers may modify them)."""
     buffer = np.frombuffer(blob, dtype=np.uint8)
-    expected = blob_size(num_agents, num_lanes)
+    expected = blob_size(num_agents, num_lanes, steps)
     if buffer.size != expected:
         raise FeatureError(
             f"scenario {scenario_id}: cached features hold {buffer.size} bytes, expected {expected} for "
@@ -96,7 +100,7 @@ def decode_tensors(blob: memoryview | bytes | np.ndarray, num_agents: int, num_l
     counts = {"agents": num_agents, "lanes": num_lanes}
     out: dict[str, torch.Tensor] = {}
     offset = 0
-    for spec in TENSOR_LAYOUT:
+    for spec in tensor_layout(steps):
         shape = (counts[spec.per], *spec.shape)
         count = int(np.prod(shape, dtype=np.int64))
         array = np.frombuffer(buffer, dtype=spec.dtype, count=count, offset=offset).reshape(shape)

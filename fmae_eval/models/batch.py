@@ -54,23 +54,30 @@ from torch import Tensor
 from fmae_eval.constants import (
     AV2_FUTURE_NUM_TIMESTEPS,
     AV2_HISTORY_NUM_TIMESTEPS,
-    AV2_SCENARIO_NUM_TIMESTEPS,
     CENTERLINE_NUM_POINTS,
     XY,
 )
 from fmae_eval.models.constants import AGENT_ATTR_CHANNELS, LANE_ATTR_CHANNELS
 
-AGENT_FIELDS: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
-    "x": ((AV2_HISTORY_NUM_TIMESTEPS, XY), torch.float32),
-    "y": ((AV2_FUTURE_NUM_TIMESTEPS, XY), torch.float32),
-    "x_attr": ((AGENT_ATTR_CHANNELS,), torch.uint8),
-    "x_positions": ((AV2_HISTORY_NUM_TIMESTEPS, XY), torch.float32),
-    "x_centers": ((XY,), torch.float32),
-    "x_angles": ((AV2_SCENARIO_NUM_TIMESTEPS,), torch.float32),
-    "x_velocity": ((AV2_SCENARIO_NUM_TIMESTEPS,), torch.float32),
-    "x_velocity_diff": ((AV2_HISTORY_NUM_TIMESTEPS,), torch.float32),
-    "x_padding_mask": ((AV2_SCENARIO_NUM_TIMESTEPS,), torch.bool),
-}
+def agent_fields(history: int = AV2_HISTORY_NUM_TIMESTEPS,
+                 future: int = AV2_FUTURE_NUM_TIMESTEPS) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """The per-agent keys of a task whose scenarios have `history` + `future` steps (the current step
+    the last of the history): shape after the leading agent dimension, and dtype. The defaults are
+    Argoverse 2's (50 + 60); a WOMD sample has 11 + 80 (``Task.history_steps``, ``Task.future_steps``)."""
+    return {
+        "x": ((history, XY), torch.float32),
+        "y": ((future, XY), torch.float32),
+        "x_attr": ((AGENT_ATTR_CHANNELS,), torch.uint8),
+        "x_positions": ((history, XY), torch.float32),
+        "x_centers": ((XY,), torch.float32),
+        "x_angles": ((history + future,), torch.float32),
+        "x_velocity": ((history + future,), torch.float32),
+        "x_velocity_diff": ((history,), torch.float32),
+        "x_padding_mask": ((history + future,), torch.bool),
+    }
+
+
+AGENT_FIELDS: dict[str, tuple[tuple[int, ...], torch.dtype]] = agent_fields()
 """Per-agent keys: shape after the leading agent dimension, and dtype."""
 
 LANE_FIELDS: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
@@ -95,11 +102,20 @@ class SampleError(ValueError):
     """A sample does not follow the contract; the message names the scenario and key."""
 
 
+def sample_steps(sample: Mapping[str, Any]) -> tuple[int, int]:
+    """(history, future) steps of a sample or batch, from its ``x`` and ``y`` (Argoverse 2's when it
+    has neither as a tensor, so ``validate_sample`` names the key that is missing)."""
+    x, y = sample.get("x"), sample.get("y")
+    if isinstance(x, Tensor) and isinstance(y, Tensor) and x.ndim >= 2 and y.ndim >= 2:
+        return int(x.shape[-2]), int(y.shape[-2])
+    return AV2_HISTORY_NUM_TIMESTEPS, AV2_FUTURE_NUM_TIMESTEPS
+
+
 def validate_sample(sample: Mapping[str, Any]) -> tuple[int, int]:
     """Check keys, shapes and dtypes; return (num_agents, num_lanes)."""
     name = sample.get("scenario_id", "<unnamed scenario>")
     counts: list[int] = []
-    for fields, what in ((AGENT_FIELDS, "agents"), (LANE_FIELDS, "lanes")):
+    for fields, what in ((agent_fields(*sample_steps(sample)), "agents"), (LANE_FIELDS, "lanes")):
         count: int | None = None
         for key, (shape, dtype) in fields.items():
             value = sample.get(key)
@@ -138,10 +154,13 @@ def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
     if not samples:
         raise ValueError("collate needs at least one sample")
     counts = [validate_sample(s) for s in samples]
+    layouts = {sample_steps(s) for s in samples}
+    if len(layouts) > 1:
+        raise SampleError(f"samples of different step layouts (history, future) {sorted(layouts)} in one batch")
     num_agents = max(n for n, _ in counts)
     num_lanes = max(MIN_BATCH_LANES, max(m for _, m in counts))
     batch: dict[str, Any] = {}
-    for fields, length in ((AGENT_FIELDS, num_agents), (LANE_FIELDS, num_lanes)):
+    for fields, length in ((agent_fields(*layouts.pop()), num_agents), (LANE_FIELDS, num_lanes)):
         for key, (_, dtype) in fields.items():
             fill = True if dtype == torch.bool else 0
             batch[key] = _pad([s[key] for s in samples], length, fill)

@@ -1,0 +1,20 @@
+-- The WOMD task's model (fmae_eval/tasks.py WOMD; docs/womd-task.md "The model"): its cached model
+-- inputs, one row per scenario, the columns of scenario_features kept apart so no task's features mix.
+-- feature_version counts the WOMD extractor's versions (WOMD_FEATURE_VERSION): the multi-agent
+-- extractor's rules on WOMD's 11 + 80 steps (the scene centred on the SDC, track AV, at step 10;
+-- every track to predict, x_attr category 2 or 3, kept), so the tensors have 11 history and 80 future steps.
+create table if not exists scenario_features_womd (
+    scenario_id         varchar primary key,
+    feature_version     integer not null,
+    city                varchar not null,
+    focal_track_id      varchar not null,
+    num_agents          integer not null,
+    num_lanes           integer not null,
+    origin_x            double not null,
+    origin_y            double not null,
+    theta               double not null,
+    track_ids           varchar[] not null,
+    tensors             blob not null,
+    source_ingested_at  timestamp not null,
+    built_at            timestamp not null
+);
