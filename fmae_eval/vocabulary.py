@@ -80,10 +80,11 @@ METRICS: tuple[Metric, ...] = (
            aggregate="sum(missed_actors) / sum(num_tracks)", training=True),
     Metric("AvgBrierMinFDE6", "bFDE6", "AvgBrierMinFDE6 (m)", MULTI_AGENT),
     *(metric for h in ("3s", "5s", "8s") for metric in (  # WOMD's, at each of its horizons (docs/womd-task.md)
-        Metric(f"minADE_{h}", f"ADE@{h}", f"minADE6 at {h} (m)", WOMD),
-        Metric(f"minFDE_{h}", f"FDE@{h}", f"minFDE6 at {h} (m)", WOMD),
+        # training validation computes the three at the last horizon (trainers/womd.py)
+        Metric(f"minADE_{h}", f"ADE@{h}", f"minADE6 at {h} (m)", WOMD, training=h == "8s"),
+        Metric(f"minFDE_{h}", f"FDE@{h}", f"minFDE6 at {h} (m)", WOMD, training=h == "8s"),
         Metric(f"MR_{h}", f"MR@{h}", f"miss rate at {h} (share of tracks without a mode within WOMD's "
-               "speed-scaled thresholds)", WOMD),
+               "speed-scaled thresholds)", WOMD, training=h == "8s"),
         # one value per slice value, from the query's per-group average precision (no interval)
         Metric(f"mAP_{h}", f"mAP@{h}", f"mAP at {h} (WOMD's, over trajectory-type buckets)", WOMD,
                aggregate=f"any_value(ap_{h})"),

@@ -18,7 +18,8 @@ from fmae_eval.database.selection import ScenarioSelection
 from fmae_eval.models.config import ModelConfig, config_to_dict
 from fmae_eval.models.constants import NUM_MODES
 from fmae_eval.models.kinds import MODEL_KINDS, forecasting_kinds, kind_of_config
-from fmae_eval.tasks import MODEL_KIND_TASKS, SINGLE_AGENT
+from fmae_eval.models.sizes import config_steps
+from fmae_eval.tasks import MODEL_KIND_TASKS, SINGLE_AGENT, TASKS, Task
 from trainers.finetune import InitCheckpoint
 
 PHASES = ("pretrain", "finetune", "scratch")
@@ -115,9 +116,12 @@ class TrainConfig:
     @property
     def task(self) -> str:
         """The forecasting task trained: the task of the model kind (multi-agent for a MultiAgentConfig);
-        single-agent, the default, for pre-training (which reads the single-agent features)."""
+        for pre-training the first task whose step layout is the model's (single-agent, the default, for
+        Argoverse 2's, whose features it reads; the WOMD task for WOMD's)."""
         task = MODEL_KIND_TASKS.get(self.model_kind)
-        return SINGLE_AGENT if task is None else task.name
+        if task is None:
+            return pretraining_task(self.model).name
+        return task.name
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict of every setting."""
@@ -143,6 +147,16 @@ class TrainConfig:
         for transient in ("workers", "device", "db", "out", "reference_step"):
             values.pop(transient)
         return json.loads(json.dumps(values))  # tuples -> lists, as read back from config.json
+
+
+def pretraining_task(model: ModelConfig) -> Task:
+    """The task whose scenes a pre-training model of `model`'s step layout reads: the first task with
+    features whose (history_steps, future_steps) are the model's (the single-agent task for Argoverse 2's)."""
+    steps = config_steps(model)
+    for task in TASKS.values():
+        if task.has_model and (task.history_steps, task.future_steps) == steps:
+            return task
+    return TASKS[SINGLE_AGENT]
 
 
 def config_json(config: TrainConfig) -> str:

@@ -28,7 +28,7 @@ from fmae_eval.models.checkpoint import (
 )
 from fmae_eval.models.config import ModelConfig
 from fmae_eval.models.kinds import MODEL_KINDS
-from fmae_eval.models.sizes import PAPER_DROP_PATH
+from fmae_eval.models.sizes import PAPER_DROP_PATH, config_steps, with_steps
 from fmae_eval.tasks import SINGLE_AGENT, get_task
 
 
@@ -61,10 +61,17 @@ def read_init(path: Path, drop_path: float = PAPER_DROP_PATH, task: str = SINGLE
     """Check that ``path`` is a pre-training checkpoint; the forecasting config (multi-agent: the
     multi-agent model's) that fits its encoder."""
     loaded = _read_pretrain(path)
-    fit = MODEL_KINDS[get_task(task).model_kind].for_encoder
+    wanted = get_task(task)
+    steps = config_steps(loaded.info.model_config)
+    if steps != (wanted.history_steps, wanted.future_steps):
+        raise CheckpointError(
+            f"{path}: was pre-trained on scenes of {steps[0]} history + {steps[1]} future steps, but the {task} task's "
+            f"have {wanted.history_steps} + {wanted.future_steps}; pre-train on the task's scenes "
+            f"(`fmae train pretrain --task {task}`)")
+    fit = MODEL_KINDS[wanted.model_kind].for_encoder
     if fit is None:  # cannot happen: every task's kind forecasts (tests/test_tasks.py)
         raise CheckpointError(f"{path}: the {task} task's model cannot be fine-tuned from an encoder")
-    config = fit(loaded.info.model_config.encoder, drop_path)
+    config = with_steps(fit(loaded.info.model_config.encoder, drop_path), *steps)
     return InitCheckpoint(path, loaded.info.source_format, config, loaded)
 
 

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from fmae_eval.metrics import DISPLACEMENT_METRIC_COLUMNS
 from fmae_eval.models.config import ModelConfig
 from fmae_eval.models.kinds import kind_of_config
-from trainers import multiagent
+from trainers import multiagent, womd
 from trainers.losses import LOSS_TERMS, forecast_loss
 from trainers.metrics import MetricSums
 
@@ -119,7 +119,10 @@ MULTIAGENT = Phase("multiagent", multiagent.MULTIAGENT_LOSS_TERMS, multiagent.BE
                    multiagent.validate_multiagent, multiagent.MULTIAGENT_METRIC_COLUMNS, multiagent.finish,
                    line=(("AvgMinADE6", "AvgMinFDE6", "ActorMR6"),))
 
-PHASES: dict[str, Phase] = {p.kind: p for p in (FORECAST, PRETRAIN, MULTIAGENT)}
+WOMD = Phase("womd", multiagent.MULTIAGENT_LOSS_TERMS, womd.BEST_METRIC, multiagent.multiagent_step, womd.validate_womd,
+             womd.WOMD_METRIC_COLUMNS, womd.finish, line=(womd.WOMD_METRIC_COLUMNS,))
+
+PHASES: dict[str, Phase] = {p.kind: p for p in (FORECAST, PRETRAIN, MULTIAGENT, WOMD)}
 """Model kind -> its Phase: one per kind of fmae_eval.models.kinds.MODEL_KINDS (tests/test_tasks.py checks)."""
 
 

@@ -63,12 +63,12 @@ def training_config(phase: str, db: str | Path | Database, out: str | Path, *, n
     ("history-mask-ratio", "masking", "num-modes", ...), each a value or its text; None values keep the
     size's. Raises FmaeError naming the value that the configs refuse.
     """
+    from fmae_eval.models.sizes import with_steps
     from trainers.config import Recipe, TrainConfig
     from trainers.finetune import read_init
     from trainers.variants import apply_variant, parse_value
 
-    if phase != PRETRAIN_KIND:
-        TASKS[task].built("model")  # a task without its model kind cannot be trained for yet
+    TASKS[task].built("model")  # a task without its model kind cannot be trained for yet
     init_checkpoint = None
     if init is not None:
         init_checkpoint = read_init(Path(init), drop_path, task)  # the one read of the file in this run
@@ -76,6 +76,8 @@ def training_config(phase: str, db: str | Path | Database, out: str | Path, *, n
     else:
         model = _sized_model(size, drop_path, PRETRAIN_KIND if phase == PRETRAIN_KIND else TASKS[task].model_kind)
     try:
+        # the step layout is the task's (the pre-training model's too: its scenes are the task's)
+        model = with_steps(model, TASKS[task].history_steps, TASKS[task].future_steps)
         model = _with_training_options(model, bn_real_lanes_only, mae_exclude_padding)
         parsed = {setting: parse_value(setting, value) if isinstance(value, str) else value
                   for setting, value in (settings or {}).items() if value is not None}

@@ -137,9 +137,12 @@ def pretrain(
     reference_step: ReferenceStepOption = False,
     history_mask_ratio: HistoryMaskRatio = 0.5, lane_mask_ratio: LaneMaskRatio = 0.5,
     masking: MaskingOption = Masking.complementary, depth: DepthOption = None, decoder_depth: DecoderDepth = None,
-    loss_weights: LossWeights = "1,1,0.35",
+    loss_weights: LossWeights = "1,1,0.35", task: TaskOption = DEFAULT_TASK,
 ) -> None:
     """Pre-train the masked autoencoder (history / future / lane reconstruction).
+
+    `--task` picks the scenes: those of the task's features and its step layout (`--task womd`: WOMD's
+    11 + 80 steps, the WOMD features; the single-agent task's features for the other two).
 
     Each epoch writes `last.ckpt`, `best.ckpt` (lowest validation loss) and the resumable
     `state.pt`, and one row of `train_epochs`. Fine-tune from it with `fmae train finetune --init
@@ -157,7 +160,7 @@ def pretrain(
             lr=lr, min_lr=min_lr, weight_decay=weight_decay, warmup_epochs=warmup_epochs, grad_clip=grad_clip,
             time_budget_s=time_budget_s, drop_path=drop_path, seed=seed, workers=workers, bf16=bf16,
             device=device.torch_device(), reference_step=reference_step, bn_real_lanes_only=bn_real_lanes_only,
-            mae_exclude_padding=mae_exclude_padding,
+            mae_exclude_padding=mae_exclude_padding, task=task.value,
             settings={"history-mask-ratio": history_mask_ratio, "lane-mask-ratio": lane_mask_ratio,
                       "masking": masking.value, "depth": depth, "decoder-depth": decoder_depth,
                       "loss-weights": loss_weights})

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from fmae_eval.errors import FmaeError
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_HISTORY_NUM_TIMESTEPS
+from fmae_eval.errors import FmaeError
 from fmae_eval.models.batch import AGENT_FIELDS, LANE_FIELDS, SCENE_FIELDS, agent_fields
 
 AV2_LAYOUT = (AV2_HISTORY_NUM_TIMESTEPS, AV2_FUTURE_NUM_TIMESTEPS)  # (history, future) steps of an AV2 sample

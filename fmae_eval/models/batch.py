@@ -59,6 +59,7 @@ from fmae_eval.constants import (
 )
 from fmae_eval.models.constants import AGENT_ATTR_CHANNELS, LANE_ATTR_CHANNELS
 
+
 def agent_fields(history: int = AV2_HISTORY_NUM_TIMESTEPS,
                  future: int = AV2_FUTURE_NUM_TIMESTEPS) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
     """The per-agent keys of a task whose scenarios have `history` + `future` steps (the current step

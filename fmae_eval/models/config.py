@@ -10,6 +10,12 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+from fmae_eval.constants import (
+    AV2_FUTURE_NUM_TIMESTEPS,
+    AV2_HISTORY_NUM_TIMESTEPS,
+    WOMD_FUTURE_NUM_TIMESTEPS,
+    WOMD_HISTORY_NUM_TIMESTEPS,
+)
 from fmae_eval.models.constants import NUM_MODES
 from fmae_eval.models.masking_strategies import MASKING_STRATEGIES, unknown_strategy_message
 
@@ -117,8 +123,13 @@ class PretrainConfig:
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 0.35)
     mae_exclude_padding: bool = False
     masking: str = "complementary"
+    # the step layout it reconstructs (its task's Task.history_steps / future_steps): the two heads'
+    # output lengths; Argoverse 2's by default (and for every checkpoint saved before the field existed)
+    history_steps: int = AV2_HISTORY_NUM_TIMESTEPS
+    future_steps: int = AV2_FUTURE_NUM_TIMESTEPS
 
     def __post_init__(self) -> None:
+        _check_steps(self.history_steps, self.future_steps)
         _check(self.masking in MASKING_STRATEGIES, unknown_strategy_message(self.masking))
         _check(all(w >= 0.0 for w in self.loss_weights), f"loss weights must not be negative: {self.loss_weights}")
         _check(isinstance(self.mae_exclude_padding, bool), "mae_exclude_padding must be true or false")
@@ -143,8 +154,40 @@ class MultiAgentConfig:
     num_modes: int = NUM_MODES
     head_hidden_dim: int = 256
 
+    @property
+    def history_steps(self) -> int:
+        """Argoverse 2's history steps (the multi-agent task's)."""
+        return AV2_HISTORY_NUM_TIMESTEPS
 
-ModelConfig = ForecastConfig | PretrainConfig | MultiAgentConfig
+    @property
+    def future_steps(self) -> int:
+        """Argoverse 2's future steps: the length of the joint head's trajectories."""
+        return AV2_FUTURE_NUM_TIMESTEPS
+
+
+@dataclass(frozen=True)
+class WomdConfig:
+    """The WOMD task's model (fmae_eval/models/nets/womd.py): the multi-agent model's encoder and joint
+    head on WOMD's step layout. ``history_steps`` / ``future_steps`` are its task's (Task.history_steps,
+    future_steps; set from the Task when a run is configured): the head decodes ``future_steps``
+    positions per agent and mode; the encoder does not depend on them."""
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    num_modes: int = NUM_MODES
+    head_hidden_dim: int = 256
+    history_steps: int = WOMD_HISTORY_NUM_TIMESTEPS
+    future_steps: int = WOMD_FUTURE_NUM_TIMESTEPS
+
+    def __post_init__(self) -> None:
+        _check_steps(self.history_steps, self.future_steps)
+
+
+def _check_steps(history: int, future: int) -> None:
+    _check(isinstance(history, int) and isinstance(future, int) and history >= 2 and future >= 1,
+           f"a model needs at least 2 history steps and 1 future step, got {history} and {future}")
+
+
+ModelConfig = ForecastConfig | PretrainConfig | MultiAgentConfig | WomdConfig
 """Every model kind's config (``fmae_eval/models/kinds.py`` MODEL_KINDS says which is whose)."""
 
 

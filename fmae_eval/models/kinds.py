@@ -27,6 +27,7 @@ from fmae_eval.models.config import (
     ModelConfig,
     MultiAgentConfig,
     PretrainConfig,
+    WomdConfig,
 )
 from fmae_eval.models.constants import FOCAL_AGENT
 from fmae_eval.models.fast.fast_forecast import fast_forecaster
@@ -35,6 +36,7 @@ from fmae_eval.models.nets import scene
 from fmae_eval.models.nets.forecast import ForecastModel
 from fmae_eval.models.nets.multiagent import MultiAgentModel, scored_agents
 from fmae_eval.models.nets.pretrain import PretrainModel
+from fmae_eval.models.nets.womd import WomdModel
 from fmae_eval.tasks import MODEL_KIND_TASKS, Task
 
 
@@ -135,6 +137,11 @@ MODEL_KINDS: dict[str, ModelKind] = {
                   markers=("traj_decoder", "prob_decoder", "one_hot_mask"),
                   sized=sizes.multiagent_config, for_encoder=sizes.multiagent_config_for_encoder,
                   forecaster=_joint_forecaster, leaves_out_unfeaturisable=True),
+        # the WOMD task's: the multi-agent network on WOMD's steps; its tensor names are the multi-agent
+        # model's, so only fmae's header tells its checkpoints (no markers)
+        ModelKind("womd", WomdConfig, WomdModel, markers=(), sized=sizes.womd_config,
+                  for_encoder=sizes.womd_config_for_encoder, forecaster=_joint_forecaster,
+                  leaves_out_unfeaturisable=True),
     )
 }
 """Checkpoint model_kind -> its ModelKind; the order is the one messages list them in."""

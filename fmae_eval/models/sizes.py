@@ -13,6 +13,7 @@ from fmae_eval.models.config import (
     LaneEmbeddingConfig,
     MultiAgentConfig,
     PretrainConfig,
+    WomdConfig,
 )
 from fmae_eval.models.constants import NUM_MODES
 
@@ -107,6 +108,34 @@ def multiagent_config(size: str, drop_path: float = PAPER_DROP_PATH) -> MultiAge
 def multiagent_config_for_encoder(encoder: EncoderConfig, drop_path: float) -> MultiAgentConfig:
     """A multi-agent model around a given (pre-trained) encoder; head sized like the encoder's named size."""
     return head_config_for_encoder(MultiAgentConfig, encoder, drop_path)
+
+
+def womd_config(size: str, drop_path: float = PAPER_DROP_PATH) -> WomdConfig:
+    """The WOMD model of a named size (the multi-agent model's sizes; its steps set by ``with_steps``)."""
+    return head_config(WomdConfig, size, drop_path)
+
+
+def womd_config_for_encoder(encoder: EncoderConfig, drop_path: float) -> WomdConfig:
+    """A WOMD model around a given (pre-trained) encoder; head sized like the encoder's named size."""
+    return head_config_for_encoder(WomdConfig, encoder, drop_path)
+
+
+def config_steps(config: Any) -> tuple[int, int]:
+    """(history, future): the step layout a model config is for (its ``history_steps``, ``future_steps``)."""
+    return int(config.history_steps), int(config.future_steps)
+
+
+def with_steps(config: HeadConfigT, history: int, future: int) -> HeadConfigT:
+    """``config`` for a task of `history` + `future` steps (``Task.history_steps``, ``future_steps``): its
+    step fields set where it has them; a config of a fixed layout (the Argoverse 2 kinds') must already
+    have it. Raises ValueError naming both layouts otherwise."""
+    fields = {f.name for f in dataclasses.fields(config)}  # type: ignore[arg-type]
+    if {"history_steps", "future_steps"} <= fields:
+        return dataclasses.replace(config, history_steps=history, future_steps=future)  # type: ignore[type-var]
+    if config_steps(config) != (history, future):
+        raise ValueError(f"a {type(config).__name__} forecasts {config_steps(config)[0]} + "
+                         f"{config_steps(config)[1]} steps, not {history} + {future}")
+    return config
 
 
 def with_depth(config: ForecastConfig | PretrainConfig, depth: int | None = None,

@@ -18,7 +18,7 @@ import torch
 from rich.console import Console
 from rich.markup import escape
 
-from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
+from fmae_eval.constants import XY
 from fmae_eval.database.db import Database
 from fmae_eval.database.lockwait import LOCK_WAIT_S
 from fmae_eval.distributed import pick_device
@@ -172,7 +172,7 @@ def predict_forecasts(db: Database, checkpoint: Path, model: torch.nn.Module, in
                 xy.append(part_xy)
                 probs.append(part_probs)
         if not ids:
-            return predictions_table([], [], np.zeros((0, 1, AV2_FUTURE_NUM_TIMESTEPS, XY)), np.zeros((0, 1))), rejected
+            return predictions_table([], [], np.zeros((0, 1, spec.task.future_steps, XY)), np.zeros((0, 1))), rejected
         return predictions_table(ids, tracks, np.concatenate(xy), np.concatenate(probs)), rejected
 
     return staged_predict(db, info_row, scenario_ids, read, forecast, console, lock_wait_s)

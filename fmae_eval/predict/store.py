@@ -188,16 +188,17 @@ def predictions_table(
 
     Args:
         scenario_ids, track_ids: (S,) the scenario and the forecast track of each forecast.
-        xy: (S, K, 60, 2) world-frame positions for steps 50..109.
+        xy: (S, K, T, 2) world-frame positions of the task's T future steps (Argoverse 2: steps 50..109).
         probabilities: (S, K) mode probabilities.
     """
     num, modes = probabilities.shape
-    if xy.shape != (num, modes, AV2_FUTURE_NUM_TIMESTEPS, 2):
-        raise ValueError(f"xy has shape {xy.shape}, expected ({num}, {modes}, {AV2_FUTURE_NUM_TIMESTEPS}, 2)")
+    future = xy.shape[2] if xy.ndim == 4 else AV2_FUTURE_NUM_TIMESTEPS
+    if xy.shape != (num, modes, future, 2) or future < 1:
+        raise ValueError(f"xy has shape {xy.shape}, expected ({num}, {modes}, future steps, 2)")
     xy = np.ascontiguousarray(xy, dtype=np.float64)
 
     def steps(values: np.ndarray) -> pa.FixedSizeListArray:
-        return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), AV2_FUTURE_NUM_TIMESTEPS)
+        return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), future)
 
     return pa.table(
         {

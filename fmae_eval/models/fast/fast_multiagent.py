@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
+from fmae_eval.constants import XY
 from fmae_eval.models.fast import encoder_inference
 from fmae_eval.models.fast.fast_forecast import embed_packed
 from fmae_eval.models.fast.submodules import linear_layer, transformer_blocks
@@ -50,7 +50,7 @@ class FastMultiAgent:
             out = self.model(batch)
             return {"y_hat": out["y_hat"] * wanted[:, None, :, None, None], "pi": out["pi"]}
         model = self.model
-        dim, modes = model.config.encoder.embed_dim, model.config.num_modes
+        dim, modes, steps = model.config.encoder.embed_dim, model.config.num_modes, model.config.future_steps
         batch_size, num_agents = real.shape
         packed = embed_packed(model, batch, real)
         tokens, layout, packed_index, valid = packed.tokens, packed.layout, packed.packed_index, packed.valid
@@ -70,10 +70,10 @@ class FastMultiAgent:
         token_part = tokens[rows] @ first.weight[:, :dim].t()  # (A, hidden), once for all worlds
         world_part = one_hot @ first.weight[:, dim:].t() + first.bias  # (K, hidden)
         # out of place: under autocast token_part is bfloat16 and world_part float32 (its bias), the sum float32
-        trajectories = rest(token_part[:, None, :] + world_part[None]).view(-1, modes, AV2_FUTURE_NUM_TIMESTEPS, XY)
+        trajectories = rest(token_part[:, None, :] + world_part[None]).view(-1, modes, steps, XY)
         # the head's output dtype (bfloat16 under autocast, as the reference's), not the encoder's float32:
         # an indexed assignment does not cast
-        y_hat = trajectories.new_zeros(batch_size, num_agents, modes, AV2_FUTURE_NUM_TIMESTEPS, XY)
+        y_hat = trajectories.new_zeros(batch_size, num_agents, modes, steps, XY)
         y_hat[wanted] = trajectories
         return {"y_hat": y_hat.transpose(1, 2), "pi": pi}
 

@@ -24,8 +24,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_SCORED_CATEGORY_MIN, XY
-from fmae_eval.models.config import MultiAgentConfig
+from fmae_eval.constants import AV2_SCORED_CATEGORY_MIN, XY
+from fmae_eval.models.config import MultiAgentConfig, WomdConfig
 from fmae_eval.models.constants import (
     HISTORY_TOKEN_CHANNELS,
     LANE_TOKEN_CHANNELS,
@@ -64,7 +64,7 @@ class MultiAgentModel(nn.Module):
 
     one_hot_mask: Tensor  # (K, K) identity, a buffer
 
-    def __init__(self, config: MultiAgentConfig | None = None) -> None:
+    def __init__(self, config: MultiAgentConfig | WomdConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or MultiAgentConfig()
         enc = config.encoder
@@ -76,7 +76,7 @@ class MultiAgentModel(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.actor_type_embed = nn.Parameter(torch.empty(NUM_AGENT_TYPES, dim))
         self.lane_type_embed = nn.Parameter(torch.empty(1, 1, dim))
-        self.traj_decoder: HeadMLP = HeadMLP(dim + modes, config.head_hidden_dim, dim, AV2_FUTURE_NUM_TIMESTEPS * XY)
+        self.traj_decoder: HeadMLP = HeadMLP(dim + modes, config.head_hidden_dim, dim, config.future_steps * XY)
         self.prob_decoder: HeadMLP = HeadMLP(dim + modes, config.head_hidden_dim, dim, 1)
         self.register_buffer("one_hot_mask", torch.eye(modes))  # in the state dict, as in the paper's
         nn.init.normal_(self.actor_type_embed, std=TYPE_EMBED_STD)
@@ -97,7 +97,7 @@ class MultiAgentModel(nn.Module):
         agents = torch.cat([agents, one_hot.view(1, modes, 1, modes).expand(batch, -1, num_agents, -1)], dim=-1)
         worlds = torch.cat([pooled.unsqueeze(1).expand(-1, modes, -1), one_hot.unsqueeze(0).expand(batch, -1, -1)],
                            dim=-1)
-        y_hat = self.traj_decoder(agents).view(batch, modes, num_agents, AV2_FUTURE_NUM_TIMESTEPS, XY)
+        y_hat = self.traj_decoder(agents).view(batch, modes, num_agents, self.config.future_steps, XY)
         return {"y_hat": y_hat, "pi": self.prob_decoder(worlds).squeeze(-1)}
 
     def forward(self, batch: scene.Batch) -> dict[str, Tensor]:

@@ -23,8 +23,6 @@ import torch
 from torch import Tensor, nn
 
 from fmae_eval.constants import (
-    AV2_FUTURE_NUM_TIMESTEPS,
-    AV2_HISTORY_NUM_TIMESTEPS,
     CENTERLINE_NUM_POINTS,
     XY,
 )
@@ -107,8 +105,8 @@ class PretrainModel(nn.Module):
         self.future_mask_token = nn.Parameter(torch.empty(1, 1, dim))
         self.history_mask_token = nn.Parameter(torch.empty(1, 1, dim))
 
-        self.future_pred = nn.Linear(dim, AV2_FUTURE_NUM_TIMESTEPS * XY)
-        self.history_pred = nn.Linear(dim, AV2_HISTORY_NUM_TIMESTEPS * XY)
+        self.future_pred = nn.Linear(dim, config.future_steps * XY)
+        self.history_pred = nn.Linear(dim, config.history_steps * XY)
         self.lane_pred = nn.Linear(dim, CENTERLINE_NUM_POINTS * XY)
 
         for token in (
@@ -198,9 +196,9 @@ class PretrainModel(nn.Module):
             decoded = block(decoded, decoder_padding)
         decoded = self.decoder_norm(decoded)
 
-        x_hat = self.history_pred(decoded[:, :num_agents]).view(batch_size, num_agents, AV2_HISTORY_NUM_TIMESTEPS, XY)
+        x_hat = self.history_pred(decoded[:, :num_agents]).view(batch_size, num_agents, self.config.history_steps, XY)
         y_hat = self.future_pred(decoded[:, num_agents : 2 * num_agents]).view(
-            batch_size, num_agents, AV2_FUTURE_NUM_TIMESTEPS, XY
+            batch_size, num_agents, self.config.future_steps, XY
         )
         lane_hat = self.lane_pred(decoded[:, 2 * num_agents :]).view(batch_size, num_lanes, CENTERLINE_NUM_POINTS, XY)
         return self._losses(batch, mask, x_hat, y_hat, lane_hat)
@@ -209,7 +207,7 @@ class PretrainModel(nn.Module):
         self, batch: scene.Batch, mask: SceneMask, x_hat: Tensor, y_hat: Tensor, lane_hat: Tensor
     ) -> dict[str, Tensor]:
         agents = scene.agent_valid(batch)
-        history_observed = ~scene.tensor(batch, "x_padding_mask")[..., :AV2_HISTORY_NUM_TIMESTEPS]
+        history_observed = ~scene.tensor(batch, "x_padding_mask")[..., :scene.history_steps(batch)]
         history_target = scene.tensor(batch, "x_positions") - scene.tensor(batch, "x_centers").unsqueeze(-2)
         history_hidden = agents & ~mask.history_visible
         history_loss = masked_l1(x_hat, history_target, history_observed & history_hidden.unsqueeze(-1))

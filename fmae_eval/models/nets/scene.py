@@ -9,7 +9,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.models.constants import AGENT_ATTR_COMBINED_TYPE
 
 Batch = dict[str, object]
@@ -33,9 +32,15 @@ def lane_valid(batch: Batch) -> Tensor:
     return ~tensor(batch, "lane_key_padding_mask")
 
 
+def history_steps(batch: Batch) -> int:
+    """The batch's history steps (50 for Argoverse 2, 11 for WOMD): the length of its ``x``; the
+    current step is the last of them, the steps after it the future."""
+    return int(tensor(batch, "x").shape[-2])
+
+
 def future_step_valid(batch: Batch) -> Tensor:
     """(B, N, 60) True where the agent is observed at that future step."""
-    return ~tensor(batch, "x_padding_mask")[..., AV2_HISTORY_NUM_TIMESTEPS:]
+    return ~tensor(batch, "x_padding_mask")[..., history_steps(batch):]
 
 
 def has_future(batch: Batch) -> Tensor:
@@ -46,7 +51,7 @@ def has_future(batch: Batch) -> Tensor:
 def history_features(batch: Batch) -> Tensor:
     """(B, N, 50, 4): [dx, dy, speed diff, not-padded]."""
     x = tensor(batch, "x")
-    observed = ~tensor(batch, "x_padding_mask")[..., :AV2_HISTORY_NUM_TIMESTEPS]
+    observed = ~tensor(batch, "x_padding_mask")[..., :history_steps(batch)]
     speed_diff = tensor(batch, "x_velocity_diff").to(x.dtype)
     return torch.cat([x, speed_diff.unsqueeze(-1), observed.unsqueeze(-1).to(x.dtype)], dim=-1)
 
@@ -75,7 +80,7 @@ def _position(centers: Tensor, angles: Tensor) -> Tensor:
 
 def agent_position_features(batch: Batch) -> Tensor:
     """(B, N, 4): [center x, center y, cos, sin] of the heading at the current step."""
-    return _position(tensor(batch, "x_centers"), tensor(batch, "x_angles")[..., AV2_CURRENT_TIMESTEP_INDEX])
+    return _position(tensor(batch, "x_centers"), tensor(batch, "x_angles")[..., history_steps(batch) - 1])
 
 
 def lane_position_features(batch: Batch) -> Tensor:
