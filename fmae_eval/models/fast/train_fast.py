@@ -40,7 +40,6 @@ from torch.nn import functional as F
 
 from fmae_eval.constants import (
     AV2_FUTURE_NUM_TIMESTEPS,
-    AV2_HISTORY_NUM_TIMESTEPS,
     CENTERLINE_NUM_POINTS,
     XY,
 )
@@ -269,8 +268,8 @@ def pretrain_forward(model: PretrainModel, batch: scene.Batch, mask: SceneMask) 
     lane_hat = _scatter_rows(model.lane_pred(decoded[token_kind == 2]), lanes)
     return model._losses(
         batch, mask,
-        x_hat.view(batch_size, num_agents, AV2_HISTORY_NUM_TIMESTEPS, XY),
-        y_hat.view(batch_size, num_agents, AV2_FUTURE_NUM_TIMESTEPS, XY),
+        x_hat.view(batch_size, num_agents, model.config.history_steps, XY),
+        y_hat.view(batch_size, num_agents, model.config.future_steps, XY),
         lane_hat.view(batch_size, num_lanes, CENTERLINE_NUM_POINTS, XY),
     )
 
