@@ -18,3 +18,10 @@ create table if not exists scenario_features_womd (
     source_ingested_at  timestamp not null,
     built_at            timestamp not null
 );
+
+-- The ego track's id in its source file, where the source renames the track AV (WOMD's SDC: its
+-- `tracks[sdc_track_index].id`), so a forecast of the SDC can be exported to and imported from WOMD's
+-- submission layout (fmae_eval/exports/womd_submission.py). NULL for the other sources, and for a
+-- scenario ingested before this migration (no backfill is possible: the id is in the source file
+-- only; `fmae ingest womd --replace` the file to fill it in).
+alter table scenarios add column if not exists ego_source_id varchar;

@@ -38,6 +38,7 @@ import pyarrow as pa
 from fmae_eval.constants import WOMD_FUTURE_NUM_TIMESTEPS, WOMD_MAX_SCORED_MODES
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.files import atomic_write, check_regular
+from fmae_eval.ingest.logs.windows import DEFAULT_EGO_TRACK_ID
 from fmae_eval.sources.womd.schema import Enums, Fields, Oneofs, build_message_classes
 
 SAMPLE_EVERY = 5  # 10 Hz steps per 2 Hz sample
@@ -110,6 +111,12 @@ def _scenario_problem(prediction: Any, tracks: dict[str, tuple[float, float]]) -
     return None
 
 
+# A track's WOMD object id: its track_id, the SDC's kept id (scenarios.ego_source_id, migration 051) for
+# the ego track AV (NULL for a scenario ingested before it). Reads `g` (track_id) and `s` (scenarios).
+_OBJECT_ID_SQL = (f"case when g.track_id = '{DEFAULT_EGO_TRACK_ID}' then s.ego_source_id else g.track_id end "
+                  "as object_id")
+
+
 def read_womd_submission(con: duckdb.DuckDBPyConnection, path: Path) -> tuple[pa.Table, list[tuple[str | None, str]]]:
     """The valid scenarios of a MotionChallengeSubmission file as womd_predictions rows, and (scenario id,
     reason) per invalid one; a file that does not parse is one reason with no scenario id. Nothing is
@@ -127,11 +134,13 @@ def read_womd_submission(con: duckdb.DuckDBPyConnection, path: Path) -> tuple[pa
     if not submission.scenario_predictions:
         return _rows([]), [(None, "no scenario_predictions: not a WOMD MotionChallengeSubmission with predictions")]
     ids = sorted({p.scenario_id for p in submission.scenario_predictions})
-    tracks: dict[str, dict[str, tuple[float, float]]] = {}
-    for sid, tid, cx, cy in con.execute(
-            "select scenario_id, track_id, current_x, current_y from womd_ground_truth "
-            "where scenario_id in (select unnest($ids))", {"ids": ids}).fetchall():
-        tracks.setdefault(sid, {})[tid] = (cx, cy)
+    tracks: dict[str, dict[str, tuple[float, float]]] = {}  # by WOMD object id (the SDC's for track AV)
+    track_of: dict[tuple[str, str], str] = {}  # (scenario, WOMD object id) -> its track_id
+    for sid, tid, object_id, cx, cy in con.execute(
+            f"select g.scenario_id, g.track_id, {_OBJECT_ID_SQL}, g.current_x, g.current_y from womd_ground_truth g "
+            "join scenarios s using (scenario_id) where g.scenario_id in (select unnest($ids))", {"ids": ids}).fetchall():
+        tracks.setdefault(sid, {})[object_id] = (cx, cy)
+        track_of[sid, object_id] = tid
     problems: list[tuple[str | None, str]] = []
     rows: list[tuple[str, str, int, float, np.ndarray, np.ndarray]] = []
     seen: set[str] = set()
@@ -160,7 +169,7 @@ def read_womd_submission(con: duckdb.DuckDBPyConnection, path: Path) -> tuple[pa
             xs = upsampled(cx, np.array([list(t.trajectory.center_x) for t in p.trajectories], dtype=np.float64))
             ys = upsampled(cy, np.array([list(t.trajectory.center_y) for t in p.trajectories], dtype=np.float64))
             for k, probability in enumerate(confidences / confidences.sum()):
-                rows.append((sid, str(p.object_id), k, float(probability), xs[k], ys[k]))
+                rows.append((sid, track_of[sid, str(p.object_id)], k, float(probability), xs[k], ys[k]))
     return _rows(rows), problems
 
 
@@ -187,23 +196,25 @@ def write_womd_submission(con: duckdb.DuckDBPyConnection, run: str, table: str, 
     probability as confidence; returns the scenarios written. FmaeError when a track id is not a WOMD
     object id (an int32), as the SDC's "AV" is."""
     found = con.execute(
-        f"select scenario_id, track_id, probability, [x[i + 1] for i in $sampled] as sx, "
-        f"[y[i + 1] for i in $sampled] as sy from {table} where run = $run order by scenario_id, "
-        "try_cast(track_id as bigint), track_id, mode",
+        f"select scenario_id, g.track_id, {_OBJECT_ID_SQL}, probability, [x[i + 1] for i in $sampled] as sx, "
+        f"[y[i + 1] for i in $sampled] as sy from {table} g left join scenarios s using (scenario_id) "
+        "where run = $run order by scenario_id, try_cast(g.track_id as bigint), g.track_id, mode",
         {"run": run, "sampled": [int(i) for i in SAMPLED]}).fetchall()
     if not found:
         raise FmaeError(f"run {run} has no predictions to export")
     submission = submission_class()(submission_type=MOTION_PREDICTION)
     scenarios: dict[str, Any] = {}
     objects: dict[tuple[str, str], Any] = {}
-    for sid, tid, probability, sx, sy in found:
-        if not (tid.isdigit() and int(tid) <= INT32_MAX):
-            raise FmaeError(f"run {run}: track {tid} of scenario {sid} has no WOMD object id (an int32; ingest keeps "
-                            "the SDC's track as AV without its id), so the run cannot be written as a submission")
+    for sid, tid, object_id, probability, sx, sy in found:
+        if not (object_id is not None and object_id.isdigit() and int(object_id) <= INT32_MAX):
+            why = ("the SDC's track, of a scenario ingested before fmae kept the SDC's WOMD id: ingest its file "
+                   "again with `fmae ingest womd --replace`" if tid == DEFAULT_EGO_TRACK_ID else "an int32")
+            raise FmaeError(f"run {run}: track {tid} of scenario {sid} has no WOMD object id ({why}), so the run "
+                            "cannot be written as a submission")
         if sid not in scenarios:
             scenarios[sid] = submission.scenario_predictions.add(scenario_id=sid).single_predictions
         if (sid, tid) not in objects:
-            objects[sid, tid] = scenarios[sid].predictions.add(object_id=int(tid))
+            objects[sid, tid] = scenarios[sid].predictions.add(object_id=int(object_id))
         scored = objects[sid, tid].trajectories.add(confidence=probability)
         scored.trajectory.center_x.extend(sx)
         scored.trajectory.center_y.extend(sy)

@@ -29,6 +29,9 @@ SCENARIO_TYPES: dict[str, pa.DataType] = {
     "num_lane_segments": pa.int32(),
     "start_timestamp_ns": pa.int64(),
     "end_timestamp_ns": pa.int64(),
+    # the ego track's id in the source file where the source renames it AV (WOMD's SDC id; migration
+    # 051); a source that does not give it leaves it out (NULL)
+    "ego_source_id": pa.string(),
 }
 SCENARIO_COLUMNS: tuple[str, ...] = tuple(SCENARIO_TYPES)
 
@@ -125,7 +128,7 @@ class BadInput(Exception):
 
 def scenarios_table(scenarios: Sequence[dict]) -> pa.Table:
     """`scenarios` rows as a table of SCENARIO_TYPES; raises OutOfRange naming a value that does not fit."""
-    return pa.table({c: narrow([s[c] for s in scenarios], t, c) for c, t in SCENARIO_TYPES.items()})
+    return pa.table({c: narrow([s.get(c) for s in scenarios], t, c) for c, t in SCENARIO_TYPES.items()})
 
 
 def dictionary_column(codes: Sequence[np.ndarray], names: Sequence[pa.Array], column: str) -> pa.DictionaryArray:

@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from fmae_eval.cli import app
 from fmae_eval.database.db import connect
 from fmae_eval.exports.womd_submission import SAMPLED, submission_class
+from fmae_eval.sources.womd.schema import scenario_class
 from fmae_eval.synth.womd import synthetic_womd, write_womd_file
 from fmae_eval.tasks import WOMD
 from tests.helpers import query_rows
@@ -167,13 +168,58 @@ def test_a_file_that_does_not_parse_is_one_line_and_keeps_the_run(db: Path, tmp_
 
 
 def test_an_sdc_track_cannot_be_exported_and_says_why(db: Path, tmp_path: Path) -> None:
-    # a run with a forecast of the SDC's track (stored as AV: ingest does not keep its WOMD id)
+    # a run with a forecast of the SDC's track (stored as AV) of a scenario ingested before migration 051
+    # kept the SDC's WOMD id (scenarios.ego_source_id NULL)
     (sid,) = query_rows(db, "select scenario_id from womd_ground_truth order by all limit 1")[0]
     with connect(db) as con:
+        con.execute("update scenarios set ego_source_id = null where scenario_id = ?", [sid])
         con.execute("insert into womd_predictions select run, scenario_id, 'AV', mode, probability, x, y, null, null "
                     "from womd_predictions where run = 'cv' and scenario_id = ? limit 1", [sid])
     result = runner.invoke(app, ["export", "submission", "--task", WOMD, "--db", str(db), "--run", "cv", "--out",
                                  str(tmp_path / "x.binproto")])
     assert result.exit_code == 2 and "track AV of scenario" in result.output and "Traceback" not in result.output
+    assert "fmae ingest womd --replace" in result.output
     assert len(result.output.strip().splitlines()) == 1, result.output
     assert not (tmp_path / "x.binproto").exists()
+
+
+def _with_sdc_to_predict(data: bytes) -> tuple[bytes, int]:
+    """A serialized Scenario with its SDC added to tracks_to_predict (after the focal track), and the SDC's id."""
+    proto = scenario_class()()
+    proto.ParseFromString(data)
+    predicted = [t.track_index for t in proto.tracks_to_predict]
+    if proto.sdc_track_index not in predicted:
+        proto.tracks_to_predict.add(track_index=proto.sdc_track_index)
+    return proto.SerializeToString(), proto.tracks[proto.sdc_track_index].id
+
+
+def test_an_sdc_track_to_predict_round_trips_with_its_womd_id(tmp_path: Path) -> None:
+    scenarios = [_with_sdc_to_predict(data) for data in synthetic_womd(2, seed=6)]
+    path = write_womd_file(tmp_path / "validation.tfrecord-00000-of-00001", [data for data, _ in scenarios])
+    db = tmp_path / "sdc.duckdb"
+    for args in (["ingest", "womd", str(path)], ["predict", "--model", "cv", "--task", WOMD, "--run", "cv"]):
+        result = runner.invoke(app, [*args, "--db", str(db)])
+        assert result.exit_code == 0, result.output
+    sdc_ids = {sid: str(sdc) for sid, sdc in query_rows(db, "select scenario_id, ego_source_id from scenarios")}
+    assert sorted(sdc_ids.values()) == sorted(str(sdc) for _, sdc in scenarios)
+    assert query_rows(db, "select count(distinct scenario_id) from womd_predictions "
+                          "where run = 'cv' and track_id = 'AV'") == [(2,)]
+
+    out = tmp_path / "cv.binproto"
+    _export(db, "cv", out)
+    exported = {(p.scenario_id, o.object_id) for p in _parsed(out).scenario_predictions
+                for o in p.single_predictions.predictions}
+    assert {(sid, int(sdc)) for sid, sdc in sdc_ids.items()} <= exported  # the SDC under its WOMD id
+
+    result = _import(db, out, "back")
+    assert result.exit_code == 0, result.output
+    back = query_rows(db, "select scenario_id, probability, x[80], y[80] from womd_predictions "
+                          "where run = 'back' and track_id = 'AV' order by all")
+    sent = query_rows(db, "select scenario_id, probability, x[80], y[80] from womd_predictions "
+                          "where run = 'cv' and track_id = 'AV' order by all")
+    assert len(back) == 2 and [r[0] for r in back] == [r[0] for r in sent]
+    for (_, p, x, y), (_, p0, x0, y0) in zip(back, sent):
+        assert p == pytest.approx(p0) and x == pytest.approx(x0, abs=1e-3) and y == pytest.approx(y0, abs=1e-3)
+    again = tmp_path / "again.binproto"
+    _export(db, "back", again)
+    assert again.read_bytes() == out.read_bytes()

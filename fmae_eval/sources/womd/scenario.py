@@ -242,5 +242,6 @@ def read_scenario(proto: Any, split: str, city: str, uri: str, source: str, step
         "num_tracks": num_tracks,
         "start_timestamp_ns": round(stamps[0] * 1e9),
         "end_timestamp_ns": round(stamps[-1] * 1e9),
+        "ego_source_id": str(proto.tracks[proto.sdc_track_index].id),  # the SDC's WOMD id (its track is AV)
     }
     return WomdPart(scenario, tracks, ParsedMap(f"scenario {proto.scenario_id}", _lanes(proto)))
