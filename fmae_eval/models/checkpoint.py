@@ -184,6 +184,10 @@ def detect_kind(names: Any, source: str) -> str:
     """The model kind of a state dict, told from its top-level module names (``ModelKind.markers``)."""
     tops = {name.split(".", 1)[0] for name in names}
     found = [kind.name for kind in MODEL_KINDS.values() if tops & set(kind.markers)]
+    # a kind whose network extends another found kind's (the WOMD model, the multi-agent one) has both
+    # kinds' markers: it is the extended one
+    found = [name for name in found if not any(
+        other != name and issubclass(MODEL_KINDS[other].model_class, MODEL_KINDS[name].model_class) for other in found)]
     if len(found) != 1:
         raise CheckpointError(
             f"{source}: cannot tell whether this is a forecasting, multi-agent or pre-training checkpoint "

@@ -137,9 +137,9 @@ MODEL_KINDS: dict[str, ModelKind] = {
                   markers=("traj_decoder", "prob_decoder", "one_hot_mask"),
                   sized=sizes.multiagent_config, for_encoder=sizes.multiagent_config_for_encoder,
                   forecaster=_joint_forecaster, leaves_out_unfeaturisable=True),
-        # the WOMD task's: the multi-agent network on WOMD's steps; its tensor names are the multi-agent
-        # model's, so only fmae's header tells its checkpoints (no markers)
-        ModelKind("womd", WomdConfig, WomdModel, markers=(), sized=sizes.womd_config,
+        # the WOMD task's: the multi-agent network on WOMD's steps, its tensors the multi-agent model's and
+        # its step buffer (a state dict with both kinds' markers is the subclass's: checkpoint.detect_kind)
+        ModelKind("womd", WomdConfig, WomdModel, markers=("womd_steps",), sized=sizes.womd_config,
                   for_encoder=sizes.womd_config_for_encoder, forecaster=_joint_forecaster,
                   leaves_out_unfeaturisable=True),
     )

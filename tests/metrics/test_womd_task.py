@@ -233,8 +233,9 @@ def test_a_checkpoint_for_the_womd_task_is_one_clear_line(womd_db: Path, tmp_pat
     checkpoint.write_bytes(b"not used")
     result = CliRunner().invoke(app, ["predict", "--checkpoint", str(checkpoint), "--task", WOMD, "--db",
                                       str(womd_db), "--run", "m"])
+    # the task has its model now (tests/models/test_womd_model.py): a file that is no checkpoint is refused
     assert result.exit_code != 0
-    assert "the womd task has no model yet" in result.output and "Traceback" not in result.output
+    assert "model.ckpt" in result.output and "Traceback" not in result.output
     assert len([line for line in result.output.splitlines() if line.strip()]) == 1
 
 
