@@ -194,7 +194,8 @@ def write_womd_submission(con: duckdb.DuckDBPyConnection, run: str, table: str, 
     """Run `run` of `table` (womd_predictions) written to `out` as a MotionChallengeSubmission (atomically):
     per scenario, track and mode (in stored order) the positions at steps 15, 20, ..., 90 and the
     probability as confidence; returns the scenarios written. FmaeError when a track id is not a WOMD
-    object id (an int32), as the SDC's "AV" is."""
+    object id (an int32; the SDC's track AV has its kept id, scenarios.ego_source_id, except in a scenario
+    ingested before migration 051)."""
     found = con.execute(
         f"select scenario_id, g.track_id, {_OBJECT_ID_SQL}, probability, [x[i + 1] for i in $sampled] as sx, "
         f"[y[i + 1] for i in $sampled] as sy from {table} g left join scenarios s using (scenario_id) "
