@@ -44,7 +44,7 @@ def test_every_field_of_a_task_names_what_exists(tmp_path: Path) -> None:
         assert sql.load_query(task.metrics_query)
         assert task.count_columns[0] == "count" and (task.task_flag == "") == (task.qualifier == "")
         assert task.submittable().submission_layout in LAYOUTS  # every task has its challenge's submission layout
-        if not task.has_model:  # its model kind and features not built yet (WOMD: issue 29 item 3)
+        if not task.has_model:  # its model kind and features not built yet (none at present)
             assert (task.model_kind, task.feature_table) == ("", "")
             assert task.model_kind not in MODEL_KIND_TASKS and not task.ensembles
             for part in ("model", "features"):

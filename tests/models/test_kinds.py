@@ -34,7 +34,7 @@ def test_every_kind_builds_its_network_from_its_sizes_and_is_told_by_its_markers
 
 
 def test_the_kinds_that_forecast_are_the_tasks_kinds_and_one_kind_pretrains() -> None:
-    # every task with a model (Task.has_model; WOMD's is not built yet and names none) has its kind
+    # every task with a model (Task.has_model; a task without one names none) has its kind
     assert {k.name for k in forecasting_kinds()} == {t.model_kind for t in TASKS.values() if t.has_model}
     assert all(not t.model_kind for t in TASKS.values() if not t.has_model)
     assert all(k.forecaster is not None and k.for_encoder is not None for k in forecasting_kinds())
