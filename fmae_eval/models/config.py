@@ -96,6 +96,16 @@ class ForecastConfig:
     num_modes: int = NUM_MODES  # 1..6 to train (trainers.config): the AV2 metrics score at most 6 modes
     head_hidden_dim: int = 256
 
+    @property
+    def history_steps(self) -> int:
+        """Argoverse 2's history steps (the single-agent task's)."""
+        return AV2_HISTORY_NUM_TIMESTEPS
+
+    @property
+    def future_steps(self) -> int:
+        """Argoverse 2's future steps: the length of the forecasting heads' trajectories."""
+        return AV2_FUTURE_NUM_TIMESTEPS
+
 
 @dataclass(frozen=True)
 class PretrainConfig:
