@@ -26,6 +26,7 @@ from fmae_eval.features.lanes import lane_features
 from fmae_eval.features.multiagent import NO_SCORED_TRACK, scored_mask, unscored_scenes
 from fmae_eval.features.sample import (
     AGENT_KEYS,
+    AV2_LAYOUT,
     LANE_KEYS,
     TENSOR_LAYOUT,
     FeatureError,
@@ -86,6 +87,7 @@ class FetchedBatch:
     scenes: Scenes | None = None  # None: no scenario of the batch has an origin
     agent_rows: AgentRows | None = None
     lane_rows: LaneRows | None = None
+    steps: tuple[int, int] = AV2_LAYOUT  # the task's history and future steps (`FeatureTask.steps`)
 
 
 @dataclass(frozen=True)
@@ -109,15 +111,16 @@ _TYPE_COLUMNS: dict[str, tuple[str, dict[str, int], str]] = {
 def fetch_batch(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str], ranges: StorageRanges | None = None,
                 task: str | FeatureTask = SINGLE_AGENT) -> FetchedBatch:
     """The raw rows `compute_batch` featurises for `scenario_ids` (`extract_batch`'s SQL round trip)."""
-    joint = feature_task(task).task.joint  # every scored track, the scene around the AV
+    spec = feature_task(task)
+    joint = spec.task.scene_on_av  # every scored track, the scene around the AV
     ids = list(scenario_ids)
     if not ids:
-        return FetchedBatch(ids, joint, [])
-    scenes, failures = fetch_scenes(con, ids, ranges, joint)
+        return FetchedBatch(ids, joint, [], steps=spec.steps)
+    scenes, failures = fetch_scenes(con, ids, ranges, joint, spec.steps)
     if len(scenes.scenario_ids) == 0:
-        return FetchedBatch(ids, joint, failures)
+        return FetchedBatch(ids, joint, failures, steps=spec.steps)
     agent_rows, lane_rows = fetch_rows(con, scenes, ranges, joint)
-    return FetchedBatch(ids, joint, failures, scenes, agent_rows, lane_rows)
+    return FetchedBatch(ids, joint, failures, scenes, agent_rows, lane_rows, spec.steps)
 
 
 def resolve_failures(con: duckdb.DuckDBPyConnection, computed: ComputedBatch) -> tuple[list[ScenarioFeatures],
@@ -140,7 +143,9 @@ def extract_batch(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],
     read-only connection. Never raises for one bad scenario: it comes back as a FeatureFailure.
     `ranges` (from `fetch.storage_ranges`, computed once for many batches) lets every scan skip
     the row groups that hold none of the batch's scenarios. `task` "multi-agent" gives the
-    multi-agent task's features (fmae_eval/features/multiagent.py says what differs).
+    multi-agent task's features (fmae_eval/features/multiagent.py says what differs); "womd" those of the
+    WOMD task: the multi-agent rules on WOMD's 11 + 80 steps (the task's ``scene_on_av``, ``history_steps``,
+    ``future_steps``).
     The read (`fetch_batch`) and the numpy after it (`compute_batch`) are apart, so that the second
     can run elsewhere (`fmae features build --engine ray`).
     """
@@ -156,7 +161,7 @@ def compute_batch(fetched: FetchedBatch) -> ComputedBatch:
         return ComputedBatch(ids, [], failures, {})
     num_scenes = len(scenes.scenario_ids)
     lanes = lane_features(lane_rows, scenes.origin, scenes.theta, num_scenes)
-    agents = agent_features(agent_rows, scenes.origin, scenes.theta)
+    agents = agent_features(agent_rows, scenes.origin, scenes.theta, fetched.steps)
     always = scored_mask(agents.attr) if joint else None
     keep = near_lane_mask(agents.centers, agent_rows.agent_scene, agent_rows.agent_starts, lanes, always)
 
