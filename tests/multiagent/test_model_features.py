@@ -17,7 +17,7 @@ from fmae_eval.features.dataset import read_cached
 from fmae_eval.features.extract import extract_batch
 from fmae_eval.features.multiagent import NO_SCORED_TRACK
 from fmae_eval.features.sample import FeatureError
-from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT
+from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS
 from tests.helpers import ingest_into
 
 MULTI = FeatureBuildConfig(task=MULTI_AGENT)
@@ -39,7 +39,9 @@ def _now_rows(con, scenario_id: str) -> list[tuple]:
 
 
 def test_task_names_are_the_run_tasks() -> None:
-    assert set(constants.FEATURE_TASKS) == {SINGLE_AGENT, MULTI_AGENT}
+    # every task with a model has features (the WOMD task joined the two AV2 tasks with its model)
+    assert set(constants.FEATURE_TASKS) == {t.name for t in TASKS.values() if t.has_model}
+    assert {SINGLE_AGENT, MULTI_AGENT} <= set(constants.FEATURE_TASKS)
 
 
 def test_scene_is_centred_on_the_av_and_keeps_every_scored_track_in_row_order(db: Path) -> None:
