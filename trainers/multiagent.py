@@ -125,8 +125,14 @@ def multiagent_step(model, batch: dict) -> dict[str, Tensor]:
 def validate_multiagent(model, batches, device: torch.device) -> tuple[Tensor, Tensor]:
     """Sums (val_loss, terms..., scenario sums of AvgMinADE6 / AvgMinFDE6, misses); counts (scenarios,
     scored scenarios, scored agents)."""
+    return validate_joint(model, batches, MultiAgentMetricSums.zeros())
+
+
+def validate_joint(model, batches, metrics) -> tuple[Tensor, Tensor]:
+    """The validation of a joint head: sums (val_loss, the joint loss's terms..., then `metrics.sums`) and
+    counts (scenarios, then `metrics.counts`), `metrics` being the task's zeroed metric sums (its
+    `add_forecast(out, batch)` adds a batch's forecasts)."""
     losses = torch.zeros(1 + len(MULTIAGENT_LOSS_TERMS), dtype=torch.float64)
-    metrics = MultiAgentMetricSums.zeros()
     count = torch.zeros((), dtype=torch.float64)
     for batch in batches:
         out = model(batch)

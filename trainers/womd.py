@@ -31,7 +31,7 @@ from fmae_eval.models.nets import scene
 from fmae_eval.models.nets.multiagent import scored_agents
 from fmae_eval.tasks import WOMD
 from fmae_eval.vocabulary import metric_names
-from trainers.multiagent import MULTIAGENT_LOSS_TERMS, multiagent_loss
+from trainers.multiagent import validate_joint
 
 WOMD_METRIC_COLUMNS = metric_names(WOMD, training=True)  # minADE_8s, minFDE_8s, MR_8s
 BEST_METRIC = WOMD_METRIC_COLUMNS[1]
@@ -84,18 +84,7 @@ class WomdMetricSums:
 
 def validate_womd(model, batches, device: torch.device) -> tuple[Tensor, Tensor]:
     """Sums (val_loss, terms..., ADE, FDE, misses); counts (scenarios, ADE tracks, last-step tracks)."""
-    losses = torch.zeros(1 + len(MULTIAGENT_LOSS_TERMS), dtype=torch.float64)
-    metrics = WomdMetricSums.zeros()
-    count = torch.zeros((), dtype=torch.float64)
-    for batch in batches:
-        out = model(batch)
-        size = len(batch["scenario_id"])
-        step = multiagent_loss(out, batch)
-        losses += torch.stack([step["loss"].detach().double().cpu(),
-                               *(step[t].double().cpu() for t in MULTIAGENT_LOSS_TERMS)]) * size
-        count += size
-        metrics.add_forecast(out, batch)
-    return torch.cat([losses, metrics.sums]), torch.cat([count.view(1), metrics.counts])
+    return validate_joint(model, batches, WomdMetricSums.zeros())
 
 
 def finish(sums: Tensor, counts: Tensor) -> list[float]:
