@@ -38,7 +38,8 @@ class Task:
         scenario_metrics'), the rows of the per-actor slices (vocabulary.py Slice.per_actor); "": the
         scenario view's rows are already one actor's (the focal track);
       metrics_query: the queries/ file of the leaderboard metrics; cv_fragment: the sql/internal/
-        fragment of the constant-velocity baseline (reads `selected_scenarios`).
+        fragment of the constant-velocity baseline (reads `selected_scenarios`, bound to the task's
+        current_step and future_steps: one fragment serves every task that forecasts the same tracks).
     What it forecasts:
       joint: every scored track (category 2 or 3) jointly, one probability per joint world, the
         scene centred on the AV; False: the focal track alone, the scene centred on it;
@@ -55,9 +56,12 @@ class Task:
         says otherwise; best_forecast_column: the column of its per-scenario metrics view holding the
         best mode (joint world) of a scored forecast, which a scene marks (None: not marked).
     Its features:
-      feature_table: where its cached features live; feature_version_name: the constant of
-        fmae_eval/features/constants.py holding its extractor version (read there when asked, so a
-        bump reaches every reader); packed_features: whether feature packs (trainers/data.py) hold it.
+      feature_table: where its cached features live; feature_version_name: the constant holding its
+        extractor version, a name of fmae_eval/features/constants.py or, for a task whose extractor is a
+        module of its own, `fmae_eval.features.MODULE:NAME` (read there when asked, so a bump reaches every
+        reader); packed_features: whether feature packs (trainers/data.py) hold it;
+        scene_on_av: its features are the multi-agent extractor's (fmae_eval/features/multiagent.py): the
+        scene centred on the AV, every scored track (category 2 or 3) kept; False: centred on the focal track.
     The words of its messages:
       qualifier: put before "metrics", "features", "feature version" ("" for the single-agent task,
         whose messages predate tasks); task_flag: what a suggested command line adds to choose it;
@@ -72,6 +76,9 @@ class Task:
         batch's source's (fmae_eval/ingest/writer.py), so a source of another layout gets its own rows;
       intervals: whether `fmae metrics` gives bootstrap intervals (a task whose metrics are not
         all means over scenarios, such as WOMD's mAP, has none).
+    Its rows' keys:
+      one_track: whether it forecasts and scores one track per scenario (the focal track): the keys of its
+        ground truth and forecast rows leave track_id out (`fmae check`'s duplicate checks).
     Its stored per-row scores beyond ade_m / fde_m:
       step_displacements: whether its predictions table has displacement_m (schemas/046_*.sql: each
         row's displacement at every future step, which the horizons family reads), written with
@@ -116,43 +123,65 @@ class Task:
     has_model: bool = True
     scenes: bool = True
     actor_metrics: str = ""
+    one_track: bool = False
+    scene_on_av: bool = False
 
     @property
     def current_step(self) -> int:
         """The current step (the last of the history)."""
         return self.history_steps - 1
 
-    def built(self, part: str) -> Task:
-        """The task itself when it has its model and features; an FmaeError saying `part` (what was asked
-        for: "model", "features") is not built yet and what it can do instead, for a task without them
-        (has_model False)."""
-        if not self.has_model:
-            raise FmaeError(f"the {self.name} task has no {part} yet (only its ground truth, the constant-velocity "
-                            f"baseline and its metrics): use `fmae predict --model cv{self.task_flag}` and "
-                            f"`fmae metrics{self.task_flag}`")
+    def requires(self, part: str) -> Task:
+        """The task itself when it has `part` (a key of REQUIREMENTS: "model", "features", "submission",
+        "scenes"); an FmaeError of one line saying it has not and what works instead otherwise."""
+        requirement = REQUIREMENTS[part]
+        if not getattr(self, requirement.field):
+            raise FmaeError(requirement.refusal.format(name=self.name, part=part, flag=self.task_flag,
+                                                       future_steps=self.future_steps))
         return self
+
+    def built(self, part: str) -> Task:
+        """The task itself when it has its model and features (`part`: "model" or "features"); the one-line
+        refusal of `requires` otherwise (has_model False)."""
+        return self.requires(part)
 
     def submittable(self) -> Task:
-        """The task itself when `fmae export|import submission` have its layout (submission_layout not ""); an
-        FmaeError saying what works instead otherwise."""
-        if not self.submission_layout:
-            raise FmaeError(f"the {self.name} task has no submission layout yet: score its runs with "
-                            f"`fmae metrics{self.task_flag}` or write them out with `fmae export parquet`")
-        return self
+        """The task itself when `fmae export|import submission` have its layout (submission_layout not "");
+        the one-line refusal of `requires` otherwise."""
+        return self.requires("submission")
 
     def drawable(self) -> Task:
-        """The task itself when `fmae viz scenario|worst|animate` can draw its forecasts (scenes True); an
-        FmaeError saying what works instead otherwise."""
-        if not self.scenes:
-            raise FmaeError(f"the {self.name} task's forecasts ({self.future_steps} future steps) cannot be drawn "
-                            f"as scenes yet: score them with `fmae metrics{self.task_flag}` or look at them in "
-                            "Foxglove with `fmae export mcap`")
-        return self
+        """The task itself when `fmae viz scenario|worst|animate` can draw its forecasts (scenes True); the
+        one-line refusal of `requires` otherwise."""
+        return self.requires("scenes")
 
     def qualified(self, noun: str) -> str:
         """`noun` with the task's qualifier ("metrics" -> "multi-agent metrics")."""
         return f"{self.qualifier} {noun}" if self.qualifier else noun
 
+
+@dataclass(frozen=True)
+class Requirement:
+    """A part of a task that a command needs and a task may not have yet: the Task field that says it has
+    it (true when it has) and the one-line refusal for a task without it (formatted with the task's name,
+    the part asked for, its task_flag as flag and its future_steps)."""
+
+    field: str
+    refusal: str
+
+
+_NOT_BUILT = ("the {name} task has no {part} yet (only its ground truth, the constant-velocity baseline and its "
+              "metrics): use `fmae predict --model cv{flag}` and `fmae metrics{flag}`")
+REQUIREMENTS: dict[str, Requirement] = {
+    "model": Requirement("has_model", _NOT_BUILT),
+    "features": Requirement("has_model", _NOT_BUILT),
+    "submission": Requirement("submission_layout", "the {name} task has no submission layout yet: score its runs "
+                              "with `fmae metrics{flag}` or write them out with `fmae export parquet`"),
+    "scenes": Requirement("scenes", "the {name} task's forecasts ({future_steps} future steps) cannot be drawn as "
+                          "scenes yet: score them with `fmae metrics{flag}` or look at them in Foxglove with "
+                          "`fmae export mcap`"),
+}
+"""What `Task.requires(part)` checks, one entry per part (Task.built, submittable and drawable ask for theirs)."""
 
 TASKS: dict[str, Task] = {
     t.name: t
@@ -164,34 +193,36 @@ TASKS: dict[str, Task] = {
             ensembles=True, feature_table="scenario_features", feature_version_name="FEATURE_VERSION",
             packed_features=True, qualifier="", task_flag="", forecast_word="mode", tracks="focal track",
             count_columns=("count",), unscored_note="", figure_metrics=("minADE6", "minFDE6", "MR6"),
-            rank_metric="minFDE6", best_forecast_column=None, step_displacements=True,
+            rank_metric="minFDE6", best_forecast_column=None, step_displacements=True, one_track=True,
             mode_scores=("overlaps_agents", "map_matched"),
         ),
         Task(
             MULTI_AGENT, predictions_table="joint_predictions", ground_truth="scored_ground_truth",
             scenario_metrics="joint_scenario_metrics",
-            metrics_query="multiagent_metrics", cv_fragment="joint_cv_forecasts", joint=True,
+            metrics_query="multiagent_metrics", cv_fragment="scored_cv_forecasts", joint=True,
             submission_layout="joint", model_kind="multiagent", ensembles=False,
             feature_table="scenario_features_multiagent", feature_version_name="MULTIAGENT_FEATURE_VERSION",
             packed_features=False, qualifier="multi-agent", task_flag=f" --task {MULTI_AGENT}",
             forecast_word="joint world", tracks="every scored track", count_columns=("count", "actors"),
             unscored_note=" for every scored track (or lack a scored track's forecast)",
             figure_metrics=("AvgMinADE6", "AvgMinFDE6", "ActorMR6"), rank_metric="AvgMinFDE6",
-            best_forecast_column="best_mode", actor_metrics="joint_scenario_metrics_by_actor",
+            best_forecast_column="best_mode", actor_metrics="joint_scenario_metrics_by_actor", scene_on_av=True,
             mode_scores=("collides",),
         ),
         Task(
             WOMD, predictions_table="womd_predictions", ground_truth="womd_ground_truth",
-            scenario_metrics="womd_scenario_metrics", metrics_query="womd_metrics", cv_fragment="womd_cv_forecasts",
-            joint=False, submission_layout="womd", model_kind="", ensembles=False, feature_table="",
-            feature_version_name="", packed_features=False, qualifier="WOMD", task_flag=f" --task {WOMD}",
+            scenario_metrics="womd_scenario_metrics", metrics_query="womd_metrics", cv_fragment="scored_cv_forecasts",
+            joint=False, submission_layout="womd", model_kind="womd", ensembles=False,
+            feature_table="scenario_features_womd", feature_version_name="WOMD_FEATURE_VERSION", packed_features=False,
+            qualifier="WOMD", task_flag=f" --task {WOMD}",
             forecast_word="mode", tracks="every track to predict",
             count_columns=("count", "tracks"),
             unscored_note=" for a track to predict (or lack a track's forecast)",
             history_steps=WOMD_HISTORY_NUM_TIMESTEPS, future_steps=WOMD_FUTURE_NUM_TIMESTEPS,
             figure_metrics=("minADE_8s", "minFDE_8s", "MR_8s"), rank_metric="minFDE_8s",
             best_forecast_column=None,
-            truth_table="womd_ground_truth", truth_rows="womd_ground_truth", intervals=False, has_model=False, scenes=False,
+            truth_table="womd_ground_truth", truth_rows="womd_ground_truth", intervals=False, scenes=False,
+            scene_on_av=True,
         ),
     )
 }

@@ -120,25 +120,30 @@ def ingest_ros2(paths: Sequence[str | Path], db: str | Path | Database, *, map_p
                 focal: str = "auto", city: str | None = None, objects_topic: str | None = None,
                 ego_topic: str | None = None, map_frame: str = "map", replace: bool = False, batch_size: int = 64,
                 memory_limit: str | None = None, on_progress: Callable[[int], None] | None = None,
-                on_start: Callable[[int | None], None] | None = None) -> "IngestSummary":
+                on_start: Callable[[int | None], None] | None = None, engine: str = "local",
+                ray_address: str | None = None, ray_cpus: int = 0) -> "IngestSummary":
     """`fmae ingest ros2`: the windows of ROS 2 bags (Autoware TrackedObjects and the ego's Odometry)
     with a Lanelet2 map, into `db`, exactly as `ingest_mcap` cuts logs (source 'ros2').
 
     `paths`: `.mcap` / `.db3` files, rosbag2 folders or folders of them. `city` defaults to the
     map file's stem. Topics default to Autoware's. `map_origin` as `ingest_mcap` takes it.
+    `engine` "ray": each bag read by a Ray task, as `ingest_mcap` does (`ray_address`, `ray_cpus`).
     """
     from fmae_eval.ingest.logs.source import LogOptions
 
     return ingest_source("ros2", paths, db, LogOptions(
         split=split, stride=stride, focal=focal, city=city, objects_topic=objects_topic, ego_topic=ego_topic,
         map_path=map_path, map_origin=_map_origin(map_origin), map_frame=map_frame, replace=replace, batch_size=batch_size,
-        memory_limit=memory_limit), on_progress=on_progress, on_start=on_start)
+        memory_limit=memory_limit, engine=engine, ray_address=ray_address, ray_cpus=ray_cpus),
+        on_progress=on_progress, on_start=on_start)
 
 
 def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | None = None, cv: bool = False,
             split: str | None = None, cities: Sequence[str] = (), where: str | None = None, batch_size: int = 32,
             lock_wait_s: float | None = None, console: "Console | None" = None,
-            task: str | None = None, device: str | None = "cpu", bf16: bool = False) -> "RunWrite":
+            task: str | None = None, device: str | None = "cpu", bf16: bool = False, engine: str = "local",
+            ray_address: str | None = None, ray_cpus: int = 0, num_actors: int = 0,
+            num_gpus_per_actor: float = 0.0) -> "RunWrite":
     """`fmae predict`: forecasts of the selected scenarios written as run `run`.
 
     `task` ("single-agent" or "multi-agent"; None: the checkpoint's, single-agent for cv) must match
@@ -157,12 +162,17 @@ def predict(db: str | Path | Database, run: str, *, checkpoint: str | Path | Non
     A checkpoint's model runs on `device` ("cpu", the default; "cuda", "cuda:N"; None: the GPU if any,
     else the CPU), under bfloat16 autocast with `bf16`; a device this machine lacks is a one-line
     FmaeError before anything is read. The constant-velocity baseline ignores both.
+    `engine` "ray" (docs/cluster.md): the forecasts are made by `num_actors` Ray actors (0: one per
+    cluster CPU), each holding the model once, on `num_gpus_per_actor` of a GPU each (0: on CPUs; the
+    actors' device, instead of `device`), on the cluster at `ray_address` or a local Ray of `ray_cpus`
+    CPUs; the features are read and the run written here, as with "local".
     """
     from fmae_eval.predict.runs import predict_run
 
     return predict_run(db, run, checkpoint=checkpoint, cv=cv, split=split, cities=cities, where=where,
                        batch_size=batch_size, lock_wait_s=lock_wait_s, console=console, task=task, device=device,
-                       bf16=bf16)
+                       bf16=bf16, engine=engine, ray_address=ray_address, ray_cpus=ray_cpus, num_actors=num_actors,
+                       num_gpus_per_actor=num_gpus_per_actor)
 
 
 def ensemble(db: str | Path | Database, runs: Sequence[str], out_run: str, *, method: str = "kmeans",

@@ -6,6 +6,7 @@ features of the old extractor are rebuilt instead of silently mixed with new one
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 from typing import Final
 
@@ -60,6 +61,10 @@ MULTIAGENT_FEATURE_VERSION: Final[int] = 1
 """Version of the multi-agent extractor (its own counter and cache table): bump on any change of
 what multi-agent features hold; a single-agent change that reaches them (shared code) bumps both."""
 
+WOMD_FEATURE_VERSION: Final[int] = 1
+"""Version of the WOMD task's features (the multi-agent extractor on WOMD's 11 + 80 steps, its own
+cache table ``scenario_features_womd``): bump on any change of what they hold."""
+
 SCORED_CATEGORY_MIN: Final[int] = AV2_SCORED_CATEGORY_MIN  # the tracks the multi-agent task scores: category 2, 3
 
 AV_TRACK_ID: Final[str] = "AV"
@@ -89,13 +94,25 @@ class FeatureTask:
 
     @property
     def version_name(self) -> str:
-        """The constant of this module holding the task's extractor version."""
+        """The constant holding the task's extractor version: a name of this module, or
+        `fmae_eval.features.MODULE:NAME` for one in the task's own extractor module."""
         return self.task.feature_version_name
 
     @property
+    def steps(self) -> tuple[int, int]:
+        """(history, future): the task's step layout, the shapes of its samples' tensors."""
+        return self.task.history_steps, self.task.future_steps
+
+    @property
     def version(self) -> int:
-        """The task's current extractor version (read from this module now)."""
-        return int(globals()[self.task.feature_version_name])
+        """The task's current extractor version (read from its module now)."""
+        module, named, name = self.task.feature_version_name.rpartition(":")
+        if not named:
+            return int(globals()[name])
+        if not module.startswith(f"{__package__}."):
+            raise ValueError(f"the {self.name} task's feature_version_name {self.version_name!r} is not in "
+                             f"{__package__}")
+        return int(getattr(importlib.import_module(module), name))
 
 
 FEATURE_TASKS: Final[dict[str, FeatureTask]] = {name: FeatureTask(task) for name, task in TASKS.items()

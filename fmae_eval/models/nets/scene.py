@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 
-from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.models.constants import AGENT_ATTR_COMBINED_TYPE
 
 Batch = dict[str, object]
@@ -23,6 +23,17 @@ def tensor(batch: Batch, key: str) -> Tensor:
     return value
 
 
+def type_rows(table: Tensor, types: Tensor) -> Tensor:
+    """``table[types]``: (..., D) rows of the (T, D) type embedding ``table`` for the long ``types``.
+
+    The same values as indexing, with a backward whose sums are the same from run to run: indexing's
+    backward (``index_put_`` with accumulate) adds each token's gradient into its type's row with
+    atomic adds spread over the CPU threads once a batch has enough tokens, so the order of the adds,
+    and the gradient's last bits, followed the threads' timing (the machine's load);
+    ``F.embedding``'s backward gives each thread its own rows and adds the tokens in order."""
+    return F.embedding(types, table)
+
+
 def agent_valid(batch: Batch) -> Tensor:
     """(B, N) True for real agents."""
     return ~tensor(batch, "x_key_padding_mask")
@@ -33,9 +44,15 @@ def lane_valid(batch: Batch) -> Tensor:
     return ~tensor(batch, "lane_key_padding_mask")
 
 
+def history_steps(batch: Batch) -> int:
+    """The batch's history steps (50 for Argoverse 2, 11 for WOMD): the length of its ``x``; the
+    current step is the last of them, the steps after it the future."""
+    return int(tensor(batch, "x").shape[-2])
+
+
 def future_step_valid(batch: Batch) -> Tensor:
     """(B, N, 60) True where the agent is observed at that future step."""
-    return ~tensor(batch, "x_padding_mask")[..., AV2_HISTORY_NUM_TIMESTEPS:]
+    return ~tensor(batch, "x_padding_mask")[..., history_steps(batch):]
 
 
 def has_future(batch: Batch) -> Tensor:
@@ -46,7 +63,7 @@ def has_future(batch: Batch) -> Tensor:
 def history_features(batch: Batch) -> Tensor:
     """(B, N, 50, 4): [dx, dy, speed diff, not-padded]."""
     x = tensor(batch, "x")
-    observed = ~tensor(batch, "x_padding_mask")[..., :AV2_HISTORY_NUM_TIMESTEPS]
+    observed = ~tensor(batch, "x_padding_mask")[..., :history_steps(batch)]
     speed_diff = tensor(batch, "x_velocity_diff").to(x.dtype)
     return torch.cat([x, speed_diff.unsqueeze(-1), observed.unsqueeze(-1).to(x.dtype)], dim=-1)
 
@@ -75,7 +92,7 @@ def _position(centers: Tensor, angles: Tensor) -> Tensor:
 
 def agent_position_features(batch: Batch) -> Tensor:
     """(B, N, 4): [center x, center y, cos, sin] of the heading at the current step."""
-    return _position(tensor(batch, "x_centers"), tensor(batch, "x_angles")[..., AV2_CURRENT_TIMESTEP_INDEX])
+    return _position(tensor(batch, "x_centers"), tensor(batch, "x_angles")[..., history_steps(batch) - 1])
 
 
 def lane_position_features(batch: Batch) -> Tensor:
