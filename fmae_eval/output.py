@@ -12,7 +12,8 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
-from rich.console import Console
+from rich.console import Console, RenderableType
+from rich.measure import Measurement
 from rich.table import Table
 from rich.text import Text
 
@@ -92,6 +93,15 @@ def _shown_rows(result: pa.Table, notes: Console) -> pa.Table:
     return result.slice(0, TABLE_MAX_ROWS)
 
 
+def print_wide(console: Console, renderable: RenderableType) -> None:
+    """Prints a table whole: one wider than the console (80 columns when stdout is a pipe or a file) is
+    printed at the width it needs instead of squeezing its cells into ellipses or folded words."""
+    needed = Measurement.get(console, console.options.update_width(10_000), renderable).maximum
+    if needed > console.width:
+        console.width = needed  # a recording console keeps its record
+    console.print(renderable)
+
+
 def emit(result: pa.Table, fmt: OutputFormat, out: Path | None, console: Console, title: str | None = None,
          notes: Console | None = None, digits: int | None = 4) -> None:
     """Shows `result` on the console or writes it to `out` (written atomically); notes go to `notes` (stderr).
@@ -103,10 +113,11 @@ def emit(result: pa.Table, fmt: OutputFormat, out: Path | None, console: Console
     if fmt is OutputFormat.table:
         shown = _shown_rows(result, notes or Console(stderr=True))
         if out is None:
-            console.print(rich_table(shown, title, digits))
+            print_wide(console, rich_table(shown, title, digits))
             return
+        table = rich_table(shown, title, digits)
         with_console = Console(record=True, width=200, file=io.StringIO())
-        with_console.print(rich_table(shown, title, digits))
+        print_wide(with_console, table)
         atomic_write(out, lambda p: Path(p).write_text(with_console.export_text()))
     elif fmt is OutputFormat.json:
         text = json.dumps([_jsonable(r) for r in result.to_pylist()], indent=2)

@@ -65,3 +65,16 @@ def test_written_files_get_the_usual_permissions(tmp_path: Path) -> None:
     plain = tmp_path / "plain.txt"
     plain.write_text("x")
     assert stat.S_IMODE(os.stat(out).st_mode) == stat.S_IMODE(os.stat(plain).st_mode)
+
+
+def test_a_wide_table_prints_whole_to_a_pipe_and_to_a_file(db: Path, tmp_path: Path) -> None:
+    """A pipe gets 80 columns from rich: a wider table is printed at its own width, never squeezed into ellipses."""
+    values = [f"value_{i:02d}_" + "x" * 20 for i in range(12)]
+    query = "select " + ", ".join(f"'{v}' as column_{i:02d}" for i, v in enumerate(values))
+    result = runner.invoke(app, ["sql", query, "--db", str(db)])
+    assert result.exit_code == 0, result.output
+    assert all(v in result.stdout for v in values) and "…" not in result.stdout
+    assert all(f"column_{i:02d}" in result.stdout for i in range(12))
+    out = tmp_path / "wide.txt"
+    saved = runner.invoke(app, ["sql", query, "--db", str(db), "--out", str(out)])
+    assert saved.exit_code == 0 and all(v in out.read_text() for v in values) and "…" not in out.read_text()

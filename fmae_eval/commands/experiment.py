@@ -31,6 +31,7 @@ from fmae_eval.commands.options import (
     WorkersOption,
     selection,
 )
+from fmae_eval.output import print_wide
 from fmae_eval.vocabulary import vary_help
 
 app = typer.Typer(help="Experiments made of several training runs.", no_args_is_help=True,
@@ -78,7 +79,7 @@ def pretrain_vs_scratch(
             scratch_epochs=scratch_epochs, warmup_epochs=warmup_epochs, time_budget_s=time_budget_s,
             batch_size=batch_size, lr=lr, drop_path=drop_path, seed=seed, workers=workers, bf16=bf16,
             device=device.torch_device(), console=err_console)
-    console.print(result.table)
+    print_wide(console, result.table)
 
 
 Vary = Annotated[list[str], typer.Option("--vary", help=vary_help())]
@@ -132,7 +133,7 @@ def sweep_command(
                 workers=workers, bf16=bf16, device=device.torch_device(), console=err_console)
         except KeyboardInterrupt:
             raise typer.Exit(130) from None
-    console.print(result.table)
+    print_wide(console, result.table)
 
 
 class AblationTable(str, enum.Enum):
@@ -207,4 +208,4 @@ def paper_ablations_command(
                 console=err_console)
         except KeyboardInterrupt:
             raise typer.Exit(130) from None
-    console.print(result.table)
+    print_wide(console, result.table)

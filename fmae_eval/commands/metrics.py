@@ -9,9 +9,7 @@ from typing import Annotated, Optional
 import pyarrow as pa
 import typer
 from rich import box
-from rich.console import Console
 from rich.markup import escape
-from rich.measure import Measurement
 from rich.table import Table
 from rich.text import Text
 
@@ -42,7 +40,7 @@ from fmae_eval.defaults import (
     METRICS_DEFAULT_RUNS_MAX,
     MIN_INTERVAL_SCENARIOS,
 )
-from fmae_eval.output import OutputFormat, emit
+from fmae_eval.output import OutputFormat, emit, print_wide
 from fmae_eval.tasks import TASKS
 from fmae_eval.vocabulary import (
     METRICS,
@@ -263,12 +261,7 @@ def metrics(
         if fmt is OutputFormat.table and out is None:
             table = _comparison_table(result, slice_name, runs, task, baseline, resamples, seed,
                                       differences=scores.scenarios.comparable, chosen=shown)
-            # never squeeze numbers into ellipses: a table wider than the terminal wraps instead
-            needed = Measurement.get(console, console.options.update_width(1000), table).maximum
-            if needed > console.width:
-                Console(width=needed, highlight=False).print(table)
-            else:
-                console.print(table)
+            print_wide(console, table)  # never squeeze numbers into ellipses
         else:
             emit(result, fmt, out, console)
         for line in scores.scenarios.notes():

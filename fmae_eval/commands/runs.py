@@ -6,13 +6,11 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
-from rich.measure import Measurement
 
 from fmae_eval.commands.common import console, err_console, user_errors
 from fmae_eval.commands.options import ForceOption, ReadDbOption, Task
 from fmae_eval.database.db import Database
-from fmae_eval.output import OutputFormat, emit, rich_table
+from fmae_eval.output import OutputFormat, emit, print_wide, rich_table
 
 
 def runs(
@@ -35,9 +33,6 @@ def runs(
             err_console.print(f"note: {db} has no runs; `fmae predict --db {db} --run NAME --model cv` makes one",
                               highlight=False, markup=False)
         if fmt is OutputFormat.table and out is None:
-            # never squeeze a path or a time into ellipses: a table wider than the terminal wraps instead
-            table = rich_table(listing, "runs")
-            needed = Measurement.get(console, console.options.update_width(1000), table).maximum
-            (Console(width=needed, highlight=False) if needed > console.width else console).print(table)
+            print_wide(console, rich_table(listing, "runs"))  # never squeeze a path or a time into ellipses
         else:
             emit(listing, fmt, out, console, title="runs", notes=err_console)
