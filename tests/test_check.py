@@ -68,11 +68,11 @@ def _dead_pid() -> int:
                     "select run, scenario_id, track_id, 1, 0.0, x, y, ade_m, fde_m "
                     "from joint_predictions limit 1"),
     ("mode_scores_current", "update predictions set overlaps_agents = not overlaps_agents where rowid = "
-                            "(select min(rowid) from predictions where fde_m is not null)"),
+                            "(select min(rowid) from predictions where overlaps_agents is not null)"),
     ("mode_scores_current", "update predictions set map_matched = null where rowid = "
                             "(select min(rowid) from predictions where fde_m is not null)"),
     ("mode_scores_current", "update joint_predictions set collides = not collides where rowid = "
-                            "(select min(rowid) from joint_predictions where fde_m is not null)"),
+                            "(select min(rowid) from joint_predictions where collides is not null)"),
     ("mode_scores_current", "insert into object_states select p.scenario_id, 'near', 49 + s.i, false, 'vehicle', 1, "
                             "p.x[s.i], p.y[s.i], 0.0, 0.0, 0.0, 0 from (select * from predictions where not "
                             "overlaps_agents limit 1) p cross join range(1, 61) s(i)"),  # another agent on a mode

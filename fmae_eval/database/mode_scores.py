@@ -26,7 +26,7 @@ from fmae_eval.vocabulary import AV2_COLLISION_THRESHOLD_M, DEFAULT_FOOTPRINT_RA
 
 SCORED_MODES = "_fmae_scored_modes"
 """The relation a score's macro reads: the rows being scored (run, scenario_id, track_id, mode, probability,
-x, y), staged from the predictions table."""
+fde_m, x, y), every mode of their scenarios, staged from the predictions table after their errors."""
 
 
 @dataclass(frozen=True)
@@ -47,7 +47,7 @@ MODE_SCORES: dict[str, ModeScore] = {s.column: s for s in (
     ModeScore("overlaps_agents", "mode_overlaps", "overlaps",
               lambda: {"types": list(FOOTPRINT_RADII_M), "radii_m": list(FOOTPRINT_RADII_M.values()),
                        "default_radius_m": DEFAULT_FOOTPRINT_RADIUS_M},
-              "whether the mode overlaps another agent's ground truth (the overlap family's)"),
+              "whether the most likely mode overlaps another agent's ground truth (the overlap family's; null on the other modes)"),
     ModeScore("map_matched", "mode_map_matches", "matched",
               lambda: {"horizon_steps": [step for step, _ in map_horizons()],
                        "lateral_m": list(AV2_MAP_LATERAL_THRESHOLDS_M),
@@ -56,7 +56,7 @@ MODE_SCORES: dict[str, ModeScore] = {s.column: s for s in (
               "whether the mode matches at each mAP horizon (the map family's)"),
     ModeScore("collides", "actor_collisions", "collides",
               lambda: {"threshold_m": AV2_COLLISION_THRESHOLD_M},
-              "whether the track collides in the joint world (the collisions family's)"),
+              "whether the track collides in the best joint world (the collisions family's; null at the other worlds)"),
 )}
 """The per-mode scores, by column (each task stores those of its `Task.mode_scores`)."""
 
@@ -79,9 +79,10 @@ def fresh_scores(task: Task, score: ModeScore) -> tuple[str, dict[str, object]]:
 def stage_rows(con: duckdb.DuckDBPyConnection, task: Task, where: str = "true",
                params: dict[str, object] | None = None) -> None:
     """SCORED_MODES as a temporary table: the forecast rows of `task` matching `where` (SQL over its
-    predictions table, with `params`)."""
+    predictions table, with `params`: whole scenarios, as the scores of one mode, the most likely or the best,
+    compare the scenario's modes)."""
     con.execute(f"create or replace temporary table {SCORED_MODES} as "
-                f"select run, scenario_id, track_id, mode, probability, x, y from {task.predictions_table} "
+                f"select run, scenario_id, track_id, mode, probability, fde_m, x, y from {task.predictions_table} "
                 f"where {where}", params or {})
 
 

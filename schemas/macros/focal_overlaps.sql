@@ -5,8 +5,8 @@
 -- (1..60) the forecast position and the footprint of the focal track's type overlap another track's
 -- when that track has a row in object_states at timestep av2_current_timestep() + s and the two centres
 -- are closer than the sum of the radii (strictly); overlapped is 1 when any step overlaps any other
--- track. Each mode's result is computed as its row is written (predictions.overlaps_agents, by the
--- mode_overlaps macro with fmae_eval/vocabulary.py FOOTPRINT_RADII_M: fmae_eval/database/mode_scores.py)
+-- track. The most likely mode's result is computed as its row is written (predictions.overlaps_agents,
+-- null on the other modes' rows, by the mode_overlaps macro with fmae_eval/vocabulary.py FOOTPRINT_RADII_M: fmae_eval/database/mode_scores.py)
 -- and read here; `types`, `radii_m` and `default_radius_m` are those footprints, kept in the signature
 -- for the callers (the stored flags are the vocabulary's). Only the modes with errors (fde_m not null)
 -- of `runs`, of `scenarios` when given.

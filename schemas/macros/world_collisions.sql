@@ -5,8 +5,8 @@
 -- actor collides in a world when, at any future step, its forecast position is closer than
 -- `threshold_m` (av2's default: 1.0 m, strictly less) to the forecast position of any other scored
 -- actor of the same world at the same step. Only the scored tracks' forecasts (the ones the world is
--- scored on); `scenarios`: only these scenario ids when given. Each world's flags are computed as its
--- rows are written (joint_predictions.collides, by the actor_collisions macro at
+-- scored on); `scenarios`: only these scenario ids when given. The best world's flags are computed as
+-- its rows are written (joint_predictions.collides, null at the other worlds, by the actor_collisions macro at
 -- fmae_eval/vocabulary.py AV2_COLLISION_THRESHOLD_M: fmae_eval/database/mode_scores.py) and read here at
 -- the best world; `threshold_m` is that threshold, kept in the signature for the callers.
 create or replace macro world_collisions(metrics_view, predictions_view, truth_view, runs, threshold_m,
