@@ -81,8 +81,9 @@ class Before:
         def old_parameters(choice: MetricChoice) -> dict[str, object]:
             found = parameters(choice)
             for family, extra in OLD_PARAMETERS.items():
-                if family in choice.families and f"family_{family}" in self.fragments:
-                    found |= extra
+                fragment = self.fragments.get(f"family_{family}", "")
+                if family in choice.families:  # those the old fragment reads
+                    found |= {name: value for name, value in extra.items() if f"${name}" in fragment}
             return found
 
         families.internal = lambda name: self.fragments.get(name) or internal(name)

@@ -62,64 +62,71 @@ create or replace macro map_bucket(trajectory_type) as
 -- first i / i, and AP = (1 / objects) * the sum over the true positives of the largest precision at
 -- or after them: the area under the precision-recall curve with precision interpolated as the
 -- largest at any higher recall (ComputeMeanAveragePrecision's loop, written as a window).
--- An object's modes of equal probability are taken in mode order.
+-- An object's modes of equal probability are taken in mode order. Both variants are read off one sort of
+-- each group's samples (soft_ap's rows keep their order in it), partitioned by a number per group and
+-- bucket.
 create or replace macro average_precision(samples) as table
-with measured as (
+with measured as materialized (
     select grp, bucket, object, mode, probability, matched
     from query_table(samples)
     where matched is not null and bucket is not null
 ),
 
+groups as materialized (  -- each group and bucket once, numbered: the windows below partition by the number
+    select grp, bucket, row_number() over () as gid
+    from (select distinct grp, bucket from measured)
+),
+
+keyed as materialized (
+    select g.gid, m.object, m.mode, m.probability, m.matched
+    from measured m
+    join groups g on g.grp is not distinct from m.grp and g.bucket is not distinct from m.bucket
+),
+
+objects as materialized (  -- per object: its first matched mode (the most confident, ties to the lower mode)
+    select gid, object, arg_min(mode, {'p': -probability, 'm': mode}) filter (where matched) as first_mode
+    from keyed
+    group by gid, object
+),
+
 ranked as (
+    select k.gid, k.probability, k.matched, coalesce(k.matched and k.mode = o.first_mode, false) as tp
+    from keyed k
+    join objects o on o.gid = k.gid and o.object = k.object
+),
+
+curve as (  -- one sort for both variants: soft_ap's rows (first matches and unmatched) keep their order
     select
-        *,
-        matched and sum(matched::integer) over (
-            partition by grp, object order by probability desc, mode rows between unbounded preceding and current row
-        ) = 1 as first_match
-    from measured
-),
-
-objects as (
-    select grp, bucket, count(distinct object) as objects
-    from measured
-    group by grp, bucket
-),
-
-variants as (
-    select grp, bucket, false as soft, probability, first_match as tp from ranked
-    union all
-    select grp, bucket, true as soft, probability, first_match as tp from ranked where first_match or not matched
-),
-
-curve as (
-    select
-        grp,
-        bucket,
-        soft,
+        gid,
         tp,
         row_number() over w as position,
-        sum(tp::integer) over w / row_number() over w as precision
-    from variants
-    window w as (partition by grp, bucket, soft order by probability desc, tp asc
-                 rows between unbounded preceding and current row)
+        sum(tp::integer) over w / row_number() over w as precision,
+        sum(tp::integer) over w / sum((tp or not matched)::integer) over w as soft_precision
+    from ranked
+    window w as (partition by gid order by probability desc, tp asc rows between unbounded preceding and current row)
 ),
 
-envelope as (
+envelope as (  -- the largest precision at or after each true positive: reached at a true positive (a false
+    -- positive's is below the last true positive's before it), so only they are compared
     select
-        grp,
-        bucket,
-        soft,
-        tp,
-        max(precision) over (partition by grp, bucket, soft order by position desc
-                             rows between unbounded preceding and current row) as interpolated
+        gid,
+        max(precision) over v as interpolated,
+        max(soft_precision) over v as soft_interpolated
     from curve
+    where tp
+    window v as (partition by gid order by position desc rows between unbounded preceding and current row)
+),
+
+sums as (
+    select
+        gid,
+        sum(interpolated) as ap,
+        sum(soft_interpolated) as soft_ap
+    from envelope
+    group by gid
 )
 
-select
-    e.grp,
-    e.bucket,
-    coalesce(sum(e.interpolated) filter (where e.tp and not e.soft), 0) / any_value(o.objects) as ap,
-    coalesce(sum(e.interpolated) filter (where e.tp and e.soft), 0) / any_value(o.objects) as soft_ap
-from envelope e
-join objects o on o.grp = e.grp and o.bucket = e.bucket
-group by e.grp, e.bucket;
+select g.grp, g.bucket, coalesce(s.ap, 0) / o.objects as ap, coalesce(s.soft_ap, 0) / o.objects as soft_ap
+from (select gid, count(*) as objects from objects group by gid) o
+join groups g using (gid)
+left join sums s using (gid);

@@ -17,8 +17,10 @@ with horizons as (
         unnest($map_horizon_steps)::integer as step
 ),
 
-focal as (
-    select g.*
+focal as materialized (  -- what is read of the focal tracks' ground truth: the current state and the last step
+    select
+        g.scenario_id, g.track_id, g.current_x, g.current_y, g.current_heading, g.current_velocity_x,
+        g.current_velocity_y, g.x[av2_future_num_timesteps()] as last_x, g.y[av2_future_num_timesteps()] as last_y
     from GROUND_TRUTH g
     where $scenarios is null or g.scenario_id in (select unnest($scenarios))
 ),
@@ -37,8 +39,8 @@ bucketed as (
         map_bucket(womd_trajectory_type(
             greatest(sqrt(f.current_velocity_x ^ 2 + f.current_velocity_y ^ 2),
                      sqrt(o.velocity_x ^ 2 + o.velocity_y ^ 2)),
-            f.x[av2_future_num_timesteps()] - f.current_x,
-            f.y[av2_future_num_timesteps()] - f.current_y,
+            f.last_x - f.current_x,
+            f.last_y - f.current_y,
             f.current_heading,
             atan2(sin(o.heading - f.current_heading), cos(o.heading - f.current_heading)))) as bucket
     from focal f
