@@ -16,6 +16,7 @@ import subprocess
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,8 @@ from fmae_eval.constants import (
     WOMD_SPEED_SCALE_BOUNDS_MPS,
     WOMD_SPEED_SCALES,
 )
+from fmae_eval.database.db import connect
+from fmae_eval.database.mode_scores import score_modes, task_scores
 from fmae_eval.sql import families
 from fmae_eval.tasks import Task
 from fmae_eval.vocabulary import MetricChoice
@@ -127,6 +130,30 @@ def interleaved(run: Callable[[], pa.Table], before: Before, repeats: int = 2) -
         new_times.append(time.perf_counter() - start)
     differ, largest = differences(old, new)
     return min(old_times), min(new_times), differ, largest
+
+
+def interleaved_scores(db: Path, task: Task, where: str, params: dict[str, object], before: Before,
+                       repeats: int = 2) -> tuple[float, float]:
+    """The per-mode scores of `task`'s rows matching `where` (what write_run computes once per run: `score_modes`)
+    with `before`'s macros and with the current ones in turn (old, new, old, new), each in a transaction rolled
+    back: the best seconds of each. A score whose macro the revision lacks or leaves unchanged is timed with
+    the current macro in both."""
+    old_times, new_times = [], []
+    con = connect(db)
+    try:
+        before.define(con)
+        current = task_scores(task)
+        old_scores = tuple(replace(s, macro=f"{s.macro}_before") if s.macro in before.names else s for s in current)
+        for _ in range(repeats):
+            for scores, times in ((old_scores, old_times), (current, new_times)):
+                con.execute("begin transaction")
+                start = time.perf_counter()
+                score_modes(con, task, where, params, scores=scores)
+                times.append(time.perf_counter() - start)
+                con.execute("rollback")
+    finally:
+        con.close()
+    return min(old_times), min(new_times)
 
 
 def load_average() -> str:

@@ -62,7 +62,7 @@ from fmae_eval.tasks import SINGLE_AGENT, TASKS
 from fmae_eval.vocabulary import LEADERBOARD, MetricChoice
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from before_after import Before, interleaved, load_average, per_scenario_differences  # noqa: E402
+from before_after import Before, interleaved, interleaved_scores, load_average, per_scenario_differences  # noqa: E402
 
 
 def synthetic_ground_truth(con, rng: np.random.Generator, num: int,
@@ -336,6 +336,10 @@ def main() -> None:
         scores_seconds = time_mode_scores(db)
         print(f"per-mode scores alone (overlaps_agents, map_matched: score_modes, what write_run runs once per run): "
               f"{scores_seconds:.2f} s, {scores_seconds / args.scenarios * 1000:.3f} ms per scenario")
+        if args.before:
+            old_s, new_s = interleaved_scores(db, TASKS[SINGLE_AGENT], "run = 'bench'", {}, Before(args.before))
+            print(f"per-mode scores with {args.before}'s macros and now, interleaved: {old_s / args.scenarios * 1000:.3f} "
+                  f"and {new_s / args.scenarios * 1000:.3f} ms per scenario (load {load_average()})")
         print(f"{args.scenarios} scenarios x {args.modes} modes x {AV2_FUTURE_NUM_TIMESTEPS} steps")
         print(f"write_run incl. per-mode errors in SQL: {write_seconds:.3f} s (once per run)")
         con = connect(db, read_only=True)

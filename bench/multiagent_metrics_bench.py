@@ -51,7 +51,7 @@ from fmae_eval.tasks import MULTI_AGENT, TASKS
 from fmae_eval.vocabulary import SLICE_BY_NAME, MetricChoice
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from before_after import Before, interleaved, load_average, per_scenario_differences  # noqa: E402
+from before_after import Before, interleaved, interleaved_scores, load_average, per_scenario_differences  # noqa: E402
 
 MIN_TRACKS, MAX_TRACKS = 2, 4  # scored tracks per scenario (focal included)
 
@@ -191,6 +191,12 @@ def main() -> None:
         scores_seconds = time_mode_scores(db, runs)
         print(f"per-mode scores alone (collides: score_modes, what write_run runs once per run): {scores_seconds:.2f} s, "
               f"{scores_seconds / args.scenarios / args.runs * 1000:.3f} ms per scenario")
+        if args.before:
+            old_s, new_s = interleaved_scores(db, TASKS[MULTI_AGENT], "list_contains($runs, run)", {"runs": runs},
+                                              Before(args.before))
+            per = args.scenarios * args.runs
+            print(f"per-mode scores with {args.before}'s macros and now, interleaved: {old_s / per * 1000:.3f} and "
+                  f"{new_s / per * 1000:.3f} ms per scenario (load {load_average()})")
         con = connect(db, read_only=True)
         sql_times = {}
         for slice_name in SLICES:

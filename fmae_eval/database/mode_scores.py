@@ -87,12 +87,12 @@ def stage_rows(con: duckdb.DuckDBPyConnection, task: Task, where: str = "true",
 
 
 def score_modes(con: duckdb.DuckDBPyConnection, task: Task, where: str = "true",
-                params: dict[str, object] | None = None) -> None:
-    """Writes every per-mode score of `task` (`task_scores`) of its forecast rows matching `where` (SQL over
-    its predictions table, with `params`): as the run store writes the rows, as a re-ingest replaces their
-    scenarios (after their ade_m / fde_m: a row's ground truth decides what is scored) and in migration 047,
-    inside the caller's transaction."""
-    scores = task_scores(task)
+                params: dict[str, object] | None = None, scores: tuple[ModeScore, ...] | None = None) -> None:
+    """Writes every per-mode score of `task` (`task_scores`; `scores`: these instead, as a bench times another
+    revision's macros) of its forecast rows matching `where` (SQL over its predictions table, with `params`):
+    as the run store writes the rows, as a re-ingest replaces their scenarios (after their ade_m / fde_m: a
+    row's ground truth decides what is scored) and in migration 047, inside the caller's transaction."""
+    scores = task_scores(task) if scores is None else scores
     if not scores:
         return
     stage_rows(con, task, where, params)
