@@ -9,8 +9,7 @@
 -- lower mode); a run with fewer modes than K is scored on those it has. brier_ade / brier_fde
 -- add (1 - p)^2 of that mode (av2's compute_brier_ade / compute_brier_fde). missed: its FDE is
 -- over `miss_threshold_m` (av2's compute_is_missed_prediction). Only the rows the leaderboard
--- scores (fde_m not null) of `runs`, and of `scenarios` when given. The modes are ranked once per
--- scenario for every horizon and K (ranks), and the best of K is an arg_min over the ranked rows.
+-- scores (fde_m not null) of `runs`, and of `scenarios` when given.
 create or replace macro scenario_errors_at(predictions_view, truth_view, runs, ks, horizon_steps, miss_threshold_m,
                                            scenarios := NULL) as table
 with shorter as (  -- the longest horizon under the full future: the steps whose displacements are computed
@@ -46,26 +45,23 @@ errors as (
     join (select unnest(horizon_steps) as step) h on h.step < av2_future_num_timesteps()
 ),
 
-ranks as materialized (  -- the modes ranked once for every horizon: most probable first (ties: the lower mode)
-    select run, scenario_id, mode, row_number() over (partition by run, scenario_id order by probability desc, mode) as rank
-    from query_table(predictions_view)
-    where fde_m is not null
-        and list_contains(runs, run)
-        and (scenarios is null or scenario_id in (select unnest(scenarios)))
-    qualify rank <= list_max(ks)
+ranked as (
+    select
+        run,
+        scenario_id,
+        step,
+        -- the modes, most probable first (ties: the lower mode); list_min of a prefix compares the
+        -- structs field by field: the lowest FDE, ties to the lower mode
+        list({'fde': fde, 'mode': mode, 'ade': ade, 'probability': probability} order by probability desc, mode)
+            as ranked
+    from errors
+    group by run, scenario_id, step
 ),
 
-best as (  -- of the K best ranked, the one with the lowest FDE at the horizon (ties: the lower mode)
-    select
-        e.run,
-        e.scenario_id,
-        c.k,
-        e.step,
-        arg_min({'ade': e.ade, 'fde': e.fde, 'probability': e.probability}, {'fde': e.fde, 'mode': e.mode}) as best
-    from errors e
-    join ranks r on r.run = e.run and r.scenario_id = e.scenario_id and r.mode = e.mode
-    join (select unnest(ks) as k) c on r.rank <= c.k
-    group by e.run, e.scenario_id, c.k, e.step
+best as (
+    select run, scenario_id, c.k, step, list_min(ranked[1:c.k]) as best
+    from ranked
+    cross join (select unnest(ks) as k) c
 )
 
 select
