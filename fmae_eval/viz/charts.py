@@ -19,6 +19,9 @@ from fmae_eval.vocabulary import METRIC_BY_NAME, MetricChoice, task_metrics
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+    from matplotlib.legend import Legend
+    from matplotlib.text import Text
+
 
 def chart_metrics(task: Task = TASKS[SINGLE_AGENT], choice: MetricChoice | None = None) -> tuple[tuple[str, str], ...]:
     """The metrics `fmae viz metrics` draws for runs of `task` (`Task.figure_metrics`), with their axis
@@ -136,10 +139,32 @@ def metrics_chart(result: pa.Table, slice_name: str, runs: Sequence[str],
         if any(f"{metric}_lo" in result.column_names for metric, _ in drawn):
             title += " (whiskers: 95 % bootstrap intervals over scenarios)"
         title += f" ({note})" if note else ""
-        fig.suptitle(title, x=0.01, ha="left", fontsize=10)
-        fig.legend(*axes[0].get_legend_handles_labels(), loc="outside upper right", ncols=min(4, len(runs)),
-                   frameon=False)
+        heading = fig.suptitle(title, x=0.01, ha="left", fontsize=10)
+        legend = fig.legend(*axes[0].get_legend_handles_labels(), loc="outside upper right",
+                            ncols=min(4, len(runs)), frameon=False)
+        _clear_of_legend(fig, heading, legend)
     return fig
+
+
+def _clear_of_legend(fig: "Figure", heading: "Text", legend: "Legend") -> None:
+    """Breaks a figure title that would run under the legend beside it into lines at its parentheses,
+    and moves the legend below the panels when even one part of the title leaves it no room."""
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]  # Agg's: text is measured, nothing drawn
+    room = fig.bbox.width * 0.99 - legend.get_window_extent(renderer).width - 0.15 * fig.dpi
+    parts = heading.get_text().replace(" (", "\n(").split("\n")
+    lines: list[str] = []
+    for part in parts:
+        heading.set_text(f"{lines[-1]} {part}" if lines else part)
+        if lines and heading.get_window_extent(renderer).width <= room:
+            lines[-1] = f"{lines[-1]} {part}"
+        else:
+            lines.append(part)
+    heading.set_text("\n".join(lines))
+    if heading.get_window_extent(renderer).width > room:
+        heading.set_text(" ".join(lines))
+        handles, labels = legend.legend_handles, [t.get_text() for t in legend.get_texts()]
+        legend.remove()
+        fig.legend(handles, labels, loc="outside lower left", ncols=min(4, len(labels)), frameon=False)
 
 
 def _column(table: pa.Table, name: str) -> np.ndarray:

@@ -41,6 +41,16 @@ def assert_png(path: Path, min_side: int = 300) -> np.ndarray:
     return image
 
 
+def assert_title_clear_of_legend(fig) -> None:
+    """The figure's title and its legend do not cover each other once laid out (drawn as it is saved)."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    title = fig.get_suptitle() and fig._suptitle.get_window_extent(renderer)
+    assert title, "the figure has no title"
+    for legend in fig.legends:
+        assert not title.overlaps(legend.get_window_extent(renderer)), (fig.get_suptitle(), title, legend)
+
+
 def svg_text(path: Path) -> str:
     root = ET.parse(path).getroot()
     assert root.tag == f"{SVG_NS}svg"
@@ -249,3 +259,23 @@ def test_reconstruction_colours_each_token_kind_over_its_hidden_target(real_db: 
             assert np.allclose(segment, points[i][valid[i]])
         for segment, i in zip(rebuilt.get_segments(), hidden):
             assert np.allclose(segment, hat[i][valid[i]])
+
+
+@pytest.mark.parametrize("task", ["single-agent", "multi-agent"])
+@pytest.mark.parametrize("runs", [["cv"], ["pretrain+finetune", "scratch", "cv"], ["a-long-run-name", "another-long-one",
+                                                                                    "cv", "cv-ma"]])
+def test_a_metrics_chart_title_never_runs_under_its_legend(task: str, runs: list[str]) -> None:
+    """The overall chart with intervals has the longest title ("... (whiskers: 95 % bootstrap intervals ...)") and
+    the narrowest figure: it breaks into lines, or the legend goes below the panels."""
+    import pyarrow as pa
+
+    from fmae_eval.tasks import TASKS
+    from fmae_eval.viz.charts import chart_metrics, metrics_chart
+
+    metrics = [m for m, _ in chart_metrics(TASKS[task])]
+    rows = [{"run": run, "count": 8, **{k: v for m in metrics for k, v in ((m, 1.5), (f"{m}_lo", 1.2), (f"{m}_hi", 1.8))}}
+            for run in runs]
+    fig = metrics_chart(pa.Table.from_pylist(rows), "overall", runs, task=TASKS[task])
+    assert "whiskers" in fig.get_suptitle()
+    assert_title_clear_of_legend(fig)
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == runs

@@ -30,7 +30,7 @@ from fmae_eval.viz.scenes import scenario_figure
 from tests.helpers import query_rows as rows
 from tests.multiagent.helpers import noisy_worlds, scored_scenes, write_joint_run
 from tests.viz.conftest import add_history
-from tests.viz.test_figures import assert_png, pixels_of, svg_text
+from tests.viz.test_figures import assert_png, assert_title_clear_of_legend, pixels_of, svg_text
 
 runner = CliRunner()
 WORLDS = 6
@@ -215,6 +215,7 @@ def test_multi_agent_metric_bars_are_the_multi_agent_metrics(ma_db: Path, split:
     runs = ["worlds", "cv-ma"]
     table = api.metrics(ma_db, runs, by=split, task=MULTI_AGENT).table
     fig = metrics_chart(table, split, runs, task=TASKS[MULTI_AGENT])
+    assert_title_clear_of_legend(fig)
     titles = [ax.get_title(loc="left").replace("\n", " ") for ax in fig.axes]
     assert titles == ["AvgMinADE6 (m)", "AvgMinFDE6 (m)", "ActorMR6 (share of actors with FDE > 2 m)"]
     for ax, metric in zip(fig.axes, ("AvgMinADE6", "AvgMinFDE6", "ActorMR6")):
