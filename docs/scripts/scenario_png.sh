@@ -21,13 +21,14 @@ OUT=out/scenario-png
 DB=$OUT/fmae.duckdb
 TRAIN_SCENARIOS=4000   # synthetic training scenarios (seed 11)
 VAL_SCENARIOS=400      # synthetic validation scenarios (seed 12); the picture is one of them
-TRAIN_WHERE="scenario_id < '8'"  # half of them (ids are random hexadecimal UUIDs): what two shared cores train in time
-VAL_WHERE="scenario_id < '4'"    # a quarter of the validation scenarios choose the best epoch
-SIZE=small
-EPOCHS=3
-WARMUP_EPOCHS=0
-BATCH_SIZE=16  # more optimiser steps for the same samples
-SEED=0
+# each setting below may be given in the environment instead (EPOCHS=3 docs/scripts/scenario_png.sh train)
+TRAIN_WHERE=${TRAIN_WHERE:-"true"}             # every training scenario
+VAL_WHERE=${VAL_WHERE:-"scenario_id < '4'"}    # a quarter of the validation scenarios (random hexadecimal ids) choose the best epoch
+SIZE=${SIZE:-small}
+EPOCHS=${EPOCHS:-10}                           # 3 epochs on half the data left jagged modes (val minFDE6 12.4 m)
+WARMUP_EPOCHS=${WARMUP_EPOCHS:-1}
+BATCH_SIZE=${BATCH_SIZE:-16}                   # more optimiser steps for the same samples
+SEED=${SEED:-0}
 # the picture's scenario: a validation scenario whose focal track turns (by 30 degrees or more), which the
 # model forecasts within 2 m (minFDE6) and constant velocity misses by the most; SCENARIO=ID overrides it
 PICK="select m.scenario_id from scenario_metrics m join scenario_metrics c using (scenario_id)
@@ -55,7 +56,8 @@ data() {
 train() {
     rm -rf "$OUT/scratch"
     local began=$SECONDS
-    run train scratch --db "$DB" --out "$OUT/scratch" --where "$TRAIN_WHERE" --val-where "$VAL_WHERE" \
+    # a training run's name is recorded in the database once: each training gets its own
+    run train scratch --db "$DB" --out "$OUT/scratch" --name "scratch-$(date -u +%Y%m%dT%H%M%S)" --where "$TRAIN_WHERE" --val-where "$VAL_WHERE" \
         --size "$SIZE" --epochs "$EPOCHS" --warmup-epochs "$WARMUP_EPOCHS" --batch-size "$BATCH_SIZE" \
         --seed "$SEED" --device cpu
     echo "training took $((SECONDS - began)) s" >&2
