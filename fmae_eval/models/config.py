@@ -89,10 +89,18 @@ class EncoderConfig:
 
 
 @dataclass(frozen=True)
-class ForecastConfig:
-    """The fine-tuned forecasting model: encoder, multimodal and dense heads."""
+class ModelConfig:
+    """What every model kind's config is: a frozen dataclass around the encoder (its first field), the
+    rest its own. A kind's config subclasses it (in ``config.py`` or in the kind's own module,
+    ``fmae_eval/models/kinds/NAME.py``); which kind a config is of, ``kinds.kind_of_config`` says."""
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
+
+
+@dataclass(frozen=True)
+class ForecastConfig(ModelConfig):
+    """The fine-tuned forecasting model: encoder, multimodal and dense heads."""
+
     num_modes: int = NUM_MODES  # 1..6 to train (trainers.config): the AV2 metrics score at most 6 modes
     head_hidden_dim: int = 256
 
@@ -108,7 +116,7 @@ class ForecastConfig:
 
 
 @dataclass(frozen=True)
-class PretrainConfig:
+class PretrainConfig(ModelConfig):
     """The masked-autoencoder pre-training model.
 
     ``history_mask_ratio`` is the share of agents with a valid future whose
@@ -126,7 +134,6 @@ class PretrainConfig:
     from its text").
     """
 
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
     decoder_depth: int = 4
     history_mask_ratio: float = 0.5
     lane_mask_ratio: float = 0.5
@@ -155,12 +162,11 @@ class PretrainConfig:
 
 
 @dataclass(frozen=True)
-class MultiAgentConfig:
+class MultiAgentConfig(ModelConfig):
     """The multi-agent forecasting model (fmae_eval/models/nets/multiagent.py): the same encoder, a joint
     head decoding ``num_modes`` joint modes for every agent; ``head_hidden_dim`` is the first width
     of its trajectory MLP (the paper code's 2 x embed_dim)."""
 
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
     num_modes: int = NUM_MODES
     head_hidden_dim: int = 256
 
@@ -176,13 +182,12 @@ class MultiAgentConfig:
 
 
 @dataclass(frozen=True)
-class WomdConfig:
+class WomdConfig(ModelConfig):
     """The WOMD task's model (fmae_eval/models/nets/womd.py): the multi-agent model's encoder and joint
     head on WOMD's step layout. ``history_steps`` / ``future_steps`` are its task's (Task.history_steps,
     future_steps; set from the Task when a run is configured): the head decodes ``future_steps``
     positions per agent and mode; the encoder does not depend on them."""
 
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
     num_modes: int = NUM_MODES
     head_hidden_dim: int = 256
     history_steps: int = WOMD_HISTORY_NUM_TIMESTEPS
@@ -195,10 +200,6 @@ class WomdConfig:
 def _check_steps(history: int, future: int) -> None:
     _check(isinstance(history, int) and isinstance(future, int) and history >= 2 and future >= 1,
            f"a model needs at least 2 history steps and 1 future step, got {history} and {future}")
-
-
-ModelConfig = ForecastConfig | PretrainConfig | MultiAgentConfig | WomdConfig
-"""Every model kind's config (``fmae_eval/models/kinds.py`` MODEL_KINDS says which is whose)."""
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:
