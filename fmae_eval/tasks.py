@@ -2,7 +2,7 @@
 
 A task is one frozen `Task`; code reads its fields and never compares task names (the names are
 what `runs.task` and `--task` hold). A third task is one more entry in `TASKS`, plus its model kind
-(fmae_eval/models/kinds.py) and its SQL (docs/ARCHITECTURE.md, "A new task").
+(fmae_eval/models/kinds/NAME.py, trainers/phases/NAME.py) and its SQL (docs/ARCHITECTURE.md, "A new task").
 """
 
 from __future__ import annotations
@@ -46,8 +46,9 @@ class Task:
       submission_layout: the layout of its challenge's submission files (fmae_eval/exports/submission.py
         LAYOUTS: av2's ChallengeSubmission parquet for the two AV2 tasks, WOMD's MotionChallengeSubmission
         proto); "" for a task without one (`submittable` says so);
-      model_kind: the checkpoint model_kind of the model that forecasts it (its entry in
-        fmae_eval/models/kinds.py MODEL_KINDS, and trainers' Phase);
+      model_kind: the checkpoint model_kind of the model that forecasts it, NAME: the modules of its
+        model kind, fmae_eval/models/kinds/NAME.py (its MODEL_KINDS entry), and of its Phase,
+        trainers/phases/NAME.py, read because this field names them;
       ensembles: whether `fmae ensemble` merges its runs (the focal track's modes only).
     Its figures (fmae_eval/viz):
       figure_metrics: the metrics its figures show, (ADE, FDE, miss rate): the bars of `fmae viz

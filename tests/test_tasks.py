@@ -68,6 +68,9 @@ def test_every_field_of_a_task_names_what_exists(tmp_path: Path) -> None:
     assert TASKS[SINGLE_AGENT].task_flag == ""  # the default task needs no --task
     assert [t for t in TASKS.values() if t.ensembles] == [ENSEMBLED]
     assert set(PHASES) == set(MODEL_KINDS)  # one Phase per model kind (its training half)
+    # each the PHASE of the module of trainers/phases/ named as its kind, and no module without a kind
+    phase_modules = {p.stem for p in (ROOT / "trainers" / "phases").glob("*.py")} - {"__init__", "base"}
+    assert phase_modules == set(MODEL_KINDS) and all(PHASES[kind].kind == kind for kind in PHASES)
 
 
 def test_the_task_option_is_made_from_tasks() -> None:

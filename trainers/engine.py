@@ -1,4 +1,4 @@
-"""One training epoch and one validation pass, for any phase (see ``phases.py``).
+"""One training epoch and one validation pass, for any phase (see ``phases/``).
 
 Losses and metrics are summed per scenario on each rank and added over ranks,
 so the numbers are the same whatever the number of processes. The epoch also

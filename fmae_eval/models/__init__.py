@@ -7,7 +7,7 @@ with ``training_forward``.
 Three rooms: ``nets/`` holds the paper's computation (the networks, module by module), ``fast/`` the
 exact fast rewrites of it for inference and training (``nets`` never imports ``fast``), and this
 folder what both share: ``batch``, ``config``, ``sizes``, ``checkpoint``, ``constants``,
-``masking_strategies`` and ``kinds`` (each model kind as data: ``MODEL_KINDS``).
+``masking_strategies`` and ``kinds/`` (each model kind as data, a module per kind: ``MODEL_KINDS``).
 """
 
 from fmae_eval.models.batch import SampleError, collate, validate_sample

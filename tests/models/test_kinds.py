@@ -4,10 +4,13 @@ what the checkpoints, the predictor, the trainers and the API use, and it agrees
 from __future__ import annotations
 
 import dataclasses
+import importlib
+from pathlib import Path
 
 import pytest
 import torch
 
+import fmae_eval.models.kinds as kinds_package
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import MODEL_CLASSES, build_model, detect_kind
 from fmae_eval.models.constants import FOCAL_AGENT
@@ -77,3 +80,15 @@ def test_the_joint_forecaster_places_every_scored_agents_trajectory_in_the_scene
     got = forecast.y_hat[scored.nonzero(as_tuple=True)[0], :, scored.nonzero(as_tuple=True)[1]]
     torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(forecast.pi, reference["pi"], rtol=1e-4, atol=1e-4)
+
+
+def test_every_module_of_the_kinds_folder_is_a_kind_that_a_task_or_pretraining_names() -> None:
+    # each kind is the KIND of its own module, read because a Task.model_kind (or pre-training) names it:
+    # a module no task names would be a kind nothing reads
+    folder = Path(kinds_package.__file__).parent
+    modules = {p.stem for p in folder.glob("*.py")} - {"__init__", "base"}
+    assert modules == set(MODEL_KINDS)
+    for name in modules:
+        assert importlib.import_module(f"fmae_eval.models.kinds.{name}").KIND is MODEL_KINDS[name]
+    assert set(MODEL_KINDS) == {t.model_kind for t in TASKS.values() if t.has_model} | {
+        k.name for k in MODEL_KINDS.values() if k.pretraining}

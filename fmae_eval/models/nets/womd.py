@@ -5,7 +5,7 @@ tensor names; what differs is the head's output length (``WomdConfig.future_step
 WOMD's 8 s future; the history embedding takes any number of history steps, 11 here). Why the joint
 head rather than the single-agent head applied to each track to predict: docs/womd-task.md, "The model".
 
-A class of its own, so that the model kinds (fmae_eval/models/kinds.py) tell its checkpoints and
+A class of its own, so that the model kinds (fmae_eval/models/kinds/) tell its checkpoints and
 configs from the multi-agent ones (``WomdConfig`` is no ``MultiAgentConfig``); its state dict holds one
 tensor more, the buffer ``womd_steps`` ((history, future) steps), which tells a WOMD state dict without
 fmae's header from a multi-agent one (``ModelKind.markers``).
