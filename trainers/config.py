@@ -15,7 +15,7 @@ from typing import Any
 
 from fmae_eval.database.db import Database
 from fmae_eval.database.selection import ScenarioSelection
-from fmae_eval.models.config import ModelConfig, config_to_dict
+from fmae_eval.models.config import ModelConfig, config_from_dict, config_to_dict
 from fmae_eval.models.constants import NUM_MODES
 from fmae_eval.models.kinds import MODEL_KINDS, forecasting_kinds, kind_of_config
 from fmae_eval.models.sizes import config_steps
@@ -90,8 +90,12 @@ class TrainConfig:
             object.__setattr__(self, "db", Database(self.db))
         _check(self.phase in PHASES, f"phase must be one of {', '.join(PHASES)}, got {self.phase!r}")
         kinds = [k for k in MODEL_KINDS.values() if k.pretraining] if self.phase == "pretrain" else forecasting_kinds()
-        wanted = tuple(k.config_class for k in kinds)
+        wanted = tuple(dict.fromkeys(k.config_class for k in kinds))
         _check(isinstance(self.model, wanted), f"a {self.phase} run needs a {' or a '.join(w.__name__ for w in wanted)}")
+        try:
+            kind_of_config(self.model)  # a config class kinds share (the joint head's): on one task's steps
+        except TypeError as exc:
+            raise ValueError(str(exc)) from None
         _check((self.init is not None) == (self.phase == "finetune"), "an --init checkpoint is needed for "
                "finetune and only there")
         _check(self.init_checkpoint is None
@@ -140,6 +144,21 @@ class TrainConfig:
         if self.task != SINGLE_AGENT:  # runs of the default task keep the keys of runs made before tasks existed
             out["task"] = self.task
         return out
+
+    def read_resume_key(self, saved: dict[str, Any]) -> dict[str, Any]:
+        """The resume key a run folder saved, read as this fmae reads the run's settings: its model config
+        through this run's config class, so a field a config class gained since the run began (the joint
+        head's steps, ``MultiAgentConfig.history_steps`` / ``future_steps``) reads as its default, as the
+        run's checkpoints load; a model config this class cannot read is left as saved (the comparison
+        names what differs)."""
+        model = saved.get("model")
+        if not isinstance(model, dict):
+            return saved
+        try:
+            read = config_to_dict(config_from_dict(type(self.model), model))
+        except (TypeError, ValueError):
+            return saved
+        return {**saved, "model": json.loads(json.dumps(read))}
 
     def resume_key(self) -> dict[str, Any]:
         """The settings a resumed run must share with the run it continues."""

@@ -22,7 +22,7 @@ import errno
 import json
 import os
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,11 +82,14 @@ class RunFolder:
         return self.work / BEST_CHECKPOINT
 
 
-def check_run_folder(out: Path, resume: bool, config_key: dict[str, Any]) -> None:
+def check_run_folder(out: Path, resume: bool, config_key: dict[str, Any],
+                     read_saved: Callable[[dict[str, Any]], dict[str, Any]] | None = None) -> None:
     """Raise unless ``out`` can be started (or, with ``resume``, continued with ``config_key``); makes nothing.
 
-    ``config_key`` is ``TrainConfig.resume_key()``: a resumed run must match it. Called before the
-    features are read, so a refusal comes at once; `open_run_folder` checks again.
+    ``config_key`` is ``TrainConfig.resume_key()``: a resumed run must match it; ``read_saved``
+    (``TrainConfig.read_resume_key``) reads the key the run saved as this fmae does (a setting added since
+    the run began as its default). Called before the features are read, so a refusal comes at once;
+    `open_run_folder` checks again.
     """
     out = Path(out)
     work = partial_dir(out)
@@ -97,15 +100,18 @@ def check_run_folder(out: Path, resume: bool, config_key: dict[str, Any]) -> Non
             raise FmaeError(f"{work}: an unfinished run of {out} is there; pass --resume to continue it, "
                             "or delete that folder to start over")
         saved = _saved_resume_key(work / CONFIG_FILE)
+        if read_saved is not None:
+            saved = read_saved(saved)
         differ = settings_differences(saved, config_key)
         if differ:
             raise FmaeError(f"{work}: --resume needs the same settings as the run it continues; these differ: "
                             f"{'; '.join(differ)}")
 
 
-def open_run_folder(out: Path, resume: bool, config_key: dict[str, Any]) -> tuple[RunFolder, bool]:
+def open_run_folder(out: Path, resume: bool, config_key: dict[str, Any],
+                    read_saved: Callable[[dict[str, Any]], dict[str, Any]] | None = None) -> tuple[RunFolder, bool]:
     """`check_run_folder`, then make (or find, with ``resume``) the work folder; returns (folder, resuming)."""
-    check_run_folder(out, resume, config_key)
+    check_run_folder(out, resume, config_key, read_saved)
     folder = RunFolder(Path(out), partial_dir(Path(out)))
     if folder.work.exists():
         return folder, folder.state.exists()

@@ -129,7 +129,8 @@ def train(
     packed: data_module.PackedReader | None = None
     try:
         # --out taken, or --resume with other settings: refused before any feature is built or read
-        _on_main(dist, lambda: check_run_folder(config.out, resume, config.resume_key()))
+        _on_main(dist, lambda: check_run_folder(config.out, resume, config.resume_key(),
+                                                    config.read_resume_key))
         if reader is None:
             _on_main(dist, lambda: data_module.build_missing_features(config.db, config.train, config.val, console,
                                                                       task=config.task))
@@ -186,7 +187,7 @@ def _train(
     model = _build(config, dist, console)
 
     key = config.resume_key()
-    folder, resuming = _on_main(dist, lambda: open_run_folder(config.out, resume, key))
+    folder, resuming = _on_main(dist, lambda: open_run_folder(config.out, resume, key, config.read_resume_key))
     history = History(config.db, config.run_name)
     progress = _restore(config, dist, folder, model, console) if resuming else _Progress()
     try:

@@ -39,7 +39,7 @@ from fmae_eval.models.config import (
     config_to_dict,
 )
 from fmae_eval.models.constants import NUM_MODES
-from fmae_eval.models.kinds import MODEL_KINDS, config_class, forecasting_kinds
+from fmae_eval.models.kinds import MODEL_KINDS, config_class, forecasting_kinds, kind_of_config, model_kind
 
 FORMAT = "fmae"
 FORMAT_VERSION = 1
@@ -145,7 +145,7 @@ class LoadedCheckpoint:
 def build_model(kind: str, config: ModelConfig | None = None) -> nn.Module:
     """A freshly initialised model of ``kind`` (a key of ``MODEL_KINDS``: "forecast", "pretrain", ...)."""
     cls = config_class(kind)
-    config = config or cls()
+    config = config or model_kind(kind).default_config()
     if not isinstance(config, cls):
         raise TypeError(f"a {kind} model needs a {cls.__name__}, got {type(config).__name__}")
     return MODEL_CLASSES[kind](config)
@@ -210,7 +210,7 @@ def interpret_checkpoint(obj: Any, source: str, path: Path | None = None) -> Loa
         if state and all(k.startswith(LIGHTNING_PREFIX) for k in state):
             state = {k[len(LIGHTNING_PREFIX) :]: v for k, v in state.items()}
     kind = detect_kind(state, source)
-    info = CheckpointInfo(path, layout, kind, config_class(kind)(), None, None)
+    info = CheckpointInfo(path, layout, kind, model_kind(kind).default_config(), None, None)
     return LoadedCheckpoint(info, state)
 
 
@@ -228,8 +228,12 @@ def _own_format(obj: Mapping[str, Any], source: str, path: Path | None) -> Loade
         raise CheckpointError(f"{source}: model_config is missing, so the model cannot be rebuilt")
     try:
         config = config_from_dict(config_class(kind), obj["model_config"])
+        told = kind_of_config(config).name  # a config class two kinds share is the kind's of its steps
     except (TypeError, ValueError, AttributeError) as err:
         raise CheckpointError(f"{source}: stored model_config is invalid: {err}") from None
+    if told != kind:
+        raise CheckpointError(f"{source}: stored model_config is a {told} model's, not a {kind} one's; the checkpoint "
+                              "is damaged or was not written by fmae")
     check_config_bounds(config, source)
     state = _tensor_dict(obj.get("state_dict"), source)
     info = CheckpointInfo(path, FORMAT, kind, config, obj.get("feature_version"), obj.get("train_run"))
@@ -385,8 +389,8 @@ def save_checkpoint(
     """Write the project's checkpoint atomically (temp file in the same folder, then rename)."""
     path = Path(path)
     cls = config_class(kind)
-    if not isinstance(model, MODEL_CLASSES[kind]) or not isinstance(config, cls):
-        raise TypeError(f"a {kind} checkpoint needs a {MODEL_CLASSES[kind].__name__} and a {cls.__name__}")
+    if not isinstance(model, MODEL_CLASSES[kind]) or not isinstance(config, cls) or kind_of_config(config).name != kind:
+        raise TypeError(f"a {kind} checkpoint needs a {MODEL_CLASSES[kind].__name__} and a {cls.__name__} of its kind")
     if getattr(model, "config", None) != config:
         raise ValueError("config differs from the one the model was built with; pass model.config")
     _check_plain(feature_version, "feature_version")

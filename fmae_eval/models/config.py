@@ -10,12 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from fmae_eval.constants import (
-    AV2_FUTURE_NUM_TIMESTEPS,
-    AV2_HISTORY_NUM_TIMESTEPS,
-    WOMD_FUTURE_NUM_TIMESTEPS,
-    WOMD_HISTORY_NUM_TIMESTEPS,
-)
+from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.models.constants import NUM_MODES
 from fmae_eval.models.masking_strategies import MASKING_STRATEGIES, unknown_strategy_message
 
@@ -163,35 +158,19 @@ class PretrainConfig(ModelConfig):
 
 @dataclass(frozen=True)
 class MultiAgentConfig(ModelConfig):
-    """The multi-agent forecasting model (fmae_eval/models/nets/multiagent.py): the same encoder, a joint
-    head decoding ``num_modes`` joint modes for every agent; ``head_hidden_dim`` is the first width
-    of its trajectory MLP (the paper code's 2 x embed_dim)."""
+    """The joint-head forecasting model (fmae_eval/models/nets/multiagent.py, and the WOMD task's network,
+    nets/womd.py): the same encoder, a joint head decoding ``num_modes`` joint modes for every agent;
+    ``head_hidden_dim`` is the first width of its trajectory MLP (the paper code's 2 x embed_dim).
+    ``history_steps`` / ``future_steps`` are its task's step layout (Task.history_steps, future_steps;
+    set from the Task when a run is configured, ``sizes.with_steps``): the head decodes ``future_steps``
+    positions per agent and mode; the encoder does not depend on them. Argoverse 2's by default (and for
+    every multi-agent checkpoint saved before the fields existed); WOMD's for the WOMD kind, whose
+    checkpoints stored them (as the fields of a ``WomdConfig``, this class's before the two were one)."""
 
     num_modes: int = NUM_MODES
     head_hidden_dim: int = 256
-
-    @property
-    def history_steps(self) -> int:
-        """Argoverse 2's history steps (the multi-agent task's)."""
-        return AV2_HISTORY_NUM_TIMESTEPS
-
-    @property
-    def future_steps(self) -> int:
-        """Argoverse 2's future steps: the length of the joint head's trajectories."""
-        return AV2_FUTURE_NUM_TIMESTEPS
-
-
-@dataclass(frozen=True)
-class WomdConfig(ModelConfig):
-    """The WOMD task's model (fmae_eval/models/nets/womd.py): the multi-agent model's encoder and joint
-    head on WOMD's step layout. ``history_steps`` / ``future_steps`` are its task's (Task.history_steps,
-    future_steps; set from the Task when a run is configured): the head decodes ``future_steps``
-    positions per agent and mode; the encoder does not depend on them."""
-
-    num_modes: int = NUM_MODES
-    head_hidden_dim: int = 256
-    history_steps: int = WOMD_HISTORY_NUM_TIMESTEPS
-    future_steps: int = WOMD_FUTURE_NUM_TIMESTEPS
+    history_steps: int = AV2_HISTORY_NUM_TIMESTEPS
+    future_steps: int = AV2_FUTURE_NUM_TIMESTEPS
 
     def __post_init__(self) -> None:
         _check_steps(self.history_steps, self.future_steps)

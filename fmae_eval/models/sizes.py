@@ -13,7 +13,6 @@ from fmae_eval.models.config import (
     LaneEmbeddingConfig,
     MultiAgentConfig,
     PretrainConfig,
-    WomdConfig,
 )
 from fmae_eval.models.constants import NUM_MODES
 
@@ -108,16 +107,6 @@ def multiagent_config(size: str, drop_path: float = PAPER_DROP_PATH) -> MultiAge
 def multiagent_config_for_encoder(encoder: EncoderConfig, drop_path: float) -> MultiAgentConfig:
     """A multi-agent model around a given (pre-trained) encoder; head sized like the encoder's named size."""
     return head_config_for_encoder(MultiAgentConfig, encoder, drop_path)
-
-
-def womd_config(size: str, drop_path: float = PAPER_DROP_PATH) -> WomdConfig:
-    """The WOMD model of a named size (the multi-agent model's sizes; its steps set by ``with_steps``)."""
-    return head_config(WomdConfig, size, drop_path)
-
-
-def womd_config_for_encoder(encoder: EncoderConfig, drop_path: float) -> WomdConfig:
-    """A WOMD model around a given (pre-trained) encoder; head sized like the encoder's named size."""
-    return head_config_for_encoder(WomdConfig, encoder, drop_path)
 
 
 def config_steps(config: Any) -> tuple[int, int]:

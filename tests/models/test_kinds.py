@@ -12,7 +12,15 @@ import torch
 
 import fmae_eval.models.kinds as kinds_package
 from fmae_eval.models.batch import collate
-from fmae_eval.models.checkpoint import MODEL_CLASSES, build_model, detect_kind
+from fmae_eval.models.checkpoint import (
+    MODEL_CLASSES,
+    CheckpointError,
+    build_model,
+    detect_kind,
+    load_model,
+    save_checkpoint,
+)
+from fmae_eval.models.config import MultiAgentConfig
 from fmae_eval.models.constants import FOCAL_AGENT
 from fmae_eval.models.kinds import MODEL_KINDS, config_class, forecasting_kinds, kind_of_config, model_kind
 from fmae_eval.models.nets.multiagent import scored_agents
@@ -92,3 +100,37 @@ def test_every_module_of_the_kinds_folder_is_a_kind_that_a_task_or_pretraining_n
         assert importlib.import_module(f"fmae_eval.models.kinds.{name}").KIND is MODEL_KINDS[name]
     assert set(MODEL_KINDS) == {t.model_kind for t in TASKS.values() if t.has_model} | {
         k.name for k in MODEL_KINDS.values() if k.pretraining}
+
+
+def test_the_joint_head_config_is_the_kind_of_its_tasks_steps_and_older_checkpoints_load(tmp_path: Path) -> None:
+    # one joint-head config (MultiAgentConfig) for the multi-agent and WOMD kinds, told by its steps
+    womd, multiagent = MODEL_KINDS["womd"], MODEL_KINDS["multiagent"]
+    assert womd.config_class is multiagent.config_class is MultiAgentConfig
+    assert kind_of_config(MultiAgentConfig()) is multiagent
+    assert kind_of_config(MultiAgentConfig(history_steps=11, future_steps=80)) is womd
+    assert (womd.default_config().history_steps, womd.default_config().future_steps) == (11, 80)
+    with pytest.raises(TypeError, match=r"a MultiAgentConfig of 20 \+ 30 steps is no model kind's \(steps: "
+                                        r"multiagent's 50 \+ 60, womd's 11 \+ 80\)"):
+        kind_of_config(MultiAgentConfig(history_steps=20, future_steps=30))
+    # a multi-agent checkpoint of an fmae before the joint head's steps: its model_config has none of them
+    path = save_checkpoint(tmp_path / "ma.ckpt", build_model("multiagent", multiagent.sized("tiny", 0.0)), "multiagent",
+                           multiagent.sized("tiny", 0.0), "v1")
+    payload = torch.load(path, weights_only=True)
+    for key in ("history_steps", "future_steps"):
+        del payload["model_config"][key]
+    torch.save(payload, path)
+    model, info = load_model(path)
+    assert info.model_kind == "multiagent" and info.model_config == multiagent.sized("tiny", 0.0)
+    # a WOMD checkpoint stored its steps (WomdConfig's fields, the same names): it loads as the WOMD kind's
+    womd_config = womd.sized("tiny", 0.0)
+    path = save_checkpoint(tmp_path / "womd.ckpt", build_model("womd", womd_config), "womd", womd_config, "v1")
+    assert load_model(path)[1].model_config == womd_config
+    # a file saying "multiagent" over a config of WOMD's steps is refused in one line
+    payload = torch.load(path, weights_only=True)
+    payload["model_kind"] = "multiagent"
+    torch.save(payload, tmp_path / "wrong.ckpt")
+    with pytest.raises(CheckpointError, match=r"wrong.ckpt: stored model_config is a womd model's, not a multiagent "
+                                              r"one's; the checkpoint is damaged or was not written by fmae$"):
+        load_model(tmp_path / "wrong.ckpt")
+    with pytest.raises(TypeError, match="a womd checkpoint needs a WomdModel and a MultiAgentConfig of its kind"):
+        save_checkpoint(tmp_path / "x.ckpt", build_model("womd", womd_config), "womd", MultiAgentConfig(), "v1")

@@ -212,3 +212,23 @@ def test_same_sample_for_an_id() -> None:
 def test_bf16_autocast_trains_on_cpu(db: Path, tmp_path: Path) -> None:
     result = train(tiny_config(db, tmp_path / "bf16", epochs=1, bf16=True), reader=random_reader)
     assert result.epochs_completed == 1
+
+
+def test_an_older_multiagent_run_resumes_though_its_config_has_no_steps(db: Path, tmp_path: Path) -> None:
+    # the joint head's config gained its task's steps (MultiAgentConfig.history_steps / future_steps, once
+    # WomdConfig's): an unfinished multi-agent run of an fmae before them saved a model without them
+    from fmae_eval.models.sizes import multiagent_config
+    from trainers.state import CONFIG_FILE, check_run_folder, settings_differences
+
+    out = tmp_path / "ma"
+    config = tiny_config(db, out, model=multiagent_config("tiny", 0.2))
+    older = config.resume_key()
+    older["model"] = {k: v for k, v in older["model"].items() if k not in ("history_steps", "future_steps")}
+    partial_dir(out).mkdir()
+    (partial_dir(out) / CONFIG_FILE).write_text(json.dumps({"config": {}, "resume_key": older}))
+    assert settings_differences(older, config.resume_key()) == [
+        "model.future_steps (unset in the run, 60 now)", "model.history_steps (unset in the run, 50 now)"]
+    check_run_folder(out, True, config.resume_key(), config.read_resume_key)  # read as this fmae reads it
+    other = tiny_config(db, out, model=multiagent_config("tiny", 0.2), seed=7)  # what differs is still named
+    with pytest.raises(FmaeError, match=r"these differ: seed \(0 in the run, 7 now\)$"):
+        check_run_folder(out, True, other.resume_key(), other.read_resume_key)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import importlib
 
+from fmae_eval.models import sizes
 from fmae_eval.models.config import ModelConfig
 from fmae_eval.models.kinds.base import Forecaster, ModelKind, SceneForecast
 from fmae_eval.models.kinds.pretrain import KIND as PRETRAIN_KIND
@@ -59,11 +60,22 @@ def config_class(name: str) -> type[ModelConfig]:
 
 
 def kind_of_config(config: object) -> ModelKind:
-    """The ModelKind whose config `config` is; raises TypeError for anything else."""
-    for kind in MODEL_KINDS.values():
-        if isinstance(config, kind.config_class):
-            return kind
-    raise TypeError(f"not a model config: {type(config).__name__}")
+    """The ModelKind whose config `config` is: the first whose config class it is an instance of and, where
+    kinds share the class (the joint head's), the one whose task has its step layout; raises TypeError for
+    anything else."""
+    found = [kind for kind in MODEL_KINDS.values() if isinstance(config, kind.config_class)]
+    if not found:
+        raise TypeError(f"not a model config: {type(config).__name__}")
+    if len(found) == 1:
+        return found[0]
+    assert isinstance(config, ModelConfig)  # found: it is an instance of a kind's config class
+    fitting = [kind for kind in found if kind.steps_fit(config)]
+    if not fitting:
+        layouts = ", ".join(f"{k.name}'s {k.task.history_steps} + {k.task.future_steps}" for k in found
+                            if k.task is not None)
+        steps = "{} + {}".format(*sizes.config_steps(config))
+        raise TypeError(f"a {type(config).__name__} of {steps} steps is no model kind's (steps: {layouts})")
+    return fitting[0]
 
 
 def forecasting_kinds() -> tuple[ModelKind, ...]:

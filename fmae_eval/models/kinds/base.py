@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
+from fmae_eval.models import sizes
 from fmae_eval.models.config import EncoderConfig, ModelConfig
 from fmae_eval.models.nets import scene
 from fmae_eval.tasks import MODEL_KIND_TASKS, Task
@@ -40,7 +41,9 @@ class ModelKind:
     name: the checkpoint's ``model_kind`` (and ``Task.model_kind`` of the task it forecasts), the name of
       the module of ``fmae_eval/models/kinds/`` that makes it;
     config_class / model_class: its frozen config (a ``ModelConfig``) and the network built from it (the
-      kinds tell a config or a network by ``isinstance``: a subclass of another kind's would be taken for it);
+      kinds tell a config or a network by ``isinstance``: a subclass of another kind's would be taken for
+      it); two kinds may share a config class when their tasks' step layouts differ (the joint head's,
+      ``MultiAgentConfig``: ``kinds.kind_of_config`` tells them by the config's steps);
     markers: top-level tensor names only its state dicts have (a checkpoint without fmae's header,
       the paper's Lightning file or a bare state dict, is told by them);
     sized: its config of a named size (``sizes.SIZES``) and drop-path rate;
@@ -67,3 +70,15 @@ class ModelKind:
         """The task its models forecast (None: pre-training forecasts none)."""
         return MODEL_KIND_TASKS.get(self.name)
 
+
+    def default_config(self) -> ModelConfig:
+        """Its config class's defaults (the paper's sizes) on its task's step layout: what a checkpoint of the
+        kind without fmae's header is read as, and the model ``checkpoint.build_model`` builds unless told."""
+        config = self.config_class()
+        task = self.task
+        return config if task is None else sizes.with_steps(config, task.history_steps, task.future_steps)
+
+    def steps_fit(self, config: ModelConfig) -> bool:
+        """Whether `config` is on its task's step layout (a kind without a task takes any)."""
+        task = self.task
+        return task is None or sizes.config_steps(config) == (task.history_steps, task.future_steps)

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from fmae_eval.constants import AV2_SCORED_CATEGORY_MIN, XY
-from fmae_eval.models.config import MultiAgentConfig, WomdConfig
+from fmae_eval.models.config import MultiAgentConfig
 from fmae_eval.models.constants import (
     HISTORY_TOKEN_CHANNELS,
     LANE_TOKEN_CHANNELS,
@@ -64,7 +64,7 @@ class MultiAgentModel(nn.Module):
 
     one_hot_mask: Tensor  # (K, K) identity, a buffer
 
-    def __init__(self, config: MultiAgentConfig | WomdConfig | None = None) -> None:
+    def __init__(self, config: MultiAgentConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or MultiAgentConfig()
         enc = config.encoder
