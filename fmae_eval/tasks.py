@@ -7,7 +7,9 @@ what `runs.task` and `--task` hold). A third task is one more entry in `TASKS`, 
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
+from typing import TypeVar
 
 from fmae_eval.constants import (
     AV2_FUTURE_NUM_TIMESTEPS,
@@ -227,6 +229,21 @@ TASK_TABLES: dict[str, str] = {name: t.predictions_table for name, t in TASKS.it
 
 MODEL_KIND_TASKS: dict[str, Task] = {t.model_kind: t for t in TASKS.values() if t.has_model}
 """Checkpoint model_kind -> the task its model forecasts (a pretrain checkpoint forecasts none)."""
+
+
+PartT = TypeVar("PartT")
+
+
+def named_part(module: str, attribute: str, part_type: type[PartT]) -> PartT:
+    """The part of a task that a field of its `Task` names by the module holding it (its model kind,
+    fmae_eval/models/kinds/NAME.py; its training phase, trainers/phases/NAME.py; its submission layout,
+    fmae_eval/exports/NAME_submission.py): that module's `attribute`, a `part_type`; an ImportError naming
+    the module and what it lacks otherwise. So a task's part is a module of its own, and no table of
+    every task's parts is edited for a new one."""
+    part = getattr(importlib.import_module(module), attribute, None)
+    if not isinstance(part, part_type):
+        raise ImportError(f"{module}: its {attribute} must be a {part_type.__name__}, found {type(part).__name__}")
+    return part
 
 
 def get_task(name: str) -> Task:

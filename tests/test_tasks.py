@@ -14,10 +14,11 @@ from fmae_eval.database.db import Database
 from fmae_eval.ensemble.build import ENSEMBLED
 from fmae_eval.errors import FmaeError
 from fmae_eval.exports.submission import LAYOUTS
+from fmae_eval.exports.submission_layout import SubmissionLayout
 from fmae_eval.features import constants
 from fmae_eval.models.kinds import MODEL_KINDS
 from fmae_eval.predict.model_runner import MODEL_TASKS
-from fmae_eval.tasks import MODEL_KIND_TASKS, SINGLE_AGENT, TASK_TABLES, TASKS, get_task
+from fmae_eval.tasks import MODEL_KIND_TASKS, SINGLE_AGENT, TASK_TABLES, TASKS, Task, get_task, named_part
 from fmae_eval.vocabulary import metric_names
 from trainers.phases import PHASES, phase_for
 
@@ -150,3 +151,12 @@ def test_every_missing_part_of_a_task_is_refused_by_the_one_requires_mechanism()
             assert "\n" not in line and line.startswith(f"the {task.name} task") and f"fmae metrics{task.task_flag}`" in line
             if getattr(task, requirement.field):
                 assert task.requires(part) is task
+
+
+def test_a_part_a_task_names_is_its_modules_and_of_its_type() -> None:
+    # the model kinds, the phases and the submission layouts are each read from the module a Task field names
+    assert named_part("fmae_eval.exports.womd_submission", "LAYOUT", SubmissionLayout) is LAYOUTS["womd"]
+    with pytest.raises(ImportError, match=r"^fmae_eval.tasks: its TASKS must be a Task, found dict$"):
+        named_part("fmae_eval.tasks", "TASKS", Task)
+    with pytest.raises(ImportError, match=r"^fmae_eval.tasks: its KIND must be a Task, found NoneType$"):
+        named_part("fmae_eval.tasks", "KIND", Task)

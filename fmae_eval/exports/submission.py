@@ -13,7 +13,6 @@ lists its worlds in the same order, as fmae writes them and the import requires.
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 
 import duckdb
@@ -29,7 +28,7 @@ from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.exports.submission_layout import SubmissionLayout, SubmissionProblem
 from fmae_eval.files import atomic_write, check_regular
 from fmae_eval.predict.store import predictions_table
-from fmae_eval.tasks import SINGLE_AGENT, TASKS, get_task
+from fmae_eval.tasks import SINGLE_AGENT, TASKS, get_task, named_part
 
 SUBMISSION_COLUMNS: tuple[str, ...] = (
     "scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y",
@@ -309,8 +308,7 @@ _AV2_LAYOUTS: dict[str, SubmissionLayout] = {
 def _task_layout(name: str) -> SubmissionLayout:
     """The layout a task names that is not one of av2's: the LAYOUT of its own module,
     fmae_eval/exports/NAME_submission.py (WOMD's MotionChallengeSubmission proto: womd_submission.py)."""
-    layout: SubmissionLayout = importlib.import_module(f"fmae_eval.exports.{name}_submission").LAYOUT
-    return layout
+    return named_part(f"fmae_eval.exports.{name}_submission", "LAYOUT", SubmissionLayout)
 
 
 LAYOUTS: dict[str, SubmissionLayout] = {

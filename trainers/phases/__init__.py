@@ -9,12 +9,11 @@ optimisers, checkpoints or processes; ``engine.py`` runs any phase the same way.
 
 from __future__ import annotations
 
-import importlib
-
 from torch import Tensor, nn
 
 from fmae_eval.models.config import ModelConfig
 from fmae_eval.models.kinds import MODEL_KINDS, kind_of_config
+from fmae_eval.tasks import named_part
 from trainers.phases.base import Batches, Phase
 from trainers.phases.forecast import PHASE as FORECAST
 from trainers.phases.pretrain import PHASE as PRETRAIN
@@ -24,15 +23,7 @@ __all__ = ["Batches", "FORECAST", "PHASES", "PRETRAIN", "PRETRAIN_TERMS", "Phase
            "finish_validation", "phase_for"]
 
 
-def _kind_phase(kind: str) -> Phase:
-    """The PHASE of the module ``trainers/phases/KIND.py`` of model kind `kind`."""
-    phase = importlib.import_module(f"{__name__}.{kind}").PHASE
-    if not isinstance(phase, Phase) or phase.kind != kind:
-        raise ImportError(f"trainers/phases/{kind}.py: its PHASE must be the Phase of model kind {kind!r}")
-    return phase
-
-
-PHASES: dict[str, Phase] = {kind: _kind_phase(kind) for kind in MODEL_KINDS}
+PHASES: dict[str, Phase] = {kind: named_part(f"{__name__}.{kind}", "PHASE", Phase) for kind in MODEL_KINDS}
 """Model kind -> its Phase: one per kind of fmae_eval.models.kinds.MODEL_KINDS (tests/test_tasks.py checks)."""
 
 

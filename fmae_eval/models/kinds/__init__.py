@@ -16,30 +16,21 @@ fits), its network (``nets/NAME.py``) and its Phase; no existing file is edited.
 
 from __future__ import annotations
 
-import importlib
-
 from fmae_eval.models import sizes
 from fmae_eval.models.config import ModelConfig
 from fmae_eval.models.kinds.base import Forecaster, ModelKind, SceneForecast
 from fmae_eval.models.kinds.pretrain import KIND as PRETRAIN_KIND
-from fmae_eval.tasks import TASKS
+from fmae_eval.tasks import TASKS, named_part
 
 __all__ = ["Forecaster", "MODEL_KINDS", "ModelKind", "SceneForecast", "config_class", "forecasting_kinds",
            "kind_of_config", "model_kind"]
 
 
-def _task_kind(name: str) -> ModelKind:
-    """The KIND of the module ``fmae_eval/models/kinds/NAME.py`` that a task's ``model_kind`` names."""
-    kind = importlib.import_module(f"{__name__}.{name}").KIND
-    if not isinstance(kind, ModelKind) or kind.name != name:
-        raise ImportError(f"fmae_eval/models/kinds/{name}.py: its KIND must be the ModelKind named {name!r}")
-    return kind
-
-
 MODEL_KINDS: dict[str, ModelKind] = {
     k.name: k
     for k in (
-        *(_task_kind(name) for name in dict.fromkeys(t.model_kind for t in TASKS.values() if t.has_model)),
+        *(named_part(f"{__name__}.{name}", "KIND", ModelKind)
+          for name in dict.fromkeys(t.model_kind for t in TASKS.values() if t.has_model)),
         PRETRAIN_KIND,
     )
 }
