@@ -10,13 +10,30 @@ from __future__ import annotations
 
 import os
 import shutil
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
 from tests.costs import read_costly
 from tests.helpers import REAL_SCENARIO_ID
+
+
+@pytest.fixture(scope="session", autouse=True)
+def ctrl_c_reaches_the_tests() -> Iterator[None]:
+    """SIGINT with Python's usual handler (KeyboardInterrupt) for the session, as a terminal's foreground
+    command has it. The tests of Ctrl-C send SIGINT to their own process; a shell's background job (`pytest
+    ... &`, `make test-fast &` from a script, nohup) starts Python, and every xdist worker it spawns, with
+    SIGINT ignored, which fmae rightly keeps ignored (fmae_eval/stopping.py), so those tests saw no signal
+    and failed ("DID NOT RAISE") whenever the suite was started that way."""
+    changed = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    if changed:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    if changed:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _shared_data() -> Path | None:
