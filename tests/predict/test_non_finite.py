@@ -16,11 +16,11 @@ from fmae_eval.metrics import compute_metrics
 from fmae_eval.models import (
     CheckpointError,
     ForecastModel,
-    kinds,
     load_model,
     load_pretrained_encoder,
     save_checkpoint,
 )
+from fmae_eval.models.kinds import forecast as forecast_kind
 from fmae_eval.predict import store
 from tests.metrics.helpers import add_scenario
 from tests.models.helpers import TINY_FORECAST, random_state_dict
@@ -64,7 +64,7 @@ def test_non_finite_weights_are_refused_naming_tensor_and_file(ingested: Path, t
 
 def test_predict_leaves_out_scenarios_with_non_finite_forecasts(ingested: Path, tmp_path: Path, monkeypatch) -> None:
     path = _tiny_checkpoint(tmp_path / "tiny.ckpt")
-    real = kinds.fast_forecaster  # what the forecast kind's forecaster predicts with
+    real = forecast_kind.fast_forecaster  # what the forecast kind's forecaster predicts with
     calls = []
 
     def poisoning(model):
@@ -81,7 +81,7 @@ def test_predict_leaves_out_scenarios_with_non_finite_forecasts(ingested: Path, 
 
         return Poisoned()
 
-    monkeypatch.setattr(kinds, "fast_forecaster", poisoning)
+    monkeypatch.setattr(forecast_kind, "fast_forecaster", poisoning)
     result = runner.invoke(app, ["predict", "--db", str(ingested), "--checkpoint", str(path), "--run", "tiny",
                                  "--batch-size", "3"])
     assert result.exit_code == 1, result.output
