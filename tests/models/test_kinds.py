@@ -1,4 +1,4 @@
-"""fmae_eval/models/kinds.py is the one description of each model kind: every field of a ModelKind is
+"""fmae_eval/models/kinds/ is the one description of each model kind: every field of a ModelKind is
 what the checkpoints, the predictor, the trainers and the API use, and it agrees with the network."""
 
 from __future__ import annotations
