@@ -2,12 +2,14 @@
 
 A task is one frozen `Task`; code reads its fields and never compares task names (the names are
 what `runs.task` and `--task` hold). A third task is one more entry in `TASKS`, plus its model kind
-(fmae_eval/models/kinds.py) and its SQL (docs/ARCHITECTURE.md, "A new task").
+(fmae_eval/models/kinds/NAME.py, trainers/phases/NAME.py) and its SQL (docs/ARCHITECTURE.md, "A new task").
 """
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
+from typing import TypeVar
 
 from fmae_eval.constants import (
     AV2_FUTURE_NUM_TIMESTEPS,
@@ -46,8 +48,9 @@ class Task:
       submission_layout: the layout of its challenge's submission files (fmae_eval/exports/submission.py
         LAYOUTS: av2's ChallengeSubmission parquet for the two AV2 tasks, WOMD's MotionChallengeSubmission
         proto); "" for a task without one (`submittable` says so);
-      model_kind: the checkpoint model_kind of the model that forecasts it (its entry in
-        fmae_eval/models/kinds.py MODEL_KINDS, and trainers' Phase);
+      model_kind: the checkpoint model_kind of the model that forecasts it, NAME: the modules of its
+        model kind, fmae_eval/models/kinds/NAME.py (its MODEL_KINDS entry), and of its Phase,
+        trainers/phases/NAME.py, read because this field names them;
       ensembles: whether `fmae ensemble` merges its runs (the focal track's modes only).
     Its figures (fmae_eval/viz):
       figure_metrics: the metrics its figures show, (ADE, FDE, miss rate): the bars of `fmae viz
@@ -226,6 +229,21 @@ TASK_TABLES: dict[str, str] = {name: t.predictions_table for name, t in TASKS.it
 
 MODEL_KIND_TASKS: dict[str, Task] = {t.model_kind: t for t in TASKS.values() if t.has_model}
 """Checkpoint model_kind -> the task its model forecasts (a pretrain checkpoint forecasts none)."""
+
+
+PartT = TypeVar("PartT")
+
+
+def named_part(module: str, attribute: str, part_type: type[PartT]) -> PartT:
+    """The part of a task that a field of its `Task` names by the module holding it (its model kind,
+    fmae_eval/models/kinds/NAME.py; its training phase, trainers/phases/NAME.py; its submission layout,
+    fmae_eval/exports/NAME_submission.py): that module's `attribute`, a `part_type`; an ImportError naming
+    the module and what it lacks otherwise. So a task's part is a module of its own, and no table of
+    every task's parts is edited for a new one."""
+    part = getattr(importlib.import_module(module), attribute, None)
+    if not isinstance(part, part_type):
+        raise ImportError(f"{module}: its {attribute} must be a {part_type.__name__}, found {type(part).__name__}")
+    return part
 
 
 def get_task(name: str) -> Task:
