@@ -10,12 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from fmae_eval.constants import (
-    AV2_FUTURE_NUM_TIMESTEPS,
-    AV2_HISTORY_NUM_TIMESTEPS,
-    WOMD_FUTURE_NUM_TIMESTEPS,
-    WOMD_HISTORY_NUM_TIMESTEPS,
-)
+from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.models.constants import NUM_MODES
 from fmae_eval.models.masking_strategies import MASKING_STRATEGIES, unknown_strategy_message
 
@@ -89,10 +84,18 @@ class EncoderConfig:
 
 
 @dataclass(frozen=True)
-class ForecastConfig:
-    """The fine-tuned forecasting model: encoder, multimodal and dense heads."""
+class ModelConfig:
+    """What every model kind's config is: a frozen dataclass around the encoder (its first field), the
+    rest its own. A kind's config subclasses it (in ``config.py`` or in the kind's own module,
+    ``fmae_eval/models/kinds/NAME.py``); which kind a config is of, ``kinds.kind_of_config`` says."""
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
+
+
+@dataclass(frozen=True)
+class ForecastConfig(ModelConfig):
+    """The fine-tuned forecasting model: encoder, multimodal and dense heads."""
+
     num_modes: int = NUM_MODES  # 1..6 to train (trainers.config): the AV2 metrics score at most 6 modes
     head_hidden_dim: int = 256
 
@@ -108,7 +111,7 @@ class ForecastConfig:
 
 
 @dataclass(frozen=True)
-class PretrainConfig:
+class PretrainConfig(ModelConfig):
     """The masked-autoencoder pre-training model.
 
     ``history_mask_ratio`` is the share of agents with a valid future whose
@@ -126,7 +129,6 @@ class PretrainConfig:
     from its text").
     """
 
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
     decoder_depth: int = 4
     history_mask_ratio: float = 0.5
     lane_mask_ratio: float = 0.5
@@ -155,38 +157,20 @@ class PretrainConfig:
 
 
 @dataclass(frozen=True)
-class MultiAgentConfig:
-    """The multi-agent forecasting model (fmae_eval/models/nets/multiagent.py): the same encoder, a joint
-    head decoding ``num_modes`` joint modes for every agent; ``head_hidden_dim`` is the first width
-    of its trajectory MLP (the paper code's 2 x embed_dim)."""
+class MultiAgentConfig(ModelConfig):
+    """The joint-head forecasting model (fmae_eval/models/nets/multiagent.py, and the WOMD task's network,
+    nets/womd.py): the same encoder, a joint head decoding ``num_modes`` joint modes for every agent;
+    ``head_hidden_dim`` is the first width of its trajectory MLP (the paper code's 2 x embed_dim).
+    ``history_steps`` / ``future_steps`` are its task's step layout (Task.history_steps, future_steps;
+    set from the Task when a run is configured, ``sizes.with_steps``): the head decodes ``future_steps``
+    positions per agent and mode; the encoder does not depend on them. Argoverse 2's by default (and for
+    every multi-agent checkpoint saved before the fields existed); WOMD's for the WOMD kind, whose
+    checkpoints stored them (as the fields of a ``WomdConfig``, this class's before the two were one)."""
 
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
     num_modes: int = NUM_MODES
     head_hidden_dim: int = 256
-
-    @property
-    def history_steps(self) -> int:
-        """Argoverse 2's history steps (the multi-agent task's)."""
-        return AV2_HISTORY_NUM_TIMESTEPS
-
-    @property
-    def future_steps(self) -> int:
-        """Argoverse 2's future steps: the length of the joint head's trajectories."""
-        return AV2_FUTURE_NUM_TIMESTEPS
-
-
-@dataclass(frozen=True)
-class WomdConfig:
-    """The WOMD task's model (fmae_eval/models/nets/womd.py): the multi-agent model's encoder and joint
-    head on WOMD's step layout. ``history_steps`` / ``future_steps`` are its task's (Task.history_steps,
-    future_steps; set from the Task when a run is configured): the head decodes ``future_steps``
-    positions per agent and mode; the encoder does not depend on them."""
-
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    num_modes: int = NUM_MODES
-    head_hidden_dim: int = 256
-    history_steps: int = WOMD_HISTORY_NUM_TIMESTEPS
-    future_steps: int = WOMD_FUTURE_NUM_TIMESTEPS
+    history_steps: int = AV2_HISTORY_NUM_TIMESTEPS
+    future_steps: int = AV2_FUTURE_NUM_TIMESTEPS
 
     def __post_init__(self) -> None:
         _check_steps(self.history_steps, self.future_steps)
@@ -195,10 +179,6 @@ class WomdConfig:
 def _check_steps(history: int, future: int) -> None:
     _check(isinstance(history, int) and isinstance(future, int) and history >= 2 and future >= 1,
            f"a model needs at least 2 history steps and 1 future step, got {history} and {future}")
-
-
-ModelConfig = ForecastConfig | PretrainConfig | MultiAgentConfig | WomdConfig
-"""Every model kind's config (``fmae_eval/models/kinds.py`` MODEL_KINDS says which is whose)."""
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:
