@@ -10,13 +10,20 @@ Two paths of the same model (same initial weights, each with its own optimiser):
 ``reference`` (the models' modules: the paper code's computation) and ``fast``
 (``fmae_eval.models.fast.training_forward(model)``, ``fmae_eval/models/fast/train_fast.py``, what the
 trainers run). They are
-timed interleaved, step by step, so a noisy machine hits them alike; ``mean`` is the mean step time
-and ``best`` the fastest step. Before timing, one step of each from the same state and RNG is
+timed interleaved, step by step, so a noisy machine hits them alike; ``mean`` is the mean step time,
+``best`` the fastest step and ``CPU`` the process's mean CPU time per step (all threads; with one
+thread the figure a loaded machine moves least). Before timing, one step of each from the same state and RNG is
 compared: losses (relative difference), gradients (per tensor, |fast - ref| / |ref|; the few whose
 gradient is zero in exact arithmetic, ``train_fast.zero_gradient_parameters``, such as the biases of
 convolutions followed by a train-mode BatchNorm, must be below 1e-5 of the largest gradient norm in
 both paths) and BatchNorm running
 statistics.
+
+``--before REV`` times a third path, ``before``: the fast path of revision REV (its
+``fmae_eval/models/fast`` package, read with ``git show`` into a temporary package; everything else
+is this tree's), interleaved with the other two, so a change to the fast path is measured against
+its predecessor in one process at the same load. ``--paths`` picks the timed paths (the equality
+check of fast against reference runs either way).
 
 Peak memory per step is measured afterwards, one step per path in a fresh process, as the largest
 rise of its resident memory over the step after a warm-up step (sampled every millisecond, with
@@ -28,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import importlib
 import ctypes
 import ctypes.util
 import os
@@ -54,10 +62,12 @@ from trainers.losses import forecast_loss  # noqa: E402
 from trainers.optim import build_optimizer  # noqa: E402
 
 PATHS = ("reference", "fast")
+FORWARDS = {"fast": training_forward}  # path -> what a step calls for a model; "before" added by --before
 LOSS_RTOL = 1e-5
 GRAD_RTOL = 1e-3
 ZERO_GRAD = 1e-5  # of the largest gradient norm: below it a gradient that is zero is zero up to rounding
 PAGE = os.sysconf("SC_PAGE_SIZE")
+BEFORE: list[str] = []  # the --before revision, for the memory probes
 
 
 def load_samples(shared: Path, synthetic: int) -> tuple[list[dict], list[dict]]:
@@ -89,8 +99,26 @@ def batches_of(real: list[dict], synth: list[dict], batch_size: int, count: int)
     return out
 
 
+def before_revision(rev: str) -> None:
+    """Adds the path ``before``: the fast training path of git revision ``rev`` (its
+    ``fmae_eval/models/fast`` package as a temporary package ``fmae_before_fast``; the models and the
+    rest are this tree's)."""
+    package = "fmae_before_fast"
+    root = Path(tempfile.mkdtemp(prefix="fmae-train-bench-before-"))
+    (root / package).mkdir()
+    names = subprocess.run(["git", "-C", str(REPO), "ls-tree", "--name-only", rev, "fmae_eval/models/fast/"],
+                           capture_output=True, text=True, check=True).stdout.split()
+    for name in names:
+        if name.endswith(".py"):
+            text = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:{name}"],
+                                  capture_output=True, text=True, check=True).stdout
+            (root / package / Path(name).name).write_text(text.replace("fmae_eval.models.fast", package))
+    sys.path.insert(0, str(root))
+    FORWARDS["before"] = importlib.import_module(f"{package}.train_fast").training_forward
+
+
 def loss_of(model: torch.nn.Module, batch: dict, path: str) -> dict[str, torch.Tensor]:
-    forward = training_forward(model) if path == "fast" else model
+    forward = FORWARDS[path](model) if path in FORWARDS else model
     if isinstance(model, PretrainModel):
         return forward(batch, generator=torch.Generator().manual_seed(len(batch["scenario_id"])))
     return forecast_loss(forward(batch), batch)
@@ -175,9 +203,10 @@ def peak_memory(kind: str, batch: dict, path: str) -> float:
     fresh process whose malloc maps and unmaps large blocks directly."""
     with tempfile.TemporaryDirectory(prefix="fmae-train-bench-mem-") as tmp:
         probe = Path(tmp) / "probe.pt"
-        torch.save({"kind": kind, "batch": batch, "fast": path == "fast"}, probe)
+        torch.save({"kind": kind, "batch": batch, "path": path}, probe)
+        before = ["--before", BEFORE[0]] if BEFORE else []
         out = subprocess.run([sys.executable, __file__, "--memory-probe", str(probe),
-                              "--threads", str(torch.get_num_threads())],
+                              "--threads", str(torch.get_num_threads()), *before],
                              capture_output=True, text=True, check=True)
         return float(out.stdout.strip().splitlines()[-1])
 
@@ -187,7 +216,7 @@ def memory_probe(probe: Path) -> None:
     saved = torch.load(probe, weights_only=False)
     torch.manual_seed(0)
     model, batch = build_model(saved["kind"]).train(), saved["batch"]
-    path = "fast" if saved["fast"] else "reference"
+    path = saved["path"]
     optimizer = build_optimizer(model, Recipe())
     step(model, optimizer, batch, path)
     with PeakRss() as peak:
@@ -202,11 +231,21 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--synthetic", type=int, default=128, help="number of synthetic scenarios")
     parser.add_argument("--steps", type=int, default=4, help="timed steps per path, batch size and model")
+    parser.add_argument("--before", metavar="REV", help="also time the fast path of git revision REV ('before')")
+    parser.add_argument("--paths", nargs="+", choices=("reference", "before", "fast"),
+                        help="the paths timed (default: reference, fast, and before with --before)")
+    parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory probes")
     parser.add_argument("--memory-probe", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--shared", type=Path,
                         default=Path(os.environ.get("FMAE_SHARED_DATA", REPO.parent / "shared" / "data")))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.before:
+        before_revision(args.before)
+        BEFORE.append(args.before)
+    paths = args.paths or [*PATHS, *(["before"] if args.before else [])]
+    if "before" in paths and not args.before:
+        parser.error("the path 'before' needs --before REV")
     if args.memory_probe:
         memory_probe(args.memory_probe)
         return
@@ -224,28 +263,34 @@ def main() -> None:
             padded = (tuple(batches[0]["x_key_padding_mask"].shape), tuple(batches[0]["lane_key_padding_mask"].shape))
             torch.manual_seed(0)
             base = build_model(kind).train()
-            models = {path: copy.deepcopy(base) for path in PATHS}
+            models = {path: copy.deepcopy(base) for path in dict.fromkeys([*PATHS, *paths])}
             print(f"{kind} batch {batch_size} (mean {agents:.0f} agents, {lanes:.0f} lanes; padded to {padded}): "
-                  f"{equality(models, batches[0])}")
+                  f"{equality({p: models[p] for p in PATHS}, batches[0])}")
+            models = {p: models[p] for p in paths}
             optimizers = {p: build_optimizer(m, Recipe()) for p, m in models.items()}
-            for path in PATHS:
+            for path in paths:
                 step(models[path], optimizers[path], batches[0], path)  # warm-up
-            times = {p: [] for p in PATHS}
+            times: dict[str, list[float]] = {p: [] for p in paths}
+            cpu: dict[str, list[float]] = {p: [] for p in paths}
             for batch in batches[1:]:
-                for path in PATHS:
-                    start = time.perf_counter()
+                for path in paths:
+                    start, start_cpu = time.perf_counter(), time.process_time()
                     step(models[path], optimizers[path], batch, path)
                     times[path].append(time.perf_counter() - start)
-            timings.append((kind, batch_size, models, optimizers, batches[0], times))
-    for kind, batch_size, _, _, batch, times in timings:
-        memory = {path: peak_memory(kind, batch, path) for path in PATHS}
+                    cpu[path].append(time.process_time() - start_cpu)
+            timings.append((kind, batch_size, batches[0], times, cpu))
+    for kind, batch_size, batch, times, cpu in timings:
+        memory = {path: None if args.no_memory else peak_memory(kind, batch, path) for path in times}
         mean = {p: 1000 * sum(t) / len(t) for p, t in times.items()}
         best = {p: 1000 * min(t) for p, t in times.items()}
-        for path in PATHS:
-            print(f"{kind:8s} batch {batch_size:3d} {path:9s}: {mean[path]:7.0f} ms/step (best {best[path]:6.0f}), "
-                  f"peak memory +{memory[path]:6.0f} MiB")
-        print(f"{kind:8s} batch {batch_size:3d} fast vs reference: {mean['reference'] / mean['fast']:.2f}x mean, "
-              f"{best['reference'] / best['fast']:.2f}x best")
+        for path in times:
+            peak = "" if memory[path] is None else f", peak memory +{memory[path]:6.0f} MiB"
+            print(f"{kind:8s} batch {batch_size:3d} {path:9s}: {mean[path]:7.0f} ms/step (best {best[path]:6.0f}; "
+                  f"CPU {1000 * sum(cpu[path]) / len(cpu[path]):6.0f} ms){peak}")
+        for slower in ("reference", "before"):
+            if slower in times and "fast" in times:
+                print(f"{kind:8s} batch {batch_size:3d} fast vs {slower}: {mean[slower] / mean['fast']:.2f}x mean, "
+                      f"{best[slower] / best['fast']:.2f}x best")
     load = os.getloadavg()
     print(f"load average at the end {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")
 

@@ -74,6 +74,85 @@ def _bn_train(bn: nn.BatchNorm1d, x: Tensor, constant: Tensor, constant_count: i
     return torch.addcmul(shift, x, scale), torch.addcmul(shift, constant, scale)
 
 
+class _BatchNormReLU(torch.autograd.Function):
+    """ReLU of a train-mode BatchNorm over the rows of ``x`` (n, C) plus ``count`` rows equal to ``constant``
+    (C,), in few passes over ``x``: the statistics in one (``var_mean``, merged with the constant rows'),
+    the normalisation and ReLU in two, and a backward written out (the BatchNorm gradient with the
+    constant rows in it, four passes) instead of autograd's graph of a dozen elementwise steps.
+
+    Returns relu(BN(x)), relu(BN(constant)) and the batch mean and (biased) variance (for the running
+    statistics; not differentiable). ``constant`` stands for ``count`` identical rows whose outputs are
+    one vector: the gradient arriving at it is theirs summed (what the callers' closed forms give)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, constant: Tensor, weight: Tensor | None, bias: Tensor | None, count: int,
+                eps: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        rows = x.shape[0]
+        total = rows + count
+        if rows:
+            x_var, x_mean = torch.var_mean(x, dim=0, correction=0)
+        else:
+            x_var, x_mean = x.new_zeros(x.shape[1]), x.new_zeros(x.shape[1])
+        mean = (rows * x_mean + count * constant) / total
+        # Chan's merge of the two groups' second moments about the common mean
+        var = (rows * (x_var + (x_mean - mean).square()) + count * (constant - mean).square()) / total
+        inv = torch.rsqrt(var + eps)
+        scale = inv if weight is None else inv * weight
+        shift = -mean * scale if bias is None else bias - mean * scale
+        out = torch.addcmul(shift, x, scale).clamp_min_(0.0)
+        out_constant = torch.addcmul(shift, constant, scale).clamp_min_(0.0)
+        ctx.save_for_backward(x, constant, weight, mean, inv, out, out_constant)
+        ctx.count = count
+        ctx.mark_non_differentiable(mean, var)
+        return out, out_constant, mean, var
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor, grad_constant: Tensor, *_: Tensor) -> tuple[Tensor | None, ...]:
+        x, constant, weight, mean, inv, out, out_constant = ctx.saved_tensors
+        count = ctx.count
+        total = x.shape[0] + count
+        # gradients at the BatchNorm's outputs (through the ReLU)
+        u = torch.ops.aten.threshold_backward(grad_out, out, 0.0)
+        u_constant = grad_constant * (out_constant > 0)
+        constant_hat = (constant - mean) * inv
+        sum_rows = u.sum(dim=0)
+        sum_u = sum_rows + u_constant  # over every row: the gradient of the shift
+        # sum of u * normalised x over every row: the gradient of the scale
+        sum_u_hat = ((u * x).sum(dim=0) - mean * sum_rows) * inv + u_constant * constant_hat
+        gain = inv if weight is None else inv * weight
+        grad_x = grad_k = None
+        if ctx.needs_input_grad[0]:
+            # d x_j = gain (u_j - sum_u / N - x_hat_j sum_u_hat / N) = a u_j + b x_j + d
+            b = -gain * inv * sum_u_hat / total
+            d = -gain * sum_u / total - b * mean
+            grad_x = torch.addcmul(d, u, gain).addcmul_(x, b)
+        if ctx.needs_input_grad[1]:
+            grad_k = gain * (u_constant - count * sum_u / total - count * constant_hat * sum_u_hat / total)
+        grad_weight = sum_u_hat if weight is not None and ctx.needs_input_grad[2] else None
+        grad_bias = sum_u if ctx.needs_input_grad[3] else None
+        return grad_x, grad_k, grad_weight, grad_bias, None, None
+
+
+def _bn_relu_train(bn: nn.BatchNorm1d, x: Tensor, constant: Tensor, constant_count: int) -> tuple[Tensor, Tensor]:
+    """relu(``_bn_train(bn, x, constant, constant_count)``), both outputs: fused (``_BatchNormReLU``) when
+    there are constant rows, with the running statistics updated as ``bn`` would."""
+    if constant_count == 0:
+        y, y_constant = _bn_train(bn, x, constant, constant_count)
+        return y.relu(), y_constant.relu()
+    compute = torch.promote_types(x.dtype, torch.float32)  # as ``_bn_train``: float32 statistics under autocast
+    out, out_constant, mean, var = _BatchNormReLU.apply(x.to(compute), constant.to(compute), bn.weight, bn.bias,
+                                                        constant_count, bn.eps)
+    running_mean, running_var, batches = bn.running_mean, bn.running_var, bn.num_batches_tracked
+    if bn.track_running_stats and running_mean is not None and running_var is not None and batches is not None:
+        count = x.shape[0] + constant_count
+        with torch.no_grad():
+            batches.add_(1)
+            factor = 1.0 / float(batches) if bn.momentum is None else bn.momentum
+            running_mean.mul_(1.0 - factor).add_(mean, alpha=factor)
+            running_var.mul_(1.0 - factor).add_(var * (count / max(count - 1, 1)), alpha=factor)
+    return out, out_constant
+
+
 def lane_embedding_train(module: LaneEmbedding, points: Tensor, padded_slots: int) -> Tensor:
     """Train-mode ``module`` over (rows, P, in) real lanes, its BatchNorm statistics also counting
     ``padded_slots`` zero-input lane slots (whose outputs are not returned). -> (rows, out)."""
@@ -87,15 +166,16 @@ def lane_embedding_train(module: LaneEmbedding, points: Tensor, padded_slots: in
     w3 = conv3.weight[:, :, 0]
     h = F.linear(points, conv1.weight[:, :, 0], conv1.bias).flatten(0, 1)
     pad_h = conv1.bias if conv1.bias is not None else points.new_zeros(conv1.out_channels)
-    h, pad_h = _bn_train(bn1, h, pad_h, padded_points)
-    f = F.linear(h.relu(), conv2.weight[:, :, 0], conv2.bias).view(rows, num_points, second)
-    pad_f = F.linear(pad_h.relu(), conv2.weight[:, :, 0], conv2.bias)
-    # conv3 over [pooled, per point] = its pooled half once per lane + its per-point half
-    lane_term = F.linear(f.amax(dim=1), w3[:, :second], conv3.bias)
+    h, pad_h = _bn_relu_train(bn1, h, pad_h, padded_points)
+    f = F.linear(h, conv2.weight[:, :, 0], conv2.bias).view(rows, num_points, second)
+    pad_f = F.linear(pad_h, conv2.weight[:, :, 0], conv2.bias)
+    # conv3 over [pooled, per point] = its pooled half once per lane + its per-point half; max (not amax)
+    # as the reference pools: its backward routes each channel's gradient to one point, as the reference's
+    lane_term = F.linear(f.max(dim=1).values, w3[:, :second], conv3.bias)
     g = (F.linear(f, w3[:, second:]) + lane_term.unsqueeze(1)).flatten(0, 1)
     pad_g = F.linear(pad_f, w3[:, second:]) + F.linear(pad_f, w3[:, :second], conv3.bias)
-    g, _ = _bn_train(bn2, g, pad_g, padded_points)
-    out = F.linear(g.relu().view(rows, num_points, -1), conv4.weight[:, :, 0]).amax(dim=1)
+    g, _ = _bn_relu_train(bn2, g, pad_g, padded_points)
+    out = F.linear(g.view(rows, num_points, -1), conv4.weight[:, :, 0]).max(dim=1).values
     return out if conv4.bias is None else out + conv4.bias
 
 
