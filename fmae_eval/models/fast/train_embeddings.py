@@ -74,11 +74,34 @@ def _bn_train(bn: nn.BatchNorm1d, x: Tensor, constant: Tensor, constant_count: i
     return torch.addcmul(shift, x, scale), torch.addcmul(shift, constant, scale)
 
 
+CHUNK_ELEMENTS = 1 << 18  # a reduction's temporaries per chunk of rows: about a core's L2 cache, reused
+
+
+def _centered_square_sums(x: Tensor, mean: Tensor) -> Tensor:
+    """Per column of ``x`` (n, C): sum of (x - mean)^2, over cache-sized chunks of rows (no (n, C)
+    temporary: a fresh one of tens of MiB costs more in page faults than the arithmetic)."""
+    total = x.new_zeros(x.shape[1])
+    for part in x.split(max(1, CHUNK_ELEMENTS // max(1, x.shape[1]))):
+        total += (part - mean).square_().sum(dim=0)
+    return total
+
+
+def _centered_dot_sums(u: Tensor, x: Tensor, mean: Tensor) -> Tensor:
+    """Per column: sum of u * (x - mean), over chunks of rows as ``_centered_square_sums``."""
+    total = x.new_zeros(x.shape[1])
+    step = max(1, CHUNK_ELEMENTS // max(1, x.shape[1]))
+    for part_u, part_x in zip(u.split(step), x.split(step)):
+        total += (part_x - mean).mul_(part_u).sum(dim=0)
+    return total
+
+
 class _BatchNormReLU(torch.autograd.Function):
     """ReLU of a train-mode BatchNorm over the rows of ``x`` (n, C) plus ``count`` rows equal to ``constant``
-    (C,), in few passes over ``x``: the statistics in one (``var_mean``, merged with the constant rows'),
-    the normalisation and ReLU in two, and a backward written out (the BatchNorm gradient with the
-    constant rows in it, four passes) instead of autograd's graph of a dozen elementwise steps.
+    (C,), in few passes over ``x``: the statistics as ``_bn_train`` takes them (the mean, then the centered
+    squares, both with the constant rows), without (n, C) temporaries; the normalisation and ReLU in one
+    new tensor; and a backward written out (the BatchNorm gradient with the constant rows in it, computed
+    in place in the ReLU's gradient) instead of autograd's graph of a dozen elementwise steps, each a new
+    (n, C) tensor.
 
     Returns relu(BN(x)), relu(BN(constant)) and the batch mean and (biased) variance (for the running
     statistics; not differentiable). ``constant`` stands for ``count`` identical rows whose outputs are
@@ -87,15 +110,9 @@ class _BatchNormReLU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor, constant: Tensor, weight: Tensor | None, bias: Tensor | None, count: int,
                 eps: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        rows = x.shape[0]
-        total = rows + count
-        if rows:
-            x_var, x_mean = torch.var_mean(x, dim=0, correction=0)
-        else:
-            x_var, x_mean = x.new_zeros(x.shape[1]), x.new_zeros(x.shape[1])
-        mean = (rows * x_mean + count * constant) / total
-        # Chan's merge of the two groups' second moments about the common mean
-        var = (rows * (x_var + (x_mean - mean).square()) + count * (constant - mean).square()) / total
+        total = x.shape[0] + count
+        mean = (x.sum(dim=0) + count * constant) / total
+        var = (_centered_square_sums(x, mean) + count * (constant - mean).square()) / total
         inv = torch.rsqrt(var + eps)
         scale = inv if weight is None else inv * weight
         shift = -mean * scale if bias is None else bias - mean * scale
@@ -115,21 +132,20 @@ class _BatchNormReLU(torch.autograd.Function):
         u = torch.ops.aten.threshold_backward(grad_out, out, 0.0)
         u_constant = grad_constant * (out_constant > 0)
         constant_hat = (constant - mean) * inv
-        sum_rows = u.sum(dim=0)
-        sum_u = sum_rows + u_constant  # over every row: the gradient of the shift
+        sum_u = u.sum(dim=0) + u_constant  # over every row: the gradient of the shift
         # sum of u * normalised x over every row: the gradient of the scale
-        sum_u_hat = ((u * x).sum(dim=0) - mean * sum_rows) * inv + u_constant * constant_hat
+        sum_u_hat = _centered_dot_sums(u, x, mean) * inv + u_constant * constant_hat
         gain = inv if weight is None else inv * weight
         grad_x = grad_k = None
-        if ctx.needs_input_grad[0]:
-            # d x_j = gain (u_j - sum_u / N - x_hat_j sum_u_hat / N) = a u_j + b x_j + d
-            b = -gain * inv * sum_u_hat / total
-            d = -gain * sum_u / total - b * mean
-            grad_x = torch.addcmul(d, u, gain).addcmul_(x, b)
         if ctx.needs_input_grad[1]:
             grad_k = gain * (u_constant - count * sum_u / total - count * constant_hat * sum_u_hat / total)
         grad_weight = sum_u_hat if weight is not None and ctx.needs_input_grad[2] else None
         grad_bias = sum_u if ctx.needs_input_grad[3] else None
+        if ctx.needs_input_grad[0]:
+            # d x_j = gain (u_j - sum_u / N - x_hat_j sum_u_hat / N) = gain u_j + b x_j + d, into u
+            b = -gain * inv * sum_u_hat / total
+            d = -gain * sum_u / total - b * mean
+            grad_x = u.mul_(gain).addcmul_(x, b).add_(d)
         return grad_x, grad_k, grad_weight, grad_bias, None, None
 
 
@@ -172,7 +188,7 @@ def lane_embedding_train(module: LaneEmbedding, points: Tensor, padded_slots: in
     # conv3 over [pooled, per point] = its pooled half once per lane + its per-point half; max (not amax)
     # as the reference pools: its backward routes each channel's gradient to one point, as the reference's
     lane_term = F.linear(f.max(dim=1).values, w3[:, :second], conv3.bias)
-    g = (F.linear(f, w3[:, second:]) + lane_term.unsqueeze(1)).flatten(0, 1)
+    g = F.linear(f, w3[:, second:]).add_(lane_term.unsqueeze(1)).flatten(0, 1)  # in place: no second (n, C)
     pad_g = F.linear(pad_f, w3[:, second:]) + F.linear(pad_f, w3[:, :second], conv3.bias)
     g, _ = _bn_relu_train(bn2, g, pad_g, padded_points)
     out = F.linear(g.view(rows, num_points, -1), conv4.weight[:, :, 0]).max(dim=1).values
