@@ -28,7 +28,9 @@ check of fast against reference runs either way).
 Peak memory per step is measured afterwards, one step per path in a fresh process, as the largest
 rise of its resident memory over the step after a warm-up step (sampled every millisecond, with
 glibc's malloc told to map and unmap large blocks directly so that freed memory leaves the
-resident set): activations, gradients and temporaries, not the weights or optimiser state.
+resident set): activations, gradients and temporaries, not the weights or optimiser state. The
+timed steps run with the allocator settings `fmae train` uses (``allocator.tune_for_training``:
+blocks reused from step to step).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
+from fmae_eval.allocator import tune_for_training  # noqa: E402
 from fmae_eval.models import PretrainModel, collate  # noqa: E402
 from fmae_eval.models.checkpoint import build_model  # noqa: E402
 from fmae_eval.models.fast import training_forward  # noqa: E402
@@ -249,6 +252,7 @@ def main() -> None:
     if args.memory_probe:
         memory_probe(args.memory_probe)
         return
+    tune_for_training()  # what `fmae train` runs with (fmae_eval/allocator.py)
     load = os.getloadavg()
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} "
           f"threads, load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")

@@ -5,7 +5,8 @@ The full-size models (paper sizes, drop path 0.2), the fast training path
 mixed batches (the real scenario when FMAE_SHARED_DATA has it, and synthetic ones). After two
 warm-up steps, ``--steps`` steps (forward + backward + AdamW) run under ``torch.profiler``; the
 table of the ``--top`` operations by self CPU time is printed per model and thread count, with
-the mean step time outside the profiler (timed just before, same batches) and the load average.
+the mean step time outside the profiler (timed just before, same batches) and the load average,
+with the allocator settings `fmae train` uses.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ sys.path.insert(0, str(REPO))
 
 from train_bench import batches_of, load_samples, step  # noqa: E402
 
+from fmae_eval.allocator import tune_for_training  # noqa: E402
 from fmae_eval.models.checkpoint import build_model  # noqa: E402
 from trainers.config import Recipe  # noqa: E402
 from trainers.optim import build_optimizer  # noqa: E402
@@ -42,6 +44,7 @@ def main() -> None:
     parser.add_argument("--shared", type=Path,
                         default=Path(os.environ.get("FMAE_SHARED_DATA", REPO.parent / "shared" / "data")))
     args = parser.parse_args()
+    tune_for_training()  # what `fmae train` runs with
     real, synth = load_samples(args.shared, 128)
     batches = batches_of(real, synth, args.batch_size, args.steps + 2)
     for kind in args.models:

@@ -45,3 +45,38 @@ def tune_for_batch_work() -> bool:
             (_M_TOP_PAD, TOP_PAD_BYTES),
         )
     )
+
+
+_M_MMAP_MAX = -4
+TRAINING_TRIM_THRESHOLD_BYTES = 256 * 2**20  # free memory at the top of the heap kept for the next step
+
+
+def tune_for_training() -> bool:
+    """Settings for a training process; True if the C library took them.
+
+    A training step allocates and frees the same tensors every step, and the largest of them are
+    above the largest mmap threshold glibc accepts (32 MiB): the lane embedding's per-point
+    activations and their gradients are about 40 MiB each at batch 32 of the full-size model. Each
+    such block was a fresh mapping, paid for in page faults and zeroed pages on every step
+    (measured: a fresh 40 MiB tensor cost 35 ms of CPU to fill against 4 ms for a reused one, and a
+    matrix product writing one 25-40% more). With mmap off (``M_MMAP_MAX`` 0) every block comes from
+    the heap and is reused by the next step; the heap's free top is kept up to
+    ``TRAINING_TRIM_THRESHOLD_BYTES``. The resident memory then stays near the step's peak between
+    steps instead of falling back after each."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    return all(
+        mallopt(option, value) == 1
+        for option, value in (
+            (_M_MMAP_MAX, 0),
+            (_M_TRIM_THRESHOLD, TRAINING_TRIM_THRESHOLD_BYTES),
+            (_M_TOP_PAD, TOP_PAD_BYTES),
+        )
+    )

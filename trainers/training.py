@@ -30,6 +30,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DistributedSampler
 
 from fmae_eval import distributed
+from fmae_eval.allocator import tune_for_training
 from fmae_eval.distributed import Dist
 from fmae_eval.errors import FmaeError
 from fmae_eval.models import fast, save_checkpoint
@@ -124,6 +125,7 @@ def train(
     selection from a feature pack rank 0 writes beside the database and removes at the end); ``on_epoch_end(epoch)`` is called on every rank after each committed epoch. Progress and
     notes go to ``console`` (default: stderr); the caller reports the result.
     """
+    tune_for_training()  # the step's largest tensors reused from step to step (fmae_eval/allocator.py)
     dist = distributed.setup(config.device)
     console = console or Console(stderr=True)
     packed: data_module.PackedReader | None = None

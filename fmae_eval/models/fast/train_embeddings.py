@@ -149,7 +149,7 @@ class _BatchNormReLU(torch.autograd.Function):
         return grad_x, grad_k, grad_weight, grad_bias, None, None
 
 
-def _bn_relu_train(bn: nn.BatchNorm1d, x: Tensor, constant: Tensor, constant_count: int) -> tuple[Tensor, Tensor]:
+def batchnorm_relu_train(bn: nn.BatchNorm1d, x: Tensor, constant: Tensor, constant_count: int) -> tuple[Tensor, Tensor]:
     """relu(``_bn_train(bn, x, constant, constant_count)``), both outputs: fused (``_BatchNormReLU``) when
     there are constant rows, with the running statistics updated as ``bn`` would."""
     if constant_count == 0:
@@ -182,7 +182,7 @@ def lane_embedding_train(module: LaneEmbedding, points: Tensor, padded_slots: in
     w3 = conv3.weight[:, :, 0]
     h = F.linear(points, conv1.weight[:, :, 0], conv1.bias).flatten(0, 1)
     pad_h = conv1.bias if conv1.bias is not None else points.new_zeros(conv1.out_channels)
-    h, pad_h = _bn_relu_train(bn1, h, pad_h, padded_points)
+    h, pad_h = batchnorm_relu_train(bn1, h, pad_h, padded_points)
     f = F.linear(h, conv2.weight[:, :, 0], conv2.bias).view(rows, num_points, second)
     pad_f = F.linear(pad_h, conv2.weight[:, :, 0], conv2.bias)
     # conv3 over [pooled, per point] = its pooled half once per lane + its per-point half; max (not amax)
@@ -190,7 +190,7 @@ def lane_embedding_train(module: LaneEmbedding, points: Tensor, padded_slots: in
     lane_term = F.linear(f.max(dim=1).values, w3[:, :second], conv3.bias)
     g = F.linear(f, w3[:, second:]).add_(lane_term.unsqueeze(1)).flatten(0, 1)  # in place: no second (n, C)
     pad_g = F.linear(pad_f, w3[:, second:]) + F.linear(pad_f, w3[:, :second], conv3.bias)
-    g, _ = _bn_relu_train(bn2, g, pad_g, padded_points)
+    g, _ = batchnorm_relu_train(bn2, g, pad_g, padded_points)
     out = F.linear(g.view(rows, num_points, -1), conv4.weight[:, :, 0]).max(dim=1).values
     return out if conv4.bias is None else out + conv4.bias
 
