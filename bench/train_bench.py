@@ -37,9 +37,9 @@ from __future__ import annotations
 
 import argparse
 import copy
-import importlib
 import ctypes
 import ctypes.util
+import importlib
 import os
 import platform
 import subprocess
