@@ -22,7 +22,9 @@ statistics.
 ``--before REV`` times a third path, ``before``: the fast path of revision REV (its
 ``fmae_eval/models/fast`` package, read with ``git show`` into a temporary package; everything else
 is this tree's), interleaved with the other two, so a change to the fast path is measured against
-its predecessor in one process at the same load. ``--paths`` picks the timed paths (the equality
+its predecessor in one process at the same load; with ``--before-default-allocator`` its steps
+run with glibc's default mmap of large blocks (how REV's trainers ran before
+``allocator.tune_for_training``), the others with the training setting. ``--paths`` picks the timed paths (the equality
 check of fast against reference runs either way).
 
 Peak memory per step is measured afterwards, one step per path in a fresh process, as the largest
@@ -118,6 +120,20 @@ def before_revision(rev: str) -> None:
             (root / package / Path(name).name).write_text(text.replace("fmae_eval.models.fast", package))
     sys.path.insert(0, str(root))
     FORWARDS["before"] = importlib.import_module(f"{package}.train_fast").training_forward
+
+
+def glibc_mmap(on: bool) -> None:
+    """glibc's mmap for large blocks on (its defaults once warm: blocks of 32 MiB or more mapped and
+    unmapped each time, as before ``tune_for_training``) or off (``tune_for_training``'s setting)."""
+    if not sys.platform.startswith("linux"):
+        return
+    if not on:
+        tune_for_training()
+        return
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    libc.mallopt(-4, 65536)  # M_MMAP_MAX: glibc's default
+    libc.mallopt(-3, 32 * 2**20)  # M_MMAP_THRESHOLD: where glibc's dynamic threshold ends up
+    libc.mallopt(-1, 64 * 2**20)  # M_TRIM_THRESHOLD: twice that, as glibc keeps it
 
 
 def loss_of(model: torch.nn.Module, batch: dict, path: str) -> dict[str, torch.Tensor]:
@@ -238,6 +254,8 @@ def main() -> None:
     parser.add_argument("--paths", nargs="+", choices=("reference", "before", "fast"),
                         help="the paths timed (default: reference, fast, and before with --before)")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory probes")
+    parser.add_argument("--before-default-allocator", action="store_true",
+                        help="time 'before' with glibc's default mmap of large blocks (as REV's trainers ran)")
     parser.add_argument("--memory-probe", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--shared", type=Path,
                         default=Path(os.environ.get("FMAE_SHARED_DATA", REPO.parent / "shared" / "data")))
@@ -273,11 +291,13 @@ def main() -> None:
             models = {p: models[p] for p in paths}
             optimizers = {p: build_optimizer(m, Recipe()) for p, m in models.items()}
             for path in paths:
+                glibc_mmap(path == "before" and args.before_default_allocator)
                 step(models[path], optimizers[path], batches[0], path)  # warm-up
             times: dict[str, list[float]] = {p: [] for p in paths}
             cpu: dict[str, list[float]] = {p: [] for p in paths}
             for batch in batches[1:]:
                 for path in paths:
+                    glibc_mmap(path == "before" and args.before_default_allocator)
                     start, start_cpu = time.perf_counter(), time.process_time()
                     step(models[path], optimizers[path], batch, path)
                     times[path].append(time.perf_counter() - start)
