@@ -3,10 +3,13 @@
 For each size N: N synthetic scenarios (`fmae synth --num N`), then each step run twice as a
 subprocess, `--engine local` and `--engine ray` (a local Ray of --ray-cpus CPUs started by the command):
 `fmae ingest av2`, `fmae features build`, `fmae predict --model cv` and `fmae predict` with a tiny
-model (random weights). Prints, per step and engine, the wall seconds and the milliseconds per
-scenario; the difference at equal N is the engine's overhead on this machine (Ray's start, the rows
-sent to the workers and back), the per-scenario cost across N whether it stays flat. Each Ray run
-starts its own Ray, so its time includes that start (measured alone as `ray start`).
+model (random weights). Prints, per step and engine, the wall seconds, the milliseconds per scenario, the
+driver process's own CPU time per scenario (with Ray: the one writer and what else stays on the driver,
+the part that does not spread over a cluster) and the machine's load average over the run (the machine may be shared: read each figure beside its load).
+With two sizes or more, a second table splits each step's time into a fixed part and a per-scenario part
+(a least-squares line through its points, seconds = fixed + N x per-scenario): the fixed part is what a
+run pays whatever its size (the interpreter and its imports; for Ray, starting a local Ray and its
+worker processes), the per-scenario part what scales. A Ray start alone is measured first.
 docs/cluster.md "Cost on one machine" has the numbers of a run and the projection made from them.
 """
 
@@ -18,20 +21,53 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+STEPS = ("ingest av2", "features build", "predict cv", "predict tiny model")
+ENGINES = ("local", "ray")
 
 
-def fmae(*args: str) -> float:
-    """Seconds `fmae ARGS` took; exits when it fails."""
+# `fmae ARGS` in a process that, as it exits, prints its own CPU seconds (user + system, all its threads,
+# none of its children): the driver's share, which with Ray is what does not spread over the cluster
+DRIVER = ("import atexit, resource, sys\n"
+          "def cpu():\n"
+          "    used = resource.getrusage(resource.RUSAGE_SELF)\n"
+          "    sys.stderr.write(f'\\ndriver-cpu-s {used.ru_utime + used.ru_stime}\\n')\n"
+          "atexit.register(cpu)\n"
+          "sys.argv = ['fmae', *sys.argv[1:]]\n"
+          "from fmae_eval.__main__ import main\n"
+          "main()\n")
+
+
+@dataclass(frozen=True)
+class Timed:
+    """One step's run: its wall seconds, the driver process's own CPU seconds and the 1-minute load
+    average at its start and at its end."""
+
+    seconds: float
+    driver_cpu_s: float
+    load_start: float
+    load_end: float
+
+    @property
+    def load(self) -> str:
+        """The load over the run, as `start-end`."""
+        return f"{self.load_start:.1f}-{self.load_end:.1f}"
+
+
+def fmae(*args: str) -> Timed:
+    """`fmae ARGS` timed; exits when it fails."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    load = os.getloadavg()[0]
     start = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "fmae_eval", *args], env=env, capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-c", DRIVER, *args], env=env, capture_output=True, text=True)
     seconds = time.perf_counter() - start
     if done.returncode not in (0, 1):
         sys.exit(f"fmae {' '.join(args)} failed ({done.returncode}): {done.stderr[-2000:]}")
-    return seconds
+    cpu = [line.split()[1] for line in done.stderr.splitlines() if line.startswith("driver-cpu-s ")]
+    return Timed(seconds, float(cpu[-1]), load, os.getloadavg()[0])
 
 
 def ray_start_s(cpus: int) -> float:
@@ -56,37 +92,69 @@ def tiny_checkpoint(path: Path) -> Path:
     return save_checkpoint(path, ForecastModel(config), "forecast", config, FEATURE_VERSION)
 
 
-def bench(size: int, cpus: int, work: Path) -> list[tuple[str, str, float]]:
-    """(step, engine, seconds) of each step at `size` scenarios."""
+def bench(size: int, cpus: int, work: Path, report) -> dict[tuple[str, str], Timed]:
+    """{(step, engine): its run} at `size` scenarios; `report(step, engine, timed)` told of each as it ends."""
     data = work / f"synth{size}"
-    fmae("synth", "--out", str(data), "--num", str(size), "--seed", "1")
+    made = fmae("synth", "--out", str(data), "--num", str(size), "--seed", "1")
+    print(f"synth {size}: {made.seconds:.1f} s (load {made.load})", file=sys.stderr, flush=True)
     checkpoint = tiny_checkpoint(work / "tiny.ckpt")
     ray = ["--engine", "ray", "--ray-cpus", str(cpus)]
-    rows = []
+    timed: dict[tuple[str, str], Timed] = {}
     for engine, extra in (("local", ["--engine", "local"]), ("ray", ray)):
         db = work / f"{engine}{size}.duckdb"
-        rows.append(("ingest av2", engine, fmae("ingest", "av2", str(data), "--db", str(db), *extra)))
-        rows.append(("features build", engine, fmae("features", "build", "--db", str(db), *extra)))
-        rows.append(("predict cv", engine, fmae("predict", "--db", str(db), "--run", "cv", "--model", "cv", *extra)))
-        rows.append(("predict tiny model", engine,
-                     fmae("predict", "--db", str(db), "--run", "tiny", "--checkpoint", str(checkpoint), *extra)))
-    return rows
+        commands = {
+            "ingest av2": ["ingest", "av2", str(data), "--db", str(db), *extra],
+            "features build": ["features", "build", "--db", str(db), *extra],
+            "predict cv": ["predict", "--db", str(db), "--run", "cv", "--model", "cv", *extra],
+            "predict tiny model": ["predict", "--db", str(db), "--run", "tiny", "--checkpoint", str(checkpoint), *extra],
+        }
+        for step in STEPS:
+            timed[step, engine] = fmae(*commands[step])
+            report(step, engine, timed[step, engine])
+        db.unlink()
+    return timed
+
+
+def fit(points: list[tuple[int, float]]) -> tuple[float, float]:
+    """(fixed s, per-scenario ms) of the least-squares line seconds = fixed + size x per-scenario."""
+    n = len(points)
+    mean_x = sum(x for x, _ in points) / n
+    mean_y = sum(y for _, y in points) / n
+    slope = sum((x - mean_x) * (y - mean_y) for x, y in points) / sum((x - mean_x) ** 2 for x, _ in points)
+    return mean_y - slope * mean_x, 1000 * slope
 
 
 def main() -> None:
-    """Runs the bench and prints its table (markdown) on stdout."""
+    """Runs the bench and prints its tables (markdown) on stdout."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 5000])
     parser.add_argument("--ray-cpus", type=int, default=2)
     args = parser.parse_args()
     print(f"cores {os.cpu_count()}, load average {os.getloadavg()[0]:.1f} at the start", file=sys.stderr)
-    print(f"ray start (local, {args.ray_cpus} CPUs, one trivial task, shutdown): {ray_start_s(args.ray_cpus):.1f} s")
-    print("| scenarios | step | engine | wall s | ms / scenario |")
-    print("| ---: | --- | --- | ---: | ---: |")
+    load = os.getloadavg()[0]
+    print(f"ray start (local, {args.ray_cpus} CPUs, one trivial task, shutdown): {ray_start_s(args.ray_cpus):.1f} s "
+          f"(load {load:.1f}-{os.getloadavg()[0]:.1f})")
+    print()
+    print("| scenarios | step | engine | wall s | ms / scenario | driver CPU ms / scenario | load (start-end) |")
+    print("| ---: | --- | --- | ---: | ---: | ---: | --- |")
+    results: dict[int, dict[tuple[str, str], Timed]] = {}
     with tempfile.TemporaryDirectory(prefix="fmae-ray-bench-") as folder:
         for size in args.sizes:
-            for step, engine, seconds in bench(size, args.ray_cpus, Path(folder)):
-                print(f"| {size} | {step} | {engine} | {seconds:.1f} | {1000 * seconds / size:.1f} |", flush=True)
+            def report(step: str, engine: str, timed: Timed, size: int = size) -> None:
+                print(f"| {size} | {step} | {engine} | {timed.seconds:.1f} | {1000 * timed.seconds / size:.2f} | "
+                      f"{1000 * timed.driver_cpu_s / size:.2f} | {timed.load} |", flush=True)
+            results[size] = bench(size, args.ray_cpus, Path(folder) / str(size), report)
+    if len(results) >= 2:
+        print()
+        print(f"fixed part and per-scenario part (least squares through {', '.join(map(str, results))} scenarios)")
+        print()
+        print("| step | engine | fixed s | ms / scenario | driver CPU: fixed s | driver CPU: ms / scenario |")
+        print("| --- | --- | ---: | ---: | ---: | ---: |")
+        for step in STEPS:
+            for engine in ENGINES:
+                fixed, per = fit([(size, runs[step, engine].seconds) for size, runs in results.items()])
+                cpu_fixed, cpu_per = fit([(size, runs[step, engine].driver_cpu_s) for size, runs in results.items()])
+                print(f"| {step} | {engine} | {fixed:.1f} | {per:.2f} | {cpu_fixed:.1f} | {cpu_per:.2f} |")
     print(f"load average {os.getloadavg()[0]:.1f} at the end", file=sys.stderr)
 
 
