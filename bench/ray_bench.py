@@ -30,11 +30,13 @@ ENGINES = ("local", "ray")
 
 
 # `fmae ARGS` in a process that, as it exits, prints its own CPU seconds (user + system, all its threads,
-# none of its children): the driver's share, which with Ray is what does not spread over the cluster
+# none of its children: the driver's share, which with Ray is what does not spread over the cluster) and
+# its waited-for children's (the local engine's reader processes; a local Ray's workers are not counted)
 DRIVER = ("import atexit, resource, sys\n"
           "def cpu():\n"
-          "    used = resource.getrusage(resource.RUSAGE_SELF)\n"
-          "    sys.stderr.write(f'\\ndriver-cpu-s {used.ru_utime + used.ru_stime}\\n')\n"
+          "    own = resource.getrusage(resource.RUSAGE_SELF)\n"
+          "    kids = resource.getrusage(resource.RUSAGE_CHILDREN)\n"
+          "    sys.stderr.write(f'\\ndriver-cpu-s {own.ru_utime + own.ru_stime} {kids.ru_utime + kids.ru_stime}\\n')\n"
           "atexit.register(cpu)\n"
           "sys.argv = ['fmae', *sys.argv[1:]]\n"
           "from fmae_eval.__main__ import main\n"
@@ -43,11 +45,12 @@ DRIVER = ("import atexit, resource, sys\n"
 
 @dataclass(frozen=True)
 class Timed:
-    """One step's run: its wall seconds, the driver process's own CPU seconds and the 1-minute load
-    average at its start and at its end."""
+    """One step's run: its wall seconds, the driver process's own CPU seconds, its children's (the local
+    engine's readers) and the 1-minute load average at its start and at its end."""
 
     seconds: float
     driver_cpu_s: float
+    children_cpu_s: float
     load_start: float
     load_end: float
 
@@ -66,8 +69,8 @@ def fmae(*args: str) -> Timed:
     seconds = time.perf_counter() - start
     if done.returncode not in (0, 1):
         sys.exit(f"fmae {' '.join(args)} failed ({done.returncode}): {done.stderr[-2000:]}")
-    cpu = [line.split()[1] for line in done.stderr.splitlines() if line.startswith("driver-cpu-s ")]
-    return Timed(seconds, float(cpu[-1]), load, os.getloadavg()[0])
+    cpu = [line.split()[1:] for line in done.stderr.splitlines() if line.startswith("driver-cpu-s ")][-1]
+    return Timed(seconds, float(cpu[0]), float(cpu[1]), load, os.getloadavg()[0])
 
 
 def ray_start_s(cpus: int) -> float:
@@ -135,14 +138,17 @@ def main() -> None:
     print(f"ray start (local, {args.ray_cpus} CPUs, one trivial task, shutdown): {ray_start_s(args.ray_cpus):.1f} s "
           f"(load {load:.1f}-{os.getloadavg()[0]:.1f})")
     print()
-    print("| scenarios | step | engine | wall s | ms / scenario | driver CPU ms / scenario | load (start-end) |")
-    print("| ---: | --- | --- | ---: | ---: | ---: | --- |")
+    print("| scenarios | step | engine | wall s | ms / scenario | driver CPU ms / scenario | local readers' CPU ms / "
+          "scenario | load (start-end) |")
+    print("| ---: | --- | --- | ---: | ---: | ---: | ---: | --- |")
     results: dict[int, dict[tuple[str, str], Timed]] = {}
     with tempfile.TemporaryDirectory(prefix="fmae-ray-bench-") as folder:
         for size in args.sizes:
             def report(step: str, engine: str, timed: Timed, size: int = size) -> None:
                 print(f"| {size} | {step} | {engine} | {timed.seconds:.1f} | {1000 * timed.seconds / size:.2f} | "
-                      f"{1000 * timed.driver_cpu_s / size:.2f} | {timed.load} |", flush=True)
+                      f"{1000 * timed.driver_cpu_s / size:.2f} | "
+                      f"{1000 * timed.children_cpu_s / size:.2f}{'' if engine == 'local' else ' (not counted)'} | "
+                      f"{timed.load} |", flush=True)
             results[size] = bench(size, args.ray_cpus, Path(folder) / str(size), report)
     if len(results) >= 2:
         print()
