@@ -56,6 +56,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(REPO))
 
+from train_bench import GRAD_RTOL, LOSS_RTOL, ZERO_GRAD, batches_of, load_samples  # noqa: E402
+
 from fmae_eval.constants import AV2_HISTORY_NUM_TIMESTEPS  # noqa: E402
 from fmae_eval.models import PretrainModel  # noqa: E402
 from fmae_eval.models.checkpoint import build_model  # noqa: E402
@@ -64,12 +66,12 @@ from fmae_eval.models.fast import training_forward  # noqa: E402
 from fmae_eval.models.fast.fast_forecast import fast_forecaster  # noqa: E402
 from fmae_eval.models.fast.train_fast import zero_gradient_parameters  # noqa: E402
 from fmae_eval.models.nets.masking import SceneMask  # noqa: E402
-from train_bench import GRAD_RTOL, LOSS_RTOL, ZERO_GRAD, batches_of, load_samples  # noqa: E402
 from trainers.config import Recipe  # noqa: E402
 from trainers.losses import forecast_loss  # noqa: E402
 from trainers.optim import build_optimizer, decay_split  # noqa: E402
 
 KINDS = {"forecast": "ModelForecast", "pretrain": "ModelMAE"}
+FLOAT64_RTOL = 1e-9  # losses and gradients of the float64 training-step check
 FORECAST_TOL_M = 1e-5  # eval-mode forecasts, metres (float32 sums in another order)
 # the paper collate's keys that are per-agent / per-lane tensors, padded by its pad_sequence
 PAPER_AGENT_KEYS = ("x", "x_attr", "x_positions", "x_centers", "x_angles", "x_velocity", "x_velocity_diff", "y")
@@ -270,9 +272,8 @@ def fmae_loss(model: torch.nn.Module, batch: dict[str, Any], mask: SceneMask | N
     return forecast_loss(forward(batch), batch)["loss"]
 
 
-def train_step(loss_of: Callable[[], Tensor], optimizer: torch.optim.Optimizer) -> None:
-    """Forward + loss, backward, optimiser step."""
-    loss = loss_of()
+def train_step(loss: Tensor, optimizer: torch.optim.Optimizer) -> None:
+    """The rest of a training step after the forward pass and loss: backward, optimiser step."""
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
@@ -341,8 +342,24 @@ def check_inference(classes: dict[str, type], batch: dict[str, Any]) -> tuple[st
             f"(tolerance {FORECAST_TOL_M:.0e}): {'OK' if ok else 'FAILED'}"), ok
 
 
-def check_training(classes: dict[str, type], kind: str, batch: dict[str, Any]) -> tuple[str, bool]:
-    """One training step's loss and gradients, fmae's fast path against the paper's modules, drop path off."""
+def in_dtype(batch: dict[str, Any], dtype: torch.dtype) -> dict[str, Any]:
+    """``batch`` with its floating-point tensors in ``dtype``."""
+    return {k: v.to(dtype) if isinstance(v, Tensor) and v.is_floating_point() else v for k, v in batch.items()}
+
+
+def check_training(classes: dict[str, type], kind: str, batch: dict[str, Any],
+                   dtype: torch.dtype = torch.float32) -> tuple[str, bool]:
+    """One training step's loss and gradients, fmae's fast path against the paper's modules, drop path off,
+    models and inputs in ``dtype``."""
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        return _check_training(classes, kind, in_dtype(batch, dtype), dtype)
+    finally:
+        torch.set_default_dtype(default)
+
+
+def _check_training(classes: dict[str, type], kind: str, batch: dict[str, Any], dtype: torch.dtype) -> tuple[str, bool]:
     model = fmae_model(kind, drop_path=0.0).train()
     paper = paper_model(classes, kind, model, drop_path=0.0)
     data = paper_batch(batch)
@@ -370,8 +387,9 @@ def check_training(classes: dict[str, type], kind: str, batch: dict[str, Any]) -
     stats = {n: b for n, b in model.named_buffers() if "running" in n}
     paper_stats = dict(paper.named_buffers())
     stat_err = max((float((b.float() - paper_stats[n].float()).abs().max()) for n, b in stats.items()), default=0.0)
-    ok = not missing and zeros_ok and loss_err <= LOSS_RTOL and grad_err <= GRAD_RTOL and stat_err <= 1e-4
-    return (f"{kind} training step |fmae - paper|: loss {loss_err:.1e} rel, gradients {grad_err:.1e} rel "
+    loss_tol, grad_tol = (FLOAT64_RTOL, FLOAT64_RTOL) if dtype == torch.float64 else (LOSS_RTOL, GRAD_RTOL)
+    ok = not missing and zeros_ok and loss_err <= loss_tol and grad_err <= grad_tol and stat_err <= 1e-4
+    return (f"{kind} training step, {str(dtype).removeprefix('torch.')} |fmae - paper|: loss {loss_err:.1e} rel, gradients {grad_err:.1e} rel "
             f"(worst {worst}; {len(zeros)} zero up to rounding in both: {'yes' if zeros_ok else 'NO'}"
             f"{'; missing ' + ', '.join(missing) if missing else ''}), running stats {stat_err:.1e} abs: "
             f"{'OK' if ok else 'FAILED'}"), ok
@@ -396,10 +414,12 @@ def time_inference(classes: dict[str, type], batches: list[dict[str, Any]]) -> t
         fast.forecast_focal(pairs[0][1])
         for data, batch in pairs[1:]:
             count += len(batch["scenario_id"])
-            for i, run in enumerate((lambda: paper(data), lambda: fast.forecast_focal(batch))):
-                start = time.perf_counter()
-                run()
-                total[i] += time.perf_counter() - start
+            start = time.perf_counter()
+            paper(data)
+            middle = time.perf_counter()
+            fast.forecast_focal(batch)
+            total[0] += middle - start
+            total[1] += time.perf_counter() - middle
     return count / total[0], count / total[1]
 
 
@@ -417,7 +437,7 @@ def time_training(classes: dict[str, type], kind: str, batches: list[dict[str, A
     for n, (data, batch) in enumerate(pairs):
         for i, (optimizer, loss_of) in enumerate(steps):
             start = time.perf_counter()
-            train_step(lambda: loss_of(data, batch), optimizer)
+            train_step(loss_of(data, batch), optimizer)
             if n:  # the first pair is the warm-up
                 total[i] += time.perf_counter() - start
     return 1000 * total[0] / (len(pairs) - 1), 1000 * total[1] / (len(pairs) - 1)
@@ -454,7 +474,8 @@ def main() -> None:
     check_batch = batches_of(real, synth, min(args.batch_sizes), 1)[0]
     print(check_conversion(check_batch, collate_fn))
     results = [check_inference(classes, check_batch)]
-    results += [check_training(classes, kind, check_batch) for kind in args.models]
+    results += [check_training(classes, kind, check_batch, dtype)
+                for dtype in (torch.float32, torch.float64) for kind in args.models]
     for line, _ in results:
         print(line, flush=True)
     if not all(ok for _, ok in results):
