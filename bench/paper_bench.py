@@ -17,7 +17,7 @@ equal outputs, in this run:
 - eval mode: the focal forecasts of ``fmae predict``'s path (``fast_forecaster(model).forecast_focal``)
   and of the paper's ``ModelForecast``, in metres, and the mode logits; the other agents' forecasts of
   the full fast path (real agents only);
-- train mode, drop path off in both (their drop path draws differ: the paper's timm ``DropPath`` one
+- train mode, in float32 (a batch of the smallest size timed) and float64 (8 scenarios), drop path off in both (their drop path draws differ: the paper's timm ``DropPath`` one
   mask per sample of each call, fmae's one per scenario): one training step's loss and gradients, fmae's
   fast training path (what the trainers run) against the paper's modules; for MAE the paper draws its
   masks from the global RNG, and fmae is handed the same masks (``paper_mae_mask`` replays the paper's
@@ -72,6 +72,7 @@ from trainers.optim import build_optimizer, decay_split  # noqa: E402
 
 KINDS = {"forecast": "ModelForecast", "pretrain": "ModelMAE"}
 FLOAT64_RTOL = 1e-9  # losses and gradients of the float64 training-step check
+F64_CHECK_SCENARIOS = 8  # scenarios of the float64 training-step checks
 FORECAST_TOL_M = 1e-5  # eval-mode forecasts, metres (float32 sums in another order)
 # the paper collate's keys that are per-agent / per-lane tensors, padded by its pad_sequence
 PAPER_AGENT_KEYS = ("x", "x_attr", "x_positions", "x_centers", "x_angles", "x_velocity", "x_velocity_diff", "y")
@@ -473,11 +474,16 @@ def main() -> None:
           "batch as bench/train_bench.py draws them", flush=True)
     check_batch = batches_of(real, synth, min(args.batch_sizes), 1)[0]
     print(check_conversion(check_batch, collate_fn))
-    results = [check_inference(classes, check_batch)]
-    results += [check_training(classes, kind, check_batch, dtype)
-                for dtype in (torch.float32, torch.float64) for kind in args.models]
-    for line, _ in results:
-        print(line, flush=True)
+    # float64 on the first scenarios of the batch only: the paper's float64 MAE step on a whole batch
+    # takes minutes and gigabytes on a busy 2-core machine
+    small = batches_of(real, synth, min(*args.batch_sizes, F64_CHECK_SCENARIOS), 1)[0]
+    checks = [lambda: check_inference(classes, check_batch)]
+    checks += [lambda kind=kind: check_training(classes, kind, check_batch) for kind in args.models]
+    checks += [lambda kind=kind: check_training(classes, kind, small, torch.float64) for kind in args.models]
+    results = []
+    for check in checks:
+        results.append(check())
+        print(results[-1][0], flush=True)
     if not all(ok for _, ok in results):
         raise SystemExit("paper_bench: fmae's outputs differ from the paper's (above); no timing")
     if args.no_timing:
