@@ -26,8 +26,8 @@ TRIM_THRESHOLD_BYTES = 128 * 2**20  # free memory at the top of the heap kept fo
 TOP_PAD_BYTES = 32 * 2**20  # heap growth per system call
 
 
-def tune_for_batch_work() -> bool:
-    """Applies the settings; True if the C library took them."""
+def _mallopt(settings: tuple[tuple[int, int], ...]) -> bool:
+    """Gives glibc's malloc each (option, value); True if the C library took them all."""
     if not sys.platform.startswith("linux"):
         return False
     try:
@@ -37,14 +37,13 @@ def tune_for_batch_work() -> bool:
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
-    return all(
-        mallopt(option, value) == 1
-        for option, value in (
-            (_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES),
-            (_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES),
-            (_M_TOP_PAD, TOP_PAD_BYTES),
-        )
-    )
+    return all(mallopt(option, value) == 1 for option, value in settings)
+
+
+def tune_for_batch_work() -> bool:
+    """Applies the settings; True if the C library took them."""
+    return _mallopt(((_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES), (_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES),
+                     (_M_TOP_PAD, TOP_PAD_BYTES)))
 
 
 _M_MMAP_MAX = -4
@@ -63,20 +62,4 @@ def tune_for_training() -> bool:
     the heap and is reused by the next step; the heap's free top is kept up to
     ``TRAINING_TRIM_THRESHOLD_BYTES``. The resident memory then stays near the step's peak between
     steps instead of falling back after each."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-    mallopt.restype = ctypes.c_int
-    return all(
-        mallopt(option, value) == 1
-        for option, value in (
-            (_M_MMAP_MAX, 0),
-            (_M_TRIM_THRESHOLD, TRAINING_TRIM_THRESHOLD_BYTES),
-            (_M_TOP_PAD, TOP_PAD_BYTES),
-        )
-    )
+    return _mallopt(((_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, TRAINING_TRIM_THRESHOLD_BYTES), (_M_TOP_PAD, TOP_PAD_BYTES)))

@@ -5,6 +5,7 @@ views of ``schemas/views/``; and the version check that refuses a file of a newe
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from pathlib import Path
 
 import duckdb
@@ -134,36 +135,32 @@ def _backfill_joint_prediction_errors(con: duckdb.DuckDBPyConnection) -> None:
     rescore_rows(con, TASKS[MULTI_AGENT])
 
 
-def _backfill_step_displacements(con: duckdb.DuckDBPyConnection) -> None:
-    """Migration 046: displacement_m of the forecasts already stored, for every task that stores it. The
-    views are created after all migrations, so the task's ground-truth view is defined here (temporary,
-    from its current file) for a file upgraded from before migration 040, which has none yet."""
+def _backfill_per_task(con: duckdb.DuckDBPyConnection, wanted: Callable[[Task], bool],
+                       fill: Callable[[duckdb.DuckDBPyConnection, Task], object]) -> None:
+    """`fill(con, task)` for every task `wanted` picks, each against its ground-truth view defined here
+    (temporary, from its current file): the views are created after all migrations, so a file upgraded
+    from before migration 040 has none yet."""
     definitions = {view.name: view.text for view in sql.views()}
     for task in TASKS.values():
-        if not task.step_displacements:
+        if not wanted(task):
             continue
         con.execute(re.sub(r"\bcreate\s+or\s+replace\s+view\b", "create or replace temporary view",
                            definitions[task.ground_truth], count=1, flags=re.IGNORECASE))
         try:
-            rescore_rows(con, task)
+            fill(con, task)
         finally:
             con.execute(f"drop view if exists temp.{task.ground_truth}")
+
+
+def _backfill_step_displacements(con: duckdb.DuckDBPyConnection) -> None:
+    """Migration 046: displacement_m of the forecasts already stored, for every task that stores it."""
+    _backfill_per_task(con, lambda task: bool(task.step_displacements), rescore_rows)
 
 
 def _backfill_mode_scores(con: duckdb.DuckDBPyConnection) -> None:
     """Migration 047: the per-mode scores (fmae_eval/database/mode_scores.py) of the forecasts already stored,
-    for every task that stores some, each against its ground-truth view defined here (temporary, from its
-    current file), as migration 046 does."""
-    definitions = {view.name: view.text for view in sql.views()}
-    for task in TASKS.values():
-        if not task.mode_scores:
-            continue
-        con.execute(re.sub(r"\bcreate\s+or\s+replace\s+view\b", "create or replace temporary view",
-                           definitions[task.ground_truth], count=1, flags=re.IGNORECASE))
-        try:
-            score_modes(con, task)
-        finally:
-            con.execute(f"drop view if exists temp.{task.ground_truth}")
+    for every task that stores some."""
+    _backfill_per_task(con, lambda task: bool(task.mode_scores), score_modes)
 
 
 # Migrations whose new table or columns derive from rows the file already holds: filled in the
