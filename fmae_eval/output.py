@@ -97,9 +97,14 @@ def print_wide(console: Console, renderable: RenderableType) -> None:
     """Prints a table whole: one wider than the console (80 columns when stdout is a pipe or a file) is
     printed at the width it needs instead of squeezing its cells into ellipses or folded words."""
     needed = Measurement.get(console, console.options.update_width(10_000), renderable).maximum
-    if needed > console.width:
-        console.width = needed  # a recording console keeps its record
-    console.print(renderable)
+    if needed <= console.width:
+        console.print(renderable)
+    elif console.record:  # a console of its own (emit's --out): widened, so that its record holds the table
+        console.width = needed
+        console.print(renderable)
+    else:  # a shared console (the commands' stdout) keeps its width for what is printed after
+        Console(file=console.file, width=needed, highlight=False, color_system=console.color_system,
+                soft_wrap=console.soft_wrap).print(renderable)
 
 
 def emit(result: pa.Table, fmt: OutputFormat, out: Path | None, console: Console, title: str | None = None,

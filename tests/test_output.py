@@ -69,10 +69,14 @@ def test_written_files_get_the_usual_permissions(tmp_path: Path) -> None:
 
 def test_a_wide_table_prints_whole_to_a_pipe_and_to_a_file(db: Path, tmp_path: Path) -> None:
     """A pipe gets 80 columns from rich: a wider table is printed at its own width, never squeezed into ellipses."""
+    from fmae_eval.commands.common import console
+
     values = [f"value_{i:02d}_" + "x" * 20 for i in range(12)]
     query = "select " + ", ".join(f"'{v}' as column_{i:02d}" for i, v in enumerate(values))
+    width = console.width
     result = runner.invoke(app, ["sql", query, "--db", str(db)])
     assert result.exit_code == 0, result.output
+    assert console.width == width  # the commands' console is not widened for what is printed after
     assert all(v in result.stdout for v in values) and "…" not in result.stdout
     assert all(f"column_{i:02d}" in result.stdout for i in range(12))
     out = tmp_path / "wide.txt"
