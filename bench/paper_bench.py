@@ -33,6 +33,12 @@ optimiser) for forecasting and MAE, at each batch size and thread count, on the 
 scenarios of varied sizes; features extracted once beforehand, batches collated and converted before
 timing). The paper's forecasting loss is written here from its trainer's ``cal_loss``; its MAE loss
 is its model's own. Prints the table work | paper | fmae | ratio with the load average.
+
+``--paper-attention dense`` runs the paper's modules with natten's ``NeighborhoodAttention1D`` computed
+densely by torch's own operations (`dense_attention_class`: same parameters, every query against its
+short sequence's keys, those outside its window masked), checked against natten's module first (outputs
+and input gradients in float64); natten 0.17's CPU kernels dominate the paper's forward on these short
+sequences, so this is the paper's model at its fastest on a CPU, the fairer comparison there.
 """
 
 from __future__ import annotations
@@ -140,8 +146,71 @@ def _import_natten() -> types.ModuleType:
     return natten
 
 
-def load_paper(paper: Path, deps: Path | None) -> tuple[dict[str, type], Callable, str]:
-    """The paper's model classes, its ``collate_fn``, and notes on the dependencies found."""
+def neighbourhood_bias(rpb: Tensor | None, length: int, kernel: int, dtype: torch.dtype) -> Tensor:
+    """The additive term of 1-D neighbourhood attention (dilation 1, not causal) as a dense (heads or 1,
+    length, length) matrix: key j is in query i's window when start(i) <= j < start(i) + kernel, where
+    start(i) = min(max(i - kernel // 2, 0), length - kernel) (a window at the sequence's ends is shifted
+    inward, never cut); in the window the relative position bias ``rpb[h, j - i + kernel - 1]``
+    (0 without one), outside it -inf."""
+    i = torch.arange(length).unsqueeze(1)
+    j = torch.arange(length).unsqueeze(0)
+    start = (i - kernel // 2).clamp(min=0).clamp(max=max(length - kernel, 0))
+    outside = (j < start) | (j >= start + kernel)
+    if rpb is None:
+        bias = torch.zeros(1, length, length, dtype=dtype)
+    else:
+        bias = rpb[:, (j - i + kernel - 1).clamp(0, 2 * kernel - 2)]
+    return bias.masked_fill(outside.unsqueeze(0), float("-inf"))
+
+
+def dense_attention_class(base: type) -> type:
+    """A subclass of natten's ``NeighborhoodAttention1D`` (``base``: the class the paper's layers build,
+    parameters and their names unchanged, so the same state dict loads) whose forward computes the same
+    neighbourhood attention densely with torch's own operations: every query against every key of its
+    (short) sequence, the keys outside its window masked out. For ``--paper-attention dense``: the paper's
+    model without natten's CPU kernels, whose cost on these short sequences dominates its forward."""
+
+    class DenseNeighborhoodAttention1D(base):
+        def forward(self, x: Tensor) -> Tensor:
+            batch, length, channels = x.shape
+            kernel = self.kernel_size[0] if isinstance(self.kernel_size, (tuple, list)) else self.kernel_size
+            qkv = self.qkv(x).reshape(batch, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+            q, k, v = qkv[0] * self.scale, qkv[1], qkv[2]
+            logits = q @ k.transpose(-2, -1) + neighbourhood_bias(self.rpb, length, kernel, x.dtype)
+            attention = self.attn_drop(logits.softmax(dim=-1))
+            out = (attention @ v).permute(0, 2, 1, 3).reshape(batch, length, channels)
+            return self.proj_drop(self.proj(out))
+
+    return DenseNeighborhoodAttention1D
+
+
+def check_dense_attention(natten_class: type, dense_class: type) -> tuple[str, bool]:
+    """natten's module against the dense one, same weights, on the sequence lengths and kernels of the
+    paper's agent embedding (50, 25, 13 steps; kernels 3, 3, 5) and edge cases: outputs and input
+    gradients, float64."""
+    worst = 0.0
+    torch.manual_seed(0)
+    for length, kernel in ((50, 3), (25, 3), (13, 5), (5, 5), (7, 3)):
+        ref = natten_class(dim=32, num_heads=4, kernel_size=kernel).double()
+        dense = dense_class(dim=32, num_heads=4, kernel_size=kernel).double()
+        if ref.rpb is not None:
+            torch.nn.init.normal_(ref.rpb, std=0.5)
+        dense.load_state_dict(ref.state_dict())
+        x = torch.randn(3, length, 32, dtype=torch.float64, requires_grad=True)
+        out_ref = ref(x)
+        (grad_ref,) = torch.autograd.grad(out_ref.square().sum(), x)
+        out_dense = dense(x)
+        (grad_dense,) = torch.autograd.grad(out_dense.square().sum(), x)
+        worst = max(worst, (out_ref - out_dense).abs().max().item(), (grad_ref - grad_dense).abs().max().item())
+    ok = worst < 1e-10
+    return (f"dense neighbourhood attention against natten's (float64, outputs and input gradients, "
+            f"lengths 50/25/13/5/7): {worst:.1e} (tolerance 1e-10): {'OK' if ok else 'DIFFERENT'}"), ok
+
+
+def load_paper(paper: Path, deps: Path | None, attention: str = "natten") -> tuple[dict[str, type], Callable, str]:
+    """The paper's model classes, its ``collate_fn``, and notes on the dependencies found. ``attention``:
+    ``natten`` (the paper's agent embedding on natten's kernels) or ``dense`` (the same module computed
+    by `dense_attention_class`, checked against natten's first)."""
     if not (paper / "src" / "model" / "model_forecast.py").is_file():
         raise PaperUnavailable(f"{paper} has no src/model/model_forecast.py (give the folder holding the paper's src/)")
     if deps is not None:
@@ -168,6 +237,14 @@ def load_paper(paper: Path, deps: Path | None) -> tuple[dict[str, type], Callabl
         notes.append(f"natten {natten.__version__} (rel_pos_bias=True, as natten 0.14's module)")
     else:
         notes.append(f"natten {natten.__version__}")
+    if attention == "dense":
+        natten_class = agent_embedding.NeighborhoodAttention1D
+        dense_class = dense_attention_class(natten_class)
+        line, ok = check_dense_attention(natten_class, dense_class)
+        if not ok:
+            raise PaperUnavailable(line)
+        agent_embedding.NeighborhoodAttention1D = dense_class
+        notes.append("natten's NeighborhoodAttention1D computed densely in torch (--paper-attention dense; " + line + ")")
     classes = {"forecast": model_forecast.ModelForecast, "pretrain": model_mae.ModelMAE}
     return classes, collate_fn, "; ".join(notes)
 
@@ -457,6 +534,9 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=4, help="timed inference batches per path and setting")
     parser.add_argument("--synthetic", type=int, default=128, help="number of synthetic scenarios")
     parser.add_argument("--no-timing", action="store_true", help="only the equality checks")
+    parser.add_argument("--paper-attention", choices=("natten", "dense"), default="natten",
+                        help="the paper's neighbourhood attention on natten's kernels, or the same computed "
+                             "densely with torch's operations (checked equal to natten's first)")
     parser.add_argument("--shared", type=Path,
                         default=Path(os.environ.get("FMAE_SHARED_DATA", REPO.parent / "shared" / "data")))
     args = parser.parse_args()
@@ -464,7 +544,8 @@ def main() -> None:
         print("paper_bench: skipped: no --paper PATH (a copy of the paper's code, jchengai/forecast-mae)")
         return
     try:
-        classes, collate_fn, notes = load_paper(args.paper.resolve(), args.paper_deps.resolve() if args.paper_deps else None)
+        classes, collate_fn, notes = load_paper(args.paper.resolve(), args.paper_deps.resolve() if args.paper_deps else None,
+                                                args.paper_attention)
     except PaperUnavailable as exc:
         print(f"paper_bench: skipped: {exc}")
         return
