@@ -503,6 +503,40 @@ def time_inference(classes: dict[str, type], batches: list[dict[str, Any]]) -> t
     return count / total[0], count / total[1]
 
 
+def forward_flops(classes: dict[str, type], batch: dict[str, Any]) -> tuple[float, float]:
+    """Floating-point operations per scenario of one eval forecast of ``batch``, (paper, fmae), as torch's
+    FlopCounterMode counts them (matrix products, convolutions, attention; a multiply-add is 2). The
+    paper's count is of its whole padded batch, fmae's of its packed real agents and lanes. natten's
+    kernels are not counted (custom operations; their share is small: 3 or 5 keys a query)."""
+    from torch.utils.flop_counter import FlopCounterMode  # lazy: only for the bound lines
+
+    model = fmae_model("forecast").eval()
+    paper = paper_model(classes, "forecast", model).eval()
+    fast = fast_forecaster(model)
+    scenarios = len(batch["scenario_id"])
+    counts = []
+    with torch.inference_mode():
+        for run in (lambda: paper(paper_batch(batch)), lambda: fast.forecast_focal(batch)):
+            counter = FlopCounterMode(display=False)
+            with counter:
+                run()
+            counts.append(counter.get_total_flops() / scenarios)
+    return counts[0], counts[1]
+
+
+def sgemm_peak(size: int = 1024, repeats: int = 5) -> float:
+    """float32 matrix-product rate (FLOP/s) of a size x size product at torch's current thread count,
+    best of ``repeats``: the rate a forward made only of large products could reach here."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    torch.mm(a, b)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - start)
+    return 2 * size ** 3 / best
+
+
 def time_training(classes: dict[str, type], kind: str, batches: list[dict[str, Any]]) -> tuple[float, float]:
     """Mean ms per training step of (paper, fmae) over ``batches`` (the first a warm-up), interleaved
     step by step; both at drop path 0.2, each with its own optimiser, from the same weights."""
@@ -575,6 +609,7 @@ def main() -> None:
     if args.no_timing:
         return
     rows = []
+    bounds: list[tuple[str, float, float, float, float, float]] = []
     for threads in args.threads:
         torch.set_num_threads(threads)
         for batch_size in args.batch_sizes:
@@ -582,6 +617,9 @@ def main() -> None:
             paper, fmae = time_inference(classes, batches[: args.batches + 1])
             rows.append((f"forecast inference, B={batch_size}, {threads} thread{'s' * (threads > 1)} (scenarios/s)",
                          paper, fmae, fmae / paper, load()))
+            paper_flops, fmae_flops = forward_flops(classes, batches[1])
+            peak = sgemm_peak()
+            bounds.append((rows[-1][0].removesuffix(" (scenarios/s)"), paper_flops, fmae_flops, peak, paper, fmae))
             print(f"  {rows[-1][0]}: paper {paper:.1f}, fmae {fmae:.1f} (load {rows[-1][4]})", file=sys.stderr, flush=True)
             for kind in args.models:
                 paper, fmae = time_training(classes, kind, batches[: args.steps + 1])
@@ -594,6 +632,15 @@ def main() -> None:
     for work, paper, fmae, ratio, after in rows:
         digits = 1 if "inference" in work else 0
         print(f"| {work} | {paper:.{digits}f} | {fmae:.{digits}f} | {ratio:.2f}x | {after} |")
+    print("\nInference against its bound at this machine's float32 matrix-product peak (1024 x 1024 products, "
+          "measured beside each row): the rate if every counted operation ran at that peak\n")
+    print("| work | GFLOP/scenario paper / fmae | sgemm peak GFLOP/s | bound paper / fmae (scenarios/s) "
+          "| measured paper / fmae | of its bound paper / fmae |\n|---|---|---|---|---|---|")
+    for work, paper_flops, fmae_flops, peak, paper, fmae in bounds:
+        paper_bound, fmae_bound = peak / paper_flops, peak / fmae_flops
+        print(f"| {work} | {paper_flops / 1e9:.2f} / {fmae_flops / 1e9:.2f} | {peak / 1e9:.0f} | "
+              f"{paper_bound:.0f} / {fmae_bound:.0f} | {paper:.1f} / {fmae:.1f} | "
+              f"{paper / paper_bound:.0%} / {fmae / fmae_bound:.0%} |")
     print(f"\nload average at the end {load()}")
 
 
