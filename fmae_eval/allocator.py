@@ -1,4 +1,4 @@
-"""Allocator settings for the batch commands (ingest, predict) and for training (`tune_for_training`).
+"""Allocator settings for the batch commands (ingest, features build, predict) and for training (`tune_for_training`).
 
 Batch work allocates and frees the same large buffers over and over (Arrow columns, numpy
 temporaries, tensors). glibc's malloc serves blocks above a dynamic threshold with fresh mmap

@@ -33,12 +33,14 @@ def build_features(db: str | Path | Database, *, split: str | None = None, rebui
     two batches (those written are kept). `engine` "ray" (docs/cluster.md): each batch read here, its
     features computed by a Ray task (on the cluster at `ray_address`, or a local Ray of `ray_cpus` CPUs)
     and written here, the same rows as "local"."""
+    from fmae_eval.allocator import tune_for_batch_work
     from fmae_eval.features.cache import FeatureBuildConfig, split_scenario_ids
     from fmae_eval.features.cache import build_features as build
     from fmae_eval.ingest.engine import Engine
 
     where = Engine(engine, ray_address, ray_cpus)
     where.check()
+    tune_for_batch_work()  # batch work, as ingest's and predict's: its numpy temporaries reuse heap pages
     with where.joined():  # Ray joined (or started) before the database is opened
         con = _database(db).connect(read_only=False)
         try:

@@ -39,12 +39,15 @@ def _map_for(parquet: Path, scenario_id: str) -> Path | None:
 
 
 def _split_for(parquet: Path, root: Path, split: str | None) -> str:
+    """The nearest folder named train/val/test from the file's folder up to `root` (included), else
+    "unsplit"; walked on the path's parts (a Path per level costs more than the rest of discovery)."""
     if split is not None:
         return split
-    for folder in [parquet.parent, *parquet.parent.parents]:
-        if folder.name in AV2_SPLIT_NAMES:
-            return folder.name
-        if folder == root:
+    parts, root_parts = parquet.parent.parts, root.parts
+    for depth in range(len(parts), 0, -1):
+        if parts[depth - 1] in AV2_SPLIT_NAMES:
+            return parts[depth - 1]
+        if parts[:depth] == root_parts:
             break
     return UNSPLIT
 
@@ -72,12 +75,12 @@ def discover_av2(paths: list[Path], split: str | None = None) -> list[ScenarioSo
         parquets = _parquets_under(path)
         if not parquets:
             raise FmaeError(f"{path}: no scenario_<id>.parquet found; {EXPECTED_LAYOUT}")
+        root = path if path.is_dir() else path.parent
         for parquet in parquets:
             name = parquet.name
             if not (name.startswith(SCENARIO_PREFIX) and name.endswith(".parquet")):
                 raise FmaeError(f"{parquet}: not an AV2 scenario file; {EXPECTED_LAYOUT}")
             scenario_id = name[len(SCENARIO_PREFIX) : -len(".parquet")]
-            root = path if path.is_dir() else path.parent
             sources.append(
                 ScenarioSource(scenario_id, parquet, _map_for(parquet, scenario_id), _split_for(parquet, root, split))
             )
