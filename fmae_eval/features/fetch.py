@@ -58,10 +58,16 @@ def _scenes_sql(current: int) -> str:
     the current step (index `current`), and the AV's (count and state, for the multi-agent scene's origin)."""
     return f"""
 with steps as (
-    select o.scenario_id, list_sort(list_distinct(list(o.timestep))) as timesteps
-    from object_states o
-    where o.scenario_id in (select scenario_id from {_IDS}) and o.rowid between $object_lo and $object_hi
-    group by o.scenario_id
+    -- the distinct (scenario, timestep) pairs first, then one sorted list of them per scenario (a third
+    -- less CPU than listing every row's timestep and taking the list's distinct values)
+    select scenario_id, list(timestep order by timestep) as timesteps
+    from (
+        select o.scenario_id, o.timestep
+        from object_states o
+        where o.scenario_id in (select scenario_id from {_IDS}) and o.rowid between $object_lo and $object_hi
+        group by all
+    )
+    group by scenario_id
 ),
 av as (
     select o.scenario_id, o.timestep, count(*) as av_rows, any_value(o.position_x) as av_x,
