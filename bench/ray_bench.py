@@ -40,7 +40,16 @@ DRIVER = ("import atexit, resource, sys\n"
           "atexit.register(cpu)\n"
           "sys.argv = ['fmae', *sys.argv[1:]]\n"
           "from fmae_eval.__main__ import main\n"
-          "main()\n")
+          "import os\n"
+          "if os.environ.get('FMAE_BENCH_PROFILE'):\n"
+          "    import cProfile\n"
+          "    profile = cProfile.Profile()\n"
+          "    try:\n"
+          "        profile.runcall(main)\n"
+          "    finally:\n"
+          "        profile.dump_stats(os.environ['FMAE_BENCH_PROFILE'])\n"
+          "else:\n"
+          "    main()\n")
 
 
 @dataclass(frozen=True)
@@ -60,9 +69,11 @@ class Timed:
         return f"{self.load_start:.1f}-{self.load_end:.1f}"
 
 
-def fmae(*args: str) -> Timed:
-    """`fmae ARGS` timed; exits when it fails."""
+def fmae(*args: str, profile: Path | None = None) -> Timed:
+    """`fmae ARGS` timed; exits when it fails. `profile`: the driver run under cProfile, its stats written there."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    if profile is not None:
+        env["FMAE_BENCH_PROFILE"] = str(profile)
     load = os.getloadavg()[0]
     start = time.perf_counter()
     done = subprocess.run([sys.executable, "-c", DRIVER, *args], env=env, capture_output=True, text=True)
@@ -95,8 +106,10 @@ def tiny_checkpoint(path: Path) -> Path:
     return save_checkpoint(path, ForecastModel(config), "forecast", config, FEATURE_VERSION)
 
 
-def bench(size: int, cpus: int, work: Path, report) -> dict[tuple[str, str], Timed]:
-    """{(step, engine): its run} at `size` scenarios; `report(step, engine, timed)` told of each as it ends."""
+def bench(size: int, cpus: int, work: Path, report, steps: tuple[str, ...] = STEPS,
+          engines: tuple[str, ...] = ENGINES, profiles: Path | None = None) -> dict[tuple[str, str], Timed]:
+    """{(step, engine): its run} at `size` scenarios, for `steps` and `engines`; `report(step, engine, timed)`
+    told of each as it ends. `profiles`: each driver's cProfile stats written there (`<size>-<engine>-<step>.prof`)."""
     data = work / f"synth{size}"
     made = fmae("synth", "--out", str(data), "--num", str(size), "--seed", "1")
     print(f"synth {size}: {made.seconds:.1f} s (load {made.load})", file=sys.stderr, flush=True)
@@ -104,6 +117,8 @@ def bench(size: int, cpus: int, work: Path, report) -> dict[tuple[str, str], Tim
     ray = ["--engine", "ray", "--ray-cpus", str(cpus)]
     timed: dict[tuple[str, str], Timed] = {}
     for engine, extra in (("local", ["--engine", "local"]), ("ray", ray)):
+        if engine not in engines:
+            continue
         db = work / f"{engine}{size}.duckdb"
         commands = {
             "ingest av2": ["ingest", "av2", str(data), "--db", str(db), *extra],
@@ -111,9 +126,15 @@ def bench(size: int, cpus: int, work: Path, report) -> dict[tuple[str, str], Tim
             "predict cv": ["predict", "--db", str(db), "--run", "cv", "--model", "cv", *extra],
             "predict tiny model": ["predict", "--db", str(db), "--run", "tiny", "--checkpoint", str(checkpoint), *extra],
         }
+        # ingest always runs, and features before a model's predict: the later steps read what they wrote
+        needed = {*steps, "ingest av2", *(["features build"] if "predict tiny model" in steps else [])}
         for step in STEPS:
-            timed[step, engine] = fmae(*commands[step])
-            report(step, engine, timed[step, engine])
+            if step not in needed:
+                continue
+            profile = None if profiles is None else profiles / f"{size}-{engine}-{step.replace(' ', '_')}.prof"
+            timed[step, engine] = fmae(*commands[step], profile=profile)
+            if step in steps:
+                report(step, engine, timed[step, engine])
         db.unlink()
     return timed
 
@@ -132,7 +153,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 5000])
     parser.add_argument("--ray-cpus", type=int, default=2)
+    parser.add_argument("--steps", nargs="+", default=list(STEPS), choices=STEPS, metavar="STEP",
+                        help=f"the steps to time (of: {', '.join(STEPS)}; ingest always runs)")
+    parser.add_argument("--engines", nargs="+", default=list(ENGINES), choices=ENGINES)
+    parser.add_argument("--profile", type=Path, default=None,
+                        help="a folder: each driver run under cProfile, its stats written there")
     args = parser.parse_args()
+    if args.profile is not None:
+        args.profile.mkdir(parents=True, exist_ok=True)
     print(f"cores {os.cpu_count()}, load average {os.getloadavg()[0]:.1f} at the start", file=sys.stderr)
     load = os.getloadavg()[0]
     print(f"ray start (local, {args.ray_cpus} CPUs, one trivial task, shutdown): {ray_start_s(args.ray_cpus):.1f} s "
@@ -149,15 +177,16 @@ def main() -> None:
                       f"{1000 * timed.driver_cpu_s / size:.2f} | "
                       f"{1000 * timed.children_cpu_s / size:.2f}{'' if engine == 'local' else ' (not counted)'} | "
                       f"{timed.load} |", flush=True)
-            results[size] = bench(size, args.ray_cpus, Path(folder) / str(size), report)
+            results[size] = bench(size, args.ray_cpus, Path(folder) / str(size), report, tuple(args.steps),
+                                  tuple(args.engines), args.profile)
     if len(results) >= 2:
         print()
         print(f"fixed part and per-scenario part (least squares through {', '.join(map(str, results))} scenarios)")
         print()
         print("| step | engine | fixed s | ms / scenario | driver CPU: fixed s | driver CPU: ms / scenario |")
         print("| --- | --- | ---: | ---: | ---: | ---: |")
-        for step in STEPS:
-            for engine in ENGINES:
+        for step in args.steps:
+            for engine in args.engines:
                 fixed, per = fit([(size, runs[step, engine].seconds) for size, runs in results.items()])
                 cpu_fixed, cpu_per = fit([(size, runs[step, engine].driver_cpu_s) for size, runs in results.items()])
                 print(f"| {step} | {engine} | {fixed:.1f} | {per:.2f} | {cpu_fixed:.1f} | {cpu_per:.2f} |")

@@ -162,7 +162,7 @@ def test_a_worker_killed_while_it_reads_is_retried(synthetic_datasets, tmp_path:
     api.ingest([data], local, workers=1)
     db = tmp_path / "ray.duckdb"
     process = start_fmae("ingest", "av2", str(data), "--db", str(db), "--engine", "ray", "--ray-cpus", "2")
-    _kill_when(process, _worker_running(process, "ray::_read_safely"))
+    _kill_when(process, _worker_running(process, "ray::read_to_parts"))
     code, stderr = _finish(process)
     assert code == 0, stderr[-3000:]
     assert _contents(db) == _contents(local)

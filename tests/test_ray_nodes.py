@@ -44,7 +44,7 @@ EVENTS_TIMEOUT_S = 30.0  # Ray's workers report their task events every second
 # the cache rows, blobs included (each database has its own ingest times)
 FEATURES = "select * exclude (built_at, source_ingested_at) from scenario_features order by scenario_id"
 # the Ray functions of each command, as Ray names their tasks
-TASKS = {"ingest av2": "_read_safely", "ingest mcap": "read_log", "features build": "compute_batch",
+TASKS = {"ingest av2": "read_to_parts", "ingest mcap": "read_log", "features build": "featurise",
          "predict": "_Holder.run"}
 
 

@@ -23,15 +23,10 @@ import pyarrow as pa
 from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.features import constants
-from fmae_eval.features.extract import (
-    ScenarioFeatures,
-    compute_batch,
-    extract_batch,
-    fetch_batch,
-    resolve_failures,
-)
+from fmae_eval.features.extract import extract_batch
 from fmae_eval.features.fetch import StorageRanges, storage_ranges
-from fmae_eval.features.sample import FeatureFailure, encode_tensors
+from fmae_eval.features.remote import feature_rows, featurise, raw_batch
+from fmae_eval.features.sample import FeatureFailure
 from fmae_eval.ingest.engine import Engine, map_in_order
 from fmae_eval.stopping import WorkStopped, signals_deferred, stop_on_signals, stopped_by
 from fmae_eval.tasks import SINGLE_AGENT
@@ -103,28 +98,10 @@ def current_ids(con: duckdb.DuckDBPyConnection, scenario_ids: Sequence[str],
     return {r[0] for r in rows}
 
 
-def _feature_rows(features: list[ScenarioFeatures], now: dt.datetime, version: int) -> pa.Table:
-    return pa.table({
-        "scenario_id": pa.array([f.scenario_id for f in features], pa.string()),
-        "feature_version": pa.array([version] * len(features), pa.int32()),
-        "city": pa.array([f.city for f in features], pa.string()),
-        "focal_track_id": pa.array([f.focal_track_id for f in features], pa.string()),
-        "num_agents": pa.array([f.num_agents for f in features], pa.int32()),
-        "num_lanes": pa.array([f.num_lanes for f in features], pa.int32()),
-        "origin_x": pa.array([f.origin_xy[0] for f in features], pa.float64()),
-        "origin_y": pa.array([f.origin_xy[1] for f in features], pa.float64()),
-        "theta": pa.array([f.theta for f in features], pa.float64()),
-        "track_ids": pa.array([f.track_ids for f in features], pa.list_(pa.string())),
-        "tensors": pa.array([encode_tensors(f.arrays) for f in features], pa.binary()),
-        "source_ingested_at": pa.array([f.ingested_at for f in features], pa.timestamp("us")),
-        "built_at": pa.array([now] * len(features), pa.timestamp("us")),
-    })
-
-
-def _write_batch(con: duckdb.DuckDBPyConnection, batch_ids: list[str], features: list[ScenarioFeatures],
+def _write_batch(con: duckdb.DuckDBPyConnection, batch_ids: list[str], rows: pa.Table,
                  failures: list[FeatureFailure], spec: constants.FeatureTask) -> None:
+    """A batch's cache rows (`feature_rows`) and failures in one transaction, its old ones replaced."""
     now = dt.datetime.now()
-    rows = _feature_rows(features, now, spec.version)
     errors = pa.table({
         "scenario_id": pa.array([f.scenario_id for f in failures], pa.string()),
         "error": pa.array([f.error for f in failures], pa.string()),
@@ -185,10 +162,10 @@ def build_features(
     batches = [ids[start : start + config.batch_size] for start in range(0, len(ids), config.batch_size)]
     with stop_on_signals() as stop:
         try:
-            for batch, (features, failures) in zip(batches, _extracted(con, batches, ranges, spec, config.engine)):
+            for batch, (rows, failures) in zip(batches, _extracted(con, batches, ranges, spec, config.engine)):
                 with signals_deferred():  # Ctrl-C never lands between a commit and its count
-                    _write_batch(con, batch, features, failures, spec)
-                    summary.built += len(features)
+                    _write_batch(con, batch, rows, failures, spec)
+                    summary.built += rows.num_rows
                     summary.failures.extend(failures)
                     if on_progress:
                         on_progress(len(batch))
@@ -204,18 +181,16 @@ def build_features(
 
 
 def _extracted(con: duckdb.DuckDBPyConnection, batches: list[list[str]], ranges: StorageRanges | None,
-               spec: constants.FeatureTask, engine: Engine) -> Iterator[tuple[list[ScenarioFeatures],
-                                                                       list[FeatureFailure]]]:
-    """Each batch's features and failures, in order: extracted here, or with `--engine ray` read here
-    (`fetch_batch`, a bounded number ahead) and computed by Ray tasks (`compute_batch`), the failures of
-    an unknown type then named from the database here, so the rows are the local ones."""
+               spec: constants.FeatureTask, engine: Engine) -> Iterator[tuple[pa.Table, list[FeatureFailure]]]:
+    """Each batch's cache rows (`feature_rows`) and failures, in order: extracted here, or with `--engine ray`
+    its raw rows read here (`raw_batch`, a bounded number ahead) and featurised by Ray tasks (`featurise`: the
+    local extractor over those rows), so the rows are the local ones."""
     if not engine.is_ray:
         for batch in batches:
-            yield extract_batch(con, batch, ranges, spec)
+            features, failures = extract_batch(con, batch, ranges, spec)
+            yield feature_rows(features, dt.datetime.now(), spec.version), failures
         return
-    fetched = (fetch_batch(con, batch, ranges, spec) for batch in batches)
-    for computed in map_in_order(engine, compute_batch, fetched):
-        yield resolve_failures(con, computed)
+    yield from map_in_order(engine, featurise, (raw_batch(con, batch, ranges, spec) for batch in batches))
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from fmae_eval.defaults import INGEST_MEMORY_LIMIT
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import DatabaseWriteFailed, IngestFailure, record_failures
 from fmae_eval.ingest.engine import Engine
+from fmae_eval.ingest.parts import StagedBatch, write_staged
 from fmae_eval.ingest.steps import AV2_STEPS, StepLayout
 from fmae_eval.ingest.tables import TableBatch
 from fmae_eval.ingest.writer import write_batch
@@ -92,7 +93,8 @@ class ReadChunk:
     """What a source hands the writing loop: scenarios read (or None), failures found, and counts.
 
     `done`: progress units finished with this chunk (scenarios for AV2, frames for a log);
-    `at_once`: write what is pending now (failures found before any reading).
+    `at_once`: write what is pending now (failures found before any reading); `staged`: scenarios a Ray
+    task staged as parts instead of sending `tables` (fmae_eval/ingest/parts.py), screened already.
     """
 
     tables: TableBatch | None
@@ -103,6 +105,7 @@ class ReadChunk:
     frames: int = 0
     at_once: bool = False
     notes: list[str] = field(default_factory=list)
+    staged: StagedBatch | None = None
 
 
 def default_workers() -> int:
@@ -234,44 +237,53 @@ def _write_all(
     summary: IngestSummary,
 ) -> IngestSummary:
     pending: list[TableBatch] = []
+    pending_staged: list[StagedBatch] = []
     pending_failures: list[IngestFailure] = []
     pending_done = 0
+
+    def written(scenarios: tuple[dict, ...], write: Callable[[], list[IngestFailure]]) -> None:
+        try:
+            write_failures = write()
+        except DatabaseWriteFailed as exc:
+            summary.ingested += exc.committed
+            raise
+        summary.ingested += len(scenarios) - len(write_failures)
+        failed = {f.scenario_id for f in write_failures}
+        summary.inference_only += sum(
+            1 for s in scenarios if s["scenario_id"] not in failed and s["num_timesteps"] < config.steps.total
+        )
+        pending_failures.extend(write_failures)
 
     def flush() -> None:
         """Writes the pending scenarios and records the pending failures with them, in one go
         that Ctrl-C does not cut: the summary always counts exactly what was committed."""
-        nonlocal pending, pending_failures, pending_done
+        nonlocal pending, pending_staged, pending_failures, pending_done
         with signals_deferred():
             if pending:
                 batch = TableBatch.of(pending)
-                try:
-                    write_failures = write_batch(con, batch, config.replace, config.steps)
-                except DatabaseWriteFailed as exc:
-                    summary.ingested += exc.committed
-                    raise
-                summary.ingested += len(batch) - len(write_failures)
-                failed = {f.scenario_id for f in write_failures}
-                summary.inference_only += sum(
-                    1 for s in batch.scenarios
-                    if s["scenario_id"] not in failed and s["num_timesteps"] < config.steps.total
-                )
-                pending_failures.extend(write_failures)
+                written(batch.scenarios, lambda: write_batch(con, batch, config.replace, config.steps))
+            if pending_staged:
+                staged = pending_staged
+                written(tuple(s for part in staged for s in part.scenarios),
+                        lambda: write_staged(con, staged, config.replace, config.steps))
             record_failures(con, pending_failures)  # one insert per batch, however many failed
             summary.failures.extend(pending_failures)
             if on_done:
                 on_done(pending_done)
-            pending, pending_failures, pending_done = [], [], 0
+            pending, pending_staged, pending_failures, pending_done = [], [], [], 0
 
     for chunk in chunks:
         pending_failures.extend(chunk.failures)
         if chunk.tables is not None:
             pending.append(chunk.tables)
+        if chunk.staged is not None:
+            pending_staged.append(chunk.staged)
         pending_done += chunk.done
         summary.skipped_present += chunk.skipped_present
         summary.no_focal += chunk.no_focal
         summary.frames += chunk.frames
         summary.notes.extend(chunk.notes)
-        if chunk.at_once or sum(len(p) for p in pending) >= config.batch_size:
+        if chunk.at_once or sum(len(p) for p in pending) + sum(len(p) for p in pending_staged) >= config.batch_size:
             flush()
     if pending_done or pending_failures:
         flush()

@@ -83,6 +83,20 @@ def _insert(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool, st
             rescore_predictions(con, "_fmae_scenarios")
 
 
+def screen_batch(batch: TableBatch, steps: StepLayout = AV2_STEPS) -> tuple[TableBatch | None, list[IngestFailure]]:
+    """The scenarios of `batch` the writer takes (None: none) and a "validate" failure for each implausible
+    one (fmae_eval/ingest/validation.py): the writer's screening, wherever it runs (here before an insert,
+    or on a Ray worker before its rows are staged: fmae_eval/ingest/parts.py)."""
+    refused = implausible_scenarios(batch, steps)
+    if not refused:
+        return batch, []
+    scenarios = batch.split()
+    failures = [IngestFailure(scenarios[i].scenario["source_uri"], scenarios[i].scenario_id, "validate", why)
+                for i, why in sorted(refused.items())]
+    kept = [s for i, s in enumerate(scenarios) if i not in refused]
+    return (TableBatch.of(kept) if kept else None), failures
+
+
 def write_batch(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool,
                 steps: StepLayout = AV2_STEPS) -> list[IngestFailure]:
     """Inserts a batch in one transaction; if that fails, retries scenario by scenario.
@@ -96,16 +110,10 @@ def write_batch(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool
     """
     if not len(batch):
         return []
-    refused = implausible_scenarios(batch, steps)
-    failures: list[IngestFailure] = []
-    if refused:
-        scenarios = batch.split()
-        failures = [IngestFailure(scenarios[i].scenario["source_uri"], scenarios[i].scenario_id, "validate", why)
-                    for i, why in sorted(refused.items())]
-        kept = [s for i, s in enumerate(scenarios) if i not in refused]
-        if not kept:
-            return failures
-        batch = TableBatch.of(kept)
+    screened, failures = screen_batch(batch, steps)
+    if screened is None:
+        return failures
+    batch = screened
     try:
         _insert(con, batch, replace, steps)
         return failures

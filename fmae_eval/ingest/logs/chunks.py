@@ -10,6 +10,7 @@ next log is read.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -45,6 +46,7 @@ from fmae_eval.ingest.logs.windows import (
     window_scenario_id,
 )
 from fmae_eval.ingest.loop import IngestConfig, ReadChunk
+from fmae_eval.ingest.parts import UNSEEN_NOTE, stage_batch, staging_folder
 from fmae_eval.ingest.tables import (
     UNSPLIT,
     BadInput,
@@ -105,12 +107,15 @@ def log_chunks(con: duckdb.DuckDBPyConnection, logs: list[Path], config: IngestC
 
 @dataclass(frozen=True)
 class ReadLog:
-    """A Ray task's work (`--engine ray`): one log, read with the run's reader and options."""
+    """A Ray task's work (`--engine ray`): one log, read with the run's reader and options, its windows'
+    rows staged as parts `<name>-<chunk>` in `folder` (fmae_eval/ingest/parts.py)."""
 
     log: Path
     config: IngestConfig
     run: LogRun
     open_reader: OpenReader
+    folder: str = ""
+    name: str = ""
 
 
 @dataclass(frozen=True)
@@ -129,7 +134,13 @@ def read_log(task: ReadLog) -> LogRead:
     ingest = _LogIngest(None, task.log, task.config, task.run, task.open_reader, {})
     chunks = []
     for chunk in ingest.chunks():
-        chunks.append((chunk, ingest.keys.pop() if ingest.keys else None))
+        keys = ingest.keys.pop() if ingest.keys else None
+        if chunk.tables is not None:  # staged as it is cut: the task holds one chunk's rows at a time
+            staged, refused = stage_batch(chunk.tables, task.folder, f"{task.name}-{len(chunks):05d}",
+                                          task.config.steps)
+            if not isinstance(staged, TableBatch):  # else this worker cannot see the folder: the rows go back
+                chunk = dataclasses.replace(chunk, tables=None, staged=staged, failures=chunk.failures + refused)
+        chunks.append((chunk, keys))
     return LogRead(tuple(chunks), ingest.log_id, frozenset(ingest.no_focal_ids))
 
 
@@ -137,23 +148,29 @@ def _log_chunks_on_ray(con: duckdb.DuckDBPyConnection, logs: list[Path], config:
                        open_reader: OpenReader, seen: dict[str, str]) -> Iterator[ReadChunk]:
     """The chunks of `logs`, each log read by one Ray task, screened here as the local path screens
     them (present windows skipped, windows of another log refused), in the order of the logs."""
-    tasks = [ReadLog(log, config, run, open_reader) for log in logs]
-    for log, read in zip(logs, map_in_order(config.engine, read_log, tasks)):
-        name = display_path(log)
-        for chunk, keys in read.chunks:
-            if keys is None:
-                yield chunk
-                continue
-            assert read.log_id is not None  # a window was cut, so the log id was known
-            failures, skipped, todo = screen(con, config.replace, seen, name, read.log_id, list(keys))
-            tables = chunk.tables
-            if tables is not None and len(todo) < len(keys):
-                kept = [t for t in tables.split() if t.scenario_id in todo]
-                tables = TableBatch.of(kept) if kept else None
-            failures += [f for f in chunk.failures if f.scenario_id in todo]
-            no_focal = sum(1 for k in keys if k.scenario_id in todo and k.scenario_id in read.no_focal_ids)
-            yield ReadChunk(tables, failures, chunk.done, skipped_present=skipped, no_focal=no_focal,
-                            frames=chunk.frames, notes=chunk.notes)
+    with staging_folder(con) as folder:
+        tasks = [ReadLog(log, config, run, open_reader, str(folder), f"{index:05d}") for index, log in enumerate(logs)]
+        unseen = 0
+        for log, read in zip(logs, map_in_order(config.engine, read_log, tasks)):
+            name = display_path(log)
+            for chunk, keys in read.chunks:
+                if keys is None:
+                    yield chunk
+                    continue
+                assert read.log_id is not None  # a window was cut, so the log id was known
+                failures, skipped, todo = screen(con, config.replace, seen, name, read.log_id, list(keys))
+                staged = chunk.staged.only(todo) if chunk.staged is not None else None
+                tables = chunk.tables  # a worker that could not see the folder sent the rows themselves
+                unseen += tables is not None
+                if tables is not None and len(todo) < len(keys):
+                    kept = [t for t in tables.split() if t.scenario_id in todo]
+                    tables = TableBatch.of(kept) if kept else None
+                failures += [f for f in chunk.failures if f.scenario_id in todo]
+                no_focal = sum(1 for k in keys if k.scenario_id in todo and k.scenario_id in read.no_focal_ids)
+                yield ReadChunk(tables, failures, chunk.done, skipped_present=skipped, no_focal=no_focal,
+                                frames=chunk.frames, notes=chunk.notes, staged=staged)
+        notes = [UNSEEN_NOTE.format(count=unseen, folder=folder)] if unseen else []
+        yield ReadChunk(None, [], 0, at_once=True, notes=notes)  # the last parts written while their folder is there
 
 
 def content_log_id(path: Path, files: list[Path]) -> str:

@@ -18,6 +18,8 @@ from fmae_eval.ingest.loop import (
     default_workers,
     run_ingest,
 )
+from fmae_eval.ingest.parts import UNSEEN_NOTE, staging_folder
+from fmae_eval.ingest.tables import TableBatch
 from fmae_eval.ingest.writer import existing_scenario_ids
 from fmae_eval.sources.av2.discover import ScenarioSource, unusable_name
 from fmae_eval.sources.av2.readers import read_all, read_all_on_ray, remove_stale_spill_folders
@@ -102,8 +104,16 @@ def _av2_chunks(
         yield ReadChunk(None, found, len(found) + skipped, skipped_present=skipped, at_once=True)
     if config.engine.is_ray:
         warm_up.join()
-        read = read_all_on_ray(todo, config.engine)
-    else:
-        read = read_all(todo, config.workers or default_workers(), warm_up)
-    for tables, failures, num_sources in read:
+        with staging_folder(con) as folder:
+            unseen = 0
+            for staged, failures, num_sources in read_all_on_ray(todo, config.engine, folder, config.steps):
+                if isinstance(staged, TableBatch):  # a worker that could not see the folder
+                    unseen += 1
+                    yield ReadChunk(staged, failures, num_sources)
+                else:
+                    yield ReadChunk(None, failures, num_sources, staged=staged)
+            notes = [UNSEEN_NOTE.format(count=unseen, folder=folder)] if unseen else []
+            yield ReadChunk(None, [], 0, at_once=True, notes=notes)  # the last parts written while their folder is there
+        return
+    for tables, failures, num_sources in read_all(todo, config.workers or default_workers(), warm_up):
         yield ReadChunk(tables, failures, num_sources)

@@ -29,6 +29,8 @@ from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, one_line
 from fmae_eval.files import remove_orphans
 from fmae_eval.ingest.engine import Engine, map_in_order
+from fmae_eval.ingest.parts import StagedBatch, stage_batch
+from fmae_eval.ingest.steps import AV2_STEPS, StepLayout
 from fmae_eval.ingest.tables import TableBatch
 from fmae_eval.processes import die_with_parent
 from fmae_eval.sources.av2.discover import ScenarioSource
@@ -158,13 +160,36 @@ def read_all(
         gc.unfreeze()
 
 
-def read_all_on_ray(sources: list[ScenarioSource], engine: Engine) -> Iterator[tuple[TableBatch | None, list[IngestFailure], int]]:
+@dataclass(frozen=True)
+class StageTask:
+    """A Ray task's work (`--engine ray`): one chunk of sources, read and staged as the parts `name` in
+    `folder` (fmae_eval/ingest/parts.py)."""
+
+    sources: list[ScenarioSource]
+    folder: str
+    name: str
+    steps: StepLayout = AV2_STEPS
+
+
+def read_to_parts(task: StageTask) -> tuple[StagedBatch | TableBatch | None, list[IngestFailure]]:
+    """Ray task: the chunk read as the local readers read it (`_read_safely`), screened as the writer screens
+    it and staged as Parquet parts (the same names if Ray runs it again); what was staged (the rows themselves
+    where this worker cannot see the folder: `stage_batch`) and the failures."""
+    batch, failures = _read_safely(task.sources)
+    staged, refused = stage_batch(batch, task.folder, task.name, task.steps)
+    return staged, failures + refused
+
+
+def read_all_on_ray(sources: list[ScenarioSource], engine: Engine, folder: Path, steps: StepLayout = AV2_STEPS
+                    ) -> Iterator[tuple[StagedBatch | TableBatch | None, list[IngestFailure], int]]:
     """As `read_all`, each chunk of READ_CHUNK sources read by a Ray task (`--engine ray`) with the same
-    reader (`_read_safely`); the tables come back as Arrow, in order, for the one writer."""
+    reader (`_read_safely`) and staged in `folder` (`read_to_parts`): what each staged, in order, for the one
+    writer to load."""
     chunks = [sources[i : i + READ_CHUNK] for i in range(0, len(sources), READ_CHUNK)]
+    tasks = [StageTask(chunk, str(folder), f"{index:07d}", steps) for index, chunk in enumerate(chunks)]
     # every result taken, so that the engine's generator ends here (Ray shut down in order), not when collected
-    for index, (batch, failures) in enumerate(map_in_order(engine, _read_safely, chunks)):
-        yield batch, failures, len(chunks[index])
+    for index, (staged, failures) in enumerate(map_in_order(engine, read_to_parts, tasks)):
+        yield staged, failures, len(chunks[index])
 
 
 def _reader_init(parent_pid: int) -> None:
