@@ -213,6 +213,12 @@ def _define_functions(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
             raise FmaeError(f"{macro.origin}: failed to create the macro: {first_line(exc)}") from exc
 
 
+def define_macros(con: duckdb.DuckDBPyConnection) -> None:
+    """The SQL constants and macros alone, as temporary objects: what a fragment over rows of fmae's tables
+    needs in a connection without them (an in-memory one of a Ray task)."""
+    _define_functions(con, temporary=True)
+
+
 def define_sql_objects(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
     """The SQL constants and macros, then the views, from their current definitions."""
     _define_functions(con, temporary)

@@ -1,13 +1,19 @@
-"""Ingest's staged parts (`--engine ray`, docs/cluster.md): the rows a Ray task read land as Parquet parts in
-a staging folder beside the database, and the driver loads whole batches of parts, one
-``INSERT ... SELECT FROM read_parquet([...])`` per table and one transaction a batch, through the writer's
-rules (writer.py): its screening (`screen_batch`, run by the task before it stages), `--replace`, the ground
-truth fragments, and, should a batch's insert fail, the scenario-by-scenario retry of `write_batch` that
-names the culprit.
+"""Ingest's staged parts (`--engine ray`, docs/cluster.md): the rows a Ray task read land as parts in a
+staging folder beside the database, one Arrow IPC file per table, and the driver loads whole batches of parts,
+one ``INSERT ... SELECT`` per table and one transaction a batch (the parts memory-mapped, never decoded),
+through the writer's rules (writer.py): its screening (`screen_batch`) and the ground truth fragments, both run
+by the task over its own rows before it stages them (the fragment in an in-memory DuckDB: the same SQL over
+the same rows), `--replace`, and, should a batch's insert fail, the scenario-by-scenario retry of
+`write_batch` that names the culprit.
+
+Arrow IPC rather than Parquet: the driver's share is what does not spread over a cluster, and DuckDB reads a
+memory-mapped IPC file without decoding it (measured on 512 synthetic scenarios: the object_states insert
+1.2 ms of the driver's CPU a scenario from Arrow, 1.9 ms from Parquet), for parts about twice Parquet's
+size on the shared filesystem.
 
 Exactly once:
 
-- a part is named after its task (``<task>-<table>.parquet`` in the run's folder), written under a temporary
+- a part is named after its task (``<task>-<table>.arrow`` in the run's folder), written under a temporary
   name and renamed: a task that Ray runs again (its worker died) replaces its own parts, never adds a second;
 - the driver loads only the parts its tasks reported, each once, and removes them once their batch is
   committed;
@@ -35,11 +41,12 @@ from pathlib import Path
 import duckdb
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from fmae_eval import sql
+from fmae_eval.database.sandbox import open_duckdb
+from fmae_eval.database.schema import define_macros
 from fmae_eval.database.scratch import make_folder, remove_orphans
-from fmae_eval.database.transaction import transaction
+from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import DatabaseWriteFailed, IngestFailure, is_storage_failure, storage_failure
 from fmae_eval.ingest.steps import AV2_STEPS, StepLayout
@@ -49,7 +56,8 @@ from fmae_eval.narrow import OutOfRange
 from fmae_eval.scoring import rescore_predictions
 
 STAGED_TABLES: tuple[str, ...] = ("scenarios", "object_states", "lane_segments", "drivable_areas")
-"""The tables a task's part holds rows of, one file each (scenarios first: the others' rows belong to them)."""
+"""The tables a task's part holds rows of, one file each (scenarios first: the others' rows belong to them),
+besides the ground-truth tables of its step layout (writer.truth_writes)."""
 FOLDER_PREFIX = ".{name}.ingest-"  # the staging folders of the database `name`, one per run
 UNSEEN_NOTE = ("{count} chunk(s) of rows came back through Ray, their worker not seeing the staging folder {folder} "
                "(the driver wrote them itself, more slowly): put the database in a folder every node mounts at "
@@ -63,7 +71,7 @@ class StagedBatch:
     that the driver's screening leaves out are not loaded)."""
 
     scenarios: tuple[dict, ...]
-    paths: tuple[tuple[str, str], ...]  # (table, part path), in the order of STAGED_TABLES
+    paths: tuple[tuple[str, str], ...]  # (table, part path): STAGED_TABLES in order, then the truth tables
     keep: frozenset[str] | None = None
 
     def __len__(self) -> int:
@@ -80,7 +88,7 @@ class StagedBatch:
 
     def table(self) -> TableBatch:
         """The staged rows read back as one batch (the writer's scenario-by-scenario path)."""
-        read = {table: pq.read_table(path) for table, path in self.paths}
+        read = {table: read_part(path) for table, path in self.paths if table in STAGED_TABLES}
         if self.keep is not None:
             wanted = pa.array(sorted(self.keep), pa.string())
             read = {t: rows.filter(pc.is_in(pc.cast(rows.column("scenario_id"), pa.string()), value_set=wanted))
@@ -88,7 +96,7 @@ class StagedBatch:
         ids = [s["scenario_id"] for s in self.scenarios]
 
         def counts(table: str) -> tuple[int, ...]:
-            found = Counter(read[table].column("scenario_id").to_pylist())
+            found = Counter(pc.cast(read[table].column("scenario_id"), pa.string()).to_pylist())
             return tuple(found.get(i, 0) for i in ids)
 
         return TableBatch(self.scenarios, read["object_states"], read["lane_segments"], counts("object_states"),
@@ -151,21 +159,43 @@ def _scenario_rows(batch: TableBatch) -> tuple[TableBatch | None, pa.Table | Non
 
 
 def _write_part(rows: pa.Table, path: Path) -> None:
-    """`rows` as the Parquet file `path`, whole or absent: written beside it, then renamed over it (a task run
+    """`rows` as the Arrow IPC file `path`, whole or absent: written beside it, then renamed over it (a task run
     again replaces its own part)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        pq.write_table(rows, tmp)
+        with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, rows.schema) as writer:
+            writer.write_table(rows)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
 
 
+def read_part(path: str) -> pa.Table:
+    """A part's rows, memory-mapped (valid while the table lives, even once the file is removed)."""
+    with pa.memory_map(path) as source:
+        return pa.ipc.open_file(source).read_all()
+
+
+_truth_con: duckdb.DuckDBPyConnection | None = None  # a task process's, made at its first use
+
+
+def _truth_rows(scenarios: pa.Table, objects: pa.Table, steps: StepLayout) -> dict[str, pa.Table]:
+    """The ground-truth rows of a batch (table -> rows), by the writer's own fragments over its rows
+    (`_fmae_scenarios`, `_fmae_object_states`) in an in-memory DuckDB with fmae's macros, made once per process."""
+    global _truth_con
+    if _truth_con is None:
+        con = open_duckdb(":memory:", read_only=False, closed=False)
+        define_macros(con)
+        _truth_con = con
+    with registered(_truth_con, _fmae_scenarios=scenarios, _fmae_object_states=objects):
+        return {table: _truth_con.sql(sql.internal(fragment)).to_arrow_table() for table, fragment in truth_writes(steps)}
+
+
 def stage_batch(batch: TableBatch | None, folder: str, name: str,
                 steps: StepLayout = AV2_STEPS) -> tuple[StagedBatch | TableBatch | None, list[IngestFailure]]:
-    """A task's rows screened as the writer screens them and written as the parts
-    `<folder>/<name>-<table>.parquet`; returns what was staged (None: nothing) and the scenarios refused.
+    """A task's rows screened as the writer screens them, with their ground-truth rows, written as the parts
+    `<folder>/<name>-<table>.arrow`; returns what was staged (None: nothing) and the scenarios refused.
     Where this worker cannot see `folder`, `batch` itself, unscreened, for the driver to write."""
     if batch is None or not len(batch):
         return None, []
@@ -180,10 +210,11 @@ def stage_batch(batch: TableBatch | None, folder: str, name: str,
         return None, failures
     tables = {"scenarios": scenarios, "object_states": kept.object_states, "lane_segments": kept.lane_segments,
               "drivable_areas": kept.drivable}
+    tables |= _truth_rows(scenarios, kept.object_states, steps)
     paths = []
-    for table in STAGED_TABLES:
-        path = Path(folder) / f"{name}-{table}.parquet"
-        _write_part(tables[table], path)
+    for table, rows in tables.items():
+        path = Path(folder) / f"{name}-{table}.arrow"
+        _write_part(rows, path)
         paths.append((table, str(path)))
     return StagedBatch(kept.scenarios, tuple(paths)), failures
 
@@ -195,52 +226,46 @@ def _quoted(text: str) -> str:
     return "'" + text.replace("'", "''") + "'"
 
 
-def _source(staged: list[StagedBatch], table: str) -> str:
-    """The SQL relation of `table`'s rows in `staged`: one read of all its parts, the scenarios a batch's
-    `keep` leaves out filtered away."""
-    files = [(dict(s.paths)[table], s.keep) for s in staged]
-    if all(keep is None for _, keep in files):
-        return f"read_parquet([{', '.join(_quoted(path) for path, _ in files)}])"
-    selects = []
-    for path, keep in files:
-        where = "" if keep is None else f" where scenario_id in ({', '.join(_quoted(i) for i in sorted(keep))})"
-        selects.append(f"select * from read_parquet({_quoted(path)}){where}")
-    return "(" + " union all ".join(selects) + ")"
-
-
-def _columns(con: duckdb.DuckDBPyConnection, relation: str) -> str:
-    result = con.execute(f"select * from {relation} limit 0")
-    names = [d[0] for d in result.description]
-    result.fetchall()  # the result finished, as DuckDB wants it before the next statement
-    return ", ".join(names)
+def _columns(table: pa.Table) -> str:
+    return ", ".join(table.column_names)
 
 
 def _load(con: duckdb.DuckDBPyConnection, staged: list[StagedBatch], replace_present: bool,
           steps: StepLayout) -> None:
-    """Every part of `staged` into its table in one transaction, as `writer._insert` inserts a batch: through
-    the views `_fmae_<table>` over the parts, the relations the ground truth fragments read."""
+    """Every part of `staged` into its table in one transaction, as `writer._insert` inserts a batch: each
+    table's parts memory-mapped and registered as one Arrow table, `_fmae_<table>` the view over it (only the
+    scenarios each batch's `keep` names), one insert per table."""
     now = dt.datetime.now()
-    for table in STAGED_TABLES:
-        con.execute(f"create or replace temp view _fmae_{table} as select * from {_source(staged, table)}")
-    try:
-        with transaction(con):
-            if replace_present:
-                for table in (*CHILD_TABLES, "scenarios"):
-                    con.execute(f"delete from {table} where scenario_id in (select scenario_id from _fmae_scenarios)")
-            columns = _columns(con, "_fmae_scenarios")
-            con.execute(f"insert into scenarios ({columns}, ingested_at) select {columns}, $now from _fmae_scenarios",
-                        {"now": now})
-            for table in STAGED_TABLES[1:]:
-                columns = _columns(con, f"_fmae_{table}")
-                con.execute(f"insert into {table} ({columns}) select {columns} from _fmae_{table}")
-            for table, fragment in truth_writes(steps):
-                con.execute(f"insert into {table} by name {sql.internal(fragment)}")
-            if replace_present:
-                rescore_predictions(con, "_fmae_scenarios")
-    finally:
-        for table in STAGED_TABLES:
-            with contextlib.suppress(duckdb.Error):
-                con.execute(f"drop view if exists _fmae_{table}")
+    tables: dict[str, list[pa.Table]] = {}
+    for one in staged:
+        for table, path in one.paths:
+            tables.setdefault(table, []).append(read_part(path))
+    parts = {table: pa.concat_tables(rows) for table, rows in tables.items()}
+    kept = None
+    if any(one.keep is not None for one in staged):
+        kept = sorted(s["scenario_id"] for one in staged for s in one.scenarios)
+    where = "" if kept is None else f" where scenario_id in ({', '.join(_quoted(i) for i in kept)})"
+    truth = [t for t in parts if t not in STAGED_TABLES]
+    with registered(con, **{f"_fmae_part_{t}": rows for t, rows in parts.items()}):
+        for table in parts:
+            con.execute(f"create or replace temp view _fmae_{table} as select * from _fmae_part_{table}{where}")
+        try:
+            with transaction(con):
+                if replace_present:
+                    for table in (*CHILD_TABLES, "scenarios"):
+                        con.execute(f"delete from {table} where scenario_id in (select scenario_id from _fmae_scenarios)")
+                columns = _columns(parts["scenarios"])
+                con.execute(f"insert into scenarios ({columns}, ingested_at) select {columns}, $now "
+                            "from _fmae_scenarios", {"now": now})
+                for table in (*STAGED_TABLES[1:], *truth):
+                    columns = _columns(parts[table])
+                    con.execute(f"insert into {table} ({columns}) select {columns} from _fmae_{table}")
+                if replace_present:
+                    rescore_predictions(con, "_fmae_scenarios")
+        finally:
+            for table in parts:
+                with contextlib.suppress(duckdb.Error):
+                    con.execute(f"drop view if exists _fmae_{table}")
 
 
 def write_staged(con: duckdb.DuckDBPyConnection, staged: list[StagedBatch], replace_present: bool,

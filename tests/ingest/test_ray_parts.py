@@ -17,7 +17,7 @@ import pytest
 from fmae_eval import api
 from fmae_eval.database.db import Database
 from fmae_eval.ingest.parts import STAGED_TABLES, write_staged
-from fmae_eval.ingest.tables import TableBatch
+from fmae_eval.ingest.tables import TableBatch, scenarios_table
 from fmae_eval.ingest.writer import write_batch
 from fmae_eval.sources.av2.discover import discover_av2
 from fmae_eval.sources.av2.readers import StageTask, read_to_parts
@@ -42,8 +42,10 @@ def test_a_task_run_again_replaces_its_own_parts(synthetic_datasets, tmp_path: P
     task = StageTask(_sources(data), str(folder), "0000003")
     first, failures = read_to_parts(task)
     again, _ = read_to_parts(task)  # what Ray does when the task's worker died after staging
-    assert first is not None and again is not None and failures == []
-    assert sorted(p.name for p in folder.iterdir()) == sorted(f"0000003-{t}.parquet" for t in STAGED_TABLES)
+    assert first is not None and again is not None and failures == [] and first.paths == again.paths
+    tables = [table for table, _ in again.paths]
+    assert tables == [*STAGED_TABLES, "ground_truth"]
+    assert sorted(p.name for p in folder.iterdir()) == sorted(f"0000003-{t}.arrow" for t in tables)
     db = tmp_path / "staged.duckdb"
     with Database(db).writer() as con:
         assert write_staged(con, [again], replace_present=False) == []
@@ -63,9 +65,10 @@ def test_a_batch_that_fails_to_insert_is_written_scenario_by_scenario(synthetic_
     taken = sources[2].scenario_id
     with Database(db).writer() as con:
         # the scenario's id taken by a row of another source: its insert violates the primary key
+        con.register("taken", scenarios_table([s for s in staged.scenarios if s["scenario_id"] == taken]))
         con.execute("insert into scenarios by name select * replace ('elsewhere' as source_uri), "
-                    f"now()::timestamp as ingested_at from read_parquet('{folder / '0000000-scenarios.parquet'}') "
-                    "where scenario_id = ?", [taken])
+                    "now()::timestamp as ingested_at from taken")
+        con.unregister("taken")
         failures = write_staged(con, [staged], replace_present=False)
     assert [(f.scenario_id, f.stage) for f in failures] == [(taken, "write")]
     assert query_rows(db, "select count(*) from scenarios") == [(5,)]
@@ -112,7 +115,7 @@ def test_a_killed_drivers_parts_are_never_loaded_and_the_rerun_completes(synthet
     deadline = time.monotonic() + WAIT_S
     while time.monotonic() < deadline and process.poll() is None:
         ray_processes.update(_descendants(process.pid))
-        if [p for folder in tmp_path.glob(staged + "*") for p in folder.glob("*.parquet")]:
+        if [p for folder in tmp_path.glob(staged + "*") for p in folder.glob("*.arrow")]:
             process.send_signal(signal.SIGKILL)
             break
         time.sleep(POLL_S)
