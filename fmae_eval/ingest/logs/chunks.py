@@ -132,7 +132,7 @@ def read_log(task: ReadLog) -> LogRead:
     """Ray task: every window of one log built as a local run builds it, without the database (which
     windows are present or cut from another log is the driver's to say: `_log_chunks_on_ray`)."""
     ingest = _LogIngest(None, task.log, task.config, task.run, task.open_reader, {})
-    chunks = []
+    chunks: list[tuple[ReadChunk, tuple[CutKey, ...] | None]] = []
     for chunk in ingest.chunks():
         keys = ingest.keys.pop() if ingest.keys else None
         if chunk.tables is not None:  # staged as it is cut: the task holds one chunk's rows at a time
