@@ -75,6 +75,15 @@ def test_a_batch_that_fails_to_insert_is_written_scenario_by_scenario(synthetic_
     assert query_rows(db, "select count(distinct scenario_id) from object_states") == [(4,)]
 
 
+def test_a_worker_that_cannot_see_the_folder_sends_its_rows_back(synthetic_datasets, tmp_path: Path) -> None:
+    # a node that does not mount the database's folder: the task's rows come back for the driver's writer
+    sources = _sources(synthetic_datasets(flat=(5, 92)))
+    sent, failures = read_to_parts(StageTask(sources, str(tmp_path / "not-mounted-here"), "0000000"))
+    assert isinstance(sent, TableBatch) and failures == []
+    assert [s["scenario_id"] for s in sent.scenarios] == [s.scenario_id for s in sources]
+    assert not (tmp_path / "not-mounted-here").exists()
+
+
 def test_only_the_screened_scenarios_of_a_part_are_loaded(synthetic_datasets, tmp_path: Path) -> None:
     # a log's chunk of which the driver's screening keeps some windows (the others present, or cut from
     # another log): only those are loaded from the chunk's parts, with all their rows
