@@ -24,6 +24,7 @@ from fmae_eval.sources.av2.readers import StageTask, read_to_parts
 from tests.consistency import assert_consistent
 from tests.helpers import query_rows, start_fmae
 from tests.ingest.test_ray_engine import _contents, needs_ray
+from tests.test_ray_faults import _descendants, _end_leftovers
 
 POLL_S = 0.005
 WAIT_S = 300.0
@@ -111,8 +112,6 @@ def test_only_the_screened_scenarios_of_a_part_are_loaded(synthetic_datasets, tm
 @pytest.mark.slow
 @needs_ray
 def test_a_killed_drivers_parts_are_never_loaded_and_the_rerun_completes(synthetic_datasets, tmp_path: Path) -> None:
-    from tests.test_ray_faults import _descendants, _end_leftovers
-
     data = synthetic_datasets(flat=(40, 93))  # 3 read tasks, 3 batches of 16
     local = tmp_path / "local.duckdb"
     api.ingest([data], local, workers=1)
