@@ -16,7 +16,7 @@ import pytest
 
 from fmae_eval import api
 from fmae_eval.database.db import Database
-from fmae_eval.ingest.parts import STAGED_TABLES, write_staged
+from fmae_eval.ingest.parts import STAGED_TABLES, StagedBatch, write_staged
 from fmae_eval.ingest.tables import TableBatch, scenarios_table
 from fmae_eval.ingest.writer import write_batch
 from fmae_eval.sources.av2.discover import discover_av2
@@ -32,6 +32,16 @@ WAIT_S = 300.0
 
 def _sources(data: Path) -> list:
     return sorted(discover_av2([data]), key=lambda s: s.scenario_id)
+
+
+def _staged_five(synthetic_datasets, tmp_path: Path, task: str) -> tuple[list, StagedBatch]:
+    """Five synthetic scenarios' sources and their rows staged by one task in tmp_path/staging."""
+    sources = _sources(synthetic_datasets(flat=(5, 92)))
+    folder = tmp_path / "staging"
+    folder.mkdir()
+    staged, _ = read_to_parts(StageTask(sources, str(folder), task))
+    assert isinstance(staged, StagedBatch)
+    return sources, staged
 
 
 def test_a_task_run_again_replaces_its_own_parts(synthetic_datasets, tmp_path: Path) -> None:
@@ -56,12 +66,7 @@ def test_a_task_run_again_replaces_its_own_parts(synthetic_datasets, tmp_path: P
 
 
 def test_a_batch_that_fails_to_insert_is_written_scenario_by_scenario(synthetic_datasets, tmp_path: Path) -> None:
-    data = synthetic_datasets(flat=(5, 92))
-    folder = tmp_path / "staging"
-    folder.mkdir()
-    sources = _sources(data)
-    staged, _ = read_to_parts(StageTask(sources, str(folder), "0000000"))
-    assert staged is not None
+    sources, staged = _staged_five(synthetic_datasets, tmp_path, "0000000")
     db = tmp_path / "x.duckdb"
     taken = sources[2].scenario_id
     with Database(db).writer() as con:
@@ -88,12 +93,7 @@ def test_a_worker_that_cannot_see_the_folder_sends_its_rows_back(synthetic_datas
 def test_only_the_screened_scenarios_of_a_part_are_loaded(synthetic_datasets, tmp_path: Path) -> None:
     # a log's chunk of which the driver's screening keeps some windows (the others present, or cut from
     # another log): only those are loaded from the chunk's parts, with all their rows
-    data = synthetic_datasets(flat=(5, 92))
-    folder = tmp_path / "staging"
-    folder.mkdir()
-    sources = _sources(data)
-    staged, _ = read_to_parts(StageTask(sources, str(folder), "0000001"))
-    assert staged is not None
+    sources, staged = _staged_five(synthetic_datasets, tmp_path, "0000001")
     kept = {sources[0].scenario_id, sources[3].scenario_id}
     part = staged.only(kept)
     assert part is not None and len(part) == 2 and staged.only(set()) is None

@@ -173,7 +173,7 @@ class StageTask:
 
 def read_to_parts(task: StageTask) -> tuple[StagedBatch | TableBatch | None, list[IngestFailure]]:
     """Ray task: the chunk read as the local readers read it (`_read_safely`), screened as the writer screens
-    it and staged as Parquet parts (the same names if Ray runs it again); what was staged (the rows themselves
+    it and staged as Arrow IPC parts (the same names if Ray runs it again); what was staged (the rows themselves
     where this worker cannot see the folder: `stage_batch`) and the failures."""
     batch, failures = _read_safely(task.sources)
     staged, refused = stage_batch(batch, task.folder, task.name, task.steps)
