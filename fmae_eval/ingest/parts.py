@@ -46,14 +46,13 @@ from fmae_eval import sql
 from fmae_eval.database.sandbox import open_duckdb
 from fmae_eval.database.schema import define_macros
 from fmae_eval.database.scratch import make_folder, remove_orphans
-from fmae_eval.database.transaction import registered, transaction
+from fmae_eval.database.transaction import registered
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import DatabaseWriteFailed, IngestFailure, is_storage_failure, storage_failure
 from fmae_eval.ingest.steps import AV2_STEPS, StepLayout
 from fmae_eval.ingest.tables import TableBatch, scenarios_table
-from fmae_eval.ingest.writer import CHILD_TABLES, screen_batch, truth_writes, write_batch
+from fmae_eval.ingest.writer import insert_registered, screen_batch, truth_writes, write_batch
 from fmae_eval.narrow import OutOfRange
-from fmae_eval.scoring import rescore_predictions
 
 STAGED_TABLES: tuple[str, ...] = ("scenarios", "object_states", "lane_segments", "drivable_areas")
 """The tables a task's part holds rows of, one file each (scenarios first: the others' rows belong to them),
@@ -226,13 +225,9 @@ def _quoted(text: str) -> str:
     return "'" + text.replace("'", "''") + "'"
 
 
-def _columns(table: pa.Table) -> str:
-    return ", ".join(table.column_names)
-
-
 def _load(con: duckdb.DuckDBPyConnection, staged: list[StagedBatch], replace_present: bool,
           steps: StepLayout) -> None:
-    """Every part of `staged` into its table in one transaction, as `writer._insert` inserts a batch: each
+    """Every part of `staged` into its table in one transaction, by the writer's own insert (`insert_registered`): each
     table's parts memory-mapped and registered as one Arrow table, `_fmae_<table>` the view over it (only the
     scenarios each batch's `keep` names), one insert per table."""
     now = dt.datetime.now()
@@ -241,27 +236,18 @@ def _load(con: duckdb.DuckDBPyConnection, staged: list[StagedBatch], replace_pre
         for table, path in one.paths:
             tables.setdefault(table, []).append(read_part(path))
     parts = {table: pa.concat_tables(rows) for table, rows in tables.items()}
+    scenarios = parts["scenarios"]
+    parts["scenarios"] = scenarios.append_column("ingested_at", pa.array([now] * scenarios.num_rows, pa.timestamp("us")))
     kept = None
     if any(one.keep is not None for one in staged):
         kept = sorted(s["scenario_id"] for one in staged for s in one.scenarios)
     where = "" if kept is None else f" where scenario_id in ({', '.join(_quoted(i) for i in kept)})"
-    truth = [t for t in parts if t not in STAGED_TABLES]
+    truth = [(t, f"select * from _fmae_{t}") for t in parts if t not in STAGED_TABLES]
     with registered(con, **{f"_fmae_part_{t}": rows for t, rows in parts.items()}):
         for table in parts:
             con.execute(f"create or replace temp view _fmae_{table} as select * from _fmae_part_{table}{where}")
         try:
-            with transaction(con):
-                if replace_present:
-                    for table in (*CHILD_TABLES, "scenarios"):
-                        con.execute(f"delete from {table} where scenario_id in (select scenario_id from _fmae_scenarios)")
-                columns = _columns(parts["scenarios"])
-                con.execute(f"insert into scenarios ({columns}, ingested_at) select {columns}, $now "
-                            "from _fmae_scenarios", {"now": now})
-                for table in (*STAGED_TABLES[1:], *truth):
-                    columns = _columns(parts[table])
-                    con.execute(f"insert into {table} ({columns}) select {columns} from _fmae_{table}")
-                if replace_present:
-                    rescore_predictions(con, "_fmae_scenarios")
+            insert_registered(con, {t: parts[t].column_names for t in STAGED_TABLES}, truth, replace_present)
         finally:
             for table in parts:
                 with contextlib.suppress(duckdb.Error):

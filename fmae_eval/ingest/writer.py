@@ -58,29 +58,37 @@ def existing_sources(con: duckdb.DuckDBPyConnection, scenario_ids: Iterable[str]
     return dict(rows)
 
 
+def insert_registered(con: duckdb.DuckDBPyConnection, columns: dict[str, list[str]], truth: list[tuple[str, str]],
+                      replace: bool) -> None:
+    """The one insert of a batch whose rows are registered as `_fmae_<table>` (`columns`: scenarios first, then
+    each child table, with the columns to insert), in one transaction: with `replace`, the batch's scenarios
+    deleted from every table first and their forecasts rescored after; `truth`: (ground-truth table, select
+    of its rows). Used by `_insert` (a batch's rows in memory) and by the staged parts' load (parts.py)."""
+    # transaction(): a failed commit has ended the transaction already ("cannot rollback - no
+    # transaction is active"), and that never hides the error that matters
+    with transaction(con):
+        if replace:
+            for table in (*CHILD_TABLES, "scenarios"):
+                con.execute(f"delete from {table} where scenario_id in (select scenario_id from _fmae_scenarios)")
+        for table, names in columns.items():
+            listed = ", ".join(names)
+            con.execute(f"insert into {table} ({listed}) select {listed} from _fmae_{table}")
+        for table, select in truth:
+            con.execute(f"insert into {table} by name {select}")
+        if replace:
+            rescore_predictions(con, "_fmae_scenarios")
+
+
 def _insert(con: duckdb.DuckDBPyConnection, batch: TableBatch, replace: bool, steps: StepLayout = AV2_STEPS) -> None:
     now = dt.datetime.now()
     scenarios = scenarios_table(batch.scenarios).append_column(
         "ingested_at", pa.array([now] * len(batch), pa.timestamp("us"))
     )
-    children = {"object_states": batch.object_states, "lane_segments": batch.lane_segments,
-                "drivable_areas": batch.drivable}
-    relations = {"_fmae_scenarios": scenarios} | {f"_fmae_{table}": rows for table, rows in children.items()}
-    # transaction(): a failed commit has ended the transaction already ("cannot rollback - no
-    # transaction is active"), and that never hides the error that matters
-    with registered(con, **relations), transaction(con):
-        if replace:
-            for table in (*CHILD_TABLES, "scenarios"):
-                con.execute(f"delete from {table} where scenario_id in (select scenario_id from _fmae_scenarios)")
-        columns = ", ".join(scenarios.column_names)
-        con.execute(f"insert into scenarios ({columns}) select {columns} from _fmae_scenarios")
-        for table, rows in children.items():
-            columns = ", ".join(rows.column_names)
-            con.execute(f"insert into {table} ({columns}) select {columns} from _fmae_{table}")
-        for table, fragment in truth_writes(steps):
-            con.execute(f"insert into {table} by name {sql.internal(fragment)}")
-        if replace:
-            rescore_predictions(con, "_fmae_scenarios")
+    tables = {"scenarios": scenarios, "object_states": batch.object_states, "lane_segments": batch.lane_segments,
+              "drivable_areas": batch.drivable}
+    truth = [(table, sql.internal(fragment)) for table, fragment in truth_writes(steps)]
+    with registered(con, **{f"_fmae_{table}": rows for table, rows in tables.items()}):
+        insert_registered(con, {table: rows.column_names for table, rows in tables.items()}, truth, replace)
 
 
 def screen_batch(batch: TableBatch, steps: StepLayout = AV2_STEPS) -> tuple[TableBatch | None, list[IngestFailure]]:
