@@ -11,8 +11,10 @@ same files, timed as a user runs them (interpreter start and imports included):
   workers; the samples come back to the main process), then its own ``ModelForecast`` in eval mode
   forecasts them in batches of 32 collated by its ``collate_fn``, under ``torch.inference_mode``, T torch
   threads. The forecasts (``y_hat``, ``pi``) stay in memory: the paper's code writes none.
-- fmae: ``fmae ingest av2 DIR --db NEW.duckdb --workers T``, ``fmae features build``, ``fmae predict
-  --checkpoint CKPT`` (batch 32), three CLI processes into a new database file each round.
+- fmae: ``fmae ingest av2 DIR --db NEW.duckdb --workers T`` and ``fmae predict --checkpoint CKPT`` (batch 32),
+  two CLI processes into a new database file each round: the README's shortest path (predict computes the
+  features it needs). ``--features-build`` runs ``fmae features build`` between the two as well (the path of
+  a user who caches the features first, for training or for several predicts).
 
 Both use the same weights: a random, seeded fmae forecasting checkpoint at the paper's default sizes
 (``torch.manual_seed(0)``, as paper_bench builds its models), which ``fmae predict`` reads and the
@@ -207,14 +209,15 @@ def paper_round(args: argparse.Namespace, listing: Path, keep: list[str], out: P
     return Timed(wall, cpu_s, load, os.getloadavg()[0], report["phases"], report["forecasts"]), report
 
 
-def fmae_round(folder: Path, db: Path, threads: int, env: dict[str, str], cpu: int | None, checkpoint: Path) -> Timed:
-    """``fmae ingest av2`` + ``features build`` + ``predict`` of ``folder`` into the new database ``db``."""
+def fmae_round(folder: Path, db: Path, threads: int, env: dict[str, str], cpu: int | None, checkpoint: Path,
+               features_build: bool = False) -> Timed:
+    """``fmae ingest av2`` (+ ``features build`` when asked) + ``predict`` of ``folder`` into the new database ``db``."""
     for stale in db.parent.glob(db.name + "*"):
         shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
     fmae = [sys.executable, "-m", "fmae_eval"]
     steps = {
         "ingest av2": ["ingest", "av2", str(folder), "--db", str(db), "--workers", str(threads)],
-        "features build": ["features", "build", "--db", str(db)],
+        **({"features build": ["features", "build", "--db", str(db)]} if features_build else {}),
         "predict": ["predict", "--db", str(db), "--run", RUN, "--checkpoint", str(checkpoint), "--batch-size", str(BATCH)],
     }
     timed = Timed(load_before=os.getloadavg()[0])
@@ -325,6 +328,8 @@ def main() -> None:
     parser.add_argument("--scenarios", type=int, default=2000)
     parser.add_argument("--rounds", type=int, default=2, help="timed rounds per side and thread setting, interleaved")
     parser.add_argument("--threads", type=int, nargs="+", default=[2], help="thread settings, both sides alike")
+    parser.add_argument("--features-build", action="store_true",
+                        help="fmae's side runs `fmae features build` between ingest and predict")
     parser.add_argument("--check-scenarios", type=int, default=64, help="scenarios of the forecast check")
     parser.add_argument("--work", type=Path, help="keep the scenarios here (default: a temporary folder)")
     parser.add_argument("--shared", type=Path,
@@ -353,7 +358,8 @@ def main() -> None:
     real = sum(1 for f in files if "real" in f.parts)
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, python {platform.python_version()}; load average "
           f"{_loads()}; {len(files)} scenarios ({real} copies of the real one, {len(files) - real} synthetic); "
-          f"checkpoint: fmae's forecasting model at the paper's sizes, random weights, seed 0", flush=True)
+          f"checkpoint: fmae's forecasting model at the paper's sizes, random weights, seed 0; fmae's side: ingest av2"
+          f"{' + features build' if args.features_build else ''} + predict", flush=True)
 
     def env_for(threads: int) -> dict[str, str]:
         return {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
@@ -371,7 +377,7 @@ def main() -> None:
         print(f"paper_e2e_bench: skipped: {exc}")
         return
     print(f"the paper's code: {args.paper} ({report['notes']})")
-    fmae_round(check_folder, db, threads0, env_for(threads0), cpu0, checkpoint)
+    fmae_round(check_folder, db, threads0, env_for(threads0), cpu0, checkpoint, args.features_build)
     line, ok, _ = compare(work / "paper-check.pt", db, len(check_files))
     print(f"forecast check before timing: {line}", flush=True)
     if not ok:
@@ -389,7 +395,7 @@ def main() -> None:
             sides["paper"].append(timed)
             print(f"  {threads} thread(s), round {r + 1}: paper {timed.wall_s:.1f} s wall, {timed.cpu_s:.1f} s CPU "
                   f"(load {timed.load})", file=sys.stderr, flush=True)
-            ours = fmae_round(folder, db, threads, env, cpu, checkpoint)
+            ours = fmae_round(folder, db, threads, env, cpu, checkpoint, args.features_build)
             line, ok, ours.scenarios = compare(out, db, len(files))
             ours.check = line
             sides["fmae"].append(ours)

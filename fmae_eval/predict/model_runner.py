@@ -9,9 +9,12 @@ in joint_predictions: one per scenario, scored track and joint mode). One predic
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, is_dataclass
 from functools import partial
 from pathlib import Path
+from typing import TypeVar
 
 import duckdb
 import numpy as np
@@ -45,6 +48,8 @@ from fmae_eval.predict.store import (
 )
 from fmae_eval.tasks import MODEL_KIND_TASKS
 
+T = TypeVar("T")
+R = TypeVar("R")
 MODEL_TASKS = {kind: t.name for kind, t in MODEL_KIND_TASKS.items()}  # checkpoint model_kind -> the task it forecasts
 
 
@@ -158,19 +163,43 @@ class ChunkForecast:
         tracks: list[str] = []
         xy: list[np.ndarray] = []
         probs: list[np.ndarray] = []
-        device = self.device
-        with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            for b in range(0, len(features), self.batch_size):
-                part = features[b : b + self.batch_size]
-                batch = _to_device(collate([f.to_sample() for f in part]), device)
-                part_ids, part_tracks, part_xy, part_probs = forecast_rows(part, self.forecaster(batch))
-                ids.extend(part_ids)
-                tracks.extend(part_tracks)
-                xy.append(part_xy)
-                probs.append(part_probs)
+        parts = [features[b : b + self.batch_size] for b in range(0, len(features), self.batch_size)]
+        for part_ids, part_tracks, part_xy, part_probs in _map_batches(self._batch_rows, parts, self.device):
+            ids.extend(part_ids)
+            tracks.extend(part_tracks)
+            xy.append(part_xy)
+            probs.append(part_probs)
         if not ids:
             return predictions_table([], [], np.zeros((0, 1, spec.task.future_steps, XY)), np.zeros((0, 1))), rejected
         return predictions_table(ids, tracks, np.concatenate(xy), np.concatenate(probs)), rejected
+
+
+    def _batch_rows(self, part: list[ScenarioFeatures]) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
+        """One batch's forecast rows (`forecast_rows`); inference mode and autocast are per thread, so set here."""
+        device = self.device
+        with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            batch = _to_device(collate([f.to_sample() for f in part]), device)
+            return forecast_rows(part, self.forecaster(batch))
+
+
+def _map_batches(work: Callable[[T], R], parts: list[T], device: torch.device) -> Iterator[R]:
+    """`work` over `parts`, in order. On the CPU with T > 1 torch threads, S = min(T, len(parts)) batches at
+    a time, each on a thread of its own with T // S torch threads: the forward's many small operations
+    scale poorly across the threads of one batch (each parallel region waits for its slowest thread,
+    worse when another process holds a core), while separate batches need no waiting between them
+    (measured: docs/performance.md, "fmae predict's own time")."""
+    threads = torch.get_num_threads()
+    if device.type != "cpu" or threads < 2 or len(parts) < 2:
+        yield from map(work, parts)
+        return
+    streams = min(threads, len(parts))
+    torch.set_num_threads(max(1, threads // streams))
+    try:
+        with ThreadPoolExecutor(max_workers=streams, thread_name_prefix="fmae-forecast") as pool:
+            results = list(pool.map(work, parts))
+    finally:
+        torch.set_num_threads(threads)
+    yield from results
 
 
 def actor_forecast(checkpoint: bytes, source: str, task: str, batch_size: int, bf16: bool,

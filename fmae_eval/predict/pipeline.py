@@ -1,12 +1,13 @@
 """How `fmae predict` runs: read in short spans, compute with the file closed, write once at the end.
 
-1. Every chunk of FEATURE_CHUNK scenarios is read through its own read-only connection,
-   closed again before the chunk is forecast; a writer (another process's ingest, a training's
+1. Every chunk of FEATURE_CHUNK scenarios is read through its own read-only connection, closed
+   again before the chunk is forecast (the next chunk is read, in a thread, while this one is
+   forecast, so the reads overlap the model's work); a writer (another process's ingest, a training's
    history, `fmae sql --write`) gets the file between two chunks, and the next open waits for it
    (up to the lock wait). Between two reads the file stays free at least FREE_GAP_S (or as long
    as the last read held it, when that was shorter), which the forward pass usually covers.
 2. Each chunk's forecasts go to a Parquet part in a staging folder beside the database
-   (`fmae_eval.predict.staging`); memory holds one chunk, not the run.
+   (`fmae_eval.predict.staging`); memory holds two chunks (the one forecast, the next one read), not the run.
 3. The run is written by one `store_staged` transaction, the only time predict holds the write
    lock. A lock still held after the wait keeps the folder and says how to write it later.
 
@@ -21,6 +22,7 @@ import os
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from functools import partial
 from typing import Any, TypeVar
@@ -190,13 +192,21 @@ def _stage(reader: ChunkReader, staging: Staging, ranks: _Ranks, ids: list[str],
            rejected: list[IngestFailure]) -> None:
     sizes: deque[int] = deque()  # the chunks read and not yet forecast (several, when actors forecast)
 
+    def load(chunk: list[str]) -> Any:
+        with reader.open() as (con, ranges):
+            return read(con, chunk, ranges)
+
     def payloads() -> Iterator[Any]:
-        for start in range(0, len(ids), chunk_size):
-            chunk = ids[start : start + chunk_size]
-            with reader.open() as (con, ranges):
-                payload = read(con, chunk, ranges)
-            sizes.append(len(chunk))
-            yield payload  # the file is closed while the model runs
+        """The chunks read in order, the next one read (in a thread of its own) while this one is forecast."""
+        chunks = [ids[start : start + chunk_size] for start in range(0, len(ids), chunk_size)]
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fmae-predict-read") as pool:
+            ahead = pool.submit(load, chunks[0]) if chunks else None
+            for i, chunk in enumerate(chunks):
+                assert ahead is not None
+                payload = ahead.result()  # a read's FmaeError is raised here, in order
+                ahead = pool.submit(load, chunks[i + 1]) if i + 1 < len(chunks) else None
+                sizes.append(len(chunk))
+                yield payload  # the file is closed while the model runs, but for the next chunk's read
 
     def chunks(advance: Callable[[int], None]) -> None:
         for rows in forecast_all(payloads()):

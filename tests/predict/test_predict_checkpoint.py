@@ -16,7 +16,7 @@ from fmae_eval.features import extract_batch
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model
 from fmae_eval.models.fast.fast_forecast import fast_forecaster
-from fmae_eval.predict.model_runner import local_to_world
+from fmae_eval.predict.model_runner import _map_batches, local_to_world
 from tests.models.helpers import lightning_checkpoint, random_state_dict
 
 runner = CliRunner()
@@ -129,3 +129,45 @@ def test_bf16_predicts_through_the_fast_path(ingested: Path, paper_checkpoint: P
     extent = float(np.abs(fp32 - fp32.mean(axis=(1, 2), keepdims=True)).max())  # local scale, not the world offset
     difference = float(np.abs(bf16 - fp32).max())
     assert 0.0 < difference <= 2.0**-4 * extent, (difference, extent)
+
+
+def test_batches_forecast_on_threads_equal_one_thread(ingested: Path, paper_checkpoint: Path) -> None:
+    """With 2 torch threads the chunk's batches are forecast two at a time, one torch thread each
+    (`_map_batches`): the same rows, in the same order, as with one thread, and torch's thread count
+    is given back afterwards."""
+    before = torch.get_num_threads()
+    try:
+        for run, threads in (("one", 1), ("two", 2)):
+            torch.set_num_threads(threads)
+            result = runner.invoke(app, ["predict", "--db", str(ingested), "--checkpoint", str(paper_checkpoint),
+                                         "--run", run, "--batch-size", "2"])
+            assert result.exit_code == 0, result.output
+            assert torch.get_num_threads() == threads
+    finally:
+        torch.set_num_threads(before)
+    con = connect(ingested, read_only=True)
+    order = "select scenario_id, track_id, mode, probability from predictions where run = ? order by scenario_id, mode"
+    one, two = con.execute(order, ["one"]).fetchall(), con.execute(order, ["two"]).fetchall()
+    assert [r[:3] for r in one] == [r[:3] for r in two] and len(one) == 8 * 6
+    np.testing.assert_allclose([r[3] for r in one], [r[3] for r in two], atol=1e-6)
+    np.testing.assert_allclose(_stored(ingested, "one"), _stored(ingested, "two"), atol=1e-5)
+
+
+@pytest.mark.parametrize(("threads", "parts", "inner"), [(2, 7, 1), (4, 2, 2), (3, 1, 3)])
+def test_map_batches_keeps_order_and_threads(threads: int, parts: int, inner: int) -> None:
+    """S = min(threads, parts) batches at a time with threads // S torch threads each (one part: as it is);
+    results in order, torch's thread count given back."""
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads)
+        seen: list[int] = []
+
+        def work(n: int) -> tuple[int, int]:
+            seen.append(torch.get_num_threads())
+            return n, n * n
+
+        out = list(_map_batches(work, list(range(parts)), torch.device("cpu")))
+        assert out == [(n, n * n) for n in range(parts)]
+        assert set(seen) == {inner} and torch.get_num_threads() == threads
+    finally:
+        torch.set_num_threads(before)
