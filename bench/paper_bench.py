@@ -70,6 +70,7 @@ from fmae_eval.models.fast import training_forward  # noqa: E402
 from fmae_eval.models.fast.fast_forecast import fast_forecaster  # noqa: E402
 from fmae_eval.models.fast.train_fast import zero_gradient_parameters  # noqa: E402
 from fmae_eval.models.nets.masking import SceneMask  # noqa: E402
+from fmae_eval.predict.model_runner import _map_batches  # noqa: E402
 from trainers.config import Recipe  # noqa: E402
 from trainers.losses import forecast_loss  # noqa: E402
 from trainers.optim import build_optimizer, decay_split  # noqa: E402
@@ -337,6 +338,37 @@ def time_inference(classes: dict[str, type], batches: list[dict[str, Any]]) -> t
     return count / total[0], count / total[1]
 
 
+def time_predict_map(classes: dict[str, type], batches: list[dict[str, Any]]) -> tuple[float, float]:
+    """Scenarios/s of (paper, fmae) over ``batches`` (the first a warm-up) as a group: the paper's model one
+    batch after another (as its code runs them), fmae's as ``fmae predict`` runs a chunk's batches
+    (``_map_batches``: S batches at a time, T // S torch threads each); the two groups alternated twice."""
+    model = fmae_model("forecast").eval()
+    paper = paper_model(classes, "forecast", model).eval()
+    fast = fast_forecaster(model)
+    timed = batches[1:]
+    pairs = [paper_batch(b) for b in timed]
+    total, count = [0.0, 0.0], 0
+    with torch.inference_mode():
+        paper(paper_batch(batches[0]))
+        fast.forecast_focal(batches[0])
+    for _ in range(2):
+        count += sum(len(b["scenario_id"]) for b in timed)
+        start = time.perf_counter()
+        with torch.inference_mode():
+            for data in pairs:
+                paper(data)
+        middle = time.perf_counter()
+        list(_map_batches(lambda b: _focal(fast, b), timed, torch.device("cpu")))
+        total[0] += middle - start
+        total[1] += time.perf_counter() - middle
+    return count / total[0], count / total[1]
+
+
+def _focal(fast: Any, batch: dict[str, Any]) -> Any:
+    with torch.inference_mode():  # per thread, as predict's batches set it
+        return fast.forecast_focal(batch)
+
+
 def forward_flops(classes: dict[str, type], batch: dict[str, Any]) -> tuple[float, float]:
     """Floating-point operations per scenario of one eval forecast of ``batch``, (paper, fmae), as torch's
     FlopCounterMode counts them (matrix products, convolutions, attention; a multiply-add is 2). The
@@ -455,6 +487,14 @@ def main() -> None:
             peak = sgemm_peak()
             bounds.append((rows[-1][0].removesuffix(" (scenarios/s)"), paper_flops, fmae_flops, peak, paper, fmae))
             print(f"  {rows[-1][0]}: paper {paper:.1f}, fmae {fmae:.1f} (load {rows[-1][4]})", file=sys.stderr, flush=True)
+            if threads > 1:  # fmae predict's batch map (one batch at a time at one thread: the row above)
+                group = 1 + threads * max(1, args.batches // threads)
+                paper_g, fmae_g = time_predict_map(classes, batches_of(real, synth, batch_size, group))
+                rows.append((f"forecast inference, B={batch_size}, {threads} threads, as fmae predict runs a "
+                             f"chunk's batches, {threads} at a time (scenarios/s)", paper_g, fmae_g, fmae_g / paper_g,
+                             load()))
+                print(f"  {rows[-1][0]}: paper {paper_g:.1f}, fmae {fmae_g:.1f} (load {rows[-1][4]})",
+                      file=sys.stderr, flush=True)
             for kind in args.models:
                 paper, fmae = time_training(classes, kind, batches[: args.steps + 1])
                 name = "forecast" if kind == "forecast" else "MAE"
