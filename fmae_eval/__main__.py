@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import sys
 
+from fmae_eval.openmp import passive_waiting
 from fmae_eval.processes import die_with_parent_if_asked
 
 
 def main() -> None:
     """`python -m fmae_eval`: runs the CLI; exits 130 if Ctrl-C lands while it imports. A torchrun
-    rank, or a child fmae started, dies with its parent (fmae_eval.processes)."""
+    rank, or a child fmae started, dies with its parent (fmae_eval.processes). OpenMP's threads wait
+    passively unless the user chose otherwise (fmae_eval.openmp), set before torch loads."""
+    passive_waiting()
     die_with_parent_if_asked()
     try:
         from fmae_eval.cli import app  # the imports take a moment: Ctrl-C may land here
