@@ -90,6 +90,14 @@ def encode_tensors(arrays: dict[str, np.ndarray]) -> bytes:
 def decode_tensors(blob: memoryview | bytes | np.ndarray, num_agents: int, num_lanes: int,
                    scenario_id: str, steps: tuple[int, int] = AV2_LAYOUT) -> dict[str, torch.Tensor]:
     """Tensors of a cache blob of a task of `steps` (history, future) (copies, so callers may modify them)."""
+    arrays = decode_arrays(blob, num_agents, num_lanes, scenario_id, steps)
+    return {key: torch.from_numpy(array) for key, array in arrays.items()}
+
+
+def decode_arrays(blob: memoryview | bytes | np.ndarray, num_agents: int, num_lanes: int,
+                  scenario_id: str, steps: tuple[int, int] = AV2_LAYOUT) -> dict[str, np.ndarray]:
+    """The numpy arrays of a cache blob of a task of `steps` (history, future), keyed as TENSOR_LAYOUT, in
+    their stored dtypes (copies, writable); FeatureError when the blob's size does not fit the counts."""
     buffer = np.frombuffer(blob, dtype=np.uint8)
     expected = blob_size(num_agents, num_lanes, steps)
     if buffer.size != expected:
@@ -98,13 +106,13 @@ def decode_tensors(blob: memoryview | bytes | np.ndarray, num_agents: int, num_l
             f"{num_agents} agents and {num_lanes} lanes; rebuild them with `fmae features build --rebuild`"
         )
     counts = {"agents": num_agents, "lanes": num_lanes}
-    out: dict[str, torch.Tensor] = {}
+    out: dict[str, np.ndarray] = {}
     offset = 0
     for spec in tensor_layout(steps):
         shape = (counts[spec.per], *spec.shape)
         count = int(np.prod(shape, dtype=np.int64))
         array = np.frombuffer(buffer, dtype=spec.dtype, count=count, offset=offset).reshape(shape)
-        out[spec.key] = torch.from_numpy(array.copy())
+        out[spec.key] = array.copy()
         offset += count * spec.dtype.itemsize
     return out
 

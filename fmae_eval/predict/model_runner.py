@@ -26,10 +26,10 @@ from fmae_eval.database.lockwait import LOCK_WAIT_S
 from fmae_eval.distributed import pick_device
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure
-from fmae_eval.features import extract_batch
 from fmae_eval.features.constants import FeatureTask, feature_task
 from fmae_eval.features.extract import ScenarioFeatures
 from fmae_eval.features.fetch import StorageRanges
+from fmae_eval.features.reuse import cached_or_extracted
 from fmae_eval.features.sample import FeatureFailure
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import CheckpointInfo, load_model
@@ -87,7 +87,8 @@ def predict_checkpoint(db: Database, checkpoint: Path, run: str, scenario_ids: l
     """Forecasts `scenario_ids` with `checkpoint` and writes run `run`: the focal track, or with a
     multi-agent checkpoint every scored track jointly (`task`, when given, must be the checkpoint's).
 
-    Features are extracted through short read-only connections and the forecasts staged on disk
+    Features are read through short read-only connections (from the task's feature cache where it is
+    current, `fmae features build`; extracted from the raw tables otherwise) and the forecasts staged on disk
     (`staged_predict`), so other processes can write the database while the model runs.
     A scenario whose forecast is not finite (NaN or infinite positions or probabilities) is left
     out of the run and recorded in ingest_errors (stage predict, source the checkpoint); the
@@ -205,7 +206,7 @@ def predict_forecasts(db: Database, checkpoint: Path, model: torch.nn.Module, in
 
     def read(con: duckdb.DuckDBPyConnection, chunk: list[str],
              ranges: StorageRanges) -> tuple[list[ScenarioFeatures], list[FeatureFailure]]:
-        features, failures = extract_batch(con, chunk, ranges, spec)
+        features, failures = cached_or_extracted(con, chunk, ranges, spec)  # current cache rows, the rest extracted
         if failures and not kind.leaves_out_unfeaturisable:
             raise FmaeError(f"cannot featurise {len(failures)} scenario(s): {failures[0].message()}")
         return features, failures

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from fmae_eval import api
+from fmae_eval.database.db import Database
 from fmae_eval.features.constants import MULTIAGENT_FEATURE_VERSION
 from fmae_eval.models import save_checkpoint
 from fmae_eval.models.nets.multiagent import MultiAgentModel
@@ -79,6 +80,27 @@ def test_ray_predict_equals_the_local_predict(ray_session, synthetic_datasets, t
         assert by_name[f"{name}_ray"] == by_name[f"{name}_local"]
     assert sorted(db.parent.glob(f".{db.name}.predict-*")) == []
     assert_consistent(db)
+
+
+@pytest.mark.slow
+@needs_ray
+def test_ray_predict_reads_the_feature_cache_on_the_driver(ray_session, synthetic_datasets, tmp_path: Path) -> None:
+    """With the features built, the driver reads them from the cache (the actors only forecast): a scenario
+    whose raw rows moved without a re-ingest (its cache row still current) is forecast as before the move."""
+    db = ingest_into(tmp_path / "cached.duckdb", synthetic_datasets(flat=(23, 51)))
+    checkpoints = {"predictions": tiny_forecast_checkpoint(tmp_path / "tiny.ckpt", seed=3),
+                   "joint_predictions": save_checkpoint(tmp_path / "ma.ckpt", MultiAgentModel(TINY_MULTIAGENT),
+                                                        "multiagent", TINY_MULTIAGENT, str(MULTIAGENT_FEATURE_VERSION))}
+    api.build_features(db)
+    api.build_features(db, task="multi-agent")
+    moved = query_rows(db, "select min(scenario_id) from scenarios")[0][0]
+    for table, checkpoint in checkpoints.items():
+        api.predict(db, f"{table}_before", checkpoint=checkpoint, batch_size=4)
+    with Database(db).writer() as con:
+        con.execute("update object_states set position_x = position_x + 3.0 where scenario_id = ?", [moved])
+    for table, checkpoint in checkpoints.items():
+        api.predict(db, f"{table}_ray", checkpoint=checkpoint, batch_size=4, engine="ray", num_actors=2)
+        _assert_equal(db, table, f"{table}_before", f"{table}_ray", 1e-5)
 
 
 @pytest.mark.parametrize(("args", "message"), [

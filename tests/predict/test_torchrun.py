@@ -70,6 +70,28 @@ def test_torchrun_predict_equals_a_single_process_run(synthetic_datasets, tmp_pa
     assert_consistent(db)
 
 
+def test_torchrun_ranks_read_the_feature_cache(synthetic_datasets, tmp_path: Path) -> None:
+    """With the features built, each rank reads its block's features from the cache: a scenario whose raw rows
+    moved without a re-ingest (its cache row still current) is forecast as before the move."""
+    db = ingest_into(tmp_path / "trc.duckdb", synthetic_datasets(flat=(11, 21)), features=True)
+    checkpoint = tiny_forecast_checkpoint(tmp_path / "tiny.ckpt", seed=4)
+    model = ["--checkpoint", str(checkpoint), "--batch-size", "4"]
+    single = runner.invoke(app, ["predict", "--db", str(db), "--run", "before", *model])
+    assert single.exit_code == 0, single.output
+    with Database(db).writer() as con:
+        moved = con.execute("select min(scenario_id) from scenarios").fetchall()[0][0]
+        con.execute("update object_states set position_x = position_x + 3.0 where scenario_id = ?", [moved])
+    result = _torchrun_predict(tmp_path, "--db", str(db), "--run", "ranks", *model)
+    assert result.returncode == 0, result.stderr[-3000:]
+    one, two = _rows(db, "before"), _rows(db, "ranks")
+    assert one.keys() == two.keys() and len({k[0] for k in one}) == 11
+    for key, (track, probability, x, y, _, _) in one.items():
+        other = two[key]
+        assert other[0] == track
+        np.testing.assert_allclose(np.array([probability, *x, *y]), np.array([other[1], *other[2], *other[3]]),
+                                   rtol=0, atol=1e-5)
+
+
 # holds the database as soon as the predict's staging folder appears: rank 0 then waits for it
 # (--lock-wait) while rank 1 waits for rank 0 in a collective, both inside torchrun's group
 LOCK_WHEN_STAGED = """
