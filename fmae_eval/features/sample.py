@@ -14,6 +14,8 @@ Any change of the layout (a key, a shape, a dtype, their order) needs a new FEAT
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,6 +45,7 @@ _NUMPY_DTYPES: dict[torch.dtype, np.dtype] = {
 }
 
 
+@functools.cache
 def tensor_layout(steps: tuple[int, int] = AV2_LAYOUT) -> tuple[TensorSpec, ...]:
     """The sample's tensors (``fmae_eval.models.batch``) for `steps` (history, future; a task's
     ``history_steps``, ``future_steps``), wider dtypes first, else in the contract's order."""
@@ -79,7 +82,7 @@ class FeatureFailure:
 def blob_size(num_agents: int, num_lanes: int, steps: tuple[int, int] = AV2_LAYOUT) -> int:
     """Bytes of the encoded tensors of a scenario with `num_agents` agents and `num_lanes` lanes (of `steps`)."""
     counts = {"agents": num_agents, "lanes": num_lanes}
-    return sum(counts[s.per] * int(np.prod(s.shape, dtype=np.int64)) * s.dtype.itemsize for s in tensor_layout(steps))
+    return sum(counts[s.per] * math.prod(s.shape) * s.dtype.itemsize for s in tensor_layout(steps))
 
 
 def encode_tensors(arrays: dict[str, np.ndarray]) -> bytes:
@@ -110,7 +113,7 @@ def decode_arrays(blob: memoryview | bytes | np.ndarray, num_agents: int, num_la
     offset = 0
     for spec in tensor_layout(steps):
         shape = (counts[spec.per], *spec.shape)
-        count = int(np.prod(shape, dtype=np.int64))
+        count = math.prod(shape)
         array = np.frombuffer(buffer, dtype=spec.dtype, count=count, offset=offset).reshape(shape)
         out[spec.key] = array.copy()
         offset += count * spec.dtype.itemsize
