@@ -371,3 +371,23 @@ def test_a_database_from_before_the_one_ground_truth_table_keeps_its_ground_trut
     for key, expected in metrics.items():
         assert again_metrics[key] == approx_rows(expected), key
     assert_consistent(old)
+
+
+def test_scoped_settings_are_restored_after_the_block_and_after_a_failure(tmp_path: Path) -> None:
+    """`scoped_settings` (ingest's bulk settings, the features build's): each setting as it was once the block
+    is left, normally or by an exception (which propagates unchanged)."""
+    from fmae_eval.database.transaction import scoped_settings
+
+    def current(con: duckdb.DuckDBPyConnection) -> tuple:
+        return con.execute("select current_setting('max_vacuum_tasks'), current_setting('checkpoint_threshold')"
+                           ).fetchall()[0]
+
+    with Database(tmp_path / "s.duckdb").writer() as con:
+        con.execute("set max_vacuum_tasks = 7")
+        before = current(con)
+        with scoped_settings(con, {"max_vacuum_tasks": "0", "checkpoint_threshold": "1KB"}):
+            assert current(con) != before and current(con)[0] == 0
+        assert current(con) == before
+        with pytest.raises(ZeroDivisionError), scoped_settings(con, {"max_vacuum_tasks": "0"}):
+            _ = 1 / 0
+        assert current(con) == before

@@ -1,7 +1,9 @@
-"""`transaction` and `registered`: the two context managers every writer uses."""
+"""`transaction` and `registered`: the two context managers every writer uses; `scoped_settings`: DuckDB settings
+for the length of a block (a bulk writer's)."""
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -43,3 +45,30 @@ def registered(con: duckdb.DuckDBPyConnection, **tables: pa.Table) -> Iterator[d
                 con.unregister(name)
             except duckdb.Error:
                 pass
+
+
+@contextmanager
+def scoped_settings(con: duckdb.DuckDBPyConnection, values: dict[str, str]) -> Iterator[duckdb.DuckDBPyConnection]:
+    """DuckDB's settings `values` (name: value) for the length of the block, then each restored to what it
+    was (the connection may go on to other work). On the way out of a failure a restore that fails too (a
+    database DuckDB invalidated refuses even this) is passed over: the failure is what the user must see."""
+    previous = {name: con.execute("select current_setting(?)", [name]).fetchall()[0][0] for name in values}
+
+    def restore() -> None:
+        for name, value in previous.items():
+            con.execute(f"set {name} = {_literal(value)}")
+
+    for name, value in values.items():
+        con.execute(f"set {name} = {_literal(value)}")
+    try:
+        yield con
+    except BaseException:
+        with contextlib.suppress(Exception):
+            restore()
+        raise
+    restore()
+
+
+def _literal(value: object) -> str:
+    """A SQL string literal of `value` (the names are fmae's; values such as --memory-limit are the user's)."""
+    return "'" + str(value).replace("'", "''") + "'"

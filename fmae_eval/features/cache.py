@@ -13,6 +13,7 @@ all, and a build stopped half way keeps the batches it committed.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 import duckdb
 import pyarrow as pa
 
-from fmae_eval.database.transaction import registered, transaction
+from fmae_eval.database.transaction import registered, scoped_settings, transaction
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.features import constants
 from fmae_eval.features.extract import extract_batch
@@ -35,6 +36,15 @@ _IDS = "_fmae_feature_build_ids"
 _ROWS = "_fmae_feature_rows"
 _ERRORS = "_fmae_feature_error_rows"
 DEFAULT_BATCH_SIZE = 256
+
+# DuckDB's checkpoints merge a table's small row groups (its vacuum), rewriting and recompressing (ZSTD) every
+# blob of the groups they merge. A batch's blobs (12 to 25 MiB) are about the 16 MiB checkpoint_threshold, so a
+# build checkpointed after nearly every batch, and each checkpoint rewrote the growing last row group and, now
+# and then, merged two older ones: the cost of a batch grew with the cache (docs/cluster.md, "The write of the
+# cache rows"). So the build's checkpoints merge nothing (each writes its new rows, once) but the last batch's:
+# the vacuum back, that one checkpoint merges the build's row groups once (DuckDB vacuums a table its checkpoint
+# writes, so it must be a batch's). A build stopped half way leaves its row groups to the next write's checkpoint.
+_WRITE_SETTINGS = {"max_vacuum_tasks": "0"}
 
 
 @dataclass(frozen=True)
@@ -126,6 +136,29 @@ def _write_batch(con: duckdb.DuckDBPyConnection, batch_ids: list[str], rows: pa.
         ) from exc
 
 
+@contextlib.contextmanager
+def batch_writer(con: duckdb.DuckDBPyConnection, spec: constants.FeatureTask,
+                 num_batches: int) -> Iterator[Callable[[list[str], pa.Table, list[FeatureFailure]], None]]:
+    """`write(batch_ids, rows, failures)` for each of a build's `num_batches` batches in turn: each batch in one
+    transaction (`_write_batch`); their checkpoints merge no row groups but the last batch's, an explicit one
+    (_WRITE_SETTINGS). The connection's settings are restored on the way out, however it is left."""
+    written = 0
+    with contextlib.ExitStack() as merging_off:
+        merging_off.enter_context(scoped_settings(con, _WRITE_SETTINGS))
+
+        def write(batch_ids: list[str], rows: pa.Table, failures: list[FeatureFailure]) -> None:
+            nonlocal written
+            written += 1
+            last = written == num_batches
+            if last:
+                merging_off.close()
+            _write_batch(con, batch_ids, rows, failures, spec)
+            if last:
+                con.execute("checkpoint")
+
+        yield write
+
+
 def build_features(
     con: duckdb.DuckDBPyConnection,
     scenario_ids: Sequence[str] | None = None,
@@ -162,13 +195,14 @@ def build_features(
     batches = [ids[start : start + config.batch_size] for start in range(0, len(ids), config.batch_size)]
     with stop_on_signals() as stop:
         try:
-            for batch, (rows, failures) in zip(batches, _extracted(con, batches, ranges, spec, config.engine)):
-                with signals_deferred():  # Ctrl-C never lands between a commit and its count
-                    _write_batch(con, batch, rows, failures, spec)
-                    summary.built += rows.num_rows
-                    summary.failures.extend(failures)
-                    if on_progress:
-                        on_progress(len(batch))
+            with batch_writer(con, spec, len(batches)) as write:
+                for batch, (rows, failures) in zip(batches, _extracted(con, batches, ranges, spec, config.engine)):
+                    with signals_deferred():  # Ctrl-C never lands between a commit and its count
+                        write(batch, rows, failures)
+                        summary.built += rows.num_rows
+                        summary.failures.extend(failures)
+                        if on_progress:
+                            on_progress(len(batch))
         except BaseException as exc:
             stopped = stopped_by(exc, stop)
             if stopped is None:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import duckdb
 
+from fmae_eval.database.transaction import scoped_settings
 from fmae_eval.defaults import INGEST_MEMORY_LIMIT
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import DatabaseWriteFailed, IngestFailure, record_failures
@@ -203,30 +204,8 @@ def _ingest_settings(con: duckdb.DuckDBPyConnection, config: IngestConfig) -> It
         # 311 -> 335 scenarios/s at 5,000 scenarios, same peak memory, smaller file)
         "checkpoint_threshold": config.checkpoint_threshold,
     }
-    previous = {
-        name: con.execute("select current_setting(?)", [name]).fetchall()[0][0] for name in settings
-    }
-
-    def restore() -> None:
-        for name, value in previous.items():
-            con.execute(f"set {name} = {_literal(value)}")
-
-    for name, value in settings.items():
-        con.execute(f"set {name} = {_literal(value)}")
-    try:
+    with scoped_settings(con, settings):  # restored afterwards, on a failure too
         yield
-    except BaseException:
-        # on the way out of a failure (a database DuckDB invalidated refuses even this): the
-        # failure is what the user must see
-        with contextlib.suppress(Exception):
-            restore()
-        raise
-    restore()
-
-
-def _literal(value: object) -> str:
-    """A SQL string literal of `value` (the names are fmae's; values such as --memory-limit are the user's)."""
-    return "'" + str(value).replace("'", "''") + "'"
 
 
 def _write_all(

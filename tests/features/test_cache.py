@@ -106,6 +106,32 @@ def test_second_build_skips_current_features_and_rebuild_does_not(db: Path) -> N
     assert (summary.built, summary.skipped_current) == (6, 0)
 
 
+def _row_groups(con, table: str = "scenario_features") -> int:
+    return con.execute(f"select count(distinct row_group_id) from pragma_storage_info('{table}')").fetchall()[0][0]
+
+
+def test_the_builds_checkpoints_merge_no_row_groups_but_the_last_which_merges_them_once(db: Path) -> None:
+    """DuckDB's checkpoints merge small row groups, rewriting every blob of them: a build whose checkpoints did
+    slowed as the cache grew (docs/cluster.md). Each batch's checkpoint (one per batch here, as a batch of 256
+    has) writes a row group of its own but the last batch's, which merges them; the connection's setting is
+    restored; a rebuild replaces the rows the same way."""
+    con = connect(db)
+    try:
+        con.execute("set checkpoint_threshold = '1KB'")  # a checkpoint at every commit
+        con.execute("set max_vacuum_tasks = 37")
+        seen: list[int] = []
+        for config in (FeatureBuildConfig(batch_size=2), FeatureBuildConfig(batch_size=2, rebuild=True)):
+            seen.clear()
+            summary = build_features(con, None, lambda n: seen.append(_row_groups(con)), config)
+            assert summary.built == 8
+            # a row group more with each batch but the last, whose checkpoint merges them
+            assert len(seen) == 4 and seen[1:3] == [seen[0] + 1, seen[0] + 2] and seen[3] < seen[2], seen
+            assert con.execute("select current_setting('max_vacuum_tasks')").fetchall() == [(37,)]
+        assert con.execute("select count(*), count(distinct scenario_id) from scenario_features").fetchall() == [(8, 8)]
+    finally:
+        con.close()
+
+
 def test_a_new_feature_version_invalidates_the_cache(db: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     _build(db)
     monkeypatch.setattr(constants, "FEATURE_VERSION", constants.FEATURE_VERSION + 1)

@@ -1,0 +1,246 @@
+"""The feature cache write as the cache grows: `python bench/feature_write_bench.py [--rows 20480] [--variants now ...]`.
+
+`fmae features build` writes each batch of cache rows in one transaction (`_write_batch`,
+fmae_eval/features/cache.py). This bench writes `--rows` rows into a fresh fmae database in batches of
+`--batch-size`, timing each batch (`time.process_time`, all of DuckDB's threads, and wall time), and prints
+the write's ms per scenario at several sizes of the table already there (the batches whose rows-before lie
+within a quarter of each size). The rows are real: a few synthetic scenarios are ingested and featurised
+once (their ~51 KiB blobs), then repeated under new scenario ids, so nothing but the write is timed.
+
+Each variant changes one thing, to measure the candidate causes apart:
+
+- `now`: the write as fmae does it (the code and schema of this checkout);
+- `keyed`: the same, the cache table recreated with `scenario_id` its primary key (an ART index), as
+  before migration 052;
+- `keyless`: the same, the cache table recreated without a key (what migration 052 made it);
+- `no-autocheckpoint`: the same, with DuckDB's checkpoint_threshold raised so no batch checkpoints (one
+  checkpoint at the end, timed too);
+- `checkpoint-apart`: as `no-autocheckpoint`, then an explicit `checkpoint` after every batch, timed apart
+  (the `checkpoint` column), so the transaction and the checkpoint are seen separately;
+- `insert-only`: only the insert of the rows (no delete of old rows, no feature_errors statements);
+- `keyed-checkpoint-apart`, `keyless-checkpoint-apart`: `keyed` and `keyless` with the checkpoints timed apart.
+
+`--before REV` also runs the variant `now` on the code of git revision REV (a worktree in a temporary
+folder), so the write before and after a change is timed in one run at the same load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as dt
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+SIZES = (512, 2048, 8192, 20000)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One way of writing the batches (see the module docstring)."""
+    primary_key: bool | None = None  # None: the table as the schema makes it; True / False: recreated with / without
+    autocheckpoint: bool = True
+    threshold: str | None = None  # DuckDB's checkpoint_threshold during the writes (None: its default, 16 MiB)
+    vacuum: bool = True  # False: max_vacuum_tasks 0 during the writes, restored for the final checkpoint
+    checkpoint_each_batch: bool = False
+    insert_only: bool = False
+
+
+VARIANTS = {
+    "now": Variant(),
+    "keyed": Variant(primary_key=True),
+    "keyless": Variant(primary_key=False),
+    "no-autocheckpoint": Variant(autocheckpoint=False),
+    "checkpoint-apart": Variant(autocheckpoint=False, checkpoint_each_batch=True),
+    "insert-only": Variant(insert_only=True),
+    "no-vacuum": Variant(vacuum=False),
+    "keyless-no-vacuum": Variant(primary_key=False, vacuum=False),
+    "threshold-256MB": Variant(threshold="256MB"),
+    "threshold-1GB": Variant(threshold="1GB"),
+    "keyed-checkpoint-apart": Variant(primary_key=True, autocheckpoint=False, checkpoint_each_batch=True),
+    "keyless-checkpoint-apart": Variant(primary_key=False, autocheckpoint=False, checkpoint_each_batch=True),
+}
+
+
+def template_rows(work: Path, num: int) -> Any:
+    """The cache rows of `num` synthetic scenarios, ingested and featurised once (real blobs)."""
+    from fmae_eval.api.steps import ingest
+    from fmae_eval.database.db import Database
+    from fmae_eval.features.cache import build_features
+    from fmae_eval.synth import write_synthetic_dataset
+
+    write_synthetic_dataset(work / "data", num, seed=3)
+    db = work / "template.duckdb"
+    ingest([work / "data"], db)
+    with Database(db).writer() as con:
+        build_features(con)
+        return con.sql("select * from scenario_features order by scenario_id").to_arrow_table()
+
+
+def batch_rows(template: Any, first: int, size: int) -> tuple[list[str], Any]:
+    """Rows `first .. first + size` of the growing cache: the template's rows in turn under new ids."""
+    import pyarrow as pa
+
+    ids = [f"bench-{i:09d}" for i in range(first, first + size)]
+    picks = pa.array([i % template.num_rows for i in range(first, first + size)], pa.int64())
+    rows = template.take(picks)
+    return ids, rows.set_column(rows.schema.get_field_index("scenario_id"), "scenario_id", pa.array(ids, pa.string()))
+
+
+def _recreate(con: Any, table: str, key: bool) -> None:
+    """`table` recreated (empty) with the same columns, scenario_id its primary key or no key."""
+    columns = con.execute("select column_name, data_type, is_nullable from information_schema.columns "
+                          "where table_name = ? order by ordinal_position", [table]).fetchall()
+    defined = ", ".join(f"{name} {kind}{'' if nullable == 'YES' else ' not null'}" for name, kind, nullable in columns)
+    con.execute(f"drop table {table}")
+    con.execute(f"create table {table} ({defined}{', primary key (scenario_id)' if key else ''})")
+
+
+def run_variant(work: Path, template: Any, variant: Variant, rows: int, batch_size: int) -> list[dict[str, float]]:
+    """Writes `rows` cache rows into a fresh database the `variant` way; one record per batch."""
+    from fmae_eval.database.db import Database
+    from fmae_eval.database.transaction import registered, transaction
+    from fmae_eval.features import cache, constants
+
+    spec = constants.feature_task("single-agent")
+    db = work / "bench.duckdb"
+    for stale in (db, Path(f"{db}.wal")):
+        stale.unlink(missing_ok=True)
+    records: list[dict[str, float]] = []
+    with Database(db).writer() as con:  # made and closed first, as a build opens a database made before
+        if variant.primary_key is not None:
+            _recreate(con, spec.table, variant.primary_key)
+    with Database(db).writer() as con:
+        if not variant.autocheckpoint:
+            con.execute("set checkpoint_threshold = '1TB'")
+        if variant.threshold:
+            con.execute(f"set checkpoint_threshold = '{variant.threshold}'")
+        vacuum_tasks = con.execute("select current_setting('max_vacuum_tasks')").fetchall()[0][0]
+        if not variant.vacuum:
+            con.execute("set max_vacuum_tasks = 0")
+        writes = contextlib.ExitStack()
+        if hasattr(cache, "batch_writer"):  # as `fmae features build` writes its batches
+            write = writes.enter_context(cache.batch_writer(con, spec, -(-rows // batch_size)))
+        else:  # the code before batch_writer (`--before`)
+            def write(ids: list[str], batch: Any, failures: list[Any]) -> None:
+                cache._write_batch(con, ids, batch, failures, spec)
+        for first in range(0, rows, batch_size):
+            ids, batch = batch_rows(template, first, min(batch_size, rows - first))
+            cpu, wall = time.process_time(), time.perf_counter()
+            if variant.insert_only:
+                columns = ", ".join(batch.column_names)
+                with registered(con, _fmae_bench_rows=batch), transaction(con):
+                    con.execute(f"insert into {spec.table} ({columns}) select {columns} from _fmae_bench_rows")
+            else:
+                write(ids, batch, [])
+            record = {"before": first, "rows": len(ids), "cpu": time.process_time() - cpu,
+                      "wall": time.perf_counter() - wall, "checkpoint_cpu": 0.0, "checkpoint_wall": 0.0}
+            if variant.checkpoint_each_batch:
+                cpu, wall = time.process_time(), time.perf_counter()
+                con.execute("checkpoint")
+                record["checkpoint_cpu"], record["checkpoint_wall"] = time.process_time() - cpu, time.perf_counter() - wall
+            records.append(record)
+        writes.close()
+        cpu, wall = time.process_time(), time.perf_counter()
+        con.execute(f"set max_vacuum_tasks = {vacuum_tasks}")
+        con.execute("checkpoint")
+        records.append({"before": rows, "rows": 0, "cpu": 0.0, "wall": 0.0,
+                        "checkpoint_cpu": time.process_time() - cpu, "checkpoint_wall": time.perf_counter() - wall})
+        stored = con.execute(f"select count(*), count(distinct scenario_id) from {spec.table}").fetchall()[0]
+        row_groups = con.execute(f"select count(distinct row_group_id) from pragma_storage_info('{spec.table}')"
+                                 ).fetchall()[0][0]
+    if stored != (rows, rows):
+        raise SystemExit(f"the bench's table holds {stored[0]} rows, {stored[1]} scenarios; expected {rows}")
+    size_mb = db.stat().st_size / 2**20
+    print(f"  file {size_mb:.0f} MiB, the table in {row_groups} row groups", file=sys.stderr)
+    db.unlink()
+    return records
+
+
+def summarise(records: list[dict[str, float]], sizes: tuple[int, ...]) -> dict[str, dict[str, float]]:
+    """ms per scenario (CPU, wall, and the checkpoint apart) of the batches near each size of the table."""
+    batches = [r for r in records if r["rows"]]
+    out: dict[str, dict[str, float]] = {}
+    for size in sizes:
+        near = [r for r in batches if abs(r["before"] - size) <= size / 4] or \
+               [min(batches, key=lambda r: abs(r["before"] - size))]
+        if min(abs(r["before"] - size) for r in near) > size / 4:
+            continue
+        scenarios = sum(r["rows"] for r in near)
+        out[str(size)] = {key: 1000 * sum(r[key] for r in near) / scenarios
+                          for key in ("cpu", "wall", "checkpoint_cpu", "checkpoint_wall")}
+    final = records[-1]
+    rows = sum(r["rows"] for r in records)
+    out["whole"] = {key: 1000 * sum(r[key] + r[f"checkpoint_{key}"] for r in records) / rows for key in ("cpu", "wall")}
+    out["final checkpoint s"] = {"cpu": final["checkpoint_cpu"], "wall": final["checkpoint_wall"]}
+    return out
+
+
+def _before_worktree(rev: str, folder: Path) -> Path:
+    """A detached worktree of `rev` in `folder` (removed by the caller's temporary folder)."""
+    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(folder), rev],
+                   check=True, capture_output=True)
+    return folder
+
+
+def main() -> None:
+    """Runs the variants and prints one markdown table per measure on stdout."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rows", type=int, default=20480, help="cache rows written in all")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--templates", type=int, default=32, help="synthetic scenarios featurised for the blobs")
+    parser.add_argument("--variants", nargs="+", default=["now"], choices=sorted(VARIANTS))
+    parser.add_argument("--before", metavar="REV", help="also time `now` on the code of git revision REV")
+    parser.add_argument("--json", action="store_true", help="one JSON object of the summaries instead (used by --before)")
+    parser.add_argument("--code", type=Path, default=REPO, help="the checkout whose fmae_eval is timed (used by --before)")
+    args = parser.parse_args()
+    sys.path.insert(0, str(args.code))
+    sizes = tuple(s for s in SIZES if s < args.rows) or (args.rows // 2,)
+    summaries: dict[str, dict[str, dict[str, float]]] = {}
+    with tempfile.TemporaryDirectory(prefix="fmae-feature-write-bench-") as folder:
+        work = Path(folder)
+        template = template_rows(work, args.templates)
+        if args.before:
+            tree = _before_worktree(args.before, work / "before")
+            try:
+                command = [sys.executable, str(Path(__file__).resolve()), "--rows", str(args.rows),
+                           "--batch-size", str(args.batch_size), "--templates", str(args.templates), "--json", "--code", str(tree)]
+                print(f"now, at {args.before}", file=sys.stderr)
+                done = subprocess.run(command, check=True, capture_output=True, text=True,
+                                      env={**os.environ, "PYTHONPATH": str(tree)})
+                summaries[f"now at {args.before}"] = json.loads(done.stdout)["now"]
+            finally:
+                subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False)
+        for name in args.variants:
+            print(f"{name} ({dt.datetime.now():%H:%M:%S})", file=sys.stderr)
+            summaries[name] = summarise(run_variant(work, template, VARIANTS[name], args.rows, args.batch_size), sizes)
+    if args.json:
+        print(json.dumps(summaries))
+        return
+    shown = [str(s) for s in sizes]
+    print(f"ms a scenario of the write, batches of {args.batch_size}, at N rows already in the table "
+          f"(mean over the batches within N/4); {os.getloadavg()[0]:.1f} load at the end")
+    for key, what in (("cpu", "CPU"), ("wall", "wall"), ("checkpoint_cpu", "explicit checkpoint CPU")):
+        if key.startswith("checkpoint") and not any(s[n][key] for s in summaries.values() for n in shown if n in s):
+            continue
+        print(f"\n| variant: {what} ms / scenario | " + " | ".join(shown)
+              + " | last / first | final checkpoint CPU s | all rows, checkpoints included |")
+        print("| --- | " + " | ".join("---:" for _ in shown) + " | ---: | ---: | ---: |")
+        for name, summary in summaries.items():
+            values = [summary[n][key] for n in shown if n in summary]
+            ratio = values[-1] / values[0] if values and values[0] else float("nan")
+            print(f"| {name} | " + " | ".join(f"{v:.2f}" for v in values)
+                  + f" | {ratio:.2f}x | {summary['final checkpoint s']['cpu']:.2f} | "
+                  + (f"{summary['whole'][key]:.2f} |" if key in summary["whole"] else "- |"))
+
+
+if __name__ == "__main__":
+    main()
