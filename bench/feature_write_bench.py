@@ -1,27 +1,33 @@
 """The feature cache write as the cache grows: `python bench/feature_write_bench.py [--rows 20480] [--variants now ...]`.
 
 `fmae features build` writes each batch of cache rows in one transaction (`_write_batch`,
-fmae_eval/features/cache.py). This bench writes `--rows` rows into a fresh fmae database in batches of
-`--batch-size`, timing each batch (`time.process_time`, all of DuckDB's threads, and wall time), and prints
-the write's ms per scenario at several sizes of the table already there (the batches whose rows-before lie
-within a quarter of each size). The rows are real: a few synthetic scenarios are ingested and featurised
-once (their ~51 KiB blobs), then repeated under new scenario ids, so nothing but the write is timed.
+fmae_eval/features/cache.py), through `batch_writer`. This bench writes `--rows` rows into a fresh fmae
+database (made and closed first, as a build opens a database made before) in batches of `--batch-size`,
+timing each batch (`time.process_time`, all of DuckDB's threads, and wall time, the checkpoints a commit
+triggers included), and prints the write's ms per scenario at several sizes of the table already there (the
+batches whose rows-before lie within a quarter of each size) and over all the rows, the final checkpoint
+included. The rows are real: a few synthetic scenarios are ingested and featurised once (their blobs, about
+96 KiB each for these synthetic scenes), then repeated under new scenario ids, so nothing but the write is timed.
 
-Each variant changes one thing, to measure the candidate causes apart:
+The variants, each changing one thing, to measure the candidate causes apart:
 
-- `now`: the write as fmae does it (the code and schema of this checkout);
-- `keyed`: the same, the cache table recreated with `scenario_id` its primary key (an ART index), as
-  before migration 052;
-- `keyless`: the same, the cache table recreated without a key (what migration 052 made it);
-- `no-autocheckpoint`: the same, with DuckDB's checkpoint_threshold raised so no batch checkpoints (one
-  checkpoint at the end, timed too);
-- `checkpoint-apart`: as `no-autocheckpoint`, then an explicit `checkpoint` after every batch, timed apart
-  (the `checkpoint` column), so the transaction and the checkpoint are seen separately;
-- `insert-only`: only the insert of the rows (no delete of old rows, no feature_errors statements);
-- `keyed-checkpoint-apart`, `keyless-checkpoint-apart`: `keyed` and `keyless` with the checkpoints timed apart.
+- `now`: the write as `fmae features build` does it in this checkout (`batch_writer`);
+- `plain`: each batch by `_write_batch` alone under DuckDB's defaults: the write before `batch_writer`;
+- `plain-keyless`: `plain`, the cache table recreated without its primary key (no ART index);
+- `plain-insert-only`: only the insert of the rows (no delete of old rows, no feature_errors statements);
+- `plain-checkpoint-apart`: `plain` with checkpoint_threshold raised so no commit checkpoints, then an
+  explicit `checkpoint` after every batch, timed apart (its own table);
+- `plain-no-vacuum`: `plain` with DuckDB's max_vacuum_tasks 0 (no merging of row groups) during the writes,
+  restored for the final checkpoint;
+- `plain-threshold-256MB`, `plain-threshold-1GB`: `plain` with that checkpoint_threshold (fewer checkpoints, bigger
+  row groups).
+
+`--builds 1024 5120 20480` times whole writes of those sizes instead, each into a fresh database, and prints
+their ms a scenario and the marginal cost between the sizes (as `bench/ray_bench.py` reads a build).
 
 `--before REV` also runs the variant `now` on the code of git revision REV (a worktree in a temporary
-folder), so the write before and after a change is timed in one run at the same load.
+folder; REV's `_write_batch` where it has no `batch_writer`), so the write before and after a change is
+timed in one run at the same load.
 """
 
 from __future__ import annotations
@@ -46,27 +52,23 @@ SIZES = (512, 2048, 8192, 20000)
 @dataclass(frozen=True)
 class Variant:
     """One way of writing the batches (see the module docstring)."""
+    writer: bool = True  # through the build's batch_writer; False: `_write_batch` alone, DuckDB's defaults
     primary_key: bool | None = None  # None: the table as the schema makes it; True / False: recreated with / without
-    autocheckpoint: bool = True
     threshold: str | None = None  # DuckDB's checkpoint_threshold during the writes (None: its default, 16 MiB)
     vacuum: bool = True  # False: max_vacuum_tasks 0 during the writes, restored for the final checkpoint
-    checkpoint_each_batch: bool = False
+    checkpoint_each_batch: bool = False  # no checkpoint at commits, an explicit one after each batch, timed apart
     insert_only: bool = False
 
 
 VARIANTS = {
     "now": Variant(),
-    "keyed": Variant(primary_key=True),
-    "keyless": Variant(primary_key=False),
-    "no-autocheckpoint": Variant(autocheckpoint=False),
-    "checkpoint-apart": Variant(autocheckpoint=False, checkpoint_each_batch=True),
-    "insert-only": Variant(insert_only=True),
-    "no-vacuum": Variant(vacuum=False),
-    "keyless-no-vacuum": Variant(primary_key=False, vacuum=False),
-    "threshold-256MB": Variant(threshold="256MB"),
-    "threshold-1GB": Variant(threshold="1GB"),
-    "keyed-checkpoint-apart": Variant(primary_key=True, autocheckpoint=False, checkpoint_each_batch=True),
-    "keyless-checkpoint-apart": Variant(primary_key=False, autocheckpoint=False, checkpoint_each_batch=True),
+    "plain": Variant(writer=False),
+    "plain-keyless": Variant(writer=False, primary_key=False),
+    "plain-insert-only": Variant(writer=False, insert_only=True),
+    "plain-checkpoint-apart": Variant(writer=False, threshold="1TB", checkpoint_each_batch=True),
+    "plain-no-vacuum": Variant(writer=False, vacuum=False),
+    "plain-threshold-256MB": Variant(writer=False, threshold="256MB"),
+    "plain-threshold-1GB": Variant(writer=False, threshold="1GB"),
 }
 
 
@@ -119,17 +121,15 @@ def run_variant(work: Path, template: Any, variant: Variant, rows: int, batch_si
         if variant.primary_key is not None:
             _recreate(con, spec.table, variant.primary_key)
     with Database(db).writer() as con:
-        if not variant.autocheckpoint:
-            con.execute("set checkpoint_threshold = '1TB'")
         if variant.threshold:
             con.execute(f"set checkpoint_threshold = '{variant.threshold}'")
         vacuum_tasks = con.execute("select current_setting('max_vacuum_tasks')").fetchall()[0][0]
         if not variant.vacuum:
             con.execute("set max_vacuum_tasks = 0")
         writes = contextlib.ExitStack()
-        if hasattr(cache, "batch_writer"):  # as `fmae features build` writes its batches
-            write = writes.enter_context(cache.batch_writer(con, spec, -(-rows // batch_size)))
-        else:  # the code before batch_writer (`--before`)
+        if variant.writer and hasattr(cache, "batch_writer"):  # as `fmae features build` writes its batches
+            write = writes.enter_context(cache.batch_writer(con, spec))
+        else:  # the write before batch_writer (`plain`, or `--before` an older revision)
             def write(ids: list[str], batch: Any, failures: list[Any]) -> None:
                 cache._write_batch(con, ids, batch, failures, spec)
         for first in range(0, rows, batch_size):
@@ -148,8 +148,8 @@ def run_variant(work: Path, template: Any, variant: Variant, rows: int, batch_si
                 con.execute("checkpoint")
                 record["checkpoint_cpu"], record["checkpoint_wall"] = time.process_time() - cpu, time.perf_counter() - wall
             records.append(record)
-        writes.close()
         cpu, wall = time.process_time(), time.perf_counter()
+        writes.close()  # batch_writer's own checkpoint
         con.execute(f"set max_vacuum_tasks = {vacuum_tasks}")
         con.execute("checkpoint")
         records.append({"before": rows, "rows": 0, "cpu": 0.0, "wall": 0.0,
@@ -184,6 +184,26 @@ def summarise(records: list[dict[str, float]], sizes: tuple[int, ...]) -> dict[s
     return out
 
 
+def whole(records: list[dict[str, float]]) -> dict[str, float]:
+    """Seconds of CPU and wall of a whole write (its batches and checkpoints, the final one included)."""
+    return {key: sum(r[key] + r[f"checkpoint_{key}"] for r in records) for key in ("cpu", "wall")}
+
+
+def print_builds(summaries: dict[str, dict[str, dict[str, float]]], sizes: list[int], batch_size: int) -> None:
+    """One markdown table: per variant and size, ms a scenario of the whole write, then the marginal costs."""
+    print(f"whole writes into a fresh database, batches of {batch_size}, checkpoints included; "
+          f"{os.getloadavg()[0]:.1f} load at the end")
+    print("\n| variant | " + " | ".join(f"{n} rows: CPU / wall ms a scenario" for n in sizes)
+          + " | marginal CPU ms a scenario | marginal growth |")
+    print("| --- | " + " | ".join("---:" for _ in sizes) + " | --- | ---: |")
+    for name, summary in summaries.items():
+        cells = [f"{1000 * summary[str(n)]['cpu'] / n:.2f} / {1000 * summary[str(n)]['wall'] / n:.2f}" for n in sizes]
+        marginal = [1000 * (summary[str(b)]["cpu"] - summary[str(a)]["cpu"]) / (b - a) for a, b in zip(sizes, sizes[1:])]
+        growth = f"{marginal[-1] / marginal[0]:.2f}x" if len(marginal) > 1 and marginal[0] else "-"
+        print(f"| {name} | " + " | ".join(cells) + " | " + ", then ".join(f"{m:.2f}" for m in marginal)
+              + f" | {growth} |")
+
+
 def _before_worktree(rev: str, folder: Path) -> Path:
     """A detached worktree of `rev` in `folder` (removed by the caller's temporary folder)."""
     subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(folder), rev],
@@ -199,6 +219,9 @@ def main() -> None:
     parser.add_argument("--templates", type=int, default=32, help="synthetic scenarios featurised for the blobs")
     parser.add_argument("--variants", nargs="+", default=["now"], choices=sorted(VARIANTS))
     parser.add_argument("--before", metavar="REV", help="also time `now` on the code of git revision REV")
+    parser.add_argument("--builds", type=int, nargs="+", metavar="N",
+                        help="instead: whole writes of N rows each into a fresh database (checkpoints included), "
+                             "their ms a scenario and the marginal cost between sizes")
     parser.add_argument("--json", action="store_true", help="one JSON object of the summaries instead (used by --before)")
     parser.add_argument("--code", type=Path, default=REPO, help="the checkout whose fmae_eval is timed (used by --before)")
     args = parser.parse_args()
@@ -213,6 +236,8 @@ def main() -> None:
             try:
                 command = [sys.executable, str(Path(__file__).resolve()), "--rows", str(args.rows),
                            "--batch-size", str(args.batch_size), "--templates", str(args.templates), "--json", "--code", str(tree)]
+                if args.builds:
+                    command += ["--builds", *map(str, args.builds)]
                 print(f"now, at {args.before}", file=sys.stderr)
                 done = subprocess.run(command, check=True, capture_output=True, text=True,
                                       env={**os.environ, "PYTHONPATH": str(tree)})
@@ -221,9 +246,17 @@ def main() -> None:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False)
         for name in args.variants:
             print(f"{name} ({dt.datetime.now():%H:%M:%S})", file=sys.stderr)
-            summaries[name] = summarise(run_variant(work, template, VARIANTS[name], args.rows, args.batch_size), sizes)
+            if args.builds:
+                summaries[name] = {str(n): whole(run_variant(work, template, VARIANTS[name], n, args.batch_size))
+                                   for n in args.builds}
+            else:
+                summaries[name] = summarise(run_variant(work, template, VARIANTS[name], args.rows, args.batch_size),
+                                            sizes)
     if args.json:
         print(json.dumps(summaries))
+        return
+    if args.builds:
+        print_builds(summaries, args.builds, args.batch_size)
         return
     shown = [str(s) for s in sizes]
     print(f"ms a scenario of the write, batches of {args.batch_size}, at N rows already in the table "

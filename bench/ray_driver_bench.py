@@ -9,7 +9,7 @@ on N synthetic scenarios read once, each way of doing it on the same rows:
   the inserts, the ground truth fragment) and now (`read_to_parts`' parts loaded by `write_staged`: the inserts
   alone); the tasks' own work (`read_to_parts`) is timed apart, as what spreads over a cluster;
 - features build, before (`fetch_batch`'s SQL, the computed features received and encoded here) and now
-  (`raw_batch`'s scans, the encoded rows received), the write of the cache rows (the same code both ways) apart.
+  (`raw_batch`'s scans, the encoded rows received), the write of the cache rows (the same code both ways: `batch_writer`, as a build writes) apart.
 
 Each Ray transfer is stood in for by a pickle (protocol 5, buffers out of band) and a copy, as the object store
 does. Prints one markdown table (ms of CPU per scenario).
@@ -53,7 +53,7 @@ def main() -> None:
     """Runs the bench and prints its table (markdown) on stdout."""
     from fmae_eval.database.db import Database
     from fmae_eval.features import constants
-    from fmae_eval.features.cache import _write_batch
+    from fmae_eval.features.cache import batch_writer
     from fmae_eval.features.extract import compute_batch, fetch_batch, resolve_failures
     from fmae_eval.features.fetch import storage_ranges
     from fmae_eval.features.remote import feature_rows, featurise, raw_batch
@@ -112,11 +112,12 @@ def main() -> None:
                 ids = [r[0] for r in con.execute("select scenario_id from scenarios").fetchall()]
                 ranges = storage_ranges(con)
                 ids = ranges.storage_order(ids)
-                for start in range(0, len(ids), args.batch_size):
-                    batch = ids[start : start + args.batch_size]
-                    rows, failures = featurised(con, batch, ranges, name)
-                    clock(f"features: the driver's write of the cache rows {name}",
-                          lambda b=batch, r=rows, f=failures: _write_batch(con, b, r, f, spec))
+                with batch_writer(con, spec) as write:  # as `fmae features build` writes its batches
+                    for start in range(0, len(ids), args.batch_size):
+                        batch = ids[start : start + args.batch_size]
+                        rows, failures = featurised(con, batch, ranges, name)
+                        clock(f"features: the driver's write of the cache rows {name}",
+                              lambda b=batch, r=rows, f=failures, w=write: w(b, r, f))
     print(f"| what ({args.num} synthetic scenarios, batches of {args.batch_size}) | CPU ms / scenario |")
     print("| --- | ---: |")
     for label, seconds in clock.seconds.items():

@@ -37,14 +37,15 @@ _ROWS = "_fmae_feature_rows"
 _ERRORS = "_fmae_feature_error_rows"
 DEFAULT_BATCH_SIZE = 256
 
-# DuckDB's checkpoints merge a table's small row groups (its vacuum), rewriting and recompressing (ZSTD) every
-# blob of the groups they merge. A batch's blobs (12 to 25 MiB) are about the 16 MiB checkpoint_threshold, so a
-# build checkpointed after nearly every batch, and each checkpoint rewrote the growing last row group and, now
-# and then, merged two older ones: the cost of a batch grew with the cache (docs/cluster.md, "The write of the
-# cache rows"). So the build's checkpoints merge nothing (each writes its new rows, once) but the last batch's:
-# the vacuum back, that one checkpoint merges the build's row groups once (DuckDB vacuums a table its checkpoint
-# writes, so it must be a batch's). A build stopped half way leaves its row groups to the next write's checkpoint.
-_WRITE_SETTINGS = {"max_vacuum_tasks": "0"}
+# DuckDB's checkpoint rewrites (and recompresses: ZSTD, for blobs this long) the last row group of a table it
+# appended to, whole, and merges small row groups (its vacuum), rewriting every blob of those too. Under the
+# default checkpoint_threshold (16 MiB) a build checkpointed about every batch (a batch's blobs are 12 to 25
+# MiB), so each batch rewrote more of the blobs written before it and the write slowed as the cache grew
+# (docs/cluster.md, "The write of the cache rows"). With a checkpoint per ~10,000 scenarios a blob is written
+# to the WAL once and compressed once at the build's few checkpoints; the last, explicit, ends the build.
+# The WAL and the rows not yet checkpointed (in DuckDB's buffer pool, spilled when over its memory limit)
+# reach that size.
+_WRITE_SETTINGS = {"checkpoint_threshold": "1GB"}
 
 
 @dataclass(frozen=True)
@@ -137,26 +138,15 @@ def _write_batch(con: duckdb.DuckDBPyConnection, batch_ids: list[str], rows: pa.
 
 
 @contextlib.contextmanager
-def batch_writer(con: duckdb.DuckDBPyConnection, spec: constants.FeatureTask,
-                 num_batches: int) -> Iterator[Callable[[list[str], pa.Table, list[FeatureFailure]], None]]:
-    """`write(batch_ids, rows, failures)` for each of a build's `num_batches` batches in turn: each batch in one
-    transaction (`_write_batch`); their checkpoints merge no row groups but the last batch's, an explicit one
-    (_WRITE_SETTINGS). The connection's settings are restored on the way out, however it is left."""
-    written = 0
-    with contextlib.ExitStack() as merging_off:
-        merging_off.enter_context(scoped_settings(con, _WRITE_SETTINGS))
-
-        def write(batch_ids: list[str], rows: pa.Table, failures: list[FeatureFailure]) -> None:
-            nonlocal written
-            written += 1
-            last = written == num_batches
-            if last:
-                merging_off.close()
-            _write_batch(con, batch_ids, rows, failures, spec)
-            if last:
-                con.execute("checkpoint")
-
-        yield write
+def batch_writer(con: duckdb.DuckDBPyConnection,
+                 spec: constants.FeatureTask) -> Iterator[Callable[[list[str], pa.Table, list[FeatureFailure]], None]]:
+    """`write(batch_ids, rows, failures)` for each batch of a build in turn, each in one transaction
+    (`_write_batch`), under the build's DuckDB settings (_WRITE_SETTINGS: few checkpoints), then one checkpoint.
+    The connection's settings are restored however the block is left; a block left by an exception skips the
+    checkpoint (what its batches committed is in the WAL, checkpointed by the next commit or close)."""
+    with scoped_settings(con, _WRITE_SETTINGS):
+        yield lambda batch_ids, rows, failures: _write_batch(con, batch_ids, rows, failures, spec)
+    con.execute("checkpoint")
 
 
 def build_features(
@@ -195,7 +185,7 @@ def build_features(
     batches = [ids[start : start + config.batch_size] for start in range(0, len(ids), config.batch_size)]
     with stop_on_signals() as stop:
         try:
-            with batch_writer(con, spec, len(batches)) as write:
+            with batch_writer(con, spec) as write:
                 for batch, (rows, failures) in zip(batches, _extracted(con, batches, ranges, spec, config.engine)):
                     with signals_deferred():  # Ctrl-C never lands between a commit and its count
                         write(batch, rows, failures)

@@ -106,27 +106,25 @@ def test_second_build_skips_current_features_and_rebuild_does_not(db: Path) -> N
     assert (summary.built, summary.skipped_current) == (6, 0)
 
 
-def _row_groups(con, table: str = "scenario_features") -> int:
-    return con.execute(f"select count(distinct row_group_id) from pragma_storage_info('{table}')").fetchall()[0][0]
-
-
-def test_the_builds_checkpoints_merge_no_row_groups_but_the_last_which_merges_them_once(db: Path) -> None:
-    """DuckDB's checkpoints merge small row groups, rewriting every blob of them: a build whose checkpoints did
-    slowed as the cache grew (docs/cluster.md). Each batch's checkpoint (one per batch here, as a batch of 256
-    has) writes a row group of its own but the last batch's, which merges them; the connection's setting is
-    restored; a rebuild replaces the rows the same way."""
+def test_the_builds_batches_do_not_checkpoint_and_the_build_ends_with_one(db: Path) -> None:
+    """A checkpoint rewrites blobs written before it (DuckDB rewrites the row group it appended to and merges
+    small ones), so a build checkpointing after every batch slowed as the cache grew (docs/cluster.md). Under a
+    threshold a batch passes (as 256 scenarios pass the default 16 MiB) the build's commits still leave their
+    rows in the WAL, the build ends with one checkpoint, and the connection's setting is restored."""
+    wal = Path(f"{db}.wal")
     con = connect(db)
     try:
-        con.execute("set checkpoint_threshold = '1KB'")  # a checkpoint at every commit
-        con.execute("set max_vacuum_tasks = 37")
-        seen: list[int] = []
+        con.execute("set checkpoint_threshold = '1KB'")
+        threshold = con.execute("select current_setting('checkpoint_threshold')").fetchall()
+        sizes: list[int] = []
         for config in (FeatureBuildConfig(batch_size=2), FeatureBuildConfig(batch_size=2, rebuild=True)):
-            seen.clear()
-            summary = build_features(con, None, lambda n: seen.append(_row_groups(con)), config)
+            sizes.clear()
+            summary = build_features(con, None, lambda n: sizes.append(wal.stat().st_size if wal.exists() else 0),
+                                     config)
             assert summary.built == 8
-            # a row group more with each batch but the last, whose checkpoint merges them
-            assert len(seen) == 4 and seen[1:3] == [seen[0] + 1, seen[0] + 2] and seen[3] < seen[2], seen
-            assert con.execute("select current_setting('max_vacuum_tasks')").fetchall() == [(37,)]
+            assert len(sizes) == 4 and sizes[0] > 0 and sizes == sorted(set(sizes)), sizes  # the WAL grows
+            assert not wal.exists() or wal.stat().st_size == 0  # checkpointed at the end
+            assert con.execute("select current_setting('checkpoint_threshold')").fetchall() == threshold
         assert con.execute("select count(*), count(distinct scenario_id) from scenario_features").fetchall() == [(8, 8)]
     finally:
         con.close()

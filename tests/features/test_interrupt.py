@@ -49,8 +49,8 @@ def test_ctrl_c_on_a_commit_keeps_that_batch_and_stops(synth_db: Path, tmp_path:
     assert str(stopped.value).startswith("interrupted (Ctrl-C): the features of 3 scenarios")
     assert con.execute("select count(*) from scenario_features").fetchall() == [(3,)]
     assert con.execute("select count(*) from feature_errors").fetchall() == [(0,)]
-    # the build's DuckDB settings (no merging of row groups during its checkpoints) are restored
-    assert con.execute("select current_setting('max_vacuum_tasks')").fetchall() == [(100,)]
+    # the build's DuckDB settings (few checkpoints) are restored
+    assert con.execute("select current_setting('checkpoint_threshold')").fetchall() == [("16.0 MiB",)]
     con.close()
     assert_consistent(db)
     con = connect(db)
