@@ -37,6 +37,7 @@ import contextlib
 import datetime as dt
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -241,6 +242,7 @@ def main() -> None:
                 print(f"now, at {args.before}", file=sys.stderr)
                 done = subprocess.run(command, check=True, capture_output=True, text=True,
                                       env={**os.environ, "PYTHONPATH": str(tree)})
+                print(done.stderr.strip().splitlines()[-1], file=sys.stderr)
                 summaries[f"now at {args.before}"] = json.loads(done.stdout)["now"]
             finally:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False)
@@ -252,6 +254,8 @@ def main() -> None:
             else:
                 summaries[name] = summarise(run_variant(work, template, VARIANTS[name], args.rows, args.batch_size),
                                             sizes)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10
+    print(f"peak resident memory of this process: {peak:.0f} MiB ({', '.join(args.variants)})", file=sys.stderr)
     if args.json:
         print(json.dumps(summaries))
         return
