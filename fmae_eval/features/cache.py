@@ -13,6 +13,7 @@ all, and a build stopped half way keeps the batches it committed.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 import duckdb
 import pyarrow as pa
 
-from fmae_eval.database.transaction import registered, transaction
+from fmae_eval.database.transaction import registered, scoped_settings, transaction
 from fmae_eval.errors import FmaeError, first_line
 from fmae_eval.features import constants
 from fmae_eval.features.extract import extract_batch
@@ -35,6 +36,16 @@ _IDS = "_fmae_feature_build_ids"
 _ROWS = "_fmae_feature_rows"
 _ERRORS = "_fmae_feature_error_rows"
 DEFAULT_BATCH_SIZE = 256
+
+# DuckDB's checkpoint rewrites (and recompresses: ZSTD, for blobs this long) the last row group of a table it
+# appended to, whole, and merges small row groups (its vacuum), rewriting every blob of those too. Under the
+# default checkpoint_threshold (16 MiB) a build checkpointed about every batch (a batch's blobs are 12 to 25
+# MiB), so each batch rewrote more of the blobs written before it and the write slowed as the cache grew
+# (docs/cluster.md, "The write of the cache rows"). With a checkpoint per ~10,000 scenarios a blob is written
+# to the WAL once and compressed once at the build's few checkpoints; the last, explicit, ends the build.
+# The WAL and the rows not yet checkpointed (in DuckDB's buffer pool, spilled when over its memory limit)
+# reach that size.
+_WRITE_SETTINGS = {"checkpoint_threshold": "1GB"}
 
 
 @dataclass(frozen=True)
@@ -126,6 +137,18 @@ def _write_batch(con: duckdb.DuckDBPyConnection, batch_ids: list[str], rows: pa.
         ) from exc
 
 
+@contextlib.contextmanager
+def batch_writer(con: duckdb.DuckDBPyConnection,
+                 spec: constants.FeatureTask) -> Iterator[Callable[[list[str], pa.Table, list[FeatureFailure]], None]]:
+    """`write(batch_ids, rows, failures)` for each batch of a build in turn, each in one transaction
+    (`_write_batch`), under the build's DuckDB settings (_WRITE_SETTINGS: few checkpoints), then one checkpoint.
+    The connection's settings are restored however the block is left; a block left by an exception skips the
+    checkpoint (what its batches committed is in the WAL, checkpointed by the next commit or close)."""
+    with scoped_settings(con, _WRITE_SETTINGS):
+        yield lambda batch_ids, rows, failures: _write_batch(con, batch_ids, rows, failures, spec)
+    con.execute("checkpoint")
+
+
 def build_features(
     con: duckdb.DuckDBPyConnection,
     scenario_ids: Sequence[str] | None = None,
@@ -162,13 +185,14 @@ def build_features(
     batches = [ids[start : start + config.batch_size] for start in range(0, len(ids), config.batch_size)]
     with stop_on_signals() as stop:
         try:
-            for batch, (rows, failures) in zip(batches, _extracted(con, batches, ranges, spec, config.engine)):
-                with signals_deferred():  # Ctrl-C never lands between a commit and its count
-                    _write_batch(con, batch, rows, failures, spec)
-                    summary.built += rows.num_rows
-                    summary.failures.extend(failures)
-                    if on_progress:
-                        on_progress(len(batch))
+            with batch_writer(con, spec) as write:
+                for batch, (rows, failures) in zip(batches, _extracted(con, batches, ranges, spec, config.engine)):
+                    with signals_deferred():  # Ctrl-C never lands between a commit and its count
+                        write(batch, rows, failures)
+                        summary.built += rows.num_rows
+                        summary.failures.extend(failures)
+                        if on_progress:
+                            on_progress(len(batch))
         except BaseException as exc:
             stopped = stopped_by(exc, stop)
             if stopped is None:

@@ -106,6 +106,30 @@ def test_second_build_skips_current_features_and_rebuild_does_not(db: Path) -> N
     assert (summary.built, summary.skipped_current) == (6, 0)
 
 
+def test_the_builds_batches_do_not_checkpoint_and_the_build_ends_with_one(db: Path) -> None:
+    """A checkpoint rewrites blobs written before it (DuckDB rewrites the row group it appended to and merges
+    small ones), so a build checkpointing after every batch slowed as the cache grew (docs/cluster.md). Under a
+    threshold a batch passes (as 256 scenarios pass the default 16 MiB) the build's commits still leave their
+    rows in the WAL, the build ends with one checkpoint, and the connection's setting is restored."""
+    wal = Path(f"{db}.wal")
+    con = connect(db)
+    try:
+        con.execute("set checkpoint_threshold = '1KB'")
+        threshold = con.execute("select current_setting('checkpoint_threshold')").fetchall()
+        sizes: list[int] = []
+        for config in (FeatureBuildConfig(batch_size=2), FeatureBuildConfig(batch_size=2, rebuild=True)):
+            sizes.clear()
+            summary = build_features(con, None, lambda n: sizes.append(wal.stat().st_size if wal.exists() else 0),
+                                     config)
+            assert summary.built == 8
+            assert len(sizes) == 4 and sizes[0] > 0 and sizes == sorted(set(sizes)), sizes  # the WAL grows
+            assert not wal.exists() or wal.stat().st_size == 0  # checkpointed at the end
+            assert con.execute("select current_setting('checkpoint_threshold')").fetchall() == threshold
+        assert con.execute("select count(*), count(distinct scenario_id) from scenario_features").fetchall() == [(8, 8)]
+    finally:
+        con.close()
+
+
 def test_a_new_feature_version_invalidates_the_cache(db: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     _build(db)
     monkeypatch.setattr(constants, "FEATURE_VERSION", constants.FEATURE_VERSION + 1)
