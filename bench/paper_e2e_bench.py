@@ -240,20 +240,26 @@ def compare(paper_file: Path, db: Path, expected: int) -> tuple[str, bool, int]:
     import numpy as np
     import torch
 
+    sys.path.insert(0, str(REPO))
+    from fmae_eval.features import extract_batch  # lazy: the parent's only
+
     paper = torch.load(paper_file, weights_only=True)
     con = duckdb.connect(str(db), read_only=True)
     try:
         forecast = con.execute("select count(distinct scenario_id) from predictions where run = ?", [RUN]).fetchone()
         rows = con.execute(
-            "select p.scenario_id, p.mode, p.probability, p.x, p.y, f.origin_x, f.origin_y, f.theta "
-            "from predictions p join scenario_features f using (scenario_id) "
+            "select p.scenario_id, p.mode, p.probability, p.x, p.y from predictions p "
             "where p.run = ? and p.scenario_id in (select unnest(?::varchar[])) order by p.scenario_id, p.mode",
             [RUN, sorted(paper)]).fetchall()
+        # each scenario's local frame (float64 origin and heading) from fmae's extractor: the run's database
+        # need not hold the feature cache (fmae's side may skip `features build`)
+        frames = {f.scenario_id: (f.origin_xy, f.theta) for f in extract_batch(con, sorted(paper))[0]}
     finally:
         con.close()
     count = int(forecast[0]) if forecast else 0
     ours: dict[str, dict[int, tuple[float, np.ndarray]]] = {}
-    for sid, mode, probability, x, y, ox, oy, theta in rows:
+    for sid, mode, probability, x, y in rows:
+        (ox, oy), theta = frames[sid]
         dx, dy = np.asarray(x) - ox, np.asarray(y) - oy
         c, s = np.cos(theta), np.sin(theta)
         ours.setdefault(sid, {})[mode] = (probability, np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1))
