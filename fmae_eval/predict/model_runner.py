@@ -9,7 +9,7 @@ in joint_predictions: one per scenario, scored track and joint mode). One predic
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, is_dataclass
 from functools import partial
@@ -174,7 +174,6 @@ class ChunkForecast:
             return predictions_table([], [], np.zeros((0, 1, spec.task.future_steps, XY)), np.zeros((0, 1))), rejected
         return predictions_table(ids, tracks, np.concatenate(xy), np.concatenate(probs)), rejected
 
-
     def _batch_rows(self, part: list[ScenarioFeatures]) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
         """One batch's forecast rows (`forecast_rows`); inference mode and autocast are per thread, so set here."""
         device = self.device
@@ -183,7 +182,7 @@ class ChunkForecast:
             return forecast_rows(part, self.forecaster(batch))
 
 
-def _map_batches(work: Callable[[T], R], parts: list[T], device: torch.device) -> Iterator[R]:
+def _map_batches(work: Callable[[T], R], parts: list[T], device: torch.device) -> list[R]:
     """`work` over `parts`, in order. On the CPU with T > 1 torch threads, S = min(T, len(parts)) batches at
     a time, each on a thread of its own with T // S torch threads: the forward's many small operations
     scale poorly across the threads of one batch (each parallel region waits for its slowest thread,
@@ -191,16 +190,14 @@ def _map_batches(work: Callable[[T], R], parts: list[T], device: torch.device) -
     (measured: docs/performance.md, "fmae predict's own time")."""
     threads = torch.get_num_threads()
     if device.type != "cpu" or threads < 2 or len(parts) < 2:
-        yield from map(work, parts)
-        return
+        return [work(part) for part in parts]
     streams = min(threads, len(parts))
     torch.set_num_threads(max(1, threads // streams))
     try:
         with ThreadPoolExecutor(max_workers=streams, thread_name_prefix="fmae-forecast") as pool:
-            results = list(pool.map(work, parts))
+            return list(pool.map(work, parts))
     finally:
         torch.set_num_threads(threads)
-    yield from results
 
 
 def actor_forecast(checkpoint: bytes, source: str, task: str, batch_size: int, bf16: bool,
