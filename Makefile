@@ -6,7 +6,9 @@ PIP_ARGS ?=
 # the extras installed: CI adds ray (`EXTRAS=test,ray`) so that the --engine ray tests run there too
 EXTRAS ?= test
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.fmae-installed
+comma := ,
+# one stamp per set of extras: `make install EXTRAS=test,ray` after a plain `make install` installs ray
+STAMP := $(VENV)/.fmae-installed-$(subst $(comma),-,$(EXTRAS))
 FMAE_SHARED_DATA ?= $(abspath ../shared/data)
 export FMAE_SHARED_DATA
 
