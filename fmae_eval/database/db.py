@@ -141,7 +141,7 @@ class Database:
             raise FmaeError(f"{path}: not a DuckDB database file; pass a new path or an fmae .duckdb file")
 
     def connect(self, *, read_only: bool, closed: bool | None = None, folders: Sequence[Path] = (),
-                files: Sequence[Path] = ()) -> duckdb.DuckDBPyConnection:
+                files: Sequence[Path] = (), sql_objects: bool = True) -> duckdb.DuckDBPyConnection:
         """Opens the file; the caller closes the connection (or use `reader()` / `writer()`).
 
         A write open creates the file if needed and brings its schema up to date. A read-only
@@ -149,6 +149,8 @@ class Database:
         the `folders` and `files` named (no other file, URL or extension; no ATTACH, COPY or
         INSTALL), and cannot change a setting. ``closed=True`` closes a write open the same way
         (`fmae sql --write`, `fmae merge`); ``closed=False`` opens a read-only one without it.
+        ``sql_objects=False``: a read-only open without fmae's constants, macros and views (a read of the
+        stored tables alone, such as predict's chunk reads; defining them is most of an open's cost).
         """
         if closed is None:
             closed = read_only
@@ -166,10 +168,10 @@ class Database:
                 con.close()
                 self.connect(read_only=False).close()
                 con = self._open(read_only, closed, folders, files)
-            if read_only:
-                define_sql_objects(con, temporary=True)
-            else:
+            if not read_only:
                 apply_schema(con, self.path)
+            elif sql_objects:
+                define_sql_objects(con, temporary=True)
         except BaseException:
             con.close()
             raise

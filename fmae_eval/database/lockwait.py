@@ -21,13 +21,14 @@ RETRY_PAUSE_S = 0.2
 
 @contextmanager
 def waiting_connection(db: Database, *, read_only: bool, wait_s: float = LOCK_WAIT_S,
-                       pause_s: float = RETRY_PAUSE_S) -> Iterator[duckdb.DuckDBPyConnection]:
+                       pause_s: float = RETRY_PAUSE_S, sql_objects: bool = True) -> Iterator[duckdb.DuckDBPyConnection]:
     """`db.reader()` / `db.writer()`, retrying the open for up to `wait_s` seconds while the file is
-    locked by another process; then the `DatabaseLockedError` naming the holder."""
+    locked by another process; then the `DatabaseLockedError` naming the holder. `sql_objects`: as
+    `Database.connect`'s."""
     deadline = time.monotonic() + wait_s
     while True:
         try:
-            con = db.connect(read_only=read_only)
+            con = db.connect(read_only=read_only, sql_objects=sql_objects)
             break
         except DatabaseLockedError:
             if time.monotonic() >= deadline:

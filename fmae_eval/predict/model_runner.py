@@ -243,5 +243,6 @@ def predict_forecasts(db: Database, checkpoint: Path, model: torch.nn.Module, in
         make = partial(actor_forecast, Path(checkpoint).read_bytes(), source, spec.name, batch_size, bf16,
                        ray.device)
         forecast_all = ray.forecasts(make)
+    # the reads (the cache and raw tables, `cached_or_extracted`) use no macro or view
     return staged_predict(db, info_row, scenario_ids, read, forecast, console, lock_wait_s, chunk_size=chunk_size,
-                          forecast_all=forecast_all)
+                          forecast_all=forecast_all, sql_objects=False)

@@ -55,11 +55,13 @@ ForecastAll = Callable[[Iterator[Any]], Iterator[Any]]
 
 
 class ChunkReader:
-    """Short read-only connections, each with the storage ranges, recomputed whenever the raw tables changed."""
+    """Short read-only connections, each with the storage ranges, recomputed whenever the raw tables changed.
+    `sql_objects`: the connections have fmae's macros and views (False: the reads use the stored tables only)."""
 
-    def __init__(self, db: Database, wait_s: float) -> None:
+    def __init__(self, db: Database, wait_s: float, sql_objects: bool = True) -> None:
         self.db = db
         self.wait_s = wait_s
+        self.sql_objects = sql_objects
         self._fingerprint: tuple | None = None
         self._ranges: StorageRanges | None = None
         self._closed_at: float | None = None
@@ -73,7 +75,7 @@ class ChunkReader:
             time.sleep(max(0.0, min(FREE_GAP_S, self._held_s) - (time.monotonic() - self._closed_at)))
         opened = time.monotonic()
         try:
-            with waiting_connection(self.db, read_only=True, wait_s=self.wait_s) as con:
+            with waiting_connection(self.db, read_only=True, wait_s=self.wait_s, sql_objects=self.sql_objects) as con:
                 fingerprint = con.execute(
                     "select (select count(*) from scenarios), (select max(ingested_at) from scenarios), "
                     "(select count(*) from object_states), (select count(*) from lane_segments)").fetchall()[0]
@@ -121,23 +123,25 @@ def _block(ids: list[str], rank: int, world_size: int) -> list[str]:
 
 def staged_predict(db: Database, info: RunInfo, scenario_ids: list[str], read: Read, forecast: Forecast,
                    console: Console, lock_wait_s: float = LOCK_WAIT_S, chunk_size: int | None = None,
-                   forecast_all: ForecastAll | None = None) -> RunWrite:
+                   forecast_all: ForecastAll | None = None, sql_objects: bool = True) -> RunWrite:
     """Forecasts `scenario_ids` chunk by chunk (`read` then `forecast`) and writes run `info.run`; see
     the module docstring. Returns on every rank with the same result or the same FmaeError.
     `forecast_all`: given the chunks read (an iterator), their forecasts in the same order, made
-    elsewhere (Ray actors, `fmae_eval.predict.ray_predict`) instead of by `forecast` in this process."""
+    elsewhere (Ray actors, `fmae_eval.predict.ray_predict`) instead of by `forecast` in this process.
+    `sql_objects=False`: `read` uses the stored tables only, so its connections are opened without fmae's
+    macros and views (a model's feature reads: defining them is most of an open's cost)."""
     ranks = _Ranks()
     try:
         return _staged_predict(ranks, db, info, scenario_ids, read, forecast, console, lock_wait_s,
-                               chunk_size or FEATURE_CHUNK, forecast_all)
+                               chunk_size or FEATURE_CHUNK, forecast_all, sql_objects)
     finally:
         ranks.close()
 
 
 def _staged_predict(ranks: _Ranks, db: Database, info: RunInfo, scenario_ids: list[str], read: Read,
                     forecast: Forecast, console: Console, lock_wait_s: float, chunk_size: int,
-                    forecast_all: ForecastAll | None = None) -> RunWrite:
-    reader = ChunkReader(db, lock_wait_s)
+                    forecast_all: ForecastAll | None = None, sql_objects: bool = True) -> RunWrite:
+    reader = ChunkReader(db, lock_wait_s, sql_objects)
     setup: tuple[list[str], str] | str | None = None  # rank 0's: the order and the folder, or its error
     if ranks.is_main:
         try:

@@ -171,3 +171,38 @@ def test_map_batches_keeps_order_and_threads(threads: int, parts: int, inner: in
         assert set(seen) == {inner} and torch.get_num_threads() == threads
     finally:
         torch.set_num_threads(before)
+
+
+def test_feature_reads_open_without_the_sql_objects(ingested: Path, paper_checkpoint: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """A model's chunk reads use the stored tables only, so their short connections skip defining fmae's
+    macros and views (most of an open's cost); the forecasts are those of a connection that has them."""
+    from fmae_eval.predict import model_runner
+
+    extracted = model_runner.cached_or_extracted
+    views_seen: list[int] = []
+
+    def spy(con, *args, **kwargs):  # type: ignore[no-untyped-def]
+        views_seen.append(con.execute("select count(*) from duckdb_views() where view_name = 'scenario_metrics' and temporary")
+                          .fetchall()[0][0])
+        return extracted(con, *args, **kwargs)
+
+    monkeypatch.setattr(model_runner, "cached_or_extracted", spy)
+    result = runner.invoke(app, ["predict", "--db", str(ingested), "--checkpoint", str(paper_checkpoint),
+                                 "--run", "bare", "--batch-size", "3"])
+    assert result.exit_code == 0, result.output
+    assert views_seen and set(views_seen) == {0}
+    con = connect(ingested, read_only=True)
+    ids = [r[0] for r in con.execute("select scenario_id from scenarios order by 1").fetchall()]
+    features, _ = extract_batch(con, ids)  # on a connection with every view
+    model, _ = load_model(paper_checkpoint)
+    with torch.inference_mode():
+        out = fast_forecaster(model.eval()).forecast_focal(collate([f.to_sample() for f in features]))
+    for i, feature in enumerate(features):
+        theta = feature.theta
+        rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+        expected = out["y_hat"][i].double().numpy() @ rotation.T + np.array(feature.origin_xy)
+        rows = con.execute("select x, y from predictions where run = 'bare' and scenario_id = ? order by mode",
+                           [feature.scenario_id]).fetchall()
+        stored = np.stack([np.stack([np.array(x), np.array(y)], axis=-1) for x, y in rows])
+        np.testing.assert_allclose(stored, expected, atol=1e-6)
