@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import duckdb
 import numpy as np
 import pytest
 import torch
@@ -13,6 +14,7 @@ from typer.testing import CliRunner
 from fmae_eval.cli import app
 from fmae_eval.database.db import connect
 from fmae_eval.features import extract_batch
+from fmae_eval.features.extract import ScenarioFeatures
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model
 from fmae_eval.models.fast.fast_forecast import fast_forecaster
@@ -55,14 +57,7 @@ def test_paper_checkpoint_forecasts_in_world_frame(ingested: Path, paper_checkpo
     features, _ = extract_batch(con, first_two)
     with torch.inference_mode():
         out = fast_forecaster(model.eval()).forecast_focal(collate([f.to_sample() for f in features]))
-    for i, feature in enumerate(features):
-        local = out["y_hat"][i].double().numpy()
-        theta = feature.theta
-        rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
-        expected = local @ rotation.T + np.array(feature.origin_xy)
-        rows = con.execute("select x, y from predictions where scenario_id = ? order by mode", [feature.scenario_id]).fetchall()
-        stored = np.stack([np.stack([np.array(x), np.array(y)], axis=-1) for x, y in rows])
-        np.testing.assert_allclose(stored, expected, atol=1e-6)
+    _assert_stored_in_world_frame(con, "paper", features, out["y_hat"])
 
     # and the SQL metrics of this model's output agree with av2's functions
     truth = dict(((r[0], (np.array(r[1]), np.array(r[2]))) for r in
@@ -78,6 +73,21 @@ def test_paper_checkpoint_forecasts_in_world_frame(ingested: Path, paper_checkpo
         best = int(np.argmin(fde))
         assert metrics[scenario_id][1] == pytest.approx(fde[best], abs=1e-6)
         assert metrics[scenario_id][0] == pytest.approx(compute_ade(forecasts, gt)[best], abs=1e-6)
+
+
+def _assert_stored_in_world_frame(con: duckdb.DuckDBPyConnection, run: str, features: list[ScenarioFeatures],
+                                  y_hat: torch.Tensor) -> None:
+    """Run `run`'s stored trajectories are the local outputs `y_hat` (B, K, 60, 2) of `features`, in that
+    order, mapped with local @ R^T + origin."""
+    for i, feature in enumerate(features):
+        local = y_hat[i].double().numpy()
+        theta = feature.theta
+        rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+        expected = local @ rotation.T + np.array(feature.origin_xy)
+        rows = con.execute("select x, y from predictions where run = ? and scenario_id = ? order by mode",
+                           [run, feature.scenario_id]).fetchall()
+        stored = np.stack([np.stack([np.array(x), np.array(y)], axis=-1) for x, y in rows])
+        np.testing.assert_allclose(stored, expected, atol=1e-6)
 
 
 def test_local_to_world_inverts_the_convention() -> None:
@@ -198,11 +208,4 @@ def test_feature_reads_open_without_the_sql_objects(ingested: Path, paper_checkp
     model, _ = load_model(paper_checkpoint)
     with torch.inference_mode():
         out = fast_forecaster(model.eval()).forecast_focal(collate([f.to_sample() for f in features]))
-    for i, feature in enumerate(features):
-        theta = feature.theta
-        rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
-        expected = out["y_hat"][i].double().numpy() @ rotation.T + np.array(feature.origin_xy)
-        rows = con.execute("select x, y from predictions where run = 'bare' and scenario_id = ? order by mode",
-                           [feature.scenario_id]).fetchall()
-        stored = np.stack([np.stack([np.array(x), np.array(y)], axis=-1) for x, y in rows])
-        np.testing.assert_allclose(stored, expected, atol=1e-6)
+    _assert_stored_in_world_frame(con, "bare", features, out["y_hat"])
