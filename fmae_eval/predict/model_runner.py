@@ -9,8 +9,9 @@ in joint_predictions: one per scenario, scored track and joint mode). One predic
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, is_dataclass
 from functools import partial
 from pathlib import Path
@@ -37,7 +38,7 @@ from fmae_eval.features.sample import FeatureFailure
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import CheckpointInfo, load_model
 from fmae_eval.models.kinds import MODEL_KINDS, SceneForecast
-from fmae_eval.predict.pipeline import staged_predict
+from fmae_eval.predict.pipeline import ForecastAll, staged_predict
 from fmae_eval.predict.ray_predict import RAY_BATCHES_PER_CALL, RayPredict
 from fmae_eval.predict.store import (
     RunInfo,
@@ -50,6 +51,8 @@ from fmae_eval.tasks import MODEL_KIND_TASKS
 
 T = TypeVar("T")
 R = TypeVar("R")
+C = TypeVar("C")
+Payload = tuple[list[ScenarioFeatures], list[FeatureFailure]]  # a chunk read: its features, its failures
 MODEL_TASKS = {kind: t.name for kind, t in MODEL_KIND_TASKS.items()}  # checkpoint model_kind -> the task it forecasts
 
 
@@ -153,26 +156,35 @@ class ChunkForecast:
         self.batch_size = batch_size
         self.bf16 = bf16
 
-    def __call__(self, payload: tuple[list[ScenarioFeatures], list[FeatureFailure]]) -> tuple[pa.Table, list[IngestFailure]]:
+    def __call__(self, payload: Payload) -> tuple[pa.Table, list[IngestFailure]]:
         """The prediction rows of `payload`'s featurised scenarios and its failures as rejections."""
+        rejected, parts = self._split(payload)
+        return self._rows(_map_batches(self._batch_rows, parts, self.device), rejected)
+
+    def forecast_all(self, payloads: Iterator[Payload]) -> Iterator[tuple[pa.Table, list[IngestFailure]]]:
+        """`map(self, payloads)`, the batches of consecutive chunks streamed through the same threads
+        (`_stream_batches`): no thread waits at a chunk's end for the chunk's last batch."""
+        split = (self._split(payload) for payload in payloads)
+        for rejected, done in _stream_batches(self._batch_rows, split, self.device):
+            yield self._rows(done, rejected)
+
+    def _split(self, payload: Payload) -> tuple[list[IngestFailure], list[list[ScenarioFeatures]]]:
+        """`payload`'s failures as rejections, and its featurised scenarios cut into batches."""
         features, failures = payload
-        spec = self.spec
         rejected = [IngestFailure(self.source, f.scenario_id, failure_stage("checkpoint"),
-                                  f"{spec.task.qualified('features')}: {f.error}")
+                                  f"{self.spec.task.qualified('features')}: {f.error}")
                     for f in failures]
-        ids: list[str] = []
-        tracks: list[str] = []
-        xy: list[np.ndarray] = []
-        probs: list[np.ndarray] = []
-        parts = [features[b : b + self.batch_size] for b in range(0, len(features), self.batch_size)]
-        for part_ids, part_tracks, part_xy, part_probs in _map_batches(self._batch_rows, parts, self.device):
-            ids.extend(part_ids)
-            tracks.extend(part_tracks)
-            xy.append(part_xy)
-            probs.append(part_probs)
-        if not ids:
-            return predictions_table([], [], np.zeros((0, 1, spec.task.future_steps, XY)), np.zeros((0, 1))), rejected
-        return predictions_table(ids, tracks, np.concatenate(xy), np.concatenate(probs)), rejected
+        return rejected, [features[b : b + self.batch_size] for b in range(0, len(features), self.batch_size)]
+
+    def _rows(self, done: list[tuple[list[str], list[str], np.ndarray, np.ndarray]],
+              rejected: list[IngestFailure]) -> tuple[pa.Table, list[IngestFailure]]:
+        """A chunk's prediction rows from its batches' (`_batch_rows`, in order), with its rejections."""
+        if not done:
+            return predictions_table([], [], np.zeros((0, 1, self.spec.task.future_steps, XY)), np.zeros((0, 1))), rejected
+        ids = [i for part_ids, _, _, _ in done for i in part_ids]
+        tracks = [t for _, part_tracks, _, _ in done for t in part_tracks]
+        return predictions_table(ids, tracks, np.concatenate([d[2] for d in done]),
+                                 np.concatenate([d[3] for d in done])), rejected
 
     def _batch_rows(self, part: list[ScenarioFeatures]) -> tuple[list[str], list[str], np.ndarray, np.ndarray]:
         """One batch's forecast rows (`forecast_rows`); inference mode and autocast are per thread, so set here."""
@@ -197,6 +209,44 @@ def _map_batches(work: Callable[[T], R], parts: list[T], device: torch.device) -
         with ThreadPoolExecutor(max_workers=streams, thread_name_prefix="fmae-forecast") as pool:
             return list(pool.map(work, parts))
     finally:
+        torch.set_num_threads(threads)
+
+
+def _stream_batches(work: Callable[[T], R], chunks: Iterator[tuple[C, list[T]]],
+                    device: torch.device) -> Iterator[tuple[C, list[R]]]:
+    """For each (tag, parts) of `chunks`, in order: the tag and `work` over its parts, in order. On the CPU
+    with T > 1 torch threads, as `_map_batches` runs one chunk but across chunks: T threads of one torch
+    thread each take the parts as they come, the next chunk's queued behind this one's (taken from
+    `chunks` before this one's results are given), so that a thread done with its last part of a chunk
+    goes on with the next chunk's first instead of waiting for the chunk's slowest part. A chunk of fewer
+    than T parts, with the threads idle (a run of one small chunk), runs as `_map_batches` runs it."""
+    threads = torch.get_num_threads()
+    if device.type != "cpu" or threads < 2:
+        for tag, parts in chunks:
+            yield tag, [work(part) for part in parts]
+        return
+    pending: deque[tuple[C, list[Future[R]]]] = deque()
+    torch.set_num_threads(1)  # before the threads' first operation: theirs from then on
+    pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="fmae-forecast")
+    try:
+        for tag, parts in chunks:
+            if not pending and len(parts) < threads:
+                torch.set_num_threads(threads)
+                try:
+                    done = _map_batches(work, parts, device)
+                finally:
+                    torch.set_num_threads(1)
+                yield tag, done
+                continue
+            pending.append((tag, [pool.submit(work, part) for part in parts]))
+            while len(pending) > 1:
+                first, futures = pending.popleft()
+                yield first, [future.result() for future in futures]
+        while pending:
+            first, futures = pending.popleft()
+            yield first, [future.result() for future in futures]
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
         torch.set_num_threads(threads)
 
 
@@ -237,7 +287,8 @@ def predict_forecasts(db: Database, checkpoint: Path, model: torch.nn.Module, in
             raise FmaeError(f"cannot featurise {len(failures)} scenario(s): {failures[0].message()}")
         return features, failures
 
-    forecast_all, chunk_size = None, None
+    forecast_all: ForecastAll = forecast.forecast_all
+    chunk_size = None
     if ray is not None:
         chunk_size = batch_size * RAY_BATCHES_PER_CALL
         make = partial(actor_forecast, Path(checkpoint).read_bytes(), source, spec.name, batch_size, bf16,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import duckdb
@@ -18,7 +19,8 @@ from fmae_eval.features.extract import ScenarioFeatures
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import load_model
 from fmae_eval.models.fast.fast_forecast import fast_forecaster
-from fmae_eval.predict.model_runner import _map_batches, local_to_world
+from fmae_eval.predict import pipeline
+from fmae_eval.predict.model_runner import _map_batches, _stream_batches, local_to_world
 from tests.models.helpers import lightning_checkpoint, random_state_dict
 
 runner = CliRunner()
@@ -141,14 +143,16 @@ def test_bf16_predicts_through_the_fast_path(ingested: Path, paper_checkpoint: P
     assert 0.0 < difference <= 2.0**-4 * extent, (difference, extent)
 
 
-def test_batches_forecast_on_threads_equal_one_thread(ingested: Path, paper_checkpoint: Path) -> None:
-    """With 2 torch threads the chunk's batches are forecast two at a time, one torch thread each
-    (`_map_batches`): the same rows, in the same order, as with one thread, and torch's thread count
-    is given back afterwards."""
+def test_batches_forecast_on_threads_equal_one_thread(ingested: Path, paper_checkpoint: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """With 2 torch threads the batches are forecast two at a time, one torch thread each, across
+    chunks (`_stream_batches`; chunks of 3 scenarios here, so batches of 2 and 1): the same rows, in the
+    same order, as with one thread, and torch's thread count is given back afterwards."""
     before = torch.get_num_threads()
     try:
         for run, threads in (("one", 1), ("two", 2)):
             torch.set_num_threads(threads)
+            monkeypatch.setattr(pipeline, "FEATURE_CHUNK", 3 if threads == 2 else 256)
             result = runner.invoke(app, ["predict", "--db", str(ingested), "--checkpoint", str(paper_checkpoint),
                                          "--run", run, "--batch-size", "2"])
             assert result.exit_code == 0, result.output
@@ -179,6 +183,61 @@ def test_map_batches_keeps_order_and_threads(threads: int, parts: int, inner: in
         out = list(_map_batches(work, list(range(parts)), torch.device("cpu")))
         assert out == [(n, n * n) for n in range(parts)]
         assert set(seen) == {inner} and torch.get_num_threads() == threads
+    finally:
+        torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_stream_batches_keeps_order_and_threads(threads: int) -> None:
+    """Each chunk's tag and results in order, every part worked once, one torch thread per worker (2
+    threads; with 1, as it is), torch's thread count given back; a lone small chunk runs as
+    `_map_batches` runs it."""
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads)
+        seen: list[int] = []
+
+        def work(n: int) -> int:
+            seen.append(torch.get_num_threads())
+            return n * n
+
+        chunks = [("a", [0, 1, 2]), ("b", [3]), ("c", [4, 5]), ("d", [])]
+        out = list(_stream_batches(work, iter(chunks), torch.device("cpu")))
+        assert out == [(tag, [n * n for n in parts]) for tag, parts in chunks]
+        assert sorted(seen) == [1] * 6 and torch.get_num_threads() == threads
+        seen.clear()
+        assert list(_stream_batches(work, iter([("e", [7])]), torch.device("cpu"))) == [("e", [49])]
+        assert seen == [threads] and torch.get_num_threads() == threads
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_stream_batches_start_the_next_chunk_before_this_one_ends() -> None:
+    """A thread done with its part of a chunk takes the next chunk's first part while the chunk's last
+    part still runs: here chunk a's last part waits for chunk b's first to start (it would time out if
+    the threads waited at a's end), and its failure reaches the caller with the pool shut down."""
+    before = torch.get_num_threads()
+    started_b = threading.Event()
+
+    def work(n: str) -> str:
+        if n == "b0":
+            started_b.set()
+        if n == "a1" and not started_b.wait(timeout=20):
+            raise TimeoutError("chunk b was not started before chunk a's last part ended")
+        return n.upper()
+
+    try:
+        torch.set_num_threads(2)
+        chunks = iter([("a", ["a0", "a1"]), ("b", ["b0", "b1"])])
+        assert list(_stream_batches(work, chunks, torch.device("cpu"))) == [("a", ["A0", "A1"]), ("b", ["B0", "B1"])]
+
+        def fails(n: str) -> str:
+            raise ValueError(f"bad part {n}")
+
+        with pytest.raises(ValueError, match="bad part"):
+            list(_stream_batches(fails, iter([("a", ["a0", "a1"])]), torch.device("cpu")))
+        assert torch.get_num_threads() == 2
+        assert not [t for t in threading.enumerate() if t.name.startswith("fmae-forecast")]
     finally:
         torch.set_num_threads(before)
 
