@@ -64,7 +64,7 @@ def _edges(areas: pa.Table) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([xs, ys, xs[following], ys[following]], axis=1), owner[ring]
 
 
-SCENARIOS_PER_PASS = 64  # scenarios whose points and edges one vectorised pass compares (memory: points x edges)
+PAIRS_PER_PASS = 4_000_000  # (point, edge) pairs one vectorised pass compares, about 100 MB of work arrays
 
 
 def drivable_flags(forecasts: pa.Table, areas: pa.Table) -> np.ndarray:
@@ -73,8 +73,9 @@ def drivable_flags(forecasts: pa.Table, areas: pa.Table) -> np.ndarray:
 
     forecasts: columns scenario_id, x, y (x, y: each row's positions, metres, a list per row);
     areas: drivable_areas rows (schemas/045_drivable_areas.sql) of those scenarios (others are ignored).
-    The points of SCENARIOS_PER_PASS scenarios are compared with their scenarios' edges at once
-    (`fmae_eval.geometry.points_in_polygons`' rule: even-odd per polygon, the boundary drivable).
+    `fmae_eval.geometry.points_in_polygons`' rule: even-odd per polygon, the boundary drivable. Only the
+    pairs a ray towards +x can cross are formed: with each scenario's points sorted by y, the points an
+    edge straddles (half-open, y_low <= y < y_high) are one run of them, found by binary search.
     """
     flags = np.full(forecasts.num_rows, np.nan)
     if not forecasts.num_rows or not areas.num_rows:
@@ -95,66 +96,72 @@ def drivable_flags(forecasts: pa.Table, areas: pa.Table) -> np.ndarray:
     point_code = code_of_row[point_row]
     has_area = np.zeros(len(names), dtype=bool)
     has_area[edge_code] = True
-    # points and edges by scenario code, each scenario's a consecutive run
-    point_order = np.argsort(point_code, kind="stable")
+    # points by (scenario code, y) and edges by scenario code: each scenario's a consecutive run
+    point_order = np.lexsort((ys, point_code))
+    sorted_y = ys[point_order]
     edge_order = np.argsort(edge_code, kind="stable")
     point_bounds = np.searchsorted(point_code[point_order], np.arange(len(names) + 1))
     edge_bounds = np.searchsorted(edge_code[edge_order], np.arange(len(names) + 1))
-    outside = np.zeros(len(xs), dtype=bool)
-    codes = np.flatnonzero(has_area)
-    for first in range(0, len(codes), SCENARIOS_PER_PASS):
-        chunk = codes[first:first + SCENARIOS_PER_PASS]
-        outside_of = _outside_in_chunk(chunk, xs, ys, point_order, point_bounds, edges, polygon, edge_order,
-                                       edge_bounds)
-        for points, out in outside_of:
-            outside[points] = out
+    low = np.minimum(edges[:, 1], edges[:, 3])
+    high = np.maximum(edges[:, 1], edges[:, 3])
+    first = np.zeros(len(edges), dtype=np.int64)  # each edge's straddled points: point_order[first:end]
+    end = np.zeros(len(edges), dtype=np.int64)
+    for c in np.flatnonzero(has_area):
+        run = edge_order[edge_bounds[c]:edge_bounds[c + 1]]
+        segment = sorted_y[point_bounds[c]:point_bounds[c + 1]]
+        first[run] = point_bounds[c] + np.searchsorted(segment, low[run], side="left")
+        end[run] = point_bounds[c] + np.searchsorted(segment, high[run], side="left")
+    inside = _inside(xs, ys, point_order, edges, polygon, first, end)
+    outside = ~inside & has_area[point_code]
+    if outside.any():  # on an edge counts as inside: only the points found outside are measured
+        where = np.flatnonzero(outside)
+        by_code = where[np.argsort(point_code[where], kind="stable")]
+        bounds = np.searchsorted(point_code[by_code], np.arange(len(names) + 1))
+        for c in np.flatnonzero(np.diff(bounds)):
+            points = by_code[bounds[c]:bounds[c + 1]]
+            edge_set = edge_order[edge_bounds[c]:edge_bounds[c + 1]]
+            on_edge = points_in_polygons(xs[points], ys[points], edges[edge_set], np.zeros(0, dtype=np.int64),
+                                         boundary_only=True)
+            outside[points[on_edge]] = False
     leaves = np.bincount(point_row, weights=outside, minlength=forecasts.num_rows) > 0
     known = has_area[code_of_row]
     flags[known] = leaves[known].astype(np.float64)
     return flags
 
 
-def _outside_in_chunk(chunk: np.ndarray, xs: np.ndarray, ys: np.ndarray, point_order: np.ndarray,
-                      point_bounds: np.ndarray, edges: np.ndarray, polygon: np.ndarray, edge_order: np.ndarray,
-                      edge_bounds: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """For each scenario code of `chunk`: its points (indices into xs) and whether each is outside its
-    drivable area, all compared in one padded pass (C scenarios x N points x E edges)."""
-    point_sets = [point_order[point_bounds[c]:point_bounds[c + 1]] for c in chunk]
-    edge_sets = [edge_order[edge_bounds[c]:edge_bounds[c + 1]] for c in chunk]
-    n = max(len(p) for p in point_sets)
-    e = max(len(s) for s in edge_sets)
-    c = len(chunk)
-    px, py = np.full((c, n), np.nan), np.full((c, n), np.nan)
-    ex = np.full((c, e, 4), np.nan)
-    local = np.zeros((c, e), dtype=np.int64)  # each edge's polygon, numbered within its scenario
-    for i, (points, edge_set) in enumerate(zip(point_sets, edge_sets)):
-        px[i, :len(points)], py[i, :len(points)] = xs[points], ys[points]
-        ex[i, :len(edge_set)] = edges[edge_set]
-        _, local[i, :len(edge_set)] = np.unique(polygon[edge_set], return_inverse=True)
-    num_polygons = int(local.max()) + 1
-    # the pairs whose edge straddles the point's y (half-open, as the ray test needs): the only ones a
-    # ray towards +x can cross; NaN pads straddle nothing
-    straddles = (ex[:, None, :, 1] > py[:, :, None]) != (ex[:, None, :, 3] > py[:, :, None])  # (C, N, E)
-    ci, ni, ei = np.nonzero(straddles)
-    x1, y1, x2, y2 = (ex[ci, ei, k] for k in range(4))
-    qx, qy = px[ci, ni], py[ci, ni]
-    crossed = qx < x1 + (qy - y1) * (x2 - x1) / (y2 - y1)  # y2 != y1 where the edge straddles
-    # crossings per (point, polygon): odd is inside that polygon
-    keys, counts = np.unique((ci[crossed] * n + ni[crossed]) * num_polygons + local[ci[crossed], ei[crossed]],
-                             return_counts=True)
-    inside_flat = np.zeros(c * n, dtype=bool)
-    inside_flat[keys[counts % 2 == 1] // num_polygons] = True
-    inside = inside_flat.reshape(c, n)
-    out = []
-    for i, (points, edge_set) in enumerate(zip(point_sets, edge_sets)):
-        outside = ~inside[i, :len(points)]
-        if outside.any():  # on an edge counts as inside: only the points found outside are measured
-            where = np.flatnonzero(outside)
-            on_edge = points_in_polygons(xs[points[where]], ys[points[where]], edges[edge_set],
-                                         np.zeros(0, dtype=np.int64), boundary_only=True)
-            outside[where[on_edge]] = False
-        out.append((points, outside))
-    return out
+def _inside(xs: np.ndarray, ys: np.ndarray, point_order: np.ndarray, edges: np.ndarray, polygon: np.ndarray,
+            first: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """Whether each point (of xs, ys) is inside some polygon by the even-odd rule: the crossings, right of
+    the point, of the edges that straddle its y (edge k straddles the points point_order[first[k]:end[k]]),
+    counted per (point, polygon), odd inside. In passes of about PAIRS_PER_PASS pairs, their parities
+    added after."""
+    counts = end - first
+    cumulative = np.cumsum(counts)
+    keys: list[np.ndarray] = []
+    num_polygons = int(polygon.max()) + 1 if len(polygon) else 1
+    start = 0
+    while start < len(edges):
+        stop = max(int(np.searchsorted(cumulative, cumulative[start] - counts[start] + PAIRS_PER_PASS, "right")),
+                   start + 1)
+        n = counts[start:stop]
+        edge = np.repeat(np.arange(start, stop), n)
+        offset = np.arange(len(edge)) - np.repeat(np.cumsum(n) - n, n)
+        point = point_order[first[edge] + offset]
+        x1, y1, x2, y2 = (edges[edge, k] for k in range(4))
+        qx, qy = xs[point], ys[point]
+        crossed = qx < x1 + (qy - y1) * (x2 - x1) / (y2 - y1)  # y2 != y1 where the edge straddles
+        keys.append(_odd(point[crossed] * num_polygons + polygon[edge[crossed]]))
+        start = stop
+    inside = np.zeros(len(xs), dtype=bool)
+    if keys:
+        inside[_odd(np.concatenate(keys)) // num_polygons] = True  # the parities of the passes, added
+    return inside
+
+
+def _odd(keys: np.ndarray) -> np.ndarray:
+    """The distinct values occurring an odd number of times in `keys`."""
+    values, counts = np.unique(keys, return_counts=True)
+    return values[counts % 2 == 1]
 
 
 def fresh_drivable_flags(con: duckdb.DuckDBPyConnection, where: str = "true",

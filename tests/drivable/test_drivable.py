@@ -10,9 +10,11 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from typer.testing import CliRunner
 
+from fmae_eval import scoring
 from fmae_eval.check import check_database
 from fmae_eval.cli import app
 from fmae_eval.database.db import connect
@@ -86,6 +88,41 @@ def test_points_in_polygons_agrees_with_the_reference() -> None:
     expected = np.array([reference_inside(a, b, polygons) for a, b in zip(px, py)])
     assert (got == expected).all()
     assert got[:4].tolist() == [False, True, True, True]
+
+
+@pytest.mark.parametrize("pairs_per_pass", [50, 4_000_000])
+def test_drivable_flags_agree_with_the_reference(monkeypatch: pytest.MonkeyPatch, pairs_per_pass: int) -> None:
+    """`drivable_flags` on several scenarios at once (their polygons differ; one has none, one has areas
+    and no forecast), with points on vertices, on horizontal edges and in holes, in one pass and in
+    many (their crossing parities added): each row as the one-point-at-a-time reference has it."""
+    monkeypatch.setattr(scoring, "PAIRS_PER_PASS", pairs_per_pass)
+    rng = np.random.default_rng(11)
+    triangle = (np.array([30.0, 40, 35]), np.array([0.0, 0, 8]))
+    scenes: dict[str, list] = {"none": []}
+    for k in range(5):
+        angles = np.sort(rng.uniform(0, 2 * np.pi, 30))
+        radius = rng.uniform(4, 12, 30)
+        star = (50 + k + radius * np.cos(angles), 10 + radius * np.sin(angles))
+        scenes[f"s{k}"] = [[SQUARE, HOLE], [star]] + ([[triangle]] if k % 2 else [])
+    rows: list[tuple[str, np.ndarray]] = []
+    for sid in scenes:
+        for _ in range(6):
+            start, end = rng.uniform([-5, -5], [70, 25], (2, 2))
+            rows.append((sid, line(start, end)))
+        rows.append((sid, np.tile([[10.0, 10.0]], (60, 1))))  # in the hole
+        rows.append((sid, np.column_stack([np.linspace(1, 19, 60), np.full(60, 20.0)])))  # on the top edge
+        rows.append((sid, np.column_stack([np.full(60, 35.0), np.linspace(0, 8, 60)])))  # triangle's vertex y's
+    forecasts = pa.table({"scenario_id": [r[0] for r in rows], "x": [r[1][:, 0].tolist() for r in rows],
+                          "y": [r[1][:, 1].tolist() for r in rows]})
+    area_rows = [(sid, rings) for sid, polygons in [*scenes.items(), ("unused", [[SQUARE]])] for rings in polygons]
+    areas = pa.table({"scenario_id": [a[0] for a in area_rows],
+                      "x": [a[1][0][0].tolist() for a in area_rows], "y": [a[1][0][1].tolist() for a in area_rows],
+                      "holes_x": [[h[0].tolist() for h in a[1][1:]] for a in area_rows],
+                      "holes_y": [[h[1].tolist() for h in a[1][1:]] for a in area_rows]})
+    flags = scoring.drivable_flags(forecasts, areas)
+    expected = [np.nan if not scenes[sid] else float(reference_leaves(f, scenes[sid])) for sid, f in rows]
+    np.testing.assert_array_equal(flags, expected)
+    assert 0 < np.nansum(flags) < len(rows) - 9
 
 
 def test_hand_cases_across_the_hole_along_the_edge_and_outside(metrics_db) -> None:
