@@ -104,3 +104,19 @@ def test_importing_the_package_does_not_import_the_api() -> None:
     code = "import sys, fmae_eval.cli; print('polars' in sys.modules, 'fmae_eval.api' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["False", "False"]
+
+
+def test_the_api_imports_polars_only_for_a_workspace_read(tmp_path: Path) -> None:
+    """Every command that runs through the API imports it; polars (a few tenths of a second) comes only
+    with the first read that returns a DataFrame."""
+    import subprocess
+    import sys
+
+    from fmae_eval.database.db import connect
+
+    connect(tmp_path / "w.duckdb").close()  # a database with fmae's schema
+    code = ("import sys, fmae_eval.api as fmae; before = 'polars' in sys.modules; "
+            f"ws = fmae.open({str(tmp_path / 'w.duckdb')!r}); frame = ws.sql('select 1 as one'); "
+            "print(before, 'polars' in sys.modules, type(frame).__module__.split('.')[0])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "True", "polars"]

@@ -9,8 +9,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import polars as pl
-
 from fmae_eval.api.scores import metrics
 from fmae_eval.api.steps import ensemble, ingest, predict, train
 from fmae_eval.database.db import Database
@@ -21,6 +19,8 @@ from fmae_eval.metrics import check_runs, comparison_scenarios
 from fmae_eval.tasks import SINGLE_AGENT, TASKS
 
 if TYPE_CHECKING:
+    import polars as pl
+
     from fmae_eval.ensemble import EnsembleResult
     from fmae_eval.ingest.loop import IngestSummary
     from fmae_eval.predict.store import RunWrite
@@ -29,6 +29,8 @@ if TYPE_CHECKING:
 
 
 def _polars(table: Any) -> pl.DataFrame:
+    import polars as pl  # lazy: only the workspace's reads need it, not every command that imports the API
+
     frame = pl.from_arrow(table)
     assert isinstance(frame, pl.DataFrame)
     return frame
