@@ -64,7 +64,7 @@ def _edges(areas: pa.Table) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([xs, ys, xs[following], ys[following]], axis=1), owner[ring]
 
 
-PAIRS_PER_PASS = 4_000_000  # (point, edge) pairs one vectorised pass compares, about 100 MB of work arrays
+PAIRS_PER_PASS = 1_000_000  # (point, edge) pairs one vectorised pass compares: a dozen arrays that long, ~100 MB
 
 
 def drivable_flags(forecasts: pa.Table, areas: pa.Table) -> np.ndarray:
