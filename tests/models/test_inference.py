@@ -15,6 +15,7 @@ from torch import nn
 
 from fmae_eval.models import ForecastModel, collate, fast_forecaster
 from fmae_eval.models.config import AgentEmbeddingConfig, ForecastConfig
+from fmae_eval.models.fast import inference
 from fmae_eval.models.fast.agent_inference import (
     agent_embedding_fast,
     compose_head,
@@ -36,6 +37,15 @@ from .helpers import (
 
 TOLERANCE = 1e-5
 SIZES = [(1, 1), (3, 4), (8, 11), (2, 0), (13, 7), (5, 20)]  # (agents, lanes) per scenario
+
+
+@pytest.fixture(params=[True, False], ids=["onednn", "torch-linear"])
+def products(request, monkeypatch):
+    """The fast path's products through oneDNN (where torch has it) and through torch's own."""
+    if request.param and not inference._onednn_available():
+        pytest.skip("this torch build has no oneDNN linear (torch.ops.mkldnn._linear_pointwise)")
+    monkeypatch.setattr(inference, "ONEDNN", request.param)
+    return request.param
 
 
 def _close(fast, reference, tolerance=TOLERANCE):
@@ -98,7 +108,7 @@ def _check_forecast(fast, reference, batch, tolerance=TOLERANCE):
 @pytest.mark.parametrize("config", [TINY_FORECAST, pytest.param(ForecastConfig(), marks=pytest.mark.slow)],
                          ids=["tiny", "paper"])
 @pytest.mark.parametrize("batch_size", [1, 2, 6])
-def test_forecast_fast_path_matches_reference(config, batch_size):
+def test_forecast_fast_path_matches_reference(config, batch_size, products):
     torch.manual_seed(0)
     model = _perturb(ForecastModel(config))
     scenes = _scenes()
@@ -108,7 +118,7 @@ def test_forecast_fast_path_matches_reference(config, batch_size):
         _check_forecast(fast, reference, batch)
 
 
-def test_forecast_focal_matches_reference():
+def test_forecast_focal_matches_reference(products):
     torch.manual_seed(1)
     model = _perturb(ForecastModel())
     batch = collate(_scenes())
@@ -168,7 +178,7 @@ def test_fast_path_ignores_padded_garbage():
 
 @pytest.mark.parametrize("length", [50, 60, 13, 7, 4, 2, 1])
 @pytest.mark.parametrize("config", [AgentEmbeddingConfig(), TINY_ENCODER.agent_embedding], ids=["paper", "tiny"])
-def test_agent_embedding_fast_path(length, config):
+def test_agent_embedding_fast_path(length, config, products):
     torch.manual_seed(length)
     module = _perturb(AgentEmbedding(4, 32, config, drop_path=0.2))
     x = torch.randn(37, length, 4)
@@ -192,7 +202,7 @@ def test_agent_embedding_fast_path_with_biases(length):
 @pytest.mark.parametrize("config", [TINY_FORECAST, pytest.param(ForecastConfig(), marks=pytest.mark.slow)],
                          ids=["tiny", "paper"])  # the paper's agent embedding with biases: the test above, fast
 @pytest.mark.parametrize("method", ["forward", "forecast_focal"])
-def test_forecast_fast_path_with_biases(method, config):
+def test_forecast_fast_path_with_biases(method, config, products):
     """Every bias nonzero, scenarios padded (and one batch without padding)."""
     torch.manual_seed(2)
     model = _random_biases(_perturb(ForecastModel(config)), seed=1)
@@ -226,7 +236,7 @@ def test_agent_embedding_head_depends_on_nothing_earlier():
         _close(module(x), module(y), 1e-6)
 
 
-def test_lane_embedding_fast_path():
+def test_lane_embedding_fast_path(products):
     torch.manual_seed(0)
     module = _perturb(LaneEmbedding(3, 32, (16, 24)))
     points = torch.randn(41, 20, 3)

@@ -31,12 +31,15 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from fmae_eval.models.fast.inference import (
-    add_,
     cached,
     chunk_rows,
     conv1d_channels_last,
     conv_weight_as_linear,
+    linear,
+    linear_act,
+    linear_add,
     softmax_,
+    uses_onednn,
 )
 from fmae_eval.models.fast.submodules import lateral_convs, level_blocks, pyramid_levels
 from fmae_eval.models.nets.agent_embedding import (
@@ -250,7 +253,7 @@ def _na_block(block: NALayer, weights: BlockWeights, mask: Tensor, x: Tensor, sk
     heads, head_dim = attn.num_heads, attn.head_dim
     dim = heads * head_dim
     rows = x.shape[0]
-    qkv = torch.matmul(block.norm1(x), weights.qkv_weight.t())  # no bias: see ``BlockWeights``
+    qkv = linear(block.norm1(x), weights.qkv_weight)  # no bias: see ``BlockWeights``
     q = qkv[:, skip:, :dim].add_(weights.q_bias).unflatten(-1, (heads, head_dim)).transpose(1, 2)
     k = qkv[:, :, dim : 2 * dim].unflatten(-1, (heads, head_dim)).transpose(1, 2)
     v = qkv[:, :, 2 * dim :].unflatten(-1, (heads, head_dim)).transpose(1, 2)
@@ -260,15 +263,18 @@ def _na_block(block: NALayer, weights: BlockWeights, mask: Tensor, x: Tensor, sk
     else:  # autocast: bfloat16 products plus the float32 bias, summed and normalised in float32 as the reference
         logits = logits.to(mask.dtype) + mask
     mixed = torch.matmul(softmax_(logits), v).transpose(1, 2).reshape(rows, -1, dim)
-    x = add_(F.linear(mixed, attn.proj.weight, weights.proj_bias), x[:, skip:])
+    x = linear_add(mixed, attn.proj.weight, weights.proj_bias, x[:, skip:])
     return _mlp_residual_(block.mlp, block.norm2(x), x.contiguous())
 
 
 def _mlp_residual_(mlp: Mlp, normed: Tensor, x: Tensor) -> Tensor:
-    """``x + mlp(normed)`` into ``x`` (contiguous): fc2 accumulates onto x, no separate sum."""
-    hidden = mlp.act(mlp.fc1(normed))
+    """``x + mlp(normed)``: fused into oneDNN's product where ``linear`` runs it, else into ``x``
+    (contiguous), fc2 accumulating onto it; no separate sum either way."""
+    hidden = linear_act(mlp.fc1, mlp.act, normed)
     if hidden.dtype != x.dtype or mlp.fc2.weight.dtype != x.dtype:  # autocast: fc2 gives bfloat16
         return x + mlp.fc2(hidden)
+    if uses_onednn(hidden, mlp.fc2.weight, mlp.fc2.bias):
+        return linear_add(hidden, mlp.fc2.weight, mlp.fc2.bias, x)  # the sum fused into the product
     if mlp.fc2.bias is not None:
         x += mlp.fc2.bias
     x.view(-1, x.shape[-1]).addmm_(hidden.view(-1, hidden.shape[-1]), mlp.fc2.weight.t())
@@ -326,7 +332,7 @@ def _pyramid(module: AgentEmbedding, weights: PyramidWeights, prepared: Prepared
             h = conv1d_channels_last(h, out_start, level_plan.length, downsample, None,
                                      DOWNSAMPLE_STRIDE, CONV_PADDING, nxt.starts[0], nxt.length)
             h = level.downsample.norm(h)
-    return F.linear(torch.cat(features, dim=1), head_weight, head_bias)
+    return linear(torch.cat(features, dim=1), head_weight, head_bias)
 
 
 def agent_embedding_fast(module: AgentEmbedding, x: Tensor) -> Tensor:

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from fmae_eval.models.fast.inference import add_, chunk_rows, matmul_dtype
+from fmae_eval.models.fast.inference import chunk_rows, linear, linear_act, linear_add, matmul_dtype, uses_onednn
 from fmae_eval.models.nets.layers import TransformerBlock
 
 
@@ -71,12 +71,12 @@ def _project_into_layout(x: Tensor, norm: nn.Module, weight: Tensor, bias: Tenso
     step = chunk_rows(x, 2 * weight.shape[0])
     for s in range(0, count, step):
         part = norm(x[s : s + step] if rows is None else x[rows[s : s + step]])
-        if dense and out.dtype == part.dtype == weight.dtype:  # autocast casts no out= operands
-            torch.addmm(bias, part, weight.t(), out=out[s : s + step])
+        if dense and out.dtype == part.dtype == weight.dtype and not uses_onednn(part, weight, bias):
+            torch.addmm(bias, part, weight.t(), out=out[s : s + step])  # autocast casts no out= operands
         elif dense:
-            out[s : s + step] = F.linear(part, weight, bias)
+            out[s : s + step] = linear(part, weight, bias)
         else:
-            out.index_copy_(0, slots[s : s + step], F.linear(part, weight, bias))
+            out.index_copy_(0, slots[s : s + step], linear(part, weight, bias))
     return out.view(layout.batch, width, weight.shape[0])
 
 
@@ -118,6 +118,7 @@ def block_fast(
         e = min(count, s + step)
         part = mixed[query_layout.scenario[s:e], query_layout.rank[s:e]].reshape(e - s, dim)
         residual = x[s:e] if queries is None else x[queries[s:e]]
-        part = add_(attn.out_proj(part), residual)  # under autocast: a float32 residual, as the reference's
-        out[s:e] = add_(mlp.fc2(mlp.act(mlp.fc1(block.norm2(part)))), part)
+        part = linear_add(part, attn.out_proj.weight, attn.out_proj.bias, residual)  # under autocast: a float32
+        # residual, as the reference's
+        out[s:e] = linear_add(linear_act(mlp.fc1, mlp.act, block.norm2(part)), mlp.fc2.weight, mlp.fc2.bias, part)
     return out

@@ -15,6 +15,7 @@ buffer, so ``load_state_dict``, an optimiser step or ``.to()`` rebuild them.
 
 from __future__ import annotations
 
+import os
 from itertools import chain
 from typing import Any, Callable, TypeVar
 
@@ -83,7 +84,74 @@ def conv1d_channels_last(
         window = F.pad(window, (0, 0, pad_left, pad_right))
     cols = window.unfold(1, kernel, stride).transpose(-1, -2)  # (rows, out, k, C): steps stay contiguous
     # a copy (the windows overlap), so that the linear is one matrix product
-    return F.linear(cols.reshape(*cols.shape[:2], -1).contiguous(), weight, bias)
+    return linear(cols.reshape(*cols.shape[:2], -1).contiguous(), weight, bias)
+
+
+def _onednn_available() -> bool:
+    try:
+        return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    except (AttributeError, RuntimeError):
+        return False
+
+
+# oneDNN's own float32 matrix products on the CPU, where torch's build has them (it does by default):
+# they pick their kernels by the instructions the CPU has, where torch's float32 products go to MKL,
+# which on AMD CPUs runs its AVX2 kernels even when AVX-512 is there (2.1-2.3x slower on this
+# project's AMD EPYC machines: docs/performance.md). FMAE_ONEDNN=0 turns them off.
+ONEDNN = _onednn_available() and os.environ.get("FMAE_ONEDNN", "1") != "0"
+_ACTIVATIONS: dict[str, Callable[[Tensor], Tensor]] = {
+    "none": lambda y: y, "relu": lambda y: y.relu_(), "gelu": F.gelu,
+}
+
+
+def uses_onednn(x: Tensor, weight: Tensor, bias: Tensor | None) -> bool:
+    """float32 on the CPU, outside autocast and autograd, at least one row: what oneDNN's product takes."""
+    return (
+        ONEDNN
+        and x.device.type == "cpu"
+        and x.dtype == weight.dtype == torch.float32
+        and (bias is None or bias.dtype == torch.float32)
+        and x.dim() >= 2
+        and x.numel() > 0
+        and not torch.is_autocast_enabled("cpu")
+        and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad
+                                               or (bias is not None and bias.requires_grad)))
+    )
+
+
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None, activation: str = "none") -> Tensor:
+    """``activation(F.linear(x, weight, bias))``, with ``activation`` "none", "relu" or "gelu" (erf, as
+    ``nn.GELU()``): on the CPU in float32 without autograd, oneDNN's product with the activation fused."""
+    if uses_onednn(x, weight, bias):
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, activation, [],
+                                                  "none" if activation == "gelu" else "")
+    return _ACTIVATIONS[activation](F.linear(x, weight, bias))
+
+
+def linear_add(x: Tensor, weight: Tensor, bias: Tensor | None, other: Tensor) -> Tensor:
+    """``F.linear(x, weight, bias) + other`` (as ``add_``: a float32 ``other`` keeps the sum float32 under
+    autocast); on the CPU in float32 without autograd, oneDNN's product with the sum fused."""
+    if uses_onednn(x, weight, bias) and other.dtype == torch.float32 and other.shape[-1] == weight.shape[0] \
+            and other.shape[:-1] == x.shape[:-1]:
+        return torch.ops.mkldnn._linear_pointwise.binary(x, other, weight, bias, "add")
+    return add_(F.linear(x, weight, bias), other)
+
+
+def activation_name(module: nn.Module) -> str | None:
+    """The ``linear`` activation ``module`` computes ("relu", "gelu"), or None if it is another one."""
+    if isinstance(module, nn.ReLU):
+        return "relu"
+    if isinstance(module, nn.GELU) and module.approximate == "none":
+        return "gelu"
+    return None
+
+
+def linear_act(fc: nn.Linear, act: nn.Module, x: Tensor) -> Tensor:
+    """``act(fc(x))`` for a Linear module and its activation, fused where ``linear`` can."""
+    name = activation_name(act)
+    if name is None:
+        return act(linear(x, fc.weight, fc.bias))
+    return linear(x, fc.weight, fc.bias, name)
 
 
 def add_(fresh: Tensor, other: Tensor) -> Tensor:

@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
-from torch.nn import functional as F
 
-from fmae_eval.models.fast.inference import batchnorm_affine, cached, chunk_rows, matmul_dtype
+from fmae_eval.models.fast.inference import batchnorm_affine, cached, chunk_rows, linear, matmul_dtype
 from fmae_eval.models.fast.submodules import pointnet_stage
 from fmae_eval.models.nets.layers import LaneEmbedding
 
@@ -66,9 +65,9 @@ def lane_embedding_fast(module: LaneEmbedding, points: Tensor) -> Tensor:
     out = points.new_empty(rows, w4.shape[0], dtype=matmul_dtype(points))  # autocast: bfloat16
     step = chunk_rows(points, num_points * 2 * second)
     for s in range(0, rows, step):
-        h = F.linear(points[s : s + step], w1, b1).relu_()
-        per_point = torch.matmul(h, w_point.t())  # no bias: no broadcast copy before the product
-        pooled = F.linear(per_point[..., :second].amax(dim=1).add_(b2), w3_pooled, b_lane)
+        h = linear(points[s : s + step], w1, b1, "relu")
+        per_point = linear(h, w_point)  # no bias: no broadcast copy before the product
+        pooled = linear(per_point[..., :second].amax(dim=1).add_(b2), w3_pooled, b_lane)
         mixed = per_point[..., second:].add_(pooled.unsqueeze(1)).relu_()
-        out[s : s + step] = torch.matmul(mixed, w4.t()).amax(dim=1).add_(b4)
+        out[s : s + step] = linear(mixed, w4).amax(dim=1).add_(b4)
     return out

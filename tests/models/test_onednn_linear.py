@@ -1,0 +1,93 @@
+"""The fast inference path's products (``fmae_eval.models.fast.inference.linear``, ``linear_add``,
+``linear_act``): oneDNN's float32 product with the activation or sum fused, where it applies, and
+torch's own everywhere else, the same values either way."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from fmae_eval.models.fast import inference
+from fmae_eval.models.fast.inference import linear, linear_act, linear_add, uses_onednn
+
+needs_onednn = pytest.mark.skipif(not inference._onednn_available(),
+                                  reason="this torch build has no oneDNN linear (torch.ops.mkldnn._linear_pointwise)")
+REFERENCE = {"none": lambda y: y, "relu": F.relu, "gelu": F.gelu}
+
+
+def _inputs(shape=(5, 7, 24), out=40, dtype=torch.float32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(shape, generator=g, dtype=dtype)
+    w = torch.randn(out, shape[-1], generator=g, dtype=dtype) / shape[-1] ** 0.5
+    b = torch.randn(out, generator=g, dtype=dtype)
+    return x, w, b
+
+
+@needs_onednn
+@pytest.mark.parametrize("activation", ["none", "relu", "gelu"])
+@pytest.mark.parametrize("with_bias", [True, False])
+def test_onednn_product_equals_torch(activation, with_bias):
+    x, w, b = _inputs()
+    b = b if with_bias else None
+    with torch.no_grad():
+        assert uses_onednn(x, w, b)
+        expected = REFERENCE[activation](F.linear(x, w, b))
+        got = linear(x, w, b, activation)
+    assert got.shape == expected.shape == (5, 7, 40)
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+
+
+@needs_onednn
+def test_onednn_takes_strided_inputs_and_sums():
+    """Transposed and sliced operands (views of the fast path's packed tensors) and the fused sum."""
+    x, w, b = _inputs((24, 30), 40)
+    x = x.t()  # (30, 24), not contiguous
+    wide = torch.randn(40, 48)
+    w = wide[:, ::2]  # (40, 24), strided
+    other = torch.randn(30, 80)[:, 40:]  # (30, 40), a slice
+    with torch.no_grad():
+        torch.testing.assert_close(linear(x, w, b), F.linear(x, w, b), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(linear_add(x, w, b, other), F.linear(x, w, b) + other, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(linear_add(x, w, None, other), F.linear(x, w) + other, atol=1e-5, rtol=1e-5)
+
+
+def test_torch_computes_what_onednn_does_not_take():
+    """float64, autograd, autocast, no rows, one dimension, oneDNN turned off: torch's own product."""
+    x, w, b = _inputs()
+    cases = {
+        "float64": (x.double(), w.double(), b.double()),
+        "no rows": (x[:0], w, b),
+        "one dimension": (x[0, 0], w, b),
+    }
+    with torch.no_grad():
+        for name, (xi, wi, bi) in cases.items():
+            assert not uses_onednn(xi, wi, bi), name
+            torch.testing.assert_close(linear(xi, wi, bi, "gelu"), F.gelu(F.linear(xi, wi, bi)))
+    w_grad = w.clone().requires_grad_()
+    assert not uses_onednn(x, w_grad, b)
+    out = linear(x, w_grad, b, "relu")
+    out.sum().backward()  # a training step's products keep their gradients
+    assert w_grad.grad is not None
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not uses_onednn(x, w, b)
+        assert linear(x, w, b).dtype == torch.bfloat16  # autocast's dtype, as F.linear under it
+        assert linear_add(x, w, b, torch.zeros(5, 7, 40)).dtype == torch.float32  # a float32 residual's sum
+    previous = inference.ONEDNN
+    try:
+        inference.ONEDNN = False
+        with torch.no_grad():
+            assert not uses_onednn(x, w, b)
+    finally:
+        inference.ONEDNN = previous
+
+
+@pytest.mark.parametrize("act, name", [(nn.ReLU(), "relu"), (nn.GELU(), "gelu"),
+                                       (nn.GELU(approximate="tanh"), None), (nn.Tanh(), None)])
+def test_linear_act_fuses_only_what_it_knows(act, name):
+    assert inference.activation_name(act) == name
+    fc = nn.Linear(24, 40)
+    x, _, _ = _inputs()
+    with torch.no_grad():
+        torch.testing.assert_close(linear_act(fc, act, x), act(fc(x)), atol=1e-5, rtol=1e-5)
