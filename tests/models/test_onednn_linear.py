@@ -91,3 +91,47 @@ def test_linear_act_fuses_only_what_it_knows(act, name):
     x, _, _ = _inputs()
     with torch.no_grad():
         torch.testing.assert_close(linear_act(fc, act, x), act(fc(x)), atol=1e-5, rtol=1e-5)
+
+
+@needs_onednn
+@pytest.mark.parametrize("activation", ["none", "relu", "gelu"])
+def test_onednn_product_keeps_torchs_gradients(activation):
+    """Under autograd (the fast training step): the same values and gradients as ``F.linear``, for a
+    3-d input, a weight that is a strided view of a parameter and a product changed in place after."""
+    x, w, b = _inputs()
+    conv = torch.randn(40, 24, 1)  # a Conv1d weight, read as w[:, :, 0] by the lane embedding
+    grads = []
+    for product in (linear, lambda x_, w_, b_, a: REFERENCE[a](F.linear(x_, w_, b_))):
+        xi, ci, bi = (t.clone().requires_grad_() for t in (x, conv, b))
+        out = product(xi, ci[:, :, 0], bi, activation)
+        out = out.add_(1.0) if activation == "none" else out  # in place, as the lane embedding does
+        (out * torch.linspace(-1, 1, 40)).sum().backward()
+        grads.append((out.detach(), xi.grad, ci.grad, bi.grad))
+    for got, expected in zip(*grads):
+        torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+
+
+@needs_onednn
+def test_the_fast_training_step_takes_onednns_products(monkeypatch):
+    from fmae_eval.models import ForecastModel, collate
+    from fmae_eval.models.fast import training_forward
+    from trainers.losses import forecast_loss
+
+    from .helpers import TINY_FORECAST, random_sample
+
+    calls = []
+    product = inference._OneDnnLinear
+
+    class Counting(product):
+        @staticmethod
+        def forward(ctx, x, weight, bias):
+            calls.append(tuple(x.shape))
+            return product.forward(ctx, x, weight, bias)
+
+    monkeypatch.setattr(inference, "_OneDnnLinear", Counting)
+    g = torch.Generator().manual_seed(3)
+    batch = collate([random_sample(n, m, g, f"s{i}") for i, (n, m) in enumerate([(3, 4), (5, 2)])])
+    model = ForecastModel(TINY_FORECAST).train()
+    forecast_loss(training_forward(model)(batch), batch)["loss"].backward()
+    assert len(calls) > 10  # the embeddings', blocks' and heads' products
+    assert all(p.grad is not None for p in model.lane_embed.parameters())

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from fmae_eval.constants import AV2_CURRENT_TIMESTEP_INDEX, AV2_HISTORY_NUM_TIMESTEPS
 from fmae_eval.models import ForecastModel, PretrainModel, collate
-from fmae_eval.models.fast import FastTraining, training_forward
+from fmae_eval.models.fast import FastTraining, inference, training_forward
 from fmae_eval.models.fast.train_fast import zero_gradient_parameters
 from trainers.losses import forecast_loss
 
@@ -37,9 +37,14 @@ SEED = 7  # drop path (and nothing else) draws from the global RNG
 _TRAINING = {"path": "reference"}  # the path every model the tests train steps on (``_forward``)
 
 
-@pytest.fixture(params=["reference", "fast"], autouse=True)
+@pytest.fixture(params=["reference", "fast", "fast-torch-products"], autouse=True)
 def training_path(request, monkeypatch):
-    """Every model the tests build trains on this path."""
+    """Every model the tests build trains on this path; the fast one with its float32 products through
+    oneDNN (where torch has it: ``fmae_eval.models.fast.inference.linear``) and through torch's own."""
+    if request.param == "fast-torch-products":
+        monkeypatch.setattr(inference, "ONEDNN", False)
+    elif request.param == "fast" and not inference.ONEDNN:
+        pytest.skip("this torch build has no oneDNN linear: the fast path's products are torch's own")
     monkeypatch.setitem(_TRAINING, "path", request.param)
     return request.param
 
@@ -47,7 +52,7 @@ def training_path(request, monkeypatch):
 def _forward(model):
     """What a training step calls for ``model`` on the path under test: the model itself (its reference
     modules) or its fast training path."""
-    return training_forward(model) if _TRAINING["path"] == "fast" else model
+    return model if _TRAINING["path"] == "reference" else training_forward(model)
 
 
 @pytest.fixture(scope="module")
@@ -309,5 +314,5 @@ def test_the_fast_path_is_the_one_taken(batch, training_path):
 
     for cls, config in ((ForecastModel, TINY_FORECAST), (PretrainModel, TINY_PRETRAIN)):
         model = cls(config).train()
-        assert isinstance(_forward(model), FastTraining) == (training_path == "fast")
+        assert isinstance(_forward(model), FastTraining) == (training_path != "reference")
         assert train_fast.applies(model, batch)

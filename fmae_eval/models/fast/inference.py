@@ -23,6 +23,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from fmae_eval.models.nets.layers import Mlp
+
 T = TypeVar("T")
 
 CPU_CHUNK_ELEMENTS = 1 << 19  # floats per thread in a chunk's largest activation: about a core's L2 cache
@@ -100,12 +102,12 @@ def _onednn_available() -> bool:
 # project's AMD EPYC machines: docs/performance.md). FMAE_ONEDNN=0 turns them off.
 ONEDNN = _onednn_available() and os.environ.get("FMAE_ONEDNN", "1") != "0"
 _ACTIVATIONS: dict[str, Callable[[Tensor], Tensor]] = {
-    "none": lambda y: y, "relu": lambda y: y.relu_(), "gelu": F.gelu,
+    "none": lambda y: y, "relu": lambda y: y.relu_(), "gelu": F.gelu,  # in place on a fresh product
 }
 
 
-def uses_onednn(x: Tensor, weight: Tensor, bias: Tensor | None) -> bool:
-    """float32 on the CPU, outside autocast and autograd, at least one row: what oneDNN's product takes."""
+def _onednn_operands(x: Tensor, weight: Tensor, bias: Tensor | None) -> bool:
+    """float32 on the CPU, outside autocast, at least one row: what oneDNN's product takes."""
     return (
         ONEDNN
         and x.device.type == "cpu"
@@ -114,27 +116,73 @@ def uses_onednn(x: Tensor, weight: Tensor, bias: Tensor | None) -> bool:
         and x.dim() >= 2
         and x.numel() > 0
         and not torch.is_autocast_enabled("cpu")
-        and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad
-                                               or (bias is not None and bias.requires_grad)))
     )
+
+
+def _needs_grad(*tensors: Tensor | None) -> bool:
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
+
+
+def uses_onednn(x: Tensor, weight: Tensor, bias: Tensor | None) -> bool:
+    """Whether ``linear`` runs oneDNN's product with its activation or sum fused: its operands are
+    oneDNN's (``_onednn_operands``) and no gradient is asked of them."""
+    return _onednn_operands(x, weight, bias) and not _needs_grad(x, weight, bias)
+
+
+def _dense(weight: Tensor) -> Tensor:
+    """``weight`` in a layout oneDNN's fast kernels take: a slice of a larger matrix (a weight's column
+    block) gets its reference kernel, 20-100x slower, so it is copied (a small matrix, with autograd)."""
+    return weight if weight.is_contiguous() else weight.contiguous()
+
+
+class _OneDnnLinear(torch.autograd.Function):
+    """``F.linear`` with autograd, its forward product and the input's gradient through oneDNN; the
+    weight's gradient (a reduction over the rows, where oneDNN is no faster here) through torch."""
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        ctx.save_for_backward(x, weight)
+        ctx.with_bias = bias is not None
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+        x, weight = ctx.saved_tensors
+        grad = grad if grad.stride(-1) == 1 else grad.contiguous()  # no zero-stride rows for oneDNN
+        rows = grad.reshape(-1, grad.shape[-1])
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_x = torch.ops.mkldnn._linear_pointwise(grad, weight.t(), None, "none", [], "")
+        if ctx.needs_input_grad[1]:
+            grad_w = rows.t().mm(x.reshape(-1, x.shape[-1]))
+        if ctx.with_bias and ctx.needs_input_grad[2]:
+            grad_b = rows.sum(dim=0)
+        return grad_x, grad_w, grad_b
 
 
 def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None, activation: str = "none") -> Tensor:
     """``activation(F.linear(x, weight, bias))``, with ``activation`` "none", "relu" or "gelu" (erf, as
-    ``nn.GELU()``): on the CPU in float32 without autograd, oneDNN's product with the activation fused."""
-    if uses_onednn(x, weight, bias):
-        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, activation, [],
-                                                  "none" if activation == "gelu" else "")
+    ``nn.GELU()``). On the CPU in float32: oneDNN's product, with the activation fused when no gradient
+    is asked (``uses_onednn``), else with autograd (``_OneDnnLinear``); torch's own everywhere else."""
+    if _onednn_operands(x, weight, bias):
+        weight = _dense(weight)
+        if not _needs_grad(x, weight, bias):
+            return torch.ops.mkldnn._linear_pointwise(x, weight, bias, activation, [],
+                                                      "none" if activation == "gelu" else "")
+        # on rows: oneDNN's output of a 3-d input is a view, which autograd forbids changing in place
+        rows = _OneDnnLinear.apply(x.reshape(-1, x.shape[-1]), weight, bias)
+        return _ACTIVATIONS[activation](rows.view(*x.shape[:-1], weight.shape[0]))
     return _ACTIVATIONS[activation](F.linear(x, weight, bias))
 
 
 def linear_add(x: Tensor, weight: Tensor, bias: Tensor | None, other: Tensor) -> Tensor:
     """``F.linear(x, weight, bias) + other`` (as ``add_``: a float32 ``other`` keeps the sum float32 under
-    autocast); on the CPU in float32 without autograd, oneDNN's product with the sum fused."""
-    if uses_onednn(x, weight, bias) and other.dtype == torch.float32 and other.shape[-1] == weight.shape[0] \
-            and other.shape[:-1] == x.shape[:-1]:
-        return torch.ops.mkldnn._linear_pointwise.binary(x, other, weight, bias, "add")
-    return add_(F.linear(x, weight, bias), other)
+    autocast); the sum fused into oneDNN's product where ``uses_onednn``, else after ``linear``."""
+    if uses_onednn(x, weight, bias) and not _needs_grad(other) and other.dtype == torch.float32 \
+            and other.shape[-1] == weight.shape[0] and other.shape[:-1] == x.shape[:-1]:
+        return torch.ops.mkldnn._linear_pointwise.binary(x, other, _dense(weight), bias, "add")
+    return add_(linear(x, weight, bias), other)
 
 
 def activation_name(module: nn.Module) -> str | None:
@@ -152,6 +200,32 @@ def linear_act(fc: nn.Linear, act: nn.Module, x: Tensor) -> Tensor:
     if name is None:
         return act(linear(x, fc.weight, fc.bias))
     return linear(x, fc.weight, fc.bias, name)
+
+
+def sequential(module: nn.Module, x: Tensor) -> Tensor:
+    """``module(x)`` for an ``nn.Linear``, ``nn.Sequential`` or ``Mlp`` (fc1, act, fc2), its Linear layers through
+    ``linear``, each with the activation after it fused where ``linear`` can; any other module (and
+    any other ``module``) runs as itself."""
+    if isinstance(module, nn.Linear):
+        return linear(x, module.weight, module.bias)
+    if isinstance(module, Mlp):
+        layers: list[nn.Module] = [module.fc1, module.act, module.fc2]
+    elif isinstance(module, nn.Sequential):
+        layers = list(module)
+    else:
+        return module(x)
+    i = 0
+    while i < len(layers):
+        layer = layers[i]
+        if isinstance(layer, nn.Linear):
+            following = layers[i + 1] if i + 1 < len(layers) else None
+            name = activation_name(following) if following is not None else None
+            x = linear(x, layer.weight, layer.bias, name or "none")
+            i += 2 if name else 1
+        else:
+            x = layer(x)
+            i += 1
+    return x
 
 
 def add_(fresh: Tensor, other: Tensor) -> Tensor:

@@ -32,7 +32,7 @@ from fmae_eval.models.fast.agent_inference import (
     level_lengths,
     plan,
 )
-from fmae_eval.models.fast.inference import conv1d_channels_last, conv_weight_as_linear
+from fmae_eval.models.fast.inference import conv1d_channels_last, conv_weight_as_linear, linear, sequential
 from fmae_eval.models.fast.submodules import level_blocks, pointnet_stage, pyramid_levels
 from fmae_eval.models.nets.agent_embedding import (
     CONV_PADDING,
@@ -180,18 +180,18 @@ def lane_embedding_train(module: LaneEmbedding, points: Tensor, padded_slots: in
         return points.new_zeros(0, conv4.out_channels)
     second = conv2.out_channels
     w3 = conv3.weight[:, :, 0]
-    h = F.linear(points, conv1.weight[:, :, 0], conv1.bias).flatten(0, 1)
+    h = linear(points, conv1.weight[:, :, 0], conv1.bias).flatten(0, 1)
     pad_h = conv1.bias if conv1.bias is not None else points.new_zeros(conv1.out_channels)
     h, pad_h = batchnorm_relu_train(bn1, h, pad_h, padded_points)
-    f = F.linear(h, conv2.weight[:, :, 0], conv2.bias).view(rows, num_points, second)
-    pad_f = F.linear(pad_h, conv2.weight[:, :, 0], conv2.bias)
+    f = linear(h, conv2.weight[:, :, 0], conv2.bias).view(rows, num_points, second)
+    pad_f = linear(pad_h, conv2.weight[:, :, 0], conv2.bias)
     # conv3 over [pooled, per point] = its pooled half once per lane + its per-point half; max (not amax)
     # as the reference pools: its backward routes each channel's gradient to one point, as the reference's
-    lane_term = F.linear(f.max(dim=1).values, w3[:, :second], conv3.bias)
-    g = F.linear(f, w3[:, second:]).add_(lane_term.unsqueeze(1)).flatten(0, 1)  # in place: no second (n, C)
-    pad_g = F.linear(pad_f, w3[:, second:]) + F.linear(pad_f, w3[:, :second], conv3.bias)
+    lane_term = linear(f.max(dim=1).values, w3[:, :second], conv3.bias)
+    g = linear(f, w3[:, second:]).add_(lane_term.unsqueeze(1)).flatten(0, 1)  # in place: no second (n, C)
+    pad_g = linear(pad_f, w3[:, second:]) + linear(pad_f, w3[:, :second], conv3.bias)
     g, _ = batchnorm_relu_train(bn2, g, pad_g, padded_points)
-    out = F.linear(g.view(rows, num_points, -1), conv4.weight[:, :, 0]).max(dim=1).values
+    out = linear(g.view(rows, num_points, -1), conv4.weight[:, :, 0]).max(dim=1).values
     return out if conv4.bias is None else out + conv4.bias
 
 
@@ -206,14 +206,14 @@ def _na_block_train(block: NALayer, mask: Tensor, x: Tensor, skip: int) -> Tenso
     heads, head_dim = attn.num_heads, attn.head_dim
     dim = heads * head_dim
     rows = x.shape[0]
-    qkv = F.linear(block.norm1(x), attn.qkv.weight, attn.qkv.bias)
+    qkv = linear(block.norm1(x), attn.qkv.weight, attn.qkv.bias)
     q = (qkv[:, skip:, :dim] * attn.scale).unflatten(-1, (heads, head_dim)).transpose(1, 2)
     k = qkv[:, :, dim : 2 * dim].unflatten(-1, (heads, head_dim)).transpose(1, 2)
     v = qkv[:, :, 2 * dim :].unflatten(-1, (heads, head_dim)).transpose(1, 2)
     weights = (torch.matmul(q, k.transpose(-1, -2)) + mask).softmax(dim=-1)
     mixed = torch.matmul(weights, v).transpose(1, 2).reshape(rows, -1, dim)
-    x = x[:, skip:] + _drop_path(block.drop_path, attn.proj(mixed))
-    return x + _drop_path(block.drop_path, block.mlp(block.norm2(x)))
+    x = x[:, skip:] + _drop_path(block.drop_path, linear(mixed, attn.proj.weight, attn.proj.bias))
+    return x + _drop_path(block.drop_path, sequential(block.mlp, block.norm2(x)))
 
 
 def agent_embedding_train(module: AgentEmbedding, x: Tensor) -> Tensor:
@@ -247,4 +247,4 @@ def agent_embedding_train(module: AgentEmbedding, x: Tensor) -> Tensor:
                                      DOWNSAMPLE_STRIDE, CONV_PADDING, nxt.starts[0], nxt.length)
             h = level.downsample.norm(h)
     head_weight = torch.cat([part.weight for part in head], dim=1).to(dtype)
-    return F.linear(torch.cat(features, dim=1), head_weight, head_bias.to(dtype))
+    return linear(torch.cat(features, dim=1), head_weight, head_bias.to(dtype))

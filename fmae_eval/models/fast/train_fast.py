@@ -45,6 +45,7 @@ from fmae_eval.constants import (
 )
 from fmae_eval.models.constants import FOCAL_AGENT
 from fmae_eval.models.fast.encoder_inference import supports_fast_path
+from fmae_eval.models.fast.inference import linear, sequential
 from fmae_eval.models.fast.submodules import transformer_blocks
 from fmae_eval.models.fast.train_embeddings import (
     agent_embedding_train,
@@ -123,7 +124,7 @@ def block_train(block: TransformerBlock, x: Tensor, layout: Packed) -> Tensor:
     """``block`` (train mode) over packed tokens ``x`` (tokens, dim)."""
     attn = block.attn
     dim, heads = attn.embed_dim, attn.num_heads
-    qkv = F.linear(block.norm1(x), attn.in_proj_weight, attn.in_proj_bias)
+    qkv = linear(block.norm1(x), attn.in_proj_weight, attn.in_proj_bias)
     slots = layout.batch * layout.width
     full = slots == x.shape[0] and layout.in_slot_order
     if full:
@@ -135,8 +136,9 @@ def block_train(block: TransformerBlock, x: Tensor, layout: Packed) -> Tensor:
     mixed = mixed.transpose(1, 2).reshape(slots, dim)
     if not full:
         mixed = mixed.index_select(0, layout.slot)
-    x = x + _drop_path(block.drop_path1, attn.out_proj(mixed), layout.scenario, layout.batch)
-    return x + _drop_path(block.drop_path2, block.mlp(block.norm2(x)), layout.scenario, layout.batch)
+    mixed = linear(mixed, attn.out_proj.weight, attn.out_proj.bias)
+    x = x + _drop_path(block.drop_path1, mixed, layout.scenario, layout.batch)
+    return x + _drop_path(block.drop_path2, sequential(block.mlp, block.norm2(x)), layout.scenario, layout.batch)
 
 
 def _lane_tokens(model: ForecastModel | PretrainModel, batch: scene.Batch) -> Tensor:
@@ -177,7 +179,7 @@ def forecast_forward(model: ForecastModel, batch: scene.Batch) -> dict[str, Tens
     lane_tokens = _lane_tokens(model, batch) + model.lane_type_embed[0]
     tokens, valid = _in_order([(agents, agent_tokens), (lanes, lane_tokens)])
     positions = torch.cat([scene.agent_position_features(batch), scene.lane_position_features(batch)], dim=1)
-    tokens = tokens + model.pos_embed(positions[valid])
+    tokens = tokens + sequential(model.pos_embed, positions[valid])
     layout = pack(valid)
     for block in transformer_blocks(model.blocks):
         tokens = block_train(block, tokens, layout)
@@ -189,7 +191,7 @@ def forecast_forward(model: ForecastModel, batch: scene.Batch) -> dict[str, Tens
     agent_index = torch.arange(num_agents, device=agents.device).expand(batch_size, num_agents)[agents]
     focal = agent_index == FOCAL_AGENT
     y_hat, pi = model.decoder(encoded[focal])
-    others = model.dense_predictor(encoded[~focal])
+    others = sequential(model.dense_predictor, encoded[~focal])
     y_hat_others = _scatter_rows(others, agents[:, FOCAL_AGENT + 1 :])
     return {"y_hat": y_hat, "pi": pi,
             "y_hat_others": y_hat_others.view(batch_size, num_agents - 1, AV2_FUTURE_NUM_TIMESTEPS, XY)}
@@ -226,7 +228,7 @@ def pretrain_forward(model: PretrainModel, batch: scene.Batch, mask: SceneMask) 
     # every token that exists, in the reference's [histories, futures, lanes] order
     tokens, exists = _in_order([(agents, hist), (with_future, fut), (lanes, lane)])
     positions = torch.cat([agent_pos, agent_pos, lane_pos], dim=1)[exists]
-    tokens = tokens + model.pos_embed(positions)
+    tokens = tokens + sequential(model.pos_embed, positions)
 
     visible = mask.token_visible()[exists]  # per existing token
     encoded = tokens[visible]
@@ -245,7 +247,7 @@ def pretrain_forward(model: PretrainModel, batch: scene.Batch, mask: SceneMask) 
         encoded = torch.cat([encoded, encoded.new_zeros(pad_slots.shape[0], dim)])
     for block in transformer_blocks(model.blocks):
         encoded = block_train(block, encoded, layout)
-    encoded = model.decoder_embed(model.norm(encoded[: int(visible.sum())]))
+    encoded = linear(model.norm(encoded[: int(visible.sum())]), model.decoder_embed.weight, model.decoder_embed.bias)
 
     num_tokens = tokens.shape[0]
     token_kind = torch.cat([torch.zeros(batch_size, num_agents, dtype=torch.long, device=agents.device),
@@ -256,16 +258,16 @@ def pretrain_forward(model: PretrainModel, batch: scene.Batch, mask: SceneMask) 
     # under autocast the encoder's output is bfloat16: the reference casts the mask tokens to it (``unpack_into``)
     decoded = mask_tokens.index_select(0, token_kind).to(encoded.dtype)
     decoded = decoded.index_put((visible.nonzero().squeeze(1),), encoded)
-    decoded = decoded + model.decoder_pos_embed(positions)
+    decoded = decoded + sequential(model.decoder_pos_embed, positions)
     layout = pack(exists)
     for block in transformer_blocks(model.decoder_blocks):
         decoded = block_train(block, decoded, layout)
     decoded = model.decoder_norm(decoded)
     assert decoded.shape[0] == num_tokens
 
-    x_hat = _scatter_rows(model.history_pred(decoded[token_kind == 0]), agents)
-    y_hat = _scatter_rows(model.future_pred(decoded[token_kind == 1]), with_future)
-    lane_hat = _scatter_rows(model.lane_pred(decoded[token_kind == 2]), lanes)
+    x_hat = _scatter_rows(sequential(model.history_pred, decoded[token_kind == 0]), agents)
+    y_hat = _scatter_rows(sequential(model.future_pred, decoded[token_kind == 1]), with_future)
+    lane_hat = _scatter_rows(sequential(model.lane_pred, decoded[token_kind == 2]), lanes)
     return model._losses(
         batch, mask,
         x_hat.view(batch_size, num_agents, model.config.history_steps, XY),
