@@ -66,6 +66,7 @@ from fmae_eval.constants import AV2_HISTORY_NUM_TIMESTEPS  # noqa: E402
 from fmae_eval.models import PretrainModel  # noqa: E402
 from fmae_eval.models.checkpoint import build_model  # noqa: E402
 from fmae_eval.models.config import EncoderConfig, ForecastConfig, PretrainConfig  # noqa: E402
+from fmae_eval.models.fast import inference as products  # noqa: E402
 from fmae_eval.models.fast import training_forward  # noqa: E402
 from fmae_eval.models.fast.fast_forecast import fast_forecaster  # noqa: E402
 from fmae_eval.models.fast.train_fast import zero_gradient_parameters  # noqa: E402
@@ -373,7 +374,8 @@ def forward_flops(classes: dict[str, type], batch: dict[str, Any]) -> tuple[floa
     """Floating-point operations per scenario of one eval forecast of ``batch``, (paper, fmae), as torch's
     FlopCounterMode counts them (matrix products, convolutions, attention; a multiply-add is 2). The
     paper's count is of its whole padded batch, fmae's of its packed real agents and lanes. natten's
-    kernels are not counted (custom operations; their share is small: 3 or 5 keys a query)."""
+    kernels are not counted (custom operations; their share is small: 3 or 5 keys a query). fmae's
+    products are counted as torch's own (FlopCounterMode does not see oneDNN's, the same products)."""
     from torch.utils.flop_counter import FlopCounterMode  # lazy: only for the bound lines
 
     model = fmae_model("forecast").eval()
@@ -381,24 +383,38 @@ def forward_flops(classes: dict[str, type], batch: dict[str, Any]) -> tuple[floa
     fast = fast_forecaster(model)
     scenarios = len(batch["scenario_id"])
     counts = []
-    with torch.inference_mode():
-        for run in (lambda: paper(paper_batch(batch)), lambda: fast.forecast_focal(batch)):
-            counter = FlopCounterMode(display=False)
-            with counter:
-                run()
-            counts.append(counter.get_total_flops() / scenarios)
+    onednn = products.ONEDNN
+    try:
+        products.ONEDNN = False
+        with torch.inference_mode():
+            for run in (lambda: paper(paper_batch(batch)), lambda: fast.forecast_focal(batch)):
+                counter = FlopCounterMode(display=False)
+                with counter:
+                    run()
+                counts.append(counter.get_total_flops() / scenarios)
+    finally:
+        products.ONEDNN = onednn
     return counts[0], counts[1]
 
 
-def sgemm_peak(size: int = 1024, repeats: int = 5) -> float:
+def sgemm_peak(size: int = 1024, repeats: int = 5, fmae_products: bool = False) -> float:
     """float32 matrix-product rate (FLOP/s) of a size x size product at torch's current thread count,
-    best of ``repeats``: the rate a forward made only of large products could reach here."""
+    best of ``repeats``: the rate a forward made only of large products could reach here; torch's
+    product (``torch.mm``: MKL's, what the paper's modules run), or with ``fmae_products`` the one
+    fmae's fast path runs (``fmae_eval.models.fast.inference.linear``: oneDNN's where torch has it)."""
     a, b = torch.randn(size, size), torch.randn(size, size)
-    torch.mm(a, b)
+
+    def product() -> Tensor:
+        if fmae_products:
+            with torch.inference_mode():
+                return products.linear(a, b)
+        return torch.mm(a, b)
+
+    product()
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
-        torch.mm(a, b)
+        product()
         best = min(best, time.perf_counter() - start)
     return 2 * size ** 3 / best
 
@@ -475,7 +491,7 @@ def main() -> None:
     if args.no_timing:
         return
     rows = []
-    bounds: list[tuple[str, float, float, float, float, float]] = []
+    bounds: list[tuple[str, float, float, tuple[float, float], float, float]] = []
     for threads in args.threads:
         torch.set_num_threads(threads)
         for batch_size in args.batch_sizes:
@@ -484,8 +500,8 @@ def main() -> None:
             rows.append((f"forecast inference, B={batch_size}, {threads} thread{'s' * (threads > 1)} (scenarios/s)",
                          paper, fmae, fmae / paper, load()))
             paper_flops, fmae_flops = forward_flops(classes, batches[1])
-            peak = sgemm_peak()
-            bounds.append((rows[-1][0].removesuffix(" (scenarios/s)"), paper_flops, fmae_flops, peak, paper, fmae))
+            peaks = (sgemm_peak(), sgemm_peak(fmae_products=True))
+            bounds.append((rows[-1][0].removesuffix(" (scenarios/s)"), paper_flops, fmae_flops, peaks, paper, fmae))
             print(f"  {rows[-1][0]}: paper {paper:.1f}, fmae {fmae:.1f} (load {rows[-1][4]})", file=sys.stderr, flush=True)
             if threads > 1:  # fmae predict's batch map (one batch at a time at one thread: the row above)
                 group = 1 + threads * max(1, args.batches // threads)
@@ -507,12 +523,14 @@ def main() -> None:
         digits = 1 if "inference" in work else 0
         print(f"| {work} | {paper:.{digits}f} | {fmae:.{digits}f} | {ratio:.2f}x | {after} |")
     print("\nInference against its bound at this machine's float32 matrix-product peak (1024 x 1024 products, "
-          "measured beside each row): the rate if every counted operation ran at that peak\n")
-    print("| work | GFLOP/scenario paper / fmae | sgemm peak GFLOP/s | bound paper / fmae (scenarios/s) "
+          "measured beside each row, each side with the products it runs: torch's for the paper, fmae's fast "
+          "path's for fmae): the rate if every counted operation ran at that peak\n")
+    print("| work | GFLOP/scenario paper / fmae | sgemm peak GFLOP/s paper / fmae | bound paper / fmae (scenarios/s) "
           "| measured paper / fmae | of its bound paper / fmae |\n|---|---|---|---|---|---|")
-    for work, paper_flops, fmae_flops, peak, paper, fmae in bounds:
-        paper_bound, fmae_bound = peak / paper_flops, peak / fmae_flops
-        print(f"| {work} | {paper_flops / 1e9:.2f} / {fmae_flops / 1e9:.2f} | {peak / 1e9:.0f} | "
+    for work, paper_flops, fmae_flops, (paper_peak, fmae_peak), paper, fmae in bounds:
+        paper_bound, fmae_bound = paper_peak / paper_flops, fmae_peak / fmae_flops
+        print(f"| {work} | {paper_flops / 1e9:.2f} / {fmae_flops / 1e9:.2f} | "
+              f"{paper_peak / 1e9:.0f} / {fmae_peak / 1e9:.0f} | "
               f"{paper_bound:.0f} / {fmae_bound:.0f} | {paper:.1f} / {fmae:.1f} | "
               f"{paper / paper_bound:.0%} / {fmae / fmae_bound:.0%} |")
     print(f"\nload average at the end {load()}")
