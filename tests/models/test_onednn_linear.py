@@ -135,3 +135,25 @@ def test_the_fast_training_step_takes_onednns_products(monkeypatch):
     forecast_loss(training_forward(model)(batch), batch)["loss"].backward()
     assert len(calls) > 10  # the embeddings', blocks' and heads' products
     assert all(p.grad is not None for p in model.lane_embed.parameters())
+
+
+@pytest.mark.parametrize("grad", [False, True], ids=["inference", "autograd"])
+def test_sequential_runs_the_models_mlps_with_the_sum_fused(grad):
+    from fmae_eval.models.fast.inference import sequential
+    from fmae_eval.models.nets.layers import Mlp, position_embedding
+
+    torch.manual_seed(0)
+    x, other = torch.randn(5, 7, 4), torch.randn(5, 7, 24)
+    mlp = Mlp(4, 16)
+    mlp.fc2 = nn.Linear(16, 24)
+    modules = [position_embedding(24), nn.Sequential(nn.Linear(4, 16), nn.Tanh(), nn.Dropout(0.0), nn.Linear(16, 24)),
+               nn.Linear(4, 24), nn.Sequential(nn.Linear(4, 24), nn.ReLU()), mlp, nn.ConstantPad1d((0, 20), 1.0)]
+    for module in modules:
+        with torch.set_grad_enabled(grad):
+            expected = module(x)
+            got, got_sum = sequential(module, x), sequential(module, x, add=other)
+        torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(got_sum, expected + other, atol=1e-5, rtol=1e-5)
+        if grad and any(True for _ in module.parameters()):  # the pad has none
+            got_sum.sum().backward()
+            assert all(p.grad is not None for p in module.parameters())

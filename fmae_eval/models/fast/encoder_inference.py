@@ -18,7 +18,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from fmae_eval.models.fast.inference import chunk_rows, linear, linear_act, linear_add, matmul_dtype, uses_onednn
+from fmae_eval.models.fast.inference import chunk_rows, linear, linear_add, matmul_dtype, sequential, uses_onednn
 from fmae_eval.models.nets.layers import TransformerBlock
 
 
@@ -110,15 +110,14 @@ def block_fast(
     key_mask = None if bool(layout.key_mask.all()) else layout.key_mask
     mixed = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)  # (B, heads, q_width, head_dim)
     mixed = mixed.transpose(1, 2)  # (B, q_width, heads, head_dim), a view
-    mlp = block.mlp
     count = query_layout.rank.shape[0]
     out = x.new_empty(count, dim)
-    step = chunk_rows(x, 2 * mlp.fc1.out_features)  # keeps the hidden activations in cache
+    step = chunk_rows(x, 2 * block.mlp.fc1.out_features)  # keeps the hidden activations in cache
     for s in range(0, count, step):
         e = min(count, s + step)
         part = mixed[query_layout.scenario[s:e], query_layout.rank[s:e]].reshape(e - s, dim)
         residual = x[s:e] if queries is None else x[queries[s:e]]
         part = linear_add(part, attn.out_proj.weight, attn.out_proj.bias, residual)  # under autocast: a float32
         # residual, as the reference's
-        out[s:e] = linear_add(linear_act(mlp.fc1, mlp.act, block.norm2(part)), mlp.fc2.weight, mlp.fc2.bias, part)
+        out[s:e] = sequential(block.mlp, block.norm2(part), add=part)
     return out

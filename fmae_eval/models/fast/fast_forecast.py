@@ -18,13 +18,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
 from fmae_eval.models.constants import FOCAL_AGENT
 from fmae_eval.models.fast import encoder_inference
 from fmae_eval.models.fast.agent_inference import agent_embedding_fast
-from fmae_eval.models.fast.inference import linear_act, linear_add
+from fmae_eval.models.fast.inference import sequential
 from fmae_eval.models.fast.lane_inference import lane_embedding_fast
 from fmae_eval.models.fast.submodules import transformer_blocks
 from fmae_eval.models.nets import scene
@@ -63,17 +63,7 @@ def embed_packed(model: ForecastModel | MultiAgentModel, batch: scene.Batch, age
     tokens.index_copy_(0, agent_rows, agent_tokens.to(dtype))
     tokens.index_copy_(0, lane_rows, lane_tokens.to(dtype))
     positions = torch.cat([scene.agent_position_features(batch), scene.lane_position_features(batch)], dim=1)
-    return PackedScene(add_position_embedding(model.pos_embed, positions[valid], tokens), layout, packed_index, valid)
-
-
-def add_position_embedding(pos_embed: nn.Module, positions: Tensor, tokens: Tensor) -> Tensor:
-    """``tokens + pos_embed(positions)``, the embedding's products through ``linear`` (the sum fused into
-    its last) when it is the models' Linear, activation, Linear."""
-    if isinstance(pos_embed, nn.Sequential) and len(pos_embed) == 3:
-        first, act, last = pos_embed
-        if isinstance(first, nn.Linear) and isinstance(last, nn.Linear):
-            return linear_add(linear_act(first, act, positions), last.weight, last.bias, tokens)
-    return tokens + pos_embed(positions)
+    return PackedScene(sequential(model.pos_embed, positions[valid], add=tokens), layout, packed_index, valid)
 
 
 class FastForecaster:

@@ -129,12 +129,6 @@ def uses_onednn(x: Tensor, weight: Tensor, bias: Tensor | None) -> bool:
     return _onednn_operands(x, weight, bias) and not _needs_grad(x, weight, bias)
 
 
-def _dense(weight: Tensor) -> Tensor:
-    """``weight`` in a layout oneDNN's fast kernels take: a slice of a larger matrix (a weight's column
-    block) gets its reference kernel, 20-100x slower, so it is copied (a small matrix, with autograd)."""
-    return weight if weight.is_contiguous() else weight.contiguous()
-
-
 class _OneDnnLinear(torch.autograd.Function):
     """``F.linear`` with autograd, its forward product and the input's gradient through oneDNN; the
     weight's gradient (a reduction over the rows, where oneDNN is no faster here) through torch."""
@@ -166,7 +160,9 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None, activation: st
     ``nn.GELU()``). On the CPU in float32: oneDNN's product, with the activation fused when no gradient
     is asked (``uses_onednn``), else with autograd (``_OneDnnLinear``); torch's own everywhere else."""
     if _onednn_operands(x, weight, bias):
-        weight = _dense(weight)
+        # a slice of a larger matrix (a weight's column block) gets oneDNN's reference kernel, 20-100x
+        # slower: such a weight is copied (a small matrix; with autograd)
+        weight = weight.contiguous()
         if not _needs_grad(x, weight, bias):
             return torch.ops.mkldnn._linear_pointwise(x, weight, bias, activation, [],
                                                       "none" if activation == "gelu" else "")
@@ -181,7 +177,7 @@ def linear_add(x: Tensor, weight: Tensor, bias: Tensor | None, other: Tensor) ->
     autocast); the sum fused into oneDNN's product where ``uses_onednn``, else after ``linear``."""
     if uses_onednn(x, weight, bias) and not _needs_grad(other) and other.dtype == torch.float32 \
             and other.shape[-1] == weight.shape[0] and other.shape[:-1] == x.shape[:-1]:
-        return torch.ops.mkldnn._linear_pointwise.binary(x, other, _dense(weight), bias, "add")
+        return torch.ops.mkldnn._linear_pointwise.binary(x, other, weight.contiguous(), bias, "add")
     return add_(linear(x, weight, bias), other)
 
 
@@ -202,30 +198,31 @@ def linear_act(fc: nn.Linear, act: nn.Module, x: Tensor) -> Tensor:
     return linear(x, fc.weight, fc.bias, name)
 
 
-def sequential(module: nn.Module, x: Tensor) -> Tensor:
-    """``module(x)`` for an ``nn.Linear``, ``nn.Sequential`` or ``Mlp`` (fc1, act, fc2), its Linear layers through
-    ``linear``, each with the activation after it fused where ``linear`` can; any other module (and
-    any other ``module``) runs as itself."""
+def sequential(module: nn.Module, x: Tensor, add: Tensor | None = None) -> Tensor:
+    """``module(x)`` (plus ``add``) for an ``nn.Linear``, ``nn.Sequential`` or ``Mlp`` (fc1, act, fc2), its
+    Linear layers through ``linear``, each with the activation after it fused and ``add`` summed into the
+    last (``linear_add``) where they can be; any other layer, or any other ``module``, runs as itself."""
     if isinstance(module, nn.Linear):
-        return linear(x, module.weight, module.bias)
-    if isinstance(module, Mlp):
-        layers: list[nn.Module] = [module.fc1, module.act, module.fc2]
+        layers: list[nn.Module] = [module]
+    elif isinstance(module, Mlp):
+        layers = [module.fc1, module.act, module.fc2]
     elif isinstance(module, nn.Sequential):
         layers = list(module)
     else:
-        return module(x)
+        layers = [module]
     i = 0
     while i < len(layers):
         layer = layers[i]
         if isinstance(layer, nn.Linear):
-            following = layers[i + 1] if i + 1 < len(layers) else None
-            name = activation_name(following) if following is not None else None
+            name = activation_name(layers[i + 1]) if i + 1 < len(layers) else None
+            if add is not None and i == len(layers) - 1:
+                return linear_add(x, layer.weight, layer.bias, add)
             x = linear(x, layer.weight, layer.bias, name or "none")
             i += 2 if name else 1
         else:
             x = layer(x)
             i += 1
-    return x
+    return x if add is None else x + add
 
 
 def add_(fresh: Tensor, other: Tensor) -> Tensor:

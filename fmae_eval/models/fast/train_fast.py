@@ -179,7 +179,7 @@ def forecast_forward(model: ForecastModel, batch: scene.Batch) -> dict[str, Tens
     lane_tokens = _lane_tokens(model, batch) + model.lane_type_embed[0]
     tokens, valid = _in_order([(agents, agent_tokens), (lanes, lane_tokens)])
     positions = torch.cat([scene.agent_position_features(batch), scene.lane_position_features(batch)], dim=1)
-    tokens = tokens + sequential(model.pos_embed, positions[valid])
+    tokens = sequential(model.pos_embed, positions[valid], add=tokens)
     layout = pack(valid)
     for block in transformer_blocks(model.blocks):
         tokens = block_train(block, tokens, layout)
@@ -228,7 +228,7 @@ def pretrain_forward(model: PretrainModel, batch: scene.Batch, mask: SceneMask) 
     # every token that exists, in the reference's [histories, futures, lanes] order
     tokens, exists = _in_order([(agents, hist), (with_future, fut), (lanes, lane)])
     positions = torch.cat([agent_pos, agent_pos, lane_pos], dim=1)[exists]
-    tokens = tokens + sequential(model.pos_embed, positions)
+    tokens = sequential(model.pos_embed, positions, add=tokens)
 
     visible = mask.token_visible()[exists]  # per existing token
     encoded = tokens[visible]
@@ -258,7 +258,7 @@ def pretrain_forward(model: PretrainModel, batch: scene.Batch, mask: SceneMask) 
     # under autocast the encoder's output is bfloat16: the reference casts the mask tokens to it (``unpack_into``)
     decoded = mask_tokens.index_select(0, token_kind).to(encoded.dtype)
     decoded = decoded.index_put((visible.nonzero().squeeze(1),), encoded)
-    decoded = decoded + sequential(model.decoder_pos_embed, positions)
+    decoded = sequential(model.decoder_pos_embed, positions, add=decoded)
     layout = pack(exists)
     for block in transformer_blocks(model.decoder_blocks):
         decoded = block_train(block, decoded, layout)
