@@ -157,3 +157,68 @@ def test_sequential_runs_the_models_mlps_with_the_sum_fused(grad):
         if grad and any(True for _ in module.parameters()):  # the pad has none
             got_sum.sum().backward()
             assert all(p.grad is not None for p in module.parameters())
+
+
+def test_canonical_row_counts():
+    """At most 7 rows more below 256, at most 1/16 more above, and 16 counts per octave there."""
+    for count in range(1, 5000):
+        rows = inference.canonical_rows(count)
+        assert count <= rows <= (count + 7 if count < 256 else count * 17 / 16), count
+        assert inference.canonical_rows(rows) == rows
+    assert len({inference.canonical_rows(c) for c in range(1025, 2049)}) == 16  # 1088, 1152, ..., 2048
+
+
+@needs_onednn
+@pytest.mark.parametrize("kind", ["none", "relu", "gelu", "add"])
+def test_padded_products_are_the_products_own(monkeypatch, kind):
+    """A row count seen for the first time runs padded to a canonical one; the real rows come out
+    bit-equal to the unpadded product's, and a shape asked for often runs as it is."""
+    x, w, b = _inputs((3, 67, 24), 40)  # 201 rows: canonical 208
+    other = torch.randn(3, 67, 40)
+    padded = []
+    monkeypatch.setattr(inference, "_SEEN_SHAPES", {})
+    monkeypatch.setattr(inference, "_padded", lambda t, rows: padded.append(rows) or _zero_padded(t, rows))
+
+    def product():
+        if kind == "add":
+            return linear_add(x, w, b, other)
+        return linear(x, w, b, kind)
+
+    with torch.no_grad():
+        if kind == "add":
+            exact = torch.ops.mkldnn._linear_pointwise.binary(x, other, w, b, "add")
+        else:
+            exact = torch.ops.mkldnn._linear_pointwise(x, w, b, kind, [], "none" if kind == "gelu" else "")
+        outs = [product() for _ in range(inference._OFTEN + 2)]
+    assert padded == [208] * inference._OFTEN  # then it runs as it is
+    for out in outs:
+        assert out.shape == exact.shape == (3, 67, 40)
+        assert torch.equal(out, exact)
+    outs[0].add_(1.0)  # an ordinary tensor to the caller (a view of the padded product's rows)
+    assert torch.equal(outs[0], exact + 1.0)
+
+
+def _zero_padded(t, rows):
+    flat = t.reshape(-1, t.shape[-1])
+    return torch.cat([flat, flat.new_zeros(rows - flat.shape[0], flat.shape[1])])
+
+
+@needs_onednn
+def test_changing_row_counts_reuse_onednns_primitives(tmp_path):
+    """A hundred row counts, as a forward's change from batch to batch, make oneDNN create a handful of
+    primitives (one per canonical count), not a hundred (read from its verbose log)."""
+    import subprocess
+    import sys
+
+    code = ("import torch\n"
+            "from fmae_eval.models.fast.inference import linear\n"
+            "w = torch.randn(96, 32)\n"
+            "with torch.no_grad():\n"
+            "    for rows in range(1000, 1100):\n"
+            "        linear(torch.randn(rows, 32), w, None, 'relu')\n")
+    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith(("ONEDNN_", "DNNL_"))}
+    env["ONEDNN_VERBOSE"] = "profile_create"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    created = [line for line in done.stdout.splitlines() if "create:cache_miss" in line and "ic32oc96" in line]
+    assert 1 <= len(created) <= 5, created  # 1000..1099 rows -> 1024, 1056, 1088, 1120

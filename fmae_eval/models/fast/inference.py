@@ -155,6 +155,57 @@ class _OneDnnLinear(torch.autograd.Function):
         return grad_x, grad_w, grad_b
 
 
+# oneDNN creates (and compiles) a primitive for each exact shape of a product, about 0.5 ms each, and
+# keeps the last ONEDNN_PRIMITIVE_CACHE_CAPACITY of them. A forward's row counts change from batch to
+# batch (the last chunk of each chunked loop, every product over all tokens), so without care every
+# batch of `fmae predict` paid some forty new primitives (10-20 % of its time; docs/performance.md).
+# A shape asked for often runs as it is (it recurs: a full chunk, every batch); the others run on their
+# rows padded with zeros to a canonical count, one of 16 per octave (at most 1/16 more rows), whose
+# primitives recur across batches. Rows are independent in a product, so the real rows' outputs are the
+# product's own.
+_SEEN_SHAPES: dict[tuple[Any, ...], int] = {}
+_OFTEN = 8  # uses of a shape after which it runs unpadded (a batch's last chunk recurs once per block)
+_SEEN_LIMIT = 16_384  # forgotten all at once beyond this many (a bounded memory, never a wrong result)
+PRIMITIVE_CACHE_CAPACITY = 4096  # oneDNN's default (1024) is less than the canonical shapes a long run uses
+# read by oneDNN when it creates its first primitive in the process; a value the user set stays
+os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", str(PRIMITIVE_CACHE_CAPACITY))
+
+
+def canonical_rows(count: int) -> int:
+    """``count`` rounded up to a multiple of 8 below 256 rows, of 1/16 of its octave above."""
+    step = max(8, 1 << max(0, count.bit_length() - 5))
+    return -(-count // step) * step
+
+
+def _count(x: Tensor) -> int:
+    return x.numel() // x.shape[-1]
+
+
+def _rows_to_compute(x: Tensor, weight: Tensor, bias: Tensor | None, kind: str) -> int | None:
+    """None to run the product on ``x`` as it is, else the (canonical) row count to pad it to."""
+    count = _count(x)
+    rows = canonical_rows(count)
+    if rows == count:
+        return None
+    key = (count, weight.shape, bias is not None, kind)
+    uses = _SEEN_SHAPES.get(key, 0)
+    if uses >= _OFTEN:
+        return None
+    if len(_SEEN_SHAPES) >= _SEEN_LIMIT:
+        _SEEN_SHAPES.clear()
+    _SEEN_SHAPES[key] = uses + 1
+    return rows
+
+
+def _padded(x: Tensor, rows: int) -> Tensor:
+    """``x``'s rows (``x`` flattened to 2-d) followed by zero rows, ``rows`` in all."""
+    flat = x.reshape(-1, x.shape[-1])
+    out = flat.new_empty(rows, flat.shape[1])
+    out[: flat.shape[0]] = flat
+    out[flat.shape[0] :] = 0.0
+    return out
+
+
 def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None, activation: str = "none") -> Tensor:
     """``activation(F.linear(x, weight, bias))``, with ``activation`` "none", "relu" or "gelu" (erf, as
     ``nn.GELU()``). On the CPU in float32: oneDNN's product, with the activation fused when no gradient
@@ -164,8 +215,12 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None, activation: st
         # slower: such a weight is copied (a small matrix; with autograd)
         weight = weight.contiguous()
         if not _needs_grad(x, weight, bias):
-            return torch.ops.mkldnn._linear_pointwise(x, weight, bias, activation, [],
-                                                      "none" if activation == "gelu" else "")
+            algorithm = "none" if activation == "gelu" else ""
+            rows = _rows_to_compute(x, weight, bias, activation)
+            if rows is None:
+                return torch.ops.mkldnn._linear_pointwise(x, weight, bias, activation, [], algorithm)
+            out = torch.ops.mkldnn._linear_pointwise(_padded(x, rows), weight, bias, activation, [], algorithm)
+            return out[: _count(x)].view(*x.shape[:-1], weight.shape[0])
         # on rows: oneDNN's output of a 3-d input is a view, which autograd forbids changing in place
         rows = _OneDnnLinear.apply(x.reshape(-1, x.shape[-1]), weight, bias)
         return _ACTIVATIONS[activation](rows.view(*x.shape[:-1], weight.shape[0]))
@@ -177,7 +232,12 @@ def linear_add(x: Tensor, weight: Tensor, bias: Tensor | None, other: Tensor) ->
     autocast); the sum fused into oneDNN's product where ``uses_onednn``, else after ``linear``."""
     if uses_onednn(x, weight, bias) and not _needs_grad(other) and other.dtype == torch.float32 \
             and other.shape[-1] == weight.shape[0] and other.shape[:-1] == x.shape[:-1]:
-        return torch.ops.mkldnn._linear_pointwise.binary(x, other, weight.contiguous(), bias, "add")
+        weight = weight.contiguous()
+        rows = _rows_to_compute(x, weight, bias, "add")
+        if rows is None:
+            return torch.ops.mkldnn._linear_pointwise.binary(x, other, weight, bias, "add")
+        out = torch.ops.mkldnn._linear_pointwise(_padded(x, rows), weight, bias, "none", [], "")
+        return out[: _count(x)].view(*x.shape[:-1], weight.shape[0]).add_(other)
     return add_(linear(x, weight, bias), other)
 
 
