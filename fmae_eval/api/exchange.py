@@ -46,14 +46,14 @@ def import_parts(folder: str | Path, db: str | Path | Database) -> tuple["RunInf
     RunInfo and what was written (scenarios with non-finite forecasts left out, as in predict).
 
     Raises FmaeError for a folder without run.json (incomplete) or a database that cannot be written."""
-    from fmae_eval.predict.staging import KEPT_FILE, dataset_of, read_complete
+    from fmae_eval.predict.staging import KEPT_FILE, read_complete
     from fmae_eval.predict.store import store_staged
 
     folder = Path(folder)
     info, rejected, parts = read_complete(folder)
     database = db if isinstance(db, Database) else Database(db)
     with database.require().writer() as con:
-        written = store_staged(con, info, dataset_of(parts), rejected)
+        written = store_staged(con, info, parts, rejected)
     if (folder / KEPT_FILE).exists():
         shutil.rmtree(folder, ignore_errors=True)
     return info, written

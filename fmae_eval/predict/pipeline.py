@@ -236,7 +236,7 @@ def _commit(db: Database, staging: Staging, info: RunInfo, lock_wait_s: float,
     staging.finish(info, rejected)
     try:
         with waiting_connection(db, read_only=False, wait_s=lock_wait_s) as con:
-            written = store_staged(con, info, staging.dataset(), rejected)
+            written = store_staged(con, info, staging.parts(), rejected)
     except DatabaseLockedError as exc:
         staging.keep()
         who = f" ({exc.holder}, PID {exc.pid})" if exc.holder else ""

@@ -27,7 +27,6 @@ from dataclasses import asdict
 from pathlib import Path
 
 import pyarrow as pa
-import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from fmae_eval.database.db import Database
@@ -35,16 +34,12 @@ from fmae_eval.database.scratch import make_folder, remove_orphans
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure
 from fmae_eval.files import UnreadableFile, check_regular, read_regular
-from fmae_eval.predict.store import PREDICTION_COLUMNS, RunInfo
+from fmae_eval.predict.store import PART_SCHEMA, PREDICTION_COLUMNS, RunInfo
 
 RUN_FILE = "run.json"
 RUN_FILE_LIMIT = 256 * 1024 * 1024  # the rejections of millions of scenarios fit
 KEPT_FILE = "KEPT"
 PART_GLOB = "part-*.parquet"
-PART_SCHEMA = pa.schema([
-    ("scenario_id", pa.string()), ("track_id", pa.string()), ("mode", pa.int8()), ("probability", pa.float64()),
-    ("x", pa.list_(pa.float64())), ("y", pa.list_(pa.float64())),
-])  # PREDICTION_COLUMNS as every part stores them (model and cv forecasts alike)
 
 
 def _prefix(db: Database) -> str:
@@ -90,10 +85,6 @@ class Staging:
         """The Parquet parts written so far, sorted."""
         return sorted(self.folder.glob(PART_GLOB))
 
-    def dataset(self) -> ds.Dataset:
-        """The parts as one Arrow dataset (PART_SCHEMA)."""
-        return dataset_of(self.parts())
-
     def keep(self) -> None:
         """Marks the folder KEPT, so it is not removed as stale (for `fmae import parts`)."""
         (self.folder / KEPT_FILE).write_text("kept by fmae predict: write it with `fmae import parts`\n")
@@ -101,11 +92,6 @@ class Staging:
     def remove(self) -> None:
         """Deletes the folder and everything in it."""
         shutil.rmtree(self.folder, ignore_errors=True)
-
-
-def dataset_of(parts: Sequence[Path]) -> ds.Dataset:
-    """The Parquet files `parts` as one Arrow dataset of PART_SCHEMA."""
-    return ds.dataset([str(p) for p in parts], schema=PART_SCHEMA, format="parquet")
 
 
 def read_complete(folder: Path) -> tuple[RunInfo, list[IngestFailure], list[Path]]:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +23,7 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.dataset as ds
+import pyarrow.parquet as pq
 
 from fmae_eval import sql
 from fmae_eval.constants import (
@@ -41,6 +41,10 @@ from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS, Task
 from fmae_eval.version import __version__
 
 PREDICTION_COLUMNS: tuple[str, ...] = ("scenario_id", "track_id", "mode", "probability", "x", "y")
+PART_SCHEMA = pa.schema([
+    ("scenario_id", pa.string()), ("track_id", pa.string()), ("mode", pa.int8()), ("probability", pa.float64()),
+    ("x", pa.list_(pa.float64())), ("y", pa.list_(pa.float64())),
+])  # PREDICTION_COLUMNS as every staged part stores them (model and cv forecasts alike; fmae_eval.predict.staging)
 NAMED_REJECTIONS = 5  # scenario ids a one-line note names
 
 
@@ -288,51 +292,77 @@ _STAGED_REJECTED = "_fmae_staged_rejected"
 _STAGED_RUN = "_fmae_staged_run"
 
 
-def store_staged(
-    con: duckdb.DuckDBPyConnection, info: RunInfo, parts: ds.Dataset, rejected: Sequence[IngestFailure] = ()
-) -> RunWrite:
-    """`store_run` for rows staged on disk (Parquet parts, `fmae_eval.predict.staging`), streamed
-    into DuckDB rather than held in memory: the same checks, the same one transaction.
+def _part_tables(part: Path) -> Iterator[pa.Table]:
+    """The rows of the staged part `part` in record batches, as tables of PART_SCHEMA; FmaeError for a file
+    that is not a part of forecasts (not Parquet, a column missing, a value its type does not hold)."""
+    try:
+        for batch in pq.ParquetFile(part).iter_batches(columns=list(PREDICTION_COLUMNS)):
+            yield pa.Table.from_batches([batch]).select(list(PREDICTION_COLUMNS)).cast(PART_SCHEMA)
+    except (pa.ArrowException, OSError, KeyError, ValueError) as exc:
+        raise FmaeError(f"{part}: not a part of staged forecasts ({_first_line(exc)}); run the predict again") from None
 
-    The parts are read twice: once in record batches for the checks, then by the insert itself.
-    A scenario's rows may span several parts: its probabilities are summed over all of them.
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+def _parquet_list(parts: Sequence[Path]) -> str:
+    """`parts` as a DuckDB list literal of file names (a view cannot take parameters)."""
+    return "[" + ", ".join("'" + str(p).replace("'", "''") + "'" for p in parts) + "]"
+
+
+def store_staged(
+    con: duckdb.DuckDBPyConnection, info: RunInfo, parts: Sequence[Path], rejected: Sequence[IngestFailure] = ()
+) -> RunWrite:
+    """`store_run` for rows staged on disk (the Parquet files `parts`, `fmae_eval.predict.staging`),
+    streamed into DuckDB rather than held in memory: the same checks, the same one transaction.
+
+    The parts are read twice: once in record batches for the checks (by pyarrow: a part that is not
+    one, an FmaeError naming it), then by the insert itself (DuckDB's own Parquet reader, the parts'
+    schemas unified by name, so a part of wider types made elsewhere is not narrowed to the first part's,
+    then cast to the types the checks read them as). A scenario's rows may span several parts: its
+    probabilities are summed over all of them.
     """
 
     columns = list(PREDICTION_COLUMNS)
     found: dict[str, IngestFailure] = {}
     probabilities = []
-    for batch in parts.to_batches(columns=columns):
-        table = pa.Table.from_batches([batch])
-        for failure in _implausible(table, info, whole=False)[1]:
-            found.setdefault(str(failure.scenario_id), failure)
-        probabilities.append(table.select(["scenario_id", "mode", "probability"]))
-    if probabilities:
-        for scenario_id, total in _probability_sums(pa.concat_tables(probabilities)).items():
-            found.setdefault(scenario_id, IngestFailure(info.checkpoint_path or info.kind, scenario_id,
-                                                        failure_stage(info.kind),
-                                                        f"the modes' probabilities sum to {total:.6g}, not 1"))
+    for part in parts:
+        for table in _part_tables(part):
+            for failure in _implausible(table, info, whole=False)[1]:
+                found.setdefault(str(failure.scenario_id), failure)
+            probabilities.append(table.select(["scenario_id", "mode", "probability"]))
+    staged = pa.concat_tables(probabilities) if probabilities else PART_SCHEMA.empty_table().select(
+        ["scenario_id", "mode", "probability"])
+    for scenario_id, total in _probability_sums(staged).items():
+        found.setdefault(scenario_id, IngestFailure(info.checkpoint_path or info.kind, scenario_id,
+                                                    failure_stage(info.kind),
+                                                    f"the modes' probabilities sum to {total:.6g}, not 1"))
     rejected = (*rejected, *found.values())
+    kept = staged.filter(pc.invert(pc.is_in(staged.column("scenario_id"), value_set=pa.array(list(found), pa.string()))))
+    num_scenarios = pc.count_distinct(kept.column("scenario_id")).as_py() if kept.num_rows else 0
+    if num_scenarios == 0:
+        with transaction(con):
+            record_failures(con, list(rejected))
+        why = ("the input has no forecasts" if not rejected else
+               f"all {len(rejected)} scenarios were rejected: {_naming(rejected)}")
+        raise EmptyRunError(f"run {info.run}: nothing to write ({why}); an existing run of that name is "
+                            "left as it was", rejected)
+    num_modes = int(pc.max(kept.column("mode")).as_py()) + 1
     dropped = pa.table({"scenario_id": pa.array(list(found), pa.string())})
     run_name = pa.table({"run": pa.array([info.run], pa.string())})
-    with registered(con, **{_STAGED_SOURCE: parts, _STAGED_REJECTED: dropped, _STAGED_RUN: run_name}):
+    types = {"scenario_id": "varchar", "track_id": "varchar", "mode": "tinyint", "probability": "double",
+             "x": "double[]", "y": "double[]"}
+    with registered(con, **{_STAGED_REJECTED: dropped, _STAGED_RUN: run_name}):
         con.execute(f"""
             create or replace temporary view staged_predictions as
-            select r.run, {", ".join(f"s.{c}" for c in columns)}
-            from {_STAGED_SOURCE} s cross join {_STAGED_RUN} r
+            select r.run, {", ".join(f"cast(s.{c} as {types[c]}) as {c}" for c in columns)}
+            from read_parquet({_parquet_list(parts)}, union_by_name = true) s cross join {_STAGED_RUN} r
             where s.scenario_id not in (select scenario_id from {_STAGED_REJECTED})
         """)
         try:
-            num_scenarios, max_mode = con.execute(
-                "select count(distinct scenario_id), max(mode) from staged_predictions").fetchall()[0]
-            if num_scenarios == 0:
-                with transaction(con):
-                    record_failures(con, list(rejected))
-                why = ("the input has no forecasts" if not rejected else
-                       f"all {len(rejected)} scenarios were rejected: {_naming(rejected)}")
-                raise EmptyRunError(f"run {info.run}: nothing to write ({why}); an existing run of that name is "
-                                    "left as it was", rejected)
             with transaction(con):
-                _replace_run(con, info, int(num_scenarios), int(max_mode) + 1, rejected)
+                _replace_run(con, info, int(num_scenarios), num_modes, rejected)
         finally:
             con.execute("drop view if exists staged_predictions")
     return RunWrite(int(num_scenarios), tuple(rejected))

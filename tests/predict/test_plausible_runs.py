@@ -7,13 +7,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pyarrow.dataset as ds
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
 from fmae_eval.cli import app
 from fmae_eval.database.db import Database
+from fmae_eval.errors import FmaeError
 from fmae_eval.metrics import compute_metrics
 from fmae_eval.predict import store
 from tests.consistency import assert_consistent
@@ -75,10 +76,64 @@ def test_staged_parts_are_checked_across_parts(truth, tmp_path: Path) -> None:
     pq.write_table(second, parts / "b.parquet")
     with Database(db).writer() as con:
         written = store.store_staged(con, store.RunInfo("staged", "checkpoint", checkpoint_path="/m.pt"),
-                                     ds.dataset(str(parts)))
+                                     sorted(parts.glob("*.parquet")))
         reasons = {f.scenario_id: f.error for f in written.rejected}
         assert set(reasons) == {ids[0], ids[1]} and written.scenarios == len(ids) - 2
         assert "sum to 1.4, not 1" in reasons[ids[0]] and "outside [0, 1]" in reasons[ids[1]]
+    assert_consistent(db)
+
+
+@pytest.mark.parametrize("spoil", ["not parquet", "no probability", "mode out of range"])
+def test_a_staged_part_that_is_not_one_is_named_and_nothing_is_written(truth, tmp_path: Path, spoil: str) -> None:
+    """A folder of parts made elsewhere (`fmae import parts`): a file that is not Parquet, lacks a column, or holds
+    a value its column's type cannot: one FmaeError naming that part, and the database as it was."""
+    db, ids, tracks, gt = truth
+    xy, probabilities = _forecasts(gt)
+    rows = store.predictions_table(ids, tracks, xy, probabilities)
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    pq.write_table(rows, parts / "part-0-0.parquet")
+    bad = parts / "part-0-1.parquet"
+    if spoil == "not parquet":
+        bad.write_text("scenario_id,mode\n")
+    elif spoil == "no probability":
+        pq.write_table(rows.drop_columns(["probability"]), bad)
+    else:
+        pq.write_table(rows.set_column(rows.schema.get_field_index("mode"), "mode",
+                                       pa.array(np.full(rows.num_rows, 300), pa.int64())), bad)
+    with Database(db).writer() as con:
+        with pytest.raises(FmaeError) as caught:
+            store.store_staged(con, store.RunInfo("staged", "checkpoint", checkpoint_path="/m.pt"),
+                               sorted(parts.glob("*.parquet")))
+    message = str(caught.value)
+    assert len(message.splitlines()) == 1 and str(bad) in message and "run the predict again" in message, message
+    with Database(db).reader() as con:
+        assert con.sql("select count(*) from runs where run = 'staged'").fetchall() == [(0,)]
+        assert con.sql("select count(*) from predictions where run = 'staged'").fetchall() == [(0,)]
+    assert_consistent(db)
+
+
+def test_staged_parts_of_different_types_are_stored_at_the_widest(truth, tmp_path: Path) -> None:
+    """Parts made elsewhere need not share types: a first part of float32 probabilities does not narrow a second
+    part's float64 ones (0.3 stays the double 0.3)."""
+    db, ids, tracks, gt = truth
+    xy, probabilities = _forecasts(gt)
+    probabilities[1:] = [0.3, 0.7]
+    rows = store.predictions_table(ids, tracks, xy, probabilities)
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    first = rows.filter(pa.array(np.asarray(rows.column("scenario_id").to_pylist()) == ids[0]))
+    rest = rows.filter(pa.array(np.asarray(rows.column("scenario_id").to_pylist()) != ids[0]))
+    narrow = first.schema.set(first.schema.get_field_index("probability"), pa.field("probability", pa.float32()))
+    pq.write_table(first.cast(narrow), parts / "part-0-0.parquet")
+    pq.write_table(rest, parts / "part-0-1.parquet")
+    with Database(db).writer() as con:
+        written = store.store_staged(con, store.RunInfo("wide", "checkpoint", checkpoint_path="/m.pt"),
+                                     sorted(parts.glob("*.parquet")))
+    assert written.scenarios == len(ids) and not written.rejected
+    with Database(db).reader() as con:
+        stored = con.sql("select scenario_id, mode, probability from predictions where run = 'wide'").fetchall()
+    assert {(s, m): p for s, m, p in stored if s == ids[1]} == {(ids[1], 0): 0.3, (ids[1], 1): 0.7}
     assert_consistent(db)
 
 
