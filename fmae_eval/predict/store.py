@@ -36,6 +36,7 @@ from fmae_eval.database.mode_scores import score_modes
 from fmae_eval.database.transaction import registered, transaction
 from fmae_eval.errors import FmaeError
 from fmae_eval.failures import IngestFailure, record_failures
+from fmae_eval.narrow import sql_type_name
 from fmae_eval.scoring import DRIVABLE_PREDICTIONS, score_drivable
 from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS, Task
 from fmae_eval.version import __version__
@@ -287,7 +288,6 @@ def _replace_run(con: duckdb.DuckDBPyConnection, info: RunInfo, num_scenarios: i
     record_failures(con, list(rejected))
 
 
-_STAGED_SOURCE = "_fmae_staged_parts"
 _STAGED_REJECTED = "_fmae_staged_rejected"
 _STAGED_RUN = "_fmae_staged_run"
 
@@ -351,12 +351,10 @@ def store_staged(
     num_modes = int(pc.max(kept.column("mode")).as_py()) + 1
     dropped = pa.table({"scenario_id": pa.array(list(found), pa.string())})
     run_name = pa.table({"run": pa.array([info.run], pa.string())})
-    types = {"scenario_id": "varchar", "track_id": "varchar", "mode": "tinyint", "probability": "double",
-             "x": "double[]", "y": "double[]"}
     with registered(con, **{_STAGED_REJECTED: dropped, _STAGED_RUN: run_name}):
         con.execute(f"""
             create or replace temporary view staged_predictions as
-            select r.run, {", ".join(f"cast(s.{c} as {types[c]}) as {c}" for c in columns)}
+            select r.run, {", ".join(f"cast(s.{c} as {sql_type_name(PART_SCHEMA.field(c).type)}) as {c}" for c in columns)}
             from read_parquet({_parquet_list(parts)}, union_by_name = true) s cross join {_STAGED_RUN} r
             where s.scenario_id not in (select scenario_id from {_STAGED_REJECTED})
         """)
