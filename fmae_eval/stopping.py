@@ -57,6 +57,19 @@ class StopRequest:
     """The first stop signal received inside `stop_on_signals`, if any."""
     signum: int | None = None  # the first stop signal received, if any
 
+    def check(self) -> None:
+        """Raises Stopped if a stop signal was received. The handler's exception can be lost where it
+        lands: DuckDB drops one raised while a query imports a module (waiting on the import lock of a
+        module another thread is importing), and the query goes on. Long work calls this between its
+        steps, so such a stop still ends it there."""
+        if self.signum is not None:
+            raise Stopped(self.signum)
+
+
+# the requests of the stop_on_signals sections now open, innermost last: a nested section shares its
+# enclosing one's request, so a stop received (and perhaps lost) outside is still seen inside
+_open_requests: list[StopRequest] = []
+
 
 def _in_main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
@@ -64,11 +77,13 @@ def _in_main_thread() -> bool:
 
 @contextlib.contextmanager
 def stop_on_signals() -> Iterator[StopRequest]:
-    """SIGINT and SIGTERM raise Stopped inside (main thread only; elsewhere a no-op)."""
-    request = StopRequest()
+    """SIGINT and SIGTERM raise Stopped inside (main thread only; elsewhere a no-op). Nested inside
+    another such section, the request is the enclosing one's (the handlers are put in again: code run
+    in between, Ray's init, may have replaced them)."""
     if not _in_main_thread():
-        yield request
+        yield StopRequest()
         return
+    request = _open_requests[-1] if _open_requests else StopRequest()
 
     def handler(signum: int, frame) -> None:
         if request.signum is None:
@@ -77,9 +92,11 @@ def stop_on_signals() -> Iterator[StopRequest]:
 
     # a signal ignored by whoever started us (nohup, a background job) stays ignored
     previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS if signal.getsignal(s) is not signal.SIG_IGN}
+    _open_requests.append(request)
     try:
         yield request
     finally:
+        _open_requests.pop()
         for s, h in previous.items():
             signal.signal(s, h)
 

@@ -85,3 +85,37 @@ def query_rows(db: Path, sql: str, params=()) -> list[tuple]:
         return con.execute(sql, list(params)).fetchall()
     finally:
         con.close()
+
+
+class StopLostInQuery:
+    """A DuckDB connection on which a SIGTERM lands during the first query that `when(sql)` picks and its
+    handler's exception is lost there, as DuckDB loses it when the signal arrives while a query imports a
+    module (seen in a real `--engine ray` ingest); `lost` says it happened."""
+
+    def __init__(self, con, when) -> None:
+        self._con, self._when, self.lost = con, when, False
+
+    def _maybe_lose_a_stop(self, sql: str) -> None:
+        import contextlib
+        import signal
+
+        from fmae_eval.stopping import Stopped
+
+        if not self.lost and self._when(sql):
+            with contextlib.suppress(Stopped):
+                os.kill(os.getpid(), signal.SIGTERM)
+                for _ in range(1000):  # the handler runs at the interpreter's next check
+                    pass
+                return  # not raised: the handler in place only noted it (a deferred section)
+            self.lost = True
+
+    def execute(self, sql: str, *args, **kwargs):
+        self._maybe_lose_a_stop(sql)
+        return self._con.execute(sql, *args, **kwargs)
+
+    def sql(self, sql: str, *args, **kwargs):
+        self._maybe_lose_a_stop(sql)
+        return self._con.sql(sql, *args, **kwargs)
+
+    def __getattr__(self, name: str):
+        return getattr(self._con, name)

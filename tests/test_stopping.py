@@ -103,3 +103,23 @@ def test_ctrl_c_while_starting_is_one_line(monkeypatch, capsys) -> None:
         main()
     assert leaving.value.code == 130
     assert capsys.readouterr().err == "error: interrupted (Ctrl-C) while starting; nothing was done\n"
+
+
+def test_a_stop_lost_where_it_landed_is_still_seen_by_a_nested_section() -> None:
+    """The handler's exception swallowed (as DuckDB swallows it inside a query): the request keeps the stop,
+    and a section opened inside (the writing loop inside the engine's) shares that request."""
+    import contextlib
+
+    with stop_on_signals() as outer:
+        with contextlib.suppress(Stopped):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(1000):
+                pass
+        with stop_on_signals() as inner:
+            assert inner is outer
+            with pytest.raises(Stopped) as stopped:
+                inner.check()
+    assert stopped.value.exit_code == 143
+    with stop_on_signals() as fresh:
+        fresh.check()  # a new section outside starts with no stop
+        assert fresh.signum is None

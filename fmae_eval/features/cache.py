@@ -187,6 +187,7 @@ def build_features(
         try:
             with batch_writer(con, spec) as write:
                 for batch, (rows, failures) in zip(batches, _extracted(con, batches, ranges, spec, config.engine)):
+                    stop.check()  # a stop whose exception was lost in a DuckDB query stops here
                     with signals_deferred():  # Ctrl-C never lands between a commit and its count
                         write(batch, rows, failures)
                         summary.built += rows.num_rows

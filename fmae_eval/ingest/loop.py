@@ -26,7 +26,7 @@ from fmae_eval.ingest.parts import StagedBatch, write_staged
 from fmae_eval.ingest.steps import AV2_STEPS, StepLayout
 from fmae_eval.ingest.tables import TableBatch
 from fmae_eval.ingest.writer import write_batch
-from fmae_eval.stopping import WorkStopped, signals_deferred, stop_on_signals, stopped_by
+from fmae_eval.stopping import StopRequest, WorkStopped, signals_deferred, stop_on_signals, stopped_by
 
 EXIT_DATABASE_FAILED = 2
 
@@ -133,7 +133,7 @@ def run_ingest(
     with stop_on_signals() as stop:
         try:
             with _ingest_settings(con, config):
-                return _write_all(con, chunks(), config, on_done, summary)
+                return _write_all(con, chunks(), config, on_done, summary, stop)
         except DatabaseWriteFailed as exc:
             raise IngestStopped(
                 f"{exc}; {_kept(summary)}; free space or fix the disk, then run the same command again to go on",
@@ -214,6 +214,7 @@ def _write_all(
     config: IngestConfig,
     on_done: Callable[[int], None] | None,
     summary: IngestSummary,
+    stop: StopRequest,
 ) -> IngestSummary:
     pending: list[TableBatch] = []
     pending_staged: list[StagedBatch] = []
@@ -252,6 +253,7 @@ def _write_all(
             pending, pending_staged, pending_failures, pending_done = [], [], [], 0
 
     for chunk in chunks:
+        stop.check()  # a stop whose exception was lost where it landed (in a DuckDB query) stops here
         pending_failures.extend(chunk.failures)
         if chunk.tables is not None:
             pending.append(chunk.tables)
@@ -264,6 +266,7 @@ def _write_all(
         summary.notes.extend(chunk.notes)
         if chunk.at_once or sum(len(p) for p in pending) + sum(len(p) for p in pending_staged) >= config.batch_size:
             flush()
+    stop.check()
     if pending_done or pending_failures:
         flush()
     return summary

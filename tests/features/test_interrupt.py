@@ -17,6 +17,7 @@ from fmae_eval.features.cache import (
     build_features,
 )
 from tests.consistency import assert_consistent
+from tests.helpers import StopLostInQuery
 
 pytestmark = pytest.mark.slow  # subprocesses and signals
 
@@ -56,5 +57,29 @@ def test_ctrl_c_on_a_commit_keeps_that_batch_and_stops(synth_db: Path, tmp_path:
     con = connect(db)
     summary = build_features(con, None, None, FeatureBuildConfig(batch_size=3))  # goes on
     assert (summary.built, summary.skipped_current, summary.failed) == (5, 3, 0)
+    con.close()
+    assert_consistent(db)
+
+
+def test_a_stop_lost_in_a_query_still_stops_the_build(synth_db: Path, tmp_path: Path) -> None:
+    """SIGTERM whose exception is lost inside a query of the second batch's extraction (after the first
+    commit): the build stops before writing that batch, keeping the first."""
+    db = tmp_path / "f.duckdb"
+    shutil.copy(synth_db, db)
+    con = connect(db)
+    commits = []
+
+    def after_first_commit(sql: str) -> bool:
+        if sql == "commit":
+            commits.append(sql)
+        return bool(commits) and sql != "commit"
+
+    lost = StopLostInQuery(con, when=after_first_commit)
+    with pytest.raises(FeatureBuildStopped) as stopped:
+        build_features(lost, None, None, FeatureBuildConfig(batch_size=3))
+    assert lost.lost
+    assert stopped.value.exit_code == 143
+    assert str(stopped.value).startswith("stopped by SIGTERM: the features of 3 scenarios")
+    assert con.execute("select count(*) from scenario_features").fetchall() == [(3,)]
     con.close()
     assert_consistent(db)

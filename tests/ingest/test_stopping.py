@@ -17,7 +17,7 @@ from fmae_eval.sources.av2 import ingest as av2_ingest
 from fmae_eval.sources.av2 import readers
 from fmae_eval.sources.av2.discover import discover_av2
 from tests.consistency import assert_consistent
-from tests.helpers import message_lines, scenario_and_error_counts, start_fmae
+from tests.helpers import StopLostInQuery, message_lines, scenario_and_error_counts, start_fmae
 
 pytestmark = pytest.mark.slow  # subprocesses and signals
 
@@ -176,4 +176,21 @@ def test_ctrl_c_on_a_commit_counts_that_batch(two_chunks: Path, tmp_path: Path, 
     assert str(stopped.value).startswith(f"interrupted (Ctrl-C): {readers.READ_CHUNK} scenarios committed by this run")
     con.close()
     assert scenario_and_error_counts(db) == (readers.READ_CHUNK, 0)
+    assert_consistent(db)
+
+
+def test_a_stop_lost_in_a_query_still_stops_the_ingest(two_chunks: Path, tmp_path: Path) -> None:
+    """SIGTERM whose exception is lost inside the query for the scenarios already present (the first one
+    the writing loop makes): the ingest stops at its next step with nothing written, instead of running
+    to its end as if no signal had come."""
+    db = tmp_path / "lost.duckdb"
+    con = connect(db)
+    lost = StopLostInQuery(con, when=lambda sql: "from scenarios where scenario_id in" in sql)
+    with pytest.raises(run.IngestStopped) as stopped:
+        av2_ingest.ingest_av2(lost, discover_av2([two_chunks]), run.IngestConfig(workers=1))
+    assert lost.lost
+    assert stopped.value.exit_code == 143
+    assert str(stopped.value).startswith("stopped by SIGTERM: 0 scenarios committed by this run")
+    con.close()
+    assert scenario_and_error_counts(db) == (0, 0)
     assert_consistent(db)
