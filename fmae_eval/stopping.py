@@ -76,8 +76,9 @@ def _in_main_thread() -> bool:
 
 
 @contextlib.contextmanager
-def stop_on_signals() -> Iterator[StopRequest]:
-    """SIGINT and SIGTERM raise Stopped inside (main thread only; elsewhere a no-op). Nested inside
+def stop_on_signals(signals: tuple[int, ...] = STOP_SIGNALS) -> Iterator[StopRequest]:
+    """`signals` (SIGINT and SIGTERM) raise Stopped inside (main thread only; elsewhere a no-op); a
+    signal left out keeps its handler (SIGINT: Python's KeyboardInterrupt). Nested inside
     another such section, the request is the enclosing one's (the handlers are put in again: code run
     in between, Ray's init, may have replaced them)."""
     if not _in_main_thread():
@@ -91,7 +92,7 @@ def stop_on_signals() -> Iterator[StopRequest]:
         raise Stopped(signum)
 
     # a signal ignored by whoever started us (nohup, a background job) stays ignored
-    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS if signal.getsignal(s) is not signal.SIG_IGN}
+    previous = {s: signal.signal(s, handler) for s in signals if signal.getsignal(s) is not signal.SIG_IGN}
     _open_requests.append(request)
     try:
         yield request

@@ -123,3 +123,40 @@ def test_a_stop_lost_where_it_landed_is_still_seen_by_a_nested_section() -> None
     with stop_on_signals() as fresh:
         fresh.check()  # a new section outside starts with no stop
         assert fresh.signum is None
+
+
+@pytest.mark.parametrize("signum, exit_code, how", [(signal.SIGINT, 130, "interrupted (Ctrl-C)"),
+                                                    (signal.SIGTERM, 143, "stopped by SIGTERM")])
+def test_a_stop_signal_ends_a_long_query_in_one_line(signum, exit_code, how, tmp_path) -> None:
+    """`fmae sql` mid-query: Ctrl-C or SIGTERM (DuckDB interrupts the query) ends it in one line, 130 / 143."""
+    import threading
+    import time
+
+    from typer.testing import CliRunner
+
+    from fmae_eval.cli import app
+    from fmae_eval.database.db import connect
+
+    db = tmp_path / "q.duckdb"
+    connect(db).close()  # fmae's tables in place: the command goes straight to the query
+    before = signal.getsignal(signal.SIGTERM)
+
+    def stop_once_running() -> None:
+        deadline = time.monotonic() + 60
+        # the command's own SIGTERM handler in place: it has started, its query comes next
+        while signal.getsignal(signal.SIGTERM) is before and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.5)  # the query running (it would take minutes)
+        if signal.getsignal(signal.SIGTERM) is not before:
+            os.kill(os.getpid(), signum)
+
+    stopper = threading.Thread(target=stop_once_running)
+    stopper.start()
+    try:
+        result = CliRunner().invoke(app, ["sql", "select count(*) from range(100000000000) t(i) where i % 7 = 3",
+                                          "--db", str(db)])
+    finally:
+        stopper.join()
+    assert signal.getsignal(signal.SIGTERM) is before  # restored
+    assert result.exit_code == exit_code, result.output
+    assert result.output.strip() == f"error: {how}: the query was stopped; a single statement is undone whole"

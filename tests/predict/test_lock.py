@@ -4,6 +4,7 @@ and a lock still held at the final write keeps the staged forecasts for `fmae im
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -118,3 +119,30 @@ def test_a_failed_predict_removes_its_staged_forecasts(ingested: Path, tmp_path:
     result = runner.invoke(app, ["predict", "--db", str(ingested), "--run", "m", "--checkpoint", str(checkpoint)])
     assert result.exit_code == 2 and "cannot featurise 1 scenario" in result.output, result.output
     assert _staging_folders(ingested) == []
+
+
+@pytest.mark.parametrize("signum, exit_code, how", [(signal.SIGINT, 130, "interrupted (Ctrl-C)"),
+                                                    (signal.SIGTERM, 143, "stopped by SIGTERM")])
+def test_a_stop_signal_mid_predict_is_one_line_and_leaves_nothing(signum, exit_code, how, ingested: Path,
+                                                                   tmp_path: Path) -> None:
+    """Ctrl-C or a scheduler's SIGTERM after the first chunk was staged: one line saying the run was not
+    written, exit 130/143, the staging folder removed, the run of that name as it was."""
+    assert runner.invoke(app, ["predict", "--db", str(ingested), "--run", "cv", "--model", "cv"]).exit_code == 0
+    process, _, _ = _start_paused("stage", tmp_path, "predict", "--db", str(ingested), "--run", "cv", "--model", "cv")
+    try:
+        assert len(_staging_folders(ingested)) == 1
+        process.send_signal(signum)
+        _, err = process.communicate(timeout=120)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == exit_code, err
+    lines = message_lines(err)
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0] == (f"error: {how}: the run was not written (a run is written whole or not at all); an existing "
+                        "run of that name is unchanged")
+    assert _staging_folders(ingested) == []
+    with Database(ingested).reader() as con:  # the first cv run, whole
+        assert con.execute("select num_scenarios from runs where run = 'cv'").fetchall() == [(8,)]
+        assert con.execute("select count(distinct scenario_id) from predictions where run = 'cv'").fetchall() == [(8,)]
+    assert_consistent(ingested)
