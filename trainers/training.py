@@ -34,6 +34,7 @@ from fmae_eval.allocator import tune_for_training
 from fmae_eval.distributed import Dist
 from fmae_eval.errors import FmaeError
 from fmae_eval.models import fast, save_checkpoint
+from fmae_eval.stopping import Stopped
 from trainers import data as data_module
 from trainers.config import TrainConfig, config_json
 from trainers.data import (
@@ -199,9 +200,10 @@ def _train(
         _on_main(dist, lambda: _finish(history, folder, epochs))
         return RunResult(config.run_name, folder.out, epochs.completed, epochs.best, epochs.rows,
                          model.transfer_report, epochs.stop_reason)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Stopped) as exc:  # Ctrl-C, or SIGTERM where the command holds it (a scheduler's stop)
         if dist.is_main:
-            console.print(f"[yellow]interrupted[/]: {escape(_kept(folder, progress, config))}", highlight=False,
+            how = exc.how if isinstance(exc, Stopped) else "interrupted"
+            console.print(f"[yellow]{how}[/]: {escape(_kept(folder, progress, config))}", highlight=False,
                           soft_wrap=True)
         raise
     except BaseException as exc:

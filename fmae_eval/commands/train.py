@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import enum
 import os
+import signal
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any, Optional
@@ -42,6 +43,7 @@ from fmae_eval.commands.options import (
     selection,
 )
 from fmae_eval.errors import FmaeError
+from fmae_eval.stopping import StopRequest, stop_on_signals, stopped_by
 from fmae_eval.vocabulary import TRAINING_SETTING_BY_NAME
 
 app = typer.Typer(
@@ -116,10 +118,20 @@ def _train(config, resume: bool) -> None:
     from fmae_eval import api
 
     config.db.require()
-    try:
-        result = api.train(config, resume=resume, console=err_console)
-    except KeyboardInterrupt:
-        raise typer.Exit(130) from None
+    # SIGTERM (a scheduler's stop) ends a single-process run as Ctrl-C does: the line saying what is kept
+    # and how to resume, exit 143. Under torchrun its agent's SIGTERM keeps its default: a rank blocked
+    # in a collective would not run a Python handler
+    single = int(os.environ.get("WORLD_SIZE", "1")) == 1
+    with stop_on_signals((signal.SIGTERM,)) if single else contextlib.nullcontext(StopRequest()) as request:
+        try:
+            result = api.train(config, resume=resume, console=err_console)
+        except KeyboardInterrupt:
+            raise typer.Exit(130) from None
+        except BaseException as exc:
+            stopped = stopped_by(exc, request)
+            if stopped is None:
+                raise
+            raise typer.Exit(stopped.exit_code) from None
     if _is_main_process():
         console.print(result.describe(), highlight=False, markup=False)
 

@@ -155,6 +155,38 @@ def test_ctrl_c_says_in_one_line_what_is_kept(db: Path, tmp_path: Path, monkeypa
             "with the same command and --resume") in result.stderr.splitlines()
 
 
+def test_sigterm_says_in_one_line_what_is_kept_and_the_run_resumes(db: Path, tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """A scheduler's SIGTERM in the second epoch: exit 143, the line saying what is kept, then --resume ends it."""
+    import os
+    import signal
+
+    import trainers.training
+
+    real = trainers.training._train_epoch
+
+    def sigterm_in_epoch_2(*args, **kwargs):
+        if args[6] == 1:
+            # without the command's handler the signal would end this test process: fail instead
+            assert callable(signal.getsignal(signal.SIGTERM)) and signal.getsignal(signal.SIGTERM) is not before
+            os.kill(os.getpid(), signal.SIGTERM)  # the command's handler raises at the interpreter's next check
+        return real(*args, **kwargs)
+
+    out = tmp_path / "run"
+    args = ["train", "scratch", "--db", str(db), "--out", str(out), *TINY, "--epochs", "2"]
+    before = signal.getsignal(signal.SIGTERM)
+    with monkeypatch.context() as patch:
+        patch.setattr(trainers.training, "_train_epoch", sigterm_in_epoch_2)
+        result = runner.invoke(app, args)
+    assert signal.getsignal(signal.SIGTERM) is before  # restored
+    assert result.exit_code == 143, result.output
+    assert (f"stopped by SIGTERM: the run is kept at {tmp_path / '.run.partial'} after epoch 1 of 2 (state.pt); "
+            "continue it with the same command and --resume") in result.stderr.splitlines()
+    resumed = runner.invoke(app, [*args, "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    assert (out / "last.ckpt").exists()
+
+
 def test_training_semantics_options_are_recorded(db: Path, tmp_path: Path) -> None:
     from fmae_eval.models import read_checkpoint
 
