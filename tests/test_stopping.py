@@ -160,3 +160,30 @@ def test_a_stop_signal_ends_a_long_query_in_one_line(signum, exit_code, how, tmp
     assert signal.getsignal(signal.SIGTERM) is before  # restored
     assert result.exit_code == exit_code, result.output
     assert result.output.strip() == f"error: {how}: the query was stopped; a single statement is undone whole"
+
+
+def test_ctrl_c_inside_a_migration_takes_effect_once_the_schema_is_whole(tmp_path, monkeypatch) -> None:
+    """Ctrl-C landing while a new database's migrations run: KeyboardInterrupt once they are all applied
+    (not a migration's aborted transaction reported as a broken schema file), and the schema is whole."""
+    from fmae_eval import sql
+    from fmae_eval.database import schema
+
+    real = sql.migrations()
+    middle = real[len(real) // 2].version
+
+    class CtrlCInTheMiddle(list):
+        def __iter__(self):
+            for migration in super().__iter__():
+                if migration.version == middle:
+                    os.kill(os.getpid(), signal.SIGINT)
+                    for _ in range(1000):  # the interpreter's next check: here, were the signal not deferred
+                        pass
+                yield migration
+
+    monkeypatch.setattr(schema.sql, "migrations", lambda: CtrlCInTheMiddle(real))
+    con = duckdb.connect(str(tmp_path / "new.duckdb"))
+    with pytest.raises(KeyboardInterrupt):
+        schema.apply_schema(con, tmp_path / "new.duckdb")
+    applied = [row[0] for row in con.execute("select version from schema_version order by 1").fetchall()]
+    assert applied == [m.version for m in real]
+    con.close()

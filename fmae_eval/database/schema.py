@@ -14,6 +14,7 @@ from fmae_eval import constants, sql, vocabulary
 from fmae_eval.database.mode_scores import score_modes
 from fmae_eval.database.transaction import transaction
 from fmae_eval.errors import FmaeError, first_line
+from fmae_eval.stopping import signals_deferred
 from fmae_eval.tasks import MULTI_AGENT, SINGLE_AGENT, TASKS, Task
 
 # Constants the SQL reads as macros (`select av2_miss_threshold_m()`), from their one Python definition
@@ -236,7 +237,14 @@ def define_sql_objects(con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
 def apply_schema(con: duckdb.DuckDBPyConnection, path: Path | str = "") -> list[int]:
     """Applies the migrations not yet recorded in ``schema_version``, then adds the metric columns
     a table lacks (`missing_metric_columns`: a new metric needs no migration of its own), then the
-    constants and views; returns the versions applied."""
+    constants and views; returns the versions applied. Ctrl-C or SIGTERM meanwhile takes effect once it
+    is done (cut inside a migration, DuckDB would abort its transaction, and the error would read as a
+    broken migration)."""
+    with signals_deferred():
+        return _apply_schema(con, path)
+
+
+def _apply_schema(con: duckdb.DuckDBPyConnection, path: Path | str) -> list[int]:
     con.execute(
         "create table if not exists schema_version ("
         " version integer primary key, name varchar not null, applied_at timestamp not null)"
