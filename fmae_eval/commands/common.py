@@ -29,9 +29,6 @@ def fail(message: str, code: int = EXIT_USAGE) -> None:
     raise typer.Exit(code)
 
 
-EXIT_INTERRUPTED = 130  # the shell's convention after SIGINT
-
-
 def _interrupted(exc: BaseException) -> bool:
     """Ctrl-C, also when DuckDB turned it into an error of its own mid-query."""
     if isinstance(exc, (KeyboardInterrupt, duckdb.InterruptException)):
@@ -57,9 +54,9 @@ def user_errors(interrupted: str | None = None) -> Iterator[None]:
     the command's temporary files to its cleanup, as Ctrl-C does). Commands that stop in their own
     way (ingest, features build, train) leave it out.
     """
-    with contextlib.ExitStack() as stack:
-        # SIGTERM raises Stopped inside; Ctrl-C stays Python's KeyboardInterrupt
-        request = stack.enter_context(stop_on_signals((signal.SIGTERM,))) if interrupted is not None else StopRequest()
+    # SIGTERM raises Stopped inside; Ctrl-C stays Python's KeyboardInterrupt
+    with stop_on_signals((signal.SIGTERM,)) if interrupted is not None else contextlib.nullcontext(StopRequest()) \
+            as request:
         try:
             yield
         except BaseException as exc:

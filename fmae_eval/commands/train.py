@@ -125,10 +125,8 @@ def _train(config, resume: bool) -> None:
     with stop_on_signals((signal.SIGTERM,)) if single else contextlib.nullcontext(StopRequest()) as request:
         try:
             result = api.train(config, resume=resume, console=err_console)
-        except KeyboardInterrupt:
-            raise typer.Exit(130) from None
         except BaseException as exc:
-            stopped = stopped_by(exc, request)
+            stopped = stopped_by(exc, request)  # Ctrl-C (130) or SIGTERM (143)
             if stopped is None:
                 raise
             raise typer.Exit(stopped.exit_code) from None
