@@ -12,6 +12,7 @@ import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -150,14 +151,17 @@ def train_one_epoch(
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, phase: Phase, loader: DataLoader, dist: Dist, bf16: bool = False) -> dict[str, float]:
-    """Validation means over every rank's shard; ``model`` is the unwrapped module."""
+def evaluate(model: nn.Module, phase: Phase, loader: DataLoader, dist: Dist, bf16: bool = False,
+             forward: Callable[..., Any] | None = None) -> dict[str, float]:
+    """Validation means over every rank's shard; ``model`` is the unwrapped module, put in eval mode for it;
+    ``forward``: what the phase calls for it (default ``model``; the trainers give its fast eval path,
+    ``fmae_eval.models.fast.evaluation_forward``)."""
     was_training = model.training
     model.eval()
     try:
         batches = (to_device(b, dist.device) for b in loader)
         with autocast(dist.device, bf16):
-            sums, counts = phase.validate(model, batches, dist.device)
+            sums, counts = phase.validate(model if forward is None else forward, batches, dist.device)
     finally:
         model.train(was_training)
     sums = dist.all_reduce_sum(sums)

@@ -313,6 +313,8 @@ def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, p
     recipe, phase = config.recipe, phase_for(config.model_kind)
     # the step: the model's exact fast training path (fmae_eval.models.fast), or its reference modules
     trained = model.raw if config.reference_step else fast.training_forward(model.raw)
+    # validation likewise: the fast eval path where the model has one (the forecasting model), or its modules
+    validated = model.raw if config.reference_step else fast.evaluation_forward(model.raw)
     if dist.distributed:
         device_ids = [dist.device.index] if dist.device.type == "cuda" else None
         trained = DistributedDataParallel(trained, device_ids=device_ids, find_unused_parameters=True)
@@ -333,7 +335,8 @@ def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, p
         lr = model.optimizer.param_groups[0]["lr"]
         epoch_start = time.perf_counter()
         stats = _train_epoch(trained, phase, loader, model.optimizer, config, dist, epoch, console, len(data.train))
-        val = evaluate(model.raw, phase, val_loader, dist, config.bf16)
+        fast.forget_derived(model.raw)  # the fused AdamW steps left the parameters' version counters as they were
+        val = evaluate(model.raw, phase, val_loader, dist, config.bf16, validated)
         model.scheduler.step()
         metric = val[phase.best_metric]
         is_best = best is None or metric < best["metric"]

@@ -174,9 +174,9 @@ MaeExcludePaddingOption = Annotated[bool, typer.Option(
     "tokens. Default: the paper's code, which attends to them with +1 added to their scores (a float "
     "padding mask). Recorded in the checkpoints and train_runs.")]
 ReferenceStepOption = Annotated[bool, typer.Option(
-    "--reference-step", help="Train with the models' reference computation (the paper code's, module by "
-    "module) instead of its exact rewrite, which computes the same losses and gradients up to float "
-    "rounding in about half the time.")]
+    "--reference-step", help="Train and validate with the models' reference computation (the paper code's, "
+    "module by module) instead of its exact rewrite, which computes the same losses, gradients and "
+    "validation metrics up to float rounding in about half the time or less.")]
 
 
 # `--engine ray` (docs/cluster.md): the options every command with the Ray engine shares (its own

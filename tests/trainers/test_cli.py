@@ -246,7 +246,7 @@ def test_finetune_reads_the_init_checkpoint_once(db: Path, tmp_path: Path, monke
 
 
 @pytest.mark.parametrize("flag", [[], ["--reference-step"]])
-def test_training_takes_the_fast_path_unless_told(db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+def test_training_and_validation_take_the_fast_path_unless_told(db: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                   flag: list[str]) -> None:
     import trainers.training
 
@@ -264,12 +264,21 @@ def test_training_takes_the_fast_path_unless_told(db: Path, tmp_path: Path, monk
         stepped.append(model)
         return seam(model)
 
+    validated = []  # the models validated through their fast eval path
+    eval_seam = trainers.training.fast.evaluation_forward
+
+    def fast_eval(model):
+        validated.append(model)
+        return eval_seam(model)
+
     monkeypatch.setattr(trainers.training, "build_model", capture)
     monkeypatch.setattr(trainers.training.fast, "training_forward", fast_path)
+    monkeypatch.setattr(trainers.training.fast, "evaluation_forward", fast_eval)
     out = tmp_path / "run"
     result = runner.invoke(app, ["train", "scratch", "--db", str(db), "--out", str(out), "--epochs", "1", *TINY, *flag])
     assert result.exit_code == 0, result.output
     assert [any(m is s for s in stepped) for m in built] == [not flag]
+    assert [any(m is v for v in validated) for m in built] == [not flag]
     [(stored,)] = rows(db, "select config from train_runs")
     assert json.loads(stored)["reference_step"] is bool(flag)
 

@@ -18,14 +18,15 @@ class Phase:
     """``step(model, batch)`` -> {"loss", *terms}; ``validate`` -> metrics; ``best_metric`` is minimised.
 
     ``step`` calls whatever it is given as the model's forward (``engine.train_one_epoch``: the model or
-    its fast training path, ``fmae_eval.models.fast.training_forward``); ``validate`` the eval-mode model.
+    its fast training path, ``fmae_eval.models.fast.training_forward``); ``validate`` likewise the eval-mode
+    model's forward (``engine.evaluate``: the model or its fast eval path, ``fmae_eval.models.fast.evaluation_forward``).
     """
 
     kind: str  # a key of fmae_eval.models.kinds.MODEL_KINDS: "pretrain", or the Task.model_kind of a task
     terms: tuple[str, ...]
     best_metric: str
     step: Callable[[nn.Module, dict], dict[str, Tensor]]
-    validate: Callable[[nn.Module, Batches, torch.device], tuple[Tensor, Tensor]]
+    validate: Callable[[Any, Batches, torch.device], tuple[Tensor, Tensor]]
     metrics: tuple[str, ...] = ()  # the validation metrics after the losses (none for pre-training)
     finish: Callable[[Tensor, Tensor], list[float]] | None = None  # summed metrics and their counts -> means
     # the epoch line's validation part: groups of metrics (joined by " · "), none: the validation loss

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor, nn
 
@@ -15,8 +17,10 @@ def _forecast_step(model: nn.Module, batch: dict) -> dict[str, Tensor]:
     return forecast_loss(model(batch), batch)
 
 
-def _validate_forecast(model: nn.Module, batches: Batches, device: torch.device) -> tuple[Tensor, Tensor]:
-    """Sums (val_loss, terms..., metrics...) over this rank's scenarios; counts (scenarios, scored scenarios)."""
+def _validate_forecast(model: Callable[[dict], dict[str, Tensor]], batches: Batches,
+                       device: torch.device) -> tuple[Tensor, Tensor]:
+    """Sums (val_loss, terms..., metrics...) over this rank's scenarios; counts (scenarios, scored scenarios).
+    `model`: the eval-mode model's forward (its fast eval path in training: the same outputs up to rounding)."""
     losses = torch.zeros(1 + len(LOSS_TERMS), dtype=torch.float64)
     metrics = MetricSums.zeros()
     count = torch.zeros((), dtype=torch.float64)

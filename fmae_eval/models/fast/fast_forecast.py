@@ -15,10 +15,11 @@ parameter or buffer changes), so it follows ``load_state_dict`` and ``.to()``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from fmae_eval.constants import AV2_FUTURE_NUM_TIMESTEPS, XY
 from fmae_eval.models.constants import FOCAL_AGENT
@@ -149,3 +150,13 @@ class FastForecaster:
 def fast_forecaster(model: ForecastModel) -> FastForecaster:
     """The fast inference path of ``model`` (in eval mode); see ``FastForecaster``."""
     return FastForecaster(model)
+
+
+def evaluation_forward(model: nn.Module) -> Callable[[scene.Batch], dict[str, Tensor]]:
+    """What validation calls for ``model`` in eval mode: the fast path's ``forward`` for a ``ForecastModel``
+    (``FastForecaster``: the same outputs up to float rounding, the rows of padded agents in ``y_hat_others``
+    0, which the loss masks), else ``model`` itself (the other models have no fast path with the
+    reference's ``forward``)."""
+    if isinstance(model, ForecastModel):
+        return fast_forecaster(model)
+    return model

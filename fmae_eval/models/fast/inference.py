@@ -51,6 +51,15 @@ def cached(module: nn.Module, build: Callable[[], T]) -> T:
     return value
 
 
+def forget_derived(model: nn.Module) -> None:
+    """Drops the derived weights ``cached`` holds for ``model`` and its submodules, so the next call builds
+    them from the parameters as they are. Needed after a change the cache's key cannot see: torch's fused
+    AdamW (``fused=True``, what the trainers step with) updates the parameters in place without bumping their
+    version counters, so a cache kept across a training step would give the weights of before it."""
+    for module in model.modules():
+        module.__dict__.pop(_CACHE_ATTR, None)
+
+
 def chunk_rows(x: Tensor, elements_per_row: int) -> int:
     """Rows per chunk: a cache-sized chunk on the CPU, everything at once elsewhere."""
     if x.device.type != "cpu":
