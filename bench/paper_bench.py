@@ -62,6 +62,7 @@ sys.path.insert(0, str(REPO))
 from paper_code import PaperUnavailable, load_paper  # noqa: E402
 from train_bench import GRAD_RTOL, LOSS_RTOL, ZERO_GRAD, batches_of, load_samples  # noqa: E402
 
+import fmae_eval.models.fast.fast_forecast as batch_parts  # noqa: E402
 from fmae_eval.constants import AV2_HISTORY_NUM_TIMESTEPS  # noqa: E402
 from fmae_eval.models import PretrainModel  # noqa: E402
 from fmae_eval.models.checkpoint import build_model  # noqa: E402
@@ -375,7 +376,8 @@ def forward_flops(classes: dict[str, type], batch: dict[str, Any]) -> tuple[floa
     FlopCounterMode counts them (matrix products, convolutions, attention; a multiply-add is 2). The
     paper's count is of its whole padded batch, fmae's of its packed real agents and lanes. natten's
     kernels are not counted (custom operations; their share is small: 3 or 5 keys a query). fmae's
-    products are counted as torch's own (FlopCounterMode does not see oneDNN's, the same products)."""
+    products are counted as torch's own (FlopCounterMode does not see oneDNN's, the same products), the
+    batch whole (FlopCounterMode counts its own thread only: a batch split over threads would count a part)."""
     from torch.utils.flop_counter import FlopCounterMode  # lazy: only for the bound lines
 
     model = fmae_model("forecast").eval()
@@ -383,9 +385,10 @@ def forward_flops(classes: dict[str, type], batch: dict[str, Any]) -> tuple[floa
     fast = fast_forecaster(model)
     scenarios = len(batch["scenario_id"])
     counts = []
-    onednn = products.ONEDNN
+    onednn, split = products.ONEDNN, batch_parts.SPLIT_MIN_SCENARIOS
     try:
         products.ONEDNN = False
+        batch_parts.SPLIT_MIN_SCENARIOS = sys.maxsize
         with torch.inference_mode():
             for run in (lambda: paper(paper_batch(batch)), lambda: fast.forecast_focal(batch)):
                 counter = FlopCounterMode(display=False)
@@ -393,7 +396,7 @@ def forward_flops(classes: dict[str, type], batch: dict[str, Any]) -> tuple[floa
                     run()
                 counts.append(counter.get_total_flops() / scenarios)
     finally:
-        products.ONEDNN = onednn
+        products.ONEDNN, batch_parts.SPLIT_MIN_SCENARIOS = onednn, split
     return counts[0], counts[1]
 
 
