@@ -18,6 +18,7 @@ import math
 import torch
 from torch import nn
 
+from fmae_eval.models.fast import forget_derived
 from trainers.config import Recipe
 
 FUSED_DEVICES = ("cpu", "cuda")  # where torch has the fused AdamW kernel
@@ -52,7 +53,11 @@ def build_optimizer(model: nn.Module, recipe: Recipe) -> torch.optim.AdamW:
     # the fused kernel: one op per parameter instead of about ten (on a busy CPU the optimiser step of
     # the per-op loop took a sixth of a training step); the same update, up to float rounding
     fused = all(p.is_floating_point() and p.device.type in FUSED_DEVICES for p in params.values())
-    return torch.optim.AdamW(groups, lr=recipe.lr, betas=recipe.betas, fused=fused or None)
+    optimizer = torch.optim.AdamW(groups, lr=recipe.lr, betas=recipe.betas, fused=fused or None)
+    # the fused step updates the parameters in place without bumping their version counters, which the fast
+    # inference path's derived weights are keyed on (the validation runs it): those are dropped after each step
+    optimizer.register_step_post_hook(lambda *_: forget_derived(model))
+    return optimizer
 
 
 def lr_at(epoch: int, recipe: Recipe) -> float:

@@ -335,7 +335,6 @@ def _run_epochs(config: TrainConfig, dist: Dist, data: RunData, model: _Model, p
         lr = model.optimizer.param_groups[0]["lr"]
         epoch_start = time.perf_counter()
         stats = _train_epoch(trained, phase, loader, model.optimizer, config, dist, epoch, console, len(data.train))
-        fast.forget_derived(model.raw)  # the fused AdamW steps left the parameters' version counters as they were
         val = evaluate(model.raw, phase, val_loader, dist, config.bf16, validated)
         model.scheduler.step()
         metric = val[phase.best_metric]

@@ -37,6 +37,7 @@ from fmae_eval.features.reuse import cached_or_extracted
 from fmae_eval.features.sample import FeatureFailure
 from fmae_eval.models.batch import collate
 from fmae_eval.models.checkpoint import CheckpointInfo, load_model
+from fmae_eval.models.fast.side_by_side import map_side_by_side
 from fmae_eval.models.kinds import MODEL_KINDS, SceneForecast
 from fmae_eval.predict.pipeline import ForecastAll, staged_predict
 from fmae_eval.predict.ray_predict import RAY_BATCHES_PER_CALL, RayPredict
@@ -195,21 +196,12 @@ class ChunkForecast:
 
 
 def _map_batches(work: Callable[[T], R], parts: list[T], device: torch.device) -> list[R]:
-    """`work` over `parts`, in order. On the CPU with T > 1 torch threads, S = min(T, len(parts)) batches at
-    a time, each on a thread of its own with T // S torch threads: the forward's many small operations
-    scale poorly across the threads of one batch (each parallel region waits for its slowest thread,
-    worse when another process holds a core), while separate batches need no waiting between them
-    (measured: docs/performance.md, "fmae predict's own time")."""
-    threads = torch.get_num_threads()
-    if device.type != "cpu" or threads < 2 or len(parts) < 2:
+    """`work` over `parts`, in order. On the CPU, S = min(T, len(parts)) batches at a time, each on a thread
+    of its own with T // S torch threads (``map_side_by_side``): separate batches need no waiting between
+    them (measured: docs/performance.md, "fmae predict's own time"); elsewhere one after the other."""
+    if device.type != "cpu":
         return [work(part) for part in parts]
-    streams = min(threads, len(parts))
-    torch.set_num_threads(max(1, threads // streams))
-    try:
-        with ThreadPoolExecutor(max_workers=streams, thread_name_prefix="fmae-forecast") as pool:
-            return list(pool.map(work, parts))
-    finally:
-        torch.set_num_threads(threads)
+    return map_side_by_side(work, parts)
 
 
 def _stream_batches(work: Callable[[T], R], chunks: Iterator[tuple[C, list[T]]],

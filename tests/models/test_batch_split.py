@@ -58,7 +58,7 @@ def test_a_batch_split_over_two_threads_gives_the_whole_batchs_outputs(
     with torch.inference_mode():
         split = call(batch)
     assert sorted(n for _, n, _ in calls) == [9, 10] and {t for _, _, t in calls} == {1}
-    assert len({name for name, _, _ in calls}) == 2  # side by side: the caller's thread and one of the pool
+    assert len({name for name, _, _ in calls}) == 2  # side by side, each part on a thread of its own
     assert torch.get_num_threads() == 2  # the caller's threads given back
     assert split.keys() == whole.keys()
     for key in whole:

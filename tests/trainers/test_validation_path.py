@@ -58,8 +58,8 @@ def test_only_the_forecasting_model_has_a_fast_eval_path() -> None:
 
 def test_validation_after_a_fused_optimizer_step_reads_the_new_weights() -> None:
     """The trainers' AdamW is fused, whose step leaves the parameters' version counters as they were (the key
-    of the fast path's derived weights): after `forget_derived`, the fast path validates the stepped weights."""
-    from fmae_eval.models.fast import forget_derived
+    of the fast path's derived weights): its step drops them (`forget_derived`), so the fast path validates
+    the stepped weights."""
     from trainers.config import Recipe
     from trainers.losses import forecast_loss
     from trainers.optim import build_optimizer
@@ -72,7 +72,6 @@ def test_validation_after_a_fused_optimizer_step_reads_the_new_weights() -> None
     optimizer = build_optimizer(model, Recipe(lr=1e-2))
     forecast_loss(model(batches[0]), batches[0])["loss"].backward()
     optimizer.step()
-    forget_derived(model)
     reference = evaluate(model, phase, batches, ONE_PROCESS)  # type: ignore[arg-type]
     fast = evaluate(model, phase, batches, ONE_PROCESS, forward=forward)  # type: ignore[arg-type]
     for name, value in reference.items():

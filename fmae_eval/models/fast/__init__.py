@@ -1,8 +1,10 @@
 """The fast paths: exact rewrites of the networks' computation (``fmae_eval.models.nets``), asked for explicitly.
 
 - inference: ``fast_forecaster(model)`` (``fast_forecast``; ``evaluation_forward(model)``, what validation
-  calls; ``forget_derived(model)`` after a fused optimizer step, see ``inference.forget_derived``), ``fast_multiagent(model)`` (``fast_multiagent``), over the rewrites in ``agent_inference``, ``lane_inference``,
-  ``encoder_inference`` and ``inference`` (eval mode, no autograd);
+  calls; ``forget_derived(model)`` after a fused optimizer step, see ``inference.forget_derived``),
+  ``fast_multiagent(model)`` (``fast_multiagent``), over the rewrites in ``agent_inference``,
+  ``lane_inference``, ``encoder_inference`` and ``inference`` (eval mode, no autograd), parts side by side
+  on the CPU's threads (``side_by_side``);
 - training: ``training_forward(model)`` (``train_fast``), over ``train_embeddings``: the train-mode
   forward with autograd, the same losses and RNG draws as the model's own ``forward``;
 - ``submodules``: typed views of the networks' module containers, for the type checker.

@@ -15,9 +15,7 @@ parameter or buffer changes), so it follows ``load_state_dict`` and ``.to()``.
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,22 +28,13 @@ from fmae_eval.models.fast import encoder_inference
 from fmae_eval.models.fast.agent_inference import agent_embedding_fast
 from fmae_eval.models.fast.inference import sequential
 from fmae_eval.models.fast.lane_inference import lane_embedding_fast
+from fmae_eval.models.fast.side_by_side import map_side_by_side
 from fmae_eval.models.fast.submodules import transformer_blocks
 from fmae_eval.models.nets import scene
 from fmae_eval.models.nets.forecast import ForecastModel
 from fmae_eval.models.nets.multiagent import MultiAgentModel
 
 SPLIT_MIN_SCENARIOS = 8  # the smallest part of a batch run on a thread of its own (``_split_forward``)
-_SPLIT_POOLS: dict[int, ThreadPoolExecutor] = {}  # per torch thread count: threads for the parts after the first
-_SPLIT_LOCK = threading.Lock()
-
-
-def _split_pool(threads: int) -> ThreadPoolExecutor:
-    """The threads that run a split batch's parts beside the caller's (``_split_forward``), made once."""
-    with _SPLIT_LOCK:
-        if threads not in _SPLIT_POOLS:
-            _SPLIT_POOLS[threads] = ThreadPoolExecutor(max_workers=threads - 1, thread_name_prefix="fmae-batch-part")
-        return _SPLIT_POOLS[threads]
 
 
 @dataclass(frozen=True)
@@ -115,37 +104,19 @@ class FastForecaster:
 
     def _split_forward(self, batch: scene.Batch, focal_only: bool) -> dict[str, Tensor]:
         """``_forward``, on the CPU with T > 1 torch threads and at least 2 * SPLIT_MIN_SCENARIOS scenarios
-        as S = min(T, scenarios // SPLIT_MIN_SCENARIOS) parts of the batch side by side, each on a thread of
-        its own with T // S torch threads (this one among them), their outputs concatenated in order: the
-        forward's many short operations scale poorly across the threads of one batch (each parallel region
-        waits for its slowest thread), while the scenarios are independent of each other in eval mode
+        as min(T, scenarios // SPLIT_MIN_SCENARIOS) parts of the batch side by side (``map_side_by_side``),
+        their outputs concatenated in order: the scenarios are independent of each other in eval mode
         (docs/performance.md, "One batch on several threads"). Under autocast, elsewhere than on the CPU or
         on one thread, the batch runs whole."""
-        threads = torch.get_num_threads()
-        size = scene.agent_valid(batch).shape[0]
-        parts = min(threads, size // SPLIT_MIN_SCENARIOS)
-        if parts < 2 or scene.agent_valid(batch).device.type != "cpu" or torch.is_autocast_enabled("cpu"):
+        valid = scene.agent_valid(batch)
+        size = valid.shape[0]
+        parts = min(torch.get_num_threads(), size // SPLIT_MIN_SCENARIOS)
+        if parts < 2 or valid.device.type != "cpu" or torch.is_autocast_enabled("cpu"):
             return self._forward(batch, focal_only)
         bounds = [size * i // parts for i in range(parts + 1)]
         values: dict[str, Any] = dict(batch)  # every value per scenario (``collate``): a tensor or a list
         pieces = [{k: v[a:b] for k, v in values.items()} for a, b in zip(bounds, bounds[1:])]
-        inference = torch.is_inference_mode_enabled()
-
-        def run(piece: scene.Batch) -> dict[str, Tensor]:
-            torch.set_num_threads(threads // parts)
-            with torch.inference_mode(inference), torch.no_grad():
-                return self._forward(piece, focal_only)
-
-        futures = [_split_pool(threads).submit(run, piece) for piece in pieces[1:]]
-        try:
-            torch.set_num_threads(threads // parts)
-            outs = [self._forward(pieces[0], focal_only)]
-        except BaseException:
-            wait(futures)  # no part left running past the call
-            raise
-        finally:
-            torch.set_num_threads(threads)
-        outs += [future.result() for future in futures]
+        outs = map_side_by_side(lambda piece: self._forward(piece, focal_only), pieces)
         return {key: torch.cat([out[key] for out in outs]) for key in outs[0]}
 
     def _applies(self, batch: scene.Batch) -> bool:

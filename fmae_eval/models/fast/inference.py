@@ -55,7 +55,8 @@ def forget_derived(model: nn.Module) -> None:
     """Drops the derived weights ``cached`` holds for ``model`` and its submodules, so the next call builds
     them from the parameters as they are. Needed after a change the cache's key cannot see: torch's fused
     AdamW (``fused=True``, what the trainers step with) updates the parameters in place without bumping their
-    version counters, so a cache kept across a training step would give the weights of before it."""
+    version counters, so a cache kept across a training step would give the weights of before it (the
+    trainers' optimizer calls this after each step: ``trainers.optim.build_optimizer``)."""
     for module in model.modules():
         module.__dict__.pop(_CACHE_ATTR, None)
 
